@@ -1,0 +1,210 @@
+"""The typed config schema (dataclasses), read from TOML files in configs/ with `--set a.b=v` overrides.
+
+One `Config` object flows everywhere; modules read their own section. Unknown keys and wrong types raise
+ConfigError naming the key. Nothing here touches data or models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import ConfigError
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+@dataclass
+class DataConfig:
+    path: str = ""  # dataset root in the UTIAS layout; "" = generate `preset` into the cache folder
+    preset: str = "default"  # synthetic preset used when path is ""
+    synth_seed: int = 0
+    cache_dir: str = ""  # where generated presets live; "" = ~/.cache/deepmel-jax (or $DEEPMEL_CACHE)
+    # run ids per split; empty = take the splits from dataset.json (synthetic data)
+    train_runs: list[int] = field(default_factory=list)
+    val_runs: list[int] = field(default_factory=list)
+    test_runs: list[int] = field(default_factory=list)
+    include_teach_in_train: bool = True  # the teach run is an experience too (paper: all runs localize to it)
+    image_width: int = 128  # the model's input size; images are resized with INTER_AREA when different
+    image_height: int = 96
+    check_images: bool = True
+    drop_dangling: bool = False  # drop spatial edges to missing teach vertices (as the public tools do)
+
+
+@dataclass
+class SamplingConfig:
+    loc_train_size: int = 20000  # paper: 360000
+    loc_val_size: int = 2000  # paper: 40000
+    space_k: int = 0  # localization sampled in space: +-k teach keyframes; 0 = sampled in time (paper)
+    seed: int = 0
+
+
+@dataclass
+class PipelineConfig:
+    cache_mb: int = 2048  # decoded-image cache budget
+    workers: int = 2  # decode threads
+    prefetch: int = 4  # batches prepared ahead
+
+
+@dataclass
+class AugmentConfig:
+    swap: bool = False  # swap source and target, invert the label
+    photometric: bool = False  # brightness/contrast/colour jitter per image
+    brightness: float = 0.2
+    contrast: float = 0.2
+    color: float = 0.05
+
+
+@dataclass
+class ModelConfig:
+    conv_features: list[int] = field(default_factory=lambda: [96, 256, 384, 384, 256])
+    fc_features: list[int] = field(default_factory=lambda: [4096, 4096])
+    spp_levels: list[int] = field(default_factory=lambda: [5, 3, 2, 1])
+    dropout_rate: float = 0.5
+    use_lrn: bool = False
+
+
+@dataclass
+class TrainConfig:
+    task: str = "loc"  # "vo" or "loc"
+    batch_size: int = 64
+    learning_rate: float = 1e-4
+    loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
+    max_steps: int = 1000
+    eval_every: int = 100
+    patience: int = 5  # evaluations without improvement before stopping
+    checkpoint_every: int = 100
+    log_every: int = 10
+    seed: int = 0
+    max_eval_samples: int = 0  # 0 = the whole validation table
+
+
+@dataclass
+class EvalConfig:
+    batch_size: int = 64
+    follow_window: int = 5  # candidate teach keyframes either side of the propagated one
+    follow_weight_loc: float = 0.7  # weight of the localized estimate in the fusion (paper: 0.7)
+
+
+@dataclass
+class DistributedConfig:
+    enabled: bool = False  # call jax.distributed.initialize (multi-host)
+    coordinator_address: str = ""
+    num_processes: int = 0
+    process_id: int = -1
+
+
+@dataclass
+class Config:
+    name: str = "default"
+    data: DataConfig = field(default_factory=DataConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    distributed: DistributedConfig = field(default_factory=DistributedConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def _coerce(value, tp, where: str):
+    """Check/convert a TOML value against a dataclass field type; raise ConfigError naming `where`."""
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, item_tp, f"{where}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported type {tp}")
+
+
+def _apply(obj, updates: dict, where: str):
+    hints = typing.get_type_hints(type(obj))
+    for key, value in updates.items():
+        if key not in hints:
+            known = ", ".join(sorted(hints))
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")
+        tp = hints[key]
+        sub = f"{where}.{key}" if where else key
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{sub}: expected a table [{key}], got {value!r}")
+            _apply(getattr(obj, key), value, sub)
+        else:
+            setattr(obj, key, _coerce(value, tp, sub))
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A path to a TOML file, or a bare name looked up in configs/ ("tiny" -> configs/tiny.toml)."""
+    p = Path(name_or_path)
+    if p.suffix != ".toml" and not p.exists():
+        p = CONFIG_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        raise ConfigError(f"config {name_or_path}: no such file (configs available: "
+                          f"{', '.join(sorted(q.stem for q in CONFIG_DIR.glob('*.toml')))})")
+    return p
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """'train.max_steps=10' -> (['train', 'max_steps'], 10); the value is read as TOML, else as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence[str] = ()) -> Config:
+    """Read a TOML config into a Config, then apply `section.key=value` overrides in order."""
+    path = resolve_config_path(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    cfg = Config()
+    _apply(cfg, raw, "")
+    if "name" not in raw:
+        cfg.name = path.stem
+    for text in overrides:
+        keys, value = parse_override(text)
+        nested: dict = value  # type: ignore[assignment]
+        for k in reversed(keys):
+            nested = {k: nested}
+        _apply(cfg, nested, "")
+    return cfg
+
+
+def config_from_dict(raw: dict) -> Config:
+    """Rebuild a Config from `Config.to_dict()` output (e.g. the copy stored in a checkpoint)."""
+    cfg = Config()
+    _apply(cfg, raw, "")
+    return cfg

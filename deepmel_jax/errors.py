@@ -1,0 +1,19 @@
+"""The one exception type a user's bad input raises: a one-line message naming the place and the fix.
+
+Library code converts numpy/cv2/TOML failures on user input into these; it never lets them escape raw.
+"""
+
+
+class DeepMELError(Exception):
+    """Base class: a problem the user can fix (bad data, bad config). The message is one line."""
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))
+
+
+class DatasetError(DeepMELError):
+    """A dataset on disk is malformed: the message names the file and row (or vertex) and what is wrong."""
+
+
+class ConfigError(DeepMELError):
+    """A config file or --set override is malformed: the message names the key and what is expected."""

@@ -1,0 +1,123 @@
+"""SE(3) and SE(2) helpers in numpy (and jnp for the model side), written in the `T_b_a` convention.
+
+`T_b_a` maps points in frame a into frame b, so `T_c_a = T_c_b @ T_b_a`. Nothing here reads files.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ROTATION_TOL = 1e-5
+
+
+def compose(T_c_b: np.ndarray, T_b_a: np.ndarray) -> np.ndarray:
+    """T_c_a = T_c_b @ T_b_a; both may carry leading batch axes."""
+    return np.matmul(T_c_b, T_b_a)
+
+
+def invert(T_b_a: np.ndarray) -> np.ndarray:
+    """T_a_b from T_b_a using R^T, exact for rigid transforms; supports leading batch axes."""
+    T_b_a = np.asarray(T_b_a, dtype=np.float64)
+    R = T_b_a[..., :3, :3]
+    t = T_b_a[..., :3, 3]
+    Rt = np.swapaxes(R, -1, -2)
+    out = np.zeros_like(T_b_a)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotation_error(R: np.ndarray) -> np.ndarray:
+    """max |R^T R - I| per matrix, plus |det R - 1|: zero for a proper rotation."""
+    R = np.asarray(R, dtype=np.float64)
+    eye = np.eye(3)
+    ortho = np.abs(np.matmul(np.swapaxes(R, -1, -2), R) - eye).max(axis=(-1, -2))
+    return ortho + np.abs(np.linalg.det(R) - 1.0)
+
+
+def is_rotation(R: np.ndarray, tol: float = ROTATION_TOL) -> np.ndarray:
+    """True where R is orthonormal within tol and has det +1 (elementwise over batch axes)."""
+    return rotation_error(R) <= tol
+
+
+def is_se3(T: np.ndarray, tol: float = ROTATION_TOL) -> np.ndarray:
+    """True where T is a finite homogeneous rigid transform (bottom row 0 0 0 1, proper rotation)."""
+    T = np.asarray(T, dtype=np.float64)
+    finite = np.isfinite(T).all(axis=(-1, -2))
+    bottom = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1) <= tol
+    return finite & bottom & is_rotation(T[..., :3, :3], tol)
+
+
+def se3_to_xytheta(T_b_a: np.ndarray) -> np.ndarray:
+    """Planar part of T_b_a: (x, y, theta_rad) with x = T[0,3], y = T[1,3], theta = atan2(T[1,0], T[0,0])."""
+    T_b_a = np.asarray(T_b_a)
+    return np.stack(
+        [T_b_a[..., 0, 3], T_b_a[..., 1, 3], np.arctan2(T_b_a[..., 1, 0], T_b_a[..., 0, 0])], axis=-1
+    )
+
+
+def xytheta_to_se3(xytheta: np.ndarray) -> np.ndarray:
+    """A planar pose (x, y, theta_rad) as a 4x4 SE(3) matrix (rotation about z); batch axes allowed."""
+    xytheta = np.asarray(xytheta, dtype=np.float64)
+    x, y, th = xytheta[..., 0], xytheta[..., 1], xytheta[..., 2]
+    c, s = np.cos(th), np.sin(th)
+    T = np.zeros(xytheta.shape[:-1] + (4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
+    T[..., 2, 2] = T[..., 3, 3] = 1.0
+    T[..., 0, 3], T[..., 1, 3] = x, y
+    return T
+
+
+def wrap_angle(theta_rad):
+    """Wrap angles into [-pi, pi)."""
+    return (np.asarray(theta_rad) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def se2_compose(xi_c_b: np.ndarray, xi_b_a: np.ndarray) -> np.ndarray:
+    """SE(2) composition of planar poses (x, y, theta_rad): xi_c_a = xi_c_b (+) xi_b_a."""
+    xi_c_b = np.asarray(xi_c_b, dtype=np.float64)
+    xi_b_a = np.asarray(xi_b_a, dtype=np.float64)
+    c, s = np.cos(xi_c_b[..., 2]), np.sin(xi_c_b[..., 2])
+    x = xi_c_b[..., 0] + c * xi_b_a[..., 0] - s * xi_b_a[..., 1]
+    y = xi_c_b[..., 1] + s * xi_b_a[..., 0] + c * xi_b_a[..., 1]
+    th = wrap_angle(xi_c_b[..., 2] + xi_b_a[..., 2])
+    return np.stack([x, y, th], axis=-1)
+
+
+def se2_invert(xi_b_a: np.ndarray) -> np.ndarray:
+    """SE(2) inverse of a planar pose (x, y, theta_rad): xi_a_b."""
+    xi_b_a = np.asarray(xi_b_a, dtype=np.float64)
+    c, s = np.cos(xi_b_a[..., 2]), np.sin(xi_b_a[..., 2])
+    x, y = xi_b_a[..., 0], xi_b_a[..., 1]
+    return np.stack([-(c * x + s * y), s * x - c * y, wrap_angle(-xi_b_a[..., 2])], axis=-1)
+
+
+def rot_z(theta_rad: float) -> np.ndarray:
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def make_se3(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def se3_to_xytheta_jnp(T_b_a):
+    """jnp twin of se3_to_xytheta for use inside jitted code."""
+    import jax.numpy as jnp
+
+    return jnp.stack([T_b_a[..., 0, 3], T_b_a[..., 1, 3], jnp.arctan2(T_b_a[..., 1, 0], T_b_a[..., 0, 0])], axis=-1)
+
+
+def se2_compose_jnp(xi_c_b, xi_b_a):
+    """jnp twin of se2_compose for use inside jitted code."""
+    import jax.numpy as jnp
+
+    c, s = jnp.cos(xi_c_b[..., 2]), jnp.sin(xi_c_b[..., 2])
+    x = xi_c_b[..., 0] + c * xi_b_a[..., 0] - s * xi_b_a[..., 1]
+    y = xi_c_b[..., 1] + s * xi_b_a[..., 0] + c * xi_b_a[..., 1]
+    th = jnp.mod(xi_c_b[..., 2] + xi_b_a[..., 2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+    return jnp.stack([x, y, th], axis=-1)

@@ -1,0 +1,446 @@
+"""The VT&R spatio-temporal pose graph of a dataset in the UTIAS layout: read, validate, compound, write.
+
+Vertices are (run, pose) tuples. Run 0 is the teach chain (possibly a closed loop); repeat keyframes hang off
+it by spatial edges. `relative_transform` matches the public vtr-dataset-tools `Graph.get_transform`.
+This module does no learning and no image decoding beyond size checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from . import geometry
+from .errors import DatasetError
+
+Vertex = tuple[int, int]
+TEACH_RUN = 0
+
+
+def run_dir(root: Path | str, run: int) -> Path:
+    return Path(root) / f"run_{run:06d}"
+
+
+def image_path(root: Path | str, v: Vertex, side: str) -> Path:
+    """The PNG of vertex v = (run, pose) for side 'left' or 'right'."""
+    return run_dir(root, v[0]) / "images" / side / f"{v[1]:06d}.png"
+
+
+# ----------------------------------------------------------------------------------------------- writer
+
+
+def format_transform_rows(rows: Iterable[tuple[int, int, int, int, np.ndarray]]) -> str:
+    """Rows (run, pose, next_run, next_pose, T_next_this 4x4) as the layout's CSV text (12 values per T)."""
+    lines = []
+    for run, pose, nrun, npose, T in rows:
+        vals = ",".join(repr(float(v)) for v in np.asarray(T, dtype=np.float64)[:3, :].reshape(-1))
+        lines.append(f"{int(run)},{int(pose)},{int(nrun)},{int(npose)},{vals}")
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def write_transforms(path: Path | str, rows: Iterable[tuple[int, int, int, int, np.ndarray]]) -> None:
+    """Write a transforms_temporal.txt / transforms_spatial.txt file."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(format_transform_rows(rows))
+
+
+def write_timestamps(path: Path | str, pose_ids: Sequence[int], t_ns: Sequence[int]) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text("".join(f"{int(p)},{int(t)}\n" for p, t in zip(pose_ids, t_ns)))
+
+
+def write_run(
+    root: Path | str,
+    run: int,
+    temporal: Sequence[np.ndarray] | None,
+    spatial: Sequence[tuple[int, np.ndarray]] | None = None,
+    t_ns: Sequence[int] | None = None,
+    closed_loop: bool = False,
+) -> Path:
+    """Write one run's transform files (not its images).
+
+    temporal: T_{k+1,k} for k = 0..n-2 (plus T_{0,n-1} as the last entry when closed_loop).
+    spatial: for a repeat run, per keyframe k in order, (teach pose j, T_{(0,j),(run,k)}).
+    t_ns: per keyframe timestamps in nanoseconds.
+    """
+    d = run_dir(root, run)
+    d.mkdir(parents=True, exist_ok=True)
+    n = len(spatial) if spatial is not None else (len(temporal) + (0 if closed_loop else 1))
+    if temporal is not None:
+        rows = []
+        for k, T in enumerate(temporal):
+            nxt = 0 if (closed_loop and k == len(temporal) - 1) else k + 1
+            rows.append((run, k, run, nxt, T))
+        write_transforms(d / "transforms_temporal.txt", rows)
+    if spatial is not None:
+        write_transforms(d / "transforms_spatial.txt",
+                         [(run, k, TEACH_RUN, j, T) for k, (j, T) in enumerate(spatial)])
+    if t_ns is None:
+        t_ns = [int(k * 1e9) for k in range(n)]
+    write_timestamps(d / "timestamps_images.txt", range(n), t_ns)
+    return d
+
+
+# ----------------------------------------------------------------------------------------------- reader
+
+
+def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Parse one transform file into (ids [n,4] int64, T [n,4,4] float64), validating every row.
+
+    Raises DatasetError naming the file and 1-based line for: an empty file, a wrong column count,
+    a value that is not a number, NaN/inf, a rotation that is not orthonormal with det +1.
+    """
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
+    lines = text.splitlines()
+    keep = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
+    if not keep:
+        raise DatasetError(f"{path}: empty file (expected one edge per row: run,pose,next_run,next_pose,T00..T23)")
+    lineno = np.fromiter((k for k, _ in keep), dtype=np.int64, count=len(keep))
+    fields = [ln.split(",") for _, ln in keep]
+    counts = np.fromiter((len(f) for f in fields), dtype=np.int64, count=len(fields))
+    bad = np.flatnonzero((counts != 16) & (counts != 20))
+    if bad.size:
+        i = bad[0]
+        raise DatasetError(f"{path}:{lineno[i]}: expected 16 or 20 comma-separated values "
+                           f"(4 ids + 12 or 16 matrix entries), found {counts[i]}")
+    if np.any(counts != counts[0]):
+        i = int(np.flatnonzero(counts != counts[0])[0])
+        raise DatasetError(f"{path}:{lineno[i]}: {counts[i]} values where earlier rows have {counts[0]}")
+    try:
+        vals = np.array(fields, dtype=np.float64)
+    except ValueError:
+        for i, f in enumerate(fields):
+            for c, s in enumerate(f):
+                try:
+                    float(s)
+                except ValueError:
+                    raise DatasetError(f"{path}:{lineno[i]}: column {c + 1} is not a number: {s.strip()!r}") from None
+        raise  # unreachable: numpy rejected a row that float() accepts
+    nonfinite = ~np.isfinite(vals).all(axis=1)
+    if nonfinite.any():
+        i = int(np.flatnonzero(nonfinite)[0])
+        raise DatasetError(f"{path}:{lineno[i]}: NaN or inf in the row")
+    ids_f = vals[:, :4]
+    ids = ids_f.astype(np.int64)
+    if np.any(ids != ids_f) or np.any(ids < 0):
+        i = int(np.flatnonzero(np.any((ids != ids_f) | (ids < 0), axis=1))[0])
+        raise DatasetError(f"{path}:{lineno[i]}: run and pose ids must be non-negative integers")
+    T = np.zeros((len(vals), 4, 4))
+    T[:, :3, :] = vals[:, 4:16].reshape(-1, 3, 4)
+    T[:, 3, 3] = 1.0
+    if vals.shape[1] == 20:
+        bottom = vals[:, 16:20]
+        badb = np.abs(bottom - np.array([0, 0, 0, 1.0])).max(axis=1) > 1e-6
+        if badb.any():
+            i = int(np.flatnonzero(badb)[0])
+            raise DatasetError(f"{path}:{lineno[i]}: the matrix's bottom row must be 0,0,0,1")
+    err = geometry.rotation_error(T[:, :3, :3])
+    badr = err > 1e-4
+    if badr.any():
+        i = int(np.flatnonzero(badr)[0])
+        raise DatasetError(f"{path}:{lineno[i]}: rotation is not orthonormal with det +1 (error {err[i]:.3g})")
+    return ids, T, lineno
+
+
+def _check_duplicates(path: Path, ids: np.ndarray, lineno: np.ndarray) -> None:
+    key = ids[:, 1]
+    order = np.argsort(key, kind="stable")
+    dup = np.flatnonzero(np.diff(key[order]) == 0)
+    if dup.size:
+        i = order[dup[0] + 1]
+        raise DatasetError(f"{path}:{lineno[i]}: duplicate vertex ({ids[i, 0]}, {ids[i, 1]}): "
+                           f"it already has an edge on line {lineno[order[dup[0]]]}")
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG header without decoding; None if not a PNG."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        return None
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
+        return None
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+@dataclass
+class RunData:
+    """One run's vertices. For the teach run `teach_pose` is the pose itself and `T_teach_this` is I."""
+
+    run: int
+    poses: np.ndarray  # [n] int64, sorted
+    teach_pose: np.ndarray  # [n] int64: the teach keyframe each vertex localized to
+    T_teach_this: np.ndarray  # [n,4,4] spatial edge T_{(0,j),(run,k)}
+    temporal: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (src pose, dst pose, T_dst_src) if on disk
+
+    def index(self, pose) -> np.ndarray:
+        pose = np.asarray(pose)
+        i = np.searchsorted(self.poses, pose)
+        i = np.minimum(i, len(self.poses) - 1)
+        if np.any(self.poses[i] != pose):
+            missing = np.atleast_1d(pose)[np.atleast_1d(self.poses[i] != pose)][0]
+            raise KeyError(f"vertex ({self.run}, {int(missing)}) is not in the graph")
+        return i
+
+
+class PoseGraph:
+    """The spatio-temporal pose graph of one dataset root. Build with `PoseGraph.from_dataset(root)`."""
+
+    def __init__(self, root: Path, runs: dict[int, RunData], teach_T_next: np.ndarray, closed_loop: bool,
+                 meta: dict | None = None, image_size: tuple[int, int] | None = None):
+        self.root = Path(root)
+        self._runs = runs
+        self.meta = meta or {}
+        self.image_size = image_size  # (width, height) when images were checked
+        self.closed_loop = closed_loop
+        teach = runs[TEACH_RUN]
+        n = len(teach.poses)
+        self.num_teach = n
+        # F[k] = T_{k,0}: the teach chain's cumulative poses, so chain walks are O(1) per query.
+        F = np.empty((n, 4, 4))
+        F[0] = np.eye(4)
+        for k in range(1, n):
+            F[k] = teach_T_next[k - 1] @ F[k - 1]
+        self._F = F
+        self._F_inv = geometry.invert(F)
+        # closing edge T_{0,n-1} when the teach path is a loop
+        self._C = teach_T_next[n - 1] if closed_loop else None
+        # T_{0 via loop, k}: going forward from k past n-1 and the closing edge to 0
+        self._wrap = self._C @ F[n - 1] @ self._F_inv if closed_loop else None
+        self._S_inv = {r: geometry.invert(d.T_teach_this) for r, d in runs.items()}
+
+    # ------------------------------------------------------------------ queries
+
+    @property
+    def runs(self) -> list[int]:
+        return sorted(self._runs)
+
+    @property
+    def repeat_runs(self) -> list[int]:
+        return [r for r in self.runs if r != TEACH_RUN]
+
+    def run(self, run: int) -> RunData:
+        try:
+            return self._runs[run]
+        except KeyError:
+            raise DatasetError(f"{self.root}: run {run} is not in the dataset (runs: {self.runs})") from None
+
+    def poses(self, run: int) -> np.ndarray:
+        return self.run(run).poses
+
+    def num_vertices(self) -> int:
+        return sum(len(d.poses) for d in self._runs.values())
+
+    def localized_to(self, run: int, pose) -> np.ndarray:
+        """The teach pose id(s) that (run, pose) localized to (the pose itself for the teach run)."""
+        d = self.run(run)
+        return d.teach_pose[d.index(pose)]
+
+    def run_name(self, run: int) -> str:
+        for r in self.meta.get("runs", []):
+            if r.get("run") == run and r.get("name"):
+                return str(r["name"])
+        return "Teach" if run == TEACH_RUN else f"run {run}"
+
+    def image_path(self, v: Vertex, side: str) -> Path:
+        return image_path(self.root, v, side)
+
+    def chain_distance(self, j1, j2) -> np.ndarray:
+        """Number of teach edges between teach poses j1 and j2 along the shorter way around."""
+        d = np.abs(np.asarray(j2) - np.asarray(j1))
+        return np.minimum(d, self.num_teach - d) if self.closed_loop else d
+
+    def _chain(self, j1: np.ndarray, j2: np.ndarray) -> np.ndarray:
+        """T_{j2,j1} along the teach chain, the shorter way around a loop (forward on a tie)."""
+        j1 = np.asarray(j1)
+        j2 = np.asarray(j2)
+        direct = self._F[j2] @ self._F_inv[j1]  # walks forward if j2 >= j1, backward otherwise
+        if not self.closed_loop:
+            return direct
+        n = self.num_teach
+        direct_len = np.abs(j2 - j1)
+        wrap_len = n - direct_len
+        # the wrap path: forward through the closing edge when j2 < j1, backward through it when j2 > j1
+        fwd_wrap = self._F[j2] @ self._wrap[j1]  # j1 -> ... -> n-1 -> 0 -> ... -> j2
+        bwd_wrap = geometry.invert(self._F[j1] @ self._wrap[j2])  # inverse of j2 -> n-1 -> 0 -> j1
+        wrap = np.where((j2 < j1)[..., None, None], fwd_wrap, bwd_wrap)
+        use_wrap = (wrap_len < direct_len)[..., None, None]
+        return np.where(use_wrap, wrap, direct)
+
+    def relative_transform(self, a: Vertex, b: Vertex) -> np.ndarray:
+        """T_b_a (4x4): maps points in vertex a's frame into vertex b's frame, via the teach chain."""
+        return self.relative_transforms([a], [b])[0]
+
+    def relative_transforms(self, a: Sequence[Vertex] | np.ndarray, b: Sequence[Vertex] | np.ndarray) -> np.ndarray:
+        """Vectorised relative_transform over pairs: a and b are [N,2] (run, pose); returns [N,4,4] T_b_a."""
+        a = np.asarray(a, dtype=np.int64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.int64).reshape(-1, 2)
+        ja, Sa = self._spatial(a, inverse=False)
+        jb, Sb_inv = self._spatial(b, inverse=True)
+        return Sb_inv @ self._chain(ja, jb) @ Sa
+
+    def _spatial(self, v: np.ndarray, inverse: bool) -> tuple[np.ndarray, np.ndarray]:
+        j = np.empty(len(v), dtype=np.int64)
+        S = np.empty((len(v), 4, 4))
+        for r in np.unique(v[:, 0]):
+            sel = v[:, 0] == r
+            d = self.run(int(r))
+            try:
+                idx = d.index(v[sel, 1])
+            except KeyError as e:
+                raise DatasetError(f"{self.root}: {e.args[0]}") from None
+            j[sel] = d.teach_pose[idx]
+            S[sel] = (self._S_inv[int(r)] if inverse else d.T_teach_this)[idx]
+        return self.run(TEACH_RUN).index(j), S
+
+    def temporal_edges(self, run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(src pose [n], dst pose [n], T_dst_src [n,4,4]) for each keyframe and the next one of `run`.
+
+        Uses the run's own transforms_temporal.txt when present (the teach run always has one), else
+        compounds consecutive keyframes through the graph.
+        """
+        d = self.run(run)
+        if d.temporal is not None:
+            return d.temporal
+        src, dst = d.poses[:-1], d.poses[1:]
+        a = np.stack([np.full_like(src, run), src], 1)
+        b = np.stack([np.full_like(dst, run), dst], 1)
+        return src, dst, self.relative_transforms(a, b)
+
+    # ------------------------------------------------------------------ loading
+
+    @classmethod
+    def from_dataset(cls, root: Path | str, check_images: bool = True, drop_dangling: bool = False) -> "PoseGraph":
+        """Read and validate a dataset root in the UTIAS VT&R layout (see DATA_FORMAT.md)."""
+        import json
+        import warnings
+
+        root = Path(root)
+        if not root.is_dir():
+            raise DatasetError(f"{root}: dataset folder does not exist")
+        teach_dir = run_dir(root, TEACH_RUN)
+        if not teach_dir.is_dir():
+            raise DatasetError(f"{root}: missing run_000000 (the teach run); is --data pointing at the dataset root?")
+        meta = {}
+        meta_path = root / "dataset.json"
+        if meta_path.is_file():
+            try:
+                meta = json.loads(meta_path.read_text())
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{meta_path}: not valid JSON ({e})") from None
+
+        # teach chain
+        tpath = teach_dir / "transforms_temporal.txt"
+        if not tpath.is_file():
+            raise DatasetError(f"{tpath}: missing (the teach run needs its temporal edges)")
+        ids, T, lineno = _parse_transform_file(tpath)
+        _check_duplicates(tpath, ids, lineno)
+        if np.any(ids[:, 0] != TEACH_RUN) or np.any(ids[:, 2] != TEACH_RUN):
+            i = int(np.flatnonzero((ids[:, 0] != TEACH_RUN) | (ids[:, 2] != TEACH_RUN))[0])
+            raise DatasetError(f"{tpath}:{lineno[i]}: teach edges must join run 0 to run 0, found "
+                               f"({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]})")
+        order = np.argsort(ids[:, 1])
+        ids, T, lineno = ids[order], T[order], lineno[order]
+        src, dst = ids[:, 1], ids[:, 3]
+        n_rows = len(src)
+        if np.any(src != np.arange(n_rows)):
+            i = int(np.flatnonzero(src != np.arange(n_rows))[0])
+            raise DatasetError(f"{tpath}:{lineno[i]}: teach pose ids must run 0,1,2,... without gaps; "
+                               f"expected {i}, found {src[i]}")
+        closed = bool(dst[-1] == 0)
+        expect = np.arange(1, n_rows + 1)
+        if closed:
+            expect[-1] = 0
+        if np.any(dst != expect):
+            i = int(np.flatnonzero(dst != expect)[0])
+            raise DatasetError(f"{tpath}:{lineno[i]}: teach edge from pose {src[i]} must lead to pose {expect[i]}, "
+                               f"found {dst[i]}")
+        n_teach = n_rows if closed else n_rows + 1
+        teach_poses = np.arange(n_teach, dtype=np.int64)
+        teach_T = np.concatenate([T, np.eye(4)[None]]) if not closed else T
+        runs: dict[int, RunData] = {
+            TEACH_RUN: RunData(TEACH_RUN, teach_poses, teach_poses.copy(),
+                               np.broadcast_to(np.eye(4), (n_teach, 4, 4)).copy(),
+                               (src.copy(), dst.copy(), T.copy()))
+        }
+
+        # repeat runs
+        for d in sorted(root.glob("run_*")):
+            if not d.is_dir() or d == teach_dir:
+                continue
+            try:
+                r = int(d.name[4:])
+            except ValueError:
+                continue
+            spath = d / "transforms_spatial.txt"
+            if not spath.is_file():
+                raise DatasetError(f"{spath}: missing (a repeat run needs its spatial edges to the teach run)")
+            ids, T, lineno = _parse_transform_file(spath)
+            if np.any(ids[:, 0] != r):
+                i = int(np.flatnonzero(ids[:, 0] != r)[0])
+                raise DatasetError(f"{spath}:{lineno[i]}: row names run {ids[i, 0]} but the file is run {r}'s")
+            _check_duplicates(spath, ids, lineno)
+            dangling = (ids[:, 2] != TEACH_RUN) | (ids[:, 3] >= n_teach)
+            if dangling.any():
+                i = int(np.flatnonzero(dangling)[0])
+                msg = (f"{spath}:{lineno[i]}: {int(dangling.sum())} spatial edge(s) point to teach vertices that do "
+                       f"not exist; first: ({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]}) "
+                       f"(the teach run has poses 0..{n_teach - 1})")
+                if not drop_dangling:
+                    raise DatasetError(msg + "; pass drop_dangling=True to drop them")
+                warnings.warn("dropped " + msg, stacklevel=2)
+                keep = ~dangling
+                ids, T, lineno = ids[keep], T[keep], lineno[keep]
+                if not len(ids):
+                    raise DatasetError(f"{spath}: no spatial edges left after dropping dangling ones")
+            order = np.argsort(ids[:, 1])
+            ids, T = ids[order], T[order]
+            temporal = None
+            tpath_r = d / "transforms_temporal.txt"
+            if tpath_r.is_file():
+                tids, tT, tline = _parse_transform_file(tpath_r)
+                _check_duplicates(tpath_r, tids, tline)
+                known = set(ids[:, 1].tolist())
+                bad = [i for i in range(len(tids)) if tids[i, 0] != r or tids[i, 2] != r
+                       or tids[i, 1] not in known or tids[i, 3] not in known]
+                if bad:
+                    i = bad[0]
+                    raise DatasetError(f"{tpath_r}:{tline[i]}: temporal edge ({tids[i, 0]},{tids[i, 1]}) -> "
+                                       f"({tids[i, 2]},{tids[i, 3]}) joins vertices that are not run {r}'s keyframes")
+                o = np.argsort(tids[:, 1])
+                temporal = (tids[o, 1], tids[o, 3], tT[o])
+            runs[r] = RunData(r, ids[:, 1].copy(), ids[:, 3].copy(), T, temporal)
+
+        image_size = _check_images(root, runs) if check_images else None
+        return cls(root, runs, teach_T, closed, meta=meta, image_size=image_size)
+
+
+def _check_images(root: Path, runs: dict[int, RunData]) -> tuple[int, int]:
+    """Every vertex has a left and right PNG, all of one size; returns (width, height)."""
+    size = None
+    first = None
+    for r in sorted(runs):
+        for side in ("left", "right"):
+            folder = run_dir(root, r) / "images" / side
+            present = set(p.name for p in folder.iterdir()) if folder.is_dir() else set()
+            for pose in runs[r].poses:
+                name = f"{int(pose):06d}.png"
+                path = folder / name
+                if name not in present:
+                    raise DatasetError(f"{path}: image missing for vertex ({r}, {int(pose)})")
+                s = _png_size(path)
+                if s is None:
+                    raise DatasetError(f"{path}: not a PNG image (vertex ({r}, {int(pose)}))")
+                if size is None:
+                    size, first = s, path
+                elif s != size:
+                    raise DatasetError(f"{path}: image is {s[0]}x{s[1]} but {first} is {size[0]}x{size[1]}; "
+                                       f"all images of a dataset must have one size")
+    return size
