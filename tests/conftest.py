@@ -1,0 +1,72 @@
+"""Shared fixtures: a small written dataset with known world poses, and the synthetic `tiny` preset."""
+
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from deepmel_jax import geometry
+from deepmel_jax.posegraph import image_path, write_run
+
+# Tests must not pick up a user's XLA flags or their cache of generated datasets.
+os.environ.setdefault("DEEPMEL_CACHE", "")
+
+
+def make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14, seed=0):
+    """World poses T_w_v of a closed teach loop and repeats near it, plus which teach vertex each localizes to."""
+    rng = np.random.default_rng(seed)
+    radius = 4.0
+    W = {}
+    for k in range(n_teach):
+        a = 2 * np.pi * k / n_teach
+        W[(0, k)] = geometry.xytheta_to_se3([radius * np.cos(a), radius * np.sin(a), a + np.pi / 2])
+    loc = {}
+    for r in range(1, n_repeats + 1):
+        for k in range(n_repeat_keyframes):
+            j = int((k * n_teach) // n_repeat_keyframes + r) % n_teach
+            off = geometry.xytheta_to_se3([rng.uniform(-0.1, 0.1), rng.uniform(-0.2, 0.2), rng.uniform(-0.05, 0.05)])
+            W[(r, k)] = W[(0, j)] @ off
+            loc[(r, k)] = j
+    return W, loc
+
+
+def write_world(root, W, loc, n_teach, image_size=(128, 96), images=True, repeat_temporal=True, seed=0):
+    """Write the UTIAS layout for world poses W (closed teach loop) with random-texture PNGs."""
+    temporal = [geometry.invert(W[(0, (k + 1) % n_teach)]) @ W[(0, k)] for k in range(n_teach)]
+    write_run(root, 0, temporal, closed_loop=True)
+    runs = sorted({r for r, _ in W if r != 0})
+    for r in runs:
+        ks = sorted(k for rr, k in W if rr == r)
+        spatial = [(loc[(r, k)], geometry.invert(W[(0, loc[(r, k)])]) @ W[(r, k)]) for k in ks]
+        temp = [geometry.invert(W[(r, k + 1)]) @ W[(r, k)] for k in ks[:-1]] if repeat_temporal else None
+        write_run(root, r, temp, spatial=spatial)
+    if images:
+        rng = np.random.default_rng(seed)
+        w, h = image_size
+        for v in W:
+            for side in ("left", "right"):
+                p = image_path(root, v, side)
+                p.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(p), rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+
+
+@pytest.fixture
+def loop_dataset(tmp_path):
+    """(root, W, loc, n_teach): a closed teach loop of 16 keyframes, 2 repeats of 14, random 128x96 PNGs."""
+    n_teach = 16
+    W, loc = make_loop_world(n_teach=n_teach)
+    root = tmp_path / "loop"
+    write_world(root, W, loc, n_teach)
+    return root, W, loc, n_teach
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory):
+    """The synthetic world's `tiny` preset, generated once per test session."""
+    from deepmel_jax import synth
+
+    out = tmp_path_factory.mktemp("synth") / "tiny"
+    return synth.generate("tiny", out, seed=0, workers=1, progress=False)
