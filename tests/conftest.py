@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import pytest
 
 from deepmel_jax import geometry
 from deepmel_jax.posegraph import image_path, write_run
-
-# Tests must not pick up a user's XLA flags or their cache of generated datasets.
-os.environ.setdefault("DEEPMEL_CACHE", "")
 
 
 def make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14, seed=0):
