@@ -1,0 +1,61 @@
+"""The pose task's loss and error sums: weighted 0.5 (xi - xi_hat)^T W (xi - xi_hat), and masked per-DOF squared errors.
+
+Pure jnp functions of (pred, target, mask); the trainer and the evaluators call these and never re-derive them.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+
+DEFAULT_WEIGHTS = (1.0, 1.0, 10.0)  # the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m
+
+
+def _wrap_angle(a: jax.Array) -> jax.Array:
+    """Angle(s) in radians wrapped to [-pi, pi)."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def _mask_or_ones(mask, n: int) -> jax.Array:
+    return jnp.ones((n,), jnp.float32) if mask is None else jnp.asarray(mask).astype(jnp.float32)
+
+
+def pose_loss(pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEFAULT_WEIGHTS,
+              mask: jax.Array | None = None) -> jax.Array:
+    """Mean over the batch (over mask=True rows when a mask is given) of 0.5 (xi - xi_hat)^T diag(W) (xi - xi_hat).
+
+    pred, target: [B, 3] = (x_m, y_m, theta_rad). The difference is taken as is (the paper's loss; labels are
+    relative poses of nearby keyframes, far from the +-pi seam). An all-False mask gives 0, not NaN.
+    """
+    d = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)
+    per_sample = 0.5 * jnp.sum(jnp.asarray(weights, jnp.float32) * d * d, axis=-1)
+    m = _mask_or_ones(mask, per_sample.shape[0])
+    return jnp.sum(per_sample * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
+    """[B, 3] per-DOF squared errors; the theta difference is wrapped to [-pi, pi) first."""
+    d = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)
+    d = d.at[..., 2].set(_wrap_angle(d[..., 2]))
+    return d * d
+
+
+def squared_error_sums(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """[3] sums over valid rows of the squared x, y (m^2) and wrapped theta (rad^2) errors."""
+    se = squared_errors(pred, target)
+    return jnp.sum(se * _mask_or_ones(mask, se.shape[0])[:, None], axis=0)
+
+
+def segment_squared_error_sums(pred: jax.Array, target: jax.Array, mask: jax.Array | None,
+                               segment_ids: jax.Array, num_segments: int) -> tuple[jax.Array, jax.Array]:
+    """Per-segment ([S, 3] squared-error sums, [S] counts) of valid rows; segment_ids int [B] in [0, S).
+
+    The evaluators accumulate these over batches for every (repeat run, teach run) cell, then RMSE = sqrt(sum/count).
+    """
+    se = squared_errors(pred, target)
+    m = _mask_or_ones(mask, se.shape[0])
+    sums = jax.ops.segment_sum(se * m[:, None], segment_ids, num_segments=num_segments)
+    counts = jax.ops.segment_sum(m, segment_ids, num_segments=num_segments)
+    return sums, counts

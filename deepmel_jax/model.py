@@ -1,0 +1,122 @@
+"""The DeepMEL network: AlexNet's conv stack, spatial pyramid pooling and AlexNet's FC head, regressing (x, y, theta).
+
+A pure Flax Linen module (params pytree only, no batch statistics); it knows nothing about data, losses or training.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from .config import ModelConfig
+from .errors import ConfigError
+
+
+def adaptive_bin_edges(size: int, n: int) -> list[tuple[int, int]]:
+    """PyTorch AdaptiveMaxPool2d's bins along one axis: [floor(i*size/n), ceil((i+1)*size/n)) for i < n."""
+    return [((i * size) // n, -((-(i + 1) * size) // n)) for i in range(n)]
+
+
+def spatial_pyramid_pool(x: jax.Array, levels: Sequence[int] = (5, 3, 2, 1)) -> jax.Array:
+    """Max-pool [B, H, W, C] into an n x n grid per level; concatenate to [B, C * sum(n*n)].
+
+    Bin edges are PyTorch AdaptiveMaxPool2d's, so bins may overlap and any H, W >= max(levels) works; all edges are
+    Python ints, so shapes are static at trace time. Features are ordered level by level, each [n, n, C] row-major.
+    """
+    b, h, w, c = x.shape
+    if h < max(levels) or w < max(levels):
+        raise ValueError(f"spatial_pyramid_pool: feature map {h}x{w} is smaller than the finest level {max(levels)}; "
+                         "use a larger input image")
+    out = []
+    for n in levels:
+        # Separable: max over each row band, then over each column band of the banded rows (2n slices, not n*n).
+        rows = jnp.stack([x[:, r0:r1].max(axis=1) for r0, r1 in adaptive_bin_edges(h, n)], axis=1)  # [B, n, W, C]
+        grid = jnp.stack([rows[:, :, c0:c1].max(axis=2) for c0, c1 in adaptive_bin_edges(w, n)], axis=2)  # [B,n,n,C]
+        out.append(grid.reshape(b, n * n * c))
+    return jnp.concatenate(out, axis=-1)
+
+
+def local_response_norm(x: jax.Array, size: int = 5, alpha: float = 1e-4, beta: float = 0.75,
+                        k: float = 2.0) -> jax.Array:
+    """AlexNet's cross-channel LRN (as torch.nn.LocalResponseNorm): x / (k + alpha/size * sum_window x^2)^beta."""
+    sq = jnp.square(x)
+    pad = [(0, 0)] * (x.ndim - 1) + [(size // 2, (size - 1) // 2)]
+    window = jax.lax.reduce_window(jnp.pad(sq, pad), 0.0, jax.lax.add, (1,) * (x.ndim - 1) + (size,),
+                                   (1,) * x.ndim, "VALID")
+    return x / jnp.power(k + (alpha / size) * window, beta)
+
+
+def normalize_images(x: jax.Array) -> jax.Array:
+    """uint8 [0, 255] -> float32 [-0.5, 0.5]; float input is taken as already normalised."""
+    if jnp.issubdtype(x.dtype, jnp.integer):
+        return x.astype(jnp.float32) * (1.0 / 255.0) - 0.5
+    return x.astype(jnp.float32)
+
+
+class DeepMEL(nn.Module):
+    """AlexNet conv1-5 (+ optional LRN) -> SPP -> FC, FC (ReLU, dropout) -> Dense(3) = (x_m, y_m, theta_rad).
+
+    Input [B, H, W, 12]: source left/right RGB then target left/right RGB, uint8 (normalised here) or float.
+    Defaults are the paper's network: 61,543,907 parameters at 512x384.
+    """
+
+    conv_features: Sequence[int] = (96, 256, 384, 384, 256)
+    fc_features: Sequence[int] = (4096, 4096)
+    spp_levels: Sequence[int] = (5, 3, 2, 1)
+    dropout_rate: float = 0.5
+    use_lrn: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        if len(self.conv_features) != 5:
+            raise ValueError(f"DeepMEL: conv_features needs 5 widths (AlexNet), got {list(self.conv_features)}")
+        x = normalize_images(x)
+        c1, c2, c3, c4, c5 = self.conv_features
+        # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
+        x = nn.relu(nn.Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
+        if self.use_lrn:
+            x = local_response_norm(x)
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
+        x = nn.relu(nn.Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")(x))
+        if self.use_lrn:
+            x = local_response_norm(x)
+        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
+        x = nn.relu(nn.Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
+        x = nn.relu(nn.Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
+        x = nn.relu(nn.Conv(c5, (3, 3), padding=((1, 1), (1, 1)), name="conv5")(x))
+        # No pool after conv5: the pyramid replaces it and fixes the FC input size for any image size.
+        x = spatial_pyramid_pool(x, tuple(self.spp_levels))
+        for i, width in enumerate(self.fc_features):
+            x = nn.relu(nn.Dense(width, name=f"fc{i + 1}")(x))
+            x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
+        return nn.Dense(3, name="pose")(x)
+
+
+def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
+    """The module a config's [model] section describes."""
+    if len(model_cfg.conv_features) != 5:
+        raise ConfigError(f"model.conv_features: expected 5 widths (AlexNet conv1-5), got {model_cfg.conv_features}")
+    if not model_cfg.spp_levels or min(model_cfg.spp_levels) < 1:
+        raise ConfigError(f"model.spp_levels: expected positive grid sizes, got {model_cfg.spp_levels}")
+    if not 0.0 <= model_cfg.dropout_rate < 1.0:
+        raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
+    return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
+                   spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
+                   use_lrn=model_cfg.use_lrn)
+
+
+def num_spp_features(model: DeepMEL) -> int:
+    """Width of the SPP output, i.e. the first FC layer's input."""
+    return int(model.conv_features[-1]) * sum(n * n for n in model.spp_levels)
+
+
+def count_params(params) -> int:
+    return int(sum(p.size for p in jax.tree_util.tree_leaves(params)))
+
+
+def init_params(model: DeepMEL, key: jax.Array, image_height: int, image_width: int):
+    """Parameters for [*, image_height, image_width, 12] inputs: the pytree `{"params": ...}`."""
+    return model.init(key, jnp.zeros((1, image_height, image_width, 12), jnp.uint8), train=False)

@@ -1,0 +1,104 @@
+"""DeepMEL's shapes and parameter counts at the paper size and a tiny width; SPP against a brute-force reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from deepmel_jax.config import ModelConfig
+from deepmel_jax.errors import ConfigError
+from deepmel_jax.model import (DeepMEL, adaptive_bin_edges, count_params, init_params, model_from_config,
+                               num_spp_features, spatial_pyramid_pool)
+
+TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
+
+
+def expected_params(conv, fc, levels=(5, 3, 2, 1), in_ch=12):
+    """Closed-form count: conv kernels + biases, then the dense layers on C5 * sum(n^2) SPP features."""
+    kernels = (11, 5, 3, 3, 3)
+    n, prev = 0, in_ch
+    for k, c in zip(kernels, conv):
+        n += k * k * prev * c + c
+        prev = c
+    prev = conv[-1] * sum(l * l for l in levels)
+    for w in list(fc) + [3]:
+        n += prev * w + w
+        prev = w
+    return n
+
+
+def test_paper_size_parameter_count_without_running():
+    model = DeepMEL()
+    shapes = jax.eval_shape(lambda k: init_params(model, k, 384, 512), jax.random.key(0))
+    assert num_spp_features(model) == 9984
+    assert count_params(shapes) == 61_543_907
+    assert shapes["params"]["fc1"]["kernel"].shape == (9984, 4096)
+    out = jax.eval_shape(lambda p, x: model.apply(p, x), shapes, jax.ShapeDtypeStruct((2, 384, 512, 12), jnp.uint8))
+    assert out.shape == (2, 3) and out.dtype == jnp.float32
+
+
+def test_tiny_width_forward_shape_and_count():
+    model = DeepMEL(**TINY)
+    params = init_params(model, jax.random.key(0), 96, 128)
+    assert count_params(params) == expected_params(TINY["conv_features"], TINY["fc_features"])
+    x = jax.random.randint(jax.random.key(1), (3, 96, 128, 12), 0, 256).astype(jnp.uint8)
+    y = model.apply(params, x)
+    assert y.shape == (3, 3) and bool(jnp.all(jnp.isfinite(y)))
+    # Dropout is active only in training, and then needs (and uses) the rng.
+    y_train = model.apply(params, x, train=True, rngs={"dropout": jax.random.key(2)})
+    assert not np.allclose(np.asarray(y_train), np.asarray(y))
+    # The parameter count does not depend on the image size (SPP fixes the FC input).
+    other = jax.eval_shape(lambda k: init_params(model, k, 131, 173), jax.random.key(0))
+    assert count_params(other) == count_params(params)
+
+
+def test_uint8_and_normalised_float_inputs_agree():
+    model = DeepMEL(**TINY, use_lrn=True)
+    params = init_params(model, jax.random.key(0), 96, 128)
+    x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
+    np.testing.assert_allclose(model.apply(params, x), model.apply(params, x.astype(jnp.float32) / 255.0 - 0.5),
+                               rtol=1e-5, atol=1e-6)
+
+
+def brute_force_spp(x, levels):
+    """Loop over every bin with PyTorch AdaptiveMaxPool2d's edges, levels concatenated, each [n, n, C] row-major."""
+    b, h, w, c = x.shape
+    feats = []
+    for n in levels:
+        grid = np.zeros((b, n, n, c), x.dtype)
+        for i in range(n):
+            for j in range(n):
+                r0, r1 = int(np.floor(i * h / n)), int(np.ceil((i + 1) * h / n))
+                c0, c1 = int(np.floor(j * w / n)), int(np.ceil((j + 1) * w / n))
+                grid[:, i, j] = x[:, r0:r1, c0:c1].max(axis=(1, 2))
+        feats.append(grid.reshape(b, -1))
+    return np.concatenate(feats, axis=1)
+
+
+@pytest.mark.parametrize("h,w", [(5, 7), (7, 5), (11, 13), (23, 31), (6, 9)])
+def test_spp_matches_brute_force_on_odd_sizes(h, w):
+    x = np.random.default_rng(h * 100 + w).normal(size=(2, h, w, 3)).astype(np.float32)
+    levels = (5, 3, 2, 1)
+    got = np.asarray(spatial_pyramid_pool(jnp.asarray(x), levels))
+    assert got.shape == (2, 3 * 39)
+    np.testing.assert_array_equal(got, brute_force_spp(x, levels))
+
+
+def test_bin_edges_cover_and_overlap_like_pytorch():
+    # 7 cells in 5 bins: ceil/floor edges overlap instead of dropping a cell.
+    assert adaptive_bin_edges(7, 5) == [(0, 2), (1, 3), (2, 5), (4, 6), (5, 7)]
+    assert adaptive_bin_edges(5, 5) == [(i, i + 1) for i in range(5)]
+
+
+def test_spp_rejects_a_map_smaller_than_the_finest_level():
+    with pytest.raises(ValueError, match="smaller than the finest level"):
+        spatial_pyramid_pool(jnp.zeros((1, 4, 9, 2)), (5, 1))
+
+
+def test_model_from_config_and_its_errors():
+    m = model_from_config(ModelConfig(conv_features=[4, 6, 8, 8, 5], fc_features=[16], dropout_rate=0.1))
+    assert m.conv_features == (4, 6, 8, 8, 5) and m.fc_features == (16,) and m.dropout_rate == 0.1
+    with pytest.raises(ConfigError, match="model.conv_features"):
+        model_from_config(ModelConfig(conv_features=[4, 6, 8]))
+    with pytest.raises(ConfigError, match="model.dropout_rate"):
+        model_from_config(ModelConfig(dropout_rate=1.0))
