@@ -87,8 +87,8 @@ def write_run(
 # ----------------------------------------------------------------------------------------------- reader
 
 
-def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Parse one transform file into (ids [n,4] int64, T [n,4,4] float64), validating every row.
+def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parse one transform file into (ids [n,4] int64, T [n,4,4] float64, 1-based line [n]), validating rows.
 
     Raises DatasetError naming the file and 1-based line for: an empty file, a wrong column count,
     a value that is not a number, NaN/inf, a rotation that is not orthonormal with det +1.
@@ -98,6 +98,9 @@ def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
     except (OSError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
     lines = text.splitlines()
+    vals = _fast_parse(text, len(lines))
+    if vals is not None:
+        return _check_rows(path, vals, np.arange(1, len(vals) + 1, dtype=np.int64))
     keep = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip()]
     if not keep:
         raise DatasetError(f"{path}: empty file (expected one edge per row: run,pose,next_run,next_pose,T00..T23)")
@@ -121,13 +124,37 @@ def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray]:
                     float(s)
                 except ValueError:
                     raise DatasetError(f"{path}:{lineno[i]}: column {c + 1} is not a number: {s.strip()!r}") from None
-        raise  # unreachable: numpy rejected a row that float() accepts
+        raise DatasetError(f"{path}: a value is not a plain decimal number") from None
+    return _check_rows(path, vals, lineno)
+
+
+def _fast_parse(text: str, n_lines: int) -> np.ndarray | None:
+    """The whole file via numpy's C parser when it is well formed with no blank lines, else None.
+
+    Any irregularity (blank line, ragged rows, a non-number) returns None so the slow path can name the line.
+    """
+    import io
+
+    if n_lines == 0:
+        return None
+    try:
+        vals = np.loadtxt(io.StringIO(text), delimiter=",", comments=None, ndmin=2, dtype=np.float64)
+    except ValueError:
+        return None
+    if len(vals) != n_lines or vals.shape[1] not in (16, 20):
+        return None
+    return vals
+
+
+def _check_rows(path: Path, vals: np.ndarray, lineno: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validate parsed rows [n,16|20] (finite, integer ids, proper rigid transforms) and split them."""
     nonfinite = ~np.isfinite(vals).all(axis=1)
     if nonfinite.any():
         i = int(np.flatnonzero(nonfinite)[0])
         raise DatasetError(f"{path}:{lineno[i]}: NaN or inf in the row")
     ids_f = vals[:, :4]
-    ids = ids_f.astype(np.int64)
+    with np.errstate(invalid="ignore"):  # huge ids overflow the cast; the comparison below reports them
+        ids = ids_f.astype(np.int64)
     if np.any(ids != ids_f) or np.any(ids < 0):
         i = int(np.flatnonzero(np.any((ids != ids_f) | (ids < 0), axis=1))[0])
         raise DatasetError(f"{path}:{lineno[i]}: run and pose ids must be non-negative integers")
@@ -210,11 +237,22 @@ class PoseGraph:
             F[k] = teach_T_next[k - 1] @ F[k - 1]
         self._F = F
         self._F_inv = geometry.invert(F)
-        # closing edge T_{0,n-1} when the teach path is a loop
+        # closing edge T_{0,n-1} when the teach path is a loop;
+        # _wrap[k] = T_{0,k} going forward from k past n-1 and through the closing edge to 0
         self._C = teach_T_next[n - 1] if closed_loop else None
-        # T_{0 via loop, k}: going forward from k past n-1 and the closing edge to 0
         self._wrap = self._C @ F[n - 1] @ self._F_inv if closed_loop else None
-        self._S_inv = {r: geometry.invert(d.T_teach_this) for r, d in runs.items()}
+        self._wrap_inv = geometry.invert(self._wrap) if closed_loop else None
+        # One flat table of all vertices (runs ascending, poses ascending within a run): sorted keys
+        # run << 32 | pose for vectorised lookups, a dict for scalar ones, and per-vertex spatial edges.
+        order = sorted(runs)
+        self._keys = np.concatenate([(np.int64(r) << 32) | runs[r].poses for r in order])
+        self._v_teach = np.concatenate([runs[r].teach_pose for r in order])
+        self._v_S = np.concatenate([runs[r].T_teach_this for r in order])  # T_{(0,j),v}
+        self._v_S_inv = geometry.invert(self._v_S)  # T_{v,(0,j)}
+        self._index = dict(zip(zip(np.repeat(order, [len(runs[r].poses) for r in order]).tolist(),
+                                   np.concatenate([runs[r].poses for r in order]).tolist()),
+                               range(len(self._keys))))
+        self._v_teach_list = self._v_teach.tolist()
 
     # ------------------------------------------------------------------ queries
 
@@ -257,48 +295,71 @@ class PoseGraph:
         d = np.abs(np.asarray(j2) - np.asarray(j1))
         return np.minimum(d, self.num_teach - d) if self.closed_loop else d
 
-    def _chain(self, j1: np.ndarray, j2: np.ndarray) -> np.ndarray:
-        """T_{j2,j1} along the teach chain, the shorter way around a loop (forward on a tie)."""
-        j1 = np.asarray(j1)
-        j2 = np.asarray(j2)
-        direct = self._F[j2] @ self._F_inv[j1]  # walks forward if j2 >= j1, backward otherwise
+    def _chain(self, j1, j2) -> np.ndarray:
+        """T_{j2,j1} along the teach chain, as vtr-dataset-tools' get_path/get_transform compose it.
+
+        The tools walk `next` pointers forward from j1 to j2 and forward from j2 to j1 (then invert), and
+        keep the shorter walk, the forward one on a tie. On an open chain only one walk exists. With the
+        cumulative poses F[k] = T_{k,0} every case is one product `left[j2] @ right[j1]`.
+        """
+        j1 = np.asarray(j1, dtype=np.int64)
+        j2 = np.asarray(j2, dtype=np.int64)
         if not self.closed_loop:
-            return direct
+            return self._F[j2] @ self._F_inv[j1]
         n = self.num_teach
-        direct_len = np.abs(j2 - j1)
-        wrap_len = n - direct_len
-        # the wrap path: forward through the closing edge when j2 < j1, backward through it when j2 > j1
-        fwd_wrap = self._F[j2] @ self._wrap[j1]  # j1 -> ... -> n-1 -> 0 -> ... -> j2
-        bwd_wrap = geometry.invert(self._F[j1] @ self._wrap[j2])  # inverse of j2 -> n-1 -> 0 -> j1
-        wrap = np.where((j2 < j1)[..., None, None], fwd_wrap, bwd_wrap)
-        use_wrap = (wrap_len < direct_len)[..., None, None]
-        return np.where(use_wrap, wrap, direct)
+        use_fwd = (j2 - j1) % n <= (j1 - j2) % n
+        cross_fwd = use_fwd & (j2 < j1)  # j1 -> n-1 -> 0 -> j2
+        cross_bwd = ~use_fwd & (j1 < j2)  # inverse of j2 -> n-1 -> 0 -> j1
+        left = np.where(cross_bwd[..., None, None], self._wrap_inv[j2], self._F[j2])
+        right = np.where(cross_fwd[..., None, None], self._wrap[j1], self._F_inv[j1])
+        return left @ right
+
+    def _chain_one(self, j1: int, j2: int) -> np.ndarray:
+        """Scalar twin of _chain (plain ints, no array temporaries): the hot path of relative_transform."""
+        if self.closed_loop:
+            n = self.num_teach
+            if (j2 - j1) % n <= (j1 - j2) % n:
+                if j2 < j1:
+                    return self._F[j2] @ self._wrap[j1]
+            elif j1 < j2:
+                return self._wrap_inv[j2] @ self._F_inv[j1]
+        return self._F[j2] @ self._F_inv[j1]
+
+    def _vertex_index(self, v) -> int:
+        try:
+            return self._index[(int(v[0]), int(v[1]))]
+        except KeyError:
+            raise DatasetError(f"{self.root}: vertex ({int(v[0])}, {int(v[1])}) is not in the graph") from None
+        except (TypeError, ValueError, IndexError):
+            raise DatasetError(f"vertex {v!r}: expected a (run, pose) pair of integers") from None
+
+    def _vertex_indices(self, v: np.ndarray) -> np.ndarray:
+        """Flat-table indices of vertices v [N,2]; DatasetError naming the first vertex not in the graph."""
+        keys = (v[:, 0] << 32) | v[:, 1]
+        i = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        missing = (self._keys[i] != keys) | (v[:, 0] < 0) | (v[:, 1] < 0) | (v[:, 1] >= 1 << 32)
+        if missing.any():
+            r, k = v[np.flatnonzero(missing)[0]]
+            raise DatasetError(f"{self.root}: vertex ({int(r)}, {int(k)}) is not in the graph "
+                               f"({int(missing.sum())} of {len(v)} queried vertices are missing)")
+        return i
 
     def relative_transform(self, a: Vertex, b: Vertex) -> np.ndarray:
         """T_b_a (4x4): maps points in vertex a's frame into vertex b's frame, via the teach chain."""
-        return self.relative_transforms([a], [b])[0]
+        ia = self._vertex_index(a)
+        ib = self._vertex_index(b)
+        C = self._chain_one(self._v_teach_list[ia], self._v_teach_list[ib])
+        return self._v_S_inv[ib] @ C @ self._v_S[ia]
 
     def relative_transforms(self, a: Sequence[Vertex] | np.ndarray, b: Sequence[Vertex] | np.ndarray) -> np.ndarray:
         """Vectorised relative_transform over pairs: a and b are [N,2] (run, pose); returns [N,4,4] T_b_a."""
         a = np.asarray(a, dtype=np.int64).reshape(-1, 2)
         b = np.asarray(b, dtype=np.int64).reshape(-1, 2)
-        ja, Sa = self._spatial(a, inverse=False)
-        jb, Sb_inv = self._spatial(b, inverse=True)
-        return Sb_inv @ self._chain(ja, jb) @ Sa
-
-    def _spatial(self, v: np.ndarray, inverse: bool) -> tuple[np.ndarray, np.ndarray]:
-        j = np.empty(len(v), dtype=np.int64)
-        S = np.empty((len(v), 4, 4))
-        for r in np.unique(v[:, 0]):
-            sel = v[:, 0] == r
-            d = self.run(int(r))
-            try:
-                idx = d.index(v[sel, 1])
-            except KeyError as e:
-                raise DatasetError(f"{self.root}: {e.args[0]}") from None
-            j[sel] = d.teach_pose[idx]
-            S[sel] = (self._S_inv[int(r)] if inverse else d.T_teach_this)[idx]
-        return self.run(TEACH_RUN).index(j), S
+        if len(a) != len(b):
+            raise ValueError(f"relative_transforms: {len(a)} source vertices but {len(b)} targets")
+        ia = self._vertex_indices(a)
+        ib = self._vertex_indices(b)
+        return self._v_S_inv[ib] @ self._chain(self._v_teach[ia], self._v_teach[ib]) @ self._v_S[ia]
 
     def temporal_edges(self, run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(src pose [n], dst pose [n], T_dst_src [n,4,4]) for each keyframe and the next one of `run`.
@@ -388,6 +449,7 @@ class PoseGraph:
                 raise DatasetError(f"{spath}:{lineno[i]}: row names run {ids[i, 0]} but the file is run {r}'s")
             _check_duplicates(spath, ids, lineno)
             dangling = (ids[:, 2] != TEACH_RUN) | (ids[:, 3] >= n_teach)
+            dropped = None
             if dangling.any():
                 i = int(np.flatnonzero(dangling)[0])
                 msg = (f"{spath}:{lineno[i]}: {int(dangling.sum())} spatial edge(s) point to teach vertices that do "
@@ -395,8 +457,9 @@ class PoseGraph:
                        f"(the teach run has poses 0..{n_teach - 1})")
                 if not drop_dangling:
                     raise DatasetError(msg + "; pass drop_dangling=True to drop them")
-                warnings.warn("dropped " + msg, stacklevel=2)
+                warnings.warn(msg + "; dropped them (drop_dangling=True)", stacklevel=2)
                 keep = ~dangling
+                dropped = ids[dangling, 1]
                 ids, T, lineno = ids[keep], T[keep], lineno[keep]
                 if not len(ids):
                     raise DatasetError(f"{spath}: no spatial edges left after dropping dangling ones")
@@ -407,11 +470,18 @@ class PoseGraph:
             if tpath_r.is_file():
                 tids, tT, tline = _parse_transform_file(tpath_r)
                 _check_duplicates(tpath_r, tids, tline)
-                known = set(ids[:, 1].tolist())
-                bad = [i for i in range(len(tids)) if tids[i, 0] != r or tids[i, 2] != r
-                       or tids[i, 1] not in known or tids[i, 3] not in known]
-                if bad:
-                    i = bad[0]
+                known = ids[:, 1]
+                if dropped is not None:
+                    # edges touching a vertex dropped above go with it, like the vertex itself
+                    touch = np.isin(tids[:, 1], dropped) | np.isin(tids[:, 3], dropped)
+                    if touch.any():
+                        warnings.warn(f"{tpath_r}: dropped {int(touch.sum())} temporal edge(s) that touch the "
+                                      f"dropped vertices", stacklevel=2)
+                        tids, tT, tline = tids[~touch], tT[~touch], tline[~touch]
+                bad = np.flatnonzero((tids[:, 0] != r) | (tids[:, 2] != r) | ~np.isin(tids[:, 1], known)
+                                     | ~np.isin(tids[:, 3], known))
+                if bad.size:
+                    i = int(bad[0])
                     raise DatasetError(f"{tpath_r}:{tline[i]}: temporal edge ({tids[i, 0]},{tids[i, 1]}) -> "
                                        f"({tids[i, 2]},{tids[i, 3]}) joins vertices that are not run {r}'s keyframes")
                 o = np.argsort(tids[:, 1])
