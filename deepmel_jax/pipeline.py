@@ -171,11 +171,6 @@ class ImageCache:
 # ----------------------------------------------------------------------------------------------- batches
 
 
-def table_labels(table: np.ndarray) -> np.ndarray:
-    """float32 [N,3] (x_m, y_m, theta_rad) of a label table."""
-    return np.stack([table["x_m"], table["y_m"], table["theta_rad"]], axis=-1).astype(np.float32)
-
-
 def _check_table(table: np.ndarray) -> None:
     names = getattr(getattr(table, "dtype", None), "names", None) or ()
     missing = [f for f in _TABLE_FIELDS if f not in names]
@@ -294,7 +289,7 @@ class Pipeline:
 
     def train_batches(self, table: np.ndarray, start_step: int, num_steps: int | None) -> Iterator[tuple[int, dict]]:
         """(step, batch) for steps start_step .. start_step + num_steps - 1 (forever if None), prefetched."""
-        steps_per_epoch(len(table), self.batch_size)
+        _check_table(table)
         train_indices(len(table), self.batch_size, self.seed, start_step)  # fail now, not in a worker
         end = None if num_steps is None else start_step + num_steps
         steps = iter(range(start_step, end)) if end is not None else itertools.count(start_step)

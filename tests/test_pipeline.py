@@ -168,13 +168,24 @@ def test_eval_batches_are_padded_masked_and_in_table_order(data):
     assert sum(int(b["mask"].sum()) for b in subset) == 10 and len(subset) == 2
 
 
-def test_prefetch_stops_cleanly_when_the_consumer_breaks(data):
+@pytest.mark.parametrize("prefetch", [0, 3])
+def test_prefetch_stops_cleanly_when_the_consumer_breaks(data, prefetch):
+    graph, table = data
+    cfg = make_cfg()
+    cfg.pipeline.prefetch = prefetch
+    with Pipeline(graph, cfg) as pipe:
+        it = pipe.train_batches(table, 4, None)
+        got = [next(it) for _ in range(3)]
+        it.close()
+        np.testing.assert_array_equal(got[2][1]["images"], pipe.train_batch(table, 6)["images"])
+    assert [s for s, _ in got] == [4, 5, 6]
+
+
+def test_a_table_smaller_than_a_batch_fails_when_asked_not_in_a_worker(data):
     graph, table = data
     with Pipeline(graph, make_cfg()) as pipe:
-        it = pipe.train_batches(table, 0, None)
-        steps = [next(it)[0] for _ in range(3)]
-        it.close()
-    assert steps == [0, 1, 2]
+        with pytest.raises(ConfigError, match="fewer than one batch"):
+            pipe.train_batches(table[:5], 0, 10)
 
 
 # ----------------------------------------------------------------------------------------------- cache
