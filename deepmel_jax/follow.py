@@ -1,0 +1,262 @@
+"""The paper's path-following experiment: VO propagation, teach-keyframe choice in a window, localization, fusion.
+
+The algorithm is `follow_path` (networks passed in as arrays/callables, so a test can feed it perfect ones);
+`follow` loads the two workdirs, runs it and writes follow.json and the figures. It never trains anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import geometry
+from .errors import ConfigError, DeepMELError
+
+INITIAL_ESTIMATE = ("ground truth: the graph's relative pose from the first live keyframe to the teach keyframe "
+                    "localized to the same teach vertex (the paper starts from a known first localization)")
+
+
+def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc: float) -> np.ndarray:
+    """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos)."""
+    p = np.asarray(propagated, np.float64)
+    q = np.asarray(localized, np.float64)
+    w = float(weight_loc)
+    xy = (1.0 - w) * p[..., :2] + w * q[..., :2]
+    s = (1.0 - w) * np.sin(p[..., 2]) + w * np.sin(q[..., 2])
+    c = (1.0 - w) * np.cos(p[..., 2]) + w * np.cos(q[..., 2])
+    return np.concatenate([xy, np.arctan2(s, c)[..., None]], axis=-1)
+
+
+def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidates around each teach keyframe: (index [n, 2w+1], valid [n, 2w+1], T_{cand, c} planar [n, 2w+1, 3]).
+
+    The teach experience's own motion between its keyframes (the map), from the graph in one vectorised call.
+    Indices wrap around only for a closed-loop privileged teach run.
+    """
+    poses = graph.poses(teach_run)
+    n = len(poses)
+    offsets = np.arange(-window, window + 1)
+    idx = np.arange(n)[:, None] + offsets[None, :]
+    wrap = teach_run == 0 and graph.closed_loop
+    if wrap:
+        valid = np.ones_like(idx, bool)
+        idx = idx % n
+    else:
+        valid = (idx >= 0) & (idx < n)
+        idx = np.clip(idx, 0, n - 1)
+    a = np.stack([np.full(idx.size, teach_run), np.repeat(poses, len(offsets))], 1)
+    b = np.stack([np.full(idx.size, teach_run), poses[idx.reshape(-1)]], 1)
+    rel = geometry.se3_to_xytheta(graph.relative_transforms(a, b)).reshape(n, len(offsets), 3)
+    return idx, valid, rel
+
+
+def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
+    """Per live keyframe of `repeat_run` (in order), the index into graph.poses(teach_run) of the teach keyframe
+    the test-time pairs match it with (same teach vertex, or the nearest along the chain)."""
+    from . import sampling
+
+    t = sampling.test_pairs(graph, repeat_run, teach_run)
+    live = graph.poses(repeat_run)
+    if len(t) and np.all(t["src_run"] == repeat_run):
+        lp, tp = t["src_pose"], t["tgt_pose"]
+    else:
+        lp, tp = t["tgt_pose"], t["src_pose"]
+    out = np.full(len(live), -1, np.int64)
+    out[np.searchsorted(live, lp)] = np.searchsorted(graph.poses(teach_run), tp)
+    if np.any(out < 0):
+        k = int(np.flatnonzero(out < 0)[0])
+        raise ConfigError(f"run {repeat_run} keyframe {int(live[k])} has no test-time pair in teach run {teach_run}")
+    return out
+
+
+def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
+                localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float) -> dict:
+    """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
+
+    vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
+    localize(k, c) -> [3]: the localization network's T_{(teach, c), (live, k)} for live index k, teach index c.
+    Step k: propagate the last fused T_{c, k-1} by VO to T_{c, k}, move it to every teach keyframe c' within
+    `window` of c through the teach chain, pick the c' with the smallest propagated translation, localize against
+    it, and fuse (weight_loc on the localization).
+    """
+    live = graph.poses(repeat_run)
+    teach = graph.poses(teach_run)
+    n = len(live)
+    if n < 2:
+        raise ConfigError(f"run {repeat_run} has {n} keyframe(s); path following needs at least 2")
+    vo_steps = np.asarray(vo_steps, np.float64).reshape(-1, 3)
+    if len(vo_steps) != n - 1:
+        raise ValueError(f"vo_steps has {len(vo_steps)} rows for {n} live keyframes")
+    gt_c = ground_truth_teach(graph, repeat_run, teach_run)
+    cand_idx, cand_valid, cand_rel = teach_window(graph, teach_run, window)
+
+    def gt_rel(k_idx: np.ndarray, c_idx: np.ndarray) -> np.ndarray:
+        a = np.stack([np.full(len(k_idx), repeat_run), live[k_idx]], 1)
+        b = np.stack([np.full(len(c_idx), teach_run), teach[c_idx]], 1)
+        return geometry.se3_to_xytheta(graph.relative_transforms(a, b))
+
+    c = int(gt_c[0])
+    est = gt_rel(np.array([0]), np.array([c]))[0]  # T_{c, live 0}: the initial estimate
+    chosen = np.empty(n - 1, np.int64)
+    prop = np.empty((n - 1, 3))
+    loc = np.empty((n - 1, 3))
+    fused = np.empty((n - 1, 3))
+    for k in range(1, n):
+        p = geometry.se2_compose(est, geometry.se2_invert(vo_steps[k - 1]))  # T_{c, k}
+        cands = geometry.se2_compose(cand_rel[c], p[None])  # T_{c', k} for every candidate c'
+        dist = np.where(cand_valid[c], np.hypot(cands[:, 0], cands[:, 1]), np.inf)
+        o = int(np.argmin(dist))
+        c = int(cand_idx[c, o])
+        prop[k - 1] = cands[o]
+        loc[k - 1] = np.asarray(localize(k, c), np.float64)
+        fused[k - 1] = est = fuse(cands[o], loc[k - 1], weight_loc)
+        chosen[k - 1] = c
+    target = gt_rel(np.arange(1, n), chosen)
+    return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
+            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]], "propagated": prop, "localized": loc,
+            "fused": fused, "target": target}
+
+
+def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
+    """{x_m, y_m, theta_deg} RMSE with the theta difference wrapped."""
+    d = np.asarray(est, np.float64) - np.asarray(target, np.float64)
+    d[:, 2] = geometry.wrap_angle(d[:, 2])
+    r = np.sqrt(np.mean(d * d, axis=0))
+    return {"x_m": float(r[0]), "y_m": float(r[1]), "theta_deg": float(np.degrees(r[2]))}
+
+
+def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float) -> dict:
+    differs = path["chosen_teach_index"] != path["gt_teach_index"]
+    return {
+        "teach": int(teach_run), "repeat": int(repeat_run),
+        "teach_name": names[teach_run], "repeat_name": names[repeat_run],
+        "n": int(len(path["target"])),
+        "initial_estimate": INITIAL_ESTIMATE,
+        "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": float(1.0 - weight_loc),
+        "rmse_loc": error_rmse(path["localized"], path["target"]),
+        "rmse_fused": error_rmse(path["fused"], path["target"]),
+        "rmse_propagated": error_rmse(path["propagated"], path["target"]),
+        "teach_choice_differs": int(differs.sum()),
+        "teach_choice_differs_fraction": float(differs.mean()) if len(differs) else 0.0,
+        "units": "x_m, y_m in metres; theta_deg in degrees; against the ground truth to the chosen teach keyframe",
+    }
+
+
+def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
+    from . import report
+
+    title = (f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
+             f"{summary['teach_name']} (run {summary['teach']})")
+    figs = {"follow_path.png": report.fig_along_path(
+        {"localization alone": path["localized"], "fused": path["fused"]}, path["target"], title,
+        out / "follow_path.png")}
+    groups = {}
+    for label, key in (("localization alone", "localized"), ("fused", "fused")):
+        d = path[key] - path["target"]
+        groups[label] = (d[:, 1], np.degrees(geometry.wrap_angle(d[:, 2])))
+    figs["follow_cdf.png"] = report.fig_error_cdf(groups, out / "follow_cdf.png",
+                                                  title="Path following: cumulative distribution of errors")
+    return figs
+
+
+def default_pair(graph, cfg) -> tuple[int, int]:
+    """(teach, repeat): the first two test runs of the config's split."""
+    from .evaluate import test_runs
+
+    runs = test_runs(graph, cfg)
+    if len(runs) < 2:
+        raise ConfigError("path following needs two runs: pass --teach and --repeat")
+    return runs[0], runs[1]
+
+
+def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=None, out=None,
+           progress: bool = True) -> dict:
+    """Run path following of `repeat_run` along `teach_run` with the two trained networks; write `out`.
+
+    Returns the follow.json dict plus "out". With teach_run/repeat_run None, the first two test runs are used.
+    """
+    import jax
+
+    from . import sampling
+    from .evaluate import load_workdir, predict_table, resolve_data, workdir_provenance
+    from .pipeline import Pipeline, load_batch
+
+    vo_model, vo_params, vo_cfg = load_workdir(vo_workdir)
+    loc_model, loc_params, loc_cfg = load_workdir(loc_workdir)
+    graph = resolve_data(data_root, loc_cfg)
+    if teach_run is None or repeat_run is None:
+        teach_run, repeat_run = default_pair(graph, loc_cfg)
+    teach_run, repeat_run = int(teach_run), int(repeat_run)
+    if teach_run == repeat_run:
+        raise ConfigError(f"--teach and --repeat are both run {teach_run}; path following needs two runs")
+    graph.run(teach_run), graph.run(repeat_run)
+    out = Path(out) if out else Path(loc_workdir) / f"follow_{repeat_run}_on_{teach_run}"
+    out.mkdir(parents=True, exist_ok=True)
+    window = loc_cfg.eval.follow_window
+    weight_loc = loc_cfg.eval.follow_weight_loc
+    if window < 0 or not 0.0 <= weight_loc <= 1.0:
+        raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
+                          f"got {window} and {weight_loc}")
+
+    # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
+    vo_apply = jax.jit(vo_model.apply)
+    vo_table = sampling.vo_pairs(graph, [repeat_run])
+    with Pipeline(graph, vo_cfg) as pipe:
+        vo_steps = predict_table(vo_apply, vo_params, pipe, vo_table)
+    live = graph.poses(repeat_run)
+    if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
+        raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
+
+    # localization needs the teach keyframe chosen at that step: one fixed-shape call per step
+    loc_apply = jax.jit(loc_model.apply)
+    teach = graph.poses(teach_run)
+    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+    with Pipeline(graph, loc_cfg) as pipe:
+        def localize(k: int, c: int) -> np.ndarray:
+            one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
+            batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
+            return np.asarray(loc_apply(loc_params, batch["images"]))[0]
+
+        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc)
+
+    names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
+    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc)
+    summary["vo"] = workdir_provenance(vo_workdir)["workdir"]
+    summary["loc"] = workdir_provenance(loc_workdir)["workdir"]
+    summary["data_root"] = str(graph.root)
+    (out / "follow.json").write_text(json.dumps(summary, indent=2) + "\n")
+    np.savez_compressed(out / "follow.npz", **path)
+    write_figures(out, path, summary)
+    if progress:
+        f, lo = summary["rmse_fused"], summary["rmse_loc"]
+        print(f"[follow] {summary['n']} keyframes; y RMSE fused {f['y_m']:.4f} m vs loc {lo['y_m']:.4f} m; "
+              f"θ fused {f['theta_deg']:.3f}° vs loc {lo['theta_deg']:.3f}°; wrote {out / 'follow.json'}", flush=True)
+    return {**summary, "out": str(out)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deepmel_jax.follow", description=__doc__)
+    p.add_argument("--vo", required=True, metavar="WORKDIR", help="workdir of the trained VO network")
+    p.add_argument("--loc", required=True, metavar="WORKDIR", help="workdir of the trained localization network")
+    p.add_argument("--teach", type=int, default=None, metavar="RUN", help="run used as the teach experience")
+    p.add_argument("--repeat", type=int, default=None, metavar="RUN", help="run followed live")
+    p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder")
+    args = p.parse_args(argv)
+    try:
+        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out)
+    except DeepMELError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "rmse_loc", "rmse_fused",
+                                          "teach_choice_differs_fraction")}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
