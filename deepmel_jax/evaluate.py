@@ -440,6 +440,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="test run ids (default: the config's test split)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: LOC_WORKDIR/eval)")
     args = p.parse_args(argv)
+    from .xla import configure_cpu_flags
+
+    configure_cpu_flags()  # before JAX starts: the CPU flags training measured fastest, unless XLA_FLAGS is set
     try:
         res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out)
     except DeepMELError as e:

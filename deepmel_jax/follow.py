@@ -248,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
     args = p.parse_args(argv)
+    from .xla import configure_cpu_flags
+
+    configure_cpu_flags()  # before JAX starts: the CPU flags training measured fastest, unless XLA_FLAGS is set
     try:
         res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out)
     except DeepMELError as e:
