@@ -73,6 +73,9 @@ class TrainConfig:
     task: str = "loc"  # "vo" or "loc"
     batch_size: int = 64
     learning_rate: float = 1e-4
+    lr_schedule: str = "constant"  # "constant" (paper) or "cosine" (decay to 0 at max_steps, after warmup)
+    warmup_steps: int = 0  # linear warm-up from 0 to learning_rate
+    grad_clip_norm: float = 0.0  # clip the global gradient norm; 0 = off (paper: off)
     loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
     max_steps: int = 1000
     eval_every: int = 100
