@@ -16,13 +16,11 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from . import geometry
+from . import geometry, sampling
 from .errors import ConfigError, DatasetError
 
 SIDES = ("left", "right")
 _MIX_12 = [i for c in range(12) for i in (c, c)]  # cv2.mixChannels pairs: input channel c -> output channel c
-# fields a label table must carry (sampling.PAIR_DTYPE)
-_TABLE_FIELDS = ("src_run", "src_pose", "tgt_run", "tgt_pose", "x_m", "y_m", "theta_rad")
 
 
 # ----------------------------------------------------------------------------------------------- indices
@@ -173,7 +171,7 @@ class ImageCache:
 
 def _check_table(table: np.ndarray) -> None:
     names = getattr(getattr(table, "dtype", None), "names", None) or ()
-    missing = [f for f in _TABLE_FIELDS if f not in names]
+    missing = [f for f in sampling.PAIR_DTYPE.names if f not in names]
     if missing:
         raise ValueError(f"label table lacks fields {missing}; build it with deepmel_jax.sampling (PAIR_DTYPE)")
 
@@ -225,12 +223,12 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     if mask.shape != (B,):
         raise ValueError(f"mask has {mask.size} entries for {B} rows")
     swap, luts = _draw_augmentations(augment, seed, step, B)
+    # float64 until the end so the swapped label is the exact inverse (sampling.labels rounds to float32 first)
     labels = np.stack([rows["x_m"], rows["y_m"], rows["theta_rad"]], axis=-1).astype(np.float64)
     if swap.any():
         # planar labels: the SE(2) inverse is exactly the label of T_src_tgt
         labels[swap] = geometry.se2_invert(labels[swap])
-    src = np.stack([rows["src_run"], rows["src_pose"]], axis=-1).tolist()
-    tgt = np.stack([rows["tgt_run"], rows["tgt_pose"]], axis=-1).tolist()
+    src, tgt = (v.tolist() for v in sampling.vertices(rows))
     images = np.empty((B, cache.height, cache.width, 12), dtype=np.uint8)
 
     def fill(b: int) -> None:

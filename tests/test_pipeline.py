@@ -22,24 +22,10 @@ from deepmel_jax.pipeline import (
     train_indices,
 )
 from deepmel_jax.posegraph import PoseGraph
-
-try:
-    from deepmel_jax.sampling import PAIR_DTYPE
-except ImportError:  # sampling.py is written in parallel; same dtype as SPEC.md
-    PAIR_DTYPE = np.dtype([("src_run", "<i4"), ("src_pose", "<i4"), ("tgt_run", "<i4"), ("tgt_pose", "<i4"),
-                           ("x_m", "<f8"), ("y_m", "<f8"), ("theta_rad", "<f8")])
+from deepmel_jax.sampling import compound_pairs
+from deepmel_jax.sampling import labels as table_labels
 
 W, H = 128, 96
-
-
-def make_table(graph, src, tgt):
-    src = np.asarray(src, dtype=np.int64)
-    tgt = np.asarray(tgt, dtype=np.int64)
-    xyt = geometry.se3_to_xytheta(graph.relative_transforms(src, tgt))  # label of T_tgt_src
-    t = np.zeros(len(src), dtype=PAIR_DTYPE)
-    t["src_run"], t["src_pose"], t["tgt_run"], t["tgt_pose"] = src[:, 0], src[:, 1], tgt[:, 0], tgt[:, 1]
-    t["x_m"], t["y_m"], t["theta_rad"] = xyt[:, 0], xyt[:, 1], xyt[:, 2]
-    return t
 
 
 @pytest.fixture
@@ -49,7 +35,7 @@ def data(loop_dataset):
     graph = PoseGraph.from_dataset(root)
     src = [v for v in sorted(loc)] + [(0, k) for k in range(n_teach - 1)]
     tgt = [(0, loc[v]) for v in sorted(loc)] + [(0, k + 1) for k in range(n_teach - 1)]
-    return graph, make_table(graph, src, tgt)
+    return graph, compound_pairs(graph, np.array(src), np.array(tgt))
 
 
 def make_cfg(batch_size=8, width=W, height=H, **augment) -> Config:
@@ -68,10 +54,6 @@ def rgb(graph, v, side, size=None):
     if size is not None:
         img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def table_labels(t):
-    return np.stack([t["x_m"], t["y_m"], t["theta_rad"]], axis=-1).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------------- indices

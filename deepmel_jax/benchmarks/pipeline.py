@@ -19,11 +19,7 @@ from .. import geometry
 from ..config import Config
 from ..pipeline import Pipeline, steps_per_epoch
 from ..posegraph import PoseGraph, image_path, write_run
-
-# sampling.PAIR_DTYPE; spelled out so the benchmark does not depend on how pairs are sampled
-PAIR_DTYPE = np.dtype([("src_run", "<i4"), ("src_pose", "<i4"), ("tgt_run", "<i4"), ("tgt_pose", "<i4"),
-                       ("x_m", "<f8"), ("y_m", "<f8"), ("theta_rad", "<f8")])
-
+from ..sampling import compound_pairs
 
 def texture(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A BGR uint8 image that compresses like a camera frame: smooth shading at several scales, hard-edged
@@ -67,10 +63,7 @@ def write_dataset(root: Path, num_pairs: int, width: int, height: int, distinct:
     graph = PoseGraph.from_dataset(root)
     src = np.stack([np.ones(num_pairs, np.int64), np.arange(num_pairs)], axis=-1)
     tgt = np.stack([np.zeros(num_pairs, np.int64), np.arange(num_pairs)], axis=-1)
-    xyt = geometry.se3_to_xytheta(graph.relative_transforms(src, tgt))
-    table = np.zeros(num_pairs, dtype=PAIR_DTYPE)
-    table["src_run"], table["src_pose"], table["tgt_run"], table["tgt_pose"] = src[:, 0], src[:, 1], 0, tgt[:, 1]
-    table["x_m"], table["y_m"], table["theta_rad"] = xyt.T
+    table = compound_pairs(graph, src, tgt)
     return graph, table, float(np.mean([len(b) for b in blobs]))
 
 
