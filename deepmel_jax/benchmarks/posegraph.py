@@ -22,19 +22,19 @@ SCALAR_TARGET_S = 5.0
 
 
 def _planar(x, y, th) -> np.ndarray:
-    """[N,4,4] planar poses with a little roll/pitch-free height noise left out: exact rotations about z."""
+    """[N,4,4] planar poses (exact rotations about z) from x, y, theta_rad arrays."""
     return geometry.xytheta_to_se3(np.stack([x, y, th], axis=-1))
 
 
 def _write_rows(path: Path, run: int, pose: np.ndarray, nrun: int, npose: np.ndarray, T: np.ndarray) -> None:
-    """Write transform rows with numpy's formatter in one go (a Python loop per row would dominate)."""
+    """Write transform rows in one savetxt call (one %-format per row, no per-value Python formatting)."""
     n = len(pose)
     ids = np.stack([np.full(n, run), pose, np.full(n, nrun), npose], axis=1).astype(np.int64)
     vals = T[:, :3, :].reshape(n, 12)
     fmt = ",".join(["%d"] * 4 + ["%.12g"] * 12)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as f:
-        # savetxt formats row by row in C-level % formatting on one structured 2-D object array
+        # an object array keeps the ids integral for %d while the matrix entries use %.12g
         np.savetxt(f, np.concatenate([ids.astype(object), vals.astype(object)], axis=1), fmt=fmt)
 
 
