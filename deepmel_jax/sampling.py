@@ -228,7 +228,8 @@ def split_runs(graph: PoseGraph, data_cfg) -> dict[str, list[int]]:
     Each split comes from the config list (data.train_runs, ...) when given, else from dataset.json's per-run
     "split" field. With val/test listed in the config and no train list anywhere, train is every remaining
     repeat run (the published real-data splits are written that way). Run 0 (the teach run) is never in a
-    split: data.include_teach_in_train decides whether training uses it.
+    split: data.include_teach_in_train decides whether training uses it. A split may come back empty; its
+    user checks (require_split), since evaluation needs only "test" and training only "train" and "val".
     """
     meta_path = graph.root / "dataset.json"
     from_meta: dict[str, list[int]] = {s: [] for s in SPLITS}
@@ -258,11 +259,16 @@ def split_runs(graph: PoseGraph, data_cfg) -> dict[str, list[int]]:
         if both:
             raise ConfigError(f"data.{SPLITS[a]}_runs and data.{SPLITS[b]}_runs share run(s) {both}; "
                               f"a run belongs to one split")
-    for split in SPLITS:
-        if not out[split]:
-            raise ConfigError(f"data.{split}_runs: no {split} runs (the config list is empty and {meta_path} "
-                              f"gives none); set data.{split}_runs = [...] to repeat run ids of {graph.root}")
     return out
+
+
+def require_split(graph: PoseGraph, splits: dict[str, list[int]], split: str) -> list[int]:
+    """splits[split], or a ConfigError saying how to give that split runs when it is empty."""
+    if not splits.get(split):
+        raise ConfigError(f"data.{split}_runs: no {split} runs (the config list is empty and "
+                          f"{graph.root / 'dataset.json'} gives none); set data.{split}_runs = [...] to repeat "
+                          f"run ids of the dataset")
+    return splits[split]
 
 
 def _ranges(ids: list[int]) -> str:
@@ -284,14 +290,16 @@ def task_tables(graph: PoseGraph, cfg) -> tuple[np.ndarray, np.ndarray]:
     "loc": loc_pairs over the train runs (+ teach run 0 if data.include_teach_in_train), sampling.loc_train_size
     pairs with sampling.seed; and over the val runs + teach run 0, sampling.loc_val_size pairs with seed + 1.
     """
-    splits = split_runs(graph, cfg.data)
-    teach = [TEACH_RUN] if cfg.data.include_teach_in_train else []
     task = cfg.train.task
+    if task not in ("vo", "loc"):
+        raise ConfigError(f"train.task: expected \"vo\" or \"loc\", got {task!r}")
+    splits = split_runs(graph, cfg.data)
+    train_runs = require_split(graph, splits, "train")
+    val_runs = require_split(graph, splits, "val")
+    teach = [TEACH_RUN] if cfg.data.include_teach_in_train else []
     if task == "vo":
-        return vo_pairs(graph, teach + splits["train"]), vo_pairs(graph, splits["val"])
-    if task == "loc":
-        s = cfg.sampling
-        train = loc_pairs(graph, teach + splits["train"], s.loc_train_size, s.seed, s.space_k)
-        val = loc_pairs(graph, [TEACH_RUN] + splits["val"], s.loc_val_size, s.seed + 1, s.space_k)
-        return train, val
-    raise ConfigError(f"train.task: expected \"vo\" or \"loc\", got {task!r}")
+        return vo_pairs(graph, teach + train_runs), vo_pairs(graph, val_runs)
+    s = cfg.sampling
+    train = loc_pairs(graph, teach + train_runs, s.loc_train_size, s.seed, s.space_k)
+    val = loc_pairs(graph, [TEACH_RUN] + val_runs, s.loc_val_size, s.seed + 1, s.space_k)
+    return train, val

@@ -212,8 +212,14 @@ def test_split_runs_train_is_the_rest_when_only_held_out_runs_are_listed(world):
 def test_split_runs_errors(world):
     g, W, loc = world
     cfg = Config()
+    # nothing anywhere: empty splits, and whoever needs one says how to fill it
+    assert sampling.split_runs(g, cfg.data) == {"train": [], "val": [], "test": []}
     with pytest.raises(ConfigError, match="data.train_runs"):
-        sampling.split_runs(g, cfg.data)  # nothing anywhere
+        sampling.task_tables(g, cfg)
+    cfg.data.test_runs = [3]  # evaluation alone needs only test runs
+    assert sampling.split_runs(g, cfg.data) == {"train": [1, 2, 4], "val": [], "test": [3]}
+    with pytest.raises(ConfigError, match="data.val_runs"):
+        sampling.task_tables(g, cfg)
     cfg.data.train_runs, cfg.data.val_runs, cfg.data.test_runs = [1], [2, 105], [3]
     with pytest.raises(ConfigError) as e:
         sampling.split_runs(g, cfg.data)
