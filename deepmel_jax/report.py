@@ -56,7 +56,7 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
     for d, (key, title) in enumerate(DOF_TITLES.items()):
         ax = axes[0, d]
         vals = np.ma.masked_invalid(rmse[:, :, d])
-        im = ax.imshow(vals, cmap="viridis")
+        im = ax.imshow(vals, cmap="viridis", interpolation="nearest")
         ax.set_title(title)
         ax.set_xticks(range(R), [short_name(s) for s in labels], rotation=60, ha="right", fontsize=7)
         ax.set_yticks(range(R), [short_name(s) for s in labels], fontsize=7)

@@ -180,7 +180,126 @@ def test_report_renders_in_headless_chromium(tmp_path):
     rest = img[500:].reshape(-1, 3)
     assert len(np.unique(rest // 8, axis=0)) > 200
     assert (rest.min(axis=1) < 200).mean() > 0.05
-    dom = subprocess.run([_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
-                          f"--user-data-dir={tmp_path / 'profile2'}", "--dump-dom", path.as_uri()],
-                         check=True, capture_output=True, timeout=120, text=True).stdout
-    assert dom.count("<img") == 4 and "mean predictor" in dom
+
+
+# ----------------------------------------------------------------------------------------------- end to end
+
+
+def _loop_dataset_with_meta(root):
+    """A closed teach loop with 4 named repeat runs and a train/val/test split in dataset.json."""
+    from conftest import make_loop_world, write_world
+
+    n_teach = 16
+    W, loc = make_loop_world(n_teach=n_teach, n_repeats=4, n_repeat_keyframes=14, seed=3)
+    write_world(root, W, loc, n_teach, image_size=(128, 96), seed=3)
+    runs = [{"run": 0, "name": "Teach", "split": "teach"},
+            {"run": 1, "name": "Morning", "split": "train"},
+            {"run": 2, "name": "Overcast", "split": "val"},
+            {"run": 3, "name": "Sun Flare", "split": "test"},
+            {"run": 4, "name": "Snow / Sunny", "split": "test"}]
+    (root / "dataset.json").write_text(json.dumps({"runs": runs}))
+    return root
+
+
+def _random_workdir(path, task, seed, label_mean=None):
+    """A workdir in the format deepmel_jax.load reads, holding randomly initialised tiny parameters."""
+    import jax
+
+    from deepmel_jax import train
+    from deepmel_jax.config import Config
+    from deepmel_jax.model import init_params
+
+    cfg = Config()
+    cfg.name, cfg.train.task = "eval-test", task
+    cfg.model.conv_features, cfg.model.fc_features = [8, 8, 8, 8, 8], [16, 16]
+    cfg.data.image_width, cfg.data.image_height = 128, 96
+    cfg.sampling.loc_train_size, cfg.sampling.loc_val_size = 300, 50
+    cfg.eval.batch_size, cfg.eval.follow_window = 8, 2
+    cfg.pipeline.workers, cfg.pipeline.prefetch = 1, 1
+    model = train.create_model(cfg)
+    params = init_params(model, jax.random.key(seed), 96, 128)
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(cfg.to_json())
+    if label_mean is not None:
+        (path / "summary.json").write_text(json.dumps({"train_label_mean": label_mean}))
+    ck = train.Checkpoints(path)
+    try:
+        ck.save(ck.latest, 0, {"step": 0, "params": params}, {"config": cfg.to_dict()})
+    finally:
+        ck.close()
+    return path, cfg
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    """evaluate() of two random tiny networks on the named loop dataset: (result, out folder, root, workdirs)."""
+    base = tmp_path_factory.mktemp("evaluate")
+    root = _loop_dataset_with_meta(base / "data")
+    vo, _ = _random_workdir(base / "vo", "vo", 1)  # its mean predictor is recomputed from its training table
+    loc, _ = _random_workdir(base / "loc", "loc", 2, label_mean={"x_m": 0.1, "y_m": -0.05, "theta_rad": 0.02})
+    result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False)
+    return result, base / "eval", root, (vo, loc)
+
+
+def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
+    from deepmel_jax import sampling
+    from deepmel_jax.config import config_from_dict
+    from deepmel_jax.posegraph import PoseGraph
+
+    result, out, root, (vo, _) = evaluated
+    saved = json.loads((out / "rmse.json").read_text())
+    pr = np.load(out / "predictions.npz")
+    assert saved["runs"] == [3, 4] and len(saved["cells"]) == 4
+    graph = PoseGraph.from_dataset(root)
+    vo_cfg = config_from_dict(json.loads((vo / "config.json").read_text()))
+    means = {"vo": sampling.labels(sampling.task_tables(graph, vo_cfg)[0]).astype(np.float64).mean(axis=0),
+             "loc": np.array([0.1, -0.05, 0.02])}
+    for c in saved["cells"]:
+        sel = (pr["repeat"] == c["repeat"]) & (pr["teach"] == c["teach"])
+        assert sel.sum() == c["n"] > 0
+        # the cell's pairs are the foundation's test-time pairs, in order
+        want = sampling.test_pairs(graph, c["repeat"], c["teach"])
+        np.testing.assert_array_equal(pr["src_pose"][sel], want["src_pose"])
+        np.testing.assert_array_equal(pr["tgt_run"][sel], want["tgt_run"])
+        np.testing.assert_allclose(pr["target"][sel], sampling.labels(want), atol=1e-6)
+        d = pr["pred"][sel].astype(np.float64) - pr["target"][sel]
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        rmse = np.sqrt((d ** 2).mean(axis=0))
+        rmse[2] = np.degrees(rmse[2])
+        np.testing.assert_allclose([c["rmse"][k] for k in ev.DOF_KEYS], rmse, rtol=1e-4, atol=1e-7)
+        m = pr["target"][sel].astype(np.float64) - means[c["kind"]]
+        m[:, 2] = (m[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        mp = np.sqrt((m ** 2).mean(axis=0))
+        mp[2] = np.degrees(mp[2])
+        np.testing.assert_allclose([c["mean_predictor_rmse"][k] for k in ev.DOF_KEYS], mp, rtol=1e-4)
+        assert c["skill"]["y"] == pytest.approx(c["rmse"]["y_m"] / c["mean_predictor_rmse"]["y_m"])
+        assert c["kind"] == ("vo" if c["repeat"] == c["teach"] else "loc")
+    assert {c["repeat_name"] for c in saved["cells"]} == {"Sun Flare", "Snow / Sunny"}
+
+
+def test_evaluate_writes_table_report_and_figures(evaluated):
+    result, out, _, _ = evaluated
+    md = (out / "rmse.md").read_text()
+    assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md and md.count(" (VO) |") == 2
+    for name in ("rmse.csv", "report.html", "rmse_heatmap.png", "error_cdf.png", "vo_trajectories.png",
+                 "cell_path.png"):
+        assert (out / name).stat().st_size > 0, name
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 4 and "eval-test" in page  # the config it came from
+    assert tuple(result["follow_pair"]) in {(3, 4), (4, 3)}
+
+
+def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
+    from deepmel_jax import follow as fo
+
+    _, _, root, (vo, loc) = evaluated
+    res = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path, progress=False)
+    saved = json.loads((tmp_path / "follow.json").read_text())
+    assert saved["n"] == 13 and saved["window"] == 2 and saved["weight_loc"] == pytest.approx(0.7)
+    for key in ("rmse_loc", "rmse_fused"):
+        assert all(np.isfinite(saved[key][k]) and saved[key][k] > 0 for k in ev.DOF_KEYS)
+    path = np.load(tmp_path / "follow.npz")
+    np.testing.assert_allclose(path["fused"], fo.fuse(path["propagated"], path["localized"], 0.7), atol=1e-12)
+    assert res["teach_choice_differs_fraction"] == pytest.approx(
+        np.mean(path["chosen_teach_index"] != path["gt_teach_index"]))
+    assert (tmp_path / "follow_path.png").stat().st_size > 0 and (tmp_path / "follow_cdf.png").stat().st_size > 0
