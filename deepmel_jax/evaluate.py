@@ -257,11 +257,7 @@ def load_workdir(workdir: Path | str):
     """(model, params, cfg) of a trained workdir, with a one-line error when it is not one."""
     from . import load
 
-    workdir = Path(workdir)
-    if not (workdir / "config.json").is_file():
-        raise ConfigError(f"{workdir}: not a training workdir (no config.json); train one with "
-                          f"`python -m deepmel_jax.train --workdir {workdir}`")
-    return load(workdir)
+    return load(Path(workdir))
 
 
 def train_label_mean(workdir: Path | str, graph, cfg) -> np.ndarray:
@@ -303,7 +299,9 @@ def workdir_provenance(workdir: Path | str) -> dict:
             info[k] = summary[k]
     ck = workdir / "checkpoints"
     if ck.is_dir():
-        info["checkpoint_entries"] = sorted(p.name for p in ck.iterdir())
+        # orbax step folders: checkpoints/best/<step>, checkpoints/latest/<step>; load() reads best
+        info["checkpoint_steps"] = {sub.name: sorted(int(p.name) for p in sub.iterdir() if p.name.isdigit())
+                                    for sub in sorted(ck.iterdir()) if sub.is_dir()}
     return info
 
 

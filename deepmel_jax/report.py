@@ -221,7 +221,7 @@ def html_page(title: str, sections: list[tuple[str, str]]) -> str:
 def provenance_html(info: dict, label: str) -> str:
     cfg = info.get("config")
     facts = {k: info[k] for k in ("workdir", "checkpoints", "best_step", "steps", "val_rmse", "skill",
-                                  "checkpoint_entries") if k in info}
+                                  "checkpoint_steps") if k in info}
     return (f"<h3>{html.escape(label)}</h3><pre>{html.escape(json.dumps(facts, indent=2))}</pre>"
             f"<details><summary>config</summary><pre>{html.escape(json.dumps(cfg, indent=2))}</pre></details>")
 
