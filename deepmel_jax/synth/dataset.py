@@ -1,0 +1,219 @@
+"""Write a preset of the synthetic world to disk in the UTIAS VT&R layout, safely and in parallel.
+
+Generation fills a hidden temporary folder next to the target and renames it at the end, so an interrupted run
+never leaves a half dataset that loads; rerunning finishes the job. Rendering itself lives in render.py.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import multiprocessing
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import geometry
+from ..errors import DatasetError
+from ..posegraph import image_path, write_run
+from . import world as world_mod
+from .presets import Preset, get_preset
+from .render import Renderer, make_rig, make_run_scene
+
+GENERATOR_VERSION = 1
+_DONE = ".chunks"
+_STATE = ".state.json"
+
+
+def _resolve(preset: str | Preset) -> Preset:
+    return preset if isinstance(preset, Preset) else get_preset(preset)
+
+
+def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.Keyframes]]:
+    """The loop and every run's keyframes (cheap: no ground texture, no objects)."""
+    path = world_mod.make_path(preset.path_length_m, preset.path_aspect, np.random.default_rng([seed, 7]))
+    kfs = [world_mod.run_keyframes(path, preset, spec, r, seed) for r, spec in enumerate(preset.runs)]
+    return path, kfs
+
+
+def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_length_m: float) -> dict:
+    rig = make_rig(preset.width, preset.height)
+    return {
+        "generator": "deepmel_jax.synth",
+        "generator_version": GENERATOR_VERSION,
+        "preset": preset.name,
+        "seed": int(seed),
+        "description": preset.description,
+        "camera": rig.as_json(),
+        "T_s_v": rig.T_s_v.tolist(),
+        "T_s_v_right": rig.T_cam_v("right").tolist(),
+        "path_length_m": round(float(path_length_m), 3),
+        "keyframe_dist_m": preset.keyframe_dist_m,
+        "keyframe_angle_deg": preset.keyframe_angle_deg,
+        "runs": [dict(spec.as_json(r), num_keyframes=len(kfs[r].s)) for r, spec in enumerate(preset.runs)],
+    }
+
+
+def _write_transforms(root: Path, kfs: list[world_mod.Keyframes]) -> None:
+    teach = kfs[0]
+    Tw = teach.T_w_v
+    n = len(Tw)
+    temporal = [geometry.invert(Tw[(k + 1) % n]) @ Tw[k] for k in range(n)]  # closed loop: last -> 0
+    write_run(root, 0, temporal, t_ns=teach.t_ns.tolist(), closed_loop=True)
+    for r in range(1, len(kfs)):
+        j, T = world_mod.localize(teach, kfs[r])
+        Tr = kfs[r].T_w_v
+        temporal = [geometry.invert(Tr[k + 1]) @ Tr[k] for k in range(len(Tr) - 1)]
+        write_run(root, r, temporal, spatial=list(zip(j.tolist(), T)), t_ns=kfs[r].t_ns.tolist())
+
+
+def _is_complete(out: Path, preset: Preset, seed: int) -> bool:
+    try:
+        meta = json.loads((out / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (meta.get("preset") == preset.name and meta.get("seed") == seed
+            and meta.get("generator_version") == GENERATOR_VERSION)
+
+
+# ----------------------------------------------------------------------------------------------- workers
+
+_WORKER: dict = {}
+
+
+def _pool_init(preset: Preset, seed: int) -> None:
+    cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would only contend
+    _init_worker(preset, seed)
+
+
+def _init_worker(preset: Preset, seed: int) -> None:
+    w = world_mod.build_world(preset, seed)
+    _WORKER.clear()
+    _WORKER.update(world=w, renderer=Renderer(w, make_rig(preset.width, preset.height)), scenes={})
+
+
+def _render_task(task) -> int:
+    root, run, k0, T_w_v, seed, compression = task
+    scenes = _WORKER["scenes"]
+    if run not in scenes:
+        scenes.clear()  # tasks arrive run by run; keep one run's scene (its ground texture is large)
+        scenes[run] = make_run_scene(_WORKER["world"], run)
+    scene = scenes[run]
+    renderer = _WORKER["renderer"]
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
+    for i, T in enumerate(T_w_v):
+        k = k0 + i
+        left, right = renderer.render_stereo(scene, T, [seed, run, k])
+        for side, img in (("left", left), ("right", right)):
+            p = image_path(root, (run, k), side)
+            if not cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
+                raise OSError(f"{p}: cv2.imwrite failed")
+    (Path(root) / _DONE / f"{run:06d}_{k0:06d}").write_text("")
+    return len(T_w_v)
+
+
+# ----------------------------------------------------------------------------------------------- entry point
+
+
+def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int | None = None,
+             progress: bool = True) -> Path:
+    """Render `preset` with `seed` into `out` (UTIAS layout + dataset.json) and return `out`.
+
+    Reuses a finished dataset at `out`; resumes an interrupted one. `workers` processes render in parallel
+    (default: one per CPU core; 1 renders in this process). The same seed gives identical files.
+    """
+    preset = _resolve(preset)
+    out = Path(out)
+    if _is_complete(out, preset, seed):
+        return out
+    if out.exists():
+        raise DatasetError(f"{out}: exists but is not a finished '{preset.name}' seed {seed} dataset of synth "
+                           f"version {GENERATOR_VERSION}; remove it or choose another --out")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatasetError(f"{out.parent}: cannot create the output folder ({e})") from None
+    lock_path = out.parent / f".{out.name}.lock"
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process generating the same folder: wait for it
+        if _is_complete(out, preset, seed):
+            return out
+        _generate_locked(preset, out, seed, workers, progress)
+    lock_path.unlink(missing_ok=True)
+    return out
+
+
+def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, progress: bool) -> None:
+    tmp = out.parent / f".{out.name}.partial"
+    state = {"preset": preset.name, "seed": seed, "generator_version": GENERATOR_VERSION,
+             "size": [preset.width, preset.height]}
+    if tmp.exists():
+        try:
+            same = json.loads((tmp / _STATE).read_text()) == state
+        except (OSError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(tmp)
+    (tmp / _DONE).mkdir(parents=True, exist_ok=True)
+    (tmp / _STATE).write_text(json.dumps(state))
+    path, kfs = plan(preset, seed)
+    _write_transforms(tmp, kfs)
+    done = set(p.name for p in (tmp / _DONE).iterdir())
+    tasks = []
+    for r, kf in enumerate(kfs):
+        for side in ("left", "right"):
+            (tmp / f"run_{r:06d}" / "images" / side).mkdir(parents=True, exist_ok=True)
+        for k0 in range(0, len(kf.s), preset.chunk):
+            if f"{r:06d}_{k0:06d}" not in done:
+                tasks.append((str(tmp), r, k0, kf.T_w_v[k0:k0 + preset.chunk], seed, preset.png_compression))
+    total = sum(len(t[3]) for t in tasks)
+    n_workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
+    from tqdm import tqdm
+
+    with tqdm(total=total, unit="kf", desc=f"synth {preset.name}", disable=not progress or total == 0) as bar:
+        if n_workers == 1:
+            if tasks:
+                _init_worker(preset, seed)
+            for t in tasks:
+                bar.update(_render_task(t))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(n_workers, initializer=_pool_init, initargs=(preset, seed)) as pool:
+                for n in pool.imap_unordered(_render_task, tasks):
+                    bar.update(n)
+    meta = metadata(preset, seed, kfs, path.length)
+    (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
+    shutil.rmtree(tmp / _DONE)
+    (tmp / _STATE).unlink()
+    os.rename(tmp, out)
+
+
+def cache_root(data_cfg=None) -> Path:
+    """Where generated presets live: data.cache_dir, else $DEEPMEL_CACHE, else ~/.cache/deepmel-jax."""
+    explicit = getattr(data_cfg, "cache_dir", "") if data_cfg is not None else ""
+    return Path(explicit or os.environ.get("DEEPMEL_CACHE") or Path.home() / ".cache" / "deepmel-jax")
+
+
+def cached_path(preset: str, seed: int, data_cfg=None) -> Path:
+    return cache_root(data_cfg) / "synth" / f"{preset}-seed{seed}-v{GENERATOR_VERSION}"
+
+
+def ensure_dataset(data_cfg) -> Path:
+    """The dataset a config names: data.path if set (it must exist), else data.preset generated into the cache
+    on first use (and reused afterwards)."""
+    if data_cfg.path:
+        p = Path(data_cfg.path).expanduser()
+        if not p.is_dir():
+            raise DatasetError(f"{p}: data.path does not exist (point --data / data.path at a dataset root, or "
+                               f"leave it empty to generate the synthetic preset {data_cfg.preset!r})")
+        return p
+    preset = _resolve(data_cfg.preset)
+    out = cached_path(preset.name, data_cfg.synth_seed, data_cfg)
+    if _is_complete(out, preset, data_cfg.synth_seed):
+        return out
+    print(f"synth: generating the '{preset.name}' preset (seed {data_cfg.synth_seed}) into {out} "
+          f"(first use; reused afterwards)", flush=True)
+    return generate(preset, out, seed=data_cfg.synth_seed)
