@@ -119,4 +119,6 @@ def count_params(params) -> int:
 
 def init_params(model: DeepMEL, key: jax.Array, image_height: int, image_width: int):
     """Parameters for [*, image_height, image_width, 12] inputs: the pytree `{"params": ...}`."""
-    return model.init(key, jnp.zeros((1, image_height, image_width, 12), jnp.uint8), train=False)
+    # Jitted: eager init would compile every layer's ops one by one (seconds at tiny widths).
+    x = jnp.zeros((1, image_height, image_width, 12), jnp.uint8)
+    return jax.jit(lambda k: model.init(k, x, train=False))(key)

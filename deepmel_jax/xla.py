@@ -9,9 +9,9 @@ from __future__ import annotations
 import os
 import sys
 
-# oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions. Measured by
-# `python -m deepmel_jax.bench train` on the 2-core CPU machine (figures in configs/default.toml's header and the
-# training report); the fallback `DEEPMEL_XLA_FLAGS=""` restores XLA's own defaults.
+# oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions. Measured with
+# `python -m deepmel_jax.bench train` on the shared 2-core CPU machine: 512x384 paper net 0.7 -> 2.2 samples/s
+# (batch 8); 128x96 default net about 1.0-1.6x (noisy under load), never slower. DEEPMEL_XLA_FLAGS="" opts out.
 FAST_CPU_FLAGS = ("--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false "
                   "--xla_cpu_experimental_ynn_fusion_type=invalid")
 
@@ -36,4 +36,7 @@ def configure_cpu_flags(flags: str | None = None) -> str:
         return os.environ.get("XLA_FLAGS", "")
     if flags:
         os.environ["XLA_FLAGS"] = flags
+        # With YNN fusions switched off XLA logs "Unsupported fusion type: 0" at ERROR level once per fusion it
+        # skips; that is the intended effect, not a fault, so keep it off the user's terminal.
+        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     return flags

@@ -1,0 +1,215 @@
+"""The training loop for real at tiny sizes: a step lowers the loss, resume and SIGKILL-resume are bitwise identical,
+two devices match one, a NaN stops training naming its step; load/predict and the CLI's one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import make_loop_world, write_world
+from deepmel_jax import train, xla
+from deepmel_jax.config import load_config
+from deepmel_jax.errors import ConfigError
+from deepmel_jax.loss import pose_loss
+
+REPO = Path(__file__).resolve().parent.parent
+# The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
+OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=40", "train.eval_every=20",
+             "train.checkpoint_every=10", "train.log_every=5", "sampling.loc_train_size=96",
+             "sampling.loc_val_size=24"]
+
+
+def tiny_cfg(*extra):
+    return load_config("tiny", OVERRIDES + list(extra))
+
+
+def leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def assert_trees_equal(a, b):
+    la, lb = leaves(a), leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(x, y)
+
+
+def cli(workdir, data, *sets, env_extra=None, **popen):
+    """The training CLI in a subprocess with this process's XLA flags, so its numerics match in-process runs."""
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""))
+    env.update(env_extra or {})
+    args = [sys.executable, "-m", "deepmel_jax.train", "--config", "tiny", "--data", str(data), "--workdir",
+            str(workdir), "--no-progress"] + [a for s in OVERRIDES + list(sets) for a in ("--set", s)]
+    return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            **popen)
+
+
+def metrics(workdir):
+    return [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def loop_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train") / "loop"
+    W, loc = make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14)
+    write_world(root, W, loc, 16)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(loop_data, tmp_path_factory):
+    """One uninterrupted in-process run: (workdir, summary, final params)."""
+    workdir = tmp_path_factory.mktemp("train") / "ref"
+    summary = train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
+    return workdir, summary, train.load(workdir, which="latest")[1]
+
+
+def tiny_state_and_batch(lr=1e-3, b=8):
+    cfg = load_config("tiny", [f"train.learning_rate={lr}", f"train.batch_size={b}"])
+    model = train.create_model(cfg)
+    state = train.create_train_state(cfg, model)
+    rng = np.random.default_rng(0)
+    batch = {"images": rng.integers(0, 256, (b, 96, 128, 12), dtype=np.uint8),
+             "labels": rng.normal(size=(b, 3)).astype(np.float32), "mask": np.ones(b, bool)}
+    return cfg, state, batch
+
+
+def test_one_train_step_lowers_the_loss_on_a_fixed_batch():
+    cfg, state, batch = tiny_state_and_batch()
+    step = jax.jit(train.make_train_step(cfg.train.loss_weights), donate_argnums=(0,))
+    loss = jax.jit(lambda p: pose_loss(state.apply_fn(p, batch["images"]), batch["labels"]))
+    before = float(loss(state.params))
+    state, m = step(state, batch)
+    after = float(loss(state.params))
+    assert int(state.step) == 1
+    assert after < before
+    assert {"loss", "grad_norm", "param_norm", "update_norm"} <= set(m)
+    assert float(m["grad_norm"]) > 0 and np.isfinite(float(m["param_norm"]))
+
+
+def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
+    workdir, summary, _ = reference
+    for name in ("config.json", "metrics.jsonl", "summary.json", "loss_curve.png"):
+        assert (workdir / name).is_file(), name
+    on_disk = json.loads((workdir / "summary.json").read_text())
+    assert on_disk["steps"] == summary["steps"] == 40
+    assert set(on_disk["val_rmse"]) == {"x_m", "y_m", "theta_deg"} and set(on_disk["skill"]) == {"x", "y", "theta"}
+    assert on_disk["samples_per_s"] > 0 and on_disk["wall_s"] > 0
+    # skill = val RMSE / RMSE of the train-mean predictor, per DOF
+    r, base = on_disk["val_rmse"], on_disk["mean_predictor_val_rmse"]
+    np.testing.assert_allclose(on_disk["skill"]["theta"], r["theta_deg"] / base["theta_deg"], rtol=1e-5)
+    kinds = [m["kind"] for m in metrics(workdir)]
+    assert kinds.count("eval") == 2 and kinds.count("train") == 8
+
+    import deepmel_jax
+
+    model, params, cfg = deepmel_jax.load(workdir)
+    assert cfg.model.conv_features == [8, 8, 16, 16, 8]
+    images = np.random.default_rng(1).integers(0, 256, (5, 96, 128, 12), dtype=np.uint8)
+    pred = deepmel_jax.predict(model, params, images, batch_size=4)  # 5 = one full chunk + a padded one
+    assert pred.shape == (5, 3) and pred.dtype == np.float32
+    np.testing.assert_allclose(pred, np.asarray(model.apply(params, images)), rtol=1e-5, atol=1e-6)
+
+
+def test_save_and_resume_is_identical(reference, loop_data, tmp_path):
+    workdir = tmp_path / "resumed"
+    train.train_and_evaluate(tiny_cfg("train.max_steps=20"), workdir, data_root=loop_data, progress=False)
+    summary = train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
+    assert summary["resumed_from_step"] == 20 and summary["steps"] == 40
+    assert_trees_equal(train.load(workdir, which="latest")[1], reference[2])
+    assert summary["val_rmse"] == reference[1]["val_rmse"]
+    steps = [(m["kind"], m["step"]) for m in metrics(workdir)]
+    assert steps == [(m["kind"], m["step"]) for m in metrics(reference[0])]  # no duplicated lines after resume
+    # A finished workdir rerun trains nothing more.
+    again = train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
+    assert again["resumed_from_step"] == 40 and again["steps"] == 40
+    # Resuming with a config that changes the result is refused.
+    with pytest.raises(ConfigError, match="different config"):
+        train.train_and_evaluate(tiny_cfg("train.learning_rate=0.5"), workdir, data_root=loop_data, progress=False)
+
+
+def test_sigkill_then_rerun_ends_identical(reference, loop_data, tmp_path):
+    workdir = tmp_path / "killed"
+    proc = cli(workdir, loop_data)
+    latest = workdir / "checkpoints" / "latest"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir()):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, f"training ended before it could be killed: {proc.communicate()[1][-2000:]}"
+    time.sleep(0.1)  # land somewhere after the first checkpoint, likely mid-step or mid-save
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert metrics(workdir)[-1]["step"] < 40  # it really was cut short
+    rerun = cli(workdir, loop_data)
+    out, err = rerun.communicate(timeout=300)
+    assert rerun.returncode == 0, err[-2000:]
+    assert "resuming at step" in out
+    assert_trees_equal(train.load(workdir, which="latest")[1], reference[2])
+    assert json.loads((workdir / "summary.json").read_text())["val_rmse"] == reference[1]["val_rmse"]
+
+
+def test_two_devices_equal_one(reference, loop_data, tmp_path):
+    workdir = tmp_path / "two"
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    proc = cli(workdir, loop_data, env_extra={"XLA_FLAGS": flags})
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-2000:]
+    assert "2 device(s)" in out
+    one = [m for m in metrics(reference[0]) if m["kind"] == "train"]
+    two = [m for m in metrics(workdir) if m["kind"] == "train"]
+    assert [m["step"] for m in one] == [m["step"] for m in two]
+    np.testing.assert_allclose([m["loss"] for m in two], [m["loss"] for m in one], rtol=2e-4)
+    for a, b in zip(leaves(train.load(workdir, which="latest")[1]), leaves(reference[2])):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
+
+
+def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_data, tmp_path, monkeypatch):
+    from deepmel_jax import pipeline
+
+    real = pipeline.Pipeline.train_batch
+
+    def poisoned(self, table, step):
+        batch = real(self, table, step)
+        if step == 12:  # a NaN label (a corrupt row) at step index 12
+            batch["labels"] = batch["labels"].copy()
+            batch["labels"][3, 1] = np.nan
+        return batch
+
+    monkeypatch.setattr(pipeline.Pipeline, "train_batch", poisoned)
+    workdir = tmp_path / "nan"
+    with pytest.raises(train.TrainingDiverged, match="at step 12") as e:
+        train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
+    assert "last good checkpoint is step 10" in str(e.value)
+    _, params, _ = train.load(workdir, which="latest")
+    assert all(np.all(np.isfinite(x)) for x in leaves(params))
+    assert metrics(workdir)[-1] == {"kind": "diverged", "step": 12, "loss": metrics(workdir)[-1]["loss"]}
+
+
+def test_cli_reports_config_errors_in_one_line(loop_data, tmp_path):
+    proc = cli(tmp_path / "bad", loop_data, "train.no_such_key=1")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2
+    assert err.strip().splitlines() == [err.strip()] and "no_such_key" in err
+
+
+def test_xla_flags_leave_a_users_setting_alone(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_thunk_runtime=true")
+    assert xla.configure_cpu_flags() == "--xla_cpu_use_thunk_runtime=true"
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_thunk_runtime=true"
+    monkeypatch.delenv("XLA_FLAGS")
+    jnp.zeros(1).block_until_ready()  # the backend is up: setting flags now would be a silent no-op
+    xla.configure_cpu_flags()
+    assert "XLA_FLAGS" not in os.environ
