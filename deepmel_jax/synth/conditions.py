@@ -82,7 +82,7 @@ def make_look(spec: RunSpec, run: int, seed: int) -> Look:
     hill = np.array([0.75, 0.78, 0.82]) if snow > 0.5 else np.array(grass) * 0.9 + 0.03
     # exposure: auto-exposure towards a mid-grey scene, limited at night (hence dark and noisy images)
     scene = 0.2 * (amb + sun_irr * 0.55)
-    exposure = float(np.clip(0.5 / scene, 0.2, 8.0)) * float(np.exp(rng.normal(0.0, 0.12)))
+    exposure = float(np.clip(0.5 / scene, 0.2, 5.0)) * float(np.exp(rng.normal(0.0, 0.12)))
     night = day < 0.25
     wb = np.exp(rng.normal(0.0, 0.05, 3)) * (np.array([1.0, 0.97, 0.93]) if night else 1.0)
     return Look(
@@ -90,10 +90,10 @@ def make_look(spec: RunSpec, run: int, seed: int) -> Look:
         sun_glow=0.0 if overcast else 2.5 * day, flare=(2.5 if spec.sun_azimuth_deg is not None else 0.6) *
         (0.0 if overcast or el < 0 else 1.0),
         exposure=exposure, wb=wb, noise_std=float(0.012 + 0.03 * (1 - day) + rng.uniform(0, 0.006)),
-        headlights=3.0 if spec.headlights else 0.0, lamps=2.5 if day < 0.6 else 0.0,
+        headlights=4.0 if spec.headlights else 0.0, lamps=2.0 if day < 0.6 else 0.0,
         lamp_rgb=np.array([1.0, 0.7, 0.4]) if rng.random() < 0.5 else np.array([0.9, 0.95, 1.0]),
         window_lit_p=float(np.clip(0.65 - 0.5 * day, 0.0, 0.65)) if day < 0.9 else 0.0,
-        window_rgb=np.array([1.0, 0.78, 0.5]) * 0.06, snow_cover=snow, grass_rgb=np.array(grass),
+        window_rgb=np.array([1.0, 0.78, 0.5]) * 0.09, snow_cover=snow, grass_rgb=np.array(grass),
         crown_rgb=np.array(crown), crown_holes=holes, crown_scale=growth, hill_rgb=hill,
         fog_m=45.0 if spec.weather == "snowing" else 160.0 if overcast else 500.0,
         snowing=spec.weather == "snowing", gamma_contrast=0.9 if overcast else 1.05)

@@ -7,6 +7,7 @@ never leaves a half dataset that loads; rerunning finishes the job. Rendering it
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import multiprocessing
 import os
@@ -32,6 +33,11 @@ def _resolve(preset: str | Preset) -> Preset:
     return preset if isinstance(preset, Preset) else get_preset(preset)
 
 
+def fingerprint(preset: Preset) -> str:
+    """A digest of every preset field, so a changed preset never reuses or resumes another one's files."""
+    return hashlib.sha1(repr(preset).encode()).hexdigest()[:16]
+
+
 def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.Keyframes]]:
     """The loop and every run's keyframes (cheap: no ground texture, no objects)."""
     path = world_mod.make_path(preset.path_length_m, preset.path_aspect, np.random.default_rng([seed, 7]))
@@ -45,6 +51,7 @@ def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_len
         "generator": "deepmel_jax.synth",
         "generator_version": GENERATOR_VERSION,
         "preset": preset.name,
+        "preset_fingerprint": fingerprint(preset),
         "seed": int(seed),
         "description": preset.description,
         "camera": rig.as_json(),
@@ -76,7 +83,8 @@ def _is_complete(out: Path, preset: Preset, seed: int) -> bool:
     except (OSError, ValueError):
         return False
     return (meta.get("preset") == preset.name and meta.get("seed") == seed
-            and meta.get("generator_version") == GENERATOR_VERSION)
+            and meta.get("generator_version") == GENERATOR_VERSION
+            and meta.get("preset_fingerprint") == fingerprint(preset))
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -149,7 +157,7 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
 def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, progress: bool) -> None:
     tmp = out.parent / f".{out.name}.partial"
     state = {"preset": preset.name, "seed": seed, "generator_version": GENERATOR_VERSION,
-             "size": [preset.width, preset.height]}
+             "preset_fingerprint": fingerprint(preset)}
     if tmp.exists():
         try:
             same = json.loads((tmp / _STATE).read_text()) == state

@@ -526,7 +526,9 @@ class Renderer:
                 vx, vy, vz = L[0] - P[0], L[1] - P[1], L[2] - P[2]
                 d2 = vx * vx + vy * vy + vz * vz
                 inv = 1.0 / (np.sqrt(d2) + f32(1e-3))
-                El = look.lamps * np.clip((nx * vx + ny * vy + nz * vz) * inv, 0, 1) / (d2 + f32(1.0))
+                # a pool of light under the lamp: inverse square, fading out by 14 m
+                reach = np.clip(1 - d2 * f32(1 / 14.0 ** 2), 0, 1)
+                El = look.lamps * np.clip((nx * vx + ny * vy + nz * vz) * inv, 0, 1) * reach * reach / (d2 + f32(1.0))
                 E = E + El * look.lamp_rgb.astype(f32)[:, None, None]
         rad = alb * E + gb[6:9]
         horizon = look.sky_horizon.astype(f32)
@@ -598,7 +600,7 @@ class Renderer:
         """Exposure, white balance, vignetting, a filmic curve, gamma 2, noise and (in snowfall) flakes -> uint8."""
         H, W = rad.shape[1:]
         x = rad * ((look.exposure * look.gamma_contrast) * look.wb).astype(f32)[:, None, None] * self._vignette
-        y = np.sqrt(x / (1 + x))
+        y = np.sqrt(np.maximum(x - f32(0.008), 0) / (1 + x))  # a black level: what the sensor cannot see
         oy, ox = rng.integers(0, 64, 2)
         y += self._noise[:, oy:oy + H, ox:ox + W] * f32(look.noise_std)
         planes = [np.clip(y[k] * 255 + 0.5, 0, 255).astype(np.uint8) for k in range(3)]

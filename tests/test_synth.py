@@ -1,0 +1,253 @@
+"""The synthetic world: stereo geometry, labels against image evidence, layout, determinism and safe writing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from deepmel_jax import geometry, synth
+from deepmel_jax.config import DataConfig
+from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.posegraph import PoseGraph
+from deepmel_jax.synth import dataset, render, world
+
+
+def _files(root):
+    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+
+
+def _ground_depth(meta, us, vs):
+    """Depth (camera z) of the flat ground seen at pixels (us, vs), from dataset.json's intrinsics and T_s_v."""
+    cam = meta["camera"]
+    T_v_s = geometry.invert(np.array(meta["T_s_v"]))
+    ray = np.stack([(us - cam["cu"]) / cam["f"], (vs - cam["cv"]) / cam["f"], np.ones_like(us, float)]).reshape(3, -1)
+    dv = T_v_s[:3, :3] @ ray
+    return (-T_v_s[2, 3] / dv[2]).reshape(np.shape(us))
+
+
+def test_tiny_loads_with_metadata(tiny_synth):
+    g = PoseGraph.from_dataset(tiny_synth)
+    meta = g.meta
+    assert len(g.runs) >= 3 and g.closed_loop
+    assert g.image_size == (meta["camera"]["width"], meta["camera"]["height"]) == (128, 96)
+    assert all(20 <= len(g.poses(r)) <= 60 for r in g.runs)
+    assert meta["preset"] == "tiny" and meta["seed"] == 0 and meta["generator_version"] == synth.GENERATOR_VERSION
+    assert [m["run"] for m in meta["runs"]] == g.runs
+    assert meta["runs"][0]["split"] == "teach"
+    assert {m["split"] for m in meta["runs"][1:]} <= {"train", "val", "test"}
+    cam = meta["camera"]
+    assert cam["f"] == pytest.approx(388 * 128 / 512) and cam["baseline_m"] == pytest.approx(0.24)
+    assert np.allclose(meta["T_s_v"], render.T_S_V)
+    for r in g.repeat_runs:  # repeats carry their own temporal file, consistent with the graph
+        src, dst, T = g.temporal_edges(r)
+        a = np.stack([np.full_like(src, r), src], 1)
+        b = np.stack([np.full_like(dst, r), dst], 1)
+        assert np.allclose(T, g.relative_transforms(a, b), atol=1e-9)
+    # no half-written leftovers next to or inside the dataset
+    assert not any(p.name.startswith(".") for p in tiny_synth.parent.iterdir())
+    assert not any(p.name.startswith(".") for p in tiny_synth.rglob("*"))
+
+
+def test_spatial_edges_go_to_the_nearest_teach_keyframe(tiny_synth):
+    g = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    n = g.num_teach
+    for r in g.repeat_runs:
+        d = g.run(r)
+        dist = np.linalg.norm(d.T_teach_this[:, :2, 3], axis=1)
+        for step in (-1, 1):
+            nb = (d.teach_pose + step) % n
+            a = np.stack([np.full_like(d.poses, r), d.poses], 1)
+            b = np.stack([np.zeros_like(nb), nb], 1)
+            other = np.linalg.norm(g.relative_transforms(a, b)[:, :2, 3], axis=1)
+            assert np.all(dist <= other + 1e-9)
+        # labels: lateral offsets and heading deviations of a real repeat, keyframes ~0.25 m apart
+        xyt = geometry.se3_to_xytheta(d.T_teach_this)
+        assert np.abs(xyt[:, 0]).max() < 0.3 and np.abs(xyt[:, 1]).max() <= 0.45
+        assert np.abs(xyt[:, 2]).max() < np.deg2rad(30)
+    src, dst, T = g.temporal_edges(0)
+    step = np.linalg.norm(T[:, :2, 3], axis=1)
+    assert np.median(step) == pytest.approx(0.25, abs=0.06)
+
+
+def test_ground_disparity_matches_the_rig(tiny_synth):
+    """SGBM disparity of the road in front equals f * baseline / depth (analytic ground depth), every condition."""
+    meta = json.loads((tiny_synth / "dataset.json").read_text())
+    cam = meta["camera"]
+    W, H = cam["width"], cam["height"]
+    U, V = np.meshgrid(np.arange(int(W * 0.3), int(W * 0.7)), np.arange(int(H * 0.7), H - 4))
+    expected = cam["f"] * cam["baseline_m"] / _ground_depth(meta, U, V)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=32, blockSize=5, P1=200, P2=800, uniquenessRatio=5)
+    g = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    for r in g.runs:
+        k = int(g.poses(r)[len(g.poses(r)) // 2])
+        left = cv2.imread(str(g.image_path((r, k), "left")), cv2.IMREAD_GRAYSCALE)
+        right = cv2.imread(str(g.image_path((r, k), "right")), cv2.IMREAD_GRAYSCALE)
+        disp = sgbm.compute(left, right).astype(np.float32)[V, U] / 16.0
+        ok = disp > 0
+        assert ok.mean() > 0.7, f"run {r}: SGBM found too few disparities"
+        ratio = np.median(disp[ok] / expected[ok])
+        assert abs(ratio - 1) < 0.10, f"run {r}: measured/analytic disparity {ratio:.3f}"
+
+
+def _stereo_points(left, right, rig, sift):
+    kl, dl = sift.detectAndCompute(left, None)
+    kr, dr = sift.detectAndCompute(right, None)
+    pts = {}
+    for m in cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(dl, dr):
+        (ul, vl), (ur, vr) = kl[m.queryIdx].pt, kr[m.trainIdx].pt
+        if abs(vl - vr) < 0.8 and ul - ur > 0.5:
+            z = rig.f * rig.baseline_m / (ul - ur)
+            pts[m.queryIdx] = ((ul - rig.cu) * z / rig.f, (vl - rig.cv) * z / rig.f, z)
+    return kl, dl, pts
+
+
+def test_labels_agree_with_pnp_on_rendered_images(tiny_synth):
+    """Features matched between two rendered keyframes (stereo depth + PnP) give the labelled relative pose."""
+    g = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    preset = synth.get_preset("tiny")
+    w = world.build_world(preset, 0)
+    _, kfs = dataset.plan(preset, 0)
+    rig = render.make_rig(384, 288)  # larger than the dataset's images so SIFT finds enough features
+    ren = render.Renderer(w, rig)
+    day = render.make_run_scene(w, 0)  # render both in daylight: this checks geometry, not appearance
+    K = np.array([[rig.f, 0, rig.cu], [0, rig.f, rig.cv], [0, 0, 1.0]])
+    sift = cv2.SIFT_create()
+    r = g.repeat_runs[0]
+    pairs = [((0, 4), (0, 5)), ((r, 10), (0, int(g.localized_to(r, 10)))), ((r, 20), (0, int(g.localized_to(r, 20))))]
+    for a, b in pairs:
+        la, ra = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in ren.render_stereo(day, kfs[a[0]].T_w_v[a[1]], 0))
+        lb = cv2.cvtColor(ren.render_stereo(day, kfs[b[0]].T_w_v[b[1]], 1)[0], cv2.COLOR_RGB2GRAY)
+        kl, dl, pts = _stereo_points(la, ra, rig, sift)
+        kb, db = sift.detectAndCompute(lb, None)
+        ms = [m for m in cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(dl, db) if m.queryIdx in pts]
+        obj = np.array([pts[m.queryIdx] for m in ms])
+        img = np.array([kb[m.trainIdx].pt for m in ms])
+        assert len(ms) >= 12, f"{a}->{b}: only {len(ms)} matches"
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, reprojectionError=1.5, iterationsCount=300,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+        ok, rvec, tvec = cv2.solvePnP(obj[inl[:, 0]], img[inl[:, 0]], K, None, rvec, tvec, useExtrinsicGuess=True)
+        T_cb_ca = geometry.make_se3(cv2.Rodrigues(rvec)[0], tvec.ravel())
+        est = geometry.se3_to_xytheta(geometry.invert(render.T_S_V) @ T_cb_ca @ render.T_S_V)
+        label = geometry.se3_to_xytheta(g.relative_transform(a, b))
+        assert np.abs(est[:2] - label[:2]).max() < 0.04, f"{a}->{b}: PnP {est} vs label {label}"
+        assert abs(est[2] - label[2]) < np.deg2rad(0.5), f"{a}->{b}: PnP {est} vs label {label}"
+
+
+def test_same_seed_is_identical_and_parallel_equals_serial(tiny_synth, tmp_path):
+    again = synth.generate("tiny", tmp_path / "tiny2", seed=0, workers=2, progress=False)
+    files = _files(tiny_synth)
+    assert files == _files(again)
+    for rel in files:
+        if rel.suffix == ".txt" or rel.name == "dataset.json":
+            assert (tiny_synth / rel).read_bytes() == (again / rel).read_bytes(), rel
+    for rel in [f for f in files if f.suffix == ".png"][::7]:
+        a = cv2.imread(str(tiny_synth / rel), cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(str(again / rel), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(a, b), rel
+    # a finished dataset is reused as it is
+    assert synth.generate("tiny", again, seed=0, workers=1, progress=False) == again
+
+
+def test_different_seed_gives_a_different_world(tiny_synth, tmp_path):
+    small = replace(synth.get_preset("tiny"), runs=synth.get_preset("tiny").runs[:1])
+    other = synth.generate(small, tmp_path / "s1", seed=1, workers=1, progress=False)
+    a = cv2.imread(str(tiny_synth / "run_000000/images/left/000005.png"))
+    b = cv2.imread(str(other / "run_000000/images/left/000005.png"))
+    assert np.abs(a.astype(int) - b.astype(int)).mean() > 5
+
+
+def test_interrupted_generation_leaves_no_dataset_and_rerun_finishes(tmp_path, monkeypatch):
+    base = synth.get_preset("tiny")
+    small = replace(base, runs=base.runs[:2], chunk=16)
+    out = tmp_path / "small"
+    real = dataset._render_task
+    calls = []
+
+    def dying(task):
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # like Ctrl-C in the middle of a run
+        calls.append(task[1:3])
+        return real(task)
+
+    monkeypatch.setattr(dataset, "_render_task", dying)
+    with pytest.raises(KeyboardInterrupt):
+        synth.generate(small, out, seed=0, workers=1, progress=False)
+    assert not out.exists()
+    with pytest.raises(DatasetError):
+        PoseGraph.from_dataset(out)
+    monkeypatch.setattr(dataset, "_render_task", real)
+    done = synth.generate(small, out, seed=0, workers=1, progress=False)
+    g = PoseGraph.from_dataset(done)
+    assert g.runs == [0, 1]
+    fresh = synth.generate(small, tmp_path / "fresh", seed=0, workers=1, progress=False)
+    for rel in _files(fresh):
+        if rel.suffix == ".png":
+            assert np.array_equal(cv2.imread(str(fresh / rel)), cv2.imread(str(done / rel))), rel
+        else:
+            assert (fresh / rel).read_bytes() == (done / rel).read_bytes(), rel
+
+
+def test_existing_foreign_folder_is_refused(tmp_path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "notes.txt").write_text("mine")
+    with pytest.raises(DatasetError, match="exists"):
+        synth.generate("tiny", tmp_path / "x", progress=False)
+    with pytest.raises(ConfigError, match="choose one of"):
+        synth.generate("no-such-preset", tmp_path / "y", progress=False)
+
+
+def test_ensure_dataset_uses_path_or_cache(tiny_synth, tmp_path, monkeypatch):
+    assert synth.ensure_dataset(DataConfig(path=str(tiny_synth))) == tiny_synth
+    with pytest.raises(DatasetError, match="does not exist"):
+        synth.ensure_dataset(DataConfig(path=str(tmp_path / "missing")))
+    monkeypatch.setenv("DEEPMEL_CACHE", str(tmp_path / "cache"))
+    cached = synth.cached_path("tiny", 0)
+    assert cached == tmp_path / "cache" / "synth" / f"tiny-seed0-v{synth.GENERATOR_VERSION}"
+    cached.parent.mkdir(parents=True)
+    shutil.copytree(tiny_synth, cached)
+
+    def no_generation(*a, **k):
+        raise AssertionError("a finished cached dataset must be reused")
+
+    monkeypatch.setattr(dataset, "generate", no_generation)
+    assert synth.ensure_dataset(DataConfig(preset="tiny", synth_seed=0)) == cached
+    # data.cache_dir wins over $DEEPMEL_CACHE
+    assert synth.cached_path("tiny", 0, DataConfig(cache_dir=str(tmp_path / "c2"))).parent.parent == tmp_path / "c2"
+
+
+def test_conditions_change_appearance_not_geometry(tiny_synth):
+    """Night is dark but not black, snow is bright; the same place under each condition."""
+    g = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    means = {}
+    for m in g.meta["runs"]:
+        r = m["run"]
+        k = int(g.poses(r)[np.argmin(g.chain_distance(g.run(r).teach_pose, 10))])
+        img = cv2.imread(str(g.image_path((r, k), "left")))
+        means[m["name"]] = (img.mean(), img[int(img.shape[0] * 0.75):].mean())
+    assert means["Night"][0] < 0.7 * means["Teach"][0]
+    assert means["Night"][1] > 20  # the headlight cone lights the near ground
+    assert means["Snow"][0] > means["Teach"][0]
+
+
+def test_preview_writes_sheet_and_plot(tiny_synth, tmp_path):
+    sheet, plot = synth.preview(tiny_synth, tmp_path)
+    img = cv2.imread(str(sheet))
+    n_runs = len(PoseGraph.from_dataset(tiny_synth, check_images=False).runs)
+    assert img is not None and img.shape[0] > n_runs * 150
+    assert cv2.imread(str(plot)) is not None
+
+
+def test_cli_generate_and_preview(tmp_path, capsys):
+    from deepmel_jax.synth.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["--preset", "nope", "--out", str(tmp_path / "a")])
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "f").write_text("")
+    assert main(["--preset", "tiny", "--out", str(tmp_path / "taken")]) == 2
+    assert "error:" in capsys.readouterr().err
