@@ -166,10 +166,13 @@ def _dof_dict(v: np.ndarray, keys: Sequence[str]) -> dict:
 
 
 def column_mean_predictor(cells: list[dict], runs: Sequence[int]) -> dict[int, dict]:
-    """Per teach run, the mean predictor's RMSE pooled over that column's cells (n-weighted): the table's scale row."""
+    """Per teach run, the mean predictor's RMSE pooled (n-weighted) over that column's localization cells: the
+    table's scale row. A column with no localization cell (a single test run) pools its VO cell instead."""
     out = {}
     for m in runs:
         col = [c for c in cells if c["teach"] == m and c["n"] > 0 and c["mean_predictor_rmse"]["x_m"] is not None]
+        if any(c["kind"] == "loc" for c in col):
+            col = [c for c in col if c["kind"] == "loc"]
         n = sum(c["n"] for c in col)
         vals = {}
         for k in DOF_KEYS:
@@ -219,7 +222,8 @@ def rmse_markdown(result: dict) -> str:
         lines.append("| " + " | ".join(row) + " |")
     mp = result["column_mean_predictor_rmse"]
     lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
-    lines += ["", "mean predictor: predicting the training labels' mean, pooled over each column (scale).", ""]
+    lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
+              "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
     return "\n".join(lines)
 
 

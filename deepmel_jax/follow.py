@@ -36,13 +36,15 @@ def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.nda
     """Candidates around each teach keyframe: (index [n, 2w+1], valid [n, 2w+1], T_{cand, c} planar [n, 2w+1, 3]).
 
     The teach experience's own motion between its keyframes (the map), from the graph in one vectorised call.
-    Indices wrap around only for a closed-loop privileged teach run.
+    On a closed-loop route indices wrap around: a repeat that drives the whole loop ends where it began, so its
+    last keyframes neighbour its first. A wrapped candidate that is not near costs nothing: its relative pose
+    comes from the graph, so it is simply not the nearest.
     """
     poses = graph.poses(teach_run)
     n = len(poses)
     offsets = np.arange(-window, window + 1)
     idx = np.arange(n)[:, None] + offsets[None, :]
-    wrap = teach_run == 0 and graph.closed_loop
+    wrap = graph.closed_loop
     if wrap:
         valid = np.ones_like(idx, bool)
         idx = idx % n
@@ -130,8 +132,12 @@ def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
     return {"x_m": float(r[0]), "y_m": float(r[1]), "theta_deg": float(np.degrees(r[2]))}
 
 
-def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float) -> dict:
+def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
+              num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
+    off = np.abs(path["chosen_teach_index"] - path["gt_teach_index"])
+    if loop and num_teach_keyframes:
+        off = np.minimum(off, num_teach_keyframes - off)
     return {
         "teach": int(teach_run), "repeat": int(repeat_run),
         "teach_name": names[teach_run], "repeat_name": names[repeat_run],
@@ -143,6 +149,9 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "rmse_propagated": error_rmse(path["propagated"], path["target"]),
         "teach_choice_differs": int(differs.sum()),
         "teach_choice_differs_fraction": float(differs.mean()) if len(differs) else 0.0,
+        # how far off, in the teach run's keyframes: ties between neighbours give 1, getting lost gives more
+        "teach_choice_offset_mean": float(off.mean()) if len(off) else 0.0,
+        "teach_choice_offset_max": int(off.max()) if len(off) else 0,
         "units": "x_m, y_m in metres; theta_deg in degrees; against the ground truth to the chosen teach keyframe",
     }
 
@@ -225,7 +234,7 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
-    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc)
+    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(teach), graph.closed_loop)
     summary["vo"] = workdir_provenance(vo_workdir)["workdir"]
     summary["loc"] = workdir_provenance(loc_workdir)["workdir"]
     summary["data_root"] = str(graph.root)
@@ -257,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "rmse_loc", "rmse_fused",
-                                          "teach_choice_differs_fraction")}, indent=2))
+                                          "teach_choice_differs_fraction", "teach_choice_offset_mean")},
+                     indent=2))
     return 0
 
 

@@ -299,7 +299,8 @@ def write_report(out: Path | str, result: dict, predictions: dict, graph=None) -
     intro = (f"<p class=\"note\">Data: {html.escape(str(result.get('data_root', '')))}; "
              f"{len(result['runs'])} test runs, {n_total} pairs. Cells give the RMSE of x and y in metres and θ in "
              f"degrees; colour is the skill, RMSE divided by the RMSE of predicting the training labels' mean "
-             f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE, for scale.</p>")
+             f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE pooled over each "
+             f"column's localization cells, for scale.</p>")
     sections = [("", intro), ("RMSE table", table_html(result)), ("Figures", fig_html),
                 ("Where the networks came from",
                  provenance_html(result.get("vo", {}), "VO network") +

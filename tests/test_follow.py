@@ -66,7 +66,7 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
         prev = path["chosen_teach_index"][k - 1] if k else fo.ground_truth_teach(graph, repeat_run, teach_run)[0]
         dists = {}
         for cc in range(len(teach)):
-            if teach_run == 0 and graph.closed_loop:  # the privileged teach loop wraps around
+            if graph.closed_loop:  # on a loop route the window wraps around
                 off = min(abs(cc - prev), len(teach) - abs(cc - prev))
             else:
                 off = abs(cc - prev)
