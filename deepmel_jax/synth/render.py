@@ -226,46 +226,49 @@ def _shadow_raster(world: World, look: Look, boxes: Prims, cyls: Prims, ells: Pr
 
 
 # ----------------------------------------------------------------------------------------------- primitives
-# Each returns None (no hit) or (hit mask, depth t, normal planes, albedo planes, emissive planes or None,
-# snow threshold plane or scalar); inputs are the ray origin O and the direction planes of a pixel rectangle.
+# Each returns None (nothing visible) or (mask of the pixel rectangle that this primitive wins in the depth test,
+# then per won pixel: depth t, normal (3,n), albedo (3,n), emissive (3,n) or None, snow threshold). Textures are
+# computed only on won pixels. Inputs: the ray origin O, the direction planes and the depth buffer of the rectangle.
 
 
-def _shade_box(kind, g, color, seed, extra, look: Look, O, Dx, Dy, Dz):
+def _col(rgb) -> np.ndarray:
+    return np.asarray(rgb, f32)[:, None]
+
+
+def _shade_box(kind, g, color, seed, extra, look: Look, O, Dx, Dy, Dz, tz):
     cx, cy, yaw, hx, hy, hz = (float(v) for v in g)
     c, s = f32(np.cos(yaw)), f32(np.sin(yaw))
     ox, oy, oz = O[0] - cx, O[1] - cy, O[2] - hz
     lo = (f32(c * ox + s * oy), f32(-s * ox + c * oy), f32(oz))
     ld = (c * Dx + s * Dy, -s * Dx + c * Dy, Dz)
     half = (hx, hy, hz)
-    tn_ax, tf = [], None
-    tn = None
+    tn_ax, tf, tn = [], None, None
     for k in range(3):
-        dk = np.where(np.abs(ld[k]) < 1e-7, f32(1e-7), ld[k])
-        inv = 1.0 / dk
+        inv = 1.0 / np.where(np.abs(ld[k]) < 1e-7, f32(1e-7), ld[k])
         a = (-half[k] - lo[k]) * inv
         b = (half[k] - lo[k]) * inv
         n_k = np.minimum(a, b)
-        f_k = np.maximum(a, b)
         tn_ax.append(n_k)
         tn = n_k if tn is None else np.maximum(tn, n_k)
-        tf = f_k if tf is None else np.minimum(tf, f_k)
-    hit = (tf >= tn) & (tn > NEAR_M)
-    if not hit.any():
+        tf = np.maximum(a, b) if tf is None else np.minimum(tf, np.maximum(a, b))
+    m = (tf >= tn) & (tn > NEAR_M) & (tn < tz)
+    if not m.any():
         return None
-    ax0 = tn == tn_ax[0]
-    ax1 = (tn == tn_ax[1]) & ~ax0
+    t = tn[m]
+    ldm = [d[m] for d in ld]
+    ax0 = t == tn_ax[0][m]
+    ax1 = (t == tn_ax[1][m]) & ~ax0
     roof = ~ax0 & ~ax1
-    px = lo[0] + tn * ld[0]
-    py = lo[1] + tn * ld[1]
-    pz = lo[2] + tn * ld[2]
-    nlx = np.where(ax0, -np.sign(ld[0]), 0).astype(f32)
-    nly = np.where(ax1, -np.sign(ld[1]), 0).astype(f32)
-    nz = roof.astype(f32)
-    normal = (c * nlx - s * nly, s * nlx + c * nly, nz)
+    px = lo[0] + t * ldm[0]
+    py = lo[1] + t * ldm[1]
+    pz = lo[2] + t * ldm[2]
+    nlx = np.where(ax0, -np.sign(ldm[0]), 0).astype(f32)
+    nly = np.where(ax1, -np.sign(ldm[1]), 0).astype(f32)
+    normal = np.stack([c * nlx - s * nly, s * nlx + c * nly, roof.astype(f32)])
     u = np.where(ax0, py + hy, px + hx)
     v = pz + hz
     face = np.where(ax0, 1 + (nlx > 0), np.where(ax1, 3 + (nly > 0), 0))
-    col = np.asarray(color, f32)[:, None, None]
+    col = _col(color)
     emis = None
     snowf = f32(2.0)
     seed = int(seed)
@@ -283,63 +286,65 @@ def _shade_box(kind, g, color, seed, extra, look: Look, O, Dx, Dy, Dz):
         panel = 0.8 + 0.35 * hash01(seed + 1, np.floor(u / 0.9), np.floor(v / 0.7), face)
         slab = (fv < 0.05) & (cj > 0)
         wall = col * np.where(slab, f32(0.55), panel)
-        glass = np.array([0.03, 0.04, 0.06], f32)[:, None, None] * (1 + hash01(seed + 2, ci, cj, face))
+        glass = _col([0.03, 0.04, 0.06]) * (1 + hash01(seed + 2, ci, cj, face))
         alb = np.where(win, glass, np.where(frame, f32(0.6), wall))
-        alb = np.where(door, np.array([0.12, 0.07, 0.04], f32)[:, None, None], alb)
-        alb = np.where(roof, np.array([0.12, 0.11, 0.11], f32)[:, None, None], alb)
+        alb = np.where(door, _col([0.12, 0.07, 0.04]), alb)
+        alb = np.where(roof, _col([0.12, 0.11, 0.11]), alb)
         if look.window_lit_p > 0:
             hl = hash01(seed + 3, ci, cj, face)
             lit = win & ~door & ~roof & (hl < look.window_lit_p)
-            emis = np.where(lit, look.window_rgb.astype(f32)[:, None, None] * (0.5 + 1.2 * hl / look.window_lit_p),
-                            f32(0))
+            if lit.any():
+                emis = np.where(lit, _col(look.window_rgb) * (0.5 + 1.2 * hl / look.window_lit_p), f32(0))
         snowf = np.where(roof, f32(0.15), f32(2.0))
     elif kind == CAR:
         Hc = 2 * hz
         band = (v > 0.55 * Hc) & (v < 0.93 * Hc)
         cabin = band & ((~ax0 & ~roof & (u > 0.5 * hx) & (u < 1.6 * hx)) | ax0)
         wheel = (v < 0.36) & ax1 & ((np.abs(u - 0.8) < 0.36) | (np.abs(u - (2 * hx - 0.8)) < 0.36))
-        alb = np.where(cabin, np.array([0.02, 0.025, 0.03], f32)[:, None, None], col)
+        alb = np.where(cabin, _col([0.02, 0.025, 0.03]), col)
         alb = np.where(wheel | (v < 0.2), f32(0.02), alb)
         snowf = np.where(roof, f32(0.25), f32(2.0))
     elif kind == FENCE:
         picket = np.mod(u, 0.14) < 0.08
         keep = picket | (np.abs(v - 0.25) < 0.05) | (np.abs(v - 0.95) < 0.05) | ~ax1
         keep &= v < np.where(picket, f32(1.1), f32(1.0))
-        hit &= keep
+        if not keep.any():
+            return None
+        m[m] = keep  # see through the gaps between pickets
+        t, normal, u = t[keep], normal[:, keep], u[keep]
         alb = col * (0.8 + 0.4 * hash01(seed, np.floor(u / 0.14)))
     else:  # HEDGE
         h = hash01(seed, np.floor(px * 7.0), np.floor(py * 7.0), np.floor(pz * 7.0))
         alb = col * (0.5 + 1.0 * h)
         snowf = np.where(roof, f32(0.2), f32(0.7) + 0.3 * h)
-    return hit, tn, normal, alb, emis, snowf
+    return m, t, normal, np.broadcast_to(alb, normal.shape), emis, snowf
 
 
-def _shade_cylinder(kind, g, color, seed, look: Look, O, Dx, Dy, Dz):
+def _shade_cylinder(kind, g, color, seed, look: Look, O, Dx, Dy, Dz, tz):
     cx, cy, r, z0, z1 = (float(v) for v in g)
     ox, oy = f32(O[0] - cx), f32(O[1] - cy)
     a = Dx * Dx + Dy * Dy
     b = 2 * (ox * Dx + oy * Dy)
     c = ox * ox + oy * oy - r * r
     disc = b * b - 4 * a * c
-    am = np.maximum(a, f32(1e-9))
-    t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * am)
+    t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(a, f32(1e-9)))
     z = O[2] + t * Dz
-    hit = (disc > 0) & (t > NEAR_M) & (z >= z0) & (z <= z1)
-    if not hit.any():
+    m = (disc > 0) & (t > NEAR_M) & (z >= z0) & (z <= z1) & (t < tz)
+    if not m.any():
         return None
-    px = ox + t * Dx
-    py = oy + t * Dy
-    normal = (px / r, py / r, np.zeros_like(px))
-    col = np.asarray(color, f32)[:, None, None]
+    t, z = t[m], z[m]
+    px = ox + t * Dx[m]
+    py = oy + t * Dy[m]
+    normal = np.stack([px / r, py / r, np.zeros_like(px)])
+    col = _col(color)
     if kind == POLE:
         alb = np.where(z < 0.4, f32(0.08), col)
     else:
-        ang = np.arctan2(py, px)
-        alb = col * (0.6 + 0.8 * hash01(int(seed), np.floor(ang * 3), np.floor(z * 2.5)))
-    return hit, t, normal, alb, None, f32(2.0)
+        alb = col * (0.6 + 0.8 * hash01(int(seed), np.floor(np.arctan2(py, px) * 3), np.floor(z * 2.5)))
+    return m, t, normal, np.broadcast_to(alb, normal.shape), None, f32(2.0)
 
 
-def _shade_ellipsoid(kind, g, color, seed, look: Look, O, Dx, Dy, Dz):
+def _shade_ellipsoid(kind, g, color, seed, look: Look, O, Dx, Dy, Dz, tz):
     cx, cy, cz, rxy, rz = (float(v) for v in g)
     o = (f32((O[0] - cx) / rxy), f32((O[1] - cy) / rxy), f32((O[2] - cz) / rz))
     d = (Dx * f32(1 / rxy), Dy * f32(1 / rxy), Dz * f32(1 / rz))
@@ -350,38 +355,43 @@ def _shade_ellipsoid(kind, g, color, seed, look: Look, O, Dx, Dy, Dz):
     sq = np.sqrt(np.maximum(disc, 0))
     t0 = (-b - sq) / (2 * a)
     t1 = (-b + sq) / (2 * a)
-    hit = (disc > 0) & (t1 > NEAR_M)
-    if not hit.any():
+    m = (disc > 0) & (t1 > NEAR_M) & (np.where(t0 > NEAR_M, t0, t1) < tz)
+    if not m.any():
         return None
+    t0, t1 = t0[m], t1[m]
+    dm = [dk[m] for dk in d]
     t = np.where(t0 > NEAR_M, t0, t1)
+    p = [o[k] + t * dm[k] for k in range(3)]
     emis = None
     snowf = f32(2.0)
     if kind == LAMP:
-        alb = np.full((3,) + t.shape, 0.3, f32)
+        alb = np.full((3, len(t)), 0.3, f32)
         if look.lamps > 0:
-            emis = np.broadcast_to((look.lamp_rgb * look.lamps * 0.4).astype(f32)[:, None, None], alb.shape)
-        p = [o[k] + t * d[k] for k in range(3)]
+            emis = np.broadcast_to(_col(look.lamp_rgb * look.lamps * 0.4), alb.shape)
     else:
         # leaves: a cell pattern in the crown's own frame; holes let the ray reach the back or pass through
         sc = 5.0 if kind == CROWN else 4.0
-        p = [o[k] + t * d[k] for k in range(3)]
         h = hash01(int(seed), np.floor(p[0] * sc), np.floor(p[1] * sc), np.floor(p[2] * sc))
         holes = look.crown_holes
         hole = h < holes
         if hole.any():
-            pb = [o[k] + t1 * d[k] for k in range(3)]
+            pb = [o[k] + t1 * dm[k] for k in range(3)]
             hb = hash01(int(seed), np.floor(pb[0] * sc), np.floor(pb[1] * sc), np.floor(pb[2] * sc))
             back = hole & (t0 > NEAR_M) & (hb >= holes)
-            hit &= ~hole | back
+            keep = ~hole | back
+            if not keep.any():
+                return None
             t = np.where(back, t1, t)
             p = [np.where(back, pb[k], p[k]) for k in range(3)]
             h = np.where(back, hb, h)
+            m[m] = keep
+            t, h, p = t[keep], h[keep], [pk[keep] for pk in p]
         shade = (h - holes) / max(1e-3, 1 - holes)
-        alb = look.crown_rgb.astype(f32)[:, None, None] * (0.5 + 0.9 * shade) * f32(0.8 if kind == BUSH else 1.0)
+        alb = _col(look.crown_rgb) * (0.5 + 0.9 * shade) * f32(0.8 if kind == BUSH else 1.0)
         snowf = (0.35 + 0.5 * h).astype(f32)
-    n = (p[0] / rxy, p[1] / rxy, p[2] / rz)
-    inv = 1.0 / np.maximum(np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2), f32(1e-6))
-    return hit, t, (n[0] * inv, n[1] * inv, n[2] * inv), alb, emis, snowf
+    n = np.stack([p[0] / rxy, p[1] / rxy, p[2] / rz])
+    normal = n / np.maximum(np.sqrt((n * n).sum(0)), f32(1e-6))
+    return m, t, normal.astype(f32), np.broadcast_to(alb, normal.shape), emis, snowf
 
 
 # ----------------------------------------------------------------------------------------------- the renderer
@@ -403,6 +413,12 @@ class Renderer:
         r2 = ((self.cams["left"].xx - W / 2) ** 2 + (self.cams["left"].yy - H / 2) ** 2) / \
             ((W / 2) ** 2 + (H / 2) ** 2)
         self._vignette = (1 - 0.3 * r2).astype(f32)
+        # the distant hills' elevation (rad) as a table over azimuth
+        az = np.linspace(-np.pi, np.pi, 8192, endpoint=False)[:, None]
+        k = np.arange(1, 9)[None]
+        sl = world.skyline
+        self._skyline = np.deg2rad(1.2 + 2.2 * (sl[0][None] * np.sin(k * az + sl[1][None])).sum(1)
+                                   + 0.6 * (sl[2][None] * np.sin(3 * k * az + sl[3][None])).sum(1) / 8).astype(f32)
 
     def render_stereo(self, scene: RunScene, T_w_v: np.ndarray, frame_seed) -> tuple[np.ndarray, np.ndarray]:
         """(left, right) RGB uint8 images of the rig at vehicle pose T_w_v; sensor noise drawn from frame_seed."""
@@ -459,29 +475,26 @@ class Renderer:
             for i in np.flatnonzero(rects[:, 0] >= 0):
                 u0, u1, v0, v1 = rects[i]
                 Ds = [d[v0:v1, u0:u1] for d in D]
+                tz = t[v0:v1, u0:u1]
                 if ptype == 0:
                     res = _shade_box(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], prims.extra[i],
-                                     look, O, *Ds)
+                                     look, O, *Ds, tz)
                 elif ptype == 1:
-                    res = _shade_cylinder(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds)
+                    res = _shade_cylinder(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds,
+                                          tz)
                 else:
                     res = _shade_ellipsoid(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O,
-                                           *Ds)
+                                           *Ds, tz)
                 if res is None:
                     continue
-                hit, th, normal, alb, emis, snowf = res
-                tz = t[v0:v1, u0:u1]
-                m = hit & (th < tz)
-                if not m.any():
-                    continue
-                np.copyto(tz, th, where=m)
+                m, th, normal, alb, emis, snowf = res
+                tz[m] = th
                 g = gb[:, v0:v1, u0:u1]
-                for k in range(3):
-                    np.copyto(g[k], normal[k], where=m)
-                np.copyto(g[3:6], alb, where=m)
-                np.copyto(g[6:9], f32(0) if emis is None else emis, where=m)
-                np.copyto(g[9], snowf, where=m)
-                np.copyto(g[10], aux, where=m)
+                g[0:3, m] = normal
+                g[3:6, m] = alb
+                g[6:9, m] = 0.0 if emis is None else emis
+                g[9, m] = snowf
+                g[10, m] = aux
 
     # -- lighting
 
@@ -548,10 +561,8 @@ class Renderer:
         """Sky colour [n,3] for unit directions ds (3 arrays): gradient, sun glow and disk, distant hills."""
         el = np.arcsin(np.clip(ds[2], -1, 1))
         az = np.arctan2(ds[1], ds[0])
-        k = np.arange(1, 9)[None]
-        sl = self.world.skyline
-        hills = np.deg2rad(1.2 + 2.2 * (sl[0][None] * np.sin(k * az[:, None] + sl[1][None])).sum(1)
-                           + 0.6 * (sl[2][None] * np.sin(3 * k * az[:, None] + sl[3][None])).sum(1) / 8)
+        hills = self._skyline[((az + np.pi) * (len(self._skyline) / (2 * np.pi))).astype(np.int64)
+                              % len(self._skyline)]
         horizon = look.sky_horizon.astype(f32)
         w = (np.clip(el / 0.5, 0, 1) ** 0.6)[:, None]
         col = horizon * (1 - w) + look.sky_zenith.astype(f32) * w
