@@ -251,3 +251,14 @@ def test_cli_generate_and_preview(tmp_path, capsys):
     (tmp_path / "taken" / "f").write_text("")
     assert main(["--preset", "tiny", "--out", str(tmp_path / "taken")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_ensure_dataset_replaces_a_stale_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("DEEPMEL_CACHE", str(tmp_path))
+    stale = synth.cached_path("tiny", 0)
+    stale.mkdir(parents=True)
+    (stale / "dataset.json").write_text(json.dumps({"preset": "tiny", "seed": 0, "preset_fingerprint": "old"}))
+    calls = []
+    monkeypatch.setattr(dataset, "generate", lambda preset, out, seed: calls.append((preset.name, out, seed)) or out)
+    assert synth.ensure_dataset(DataConfig(preset="tiny")) == stale
+    assert calls == [("tiny", stale, 0)] and not stale.exists()

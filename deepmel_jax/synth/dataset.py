@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from .. import geometry
-from ..errors import DatasetError
+from ..errors import ConfigError, DatasetError
 from ..posegraph import image_path, write_run
 from . import world as world_mod
 from .presets import Preset, get_preset
@@ -33,9 +33,16 @@ def _resolve(preset: str | Preset) -> Preset:
     return preset if isinstance(preset, Preset) else get_preset(preset)
 
 
+_CODE = ("world.py", "render.py", "conditions.py", "presets.py", "dataset.py")
+
+
 def fingerprint(preset: Preset) -> str:
-    """A digest of every preset field, so a changed preset never reuses or resumes another one's files."""
-    return hashlib.sha1(repr(preset).encode()).hexdigest()[:16]
+    """A digest of every preset field and of the generator's source, so a changed preset or renderer never
+    reuses or resumes files written by another."""
+    h = hashlib.sha1(repr(preset).encode())
+    for name in _CODE:
+        h.update((Path(__file__).parent / name).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.Keyframes]]:
@@ -141,6 +148,8 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
     (default: one per CPU core; 1 renders in this process). The same seed gives identical files.
     """
     preset = _resolve(preset)
+    if workers is not None and workers < 1:
+        raise ConfigError(f"synth workers: expected a positive number of processes, got {workers}")
     out = Path(out)
     if _is_complete(out, preset, seed):
         return out
@@ -156,7 +165,11 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
         fcntl.flock(lock, fcntl.LOCK_EX)  # another process generating the same folder: wait for it
         if _is_complete(out, preset, seed):
             return out
-        _generate_locked(preset, out, seed, workers, progress)
+        try:
+            _generate_locked(preset, out, seed, workers, progress)
+        except OSError as e:  # a full disk, a read-only folder: the partial folder stays for a rerun
+            raise DatasetError(f"{out}: cannot write the dataset ({e.__class__.__name__}: {e}); "
+                               f"fix it and rerun to finish") from None
     lock_path.unlink(missing_ok=True)
     return out
 
@@ -229,6 +242,9 @@ def ensure_dataset(data_cfg) -> Path:
     out = cached_path(preset.name, data_cfg.synth_seed, data_cfg)
     if _is_complete(out, preset, data_cfg.synth_seed):
         return out
+    if out.exists():  # written by an older generator: the cache is ours to replace
+        print(f"synth: {out} was written by another version of the generator; regenerating", flush=True)
+        shutil.rmtree(out)
     print(f"synth: generating the '{preset.name}' preset (seed {data_cfg.synth_seed}) into {out} "
           f"(first use; reused afterwards)", flush=True)
     return generate(preset, out, seed=data_cfg.synth_seed)

@@ -566,6 +566,7 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     pp = patch[si]
     asphalt = 0.085 + 0.035 * (n2 - 0.5) + 0.05 * (n3 - 0.5) + 0.03 * (n_big - 0.5)
     asphalt = asphalt * (1 + 0.35 * pp * (ad < rw - 0.3)) * (1 - 0.55 * pj)
+    asphalt = asphalt * (1 - 0.45 * np.clip((n2 - 0.78) * 8, 0, 1))  # oil stains and pot holes: unique marks
     # markings: solid edge lines, the dashed centre line the robot follows, stop bars and a zebra crossing
     edge = _aa_band(ad - (rw - 0.22), 0.06, soft)
     dash = _aa_band(d, 0.06, soft) * (np.mod(s, 2.0) < 1.0)
