@@ -10,7 +10,7 @@ import argparse
 import time
 
 
-def _sizes():
+def _sizes(paper_batch: int = 64):
     """(label, ModelConfig, width, height, batch): configs/default.toml's network, and the paper's at 512x384."""
     from ..config import Config, ModelConfig, load_config
     from ..errors import ConfigError
@@ -22,7 +22,7 @@ def _sizes():
         cfg = Config()
         label = "default (configs/default.toml missing: schema defaults)"
     return [(label, cfg.model, cfg.data.image_width, cfg.data.image_height, cfg.eval.batch_size),
-            ("paper widths", ModelConfig(), 512, 384, 64)]
+            ("paper widths", ModelConfig(), 512, 384, paper_batch)]
 
 
 def measure(model_cfg, width: int, height: int, batch: int, num_cells: int, seconds: float, min_iters: int) -> dict:
@@ -48,9 +48,9 @@ def measure(model_cfg, width: int, height: int, batch: int, num_cells: int, seco
     iters = 0
     t0 = time.perf_counter()
     while iters < min_iters or time.perf_counter() - t0 < seconds:
-        out = evaluator(params, batch_arrays)
+        # wait for each batch: dispatch is asynchronous, and an unbounded queue would overrun the time budget
+        jax.block_until_ready(evaluator(params, batch_arrays))
         iters += 1
-    jax.block_until_ready(out)
     dt = time.perf_counter() - t0
     return {"params": count_params(params), "compile_s": compile_s, "iters": iters,
             "samples_per_s": iters * batch / dt, "ms_per_batch": 1000 * dt / iters}
@@ -59,6 +59,7 @@ def measure(model_cfg, width: int, height: int, batch: int, num_cells: int, seco
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.bench eval", description=__doc__)
     p.add_argument("--seconds", type=float, default=5.0, help="timing budget per size after compilation")
+    p.add_argument("--paper-batch", type=int, default=64, help="batch size at 512x384 (the paper's: 64)")
     p.add_argument("--min-iters", type=int, default=2)
     p.add_argument("--cells", type=int, default=49, help="segments (cells) of the sums: 7 test runs -> 49")
     p.add_argument("--only", choices=("default", "paper"), default=None)
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"[bench eval] backend {jax.default_backend()}, {jax.device_count()} device(s), "
           f"{jax.devices()[0].device_kind}; XLA_FLAGS={flags!r}")
-    for i, (label, mcfg, w, h, b) in enumerate(_sizes()):
+    for i, (label, mcfg, w, h, b) in enumerate(_sizes(args.paper_batch)):
         if args.only and args.only != ("default", "paper")[i]:
             continue
         r = measure(mcfg, w, h, b, args.cells, args.seconds, args.min_iters)
