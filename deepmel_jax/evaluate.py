@@ -351,9 +351,10 @@ def predict_table(apply_jit: Callable, params, pipeline, table: np.ndarray) -> n
     return np.concatenate([np.asarray(p) for p in preds])[np.concatenate(masks)].astype(np.float32)
 
 
-def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, progress: bool = True) -> dict:
+def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
+    `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
     from .pipeline import Pipeline
@@ -366,6 +367,10 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, progr
     names = {r: graph.run_name(r) for r in runs}
     cells = cell_index(runs)
     S = len(cells)
+    if cell is not None:
+        cell = (int(cell[0]), int(cell[1]))
+        if cell not in set(cells):
+            raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
     tables = cell_tables(graph, runs)
 
     from . import sampling
@@ -427,7 +432,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, progr
 
     from . import report
 
-    report.write_report(out, result, predictions, graph)
+    report.write_report(out, result, predictions, cell=cell)
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}
@@ -441,12 +446,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", type=int, nargs="+", default=None, metavar="R",
                    help="test run ids (default: the config's test split)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: LOC_WORKDIR/eval)")
+    p.add_argument("--cell", type=int, nargs=2, default=None, metavar=("REPEAT", "TEACH"),
+                   help="the cell whose y and θ are plotted along the path (default: the median localization cell)")
     args = p.parse_args(argv)
     from .xla import configure_cpu_flags
 
     configure_cpu_flags()  # before JAX starts: the CPU flags training measured fastest, unless XLA_FLAGS is set
     try:
-        res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out)
+        res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -282,11 +282,14 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
     return figs
 
 
-def write_report(out: Path | str, result: dict, predictions: dict, graph=None) -> Path:
-    """Write the evaluation figures and report.html into `out`; returns the report's path."""
+def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None) -> Path:
+    """Write the evaluation figures and report.html into `out`; returns the report's path.
+
+    `cell` = (repeat, teach) is the one plotted along its path (default: the suggested path-following pair).
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    figs = evaluation_figures(result, predictions, out)
+    figs = evaluation_figures(result, predictions, out, cell=cell)
     captions = {
         "rmse_heatmap.png": "RMSE per DOF over the table (rows: repeat runs, columns: teach runs; diagonal: VO).",
         "error_cdf.png": "Cumulative distributions of |y| and |θ| errors per repeat run (localization) and for VO.",
