@@ -89,7 +89,7 @@ def make_look(spec: RunSpec, run: int, seed: int) -> Look:
         sun_dir=sun_dir, sun_rgb=sun_col * sun_irr, amb_rgb=amb_rgb, sky_zenith=zen, sky_horizon=hor,
         sun_glow=0.0 if overcast else 2.5 * day, flare=(2.5 if spec.sun_azimuth_deg is not None else 0.6) *
         (0.0 if overcast or el < 0 else 1.0),
-        exposure=exposure, wb=wb, noise_std=float(0.012 + 0.03 * (1 - day) + rng.uniform(0, 0.006)),
+        exposure=exposure, wb=wb, noise_std=float(0.005 + 0.02 * (1 - day) + rng.uniform(0, 0.004)),
         headlights=4.0 if spec.headlights else 0.0, lamps=2.0 if day < 0.6 else 0.0,
         lamp_rgb=np.array([1.0, 0.7, 0.4]) if rng.random() < 0.5 else np.array([0.9, 0.95, 1.0]),
         window_lit_p=float(np.clip(0.65 - 0.5 * day, 0.0, 0.65)) if day < 0.9 else 0.0,

@@ -24,7 +24,7 @@ from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # bump whenever the output changes: caches are keyed by it
 _DONE = ".chunks"
 _STATE = ".state.json"
 

@@ -566,7 +566,21 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     pp = patch[si]
     asphalt = 0.085 + 0.035 * (n2 - 0.5) + 0.05 * (n3 - 0.5) + 0.03 * (n_big - 0.5)
     asphalt = asphalt * (1 + 0.35 * pp * (ad < rw - 0.3)) * (1 - 0.55 * pj)
-    asphalt = asphalt * (1 - 0.45 * np.clip((n2 - 0.78) * 8, 0, 1))  # oil stains and pot holes: unique marks
+    # worn asphalt: repair patches in (s, d) cells, tar-sealed cracks and stains. They are unique, high-contrast
+    # and fixed to the world, so they show the along-track offset x in every condition (grit alone drowns in noise)
+    cs = np.floor(s * f32(1 / 1.6))
+    cd = np.floor(d * f32(1 / 1.2))
+    fs = s * f32(1 / 1.6) - cs
+    fd = d * f32(1 / 1.2) - cd
+    a0 = 0.4 * hash01(nseed + 6, cs, cd)
+    b0 = 0.4 * hash01(nseed + 7, cs, cd)
+    a1 = a0 + 0.3 + 0.3 * hash01(nseed + 8, cs, cd)
+    b1 = b0 + 0.3 + 0.3 * hash01(nseed + 9, cs, cd)
+    inside = (hash01(nseed + 5, cs, cd) < 0.5) & (fs > a0) & (fs < a1) & (fd > b0) & (fd < b1)
+    tone = np.where(inside, 0.5 + 1.1 * hash01(nseed + 10, cs, cd), f32(1.0))
+    crack = np.clip(1 - np.abs(value_noise(X, Y, 0.9, nseed + 11) - 0.5) * f32(1 / 0.012), 0, 1) * (n_big > 0.35)
+    stain = np.clip((value_noise(X, Y, 0.3, nseed + 12) - 0.72) * 7, 0, 1)
+    asphalt = asphalt * tone * (1 - 0.65 * crack) * (1 - 0.5 * stain)
     # markings: solid edge lines, the dashed centre line the robot follows, stop bars and a zebra crossing
     edge = _aa_band(ad - (rw - 0.22), 0.06, soft)
     dash = _aa_band(d, 0.06, soft) * (np.mod(s, 2.0) < 1.0)
