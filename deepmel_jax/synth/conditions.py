@@ -105,12 +105,12 @@ def run_objects(world: World, run: int) -> tuple[Prims, Prims, Prims]:
     boxes = world.boxes.take(np.arange(len(world.boxes)))
     keep = np.ones(len(boxes), bool)
     for i in np.flatnonzero(boxes.kind == CAR):
-        if run != 0 and rng.random() < 0.25:
+        if run != 0 and rng.random() < 0.15:
             keep[i] = False
             continue
         if run != 0:
             c, s = np.cos(boxes.geom[i, 2]), np.sin(boxes.geom[i, 2])
-            shift = rng.uniform(-0.8, 0.8)
+            shift = rng.uniform(-0.3, 0.3)
             boxes.geom[i, 0] += c * shift
             boxes.geom[i, 1] += s * shift
     boxes = boxes.take(np.flatnonzero(keep))

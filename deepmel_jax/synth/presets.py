@@ -77,19 +77,27 @@ def _default_runs() -> tuple[RunSpec, ...]:
         R("Evening", 19.6, "green", "clear", split="test"),
         R("Night", 23.5, "green", "clear", headlights=True, split="test"),
         R("Snow", 11.0, "snow", "overcast", split="test", day_of_year=30),
-        # validation: mixed conditions, each also present in training
+        # validation: mixed conditions, each with a close twin in training
         R("Afternoon / Some Snow", 15.5, "some snow", "sunny", split="val", day_of_year=70),
         R("Night / Autumn", 22.0, "autumn", "clear", headlights=True, split="val", day_of_year=290),
         R("Dawn", 6.6, "green", "overcast", split="val"),
-        # training: every condition
+        # training: every condition, several times
         R("Noon", 12.5, "green", "sunny", split="train"),
+        R("Late Morning", 10.0, "green", "sunny", split="train"),
+        R("Overcast Noon", 12.0, "green", "overcast", split="train"),
+        R("Dusk", 19.0, "green", "clear", split="train"),
         R("Night 2", 1.5, "green", "clear", headlights=True, split="train"),
+        R("Night 3", 3.5, "green", "clear", headlights=True, split="train"),
         R("Snow / Sunny", 10.5, "snow", "sunny", split="train", day_of_year=35),
+        R("Snow / Overcast", 14.5, "snow", "overcast", split="train", day_of_year=40),
         R("Some Snow / Overcast", 14.0, "some snow", "overcast", split="train", day_of_year=75),
+        R("Some Snow / Sunny", 16.2, "some snow", "sunny", split="train", day_of_year=72),
         R("Autumn / Evening", 18.7, "autumn", "sunny", split="train", day_of_year=285),
+        R("Autumn / Night", 23.0, "autumn", "clear", headlights=True, split="train", day_of_year=295),
         R("Night / Snow", 21.0, "snow", "snowing", headlights=True, split="train", day_of_year=25),
         R("Sun Flare 2", 17.4, "green", "sunny", split="train", sun_azimuth_deg=90.0),
         R("Spring / Morning", 9.0, "spring", "overcast", split="train", day_of_year=120),
+        R("Dawn 2", 6.4, "green", "overcast", split="train"),
     )
 
 
@@ -153,9 +161,9 @@ PRESETS: dict[str, Preset] = {
         width=128, height=96, path_length_m=8.0, path_aspect=1.4, runs=_tiny_runs(), keyframe_angle_deg=12.0,
         margin_m=14.0, texel_m=0.04, view_dist_m=40.0, chunk=64),
     "default": Preset(
-        name="default", description="the embedded default: teach + 17 repeats over a day-night cycle and two "
-                                    "seasons, 128x96, ~44 m loop",
-        width=128, height=96, path_length_m=44.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
+        name="default", description="the embedded default: teach + 25 repeats over a day-night cycle and two "
+                                    "seasons, 128x96, ~36 m loop",
+        width=128, height=96, path_length_m=36.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
         texel_m=0.03),
     "in-the-dark": Preset(
         name="in-the-dark", description="paper-scale analogue of UTIAS In The Dark: 45 repeats over 24 hours, "
