@@ -207,7 +207,8 @@ def test_ensure_dataset_uses_path_or_cache(tiny_synth, tmp_path, monkeypatch):
         synth.ensure_dataset(DataConfig(path=str(tmp_path / "missing")))
     monkeypatch.setenv("DEEPMEL_CACHE", str(tmp_path / "cache"))
     cached = synth.cached_path("tiny", 0)
-    assert cached == tmp_path / "cache" / "synth" / f"tiny-seed0-v{synth.GENERATOR_VERSION}"
+    assert cached.parent == tmp_path / "cache" / "synth"
+    assert cached.name.startswith(f"tiny-seed0-v{synth.GENERATOR_VERSION}-")
     cached.parent.mkdir(parents=True)
     shutil.copytree(tiny_synth, cached)
 
@@ -218,20 +219,29 @@ def test_ensure_dataset_uses_path_or_cache(tiny_synth, tmp_path, monkeypatch):
     assert synth.ensure_dataset(DataConfig(preset="tiny", synth_seed=0)) == cached
     # data.cache_dir wins over $DEEPMEL_CACHE
     assert synth.cached_path("tiny", 0, DataConfig(cache_dir=str(tmp_path / "c2"))).parent.parent == tmp_path / "c2"
+    # another generator (or preset) gets its own folder: nothing a running job reads is ever replaced
+    other = replace(synth.get_preset("tiny"), width=64)
+    assert synth.cached_path(other, 0) != cached
 
 
 def test_conditions_change_appearance_not_geometry(tiny_synth):
-    """Night is dark but not black, snow is bright; the same place under each condition."""
+    """At the same places: night is dark beyond the headlights but lit near the robot, snow is bright."""
     g = PoseGraph.from_dataset(tiny_synth, check_images=False)
-    means = {}
+    stats = {}
     for m in g.meta["runs"]:
         r = m["run"]
-        k = int(g.poses(r)[np.argmin(g.chain_distance(g.run(r).teach_pose, 10))])
-        img = cv2.imread(str(g.image_path((r, k), "left")))
-        means[m["name"]] = (img.mean(), img[int(img.shape[0] * 0.75):].mean())
-    assert means["Night"][0] < 0.7 * means["Teach"][0]
-    assert means["Night"][1] > 20  # the headlight cone lights the near ground
-    assert means["Snow"][0] > means["Teach"][0]
+        top, bottom, whole = [], [], []
+        for place in (5, 10, 20):
+            k = int(g.poses(r)[np.argmin(g.chain_distance(g.run(r).teach_pose, place))])
+            img = cv2.imread(str(g.image_path((r, k), "left")))
+            h = img.shape[0]
+            top.append(img[: int(0.4 * h)].mean())
+            bottom.append(img[int(0.75 * h):].mean())
+            whole.append(img.mean())
+        stats[m["name"]] = (np.mean(top), np.mean(bottom), np.mean(whole))
+    assert stats["Night"][0] < 0.5 * stats["Teach"][0]
+    assert stats["Night"][1] > 40  # the headlight cone lights the near ground: dark, not black
+    assert stats["Snow"][2] > 1.3 * stats["Teach"][2]
 
 
 def test_preview_writes_sheet_and_plot(tiny_synth, tmp_path):
@@ -251,14 +261,3 @@ def test_cli_generate_and_preview(tmp_path, capsys):
     (tmp_path / "taken" / "f").write_text("")
     assert main(["--preset", "tiny", "--out", str(tmp_path / "taken")]) == 2
     assert "error:" in capsys.readouterr().err
-
-
-def test_ensure_dataset_replaces_a_stale_cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("DEEPMEL_CACHE", str(tmp_path))
-    stale = synth.cached_path("tiny", 0)
-    stale.mkdir(parents=True)
-    (stale / "dataset.json").write_text(json.dumps({"preset": "tiny", "seed": 0, "preset_fingerprint": "old"}))
-    calls = []
-    monkeypatch.setattr(dataset, "generate", lambda preset, out, seed: calls.append((preset.name, out, seed)) or out)
-    assert synth.ensure_dataset(DataConfig(preset="tiny")) == stale
-    assert calls == [("tiny", stale, 0)] and not stale.exists()

@@ -24,7 +24,7 @@ from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
 
-GENERATOR_VERSION = 2  # bump whenever the output changes: caches are keyed by it
+GENERATOR_VERSION = 3  # bump when the output changes (caches are also keyed by the source's fingerprint)
 _DONE = ".chunks"
 _STATE = ".state.json"
 
@@ -226,7 +226,10 @@ def cache_root(data_cfg=None) -> Path:
 
 
 def cached_path(preset: str, seed: int, data_cfg=None) -> Path:
-    return cache_root(data_cfg) / "synth" / f"{preset}-seed{seed}-v{GENERATOR_VERSION}"
+    """The cache folder of a preset: named by the generator version and fingerprint, so a changed generator
+    writes a new folder and never deletes one that a running job may be reading."""
+    p = _resolve(preset)
+    return cache_root(data_cfg) / "synth" / f"{p.name}-seed{seed}-v{GENERATOR_VERSION}-{fingerprint(p)[:8]}"
 
 
 def ensure_dataset(data_cfg) -> Path:
@@ -242,9 +245,6 @@ def ensure_dataset(data_cfg) -> Path:
     out = cached_path(preset.name, data_cfg.synth_seed, data_cfg)
     if _is_complete(out, preset, data_cfg.synth_seed):
         return out
-    if out.exists():  # written by an older generator: the cache is ours to replace
-        print(f"synth: {out} was written by another version of the generator; regenerating", flush=True)
-        shutil.rmtree(out)
     print(f"synth: generating the '{preset.name}' preset (seed {data_cfg.synth_seed}) into {out} "
           f"(first use; reused afterwards)", flush=True)
     return generate(preset, out, seed=data_cfg.synth_seed)

@@ -397,26 +397,6 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
                       _CARS[rng.integers(len(_CARS))], [0, 0, 0, 0], clear=kerb + 0.2)
         s += rng.uniform(5.0, 11.0) / dens
 
-    # buildings: a near row and a far row on both sides; where one does not fit, try shorter and further out
-    for side in (1.0, -1.0):
-        for lo, hi in [(0.6, 4.0), (9.0, 18.0)]:
-            s = rng.uniform(0, 6)
-            while s < L:
-                length = rng.uniform(5.0, 13.0)
-                depth = rng.uniform(4.0, 9.0)
-                height = rng.uniform(3.5, 6.5) if rng.random() < 0.4 else rng.uniform(6.5, 13.0)
-                kind = SHED if height < 4.5 else BUILDING
-                extra = [rng.uniform(1.6, 2.8), rng.uniform(2.8, 3.4), rng.uniform(0.35, 0.6), rng.integers(3)]
-                color = _WALLS[rng.integers(len(_WALLS))] * rng.uniform(0.85, 1.1)
-                setback = kerb + (2.6 if side < 0 else 1.8) + rng.uniform(lo, hi)
-                placed = False
-                for attempt in range(4):
-                    placed = place_box(s + length / 2, side, setback + 1.5 * attempt, length * 0.75 ** attempt,
-                                       depth, height, kind, color, extra)
-                    if placed:
-                        break
-                s += (length * 0.75 ** attempt if placed else 2.0) + rng.uniform(1.0, 6.0) / dens
-
     # trees and bushes between the road and the buildings (two passes fill the gaps)
     for side in (1.0, -1.0, 1.0, -1.0):
         s = rng.uniform(0, 4)
@@ -439,7 +419,27 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
                 if occ.try_take(_box_corners(pos[0], pos[1], 0.0, r, r), clear_m=kerb + 0.4):
                     ells.append(([pos[0], pos[1], r * 0.55, r, r * 0.75], BUSH, [0.06, 0.16, 0.05],
                                  int(rng.integers(1 << 30)), [rng.uniform(0.8, 1.2), 0, 0, 0]))
-            s += rng.uniform(2.0, 5.0) / dens
+            s += rng.uniform(1.5, 3.5) / dens
+
+    # buildings: a near row and a far row on both sides; where one does not fit, try shorter and further out
+    for side in (1.0, -1.0):
+        for lo, hi in [(0.6, 4.0), (4.0, 9.0), (9.0, 18.0)]:
+            s = rng.uniform(0, 6)
+            while s < L:
+                length = rng.uniform(5.0, 13.0)
+                depth = rng.uniform(4.0, 9.0)
+                height = rng.uniform(3.5, 6.5) if rng.random() < 0.4 else rng.uniform(6.5, 13.0)
+                kind = SHED if height < 4.5 else BUILDING
+                extra = [rng.uniform(1.6, 2.8), rng.uniform(2.8, 3.4), rng.uniform(0.35, 0.6), rng.integers(3)]
+                color = _WALLS[rng.integers(len(_WALLS))] * rng.uniform(0.85, 1.1)
+                setback = kerb + (2.6 if side < 0 else 1.8) + rng.uniform(lo, hi)
+                placed = False
+                for attempt in range(4):
+                    placed = place_box(s + length / 2, side, setback + 1.5 * attempt, length * 0.75 ** attempt,
+                                       depth, height, kind, color, extra)
+                    if placed:
+                        break
+                s += (length * 0.75 ** attempt if placed else 2.0) + rng.uniform(1.0, 6.0) / dens
 
     # fences and hedges in stretches, made of short straight segments that follow the curve
     for side in (1.0, -1.0):
