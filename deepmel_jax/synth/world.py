@@ -481,11 +481,21 @@ def _transverse_profile(path: LoopPath, rng: np.random.Generator, res: float = 0
     joint = np.zeros(n, np.float32)
     s = rng.uniform(0, 1)
     while s < path.length:
-        joint[np.abs(grid - s) < 0.02] = 1.0
+        joint[np.abs(grid - s) < 0.03] = 1.0
         s += rng.uniform(1.0, 3.0)
+    # peripheral transverse bars ("optical speed bars") at the lane edges over stretches of the loop: painted,
+    # irregularly spaced, they show forward motion near the robot in every light
+    periph = np.zeros(n, np.float32)
+    s = rng.uniform(0, 3)
+    while s < path.length:
+        end = s + rng.uniform(6.0, 14.0)
+        while s < min(end, path.length):
+            periph[(grid >= s) & (grid < s + 0.12)] = 1.0
+            s += rng.uniform(0.45, 1.1)
+        s = end + rng.uniform(2.0, 6.0)
     bar = np.zeros(n, np.float32)
     zebra = np.zeros(n, np.float32)
-    n_cross = max(1, int(path.length // 40))
+    n_cross = max(2, int(path.length // 18))
     for c in (np.arange(n_cross) + rng.uniform(0.2, 0.8)) * path.length / n_cross:
         zebra[np.abs(grid - c) < 1.2] = 1.0
         bar[np.abs(grid - (c - 1.7)) < 0.18] = 1.0
@@ -495,7 +505,7 @@ def _transverse_profile(path: LoopPath, rng: np.random.Generator, res: float = 0
         w = rng.uniform(0.6, 2.0)
         patch[(grid > s) & (grid < s + w)] = rng.choice([-1.0, 1.0]) * rng.uniform(0.4, 1.0)
         s += w + rng.uniform(2.0, 7.0)
-    return grid, joint, bar, zebra, patch
+    return grid, joint, bar, zebra, patch, periph
 
 
 def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, levels: int = 7) -> Ground:
@@ -507,7 +517,7 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
     H = int(np.ceil((hi[1] - lo[1]) / texel))
     tree = cKDTree(path.xy)
     nseed = int(rng.integers(1 << 30))
-    grid, joint, bar, zebra, patch = _transverse_profile(path, rng)
+    grid, joint, bar, zebra, patch, periph = _transverse_profile(path, rng)
     rw = preset.road_half_width_m
     kerb = rw + 0.18
     albedo = np.empty((H, W, 3), np.uint8)
@@ -537,7 +547,7 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
         d = f[..., 0]
         s = (np.arctan2(f[..., 2], f[..., 1]) % (2 * np.pi)) * np.float32(path.length / (2 * np.pi))
         a, p = _ground_band(X, Y, s, d, f[..., 3], f[..., 4], rw, kerb, texel, nseed, grid, joint, bar, zebra,
-                            patch)
+                            patch, periph)
         albedo[r0:r1] = a
         props[r0:r1] = p
     alb_levels, prop_levels = [albedo], [props]
@@ -547,7 +557,7 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
     return Ground(x0=float(lo[0]), y0=float(lo[1]), texel_m=texel, albedo=alb_levels, props=prop_levels)
 
 
-def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar, zebra, patch):
+def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar, zebra, patch, periph):
     f32 = np.float32
     n2 = value_noise(X, Y, 0.17, nseed + 2)
     n3 = hash01(nseed + 3, np.floor(X / 0.03), np.floor(Y / 0.03))  # fine grit
@@ -565,7 +575,7 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     pj = joint[si]
     pp = patch[si]
     asphalt = 0.085 + 0.035 * (n2 - 0.5) + 0.05 * (n3 - 0.5) + 0.03 * (n_big - 0.5)
-    asphalt = asphalt * (1 + 0.35 * pp * (ad < rw - 0.3)) * (1 - 0.55 * pj)
+    asphalt = asphalt * (1 + 0.35 * pp * (ad < rw - 0.3)) * (1 - 0.65 * pj)
     # worn asphalt: repair patches in (s, d) cells, tar-sealed cracks and stains. They are unique, high-contrast
     # and fixed to the world, so they show the along-track offset x in every condition (grit alone drowns in noise)
     cs = np.floor(s * f32(1 / 1.6))
@@ -586,7 +596,8 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     dash = _aa_band(d, 0.06, soft) * (np.mod(s, 2.0) < 1.0)
     pb = bar[si] * (ad < rw - 0.3)
     pz = zebra[si] * (np.mod(d + 0.2, 0.8) < 0.4) * (ad < rw - 0.3)
-    mark = np.clip(edge + dash + pb + pz, 0, 1) * (0.7 + 0.3 * n2)
+    pe = periph[si] * (ad > rw - 0.85) * (ad < rw - 0.35)
+    mark = np.clip(edge + dash + pb + pz + pe, 0, 1) * (0.7 + 0.3 * n2)
     # kerb stones 1 m long, sidewalk tiles 0.5 m, gravel and grass with soil patches
     kerb_c = 0.42 + 0.08 * (n2 - 0.5) - 0.25 * (np.mod(s, 1.0) < 0.03)
     tile = (np.mod(s, 0.5) < 0.02) | (np.mod(d - kerb, 0.5) < 0.02)
