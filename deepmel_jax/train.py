@@ -14,6 +14,13 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+if __name__ == "__main__":
+    # As a command, set the CPU XLA flags (and XLA's log level) before jax is imported: the log level is read
+    # when jaxlib loads, the flags when the backend starts. Importing this module as a library changes nothing.
+    from deepmel_jax import xla as _xla
+
+    _xla.configure_cpu_flags()
+
 import flax
 import jax
 import jax.numpy as jnp
