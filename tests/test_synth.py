@@ -261,3 +261,20 @@ def test_cli_generate_and_preview(tmp_path, capsys):
     (tmp_path / "taken" / "f").write_text("")
     assert main(["--preset", "tiny", "--out", str(tmp_path / "taken")]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_presets_are_what_the_issue_asks():
+    from deepmel_jax.synth import PRESETS
+
+    d = PRESETS["default"]
+    names = [r.name for r in d.runs if r.split == "test"]
+    assert {"Morning", "Sun Flare", "Day", "Evening", "Night"} <= set(names) and len(names) >= 5
+    assert len(d.runs) - 1 >= 12 and (d.width, d.height) == (128, 96)
+    assert {r.season for r in d.runs} >= {"green", "snow"} and any(r.headlights for r in d.runs)
+    train = {(r.season, r.headlights) for r in d.runs if r.split == "train"}
+    assert all((r.season, r.headlights) in train for r in d.runs if r.split == "val")
+    itd, ms = PRESETS["in-the-dark"], PRESETS["multi-season"]
+    assert len(itd.runs) - 1 == 45 and itd.path_length_m == 250 and (itd.width, itd.height) == (512, 384)
+    assert len(ms.runs) - 1 == 138 and ms.path_length_m == 160 and (ms.width, ms.height) == (512, 384)
+    assert [r.season for r in ms.runs][1] == "snow" and ms.runs[-1].season == "green"
+    assert len({r.time_of_day for r in itd.runs[1:]}) == 45  # a day-night cycle, one repeat every ~30 min
