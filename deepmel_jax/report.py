@@ -56,7 +56,10 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
     for d, (key, title) in enumerate(DOF_TITLES.items()):
         ax = axes[0, d]
         vals = np.ma.masked_invalid(rmse[:, :, d])
-        im = ax.imshow(vals, cmap="viridis", interpolation="nearest")
+        # colour scale from the localization cells: the much smaller VO diagonal would flatten them otherwise
+        off = rmse[:, :, d][~np.eye(R, dtype=bool) & np.isfinite(rmse[:, :, d])]
+        lim = dict(vmin=float(off.min()), vmax=float(off.max())) if off.size and off.max() > off.min() else {}
+        im = ax.imshow(vals, cmap="viridis", interpolation="nearest", **lim)
         ax.set_title(title)
         ax.set_xticks(range(R), [short_name(s) for s in labels], rotation=60, ha="right", fontsize=7)
         ax.set_yticks(range(R), [short_name(s) for s in labels], fontsize=7)
@@ -70,7 +73,7 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
                     if np.isfinite(v):
                         ax.text(j, i, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-    fig.suptitle("RMSE per (repeat, teach) pair; diagonal: VO")
+    fig.suptitle("RMSE per (repeat, teach) pair; diagonal: VO (colour scale set by the localization cells)")
     return _save(fig, path)
 
 
