@@ -24,7 +24,7 @@ from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
 
-GENERATOR_VERSION = 4  # bump when the output changes (caches are also keyed by the source's fingerprint)
+GENERATOR_VERSION = 5  # bump when the output changes (caches are also keyed by the source's fingerprint)
 _DONE = ".chunks"
 _STATE = ".state.json"
 

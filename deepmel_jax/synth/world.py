@@ -488,11 +488,11 @@ def _transverse_profile(path: LoopPath, rng: np.random.Generator, res: float = 0
     periph = np.zeros(n, np.float32)
     s = rng.uniform(0, 3)
     while s < path.length:
-        end = s + rng.uniform(6.0, 14.0)
+        end = s + rng.uniform(12.0, 30.0)
         while s < min(end, path.length):
             periph[(grid >= s) & (grid < s + 0.12)] = 1.0
             s += rng.uniform(0.45, 1.1)
-        s = end + rng.uniform(2.0, 6.0)
+        s = end + rng.uniform(0.5, 2.0)
     bar = np.zeros(n, np.float32)
     zebra = np.zeros(n, np.float32)
     n_cross = max(2, int(path.length // 18))
@@ -593,7 +593,7 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     asphalt = asphalt * tone * (1 - 0.65 * crack) * (1 - 0.5 * stain)
     # markings: solid edge lines, the dashed centre line the robot follows, stop bars and a zebra crossing
     edge = _aa_band(ad - (rw - 0.22), 0.06, soft)
-    dash = _aa_band(d, 0.06, soft) * (np.mod(s, 2.0) < 1.0)
+    dash = _aa_band(d, 0.06, soft) * (np.mod(s, 1.2) < 0.6)  # period > 2x the along-track label range
     pb = bar[si] * (ad < rw - 0.3)
     pz = zebra[si] * (np.mod(d + 0.2, 0.8) < 0.4) * (ad < rw - 0.3)
     pe = periph[si] * (ad > rw - 0.85) * (ad < rw - 0.35)
