@@ -6,12 +6,14 @@ never leaves a half dataset that loads; rerunning finishes the job. Rendering it
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import json
 import multiprocessing
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
@@ -174,6 +176,24 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
     return out
 
 
+@contextlib.contextmanager
+def _without_main_module():
+    """Start spawn workers without re-importing the caller's __main__ (e.g. the trainer, which imports jax: seconds
+    per worker); the workers only need this module, and nothing they run lives in __main__."""
+    main = sys.modules.get("__main__")
+    saved = {k: main.__dict__[k] for k in ("__spec__", "__file__") if main is not None and k in main.__dict__}
+    try:
+        if main is not None:
+            main.__dict__["__spec__"] = None
+            main.__dict__.pop("__file__", None)
+        yield
+    finally:
+        if main is not None:
+            main.__dict__.update(saved)
+            if "__spec__" not in saved:
+                main.__dict__.pop("__spec__", None)
+
+
 def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, progress: bool) -> None:
     tmp = out.parent / f".{out.name}.partial"
     state = {"preset": preset.name, "seed": seed, "generator_version": GENERATOR_VERSION,
@@ -209,7 +229,9 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
                 bar.update(_render_task(t))
         else:
             ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(n_workers, initializer=_pool_init, initargs=(preset, seed)) as pool:
+            with _without_main_module():
+                pool = ctx.Pool(n_workers, initializer=_pool_init, initargs=(preset, seed))
+            with pool:
                 for n in pool.imap_unordered(_render_task, tasks):
                     bar.update(n)
     meta = metadata(preset, seed, kfs, path.length)
