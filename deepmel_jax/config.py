@@ -66,6 +66,7 @@ class ModelConfig:
     spp_levels: list[int] = field(default_factory=lambda: [5, 3, 2, 1])
     dropout_rate: float = 0.5
     use_lrn: bool = False
+    dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (parameters stay float32)
 
 
 @dataclass

@@ -5,6 +5,7 @@ A pure Flax Linen module (params pytree only, no batch statistics); it knows not
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import flax.linen as nn
@@ -42,11 +43,12 @@ def spatial_pyramid_pool(x: jax.Array, levels: Sequence[int] = (5, 3, 2, 1)) -> 
 def local_response_norm(x: jax.Array, size: int = 5, alpha: float = 1e-4, beta: float = 0.75,
                         k: float = 2.0) -> jax.Array:
     """AlexNet's cross-channel LRN (as torch.nn.LocalResponseNorm): x / (k + alpha/size * sum_window x^2)^beta."""
+    dtype, x = x.dtype, x.astype(jnp.float32)  # the window sum and the power in float32 whatever the compute dtype
     sq = jnp.square(x)
     pad = [(0, 0)] * (x.ndim - 1) + [(size // 2, (size - 1) // 2)]
     window = jax.lax.reduce_window(jnp.pad(sq, pad), 0.0, jax.lax.add, (1,) * (x.ndim - 1) + (size,),
                                    (1,) * x.ndim, "VALID")
-    return x / jnp.power(k + (alpha / size) * window, beta)
+    return (x / jnp.power(k + (alpha / size) * window, beta)).astype(dtype)
 
 
 def normalize_images(x: jax.Array) -> jax.Array:
@@ -68,31 +70,35 @@ class DeepMEL(nn.Module):
     spp_levels: Sequence[int] = (5, 3, 2, 1)
     dropout_rate: float = 0.5
     use_lrn: bool = False
+    dtype: str = "float32"  # compute dtype ("bfloat16": AMX/tensor-core matmuls); parameters stay float32
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         if len(self.conv_features) != 5:
             raise ValueError(f"DeepMEL: conv_features needs 5 widths (AlexNet), got {list(self.conv_features)}")
-        x = normalize_images(x)
+        dt = jnp.dtype(self.dtype)
+        x = normalize_images(x).astype(dt)
         c1, c2, c3, c4, c5 = self.conv_features
+        Conv = functools.partial(nn.Conv, dtype=dt)
         # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
-        x = nn.relu(nn.Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
+        x = nn.relu(Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
         if self.use_lrn:
             x = local_response_norm(x)
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
-        x = nn.relu(nn.Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")(x))
+        x = nn.relu(Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")(x))
         if self.use_lrn:
             x = local_response_norm(x)
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
-        x = nn.relu(nn.Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
-        x = nn.relu(nn.Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
-        x = nn.relu(nn.Conv(c5, (3, 3), padding=((1, 1), (1, 1)), name="conv5")(x))
+        x = nn.relu(Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
+        x = nn.relu(Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
+        x = nn.relu(Conv(c5, (3, 3), padding=((1, 1), (1, 1)), name="conv5")(x))
         # No pool after conv5: the pyramid replaces it and fixes the FC input size for any image size.
         x = spatial_pyramid_pool(x, tuple(self.spp_levels))
         for i, width in enumerate(self.fc_features):
-            x = nn.relu(nn.Dense(width, name=f"fc{i + 1}")(x))
+            x = nn.relu(nn.Dense(width, dtype=dt, name=f"fc{i + 1}")(x))
             x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
-        return nn.Dense(3, name="pose")(x)
+        # The pose head runs in float32 whatever the compute dtype: 3 outputs, and the loss needs the precision.
+        return nn.Dense(3, name="pose")(x.astype(jnp.float32))
 
 
 def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
@@ -101,11 +107,13 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
         raise ConfigError(f"model.conv_features: expected 5 widths (AlexNet conv1-5), got {model_cfg.conv_features}")
     if not model_cfg.spp_levels or min(model_cfg.spp_levels) < 1:
         raise ConfigError(f"model.spp_levels: expected positive grid sizes, got {model_cfg.spp_levels}")
+    if model_cfg.dtype not in ("float32", "bfloat16"):
+        raise ConfigError(f"model.dtype: expected \"float32\" or \"bfloat16\", got {model_cfg.dtype!r}")
     if not 0.0 <= model_cfg.dropout_rate < 1.0:
         raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
     return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
                    spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
-                   use_lrn=model_cfg.use_lrn)
+                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype)
 
 
 def num_spp_features(model: DeepMEL) -> int:

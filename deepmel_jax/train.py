@@ -59,33 +59,30 @@ def create_model(cfg: Config) -> DeepMEL:
     return model_from_config(cfg.model)
 
 
-def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam (the paper's optimizer) on a constant or warm-up + cosine learning rate, optional global-norm clipping."""
+def make_schedule(cfg: Config) -> optax.Schedule:
+    """Learning rate per step: constant (the paper) or warm-up + cosine decay to 0 at train.max_steps."""
     t = cfg.train
     if t.learning_rate <= 0 or not math.isfinite(t.learning_rate):
         # lr=inf is a config error; a merely huge lr is allowed (it diverges and the NaN stop reports it).
         raise ConfigError(f"train.learning_rate: expected a positive finite number, got {t.learning_rate}")
-    if t.lr_schedule == "constant":
-        lr = optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps),
-                                   optax.constant_schedule(t.learning_rate)], [t.warmup_steps]) \
-            if t.warmup_steps > 0 else t.learning_rate
-    elif t.lr_schedule == "cosine":
-        lr = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, max(t.warmup_steps, 0),
-                                                max(t.max_steps, t.warmup_steps + 1))
-    else:
-        raise ConfigError(f"train.lr_schedule: expected \"constant\" or \"cosine\", got {t.lr_schedule!r}")
-    adam = optax.adam(lr)
-    return optax.chain(optax.clip_by_global_norm(t.grad_clip_norm), adam) if t.grad_clip_norm > 0 else adam
-
-
-def learning_rate_at(cfg: Config, step: int) -> float:
-    t = cfg.train
+    if t.warmup_steps < 0:
+        raise ConfigError(f"train.warmup_steps: expected >= 0, got {t.warmup_steps}")
     if t.lr_schedule == "cosine":
-        return float(optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, max(t.warmup_steps, 0),
-                                                        max(t.max_steps, t.warmup_steps + 1))(step))
-    if t.warmup_steps > 0 and step < t.warmup_steps:
-        return t.learning_rate * step / t.warmup_steps
-    return t.learning_rate
+        return optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, t.warmup_steps,
+                                                  max(t.max_steps, t.warmup_steps + 1))
+    if t.lr_schedule != "constant":
+        raise ConfigError(f"train.lr_schedule: expected \"constant\" or \"cosine\", got {t.lr_schedule!r}")
+    if t.warmup_steps == 0:
+        return optax.constant_schedule(t.learning_rate)
+    return optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps),
+                                 optax.constant_schedule(t.learning_rate)], [t.warmup_steps])
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    """Adam (the paper's optimizer) on make_schedule's learning rate, with optional global-norm clipping."""
+    adam = optax.adam(make_schedule(cfg))
+    clip = cfg.train.grad_clip_norm
+    return optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
 
 
 def create_train_state(cfg: Config, model: DeepMEL, params=None) -> TrainState:
@@ -213,13 +210,6 @@ class Checkpoints:
         state_args = ocp.args.StandardRestore(target_tree) if target_tree is not None else ocp.args.StandardRestore()
         out = manager.restore(step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore()))
         return out["state"], out["meta"]
-
-    def restore_meta(self, manager):
-        step = manager.latest_step()
-        if step is None:
-            return None
-        ocp = self._ocp
-        return manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
 
     def close(self) -> None:
         self.latest.close()
@@ -493,6 +483,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     train_step = jax.jit(make_train_step(t.loss_weights), donate_argnums=(0,))
     eval_step = jax.jit(make_eval_step(model.apply, t.loss_weights))
     pipe = pipeline.Pipeline(graph, cfg)
+    schedule = make_schedule(cfg)
 
     def meta() -> dict:
         return {"early_stopping": es, "config": cfg.to_dict()}
@@ -537,7 +528,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
         if window and (step_now % t.log_every == 0 or step_now == t.max_steps):
             rec = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
             rate = t.batch_size * steps_timed / train_time if train_time > 0 else 0.0
-            log.write({"kind": "train", "step": step_now, **rec, "lr": learning_rate_at(cfg, step_now - 1),
+            log.write({"kind": "train", "step": step_now, **rec, "lr": float(schedule(step_now - 1)),
                        "samples_per_s": round(rate, 2), "time_s": round(time.time() - t_start, 3)})
             window = []
 
@@ -589,7 +580,13 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
                     break
             bar.close()
             bar = None
-        summary = _summary(cfg, workdir, root, es, state, num_params, len(train_table), len(val_table),
+        final = es.get("best_eval")
+        if final is not None and 0 < t.max_eval_samples < len(val_table):
+            # Model selection used a fixed subset; report the best parameters on the whole validation table.
+            best_tree, _ = ckpt.restore(ckpt.best, _host(_state_tree(state)))
+            final = evaluate_params(eval_step, replicate(best_tree["params"], mesh), pipe.eval_batches(val_table),
+                                    label_mean, mesh)
+        summary = _summary(cfg, workdir, root, es, final, state, num_params, len(train_table), len(val_table),
                            label_mean, ndev, t_start, train_time, steps_timed, start_step)
         if primary:
             (workdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -606,15 +603,16 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
         ckpt.close()
 
 
-def _summary(cfg, workdir, root, es, state, num_params, n_train, n_val, label_mean, ndev, t_start, train_time,
-             steps_timed, start_step) -> dict:
-    best = es.get("best_eval") or {}
+def _summary(cfg, workdir, root, es, final, state, num_params, n_train, n_val, label_mean, ndev, t_start,
+             train_time, steps_timed, start_step) -> dict:
+    best = final or {}
     return {
         "config": cfg.name, "task": cfg.train.task, "workdir": str(Path(workdir).resolve()), "data": str(root),
         "steps": int(state.step), "resumed_from_step": start_step, "best_step": es["best_step"],
         "stopped_early": es["stopped_early"],
         "val_loss": best.get("val_loss"), "val_rmse": best.get("val_rmse"), "skill": best.get("skill"),
         "mean_predictor_val_rmse": best.get("mean_rmse"), "val_samples_evaluated": best.get("count"),
+        "best_val_loss_selection": es["best_val_loss"],
         "train_label_mean": _label_dict(label_mean),
         "train_pairs": n_train, "val_pairs": n_val, "num_params": num_params, "devices": ndev,
         "batch_size": cfg.train.batch_size,

@@ -102,3 +102,14 @@ def test_model_from_config_and_its_errors():
         model_from_config(ModelConfig(conv_features=[4, 6, 8]))
     with pytest.raises(ConfigError, match="model.dropout_rate"):
         model_from_config(ModelConfig(dropout_rate=1.0))
+
+
+def test_bfloat16_compute_keeps_float32_params_and_output():
+    f32 = DeepMEL(**TINY)
+    bf16 = DeepMEL(**TINY, dtype="bfloat16")
+    params = init_params(f32, jax.random.key(0), 96, 128)
+    assert all(p.dtype == jnp.float32 for p in jax.tree_util.tree_leaves(init_params(bf16, jax.random.key(0), 96, 128)))
+    x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
+    y16, y32 = bf16.apply(params, x), f32.apply(params, x)
+    assert y16.dtype == jnp.float32
+    np.testing.assert_allclose(y16, y32, rtol=0.1, atol=0.02)  # same network, bfloat16 rounding only

@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parent.parent
 # The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
 OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=40", "train.eval_every=20",
              "train.checkpoint_every=10", "train.log_every=5", "sampling.loc_train_size=96",
-             "sampling.loc_val_size=24"]
+             "sampling.loc_val_size=24", "train.max_eval_samples=16"]
 
 
 def tiny_cfg(*extra):
@@ -105,6 +105,7 @@ def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
     assert on_disk["steps"] == summary["steps"] == 40
     assert set(on_disk["val_rmse"]) == {"x_m", "y_m", "theta_deg"} and set(on_disk["skill"]) == {"x", "y", "theta"}
     assert on_disk["samples_per_s"] > 0 and on_disk["wall_s"] > 0
+    assert on_disk["val_samples_evaluated"] == 24  # selection on 16, the summary on the whole table
     # skill = val RMSE / RMSE of the train-mean predictor, per DOF
     r, base = on_disk["val_rmse"], on_disk["mean_predictor_val_rmse"]
     np.testing.assert_allclose(on_disk["skill"]["theta"], r["theta_deg"] / base["theta_deg"], rtol=1e-5)
