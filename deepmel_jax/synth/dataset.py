@@ -26,7 +26,7 @@ from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
 
-GENERATOR_VERSION = 6  # bump when the output changes (caches are also keyed by the source's fingerprint)
+GENERATOR_VERSION = 5  # bump when the output changes (caches are also keyed by the source's fingerprint)
 _DONE = ".chunks"
 _STATE = ".state.json"
 
@@ -49,8 +49,7 @@ def fingerprint(preset: Preset) -> str:
 
 def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.Keyframes]]:
     """The loop and every run's keyframes (cheap: no ground texture, no objects)."""
-    path = world_mod.make_path(preset.path_length_m, preset.path_aspect, np.random.default_rng([seed, 7]),
-                               preset.path_squareness)
+    path = world_mod.make_path(preset.path_length_m, preset.path_aspect, np.random.default_rng([seed, 7]))
     kfs = [world_mod.run_keyframes(path, preset, spec, r, seed) for r, spec in enumerate(preset.runs)]
     return path, kfs
 

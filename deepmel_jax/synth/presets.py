@@ -42,9 +42,8 @@ class Preset:
     width: int
     height: int
     path_length_m: float  # the closed teach loop's length
-    path_aspect: float  # long side / short side of the loop
+    path_aspect: float  # long side / short side of the rounded-rectangle loop
     runs: tuple[RunSpec, ...]
-    path_squareness: float = 4.0  # superellipse exponent: 2 an ellipse, 4 a rounded rectangle
     road_half_width_m: float = 1.7
     keyframe_dist_m: float = 0.25  # a new keyframe when the motion since the last exceeds this ...
     keyframe_angle_deg: float = 6.0  # ... or this rotation
@@ -160,14 +159,11 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset(
         name="tiny", description="tests: 4 runs of ~30 keyframes at 128x96, generates in seconds",
         width=128, height=96, path_length_m=8.0, path_aspect=1.4, runs=_tiny_runs(), keyframe_angle_deg=12.0,
-        path_squareness=2.5,
         margin_m=14.0, texel_m=0.04, view_dist_m=40.0, chunk=64),
     "default": Preset(
         name="default", description="the embedded default: teach + 25 repeats over a day-night cycle and two "
                                     "seasons, 128x96, ~36 m loop",
-        # a near-elliptic loop: no bend tighter than ~4 m radius, so heading deviations stay those of a repeat
-        width=128, height=96, path_length_m=36.0, path_aspect=1.25, path_squareness=2.2, runs=_default_runs(),
-        margin_m=18.0,
+        width=128, height=96, path_length_m=36.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
         texel_m=0.03),
     "in-the-dark": Preset(
         name="in-the-dark", description="paper-scale analogue of UTIAS In The Dark: 45 repeats over 24 hours, "

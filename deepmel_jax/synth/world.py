@@ -110,24 +110,22 @@ def _resample_closed(xy: np.ndarray, ds: float) -> np.ndarray:
     return np.stack([np.interp(q, s, closed[:, 0]), np.interp(q, s, closed[:, 1])], axis=1)
 
 
-def make_path(length_m: float, aspect: float, rng: np.random.Generator, squareness: float = 4.0) -> LoopPath:
-    """A superellipse loop with a gentle wiggle, `length_m` long, long side along x: squareness 2 is an ellipse
-    (gentle curves everywhere), 4 a rounded rectangle (straights and tighter corners)."""
+def make_path(length_m: float, aspect: float, rng: np.random.Generator) -> LoopPath:
+    """A rounded-rectangle-like loop (a superellipse with a gentle wiggle), `length_m` long, long side along x."""
     phi = np.linspace(0.0, 2 * np.pi, 8192, endpoint=False)
-    n = squareness + rng.uniform(-0.15, 0.3) * (squareness - 1.5)
+    n = 4.0 + rng.uniform(-0.5, 0.8)
     c, s = np.cos(phi), np.sin(phi)
     x = aspect * np.sign(c) * np.abs(c) ** (2 / n)
     y = np.sign(s) * np.abs(s) ** (2 / n)
     wig = 1.0
-    amp = 0.025 * min(1.0, length_m / 100.0)  # a wiggle on a short loop would make hairpins
     for k in (2, 3, 5):
-        wig = wig + amp * rng.normal() * np.cos(k * phi + rng.uniform(0, 2 * np.pi))
+        wig = wig + 0.025 * rng.normal() * np.cos(k * phi + rng.uniform(0, 2 * np.pi))
     xy = np.stack([x * wig, y * wig], axis=1)
     per = np.hypot(*(np.roll(xy, -1, axis=0) - xy).T).sum()
     xy = xy * (length_m / per)
     xy = _resample_closed(xy, PATH_DS_M)
     # circular Gaussian smoothing so curvature is continuous, then exact arc-length resampling
-    sigma = max(1.0, 0.01 * length_m) / PATH_DS_M
+    sigma = max(0.4, 0.01 * length_m) / PATH_DS_M
     k = np.arange(-int(4 * sigma), int(4 * sigma) + 1)
     kern = np.exp(-0.5 * (k / sigma) ** 2)
     kern /= kern.sum()
@@ -634,7 +632,7 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
 def build_world(preset: Preset, seed: int) -> World:
     """The static world of (preset, seed): loop, objects, ground texture and distant skyline."""
     rng = np.random.default_rng([seed, 7])
-    path = make_path(preset.path_length_m, preset.path_aspect, rng, preset.path_squareness)
+    path = make_path(preset.path_length_m, preset.path_aspect, rng)
     boxes, cyls, ells, lamps = build_objects(path, preset, np.random.default_rng([seed, 11]))
     ground = build_ground(path, preset, np.random.default_rng([seed, 13]))
     srng = np.random.default_rng([seed, 17])
