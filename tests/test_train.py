@@ -214,3 +214,15 @@ def test_xla_flags_leave_a_users_setting_alone(monkeypatch):
     jnp.zeros(1).block_until_ready()  # the backend is up: setting flags now would be a silent no-op
     xla.configure_cpu_flags()
     assert "XLA_FLAGS" not in os.environ
+
+
+def test_init_from_starts_at_the_other_runs_best_params(reference, loop_data, tmp_path):
+    # One step at a vanishing learning rate: the result is the source's best parameters to float precision.
+    cfg = tiny_cfg("train.max_steps=1", "train.learning_rate=1e-12")
+    train.train_and_evaluate(cfg, tmp_path / "ft", data_root=loop_data, init_from=reference[0], progress=False)
+    _, src, _ = train.load(reference[0])
+    for a, b in zip(leaves(train.load(tmp_path / "ft", which="latest")[1]), leaves(src)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(ConfigError, match="init-from"):
+        train.train_and_evaluate(tiny_cfg("model.fc_features=[16]"), tmp_path / "ft2", data_root=loop_data,
+                                 init_from=reference[0], progress=False)
