@@ -10,8 +10,9 @@ import os
 import sys
 
 # oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions. Measured with
-# `python -m deepmel_jax.bench train` on the shared 2-core CPU machine: 512x384 paper net 0.7 -> 2.2 samples/s
-# (batch 8); 128x96 default net about 1.0-1.6x (noisy under load), never slower. DEEPMEL_XLA_FLAGS="" opts out.
+# `python -m deepmel_jax.bench train` on the shared 2-core CPU machine (fresh process per flag set, same minute):
+# 128x96 default net 205 -> 264 samples/s (batch 32), 512x384 paper net 2.3 -> 3.8 samples/s (batch 8); keeping
+# the YNN fusions on is slower than both (193 and 2.1). DEEPMEL_XLA_FLAGS="" opts out.
 FAST_CPU_FLAGS = ("--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false "
                   "--xla_cpu_experimental_ynn_fusion_type=invalid")
 

@@ -86,10 +86,10 @@ def main(argv: list[str]) -> int:
             out = subprocess.run(cmd, env=env, capture_output=True, text=True)
             lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
             if out.returncode or not lines:
-                print(f"  {size:8s} {flag_name:12s} FAILED: {out.stderr.strip().splitlines()[-1:]}")
+                print(f"  {size:8s} {flag_name:16s} FAILED: {out.stderr.strip().splitlines()[-1:]}")
                 continue
             r = json.loads(lines[-1])
-            print(f"  {size:8s} {flag_name:12s} {r['image']:>8s} batch {r['batch']:3d} {r['params']:>11,} params  "
+            print(f"  {size:8s} {flag_name:16s} {r['image']:>8s} batch {r['batch']:3d} {r['params']:>11,} params  "
                   f"{r['samples_per_s']:8.1f} samples/s  ({r['step_s'] * 1000:.0f} ms/step, first step "
                   f"{r['first_step_s']:.1f} s)", flush=True)
     return 0
