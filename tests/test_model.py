@@ -42,10 +42,11 @@ def test_tiny_width_forward_shape_and_count():
     params = init_params(model, jax.random.key(0), 96, 128)
     assert count_params(params) == expected_params(TINY["conv_features"], TINY["fc_features"])
     x = jax.random.randint(jax.random.key(1), (3, 96, 128, 12), 0, 256).astype(jnp.uint8)
-    y = model.apply(params, x)
+    apply = jax.jit(model.apply, static_argnames="train")  # eager apply compiles op by op: seconds
+    y = apply(params, x)
     assert y.shape == (3, 3) and bool(jnp.all(jnp.isfinite(y)))
     # Dropout is active only in training, and then needs (and uses) the rng.
-    y_train = model.apply(params, x, train=True, rngs={"dropout": jax.random.key(2)})
+    y_train = apply(params, x, train=True, rngs={"dropout": jax.random.key(2)})
     assert not np.allclose(np.asarray(y_train), np.asarray(y))
     # The parameter count does not depend on the image size (SPP fixes the FC input).
     other = jax.eval_shape(lambda k: init_params(model, k, 131, 173), jax.random.key(0))
@@ -56,7 +57,8 @@ def test_uint8_and_normalised_float_inputs_agree():
     model = DeepMEL(**TINY, use_lrn=True)
     params = init_params(model, jax.random.key(0), 96, 128)
     x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
-    np.testing.assert_allclose(model.apply(params, x), model.apply(params, x.astype(jnp.float32) / 255.0 - 0.5),
+    apply = jax.jit(model.apply)
+    np.testing.assert_allclose(apply(params, x), apply(params, x.astype(jnp.float32) / 255.0 - 0.5),
                                rtol=1e-5, atol=1e-6)
 
 
@@ -108,8 +110,9 @@ def test_bfloat16_compute_keeps_float32_params_and_output():
     f32 = DeepMEL(**TINY)
     bf16 = DeepMEL(**TINY, dtype="bfloat16")
     params = init_params(f32, jax.random.key(0), 96, 128)
-    assert all(p.dtype == jnp.float32 for p in jax.tree_util.tree_leaves(init_params(bf16, jax.random.key(0), 96, 128)))
+    shapes = jax.eval_shape(lambda k: init_params(bf16, k, 96, 128), jax.random.key(0))
+    assert all(p.dtype == jnp.float32 for p in jax.tree_util.tree_leaves(shapes))
     x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
-    y16, y32 = bf16.apply(params, x), f32.apply(params, x)
+    y16, y32 = jax.jit(bf16.apply)(params, x), jax.jit(f32.apply)(params, x)
     assert y16.dtype == jnp.float32
     np.testing.assert_allclose(y16, y32, rtol=0.1, atol=0.02)  # same network, bfloat16 rounding only
