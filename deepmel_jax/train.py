@@ -238,8 +238,11 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def check_resumable(saved: dict, cfg: Config, workdir: Path) -> None:
     a, b = _flatten(saved), _flatten(cfg.to_dict())
+    free = set(_RESUMABLE_DIFFS)
+    if cfg.train.lr_schedule != "constant":
+        free.discard("train.max_steps")  # the cosine decay is laid out over max_steps
     diffs = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)
-                   and k not in _RESUMABLE_DIFFS and not k.startswith(_RESUMABLE_SECTIONS))
+                   and k not in free and not k.startswith(_RESUMABLE_SECTIONS))
     if diffs:
         shown = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diffs[:3])
         raise ConfigError(f"{workdir}: was trained with a different config ({shown}{', ...' if len(diffs) > 3 else ''}); "
@@ -436,12 +439,11 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     primary = jax.process_index() == 0
 
     workdir = Path(workdir) if workdir is not None else default_workdir(cfg)
-    workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = workdir / "config.json"
-    if cfg_path.exists():
+    latest_dir = workdir / "checkpoints" / "latest"
+    if cfg_path.exists() and latest_dir.is_dir() and any(p.name.isdigit() for p in latest_dir.iterdir()):
+        # Only a workdir with a checkpoint pins its config; a run that failed before training did not.
         check_resumable(json.loads(cfg_path.read_text()), cfg, workdir)
-    if primary:
-        cfg_path.write_text(cfg.to_json())
 
     root = _resolve_data(cfg, data_root)
     graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
@@ -452,6 +454,9 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     if len(val_table) == 0:
         raise ConfigError("validation table is empty: check data.val_runs / the dataset's val split")
     label_mean = sampling.labels(train_table).astype(np.float64).mean(axis=0)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if primary:
+        cfg_path.write_text(cfg.to_json())
 
     model = create_model(cfg)
     init = None
