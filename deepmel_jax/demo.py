@@ -1,0 +1,77 @@
+"""`bin/demo`: the paper's pipeline end to end on the embedded synthetic default, printing where results are.
+
+Generate (or reuse) the default data, train the VO network (shorter than the config's steps so the demo stays
+near 15 minutes on 2 cores), train the localization network, evaluate every test (repeat, teach) pair, and run
+one path-following pair. No library logic lives here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bin/demo", description=__doc__)
+    p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
+    p.add_argument("--out", default="runs/demo", help="folder for both workdirs, the evaluation and path following")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
+    p.add_argument("--vo-steps", type=int, default=1000,
+                   help="train.max_steps for the VO network (default 1000, about 3.5 min on 2 cores; 0 = the config's)")
+    args = p.parse_args(argv)
+
+    from . import xla
+
+    xla.configure_cpu_flags()
+
+    from .config import load_config
+    from .errors import DeepMELError
+    from . import synth, train
+
+    out = Path(args.out)
+    t0 = time.time()
+    try:
+        cfg = load_config(args.config, args.set)
+        data_root = synth.ensure_dataset(cfg.data)
+        print(f"[demo] data: {data_root}", flush=True)
+
+        vo_over = list(args.set) + ["train.task=\"vo\""]
+        if args.vo_steps:
+            vo_over.append(f"train.max_steps={args.vo_steps}")
+        vo_cfg = load_config(args.config, vo_over)
+        print("[demo] 1/4 training the VO network", flush=True)
+        train.train_and_evaluate(vo_cfg, out / "vo", data_root=data_root)
+
+        loc_cfg = load_config(args.config, list(args.set) + ["train.task=\"loc\""])
+        print("[demo] 2/4 training the localization network", flush=True)
+        train.train_and_evaluate(loc_cfg, out / "loc", data_root=data_root)
+
+        results = {"VO workdir": out / "vo", "localization workdir": out / "loc",
+                   "loss curves": out / "loc" / "loss_curve.png"}
+        try:
+            from . import evaluate, follow
+        except ImportError:
+            print("[demo] evaluation is not available in this build; skipping steps 3-4", flush=True)
+        else:
+            print("[demo] 3/4 evaluating every (repeat, teach) pair of the test runs", flush=True)
+            ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval")
+            results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html"})
+            print("[demo] 4/4 path following", flush=True)
+            teach, repeat = ev.get("follow_pair") or (None, None)
+            follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat,
+                               data_root=data_root, out=out / "follow")
+            results["path following"] = out / "follow" / "follow.json"
+            results["path-following plots"] = out / "follow" / "follow_path.png"
+    except DeepMELError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"[demo] done in {time.time() - t0:.0f} s. Results:")
+    for what, where in results.items():
+        print(f"  {what:22s} {where}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
