@@ -143,7 +143,7 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_name": names[teach_run], "repeat_name": names[repeat_run],
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
-        "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": float(1.0 - weight_loc),
+        "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": round(1.0 - float(weight_loc), 12),
         "rmse_loc": error_rmse(path["localized"], path["target"]),
         "rmse_fused": error_rmse(path["fused"], path["target"]),
         "rmse_propagated": error_rmse(path["propagated"], path["target"]),
