@@ -226,3 +226,18 @@ def test_init_from_starts_at_the_other_runs_best_params(reference, loop_data, tm
     with pytest.raises(ConfigError, match="init-from"):
         train.train_and_evaluate(tiny_cfg("model.fc_features=[16]"), tmp_path / "ft2", data_root=loop_data,
                                  init_from=reference[0], progress=False)
+
+
+def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop_data, tmp_path):
+    # With a vanishing learning rate (1e-30: updates are absorbed by float32 rounding of every activation), no
+    # evaluation after the first improves on it.
+    workdir = tmp_path / "early"
+    summary = train.train_and_evaluate(
+        tiny_cfg("train.learning_rate=1e-30", "train.max_steps=100", "train.eval_every=10", "train.patience=2"),
+        workdir, data_root=loop_data, progress=False)
+    assert summary["stopped_early"] is True
+    assert summary["steps"] == 30  # evals at 10 (best), 20 and 30 (no improvement: patience 2 reached)
+    evals = [m for m in metrics(workdir) if m["kind"] == "eval"]
+    assert [m["step"] for m in evals] == [10, 20, 30]
+    assert [m["best"] for m in evals] == [True, False, False]
+    assert summary["best_step"] == 10
