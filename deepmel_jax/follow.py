@@ -16,6 +16,7 @@ import numpy as np
 
 from . import geometry
 from .errors import ConfigError, DeepMELError
+from .evaluate import squared_errors_np, to_reported_units
 
 INITIAL_ESTIMATE = ("ground truth: the graph's relative pose from the first live keyframe to the teach keyframe "
                     "localized to the same teach vertex (the paper starts from a known first localization)")
@@ -126,10 +127,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
 
 def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
     """{x_m, y_m, theta_deg} RMSE with the theta difference wrapped."""
-    d = np.asarray(est, np.float64) - np.asarray(target, np.float64)
-    d[:, 2] = geometry.wrap_angle(d[:, 2])
-    r = np.sqrt(np.mean(d * d, axis=0))
-    return {"x_m": float(r[0]), "y_m": float(r[1]), "theta_deg": float(np.degrees(r[2]))}
+    r = to_reported_units(np.sqrt(squared_errors_np(est, target).mean(axis=0)))
+    return {"x_m": float(r[0]), "y_m": float(r[1]), "theta_deg": float(r[2])}
 
 
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,

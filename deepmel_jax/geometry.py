@@ -105,6 +105,13 @@ def make_se3(R: np.ndarray, t) -> np.ndarray:
     return T
 
 
+def wrap_angle_jnp(theta_rad):
+    """jnp twin of wrap_angle for use inside jitted code."""
+    import jax.numpy as jnp
+
+    return (theta_rad + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
 def se3_to_xytheta_jnp(T_b_a):
     """jnp twin of se3_to_xytheta for use inside jitted code."""
     import jax.numpy as jnp
@@ -119,5 +126,4 @@ def se2_compose_jnp(xi_c_b, xi_b_a):
     c, s = jnp.cos(xi_c_b[..., 2]), jnp.sin(xi_c_b[..., 2])
     x = xi_c_b[..., 0] + c * xi_b_a[..., 0] - s * xi_b_a[..., 1]
     y = xi_c_b[..., 1] + s * xi_b_a[..., 0] + c * xi_b_a[..., 1]
-    th = jnp.mod(xi_c_b[..., 2] + xi_b_a[..., 2] + jnp.pi, 2 * jnp.pi) - jnp.pi
-    return jnp.stack([x, y, th], axis=-1)
+    return jnp.stack([x, y, wrap_angle_jnp(xi_c_b[..., 2] + xi_b_a[..., 2])], axis=-1)

@@ -10,12 +10,9 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
+from .geometry import wrap_angle_jnp
+
 DEFAULT_WEIGHTS = (1.0, 1.0, 10.0)  # the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m
-
-
-def _wrap_angle(a: jax.Array) -> jax.Array:
-    """Angle(s) in radians wrapped to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def _mask_or_ones(mask, n: int) -> jax.Array:
@@ -38,7 +35,7 @@ def pose_loss(pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEF
 def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
     """[B, 3] per-DOF squared errors; the theta difference is wrapped to [-pi, pi) first."""
     d = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)
-    d = d.at[..., 2].set(_wrap_angle(d[..., 2]))
+    d = d.at[..., 2].set(wrap_angle_jnp(d[..., 2]))
     return d * d
 
 
