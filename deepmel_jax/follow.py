@@ -63,18 +63,7 @@ def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
     the test-time pairs match it with (same teach vertex, or the nearest along the chain)."""
     from . import sampling
 
-    t = sampling.test_pairs(graph, repeat_run, teach_run)
-    live = graph.poses(repeat_run)
-    if len(t) and np.all(t["src_run"] == repeat_run):
-        lp, tp = t["src_pose"], t["tgt_pose"]
-    else:
-        lp, tp = t["tgt_pose"], t["src_pose"]
-    out = np.full(len(live), -1, np.int64)
-    out[np.searchsorted(live, lp)] = np.searchsorted(graph.poses(teach_run), tp)
-    if np.any(out < 0):
-        k = int(np.flatnonzero(out < 0)[0])
-        raise ConfigError(f"run {repeat_run} keyframe {int(live[k])} has no test-time pair in teach run {teach_run}")
-    return out
+    return np.searchsorted(graph.poses(teach_run), sampling.matched_poses(graph, repeat_run, teach_run))
 
 
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
