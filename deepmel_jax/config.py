@@ -84,7 +84,9 @@ class TrainConfig:
     checkpoint_every: int = 100
     log_every: int = 10
     seed: int = 0
-    max_eval_samples: int = 0  # 0 = the whole validation table
+    max_eval_samples: int = 0  # validation rows used for model selection; 0 = the whole validation table
+    # rows the summary's final figures are computed on: -1 = the selection's own (max_eval_samples), 0 = all of them
+    final_eval_samples: int = -1
 
 
 @dataclass

@@ -1,16 +1,26 @@
 """`bin/demo`: the paper's pipeline end to end on the embedded synthetic default, printing where results are.
 
 Generate (or reuse) the default data, train the VO network (shorter than the config's steps so the demo stays
-near 15 minutes on 2 cores), train the localization network, evaluate every test (repeat, teach) pair, and run
+near 10 minutes on 2 cores), train the localization network, evaluate every test (repeat, teach) pair, and run
 one path-following pair. No library logic lives here.
 """
 
 from __future__ import annotations
 
+if __name__ == "__main__":
+    # As a command: the CPU XLA flags (and XLA's log level) before jax is imported. A library import changes nothing.
+    from deepmel_jax import xla as _xla
+
+    _xla.configure_cpu_flags()
+
 import argparse
 import sys
 import time
 from pathlib import Path
+
+from . import evaluate, follow, synth, train
+from .config import load_config
+from .errors import DeepMELError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -21,15 +31,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vo-steps", type=int, default=1000,
                    help="train.max_steps for the VO network (default 1000, about 3.5 min on 2 cores; 0 = the config's)")
     args = p.parse_args(argv)
-
-    from . import xla
-
-    xla.configure_cpu_flags()
-
-    from .config import load_config
-    from .errors import DeepMELError
-    from . import synth, train
-
     out = Path(args.out)
     t0 = time.time()
     try:
@@ -50,20 +51,15 @@ def main(argv: list[str] | None = None) -> int:
 
         results = {"VO workdir": out / "vo", "localization workdir": out / "loc",
                    "loss curves": out / "loc" / "loss_curve.png"}
-        try:
-            from . import evaluate, follow
-        except ImportError:
-            print("[demo] evaluation is not available in this build; skipping steps 3-4", flush=True)
-        else:
-            print("[demo] 3/4 evaluating every (repeat, teach) pair of the test runs", flush=True)
-            ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval")
-            results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html"})
-            print("[demo] 4/4 path following", flush=True)
-            teach, repeat = ev.get("follow_pair") or (None, None)
-            follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat,
-                               data_root=data_root, out=out / "follow")
-            results["path following"] = out / "follow" / "follow.json"
-            results["path-following plots"] = out / "follow" / "follow_path.png"
+        print("[demo] 3/4 evaluating every (repeat, teach) pair of the test runs", flush=True)
+        ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval")
+        results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html"})
+        print("[demo] 4/4 path following", flush=True)
+        teach, repeat = ev.get("follow_pair") or (None, None)
+        follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,
+                      out=out / "follow")
+        results["path following"] = out / "follow" / "follow.json"
+        results["path-following plots"] = out / "follow" / "follow_path.png"
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -6,6 +6,12 @@ The algorithm is `follow_path` (networks passed in as arrays/callables, so a tes
 
 from __future__ import annotations
 
+if __name__ == "__main__":
+    # As a command: the CPU XLA flags (and XLA's log level) before jax is imported. A library import changes nothing.
+    from deepmel_jax import xla as _xla
+
+    _xla.configure_cpu_flags()
+
 import argparse
 import json
 import sys
@@ -14,9 +20,9 @@ from typing import Callable
 
 import numpy as np
 
-from . import geometry
+from . import geometry, inference, metrics, report, sampling, workdirs
 from .errors import ConfigError, DeepMELError
-from .evaluate import squared_errors_np, to_reported_units
+from .pipeline import Pipeline, load_batch
 
 INITIAL_ESTIMATE = ("ground truth: the graph's relative pose from the first live keyframe to the teach keyframe "
                     "localized to the same teach vertex (the paper starts from a known first localization)")
@@ -61,8 +67,6 @@ def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.nda
 def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
     """Per live keyframe of `repeat_run` (in order), the index into graph.poses(teach_run) of the teach keyframe
     the test-time pairs match it with (same teach vertex, or the nearest along the chain)."""
-    from . import sampling
-
     return np.searchsorted(graph.poses(teach_run), sampling.matched_poses(graph, repeat_run, teach_run))
 
 
@@ -114,12 +118,6 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
             "fused": fused, "target": target}
 
 
-def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
-    """{x_m, y_m, theta_deg} RMSE with the theta difference wrapped."""
-    r = to_reported_units(np.sqrt(squared_errors_np(est, target).mean(axis=0)))
-    return {"x_m": float(r[0]), "y_m": float(r[1]), "theta_deg": float(r[2])}
-
-
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
               num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
@@ -132,9 +130,9 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
         "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": round(1.0 - float(weight_loc), 12),
-        "rmse_loc": error_rmse(path["localized"], path["target"]),
-        "rmse_fused": error_rmse(path["fused"], path["target"]),
-        "rmse_propagated": error_rmse(path["propagated"], path["target"]),
+        "rmse_loc": metrics.error_rmse(path["localized"], path["target"]),
+        "rmse_fused": metrics.error_rmse(path["fused"], path["target"]),
+        "rmse_propagated": metrics.error_rmse(path["propagated"], path["target"]),
         "teach_choice_differs": int(differs.sum()),
         "teach_choice_differs_fraction": float(differs.mean()) if len(differs) else 0.0,
         # how far off, in the teach run's keyframes: ties between neighbours give 1, getting lost gives more
@@ -145,8 +143,6 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
 
 
 def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
-    from . import report
-
     title = (f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
              f"{summary['teach_name']} (run {summary['teach']})")
     figs = {"follow_path.png": report.fig_along_path(
@@ -163,9 +159,7 @@ def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
 
 def default_pair(graph, cfg) -> tuple[int, int]:
     """(teach, repeat): the first two test runs of the config's split."""
-    from .evaluate import test_runs
-
-    runs = test_runs(graph, cfg)
+    runs = sampling.test_runs(graph, cfg.data)
     if len(runs) < 2:
         raise ConfigError("path following needs two runs: pass --teach and --repeat")
     return runs[0], runs[1]
@@ -177,15 +171,9 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
 
     Returns the follow.json dict plus "out". With teach_run/repeat_run None, the first two test runs are used.
     """
-    import jax
-
-    from . import sampling
-    from .evaluate import load_workdir, predict_table, resolve_data, workdir_provenance
-    from .pipeline import Pipeline, load_batch
-
-    vo_model, vo_params, vo_cfg = load_workdir(vo_workdir)
-    loc_model, loc_params, loc_cfg = load_workdir(loc_workdir)
-    graph = resolve_data(data_root, loc_cfg)
+    vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
+    loc_model, loc_params, loc_cfg = inference.load(loc_workdir)
+    graph = workdirs.load_graph(loc_cfg, data_root)
     if teach_run is None or repeat_run is None:
         teach_run, repeat_run = default_pair(graph, loc_cfg)
     teach_run, repeat_run = int(teach_run), int(repeat_run)
@@ -201,30 +189,28 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
                           f"got {window} and {weight_loc}")
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
-    vo_apply = jax.jit(vo_model.apply)
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     with Pipeline(graph, vo_cfg) as pipe:
-        vo_steps = predict_table(vo_apply, vo_params, pipe, vo_table)
+        vo_steps = inference.predict_table(vo_model, vo_params, pipe, vo_table)
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
 
     # localization needs the teach keyframe chosen at that step: one fixed-shape call per step
-    loc_apply = jax.jit(loc_model.apply)
     teach = graph.poses(teach_run)
     one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
     with Pipeline(graph, loc_cfg) as pipe:
         def localize(k: int, c: int) -> np.ndarray:
             one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
             batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
-            return np.asarray(loc_apply(loc_params, batch["images"]))[0]
+            return inference.predict(loc_model, loc_params, batch["images"])[0]
 
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
     summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(teach), graph.closed_loop)
-    summary["vo"] = workdir_provenance(vo_workdir)["workdir"]
-    summary["loc"] = workdir_provenance(loc_workdir)["workdir"]
+    summary["vo"] = str(Path(vo_workdir).resolve())
+    summary["loc"] = str(Path(loc_workdir).resolve())
     summary["data_root"] = str(graph.root)
     (out / "follow.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "follow.npz", **path)
@@ -245,9 +231,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
     args = p.parse_args(argv)
-    from .xla import configure_cpu_flags
-
-    configure_cpu_flags()  # before JAX starts: the CPU flags training measured fastest, unless XLA_FLAGS is set
     try:
         res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out)
     except DeepMELError as e:

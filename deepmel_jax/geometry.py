@@ -105,25 +105,15 @@ def make_se3(R: np.ndarray, t) -> np.ndarray:
     return T
 
 
-def wrap_angle_jnp(theta_rad):
-    """jnp twin of wrap_angle for use inside jitted code."""
-    import jax.numpy as jnp
+def integrate_steps(steps_T_next_this: np.ndarray) -> np.ndarray:
+    """Poses [n+1,3] of keyframes 0..n in keyframe 0's frame from n planar steps T_{k+1,k} (x_m, y_m, theta_rad).
 
-    return (theta_rad + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
-def se3_to_xytheta_jnp(T_b_a):
-    """jnp twin of se3_to_xytheta for use inside jitted code."""
-    import jax.numpy as jnp
-
-    return jnp.stack([T_b_a[..., 0, 3], T_b_a[..., 1, 3], jnp.arctan2(T_b_a[..., 1, 0], T_b_a[..., 0, 0])], axis=-1)
-
-
-def se2_compose_jnp(xi_c_b, xi_b_a):
-    """jnp twin of se2_compose for use inside jitted code."""
-    import jax.numpy as jnp
-
-    c, s = jnp.cos(xi_c_b[..., 2]), jnp.sin(xi_c_b[..., 2])
-    x = xi_c_b[..., 0] + c * xi_b_a[..., 0] - s * xi_b_a[..., 1]
-    y = xi_c_b[..., 1] + s * xi_b_a[..., 0] + c * xi_b_a[..., 1]
-    return jnp.stack([x, y, wrap_angle_jnp(xi_c_b[..., 2] + xi_b_a[..., 2])], axis=-1)
+    The pose of k+1 is pose_k (+) inverse(T_{k+1,k}); written with cumulative sums, no Python loop.
+    """
+    d = se2_invert(np.asarray(steps_T_next_this, np.float64).reshape(-1, 3))  # T_{k,k+1}
+    theta = np.concatenate([[0.0], np.cumsum(d[:, 2])])
+    c, s = np.cos(theta[:-1]), np.sin(theta[:-1])
+    dx = c * d[:, 0] - s * d[:, 1]
+    dy = s * d[:, 0] + c * d[:, 1]
+    xy = np.concatenate([np.zeros((1, 2)), np.cumsum(np.stack([dx, dy], 1), axis=0)])
+    return np.concatenate([xy, wrap_angle(theta)[:, None]], axis=1)

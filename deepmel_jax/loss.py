@@ -10,9 +10,13 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-from .geometry import wrap_angle_jnp
 
 DEFAULT_WEIGHTS = (1.0, 1.0, 10.0)  # the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m
+
+
+def wrap_angle(theta_rad: jax.Array) -> jax.Array:
+    """Angles wrapped to [-pi, pi) inside jitted code: the jnp twin of geometry.wrap_angle."""
+    return (theta_rad + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def _mask_or_ones(mask, n: int) -> jax.Array:
@@ -35,7 +39,7 @@ def pose_loss(pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEF
 def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
     """[B, 3] per-DOF squared errors; the theta difference is wrapped to [-pi, pi) first."""
     d = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)
-    d = d.at[..., 2].set(wrap_angle_jnp(d[..., 2]))
+    d = d.at[..., 2].set(wrap_angle(d[..., 2]))
     return d * d
 
 

@@ -80,6 +80,13 @@ def eval_indices(n: int, batch_size: int, batch_idx: int) -> tuple[np.ndarray, n
 # ----------------------------------------------------------------------------------------------- images
 
 
+def eval_subset(table: np.ndarray, max_samples: int) -> np.ndarray:
+    """`max_samples` evenly spaced rows of `table`, in table order (all of it when max_samples is 0 or larger)."""
+    if 0 < max_samples < len(table):
+        return table[np.linspace(0, len(table) - 1, max_samples).astype(np.int64)]
+    return table
+
+
 class ImageCache:
     """Decoded RGB images at the model resolution, keyed by (vertex, side); LRU bounded by `budget_bytes`.
 
@@ -301,8 +308,7 @@ class Pipeline:
         """
         _check_table(table)
         bs = self.eval_batch_size if batch_size is None else batch_size
-        if 0 < max_samples < len(table):
-            table = table[np.linspace(0, len(table) - 1, max_samples).astype(np.int64)]
+        table = eval_subset(table, max_samples)
         n = len(table)
 
         def job(i):

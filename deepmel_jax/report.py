@@ -12,25 +12,19 @@ import json
 from pathlib import Path
 from typing import Sequence
 
+import matplotlib
 import numpy as np
 
-from . import geometry
+matplotlib.use("Agg")  # files only, never a window: this module is imported by headless command-line jobs
+import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
+
+from . import geometry  # noqa: E402
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path | None) -> bytes:
     """PNG bytes of a figure (also written to `path` when given); the figure is closed."""
-    plt = _plt()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -49,7 +43,6 @@ def short_name(name: str, width: int = 14) -> str:
 
 def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = None) -> bytes:
     """RMSE per DOF over the table: rmse [R, R, 3] (x m, y m, theta deg), rows repeats, columns teach runs."""
-    plt = _plt()
     R = len(labels)
     size = max(3.2, 0.55 * R + 1.8)
     fig, axes = plt.subplots(1, 3, figsize=(3.4 * size, size), squeeze=False, layout="constrained")
@@ -80,7 +73,6 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
 def fig_error_cdf(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: Path | None = None,
                   title: str = "Cumulative distribution of absolute errors") -> bytes:
     """CDFs of |y| (m) and |θ| (deg) errors; groups: label -> (abs y errors m, abs theta errors deg)."""
-    plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for label, (ey, et) in groups.items():
         for ax, e in zip(axes, (ey, et)):
@@ -100,7 +92,6 @@ def fig_error_cdf(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: Path |
 
 def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path | None = None) -> bytes:
     """Integrated VO against ground truth per run; trajs: label -> (true poses [n,3], VO poses [n,3])."""
-    plt = _plt()
     k = max(1, len(trajs))
     cols = min(k, 3)
     rows = (k + cols - 1) // cols
@@ -127,7 +118,6 @@ def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path
 def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str, path: Path | None = None,
                    xlabel: str = "live keyframe") -> bytes:
     """y (m) and θ (deg) along a path: target [n,3] (x m, y m, theta rad) against each estimate in `series`."""
-    plt = _plt()
     fig, axes = plt.subplots(2, 1, figsize=(10, 5.2), sharex=True)
     k = np.arange(len(target))
     axes[0].plot(k, target[:, 1], "k-", lw=1.8, label="target")
@@ -162,16 +152,24 @@ def _img(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
 
 
-def _fmt(v) -> str:
-    from .evaluate import fmt_sig
+def fmt_sig(v: float | None, digits: int = 2) -> str:
+    """A number with `digits` significant digits, positional (0.0058, 0.15, 12), '-' for missing."""
+    if v is None or not np.isfinite(v):
+        return "-"
+    return np.format_float_positional(float(v), precision=digits, unique=False, fractional=False, trim="-")
 
-    return fmt_sig(v)
+
+def cell_text(rmse: dict) -> str:
+    """The paper's cell: 'x 0.013 / y 0.0058 / θ 0.15' (x, y in m; θ in degrees)."""
+    return f"x {fmt_sig(rmse['x_m'])} / y {fmt_sig(rmse['y_m'])} / θ {fmt_sig(rmse['theta_deg'])}"
+
+
+def run_label(run: int, name: str) -> str:
+    return f"{name} (run {run})" if name != f"run {run}" else name
 
 
 def table_html(result: dict) -> str:
     """The RMSE table: rows repeats, columns teach runs, each DOF coloured by its skill; mean-predictor row last."""
-    from .evaluate import run_label
-
     runs = result["runs"]
     names = {int(k): v for k, v in result["run_names"].items()}
     by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
@@ -185,7 +183,7 @@ def table_html(result: dict) -> str:
             parts = []
             for key, sk, sym, unit in (("x_m", "x", "x", "m"), ("y_m", "y", "y", "m"), ("theta_deg", "theta", "θ", "°")):
                 parts.append(f'<div style="background:{_color(c["skill"][sk])}" '
-                             f'title="skill {_fmt(c["skill"][sk])}">{sym} {_fmt(c["rmse"][key])}{unit}</div>')
+                             f'title="skill {fmt_sig(c["skill"][sk])}">{sym} {fmt_sig(c["rmse"][key])}{unit}</div>')
             kind = "VO" if c["kind"] == "vo" else "loc"
             h.append(f'<td class="{c["kind"]}">{"".join(parts)}<small>{kind}, n={c["n"]}</small></td>')
         h.append("</tr>")
@@ -193,8 +191,8 @@ def table_html(result: dict) -> str:
     h.append('<tr class="mp"><th>mean predictor</th>')
     for m in runs:
         v = mp[str(m)]
-        h.append(f"<td><div>x {_fmt(v['x_m'])}m</div><div>y {_fmt(v['y_m'])}m</div>"
-                 f"<div>θ {_fmt(v['theta_deg'])}°</div></td>")
+        h.append(f"<td><div>x {fmt_sig(v['x_m'])}m</div><div>y {fmt_sig(v['y_m'])}m</div>"
+                 f"<div>θ {fmt_sig(v['theta_deg'])}°</div></td>")
     h.append("</tr></tbody></table>")
     return "".join(h)
 
@@ -229,6 +227,26 @@ def provenance_html(info: dict, label: str) -> str:
             f"<details><summary>config</summary><pre>{html.escape(json.dumps(cfg, indent=2))}</pre></details>")
 
 
+def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
+    """loss_curve.png of a training run from its metrics.jsonl records (train windows and validations)."""
+    tr = [(r["step"], r["loss"]) for r in records if r.get("kind") == "train"]
+    va = [(r["step"], r["val_loss"]) for r in records if r.get("kind") == "eval"]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    if tr:
+        ax.plot(*zip(*tr), label="train loss (mean over log window)", lw=1)
+    if va:
+        ax.plot(*zip(*va), "o-", label="validation loss", lw=1.5)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("0.5 e^T W e")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 # ----------------------------------------------------------------------------------------------- evaluation report
 
 
@@ -257,8 +275,6 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
         groups["VO (all diagonal cells)"] = (err[is_vo, 1], err[is_vo, 2])
     figs["error_cdf.png"] = fig_error_cdf(groups, path("error_cdf.png"))
 
-    from .evaluate import integrate_steps
-
     trajs = {}
     for r in runs:
         sel = (predictions["repeat"] == r) & (predictions["teach"] == r)
@@ -267,7 +283,7 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
             if "src_pose" in predictions and predictions["src_pose"][sel][0] > predictions["tgt_pose"][sel][0]:
                 # pairs stored as T_{k,k+1}: integrate the inverse steps T_{k+1,k}
                 tgt, est = geometry.se2_invert(tgt), geometry.se2_invert(est)
-            trajs[names[r]] = (integrate_steps(tgt), integrate_steps(est))
+            trajs[names[r]] = (geometry.integrate_steps(tgt), geometry.integrate_steps(est))
     if trajs:
         figs["vo_trajectories.png"] = fig_trajectories(trajs, path("vo_trajectories.png"))
 

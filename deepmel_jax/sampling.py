@@ -262,6 +262,17 @@ def split_runs(graph: PoseGraph, data_cfg) -> dict[str, list[int]]:
     return out
 
 
+def test_runs(graph: PoseGraph, data_cfg, runs: Sequence[int] | None = None) -> list[int]:
+    """The runs evaluated: `runs` if given, else the config's (or dataset.json's) test split; each must exist."""
+    out = [int(r) for r in runs] if runs else [int(r) for r in split_runs(graph, data_cfg)["test"]]
+    if not out:
+        raise ConfigError("no test runs: set data.test_runs in the config, give the dataset.json runs a "
+                          "'test' split, or pass --runs")
+    for r in out:
+        graph.run(r)  # a DatasetError naming the run if it is not in the dataset
+    return out
+
+
 def require_split(graph: PoseGraph, splits: dict[str, list[int]], split: str) -> list[int]:
     """splits[split], or a ConfigError saying how to give that split runs when it is empty."""
     if not splits.get(split):

@@ -9,18 +9,20 @@ import re
 import shutil
 import subprocess
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from deepmel_jax import evaluate as ev
-from deepmel_jax import geometry, report
+from deepmel_jax import checkpoints, geometry, inference, metrics, report
+from deepmel_jax.config import Config
+from deepmel_jax.model import init_params, model_from_config
 from deepmel_jax.pipeline import eval_indices, num_eval_batches
 
 
 def _toy_apply(params, images):
     """A stand-in network: per-sample channel means times a weight, so predictions depend on the images."""
-    import jax.numpy as jnp
-
     m = images.astype(jnp.float32).mean(axis=(1, 2))  # [B, 12]
     return m[:, :3] * params["w"] + params["b"]
 
@@ -37,41 +39,31 @@ def test_segment_sum_evaluator_matches_numpy():
     for b in range(num_eval_batches(n, bs)):
         idx, mask = eval_indices(n, bs, b)
         batches.append({"images": images[idx], "labels": target[idx], "mask": mask})
-    evaluator = ev.make_evaluator(_toy_apply, S)
-    sums, counts, pred = ev.run_evaluator(evaluator, params, batches, cells, S)
+    evaluator = inference.make_evaluator(_toy_apply, S)
+    res = inference.run_table(evaluator, params, batches, cells, S)
+    sums, counts, pred = res.sq_sums, res.counts, res.pred
 
     pred_np = images.astype(np.float64).mean(axis=(1, 2))[:, :3] * params["w"] + params["b"]
     np.testing.assert_allclose(pred, pred_np, rtol=1e-5, atol=1e-5)
-    se = ev.squared_errors_np(pred_np, target)
+    se = metrics.squared_errors(pred_np, target)
     want = np.zeros((S, 3))
     for i in range(n):
         want[cells[i]] += se[i]
     np.testing.assert_allclose(sums, want, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(counts, np.bincount(cells, minlength=S))
     assert counts[S - 1] == 0
-    rmse = ev.rmse_from_sums(sums, counts)
+    rmse = metrics.rmse_from_sums(sums, counts)
     assert np.isnan(rmse[S - 1]).all() and np.isfinite(rmse[:S - 1]).all()
 
 
-def test_integrate_steps_matches_se2_composition():
-    rng = np.random.default_rng(1)
-    steps = np.stack([rng.uniform(0.5, 1.5, 30), rng.normal(0, 0.1, 30), rng.normal(0, 0.2, 30)], 1)
-    poses = ev.integrate_steps(steps)
-    pose = np.zeros(3)
-    for k in range(len(steps)):
-        pose = geometry.se2_compose(pose, geometry.se2_invert(steps[k]))
-        np.testing.assert_allclose(poses[k + 1], pose, atol=1e-9)
-    np.testing.assert_array_equal(poses[0], 0.0)
-
-
 def test_fmt_sig_is_positional_with_two_significant_digits():
-    assert ev.fmt_sig(0.0131) == "0.013"
-    assert ev.fmt_sig(0.00581) == "0.0058"
-    assert ev.fmt_sig(0.149) == "0.15"
-    assert ev.fmt_sig(12.3) == "12"
-    assert ev.fmt_sig(3e-6) == "0.000003"
-    assert ev.fmt_sig(None) == "-" and ev.fmt_sig(float("nan")) == "-"
-    assert ev.cell_text({"x_m": 0.0131, "y_m": 0.00581, "theta_deg": 0.149}) == "x 0.013 / y 0.0058 / θ 0.15"
+    assert report.fmt_sig(0.0131) == "0.013"
+    assert report.fmt_sig(0.00581) == "0.0058"
+    assert report.fmt_sig(0.149) == "0.15"
+    assert report.fmt_sig(12.3) == "12"
+    assert report.fmt_sig(3e-6) == "0.000003"
+    assert report.fmt_sig(None) == "-" and report.fmt_sig(float("nan")) == "-"
+    assert report.cell_text({"x_m": 0.0131, "y_m": 0.00581, "theta_deg": 0.149}) == "x 0.013 / y 0.0058 / θ 0.15"
 
 
 def fake_result(runs=(2, 5, 7), seed=0):
@@ -91,10 +83,10 @@ def fake_result(runs=(2, 5, 7), seed=0):
         parts["pred"].append(target + rng.normal(0, scale, (n, 3)))
     pr = {k: np.concatenate(v) for k, v in parts.items()}
     S = len(cells)
-    sq = ev.segment_sums_np(ev.squared_errors_np(pr["pred"], pr["target"]), pr["cell"], S)
+    sq = metrics.segment_sums(metrics.squared_errors(pr["pred"], pr["target"]), pr["cell"], S)
     counts = np.bincount(pr["cell"], minlength=S)
     mu = pr["target"].mean(axis=0)
-    mean_sq = ev.segment_sums_np(ev.squared_errors_np(np.broadcast_to(mu, pr["target"].shape), pr["target"]),
+    mean_sq = metrics.segment_sums(metrics.squared_errors(np.broadcast_to(mu, pr["target"].shape), pr["target"]),
                                  pr["cell"], S)
     cell_records = ev.build_cells(list(runs), names, sq, counts, mean_sq)
     result = {"runs": list(runs), "run_names": {str(r): names[r] for r in runs}, "data_root": "/nowhere",
@@ -120,7 +112,7 @@ def test_rmse_markdown_has_every_row_and_column_with_names():
     assert sum(r.count("(VO)") for r in body) == 3
     # the cell text is the json's numbers, rounded
     c = result["cells"][1]
-    assert ev.cell_text(c["rmse"]) in body[0]
+    assert report.cell_text(c["rmse"]) in body[0]
 
 
 def test_csv_and_json_agree():
@@ -203,12 +195,6 @@ def _loop_dataset_with_meta(root):
 
 def _random_workdir(path, task, seed, label_mean=None):
     """A workdir in the format deepmel_jax.load reads, holding randomly initialised tiny parameters."""
-    import jax
-
-    from deepmel_jax import train
-    from deepmel_jax.config import Config
-    from deepmel_jax.model import init_params
-
     cfg = Config()
     cfg.name, cfg.train.task = "eval-test", task
     cfg.model.conv_features, cfg.model.fc_features = [8, 8, 8, 8, 8], [16, 16]
@@ -216,13 +202,13 @@ def _random_workdir(path, task, seed, label_mean=None):
     cfg.sampling.loc_train_size, cfg.sampling.loc_val_size = 300, 50
     cfg.eval.batch_size, cfg.eval.follow_window = 8, 2
     cfg.pipeline.workers, cfg.pipeline.prefetch = 1, 1
-    model = train.create_model(cfg)
+    model = model_from_config(cfg.model)
     params = init_params(model, jax.random.key(seed), 96, 128)
     path.mkdir(parents=True)
     (path / "config.json").write_text(cfg.to_json())
     if label_mean is not None:
         (path / "summary.json").write_text(json.dumps({"train_label_mean": label_mean}))
-    ck = train.Checkpoints(path)
+    ck = checkpoints.Checkpoints(path)
     try:
         ck.save(ck.latest, 0, {"step": 0, "params": params}, {"config": cfg.to_dict()})
     finally:
@@ -266,12 +252,12 @@ def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
         d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
         rmse = np.sqrt((d ** 2).mean(axis=0))
         rmse[2] = np.degrees(rmse[2])
-        np.testing.assert_allclose([c["rmse"][k] for k in ev.DOF_KEYS], rmse, rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose([c["rmse"][k] for k in metrics.DOF_KEYS], rmse, rtol=1e-4, atol=1e-7)
         m = pr["target"][sel].astype(np.float64) - means[c["kind"]]
         m[:, 2] = (m[:, 2] + np.pi) % (2 * np.pi) - np.pi
         mp = np.sqrt((m ** 2).mean(axis=0))
         mp[2] = np.degrees(mp[2])
-        np.testing.assert_allclose([c["mean_predictor_rmse"][k] for k in ev.DOF_KEYS], mp, rtol=1e-4)
+        np.testing.assert_allclose([c["mean_predictor_rmse"][k] for k in metrics.DOF_KEYS], mp, rtol=1e-4)
         assert c["skill"]["y"] == pytest.approx(c["rmse"]["y_m"] / c["mean_predictor_rmse"]["y_m"])
         assert c["kind"] == ("vo" if c["repeat"] == c["teach"] else "loc")
     assert {c["repeat_name"] for c in saved["cells"]} == {"Sun Flare", "Snow / Sunny"}
@@ -297,7 +283,7 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     saved = json.loads((tmp_path / "follow.json").read_text())
     assert saved["n"] == 13 and saved["window"] == 2 and saved["weight_loc"] == pytest.approx(0.7)
     for key in ("rmse_loc", "rmse_fused"):
-        assert all(np.isfinite(saved[key][k]) and saved[key][k] > 0 for k in ev.DOF_KEYS)
+        assert all(np.isfinite(saved[key][k]) and saved[key][k] > 0 for k in metrics.DOF_KEYS)
     path = np.load(tmp_path / "follow.npz")
     np.testing.assert_allclose(path["fused"], fo.fuse(path["propagated"], path["localized"], 0.7), atol=1e-12)
     assert res["teach_choice_differs_fraction"] == pytest.approx(

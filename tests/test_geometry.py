@@ -136,14 +136,23 @@ def test_rot_z_and_make_se3():
     assert np.allclose(R @ R.T, np.eye(3)) and np.linalg.det(R) == pytest.approx(1.0)
 
 
-def test_jnp_twins_equal_numpy(rng):
+def test_loss_wrap_angle_equals_numpy(rng):
     import jax.numpy as jnp
 
-    T = random_se3(rng, 20)
-    assert np.allclose(np.asarray(geometry.se3_to_xytheta_jnp(jnp.asarray(T, dtype=jnp.float32))),
-                       geometry.se3_to_xytheta(T), atol=1e-5)
-    a, b = random_xytheta(rng, 20), random_xytheta(rng, 20)
-    got = np.asarray(geometry.se2_compose_jnp(jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)))
-    want = geometry.se2_compose(a, b)
-    assert np.allclose(got[:, :2], want[:, :2], atol=1e-4)
-    assert np.allclose(geometry.wrap_angle(got[:, 2] - want[:, 2]), 0, atol=1e-4)
+    from deepmel_jax import loss
+
+    theta = rng.uniform(-20, 20, 50)
+    got = np.asarray(loss.wrap_angle(jnp.asarray(theta, jnp.float32)))
+    assert np.allclose(geometry.wrap_angle(got - geometry.wrap_angle(theta)), 0, atol=1e-5)
+    assert (got >= -np.pi - 1e-6).all() and (got < np.pi + 1e-6).all()
+
+
+def test_integrate_steps_matches_se2_composition():
+    rng = np.random.default_rng(1)
+    steps = np.stack([rng.uniform(0.5, 1.5, 30), rng.normal(0, 0.1, 30), rng.normal(0, 0.2, 30)], 1)
+    poses = geometry.integrate_steps(steps)
+    pose = np.zeros(3)
+    for k in range(len(steps)):
+        pose = geometry.se2_compose(pose, geometry.se2_invert(steps[k]))
+        np.testing.assert_allclose(poses[k + 1], pose, atol=1e-9)
+    np.testing.assert_array_equal(poses[0], 0.0)

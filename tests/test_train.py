@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import train, xla
+import deepmel_jax
+from deepmel_jax import inference, train, xla
 from deepmel_jax.config import load_config
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.loss import pose_loss
@@ -26,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 # The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
 OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=40", "train.eval_every=20",
              "train.checkpoint_every=10", "train.log_every=5", "sampling.loc_train_size=96",
-             "sampling.loc_val_size=24", "train.max_eval_samples=16"]
+             "sampling.loc_val_size=24", "train.max_eval_samples=16", "train.final_eval_samples=0"]
 
 
 def tiny_cfg(*extra):
@@ -71,7 +72,7 @@ def reference(loop_data, tmp_path_factory):
     """One uninterrupted in-process run: (workdir, summary, final params)."""
     workdir = tmp_path_factory.mktemp("train") / "ref"
     summary = train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
-    return workdir, summary, train.load(workdir, which="latest")[1]
+    return workdir, summary, inference.load(workdir, which="latest")[1]
 
 
 def tiny_state_and_batch(lr=1e-3, b=8):
@@ -112,8 +113,6 @@ def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
     kinds = [m["kind"] for m in metrics(workdir)]
     assert kinds.count("eval") == 2 and kinds.count("train") == 8
 
-    import deepmel_jax
-
     model, params, cfg = deepmel_jax.load(workdir)
     assert cfg.model.conv_features == [8, 8, 16, 16, 8]
     images = np.random.default_rng(1).integers(0, 256, (5, 96, 128, 12), dtype=np.uint8)
@@ -127,7 +126,7 @@ def test_save_and_resume_is_identical(reference, loop_data, tmp_path):
     train.train_and_evaluate(tiny_cfg("train.max_steps=20"), workdir, data_root=loop_data, progress=False)
     summary = train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
     assert summary["resumed_from_step"] == 20 and summary["steps"] == 40
-    assert_trees_equal(train.load(workdir, which="latest")[1], reference[2])
+    assert_trees_equal(inference.load(workdir, which="latest")[1], reference[2])
     assert summary["val_rmse"] == reference[1]["val_rmse"]
     steps = [(m["kind"], m["step"]) for m in metrics(workdir)]
     assert steps == [(m["kind"], m["step"]) for m in metrics(reference[0])]  # no duplicated lines after resume
@@ -158,7 +157,7 @@ def test_sigkill_then_rerun_ends_identical(reference, loop_data, tmp_path):
     out, err = rerun.communicate(timeout=300)
     assert rerun.returncode == 0, err[-2000:]
     assert "resuming at step" in out
-    assert_trees_equal(train.load(workdir, which="latest")[1], reference[2])
+    assert_trees_equal(inference.load(workdir, which="latest")[1], reference[2])
     assert json.loads((workdir / "summary.json").read_text())["val_rmse"] == reference[1]["val_rmse"]
 
 
@@ -173,7 +172,7 @@ def test_two_devices_equal_one(reference, loop_data, tmp_path):
     two = [m for m in metrics(workdir) if m["kind"] == "train"]
     assert [m["step"] for m in one] == [m["step"] for m in two]
     np.testing.assert_allclose([m["loss"] for m in two], [m["loss"] for m in one], rtol=2e-4)
-    for a, b in zip(leaves(train.load(workdir, which="latest")[1]), leaves(reference[2])):
+    for a, b in zip(leaves(inference.load(workdir, which="latest")[1]), leaves(reference[2])):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-5)
 
 
@@ -194,7 +193,7 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_
     with pytest.raises(train.TrainingDiverged, match="at step 12") as e:
         train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
     assert "last good checkpoint is step 10" in str(e.value)
-    _, params, _ = train.load(workdir, which="latest")
+    _, params, _ = inference.load(workdir, which="latest")
     assert all(np.all(np.isfinite(x)) for x in leaves(params))
     assert metrics(workdir)[-1] == {"kind": "diverged", "step": 12, "loss": metrics(workdir)[-1]["loss"]}
 
@@ -220,8 +219,8 @@ def test_init_from_starts_at_the_other_runs_best_params(reference, loop_data, tm
     # One step at a vanishing learning rate: the result is the source's best parameters to float precision.
     cfg = tiny_cfg("train.max_steps=1", "train.learning_rate=1e-12")
     train.train_and_evaluate(cfg, tmp_path / "ft", data_root=loop_data, init_from=reference[0], progress=False)
-    _, src, _ = train.load(reference[0])
-    for a, b in zip(leaves(train.load(tmp_path / "ft", which="latest")[1]), leaves(src)):
+    _, src, _ = inference.load(reference[0])
+    for a, b in zip(leaves(inference.load(tmp_path / "ft", which="latest")[1]), leaves(src)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     with pytest.raises(ConfigError, match="init-from"):
         train.train_and_evaluate(tiny_cfg("model.fc_features=[16]"), tmp_path / "ft2", data_root=loop_data,
@@ -233,7 +232,8 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
     # evaluation after the first improves on it.
     workdir = tmp_path / "early"
     summary = train.train_and_evaluate(
-        tiny_cfg("train.learning_rate=1e-30", "train.max_steps=100", "train.eval_every=10", "train.patience=2"),
+        tiny_cfg("train.learning_rate=1e-30", "train.max_steps=100", "train.eval_every=10", "train.patience=2",
+                 "train.final_eval_samples=-1"),
         workdir, data_root=loop_data, progress=False)
     assert summary["stopped_early"] is True
     assert summary["steps"] == 30  # evals at 10 (best), 20 and 30 (no improvement: patience 2 reached)
@@ -241,3 +241,13 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
     assert [m["step"] for m in evals] == [10, 20, 30]
     assert [m["best"] for m in evals] == [True, False, False]
     assert summary["best_step"] == 10
+    # final_eval_samples=-1: the summary reports the selection's own figures, on the bounded validation rows
+    assert summary["val_samples_evaluated"] == 16 and summary["val_loss"] == evals[0]["val_loss"]
+
+
+def test_load_imports_neither_the_trainer_nor_optax(reference):
+    code = ("import sys, deepmel_jax; m, p, c = deepmel_jax.load(sys.argv[1]); "
+            "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.train'))))")
+    out = subprocess.run([sys.executable, "-c", code, str(reference[0])], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"

@@ -6,13 +6,7 @@ Entry points: `generate(preset, out)`, `ensure_dataset(cfg.data)`, `preview(root
 
 from .dataset import GENERATOR_VERSION, cache_root, cached_path, ensure_dataset, generate
 from .presets import PRESETS, Preset, RunSpec, get_preset
-
-
-def preview(root, out_dir=None):
-    """Write the contact sheet and the top-down path plot of a generated dataset; returns their paths."""
-    from .preview import preview as _preview
-
-    return _preview(root, out_dir)
+from .preview import preview
 
 
 __all__ = ["GENERATOR_VERSION", "PRESETS", "Preset", "RunSpec", "cache_root", "cached_path", "ensure_dataset",

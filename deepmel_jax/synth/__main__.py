@@ -10,6 +10,7 @@ import sys
 import time
 
 from ..errors import DeepMELError
+from . import generate, preview
 from .presets import PRESETS
 
 
@@ -25,15 +26,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         if args.preview:
-            from . import preview
-
             for p in preview(args.preview):
                 print(p)
             return 0
         if not args.out:
             ap.error("--out DIR is required (or --preview DIR)")
-        from . import generate
-
         t0 = time.time()
         out = generate(args.preset, args.out, seed=args.seed, workers=args.workers, progress=not args.no_progress)
         print(f"synth: '{args.preset}' seed {args.seed} in {out} ({time.time() - t0:.1f} s)")

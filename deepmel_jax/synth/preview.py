@@ -7,7 +7,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import matplotlib
 import numpy as np
+
+matplotlib.use("Agg")  # files only, never a window
+import matplotlib.pyplot as plt  # noqa: E402
 
 from ..errors import DatasetError
 from ..posegraph import PoseGraph
@@ -51,10 +55,6 @@ def contact_sheet(graph: PoseGraph, n_places: int = 4, width: int = 256) -> np.n
 
 def path_plot(graph: PoseGraph, out_png: Path, n_repeats: int = 4) -> None:
     """Top-down plot in the first teach keyframe's frame: the teach loop and a few repeats."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 6), dpi=110)
     origin = (0, 0)

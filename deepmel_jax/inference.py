@@ -1,0 +1,141 @@
+"""Running a trained network: `load(workdir)`, `predict(model, params, images)`, and the one table evaluator.
+
+The single path that runs a network over a (padded, masked) label table: training's validation, evaluate, follow
+and the deployment comparison all call `run_table`. Imports no optimizer and no trainer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import loss, workdirs
+from .checkpoints import Checkpoints
+from .config import Config
+from .errors import ConfigError
+from .model import DeepMEL, init_params, model_from_config
+from .pipeline import eval_indices
+
+
+def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Config]:
+    """(model, params, cfg) of a trained workdir: the best parameters (`which="latest"`: the last saved ones)."""
+    if which not in ("best", "latest"):
+        raise ValueError(f"load: which must be 'best' or 'latest', got {which!r}")
+    workdir = Path(workdir)
+    cfg = workdirs.read_config(workdir)
+    model = model_from_config(cfg.model)
+    shapes = jax.eval_shape(lambda: init_params(model, jax.random.key(0), cfg.data.image_height,
+                                                cfg.data.image_width))
+    with Checkpoints(workdir) as ckpt:
+        manager = ckpt.best if which == "best" else ckpt.latest
+        if manager.latest_step() is None:
+            manager = ckpt.latest  # no validation ran yet: fall back to the last parameters
+        params = ckpt.restore_params(manager, shapes)
+    if params is None:
+        raise ConfigError(f"{workdir}: holds no checkpoint yet; train it with "
+                          f"`python -m deepmel_jax.train --workdir {workdir}`")
+    return model, params, cfg
+
+
+def _apply_eval(model: DeepMEL, params, images):
+    return model.apply(params, images, train=False)
+
+
+# jax's own compilation cache keys this on the (hashable) module and the input shape: no cache of ours
+_jit_apply = jax.jit(_apply_eval, static_argnums=0)
+
+
+def predict(model: DeepMEL, params, images, batch_size: int = 64) -> np.ndarray:
+    """np.float32 [B, 3] = (x_m, y_m, theta_rad) for uint8 images [B, H, W, 12]; any B (padded to a fixed shape)."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 12:
+        raise ValueError(f"predict: expected images [B, H, W, 12], got shape {images.shape}")
+    return predict_batches(lambda x: _jit_apply(model, params, x), images, batch_size)
+
+
+def predict_batches(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, batch_size: int) -> np.ndarray:
+    """Run `forward` over `images` in chunks of one fixed size (the last chunk padded), return float32 [B, 3]."""
+    n = images.shape[0]
+    bs = max(1, min(batch_size, n))
+    out = []
+    for i in range(0, n, bs):
+        chunk = images[i:i + bs]
+        if len(chunk) < bs:  # pad the last chunk so one compiled shape serves every call
+            chunk = np.concatenate([chunk, np.repeat(chunk[:1], bs - len(chunk), axis=0)])
+        out.append(np.asarray(forward(chunk))[: min(bs, n - i)])
+    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)
+
+
+# ----------------------------------------------------------------------------------------------- table evaluator
+
+
+def make_evaluator(apply_fn: Callable, num_cells: int) -> Callable:
+    """A jitted `(params, batch) -> {"sq_sums": [S,3], "counts": [S], "pred": [B,3]}`.
+
+    batch: {"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B], "cell": int32 [B] in [0, S)}.
+    Squared errors are in m^2, m^2 and rad^2 (theta difference wrapped); padded rows (mask False) add nothing.
+    """
+
+    def evaluate_batch(params, batch):
+        pred = apply_fn(params, batch["images"])
+        sums, counts = loss.segment_squared_error_sums(pred, batch["labels"], batch["mask"], batch["cell"], num_cells)
+        return {"sq_sums": sums, "counts": counts, "pred": pred}
+
+    return jax.jit(evaluate_batch)
+
+
+def model_evaluator(model: DeepMEL, num_cells: int) -> Callable:
+    """make_evaluator for a DeepMEL module in inference mode (no dropout)."""
+    return make_evaluator(lambda p, x: model.apply(p, x, train=False), num_cells)
+
+
+@dataclass
+class TableResult:
+    """Per-cell squared-error sums [S,3] (m^2, m^2, rad^2), counts [S] and predictions [N,3] of one table."""
+
+    sq_sums: np.ndarray
+    counts: np.ndarray
+    pred: np.ndarray
+
+
+def run_table(evaluator: Callable, params, batches: Iterable[dict], cell_ids: np.ndarray, num_cells: int,
+              put: Callable[[dict], dict] | None = None) -> TableResult:
+    """Feed a table's padded batches (in eval_indices order, as Pipeline.eval_batches gives them) through `evaluator`.
+
+    cell_ids [N] gives each table row's cell. `put` places a host batch on the devices (e.g. sharded over a mesh).
+    Sums stay on the device until the end; predictions are gathered once, not per sample.
+    """
+    cell_ids = np.asarray(cell_ids, dtype=np.int32)
+    n = len(cell_ids)
+    sq_sums = jnp.zeros((num_cells, 3), jnp.float32)
+    counts = jnp.zeros((num_cells,), jnp.float32)
+    preds, masks = [], []
+    for b, batch in enumerate(batches):
+        bs = int(np.shape(batch["mask"])[0])
+        idx, _ = eval_indices(n, bs, b)
+        host = {"images": batch["images"], "labels": batch["labels"], "mask": batch["mask"], "cell": cell_ids[idx]}
+        out = evaluator(params, put(host) if put is not None else host)
+        sq_sums = sq_sums + out["sq_sums"]
+        counts = counts + out["counts"]
+        preds.append(out["pred"])
+        masks.append(np.asarray(batch["mask"], bool))
+    if not preds:
+        return TableResult(np.zeros((num_cells, 3)), np.zeros(num_cells, np.int64), np.zeros((0, 3), np.float32))
+    pred = np.concatenate([np.asarray(p) for p in preds])[np.concatenate(masks)]
+    if len(pred) != n:
+        raise RuntimeError(f"evaluator saw {len(pred)} valid samples for a table of {n} rows")
+    return TableResult(np.asarray(sq_sums, np.float64), np.rint(np.asarray(counts)).astype(np.int64),
+                       pred.astype(np.float32))
+
+
+def predict_table(model: DeepMEL, params, pipeline, table: np.ndarray) -> np.ndarray:
+    """[N,3] predictions for every row of a label table (one cell; the sums are not needed)."""
+    if len(table) == 0:
+        return np.zeros((0, 3), np.float32)
+    return run_table(model_evaluator(model, 1), params, pipeline.eval_batches(table),
+                     np.zeros(len(table), np.int32), 1).pred

@@ -1,0 +1,127 @@
+"""Where runs live and what they are run on: workdir files (config.json, summary.json, metrics.jsonl) and datasets.
+
+Resolves `--data` (or the config's synthetic preset, generated once) into a pose graph, and reads what a trained
+workdir recorded about itself. No model code, no JAX.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import sampling, synth
+from .config import Config, config_from_dict
+from .errors import ConfigError
+from .posegraph import PoseGraph
+
+CONFIG_FILE = "config.json"
+SUMMARY_FILE = "summary.json"
+METRICS_FILE = "metrics.jsonl"
+
+
+def default_workdir(cfg: Config) -> Path:
+    return Path("runs") / f"{cfg.name}-{cfg.train.task}"
+
+
+def data_root(cfg: Config, root: str | Path | None = None) -> Path:
+    """`root` if given (it must exist), else the config's dataset: data.path, or its synthetic preset (generated)."""
+    if root is None:
+        return Path(synth.ensure_dataset(cfg.data))
+    root = Path(root)
+    if not root.is_dir():
+        raise ConfigError(f"--data {root}: no such folder; point it at a dataset in the UTIAS layout")
+    return root
+
+
+def load_graph(cfg: Config, root: str | Path | None = None) -> PoseGraph:
+    """The pose graph of `root` (else the config's dataset), read as the config's data section asks."""
+    return PoseGraph.from_dataset(data_root(cfg, root), check_images=cfg.data.check_images,
+                                  drop_dangling=cfg.data.drop_dangling)
+
+
+def read_config(workdir: Path | str) -> Config:
+    """The Config a workdir was trained with, with a one-line error when it is not a training workdir."""
+    workdir = Path(workdir)
+    path = workdir / CONFIG_FILE
+    if not path.is_file():
+        raise ConfigError(f"{workdir}: not a training workdir (no {CONFIG_FILE}); train one with "
+                          f"`python -m deepmel_jax.train --workdir {workdir}`")
+    try:
+        return config_from_dict(json.loads(path.read_text()))
+    except ValueError as e:
+        raise ConfigError(f"{path}: not valid JSON ({e})") from None
+
+
+def read_summary(workdir: Path | str) -> dict:
+    """summary.json of a workdir, {} when training has not finished (or the file is unreadable)."""
+    try:
+        return json.loads((Path(workdir) / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def train_label_mean(workdir: Path | str, graph: PoseGraph, cfg: Config) -> np.ndarray:
+    """The mean (x_m, y_m, theta_rad) of the workdir's training labels: the mean predictor's constant output.
+
+    Read from summary.json (`train_label_mean`) when training stored it, else recomputed from the training table.
+    """
+    mu = read_summary(workdir).get("train_label_mean")
+    if isinstance(mu, dict) and len(mu) == 3:
+        return np.asarray([mu[k] for k in ("x_m", "y_m", "theta_rad")], np.float64)
+    train_table = sampling.task_tables(graph, cfg)[0]
+    if len(train_table) == 0:
+        raise ConfigError(f"{workdir}: its config gives an empty training table; cannot form the mean predictor")
+    return sampling.labels(train_table).astype(np.float64).mean(axis=0)
+
+
+def label_dict(v) -> dict:
+    """A planar pose as JSON: {x_m, y_m, theta_rad}."""
+    return {"x_m": float(v[0]), "y_m": float(v[1]), "theta_rad": float(v[2])}
+
+
+def provenance(workdir: Path | str) -> dict:
+    """What a report says about where a network came from: paths, config, checkpoint steps, val RMSE."""
+    workdir = Path(workdir).resolve()
+    info: dict = {"workdir": str(workdir), "checkpoints": str(workdir / "checkpoints")}
+    try:
+        info["config"] = json.loads((workdir / CONFIG_FILE).read_text())
+    except (OSError, ValueError):
+        info["config"] = None
+    summary = read_summary(workdir)
+    for k in ("best_step", "steps", "val_rmse", "skill", "wall_s"):
+        if k in summary:
+            info[k] = summary[k]
+    ck = workdir / "checkpoints"
+    if ck.is_dir():
+        # orbax step folders: checkpoints/best/<step>, checkpoints/latest/<step>; load() reads best
+        info["checkpoint_steps"] = {sub.name: sorted(int(p.name) for p in sub.iterdir() if p.name.isdigit())
+                                    for sub in sorted(ck.iterdir()) if sub.is_dir()}
+    return info
+
+
+class MetricsLog:
+    """metrics.jsonl: one JSON object per line. On resume, lines past the resumed step are dropped (they get redone)."""
+
+    def __init__(self, path: Path, resume_step: int, primary: bool):
+        self.path, self.primary = path, primary
+        if primary and path.exists():
+            kept = [line for line, rec in self._records() if rec.get("step", 0) <= resume_step]
+            path.write_text("".join(f"{k}\n" for k in kept))
+
+    def _records(self):
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    yield line, json.loads(line)
+                except ValueError:
+                    continue  # a half-written line from a kill
+
+    def write(self, record: dict) -> None:
+        if self.primary:
+            with self.path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    def read(self) -> list[dict]:
+        return [rec for _, rec in self._records()]
