@@ -87,6 +87,30 @@ def write_run(
 # ----------------------------------------------------------------------------------------------- reader
 
 
+def read_timestamps(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
+    """(pose ids [n] int64, t_ns [n] int64) from a timestamps_images.txt (`pose_id,t_ns` per row, ns)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: missing (each keyframe's image timestamp, `pose_id,t_ns` per row)") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
+    poses, t_ns = [], []
+    for i, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        fields = line.split(",")
+        try:
+            if len(fields) != 2:
+                raise ValueError
+            poses.append(int(fields[0]))
+            t_ns.append(int(fields[1]))
+        except ValueError:
+            raise DatasetError(f"{path}:{i}: expected `pose_id,t_ns` (two integers), found {line.strip()!r}") from None
+    return np.array(poses, dtype=np.int64), np.array(t_ns, dtype=np.int64)
+
+
 def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Parse one transform file into (ids [n,4] int64, T [n,4,4] float64, 1-based line [n]), validating rows.
 
@@ -374,6 +398,23 @@ class PoseGraph:
         a = np.stack([np.full_like(src, run), src], 1)
         b = np.stack([np.full_like(dst, run), dst], 1)
         return src, dst, self.relative_transforms(a, b)
+
+    def timestamps_ns(self, run: int, poses=None) -> np.ndarray:
+        """Image timestamps (int64 ns) of `run`'s keyframes `poses` (default: all, in `poses(run)` order).
+
+        Read from the run's timestamps_images.txt on each call; DatasetError names a keyframe it lacks.
+        """
+        d = self.run(run)
+        want = d.poses if poses is None else np.asarray(poses, dtype=np.int64).reshape(-1)
+        path = run_dir(self.root, run) / "timestamps_images.txt"
+        ids, t_ns = read_timestamps(path)
+        order = np.argsort(ids, kind="stable")
+        ids, t_ns = ids[order], t_ns[order]
+        i = np.minimum(np.searchsorted(ids, want), max(len(ids) - 1, 0))
+        missing = (ids[i] != want) if len(ids) else np.ones(len(want), bool)
+        if missing.any():
+            raise DatasetError(f"{path}: no timestamp for vertex ({run}, {int(want[np.flatnonzero(missing)[0]])})")
+        return t_ns[i]
 
     # ------------------------------------------------------------------ loading
 

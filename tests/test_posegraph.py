@@ -237,6 +237,31 @@ def test_temporal_edges_read_the_repeat_runs_own_file(tmp_path):
     assert src[-1] == 7 and dst[-1] == 0
 
 
+def test_timestamps_ns_follow_the_runs_keyframes_exactly(tmp_path):
+    root, W, loc = small_world(tmp_path)
+    t_ns = 1_577_836_800_000_000_000 + np.arange(7) * 250_000_001 + 7  # past float64's exact integers
+    # the layout's `pose_id, t_ns` rows, here shuffled and with a space after the comma
+    path = run_dir(root, 1) / "timestamps_images.txt"
+    path.write_text("".join(f"{k}, {t_ns[k]}\n" for k in (3, 0, 6, 1, 5, 2, 4)))
+    g = PoseGraph.from_dataset(root, check_images=False)
+    got = g.timestamps_ns(1)
+    assert got.dtype == np.int64 and np.array_equal(got, t_ns)
+    assert np.array_equal(g.timestamps_ns(1, [5, 2]), t_ns[[5, 2]])
+    assert np.array_equal(g.timestamps_ns(0), np.arange(8) * 1_000_000_000)  # write_run's default: 1 s apart
+    path.write_text("".join(f"{k},{t_ns[k]}\n" for k in range(6)))
+    with pytest.raises(DatasetError) as e:
+        g.timestamps_ns(1)
+    assert "vertex (1, 6)" in assert_one_line(e, path)
+    path.write_text("0,1\n1,2.5\n")
+    with pytest.raises(DatasetError) as e:
+        g.timestamps_ns(1)
+    assert_one_line(e, path, 2)
+    path.unlink()
+    with pytest.raises(DatasetError) as e:
+        g.timestamps_ns(1)
+    assert_one_line(e, path)
+
+
 def test_write_then_read_round_trips_including_16_value_matrices(tmp_path):
     rng = np.random.default_rng(0)
     root = tmp_path / "rt"
