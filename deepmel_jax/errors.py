@@ -17,3 +17,7 @@ class DatasetError(DeepMELError):
 
 class ConfigError(DeepMELError):
     """A config file or --set override is malformed: the message names the key and what is expected."""
+
+
+class TrajectoryError(DeepMELError):
+    """A trajectory file (TUM, KITTI) or the poses given to its writer are malformed: names the file and line."""
