@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import inference, metrics, report, sampling, workdirs
+from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
@@ -130,6 +130,12 @@ def rmse_markdown(result: dict) -> str:
             lines += ["", f"pooled {what} ({pool['n']} pairs): {cell_text(pool['rmse'])}; skill (RMSE / "
                       f"mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, y {report.fmt_sig(sk['y'])}, "
                       f"θ {report.fmt_sig(sk['theta'])}"]
+    drift = result.get("vo_drift") or []
+    if drift:
+        lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
+        lines += [f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
+                  f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
+                  f"{d['end_heading_error_deg']:.1f}° off" for d in drift]
     lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
               "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
     return "\n".join(lines)
@@ -202,6 +208,47 @@ def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
     }
 
 
+def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
+    """Per test run with VO pairs: its VO steps integrated from its first keyframe, and the ground truth.
+
+    {run: {"poses": keyframe ids [n+1], "t_ns": [n+1], "gt": [n+1,3], "est": [n+1,3]}} (x_m, y_m, theta_rad in the
+    first keyframe's frame): the paper's Figs. 5-6, and the files evo reads.
+    """
+    out = {}
+    for r in runs:
+        sel = (predictions["repeat"] == r) & (predictions["teach"] == r)
+        if not sel.any():
+            continue
+        tgt, est = predictions["target"][sel], predictions["pred"][sel]
+        src, dst = predictions["src_pose"][sel], predictions["tgt_pose"][sel]
+        if src[0] > dst[0]:  # pairs stored as T_{k,k+1}: integrate the inverse steps T_{k+1,k}
+            tgt, est = geometry.se2_invert(tgt), geometry.se2_invert(est)
+        poses = np.append(np.minimum(src, dst), max(src[-1], dst[-1]))
+        out[int(r)] = {"poses": poses, "t_ns": graph.timestamps_ns(r, poses),
+                       "gt": geometry.integrate_steps(tgt), "est": geometry.integrate_steps(est)}
+    return out
+
+
+def vo_drift(paths: dict[int, dict], names: dict[int, str]) -> list[dict]:
+    """Per run, where its integrated VO lap ends against the ground truth: metres, % of the path length, degrees."""
+    rows = []
+    for r, p in paths.items():
+        length = float(np.sum(np.hypot(*np.diff(p["gt"][:, :2], axis=0).T)))
+        end = p["est"][-1] - p["gt"][-1]
+        end_m = float(np.hypot(end[0], end[1]))
+        rows.append({"run": r, "name": names[r], "steps": len(p["gt"]) - 1, "path_length_m": length,
+                     "end_error_m": end_m, "end_error_pct": 100.0 * end_m / length if length > 0 else None,
+                     "end_heading_error_deg": float(np.degrees(abs(geometry.wrap_angle(end[2])))),
+                     "position_rmse_m": float(np.sqrt(np.mean(np.sum((p["est"][:, :2] - p["gt"][:, :2]) ** 2, 1))))})
+    return rows
+
+
+def write_vo_trajectories(out: Path, paths: dict[int, dict]) -> dict[int, dict]:
+    """out/trajectories/run_<r>_vo_{est,gt}.{tum,kitti}: each run's integrated VO path and its ground truth."""
+    return {r: {k: str(v) for k, v in trajectories.write_trajectory_pair(
+        out / "trajectories", f"run_{r}_vo", p["t_ns"], p["est"], p["gt"]).items()} for r, p in paths.items()}
+
+
 def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
     """(teach, repeat) of the localization cell with the median y RMSE: a typical pair to follow, not the best."""
     loc_cells = [c for c in cell_records if c["kind"] == "loc" and c["n"] > 0]
@@ -247,6 +294,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     predictions = predictions_record(parts, cells)
     cell_records = build_cells(runs, names, sq_sums, counts, mean_sq)
     follow_pair = suggested_follow_pair(cell_records)
+    paths = vo_paths(graph, predictions, runs)
     result = {
         "runs": runs,
         "run_names": {str(r): names[r] for r in runs},
@@ -255,12 +303,15 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "cells": cell_records,
         "pooled": pooled(runs, sq_sums, counts, mean_sq),
         "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(cell_records, runs).items()},
+        "vo_drift": vo_drift(paths, names),
+        "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
         "vo": workdirs.provenance(vo_workdir),
         "loc": workdirs.provenance(loc_workdir),
         "follow_pair": list(follow_pair) if follow_pair else None,
     }
     write_outputs(out, result, predictions)
-    report.write_report(out, result, predictions, cell=cell)
+    report.write_report(out, result, predictions, cell=cell,
+                        vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()})
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}

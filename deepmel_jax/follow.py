@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import geometry, inference, metrics, report, sampling, workdirs
+from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError
 from .pipeline import Pipeline, load_batch
 
@@ -142,6 +142,28 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
     }
 
 
+def in_teach_frame(graph, teach_run: int, path: dict) -> dict[str, np.ndarray]:
+    """The followed path as one trajectory in the first teach keyframe's frame: T_{0,k} = T_{0,c} T_{c,k} for the
+    fused estimate, localization alone and the ground truth (each relative to the chosen teach keyframe c)."""
+    teach = graph.poses(teach_run)
+    c = path["chosen_teach_pose"]
+    a = np.stack([np.full(len(c), teach_run), c], 1)
+    b = np.stack([np.full(len(c), teach_run), np.full(len(c), teach[0])], 1)
+    T_0_c = geometry.se3_to_xytheta(graph.relative_transforms(a, b))
+    return {k: geometry.se2_compose(T_0_c, path[k]) for k in ("fused", "localized", "target")}
+
+
+def write_trajectories(out: Path, graph, teach_run: int, repeat_run: int, path: dict) -> dict[str, str]:
+    """out/trajectories/follow_{fused,loc}_{est,gt}.{tum,kitti}: the followed paths for evo, in the teach frame."""
+    traj = in_teach_frame(graph, teach_run, path)
+    t_ns = graph.timestamps_ns(repeat_run, path["live_pose"])
+    files = {}
+    for stem, key in (("follow_fused", "fused"), ("follow_loc", "localized")):
+        written = trajectories.write_trajectory_pair(out / "trajectories", stem, t_ns, traj[key], traj["target"])
+        files.update({f"{stem}_{k}": str(v) for k, v in written.items()})
+    return files
+
+
 def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
     title = (f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
              f"{summary['teach_name']} (run {summary['teach']})")
@@ -212,6 +234,7 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     summary["vo"] = str(Path(vo_workdir).resolve())
     summary["loc"] = str(Path(loc_workdir).resolve())
     summary["data_root"] = str(graph.root)
+    summary["trajectories"] = write_trajectories(out, graph, teach_run, repeat_run, path)
     (out / "follow.json").write_text(json.dumps(summary, indent=2) + "\n")
     np.savez_compressed(out / "follow.npz", **path)
     write_figures(out, path, summary)

@@ -250,9 +250,12 @@ def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
 # ----------------------------------------------------------------------------------------------- evaluation report
 
 
-def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
-                       cell: tuple[int, int] | None = None) -> dict[str, bytes]:
-    """The evaluation's PNGs (written to `out` too when given): heatmap, CDFs, VO trajectories, one cell's path."""
+def evaluation_figures(result: dict, predictions: dict, out: Path | None = None, cell: tuple[int, int] | None = None,
+                       vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> dict[str, bytes]:
+    """The evaluation's PNGs (written to `out` too when given): heatmap, CDFs, VO trajectories, one cell's path.
+
+    vo_trajectories: {run name: (ground truth [n,3], VO estimate [n,3])} integrated paths, plotted when given.
+    """
     runs = result["runs"]
     names = {int(k): v for k, v in result["run_names"].items()}
     R = len(runs)
@@ -275,17 +278,8 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
         groups["VO (all diagonal cells)"] = (err[is_vo, 1], err[is_vo, 2])
     figs["error_cdf.png"] = fig_error_cdf(groups, path("error_cdf.png"))
 
-    trajs = {}
-    for r in runs:
-        sel = (predictions["repeat"] == r) & (predictions["teach"] == r)
-        if sel.any():
-            tgt, est = predictions["target"][sel], predictions["pred"][sel]
-            if "src_pose" in predictions and predictions["src_pose"][sel][0] > predictions["tgt_pose"][sel][0]:
-                # pairs stored as T_{k,k+1}: integrate the inverse steps T_{k+1,k}
-                tgt, est = geometry.se2_invert(tgt), geometry.se2_invert(est)
-            trajs[names[r]] = (geometry.integrate_steps(tgt), geometry.integrate_steps(est))
-    if trajs:
-        figs["vo_trajectories.png"] = fig_trajectories(trajs, path("vo_trajectories.png"))
+    if vo_trajectories:
+        figs["vo_trajectories.png"] = fig_trajectories(vo_trajectories, path("vo_trajectories.png"))
 
     if cell is None:
         fp = result.get("follow_pair")
@@ -301,14 +295,15 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
     return figs
 
 
-def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None) -> Path:
+def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None,
+                 vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Path:
     """Write the evaluation figures and report.html into `out`; returns the report's path.
 
     `cell` = (repeat, teach) is the one plotted along its path (default: the suggested path-following pair).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    figs = evaluation_figures(result, predictions, out, cell=cell)
+    figs = evaluation_figures(result, predictions, out, cell=cell, vo_trajectories=vo_trajectories)
     captions = {
         "rmse_heatmap.png": "RMSE per DOF over the table (rows: repeat runs, columns: teach runs; diagonal: VO).",
         "error_cdf.png": "Cumulative distributions of |y| and |θ| errors per repeat run (localization) and for VO.",

@@ -130,7 +130,9 @@ def test_csv_and_json_agree():
 
 def test_report_figures_are_pngs_and_html_is_self_contained(tmp_path):
     result, pr = fake_result()
-    path = report.write_report(tmp_path, result, pr)
+    steps = np.tile([[0.5, 0.0, 0.1]], (6, 1))
+    trajs = {"Morning": (geometry.integrate_steps(steps), geometry.integrate_steps(steps * 1.1))}
+    path = report.write_report(tmp_path, result, pr, vo_trajectories=trajs)
     page = path.read_text()
     assert "http://" not in page and "https://" not in page and "<script" not in page
     imgs = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
@@ -275,6 +277,45 @@ def test_evaluate_writes_table_report_and_figures(evaluated):
     assert tuple(result["follow_pair"]) in {(3, 4), (4, 3)}
 
 
+def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):
+    result, out, _, _ = evaluated
+    pr = np.load(out / "predictions.npz")
+    loc = pr["repeat"] != pr["teach"]
+    se = metrics.squared_errors(pr["pred"][loc], pr["target"][loc])
+    pool = result["pooled"]["loc"]
+    assert pool["n"] == int(loc.sum())
+    want = metrics.rmse_dict(np.sqrt(se.mean(axis=0)))
+    for k in metrics.DOF_KEYS:
+        assert pool["rmse"][k] == pytest.approx(want[k], rel=1e-4)
+    assert pool["skill"]["x"] == pytest.approx(pool["rmse"]["x_m"] / pool["mean_predictor_rmse"]["x_m"])
+    assert "pooled localization" in (out / "rmse.md").read_text()
+
+
+def test_evaluate_writes_each_runs_vo_path_for_evo(evaluated):
+    from deepmel_jax import trajectories
+
+    result, out, root, _ = evaluated
+    pr = np.load(out / "predictions.npz")
+    for d in result["vo_drift"]:
+        files = result["trajectories"][str(d["run"])]
+        t_est, est = trajectories.read_tum(files["est_tum"])
+        t_gt, gt = trajectories.read_tum(files["gt_tum"])
+        np.testing.assert_array_equal(t_est, t_gt)
+        assert len(est) == d["steps"] + 1 == int(((pr["repeat"] == d["run"]) & (pr["teach"] == d["run"])).sum()) + 1
+        np.testing.assert_allclose(trajectories.read_kitti(files["est_kitti"]), est, atol=1e-9)
+        err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+        assert d["end_error_m"] == pytest.approx(err[-1], abs=1e-6)
+        assert d["position_rmse_m"] == pytest.approx(np.sqrt(np.mean(err ** 2)), abs=1e-6)
+        evo_metrics = pytest.importorskip("evo.core.metrics", reason="evo is an optional extra: pip install -e '.[evo]'")
+        from evo.tools import file_interface
+
+        ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+        ape.process_data((file_interface.read_tum_trajectory_file(files["gt_tum"]),
+                          file_interface.read_tum_trajectory_file(files["est_tum"])))
+        assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(d["position_rmse_m"], rel=1e-6)
+        assert ape.error[-1] == pytest.approx(d["end_error_m"], rel=1e-6)
+
+
 def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     from deepmel_jax import follow as fo
 
@@ -289,3 +330,12 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     assert res["teach_choice_differs_fraction"] == pytest.approx(
         np.mean(path["chosen_teach_index"] != path["gt_teach_index"]))
     assert (tmp_path / "follow_path.png").stat().st_size > 0 and (tmp_path / "follow_cdf.png").stat().st_size > 0
+    # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
+    from deepmel_jax import trajectories
+
+    _, est = trajectories.read_tum(saved["trajectories"]["follow_fused_est_tum"])
+    _, gt = trajectories.read_tum(saved["trajectories"]["follow_fused_gt_tum"])
+    assert len(est) == saved["n"]
+    # the position error is frame-independent: |T_0c (fused - target)| = |fused - target| in the chosen frame
+    np.testing.assert_allclose(np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1),
+                               np.hypot(*(path["fused"][:, :2] - path["target"][:, :2]).T), atol=1e-6)

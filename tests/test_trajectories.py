@@ -8,7 +8,7 @@ import pytest
 
 from deepmel_jax import geometry, trajectories
 from deepmel_jax.errors import TrajectoryError
-from deepmel_jax.evaluate import integrate_steps
+from deepmel_jax.geometry import integrate_steps
 
 T0_NS = 1_577_836_800_000_000_000  # the synthetic world's epoch; float64 seconds cannot hold its nanoseconds
 
