@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from dataclasses import replace
@@ -280,3 +281,39 @@ def test_presets_are_what_the_issue_asks():
     assert len(ms.runs) - 1 == 138 and ms.path_length_m == 160 and (ms.width, ms.height) == (512, 384)
     assert [r.season for r in ms.runs][1] == "snow" and ms.runs[-1].season == "green"
     assert len({r.time_of_day for r in itd.runs[1:]}) == 45  # a day-night cycle, one repeat every ~30 min
+
+
+def _golden_digest() -> str:
+    """sha256 of what the generator decides for the `tiny` preset: every run's keyframe poses and localization
+    labels, and one 16x12 stereo pair per run (so each run's conditions are rendered)."""
+    preset = synth.get_preset("tiny")
+    w = world.build_world(preset, 0)
+    _, kfs = dataset.plan(preset, 0)
+    ren = render.Renderer(w, render.make_rig(16, 12))
+    h = hashlib.sha256()
+    for r, kf in enumerate(kfs):
+        h.update(np.round(kf.T_w_v, 9).tobytes())
+        for img in ren.render_stereo(render.make_run_scene(w, r), kf.T_w_v[3], [0, r, 3]):
+            h.update(np.ascontiguousarray(img).tobytes())
+    return h.hexdigest()
+
+
+GOLDEN_VERSION, GOLDEN_DIGEST = 5, "2a69c1524b0758a8986b9f82c5aa6cfab7c2e6e6ef9ac5254db09bd16d159baf"
+
+
+def test_generator_output_matches_its_version():
+    """The cache key is GENERATOR_VERSION, not the source: a change to what the generator writes must bump it."""
+    digest = _golden_digest()
+    assert (synth.GENERATOR_VERSION, digest) == (GOLDEN_VERSION, GOLDEN_DIGEST), (
+        "the synthetic generator's output changed: bump GENERATOR_VERSION in deepmel_jax/synth/dataset.py (so caches "
+        "of the old output are not reused), then set this test's GOLDEN_VERSION to it and GOLDEN_DIGEST to "
+        f"{digest!r}")
+
+
+def test_cache_key_is_the_preset_and_the_version(monkeypatch):
+    tiny = synth.get_preset("tiny")
+    assert synth.cached_path(replace(tiny, description="reworded"), 0) == synth.cached_path(tiny, 0)
+    assert synth.cached_path(replace(tiny, texel_m=0.05), 0) != synth.cached_path(tiny, 0)
+    before = dataset.fingerprint(tiny)
+    monkeypatch.setattr(dataset, "GENERATOR_VERSION", synth.GENERATOR_VERSION + 1)
+    assert dataset.fingerprint(tiny) != before

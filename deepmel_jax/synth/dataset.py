@@ -7,6 +7,7 @@ never leaves a half dataset that loads; rerunning finishes the job. Rendering it
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
@@ -26,7 +27,9 @@ from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
 
-GENERATOR_VERSION = 5  # bump when the output changes (caches are also keyed by the source's fingerprint)
+# Bump when the written images or labels change (tests/test_synth.py's golden render fails until you do): the
+# cache key is this number and the preset's fields, so a change that renders differently must say so here.
+GENERATOR_VERSION = 5
 _DONE = ".chunks"
 _STATE = ".state.json"
 
@@ -35,16 +38,13 @@ def _resolve(preset: str | Preset) -> Preset:
     return preset if isinstance(preset, Preset) else get_preset(preset)
 
 
-_CODE = ("world.py", "render.py", "conditions.py", "presets.py", "dataset.py")
-
-
 def fingerprint(preset: Preset) -> str:
-    """A digest of every preset field and of the generator's source, so a changed preset or renderer never
-    reuses or resumes files written by another."""
-    h = hashlib.sha1(repr(preset).encode())
-    for name in _CODE:
-        h.update((Path(__file__).parent / name).read_bytes())
-    return h.hexdigest()[:16]
+    """A digest of the preset's fields (its description aside) and GENERATOR_VERSION, so a changed preset or
+    generator never reuses or resumes files written by another, while an edited comment changes nothing."""
+    fields = dataclasses.asdict(preset)
+    del fields["description"]
+    key = json.dumps({"generator_version": GENERATOR_VERSION, "preset": fields}, sort_keys=True)
+    return hashlib.sha1(key.encode()).hexdigest()[:16]
 
 
 def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.Keyframes]]:
