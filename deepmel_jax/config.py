@@ -1,21 +1,23 @@
-"""The typed config schema (dataclasses), read from TOML files in configs/ with `--set a.b=v` overrides.
+"""The typed config schema (dataclasses), read from TOML files with `--set a.b=v` overrides.
 
-One `Config` object flows everywhere; modules read their own section. Unknown keys and wrong types raise
+A bare name ("tiny") is one of the configs shipped with the package (configs/ in the checkout, installed as
+deepmel_jax.configs); a config may start from another with a top-level `base = "paper"` and restate only what
+differs. One `Config` object flows everywhere; modules read their own section. Unknown keys and wrong types raise
 ConfigError naming the key. Nothing here touches data or models.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import json
 import tomllib
 import typing
 from dataclasses import dataclass, field
+from importlib.resources.abc import Traversable
 from pathlib import Path
 
 from .errors import ConfigError
-
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
 @dataclass
@@ -164,15 +166,60 @@ def _apply(obj, updates: dict, where: str):
             setattr(obj, key, _coerce(value, tp, sub))
 
 
-def resolve_config_path(name_or_path: str | Path) -> Path:
-    """A path to a TOML file, or a bare name looked up in configs/ ("tiny" -> configs/tiny.toml)."""
-    p = Path(name_or_path)
+def _shipped_configs() -> Traversable:
+    try:
+        return importlib.resources.files("deepmel_jax.configs")
+    except ModuleNotFoundError:
+        raise ConfigError("deepmel_jax.configs is not installed: reinstall the package (bin/setup, or "
+                          "pip install -e . in a checkout)") from None
+
+
+def config_names() -> list[str]:
+    """The names of the configs shipped with the package ("default", "paper", "tiny", ...)."""
+    return sorted(p.name.removesuffix(".toml") for p in _shipped_configs().iterdir() if p.name.endswith(".toml"))
+
+
+def resolve_config_path(name_or_path: str | Path) -> Traversable:
+    """A path to a TOML file, or a bare name of a shipped config ("tiny" -> deepmel_jax/configs/tiny.toml)."""
+    p: Traversable = Path(name_or_path)
     if p.suffix != ".toml" and not p.exists():
-        p = CONFIG_DIR / f"{name_or_path}.toml"
+        p = _shipped_configs() / f"{name_or_path}.toml"
     if not p.is_file():
-        raise ConfigError(f"config {name_or_path}: no such file (configs available: "
-                          f"{', '.join(sorted(q.stem for q in CONFIG_DIR.glob('*.toml')))})")
+        raise ConfigError(f"config {name_or_path}: no such file (configs available: {', '.join(config_names())})")
     return p
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """`over` on top of `base`: tables merge key by key, any other value replaces the base's."""
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _read_config(path: Traversable, chain: tuple[str, ...] = ()) -> dict:
+    """The TOML at `path` with its `base` config (and that one's base, ...) merged underneath."""
+    chain = chain + (str(path),)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: base: expected a config name or a .toml path, got {base!r}")
+    if base.endswith(".toml") and isinstance(path, Path):
+        base = path.parent / base  # a relative path is relative to the file that names it
+    try:
+        base_path = resolve_config_path(base)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: base: {e}") from None
+    if str(base_path) in chain:
+        raise ConfigError(f"{path}: base configs form a cycle: {' -> '.join(chain + (str(base_path),))}")
+    inherited = _read_config(base_path, chain)
+    inherited.pop("name", None)  # a config's name is its own, never its base's
+    return _merge(inherited, raw)
 
 
 def parse_override(text: str) -> tuple[list[str], object]:
@@ -188,16 +235,14 @@ def parse_override(text: str) -> tuple[list[str], object]:
 
 
 def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence[str] = ()) -> Config:
-    """Read a TOML config into a Config, then apply `section.key=value` overrides in order."""
+    """Read a TOML config (over its base, if it names one) into a Config, then apply `section.key=value` overrides
+    in order."""
     path = resolve_config_path(name_or_path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    raw = _read_config(path)
     cfg = Config()
     _apply(cfg, raw, "")
     if "name" not in raw:
-        cfg.name = path.stem
+        cfg.name = Path(path.name).stem
     for text in overrides:
         keys, value = parse_override(text)
         nested: dict = value  # type: ignore[assignment]

@@ -1,22 +1,32 @@
-"""Configs: every TOML in configs/ loads into the typed schema; --set overrides; bad keys/types name the key."""
+"""Configs: every shipped TOML loads into the typed schema, also from an installed wheel; a config inherits from its
+base; --set overrides; bad keys/types name the key."""
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
+import textwrap
+import tomllib
+from pathlib import Path
+
 import pytest
 
-from deepmel_jax.config import CONFIG_DIR, Config, config_from_dict, load_config
+from deepmel_jax.config import Config, config_from_dict, config_names, load_config, resolve_config_path
 from deepmel_jax.errors import ConfigError
 
-CONFIGS = sorted(CONFIG_DIR.glob("*.toml"))
+CONFIGS = [Path(str(resolve_config_path(name))) for name in config_names()]
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_there_are_configs():
-    assert {p.stem for p in CONFIGS} >= {"multiseason", "inthedark"}
+    assert {p.stem for p in CONFIGS} >= {"default", "tiny", "paper", "multiseason", "inthedark"}
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
 def test_each_config_loads_and_round_trips(path):
     cfg = load_config(path.stem)
+    assert cfg.name == path.stem
     assert isinstance(cfg, Config)
     assert cfg.train.task in ("vo", "loc")
     assert cfg.data.image_width > 0 and cfg.data.image_height > 0
@@ -25,12 +35,35 @@ def test_each_config_loads_and_round_trips(path):
     assert load_config(path) == cfg  # by path as well as by name
     first = path.read_text().lstrip().splitlines()[0]
     assert first.startswith("#"), f"{path.name} must open with a comment saying what it is for"
+    header = " ".join(line for line in path.read_text().splitlines() if line.startswith("#")).lower()
+    for needed in ("python -m deepmel_jax.train", "cpu cores", "reaches"):
+        assert needed in header, f"{path.name}'s header comment must say {needed!r} (command, time, result)"
+
+
+def test_paper_config_is_the_papers_setup():
+    cfg = load_config("paper")
+    assert (cfg.data.image_width, cfg.data.image_height) == (512, 384)
+    assert cfg.model.conv_features == [96, 256, 384, 384, 256] and cfg.model.fc_features == [4096, 4096]
+    assert cfg.model.spp_levels == [5, 3, 2, 1] and cfg.model.dropout_rate == 0.5
+    assert cfg.train.batch_size == 64 and cfg.train.learning_rate == pytest.approx(1e-4)
+    assert cfg.train.lr_schedule == "constant" and cfg.train.loss_weights == [1.0, 1.0, 10.0]
+    assert cfg.train.patience > 0 and cfg.train.max_steps > cfg.train.eval_every  # early stopping can act
+    assert (cfg.sampling.loc_train_size, cfg.sampling.loc_val_size) == (360000, 40000)
+
+
+@pytest.mark.parametrize("name", ["multiseason", "inthedark"])
+def test_real_data_configs_say_only_what_differs_from_paper(name):
+    raw = tomllib.loads(Path(str(resolve_config_path(name))).read_text())
+    assert raw["base"] == "paper" and set(raw) == {"base", "name", "data"}
+    cfg, paper = load_config(name), load_config("paper")
+    for section in ("sampling", "pipeline", "model", "train", "eval"):
+        assert getattr(cfg, section) == getattr(paper, section), section
 
 
 @pytest.mark.parametrize("name", ["multiseason", "inthedark"])
 def test_real_data_configs_use_the_published_splits_at_paper_size(name):
     cfg = load_config(name)
-    assert (cfg.data.image_width, cfg.data.image_height) == (512, 384)
+    assert (cfg.data.image_width, cfg.data.image_height) == (512, 384) and cfg.data.drop_dangling
     assert cfg.data.path == ""
     assert cfg.train.batch_size == 64 and cfg.train.learning_rate == pytest.approx(1e-4)
     assert cfg.model == Config().model  # the paper's network is the model default
@@ -86,3 +119,80 @@ def test_bad_file_names_the_key_or_the_file(tmp_path):
         load_config(p)
     with pytest.raises(ConfigError, match="no such file"):
         load_config("surely-not-a-config")
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def test_a_config_inherits_from_its_base_key_by_key(tmp_path):
+    write(tmp_path / "mid.toml", """
+        base = "paper"
+        name = "mid-name"
+        [train]
+        max_steps = 7
+        [model]
+        fc_features = [16, 16]
+        """)
+    leaf = write(tmp_path / "sub" / "leaf.toml", """
+        base = "../mid.toml"
+        [train]
+        learning_rate = 3e-4
+        """)
+    cfg, paper = load_config(leaf, ["train.batch_size=4"]), load_config("paper")
+    assert cfg.name == "leaf"  # a config's name is its own, never its base's
+    assert (cfg.train.max_steps, cfg.train.learning_rate, cfg.train.batch_size) == (7, 3e-4, 4)
+    assert cfg.train.patience == paper.train.patience and cfg.train.loss_weights == paper.train.loss_weights
+    assert cfg.model.fc_features == [16, 16] and cfg.model.conv_features == paper.model.conv_features
+    assert cfg.data == paper.data and cfg.sampling == paper.sampling
+    assert load_config(tmp_path / "mid.toml").name == "mid-name"
+
+
+def test_a_base_cycle_or_a_missing_base_names_the_file(tmp_path):
+    write(tmp_path / "a.toml", 'base = "b.toml"\n')
+    write(tmp_path / "b.toml", 'base = "a.toml"\n')
+    with pytest.raises(ConfigError, match=r"cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"):
+        load_config(tmp_path / "a.toml")
+    write(tmp_path / "self.toml", 'base = "self.toml"\n')
+    with pytest.raises(ConfigError, match="cycle"):
+        load_config(tmp_path / "self.toml")
+    write(tmp_path / "orphan.toml", 'base = "no-such-base"\n')
+    with pytest.raises(ConfigError, match=r"orphan\.toml: base: config no-such-base: no such file .*paper"):
+        load_config(tmp_path / "orphan.toml")
+    write(tmp_path / "typo.toml", "base = 3\n")
+    with pytest.raises(ConfigError, match="typo.toml: base"):
+        load_config(tmp_path / "typo.toml")
+
+
+def test_configs_load_by_name_from_a_non_editable_install(tmp_path):
+    """Build the wheel from a copy of the tree, install it into a folder, and load `paper` from elsewhere with
+    only that folder on the path (-S: no site-packages, so not the editable checkout)."""
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(REPO / name, src / name)
+    for name in ("configs", "deepmel_jax"):
+        shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
+    subprocess.run(pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
+                   check=True, capture_output=True)
+    (wheel,) = (tmp_path / "dist").glob("deepmel_jax-*.whl")
+    site = tmp_path / "site"
+    subprocess.run(pip + ["install", "--no-deps", "--no-index", "--target", str(site), str(wheel)], check=True,
+                   capture_output=True)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    probe = ("import deepmel_jax, deepmel_jax.config as c; print(deepmel_jax.__file__); "
+             "cfg = c.load_config('paper'); print(cfg.name, cfg.data.image_width, c.load_config('inthedark').name)")
+    proc = subprocess.run([sys.executable, "-S", "-c", probe], cwd=work, env={"PYTHONPATH": str(site)}, text=True,
+                          capture_output=True)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout.split("\n")
+    assert Path(out[0]).is_relative_to(site), out
+    assert out[1] == "paper 512 inthedark"
+    installed = {p.relative_to(site) for p in site.glob("deepmel_jax/**/*") if "__pycache__" not in p.parts}
+    in_tree = {p.relative_to(REPO) for p in (REPO / "deepmel_jax").glob("**/*.py") if "__pycache__" not in p.parts}
+    in_tree |= {Path("deepmel_jax/configs") / p.name for p in (REPO / "configs").iterdir() if p.suffix in (".toml", ".py")}
+    assert in_tree <= installed, f"not in the wheel (add the package to pyproject.toml): {sorted(in_tree - installed)}"

@@ -1,0 +1,1 @@
+"""The shipped TOML configs: installed as the package deepmel_jax.configs, read by name by deepmel_jax.config."""
