@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import json
+import os
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -164,6 +165,12 @@ def _apply(obj, updates: dict, where: str):
             _apply(getattr(obj, key), value, sub)
         else:
             setattr(obj, key, _coerce(value, tp, sub))
+
+
+def cache_root(explicit: str = "") -> Path:
+    """Where generated files live (synthetic datasets, the XLA flag probe): `explicit` (data.cache_dir), else
+    $DEEPMEL_CACHE, else ~/.cache/deepmel-jax."""
+    return Path(explicit or os.environ.get("DEEPMEL_CACHE") or Path.home() / ".cache" / "deepmel-jax")
 
 
 def _shipped_configs() -> Traversable:

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import geometry
+from .. import config, geometry
 from ..errors import ConfigError, DatasetError
 from ..posegraph import image_path, write_run
 from . import world as world_mod
@@ -243,8 +243,7 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
 
 def cache_root(data_cfg=None) -> Path:
     """Where generated presets live: data.cache_dir, else $DEEPMEL_CACHE, else ~/.cache/deepmel-jax."""
-    explicit = getattr(data_cfg, "cache_dir", "") if data_cfg is not None else ""
-    return Path(explicit or os.environ.get("DEEPMEL_CACHE") or Path.home() / ".cache" / "deepmel-jax")
+    return config.cache_root(getattr(data_cfg, "cache_dir", "") if data_cfg is not None else "")
 
 
 def cached_path(preset: str, seed: int, data_cfg=None) -> Path:
