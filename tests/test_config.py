@@ -150,20 +150,17 @@ def test_a_config_inherits_from_its_base_key_by_key(tmp_path):
     assert load_config(tmp_path / "mid.toml").name == "mid-name"
 
 
-def test_a_base_cycle_or_a_missing_base_names_the_file(tmp_path):
-    write(tmp_path / "a.toml", 'base = "b.toml"\n')
-    write(tmp_path / "b.toml", 'base = "a.toml"\n')
-    with pytest.raises(ConfigError, match=r"cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"):
+@pytest.mark.parametrize("files, match", [
+    ({"a": "b.toml", "b": "a.toml"}, r"b\.toml: base configs form a cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"),
+    ({"a": "a.toml"}, r"a\.toml: base configs form a cycle"),
+    ({"a": "no-such-base"}, r"a\.toml: base: config no-such-base: no such file \(configs available: .*paper"),
+    ({"a": 3}, r"a\.toml: base: expected a config name or a \.toml path, got 3"),
+], ids=["cycle", "itself", "missing", "not-a-name"])
+def test_a_base_cycle_or_a_missing_base_names_the_file(tmp_path, files, match):
+    for name, base in files.items():
+        write(tmp_path / f"{name}.toml", f"base = {base!r}\n" if isinstance(base, str) else f"base = {base}\n")
+    with pytest.raises(ConfigError, match=match):
         load_config(tmp_path / "a.toml")
-    write(tmp_path / "self.toml", 'base = "self.toml"\n')
-    with pytest.raises(ConfigError, match="cycle"):
-        load_config(tmp_path / "self.toml")
-    write(tmp_path / "orphan.toml", 'base = "no-such-base"\n')
-    with pytest.raises(ConfigError, match=r"orphan\.toml: base: config no-such-base: no such file .*paper"):
-        load_config(tmp_path / "orphan.toml")
-    write(tmp_path / "typo.toml", "base = 3\n")
-    with pytest.raises(ConfigError, match="typo.toml: base"):
-        load_config(tmp_path / "typo.toml")
 
 
 def test_configs_load_by_name_from_a_non_editable_install(tmp_path):
