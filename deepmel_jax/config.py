@@ -204,9 +204,14 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _where(path: Traversable) -> str:
+    """One spelling per file, so that a cycle through "../x.toml" and "x.toml" is still seen as one."""
+    return str(path.resolve()) if isinstance(path, Path) else str(path)
+
+
 def _read_config(path: Traversable, chain: tuple[str, ...] = ()) -> dict:
     """The TOML at `path` with its `base` config (and that one's base, ...) merged underneath."""
-    chain = chain + (str(path),)
+    chain = chain + (_where(path),)
     try:
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
@@ -222,8 +227,8 @@ def _read_config(path: Traversable, chain: tuple[str, ...] = ()) -> dict:
         base_path = resolve_config_path(base)
     except ConfigError as e:
         raise ConfigError(f"{path}: base: {e}") from None
-    if str(base_path) in chain:
-        raise ConfigError(f"{path}: base configs form a cycle: {' -> '.join(chain + (str(base_path),))}")
+    if _where(base_path) in chain:
+        raise ConfigError(f"{path}: base configs form a cycle: {' -> '.join(chain + (_where(base_path),))}")
     inherited = _read_config(base_path, chain)
     inherited.pop("name", None)  # a config's name is its own, never its base's
     return _merge(inherited, raw)

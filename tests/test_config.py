@@ -153,10 +153,12 @@ def test_a_config_inherits_from_its_base_key_by_key(tmp_path):
 @pytest.mark.parametrize("files, match", [
     ({"a": "b.toml", "b": "a.toml"}, r"b\.toml: base configs form a cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"),
     ({"a": "a.toml"}, r"a\.toml: base configs form a cycle"),
+    ({"a": "sub/../b.toml", "b": "./a.toml"}, r"base configs form a cycle"),
     ({"a": "no-such-base"}, r"a\.toml: base: config no-such-base: no such file \(configs available: .*paper"),
     ({"a": 3}, r"a\.toml: base: expected a config name or a \.toml path, got 3"),
-], ids=["cycle", "itself", "missing", "not-a-name"])
+], ids=["cycle", "itself", "cycle-spelled-otherwise", "missing", "not-a-name"])
 def test_a_base_cycle_or_a_missing_base_names_the_file(tmp_path, files, match):
+    (tmp_path / "sub").mkdir()
     for name, base in files.items():
         write(tmp_path / f"{name}.toml", f"base = {base!r}\n" if isinstance(base, str) else f"base = {base}\n")
     with pytest.raises(ConfigError, match=match):
