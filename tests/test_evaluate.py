@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import re
 import shutil
 import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -314,6 +316,28 @@ def test_evaluate_writes_each_runs_vo_path_for_evo(evaluated):
                           file_interface.read_tum_trajectory_file(files["est_tum"])))
         assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(d["position_rmse_m"], rel=1e-6)
         assert ape.error[-1] == pytest.approx(d["end_error_m"], rel=1e-6)
+
+
+def _evo_cli(tool: str, *args: str) -> str:
+    """evo's command-line tool `tool` (ape, rpe) as README shows it, run through this interpreter."""
+    code = (f"import sys; from evo.cli.entry_points import {tool}; sys.argv = ['evo_{tool}'] + sys.argv[1:]; {tool}()")
+    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120,
+                         env=dict(os.environ, MPLBACKEND="Agg"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_readme_evo_commands_give_the_projects_figures(evaluated):
+    pytest.importorskip("evo", reason="evo is an optional extra: pip install -e '.[evo]'")
+    result, _, _, _ = evaluated
+    d = result["vo_drift"][0]
+    files = result["trajectories"][str(d["run"])]
+    for fmt in ("tum", "kitti"):
+        text = _evo_cli("ape", fmt, files[f"gt_{fmt}"], files[f"est_{fmt}"])
+        rmse = float(re.search(r"rmse\s+([0-9.eE+-]+)", text).group(1))
+        assert rmse == pytest.approx(d["position_rmse_m"], rel=1e-4)
+    text = _evo_cli("rpe", "tum", files["gt_tum"], files["est_tum"], "--delta", "1", "--delta_unit", "f")
+    assert re.search(r"rmse\s+[0-9.]+", text)
 
 
 def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
