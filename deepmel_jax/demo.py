@@ -23,6 +23,24 @@ from .config import load_config
 from .errors import DeepMELError
 
 
+def headline(ev: dict, fo: dict) -> list[str]:
+    """The figures a user looks at first: pooled localization skill, VO drift per run, path following."""
+    lines = []
+    pool = ev.get("pooled", {}).get("loc")
+    if pool:
+        sk = pool["skill"]
+        lines.append(f"pooled localization skill over {pool['n']} test pairs (RMSE / mean-predictor RMSE): "
+                     f"x {sk['x']:.2f}, y {sk['y']:.2f}, θ {sk['theta']:.2f}")
+    for d in ev.get("vo_drift", []):
+        lines.append(f"VO drift, {d['name']} (run {d['run']}): {d['end_error_m']:.2f} m after {d['path_length_m']:.1f} m "
+                     f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°")
+    f, lo = fo["rmse_fused"], fo["rmse_loc"]
+    lines.append(f"path following, {fo['repeat_name']} on {fo['teach_name']} ({fo['n']} keyframes): fused y "
+                 f"{f['y_m']:.3f} m / θ {f['theta_deg']:.2f}° vs localization alone y {lo['y_m']:.3f} m / "
+                 f"θ {lo['theta_deg']:.2f}°")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bin/demo", description=__doc__)
     p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
@@ -56,14 +74,18 @@ def main(argv: list[str] | None = None) -> int:
         results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html"})
         print("[demo] 4/4 path following", flush=True)
         teach, repeat = ev.get("follow_pair") or (None, None)
-        follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,
-                      out=out / "follow")
+        fo = follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,
+                           out=out / "follow")
+        figures = headline(ev, fo)
         results["path following"] = out / "follow" / "follow.json"
         results["path-following plots"] = out / "follow" / "follow_path.png"
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"[demo] done in {time.time() - t0:.0f} s. Results:")
+    print(f"[demo] done in {time.time() - t0:.0f} s.")
+    for line in figures:
+        print(f"  {line}")
+    print("Results:")
     for what, where in results.items():
         print(f"  {what:22s} {where}")
     return 0
