@@ -173,14 +173,19 @@ def _detect(detector, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[Na, Nb] float32 distances: L2 for float descriptors (SIFT), Hamming for uint8 ones (ORB)."""
+    """[Na, Nb] float32 distances: L2 for float descriptors (SIFT), Hamming for uint8 ones (ORB).
+
+    The dot products go through cv2.gemm, which keeps to cv2.setNumThreads: numpy's OpenBLAS spins a thread per
+    core and, on a shared machine, took 50 ms for a 90 x 90 product that needs 0.1 ms.
+    """
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), np.float32)
     if a.dtype == np.uint8:
-        pa = np.unpackbits(a, axis=1).astype(np.float32)
-        pb = np.unpackbits(b, axis=1).astype(np.float32)
-        return pa.sum(1)[:, None] + pb.sum(1)[None, :] - 2.0 * (pa @ pb.T)
-    a = a.astype(np.float32)
-    b = b.astype(np.float32)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+        a, b = (np.unpackbits(x, axis=1).astype(np.float32) for x in (a, b))
+        return a.sum(1)[:, None] + b.sum(1)[None, :] - 2.0 * cv2.gemm(a, b, 1.0, None, 0.0, flags=cv2.GEMM_2_T)
+    a = np.ascontiguousarray(a, np.float32)
+    b = np.ascontiguousarray(b, np.float32)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * cv2.gemm(a, b, 1.0, None, 0.0, flags=cv2.GEMM_2_T)
     return np.sqrt(np.maximum(d2, 0.0))
 
 
@@ -246,6 +251,9 @@ class FrameCache:
         self.budget_bytes = int(budget_bytes)
         self.nbytes = 0
         self._items: collections.OrderedDict[tuple[int, int], StereoFrame] = collections.OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def get(self, v) -> StereoFrame:
         key = (int(v[0]), int(v[1]))
@@ -356,6 +364,7 @@ def localize_table(frames: FrameCache, table: np.ndarray) -> dict[str, np.ndarra
 # ----------------------------------------------------------------------------------------------- workers
 
 _WORKER: dict = {}
+_ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
 
 
 def _init_worker(root: str, calib: Calibration, params: BaselineParams, budget_bytes: int) -> None:
@@ -381,8 +390,18 @@ def localize_cells(root: Path | str, calib: Calibration, params: BaselineParams,
                 progress(c, results[c])
         return results
     ctx = multiprocessing.get_context("spawn")  # not fork: a caller may hold JAX's threads
-    with ctx.Pool(min(workers, len(tasks)), initializer=_init_worker,
-                  initargs=(str(root), calib, params, budget_bytes)) as pool:
+    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+    os.environ.update(_ONE_THREAD)  # spawned workers read it when they import numpy: one BLAS thread each
+    try:
+        pool = ctx.Pool(min(workers, len(tasks)), initializer=_init_worker,
+                        initargs=(str(root), calib, params, budget_bytes))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    with pool:
         for c, res in pool.imap_unordered(_cell_task, tasks):
             results[c] = res
             if progress:

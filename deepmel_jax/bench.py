@@ -15,6 +15,7 @@ SUBCOMMANDS = {
     "synth": "synthetic world stereo keyframes/s at 512x384 including PNG writing",
     "train": "train-step samples/s at the default and paper sizes, XLA flag sets compared",
     "eval": "jitted evaluator samples/s at the default size and at 512x384",
+    "baseline": "classical baseline keyframe pairs/s on the default data (128x96) and rendered at 512x384",
 }
 
 
