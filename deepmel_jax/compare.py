@@ -137,9 +137,10 @@ def _by_run(run_conditions) -> dict[int, Mapping]:
 def fig_success_vs_condition(base_result: dict, run_conditions: Sequence[Mapping] | Mapping[int, Mapping],
                              path: Path | str | None = None) -> bytes:
     """The baseline's success rate per localization cell against the condition change of its two runs (PNG bytes;
-    also written to `path`). run_conditions: dataset.json's "runs" list, or a dict run id -> that entry."""
+    also written to `path`); colour: the season differs, triangles: one run is at night. run_conditions:
+    dataset.json's "runs" list, or a dict run id -> that entry."""
     conds = _by_run(run_conditions)
-    xs, ys, labels = [], [], []
+    xs, ys, season, night = [], [], [], []
     for c in base_result["cells"]:
         if c["kind"] != "loc" or c["success_rate"] is None:
             continue
@@ -148,15 +149,22 @@ def fig_success_vs_condition(base_result: dict, run_conditions: Sequence[Mapping
             continue
         xs.append(condition_change(conds[r], conds[m]))
         ys.append(100.0 * c["success_rate"])
-        labels.append(f"{c['repeat_name']} / {c['teach_name']}")
+        season.append(conds[r].get("season") != conds[m].get("season"))
+        night.append(_lighting(conds[r]) == 2 or _lighting(conds[m]) == 2)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.4, 4.2), layout="constrained")
     xs_a, ys_a = np.asarray(xs, float), np.asarray(ys, float)
-    jitter = np.random.default_rng(0).uniform(-0.12, 0.12, len(xs_a))  # fixed: the same figure every time
-    ax.scatter(xs_a + jitter, ys_a, s=22, alpha=0.7, label="one (repeat, teach) cell")
+    season_a, night_a = np.asarray(season, bool), np.asarray(night, bool)
+    xj = xs_a + np.random.default_rng(0).uniform(-0.12, 0.12, len(xs_a))  # fixed jitter: the same figure each time
+    for s_diff, colour in ((False, "tab:blue"), (True, "tab:orange")):
+        for is_night, marker in ((False, "o"), (True, "^")):
+            sel = (season_a == s_diff) & (night_a == is_night)
+            if sel.any():
+                label = ("season differs" if s_diff else "same season") + (", a night run" if is_night else "")
+                ax.scatter(xj[sel], ys_a[sel], s=24, alpha=0.75, c=colour, marker=marker, label=label)
     levels = np.unique(xs_a)
     if len(levels):
-        ax.plot(levels, [ys_a[xs_a == v].mean() for v in levels], "k-o", lw=1.5, ms=5, label="mean over cells")
+        ax.plot(levels, [ys_a[xs_a == v].mean() for v in levels], "k-", lw=1.5, label="mean over cells")
     ax.set_xticks(range(0, 5))
     ax.set_xlim(-0.5, 4.5)
     ax.set_ylim(-3, 103)
@@ -164,5 +172,5 @@ def fig_success_vs_condition(base_result: dict, run_conditions: Sequence[Mapping
     ax.set_ylabel("baseline success rate (%)")
     ax.set_title("Classical baseline: localization success against condition change", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower left")
+    ax.legend(fontsize=8, loc="upper right")
     return _save(fig, Path(path) if path is not None else None)

@@ -42,21 +42,26 @@ def _render_gray(w, rig, T_w_v, seed, run: int = 0):
 
 
 def test_recovers_a_rendered_pose(tiny_world):
-    """512x384: within 2 cm and 0.3 deg (it reaches ~0.1 cm and 0.01 deg on this pair). At the default data's
-    128x96 the same pair gives ~0.2 cm / 0.4 cm / 0.14 deg from ~27 inliers; 8 of 9 such pairs of run 1 solve."""
+    """512x384: within 2 cm and 0.3 deg (SIFT and ORB reach ~0.1 cm and 0.01 deg on this pair). At the default
+    data's 128x96, SIFT gives 0.2 cm (x), 0.4 cm (y), 0.14 deg on the same pair from 27 inliers; 8 of 9 such pairs
+    of run 1 solve (ORB at 128x96: errors up to 5 cm and 1.2 deg on them, so it is not held to 2 cm there)."""
     w, T_w_src, T_w_tgt = tiny_world
     label = geometry.se3_to_xytheta(geometry.invert(T_w_tgt) @ T_w_src)  # T_tgt_src, the network's label
     assert np.hypot(label[0], label[1]) > 0.15 and abs(label[2]) > np.deg2rad(3)  # a real offset to recover
-    for (width, height), tol_m, tol_deg in (((512, 384), 0.02, 0.3), ((128, 96), 0.02, 0.5)):
+    images = {}
+    for (width, height), features, tol_m, tol_deg in (((512, 384), "sift", 0.02, 0.3), ((512, 384), "orb", 0.02, 0.3),
+                                                      ((128, 96), "sift", 0.02, 0.5)):
         rig, calib = _rig_calib(width, height)
-        params = bl.BaselineParams()
-        src = bl.stereo_frame(*_render_gray(w, rig, T_w_src, 1), calib, params)
-        tgt = bl.stereo_frame(*_render_gray(w, rig, T_w_tgt, 2), calib, params)
+        if width not in images:
+            images[width] = (_render_gray(w, rig, T_w_src, 1), _render_gray(w, rig, T_w_tgt, 2))
+        params = bl.BaselineParams(features=features)
+        src, tgt = (bl.stereo_frame(*lr, calib, params) for lr in images[width])
         est = bl.estimate_pair(src, tgt, calib, params)
-        assert est.reason == "ok", f"{width}x{height}: {est}"
+        what = f"{features} at {width}x{height}"
+        assert est.reason == "ok", f"{what}: {est}"
         err = est.xytheta - label
-        assert np.abs(err[:2]).max() < tol_m, f"{width}x{height}: {est.xytheta} vs label {label}"
-        assert abs(np.degrees(geometry.wrap_angle(err[2]))) < tol_deg, f"{width}x{height}: {est.xytheta} vs {label}"
+        assert np.abs(err[:2]).max() < tol_m, f"{what}: {est.xytheta} vs label {label}"
+        assert abs(np.degrees(geometry.wrap_angle(err[2]))) < tol_deg, f"{what}: {est.xytheta} vs {label}"
 
 
 def test_images_that_share_nothing_give_no_estimate(tiny_world):
