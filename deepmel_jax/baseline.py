@@ -28,6 +28,7 @@ from .errors import ConfigError, DatasetError, DeepMELError
 from .evaluate import (DOF_KEYS, SKILL_KEYS, cell_index, cell_tables, cell_text, column_mean_predictor, fmt_sig,
                        resolve_data, rmse_from_sums, run_label, segment_sums_np, squared_errors_np, test_runs,
                        to_reported_units)
+from .evaluate import write_outputs as write_eval_outputs
 from .posegraph import image_path
 from .synth.render import T_S_V as UTIAS_T_S_V  # the published real-rig transform, which the synthetic rig copies
 
@@ -521,12 +522,11 @@ def rmse_csv(cells: list[dict]) -> str:
 
 
 def write_outputs(out: Path, result: dict, predictions: dict) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "rmse.json").write_text(json.dumps(result, indent=2) + "\n")
+    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`: evaluate's writer, then the baseline's own
+    rmse.csv and rmse.md over evaluate's (the same cells plus the success and fail-as-mean columns)."""
+    write_eval_outputs(out, result, predictions)
     (out / "rmse.csv").write_text(rmse_csv(result["cells"]))
     (out / "rmse.md").write_text(rmse_markdown(result))
-    np.savez_compressed(out / "predictions.npz", **predictions)
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
