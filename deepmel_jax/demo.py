@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import evaluate, follow, synth, train
+from . import baseline, evaluate, follow, synth, train
 from .config import load_config
 from .errors import DeepMELError
 
@@ -26,6 +26,8 @@ from .errors import DeepMELError
 def headline(ev: dict, fo: dict) -> list[str]:
     """The figures a user looks at first: pooled localization skill, VO drift per run, path following."""
     lines = []
+    if ev.get("baseline"):
+        lines.append(ev["baseline"]["beats"] + " (evaluate's rmse.md and report.html have the table)")
     pool = ev.get("pooled", {}).get("loc")
     if pool:
         sk = pool["skill"]
@@ -69,9 +71,13 @@ def main(argv: list[str] | None = None) -> int:
 
         results = {"VO workdir": out / "vo", "localization workdir": out / "loc",
                    "loss curves": out / "loc" / "loss_curve.png"}
-        print("[demo] 3/4 evaluating every (repeat, teach) pair of the test runs", flush=True)
-        ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval")
-        results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html"})
+        print("[demo] 3/4 the classical baseline, then both networks, on every (repeat, teach) pair of the test runs",
+              flush=True)
+        baseline.baseline(data_root=data_root, config=args.config, out=out / "baseline")
+        ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval",
+                               baseline=out / "baseline")
+        results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html",
+                        "classical baseline": out / "baseline" / "rmse.md"})
         print("[demo] 4/4 path following", flush=True)
         teach, repeat = ev.get("follow_pair") or (None, None)
         fo = follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,

@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
+from . import compare, geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
@@ -171,13 +171,6 @@ def write_outputs(out: Path, result: dict, predictions: dict) -> None:
 # ----------------------------------------------------------------------------------------------- the whole job
 
 
-def check_network(cfg, workdir, task: str, flag: str) -> None:
-    """A workdir given as --vo must hold a VO network and one given as --loc a localization network."""
-    if cfg.train.task != task:
-        raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
-                          f"pass the {task} workdir to {flag}")
-
-
 def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, cell_ids: np.ndarray,
              num_cells: int) -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
@@ -259,15 +252,44 @@ def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
     return med["teach"], med["repeat"]
 
 
-def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True) -> dict:
+def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
+    """A baseline output's rmse.json (python -m deepmel_jax.baseline --out DIR), checked to hold the same cells."""
+    f = Path(path) / "rmse.json"
+    if not f.is_file():
+        raise ConfigError(f"--baseline {path}: no rmse.json there; write one with "
+                          f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`")
+    try:
+        base = json.loads(f.read_text())
+    except ValueError as e:
+        raise ConfigError(f"{f}: not valid JSON ({e})") from None
+    if [int(r) for r in base.get("runs", [])] != list(runs):
+        raise ConfigError(f"{f}: the baseline was run on runs {base.get('runs')}, this evaluation on {list(runs)}; "
+                          f"rerun the baseline with --runs {' '.join(map(str, runs))}")
+    if Path(base.get("data_root", "")).resolve() != Path(data_root).resolve():
+        raise ConfigError(f"{f}: the baseline was run on {base.get('data_root')}, this evaluation on {data_root}")
+    return base
+
+
+def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str, bytes]:
+    """(markdown, html, success-vs-condition png) of the network against the classical baseline, cell by cell."""
+    png = compare.fig_success_vs_condition(base, conditions)
+    body = (compare.side_by_side_html(result, base) + "<p class=\"note\">The baseline's success rate (pairs with an "
+            f"estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
+            + report.img_html(png, "success_vs_condition.png"))
+    return compare.side_by_side_markdown(result, base), body, png
+
+
+def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
+             baseline=None) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
+    `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
-    check_network(networks["vo"][3], vo_workdir, "vo", "--vo")
-    check_network(networks["loc"][3], loc_workdir, "loc", "--loc")
+    workdirs.check_task(networks["vo"][3], vo_workdir, "vo", "--vo")
+    workdirs.check_task(networks["loc"][3], loc_workdir, "loc", "--loc")
     loc_cfg = networks["loc"][3]
     out = Path(out) if out else Path(loc_workdir) / "eval"
     graph = workdirs.load_graph(loc_cfg, data_root)
@@ -309,9 +331,22 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "loc": workdirs.provenance(loc_workdir),
         "follow_pair": list(follow_pair) if follow_pair else None,
     }
+    sections = []
+    if baseline is not None:
+        base = read_baseline(baseline, runs, graph.root)
+        md, body, png = baseline_comparison(result, base, graph.meta.get("runs", []))
+        result["baseline"] = {"dir": str(Path(baseline).resolve()), "summary": base.get("summary"),
+                              "beats": compare.beats_line(compare.side_by_side(result, base))}
+        (out / "success_vs_condition.png").parent.mkdir(parents=True, exist_ok=True)
+        (out / "success_vs_condition.png").write_bytes(png)
+        sections.append(("Network against the classical baseline", body))
     write_outputs(out, result, predictions)
+    if baseline is not None:
+        with (out / "rmse.md").open("a") as f:
+            f.write("\n" + md)
     report.write_report(out, result, predictions, cell=cell,
-                        vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()})
+                        vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
+                        extra_sections=sections)
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}
@@ -327,9 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: LOC_WORKDIR/eval)")
     p.add_argument("--cell", type=int, nargs=2, default=None, metavar=("REPEAT", "TEACH"),
                    help="the cell whose y and θ are plotted along the path (default: the median localization cell)")
+    p.add_argument("--baseline", default=None, metavar="DIR",
+                   help="a `python -m deepmel_jax.baseline` output folder to put side by side with the network")
     args = p.parse_args(argv)
     try:
-        res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell)
+        res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell,
+                       baseline=args.baseline)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ if __name__ == "__main__":
     _xla.configure_cpu_flags()
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
+from . import baseline, geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError
 from .pipeline import Pipeline, load_batch
 
@@ -75,7 +76,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
-    localize(k, c) -> [3]: the localization network's T_{(teach, c), (live, k)} for live index k, teach index c.
+    localize(k, c) -> [3]: the localizer's T_{(teach, c), (live, k)} for live index k, teach index c, or None for no
+    estimate (then the step keeps the propagated pose and `localized` holds NaN).
     Step k: propagate the last fused T_{c, k-1} by VO to T_{c, k}, move it to every teach keyframe c' within
     `window` of c through the teach chain, pick the c' with the smallest propagated translation, localize against
     it, and fuse (weight_loc on the localization).
@@ -109,8 +111,13 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
         o = int(np.argmin(dist))
         c = int(cand_idx[c, o])
         prop[k - 1] = cands[o]
-        loc[k - 1] = np.asarray(localize(k, c), np.float64)
-        fused[k - 1] = est = fuse(cands[o], loc[k - 1], weight_loc)
+        z = localize(k, c)
+        if z is None:  # no estimate (a classical localizer's failure): carry on with VO alone, and say so
+            loc[k - 1] = np.nan
+            fused[k - 1] = est = cands[o]
+        else:
+            loc[k - 1] = np.asarray(z, np.float64)
+            fused[k - 1] = est = fuse(cands[o], loc[k - 1], weight_loc)
         chosen[k - 1] = c
     target = gt_rel(np.arange(1, n), chosen)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
@@ -121,6 +128,7 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
               num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
+    has_loc = np.isfinite(path["localized"]).all(axis=1)
     off = np.abs(path["chosen_teach_index"] - path["gt_teach_index"])
     if loop and num_teach_keyframes:
         off = np.minimum(off, num_teach_keyframes - off)
@@ -130,7 +138,8 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
         "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": round(1.0 - float(weight_loc), 12),
-        "rmse_loc": metrics.error_rmse(path["localized"], path["target"]),
+        "rmse_loc": metrics.error_rmse(path["localized"][has_loc], path["target"][has_loc]),
+        "localization_failures": int((~has_loc).sum()),
         "rmse_fused": metrics.error_rmse(path["fused"], path["target"]),
         "rmse_propagated": metrics.error_rmse(path["propagated"], path["target"]),
         "teach_choice_differs": int(differs.sum()),
@@ -159,7 +168,11 @@ def write_trajectories(out: Path, graph, teach_run: int, repeat_run: int, path: 
     t_ns = graph.timestamps_ns(repeat_run, path["live_pose"])
     files = {}
     for stem, key in (("follow_fused", "fused"), ("follow_loc", "localized")):
-        written = trajectories.write_trajectory_pair(out / "trajectories", stem, t_ns, traj[key], traj["target"])
+        ok = np.isfinite(traj[key]).all(axis=1)  # localization alone: only the keyframes it gave an estimate for
+        if not ok.any():
+            continue
+        written = trajectories.write_trajectory_pair(out / "trajectories", stem, t_ns[ok], traj[key][ok],
+                                                     traj["target"][ok])
         files.update({f"{stem}_{k}": str(v) for k, v in written.items()})
     return files
 
@@ -187,28 +200,54 @@ def default_pair(graph, cfg) -> tuple[int, int]:
     return runs[0], runs[1]
 
 
-def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=None, out=None,
-           progress: bool = True) -> dict:
-    """Run path following of `repeat_run` along `teach_run` with the two trained networks; write `out`.
+def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repeat_run: int) -> Callable:
+    """localize(k, c) with the localization network: one fixed-shape call per step (the teach keyframe chosen at
+    that step decides the pair)."""
+    live, teach = graph.poses(repeat_run), graph.poses(teach_run)
+    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
 
-    Returns the follow.json dict plus "out". With teach_run/repeat_run None, the first two test runs are used.
+    def localize(k: int, c: int) -> np.ndarray:
+        one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
+        batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
+        return inference.predict(model, params, batch["images"])[0]
+
+    return localize
+
+
+def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
+           progress: bool = True, localizer: str = "network", features: str = "sift", calibration=None) -> dict:
+    """Run path following of `repeat_run` along `teach_run` with the VO network and a localizer; write `out`.
+
+    localizer: "network" (the localization network of `loc_workdir`) or "baseline" (the classical stereo-feature
+    pipeline, `features` sift|orb, calibration from dataset.json or the named preset). Returns the follow.json dict
+    plus "out". With teach_run/repeat_run None, the first two test runs are used.
     """
+    if localizer not in ("network", "baseline"):
+        raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
+    if localizer == "network" and loc_workdir is None:
+        raise ConfigError("--loc WORKDIR is needed with the network localizer (or pass --localizer baseline)")
     vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
-    loc_model, loc_params, loc_cfg = inference.load(loc_workdir)
-    graph = workdirs.load_graph(loc_cfg, data_root)
+    workdirs.check_task(vo_cfg, vo_workdir, "vo", "--vo")
+    loc = inference.load(loc_workdir) if localizer == "network" else None
+    if loc is not None:
+        workdirs.check_task(loc[2], loc_workdir, "loc", "--loc")
+    cfg = loc[2] if loc is not None else vo_cfg  # the follow window and weights, and the data
+    graph = workdirs.load_graph(cfg, data_root)
     if teach_run is None or repeat_run is None:
-        teach_run, repeat_run = default_pair(graph, loc_cfg)
+        teach_run, repeat_run = default_pair(graph, cfg)
     teach_run, repeat_run = int(teach_run), int(repeat_run)
     if teach_run == repeat_run:
         raise ConfigError(f"--teach and --repeat are both run {teach_run}; path following needs two runs")
     graph.run(teach_run), graph.run(repeat_run)
-    out = Path(out) if out else Path(loc_workdir) / f"follow_{repeat_run}_on_{teach_run}"
-    out.mkdir(parents=True, exist_ok=True)
-    window = loc_cfg.eval.follow_window
-    weight_loc = loc_cfg.eval.follow_weight_loc
+    home = Path(loc_workdir) if loc_workdir is not None else Path(vo_workdir)
+    out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
+    window = cfg.eval.follow_window
+    weight_loc = cfg.eval.follow_weight_loc
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
+    calib = baseline.load_calibration(graph.root, calibration) if loc is None else None
+    out.mkdir(parents=True, exist_ok=True)
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
@@ -218,21 +257,21 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
 
-    # localization needs the teach keyframe chosen at that step: one fixed-shape call per step
-    teach = graph.poses(teach_run)
-    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
-    with Pipeline(graph, loc_cfg) as pipe:
-        def localize(k: int, c: int) -> np.ndarray:
-            one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
-            batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
-            return inference.predict(loc_model, loc_params, batch["images"])[0]
-
+    with contextlib.ExitStack() as stack:
+        if loc is not None:
+            pipe = stack.enter_context(Pipeline(graph, loc[2]))
+            localize = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run)
+        else:
+            localize = baseline.make_localizer(graph, calib, teach_run, repeat_run,
+                                               baseline.BaselineParams(features=features))
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
-    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(teach), graph.closed_loop)
+    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(graph.poses(teach_run)),
+                        graph.closed_loop)
+    summary["localizer"] = "network" if loc is not None else f"baseline ({features})"
     summary["vo"] = str(Path(vo_workdir).resolve())
-    summary["loc"] = str(Path(loc_workdir).resolve())
+    summary["loc"] = str(Path(loc_workdir).resolve()) if loc is not None else None
     summary["data_root"] = str(graph.root)
     summary["trajectories"] = write_trajectories(out, graph, teach_run, repeat_run, path)
     (out / "follow.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -240,28 +279,35 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     write_figures(out, path, summary)
     if progress:
         f, lo = summary["rmse_fused"], summary["rmse_loc"]
-        print(f"[follow] {summary['n']} keyframes; y RMSE fused {f['y_m']:.4f} m vs loc {lo['y_m']:.4f} m; "
-              f"θ fused {f['theta_deg']:.3f}° vs loc {lo['theta_deg']:.3f}°; wrote {out / 'follow.json'}", flush=True)
+        print(f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {f['y_m']:.4f} m vs loc "
+              f"{lo['y_m']:.4f} m; θ fused {f['theta_deg']:.3f}° vs loc {lo['theta_deg']:.3f}°; "
+              f"{summary['localization_failures']} without a localization; wrote {out / 'follow.json'}", flush=True)
     return {**summary, "out": str(out)}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.follow", description=__doc__)
     p.add_argument("--vo", required=True, metavar="WORKDIR", help="workdir of the trained VO network")
-    p.add_argument("--loc", required=True, metavar="WORKDIR", help="workdir of the trained localization network")
+    p.add_argument("--loc", default=None, metavar="WORKDIR", help="workdir of the trained localization network")
+    p.add_argument("--localizer", choices=("network", "baseline"), default="network",
+                   help="localize with the network (--loc) or the classical stereo-feature baseline")
+    p.add_argument("--features", choices=("sift", "orb"), default="sift", help="the baseline's features")
+    p.add_argument("--calibration", default=None, choices=sorted(baseline.CALIBRATIONS),
+                   help="the baseline's published rig calibration for real data without dataset.json")
     p.add_argument("--teach", type=int, default=None, metavar="RUN", help="run used as the teach experience")
     p.add_argument("--repeat", type=int, default=None, metavar="RUN", help="run followed live")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
     args = p.parse_args(argv)
     try:
-        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out)
+        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out,
+                     localizer=args.localizer, features=args.features, calibration=args.calibration)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "rmse_loc", "rmse_fused",
-                                          "teach_choice_differs_fraction", "teach_choice_offset_mean")},
-                     indent=2))
+    print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "localizer", "rmse_loc", "rmse_fused",
+                                          "localization_failures", "teach_choice_differs_fraction",
+                                          "teach_choice_offset_mean")}, indent=2))
     return 0
 
 

@@ -23,7 +23,7 @@ from . import geometry  # noqa: E402
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
 
-def _save(fig, path: Path | None) -> bytes:
+def save_png(fig, path: Path | None) -> bytes:
     """PNG bytes of a figure (also written to `path` when given); the figure is closed."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
@@ -67,7 +67,7 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
                         ax.text(j, i, f"{v:.2g}", ha="center", va="center", fontsize=6, color="w")
         fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
     fig.suptitle("RMSE per (repeat, teach) pair; diagonal: VO (colour scale set by the localization cells)")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def fig_error_cdf(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: Path | None = None,
@@ -87,7 +87,7 @@ def fig_error_cdf(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: Path |
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path | None = None) -> bytes:
@@ -112,7 +112,7 @@ def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle("Integrated VO trajectories (first keyframe's frame)")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str, path: Path | None = None,
@@ -132,7 +132,7 @@ def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
     fig.suptitle(title)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 # ----------------------------------------------------------------------------------------------- HTML
@@ -148,7 +148,7 @@ def _color(skill: float | None) -> str:
     return "rgb({:d},{:d},{:d})".format(*(int((2 * v + 255) / 3) for v in (r, g, b)))
 
 
-def _img(png: bytes, alt: str) -> str:
+def img_html(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
 
 
@@ -296,7 +296,8 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
 
 
 def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None,
-                 vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Path:
+                 vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                 extra_sections: list[tuple[str, str]] = ()) -> Path:
     """Write the evaluation figures and report.html into `out`; returns the report's path.
 
     `cell` = (repeat, teach) is the one plotted along its path (default: the suggested path-following pair).
@@ -311,14 +312,14 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
                                "truth (as the paper's Figs. 5-6).",
         "cell_path.png": "One cell, y and θ along the path: the target against the network's prediction.",
     }
-    fig_html = "".join(f"<p class=\"note\">{html.escape(captions[k])}</p>{_img(v, k)}" for k, v in figs.items())
+    fig_html = "".join(f"<p class=\"note\">{html.escape(captions[k])}</p>{img_html(v, k)}" for k, v in figs.items())
     n_total = sum(c["n"] for c in result["cells"])
     intro = (f"<p class=\"note\">Data: {html.escape(str(result.get('data_root', '')))}; "
              f"{len(result['runs'])} test runs, {n_total} pairs. Cells give the RMSE of x and y in metres and θ in "
              f"degrees; colour is the skill, RMSE divided by the RMSE of predicting the training labels' mean "
              f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE pooled over each "
              f"column's localization cells, for scale.</p>")
-    sections = [("", intro), ("RMSE table", table_html(result)), ("Figures", fig_html),
+    sections = [("", intro), ("RMSE table", table_html(result)), *extra_sections, ("Figures", fig_html),
                 ("Where the networks came from",
                  provenance_html(result.get("vo", {}), "VO network") +
                  provenance_html(result.get("loc", {}), "Localization network"))]

@@ -54,6 +54,13 @@ def read_config(workdir: Path | str) -> Config:
         raise ConfigError(f"{path}: not valid JSON ({e})") from None
 
 
+def check_task(cfg: Config, workdir: Path | str, task: str, flag: str) -> None:
+    """A workdir given as --vo must hold a VO network and one given as --loc a localization network."""
+    if cfg.train.task != task:
+        raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
+                          f"pass the {task} workdir to {flag}")
+
+
 def read_summary(workdir: Path | str) -> dict:
     """summary.json of a workdir, {} when training has not finished (or the file is unreadable)."""
     try:

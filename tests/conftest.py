@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import json
+
 import cv2
+import jax
 import numpy as np
 import pytest
 
-from deepmel_jax import geometry
+from deepmel_jax import checkpoints, geometry
+from deepmel_jax.config import Config
+from deepmel_jax.model import init_params, model_from_config
 from deepmel_jax.posegraph import image_path, write_run
 
 
@@ -65,3 +70,26 @@ def tiny_synth(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("synth") / "tiny"
     return synth.generate("tiny", out, seed=0, workers=1, progress=False)
+
+
+def random_workdir(path, task, seed, label_mean=None):
+    """A workdir in the format deepmel_jax.load reads, holding randomly initialised tiny parameters."""
+    cfg = Config()
+    cfg.name, cfg.train.task = "eval-test", task
+    cfg.model.conv_features, cfg.model.fc_features = [8, 8, 8, 8, 8], [16, 16]
+    cfg.data.image_width, cfg.data.image_height = 128, 96
+    cfg.sampling.loc_train_size, cfg.sampling.loc_val_size = 300, 50
+    cfg.eval.batch_size, cfg.eval.follow_window = 8, 2
+    cfg.pipeline.workers, cfg.pipeline.prefetch = 1, 1
+    model = model_from_config(cfg.model)
+    params = init_params(model, jax.random.key(seed), 96, 128)
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(cfg.to_json())
+    if label_mean is not None:
+        (path / "summary.json").write_text(json.dumps({"train_label_mean": label_mean}))
+    ck = checkpoints.Checkpoints(path)
+    try:
+        ck.save(ck.latest, 0, {"step": 0, "params": params}, {"config": cfg.to_dict()})
+    finally:
+        ck.close()
+    return path, cfg

@@ -17,9 +17,8 @@ import numpy as np
 import pytest
 
 from deepmel_jax import evaluate as ev
-from deepmel_jax import checkpoints, geometry, inference, metrics, report
-from deepmel_jax.config import Config
-from deepmel_jax.model import init_params, model_from_config
+from conftest import random_workdir
+from deepmel_jax import geometry, inference, metrics, report
 from deepmel_jax.pipeline import eval_indices, num_eval_batches
 
 
@@ -197,36 +196,13 @@ def _loop_dataset_with_meta(root):
     return root
 
 
-def _random_workdir(path, task, seed, label_mean=None):
-    """A workdir in the format deepmel_jax.load reads, holding randomly initialised tiny parameters."""
-    cfg = Config()
-    cfg.name, cfg.train.task = "eval-test", task
-    cfg.model.conv_features, cfg.model.fc_features = [8, 8, 8, 8, 8], [16, 16]
-    cfg.data.image_width, cfg.data.image_height = 128, 96
-    cfg.sampling.loc_train_size, cfg.sampling.loc_val_size = 300, 50
-    cfg.eval.batch_size, cfg.eval.follow_window = 8, 2
-    cfg.pipeline.workers, cfg.pipeline.prefetch = 1, 1
-    model = model_from_config(cfg.model)
-    params = init_params(model, jax.random.key(seed), 96, 128)
-    path.mkdir(parents=True)
-    (path / "config.json").write_text(cfg.to_json())
-    if label_mean is not None:
-        (path / "summary.json").write_text(json.dumps({"train_label_mean": label_mean}))
-    ck = checkpoints.Checkpoints(path)
-    try:
-        ck.save(ck.latest, 0, {"step": 0, "params": params}, {"config": cfg.to_dict()})
-    finally:
-        ck.close()
-    return path, cfg
-
-
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
     """evaluate() of two random tiny networks on the named loop dataset: (result, out folder, root, workdirs)."""
     base = tmp_path_factory.mktemp("evaluate")
     root = _loop_dataset_with_meta(base / "data")
-    vo, _ = _random_workdir(base / "vo", "vo", 1)  # its mean predictor is recomputed from its training table
-    loc, _ = _random_workdir(base / "loc", "loc", 2, label_mean={"x_m": 0.1, "y_m": -0.05, "theta_rad": 0.02})
+    vo, _ = random_workdir(base / "vo", "vo", 1)  # its mean predictor is recomputed from its training table
+    loc, _ = random_workdir(base / "loc", "loc", 2, label_mean={"x_m": 0.1, "y_m": -0.05, "theta_rad": 0.02})
     result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False)
     return result, base / "eval", root, (vo, loc)
 
