@@ -102,13 +102,8 @@ def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
             raise ConfigError(f"--calibration {name!r}: unknown; choose one of {', '.join(CALIBRATIONS)}")
         return CALIBRATIONS[name]
     path = Path(root) / "dataset.json"
-    if not path.is_file():
-        raise ConfigError(f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
-                          f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)")
-    try:
-        meta = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise DatasetError(f"{path}: not readable JSON ({e})") from None
+    meta = workdirs.read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
+                                    f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)", DatasetError)
     return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
 
 

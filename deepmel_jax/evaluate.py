@@ -255,13 +255,8 @@ def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
 def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     """A baseline output's rmse.json (python -m deepmel_jax.baseline --out DIR), checked to hold the same cells."""
     f = Path(path) / "rmse.json"
-    if not f.is_file():
-        raise ConfigError(f"--baseline {path}: no rmse.json there; write one with "
-                          f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`")
-    try:
-        base = json.loads(f.read_text())
-    except ValueError as e:
-        raise ConfigError(f"{f}: not valid JSON ({e})") from None
+    base = workdirs.read_json(f, f"--baseline {path}: no rmse.json there; write one with "
+                                 f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`")
     if [int(r) for r in base.get("runs", [])] != list(runs):
         raise ConfigError(f"{f}: the baseline was run on runs {base.get('runs')}, this evaluation on {list(runs)}; "
                           f"rerun the baseline with --runs {' '.join(map(str, runs))}")

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import sampling, synth
 from .config import Config, config_from_dict
-from .errors import ConfigError
+from .errors import ConfigError, DeepMELError
 from .posegraph import PoseGraph
 
 CONFIG_FILE = "config.json"
@@ -39,6 +39,16 @@ def load_graph(cfg: Config, root: str | Path | None = None) -> PoseGraph:
     """The pose graph of `root` (else the config's dataset), read as the config's data section asks."""
     return PoseGraph.from_dataset(data_root(cfg, root), check_images=cfg.data.check_images,
                                   drop_dangling=cfg.data.drop_dangling)
+
+
+def read_json(path: Path, if_missing: str, error: type[DeepMELError] = ConfigError):
+    """The JSON in `path`, or a one-line `error` naming the file: `if_missing` says what to do when it is absent."""
+    if not path.is_file():
+        raise error(if_missing)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise error(f"{path}: not readable JSON ({e})") from None
 
 
 def read_config(workdir: Path | str) -> Config:
