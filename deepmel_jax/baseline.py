@@ -103,7 +103,7 @@ def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
         return CALIBRATIONS[name]
     path = Path(root) / "dataset.json"
     meta = workdirs.read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
-                                    f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)", DatasetError)
+                                    f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)")
     return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
 
 
