@@ -18,6 +18,8 @@ from .errors import DatasetError
 
 Vertex = tuple[int, int]
 TEACH_RUN = 0
+MAX_ID = 2**31 - 1  # run and pose ids: the flat vertex table packs (run << 32 | pose), and image names are 6+ digits
+MAX_TRANSLATION_M = 1e6  # a keyframe edge longer than 1000 km is a corrupt value, not a robot's step
 
 
 def run_dir(root: Path | str, run: int) -> Path:
@@ -87,16 +89,22 @@ def write_run(
 # ----------------------------------------------------------------------------------------------- reader
 
 
+def _read_text(path: Path) -> str:
+    """A text file as str; a UTF-8 byte-order mark (some editors write one) is dropped; DatasetError if unreadable."""
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
+
+
 def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Parse one transform file into (ids [n,4] int64, T [n,4,4] float64, 1-based line [n]), validating rows.
 
     Raises DatasetError naming the file and 1-based line for: an empty file, a wrong column count,
-    a value that is not a number, NaN/inf, a rotation that is not orthonormal with det +1.
+    a value that is not a number, NaN/inf, an id that is not an integer in [0, MAX_ID], a translation
+    beyond MAX_TRANSLATION_M, a rotation that is not orthonormal with det +1.
     """
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
+    text = _read_text(path)
     lines = text.splitlines()
     vals = _fast_parse(text, len(lines))
     if vals is not None:
@@ -155,9 +163,16 @@ def _check_rows(path: Path, vals: np.ndarray, lineno: np.ndarray) -> tuple[np.nd
     ids_f = vals[:, :4]
     with np.errstate(invalid="ignore"):  # huge ids overflow the cast; the comparison below reports them
         ids = ids_f.astype(np.int64)
-    if np.any(ids != ids_f) or np.any(ids < 0):
-        i = int(np.flatnonzero(np.any((ids != ids_f) | (ids < 0), axis=1))[0])
-        raise DatasetError(f"{path}:{lineno[i]}: run and pose ids must be non-negative integers")
+    badid = np.any((ids != ids_f) | (ids < 0) | (ids > MAX_ID), axis=1)
+    if badid.any():
+        i = int(np.flatnonzero(badid)[0])
+        raise DatasetError(f"{path}:{lineno[i]}: run and pose ids must be integers from 0 to {MAX_ID}, found "
+                           f"{', '.join(f'{x:g}' for x in ids_f[i])}")
+    far = np.abs(vals[:, [7, 11, 15]]).max(axis=1) > MAX_TRANSLATION_M
+    if far.any():
+        i = int(np.flatnonzero(far)[0])
+        raise DatasetError(f"{path}:{lineno[i]}: translation {np.abs(vals[i, [7, 11, 15]]).max():.3g} m is beyond "
+                           f"{MAX_TRANSLATION_M:g} m (T03, T13, T23 are metres between nearby keyframes)")
     T = np.zeros((len(vals), 4, 4))
     T[:, :3, :] = vals[:, 4:16].reshape(-1, 3, 4)
     T[:, 3, 3] = 1.0
@@ -185,6 +200,87 @@ def _check_duplicates(path: Path, ids: np.ndarray, lineno: np.ndarray) -> None:
                            f"it already has an edge on line {lineno[order[dup[0]]]}")
 
 
+def _parse_timestamps(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """timestamps_images.txt -> (pose ids [n] int64, t_ns [n] int64, 1-based line [n]), sorted by pose id.
+
+    Each row is `pose_id, t_ns`, both plain non-negative integers (nanoseconds exceed float64's exact range, so
+    no float is accepted); a pose appears once and its time is later than the time of every smaller pose id.
+    """
+    text = _read_text(path)
+    poses, times, lines = [], [], []
+    for k, ln in enumerate(text.splitlines(), start=1):
+        if not ln.strip():
+            continue
+        fields = [f.strip() for f in ln.split(",")]
+        if len(fields) != 2:
+            raise DatasetError(f"{path}:{k}: expected 2 comma-separated values (pose_id, t_ns), found {len(fields)}")
+        for c, f in enumerate(fields):
+            if not (f.isascii() and f.isdigit()):
+                raise DatasetError(f"{path}:{k}: column {c + 1} must be a non-negative integer "
+                                   f"({'pose id' if c == 0 else 'time in ns'}), found {f!r}")
+        pose, t = int(fields[0]), int(fields[1])
+        if pose > MAX_ID or t >= 2**63:
+            raise DatasetError(f"{path}:{k}: {'pose id' if pose > MAX_ID else 'time'} {fields[pose <= MAX_ID]} "
+                               f"is out of range")
+        poses.append(pose)
+        times.append(t)
+        lines.append(k)
+    if not poses:
+        raise DatasetError(f"{path}: empty file (expected one row per keyframe: pose_id, t_ns)")
+    poses_a, times_a, lines_a = (np.array(x, dtype=np.int64) for x in (poses, times, lines))
+    order = np.argsort(poses_a, kind="stable")
+    poses_a, times_a, lines_a = poses_a[order], times_a[order], lines_a[order]
+    dup = np.flatnonzero(np.diff(poses_a) == 0)
+    if dup.size:
+        i = dup[0] + 1
+        raise DatasetError(f"{path}:{lines_a[i]}: pose {poses_a[i]} has a second timestamp (first on line "
+                           f"{lines_a[i - 1]}); keep one row per keyframe")
+    back = np.flatnonzero(np.diff(times_a) <= 0)
+    if back.size:
+        i = back[0] + 1
+        raise DatasetError(f"{path}:{lines_a[i]}: time {times_a[i]} ns of pose {poses_a[i]} is not after "
+                           f"{times_a[i - 1]} ns of pose {poses_a[i - 1]} (line {lines_a[i - 1]}); timestamps "
+                           f"must increase with the pose id")
+    return poses_a, times_a, lines_a
+
+
+def _run_timestamps(d: Path, run: int, poses: np.ndarray, dropped: np.ndarray | None) -> np.ndarray | None:
+    """t_ns [n] of a run's vertices `poses` from its timestamps_images.txt (None if the run has none).
+
+    Every vertex needs exactly one row; a row for a pose that is no vertex is an error, except for vertices
+    dropped with their dangling spatial edges (drop_dangling).
+    """
+    path = d / "timestamps_images.txt"
+    if not path.is_file():
+        return None
+    tp, tt, tl = _parse_timestamps(path)
+    extra = ~np.isin(tp, poses)
+    if dropped is not None:
+        extra &= ~np.isin(tp, dropped)
+    if extra.any():
+        i = int(np.flatnonzero(extra)[0])
+        raise DatasetError(f"{path}:{tl[i]}: pose {tp[i]} is not a vertex of run {run} ({int(extra.sum())} such "
+                           f"row(s)); the run's transform files have poses {poses[0]}..{poses[-1]} ({len(poses)})")
+    missing = ~np.isin(poses, tp)
+    if missing.any():
+        raise DatasetError(f"{path}: vertex ({run}, {int(poses[np.flatnonzero(missing)[0]])}) has no timestamp "
+                           f"({int(missing.sum())} of {len(poses)} vertices have none); one row per keyframe")
+    return tt[np.searchsorted(tp, poses)]
+
+
+def _check_meta(path: Path, meta) -> dict:
+    """dataset.json must be an object; its "runs", when present, a list of objects with an integer "run"."""
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: expected a JSON object at the top level, found {type(meta).__name__}")
+    runs = meta.get("runs", [])
+    if not isinstance(runs, list):
+        raise DatasetError(f"{path}: \"runs\" must be a list of per-run objects, found {type(runs).__name__}")
+    for i, r in enumerate(runs):
+        if not isinstance(r, dict) or not isinstance(r.get("run"), int) or isinstance(r.get("run"), bool):
+            raise DatasetError(f"{path}: \"runs\"[{i}] must be an object with an integer \"run\", found {r!r:.80}")
+    return meta
+
+
 def _png_size(path: Path) -> tuple[int, int] | None:
     """(width, height) from a PNG header without decoding; None if not a PNG."""
     try:
@@ -206,6 +302,7 @@ class RunData:
     teach_pose: np.ndarray  # [n] int64: the teach keyframe each vertex localized to
     T_teach_this: np.ndarray  # [n,4,4] spatial edge T_{(0,j),(run,k)}
     temporal: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # (src pose, dst pose, T_dst_src) if on disk
+    t_ns: np.ndarray | None = None  # [n] int64 image time of each vertex (timestamps_images.txt), if on disk
 
     def index(self, pose) -> np.ndarray:
         pose = np.asarray(pose)
@@ -283,7 +380,7 @@ class PoseGraph:
 
     def run_name(self, run: int) -> str:
         for r in self.meta.get("runs", []):
-            if r.get("run") == run and r.get("name"):
+            if isinstance(r, dict) and r.get("run") == run and r.get("name"):
                 return str(r["name"])
         return "Teach" if run == TEACH_RUN else f"run {run}"
 
@@ -393,9 +490,10 @@ class PoseGraph:
         meta_path = root / "dataset.json"
         if meta_path.is_file():
             try:
-                meta = json.loads(meta_path.read_text())
-            except (OSError, ValueError) as e:
+                meta = json.loads(_read_text(meta_path))
+            except (ValueError, RecursionError) as e:
                 raise DatasetError(f"{meta_path}: not valid JSON ({e})") from None
+            meta = _check_meta(meta_path, meta)
 
         # teach chain
         tpath = teach_dir / "transforms_temporal.txt"
@@ -429,16 +527,21 @@ class PoseGraph:
         runs: dict[int, RunData] = {
             TEACH_RUN: RunData(TEACH_RUN, teach_poses, teach_poses.copy(),
                                np.broadcast_to(np.eye(4), (n_teach, 4, 4)).copy(),
-                               (src.copy(), dst.copy(), T.copy()))
+                               (src.copy(), dst.copy(), T.copy()),
+                               _run_timestamps(teach_dir, TEACH_RUN, teach_poses, None))
         }
 
         # repeat runs
         for d in sorted(root.glob("run_*")):
             if not d.is_dir() or d == teach_dir:
                 continue
-            try:
-                r = int(d.name[4:])
-            except ValueError:
+            digits = d.name[4:]
+            if not (digits.isascii() and digits.isdigit()):
+                continue
+            r = int(digits)
+            if d.name != run_dir(root, r).name:  # e.g. run_0 or run_0000001: not a run folder of the layout
+                warnings.warn(f"{d}: ignored; run folders are named run_ and 6 digits ({run_dir(root, r).name})",
+                              stacklevel=2)
                 continue
             spath = d / "transforms_spatial.txt"
             if not spath.is_file():
@@ -486,7 +589,8 @@ class PoseGraph:
                                        f"({tids[i, 2]},{tids[i, 3]}) joins vertices that are not run {r}'s keyframes")
                 o = np.argsort(tids[:, 1])
                 temporal = (tids[o, 1], tids[o, 3], tT[o])
-            runs[r] = RunData(r, ids[:, 1].copy(), ids[:, 3].copy(), T, temporal)
+            runs[r] = RunData(r, ids[:, 1].copy(), ids[:, 3].copy(), T, temporal,
+                              _run_timestamps(d, r, ids[:, 1], dropped))
 
         image_size = _check_images(root, runs) if check_images else None
         return cls(root, runs, teach_T, closed, meta=meta, image_size=image_size)
