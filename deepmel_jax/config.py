@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -33,6 +34,9 @@ class DataConfig:
     image_height: int = 96
     check_images: bool = True
     drop_dangling: bool = False  # drop spatial edges to missing teach vertices (as the public tools do)
+    # a corrupt, truncated or missing image drops its sample from the batch (mask False) and is counted in
+    # Pipeline.bad_images, instead of stopping the run with a DatasetError naming the vertex and file
+    skip_bad_images: bool = False
 
 
 @dataclass
@@ -140,6 +144,8 @@ def _coerce(value, tp, where: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):  # TOML has nan and inf; no setting of ours means them
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -181,9 +187,11 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     key, raw = text.split("=", 1)
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
+        doc = tomllib.loads(f"v = {raw}")
+    except (tomllib.TOMLDecodeError, RecursionError):
+        doc = {}
+    # "1\nname = 2" parses as two keys: that is one odd string, not a value plus a second, silent setting
+    value = doc["v"] if len(doc) == 1 else raw
     return key.strip().split("."), value
 
 
@@ -191,11 +199,16 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
     """Read a TOML config into a Config, then apply `section.key=value` overrides in order."""
     path = resolve_config_path(name_or_path)
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
+        raw = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e})") from None
     cfg = Config()
-    _apply(cfg, raw, "")
+    try:
+        _apply(cfg, raw, "")
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
     if "name" not in raw:
         cfg.name = path.stem
     for text in overrides:
@@ -203,7 +216,10 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
         nested: dict = value  # type: ignore[assignment]
         for k in reversed(keys):
             nested = {k: nested}
-        _apply(cfg, nested, "")
+        try:
+            _apply(cfg, nested, "")
+        except ConfigError as e:
+            raise ConfigError(f"--set {text!r}: {e}") from None
     return cfg
 
 
