@@ -7,6 +7,7 @@ decodes and stacks images; it must not sample pairs (sampling.py), touch JAX, or
 from __future__ import annotations
 
 import collections
+import dataclasses
 import functools
 import itertools
 import threading
@@ -169,6 +170,19 @@ class ImageCache:
 # ----------------------------------------------------------------------------------------------- batches
 
 
+@dataclasses.dataclass(frozen=True)
+class BadImage:
+    """An image that could not be read: its vertex (run, pose), side, file and the DatasetError's message."""
+
+    vertex: tuple[int, int]
+    side: str
+    path: str
+    error: str
+
+    def to_json(self) -> dict:
+        return {"vertex": list(self.vertex), "side": self.side, "path": self.path, "error": self.error}
+
+
 def _check_table(table: np.ndarray) -> None:
     names = getattr(getattr(table, "dtype", None), "names", None) or ()
     missing = [f for f in sampling.PAIR_DTYPE.names if f not in names]
@@ -208,12 +222,15 @@ def _draw_augmentations(augment, seed: int, step: int, batch: int):
 
 
 def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=None, seed: int = 0, step: int = 0,
-               executor: Executor | None = None) -> dict[str, np.ndarray]:
+               executor: Executor | None = None, bad_images: list | None = None) -> dict[str, np.ndarray]:
     """{"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B]} for table rows `idx`.
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
     AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse) and jitter each image;
     both are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
+    An unreadable image raises DatasetError naming the vertex and file; when `bad_images` is a list, its sample
+    is masked out instead (images zero, mask False: the batch keeps its shape and depends only on the files)
+    and a BadImage is appended to the list, in batch order.
     """
     _check_table(table)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
@@ -231,10 +248,20 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     src, tgt = (v.tolist() for v in sampling.vertices(rows))
     images = np.empty((B, cache.height, cache.width, 12), dtype=np.uint8)
 
+    failed: dict[int, BadImage] = {}
+
     def fill(b: int) -> None:
         first, second = (tgt[b], src[b]) if swap[b] else (src[b], tgt[b])
-        four = [cache.get(v, side) for v, side in ((first, "left"), (first, "right"), (second, "left"),
-                                                    (second, "right"))]
+        four = []
+        for v, side in ((first, "left"), (first, "right"), (second, "left"), (second, "right")):
+            try:
+                four.append(cache.get(v, side))
+            except DatasetError as e:
+                if bad_images is None:
+                    raise
+                failed[b] = BadImage((int(v[0]), int(v[1])), side, str(cache.graph.image_path(v, side)), str(e))
+                images[b] = 0
+                return
         if luts is not None:
             four = [cv2.LUT(img, luts[b, k]) for k, img in enumerate(four)]
         # one pass writing all 12 channels in place: ~5x faster than four strided numpy slice copies
@@ -246,6 +273,9 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     else:
         for f in [executor.submit(fill, b) for b in range(B)]:
             f.result()
+    for b in sorted(failed):
+        mask[b] = False
+        bad_images.append(failed[b])
     return {"images": images, "labels": labels.astype(np.float32), "mask": mask}
 
 
@@ -257,6 +287,11 @@ class Pipeline:
 
     Sizes come from the full Config: data.image_width/height, train.batch_size and train.seed (training),
     eval.batch_size (evaluation), pipeline.cache_mb/workers/prefetch, augment (training only).
+
+    An unreadable image stops the consumer with a DatasetError naming the vertex and file (raised in the
+    prefetch thread, re-raised by the iterator). With data.skip_bad_images its sample is masked out instead;
+    `bad_images` then lists each bad image once (BadImage, in the order the consumer met them) and
+    `skipped_samples` counts the samples dropped, both updated as batches are handed out, not as prefetched.
     """
 
     def __init__(self, graph, cfg):
@@ -274,6 +309,10 @@ class Pipeline:
         self.seed = cfg.train.seed
         self.augment = cfg.augment if (cfg.augment.swap or cfg.augment.photometric) else None
         self.prefetch = p.prefetch
+        self.skip_bad_images = bool(cfg.data.skip_bad_images)
+        self.bad_images: list[BadImage] = []
+        self.skipped_samples = 0
+        self._bad_seen: set[tuple[tuple[int, int], str]] = set()
         self.cache = ImageCache(graph, cfg.data.image_width, cfg.data.image_height, p.cache_mb * 2**20)
         self._decode_pool = ThreadPoolExecutor(p.workers, thread_name_prefix="deepmel-decode")
         # one assembler thread: batches come out in order, each using every decode thread
@@ -281,9 +320,22 @@ class Pipeline:
 
     def train_batch(self, table: np.ndarray, step: int) -> dict[str, np.ndarray]:
         """Training batch `step` (augmented per cfg.augment): the same arrays whenever it is asked for."""
+        batch, bad = self._train_batch(table, step)
+        self._count_bad(bad)
+        return batch
+
+    def _train_batch(self, table: np.ndarray, step: int) -> tuple[dict[str, np.ndarray], list[BadImage] | None]:
         idx = train_indices(len(table), self.batch_size, self.seed, step)
+        bad = [] if self.skip_bad_images else None
         return load_batch(self.cache, table, idx, augment=self.augment, seed=self.seed, step=step,
-                          executor=self._decode_pool)
+                          executor=self._decode_pool, bad_images=bad), bad
+
+    def _count_bad(self, bad: list[BadImage] | None) -> None:
+        for b in bad or ():
+            self.skipped_samples += 1
+            if (b.vertex, b.side) not in self._bad_seen:
+                self._bad_seen.add((b.vertex, b.side))
+                self.bad_images.append(b)
 
     def train_batches(self, table: np.ndarray, start_step: int, num_steps: int | None) -> Iterator[tuple[int, dict]]:
         """(step, batch) for steps start_step .. start_step + num_steps - 1 (forever if None), prefetched."""
@@ -291,7 +343,7 @@ class Pipeline:
         train_indices(len(table), self.batch_size, self.seed, start_step)  # fail now, not in a worker
         end = None if num_steps is None else start_step + num_steps
         steps = iter(range(start_step, end)) if end is not None else itertools.count(start_step)
-        return self._prefetched(((s, (self.train_batch, table, s)) for s in steps))
+        return self._prefetched(((s, (self._train_batch, table, s)) for s in steps))
 
     def eval_batches(self, table: np.ndarray, max_samples: int = 0,
                      batch_size: int | None = None) -> Iterator[dict[str, np.ndarray]]:
@@ -307,12 +359,14 @@ class Pipeline:
 
         def job(i):
             idx, mask = eval_indices(n, bs, i)
-            return load_batch(self.cache, table, idx, mask, executor=self._decode_pool)
+            bad = [] if self.skip_bad_images else None
+            return load_batch(self.cache, table, idx, mask, executor=self._decode_pool, bad_images=bad), bad
 
         jobs = ((i, (job, i)) for i in range(num_eval_batches(n, bs)))
         return (batch for _, batch in self._prefetched(jobs))
 
     def _prefetched(self, jobs: Iterator[tuple[int, tuple[Callable, ...]]]) -> Iterator[tuple[int, dict]]:
+        """Run jobs (each returning (batch, bad images)) ahead on the batch thread; yield (key, batch) in order."""
         pending: collections.deque[tuple[int, Future]] = collections.deque()
         try:
             while True:
@@ -325,7 +379,9 @@ class Pipeline:
                 if not pending:
                     return
                 key, fut = pending.popleft()
-                yield key, fut.result()
+                batch, bad = fut.result()
+                self._count_bad(bad)
+                yield key, batch
         finally:
             for _, fut in pending:
                 fut.cancel()
