@@ -1,7 +1,9 @@
 """Write a preset of the synthetic world to disk in the UTIAS VT&R layout, safely and in parallel.
 
 Generation fills a hidden temporary folder next to the target and renames it at the end, so an interrupted run
-never leaves a half dataset that loads; rerunning finishes the job. Rendering itself lives in render.py.
+never leaves a half dataset that loads; rerunning finishes the job. An flock on a hidden lock file (released by
+the kernel when its holder dies) makes a second generator of the same folder wait and reuse the first one's
+result; render workers die with their parent. Rendering itself lives in render.py.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import json
 import multiprocessing
 import os
 import shutil
+import signal
 import sys
 from pathlib import Path
 
@@ -101,7 +104,21 @@ def _is_complete(out: Path, preset: Preset, seed: int) -> bool:
 _WORKER: dict = {}
 
 
-def _pool_init(preset: Preset, seed: int) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this worker when its parent dies (Linux), so a generator killed mid-write leaves no
+    orphan still writing into the folder that the next generator resumes."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: an orphan finishes its chunk at most; its images are rewritten identically
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _pool_init(preset: Preset, seed: int, parent_pid: int) -> None:
+    _die_with_parent(parent_pid)
     cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would only contend
     _init_worker(preset, seed)
 
@@ -155,25 +172,56 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
     out = Path(out)
     if _is_complete(out, preset, seed):
         return out
-    if out.exists():
-        raise DatasetError(f"{out}: exists but is not a finished '{preset.name}' seed {seed} dataset of synth "
-                           f"version {GENERATOR_VERSION}; remove it or choose another --out")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise DatasetError(f"{out.parent}: cannot create the output folder ({e})") from None
-    lock_path = out.parent / f".{out.name}.lock"
-    with open(lock_path, "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # another process generating the same folder: wait for it
+    with _exclusive(out.parent / f".{out.name}.lock"):  # another process generating the same folder: wait
+        # checked under the lock: a generator that just finished renamed its complete folder into place
         if _is_complete(out, preset, seed):
             return out
+        if out.exists():
+            raise DatasetError(f"{out}: exists but is not a finished '{preset.name}' seed {seed} dataset of synth "
+                               f"version {GENERATOR_VERSION}; remove it or choose another --out")
         try:
             _generate_locked(preset, out, seed, workers, progress)
         except OSError as e:  # a full disk, a read-only folder: the partial folder stays for a rerun
             raise DatasetError(f"{out}: cannot write the dataset ({e.__class__.__name__}: {e}); "
                                f"fix it and rerun to finish") from None
-    lock_path.unlink(missing_ok=True)
     return out
+
+
+@contextlib.contextmanager
+def _exclusive(lock_path: Path):
+    """Hold an exclusive flock on `lock_path`, waiting for any other holder; the file is removed on release.
+
+    The kernel drops the lock when its holder dies, however it dies. Removing the file while still holding it
+    is safe because a waiter that then gets the lock checks that the path still names the file it locked, and
+    starts over on a fresh file when it does not.
+    """
+    while True:
+        try:
+            fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise DatasetError(f"{lock_path}: cannot create the generator's lock file ({e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            try:
+                current = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                current = False
+        except BaseException:
+            os.close(fd)
+            raise
+        if current:
+            break
+        os.close(fd)  # the previous holder removed this file on release: lock the new one
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock_path.unlink()
+        os.close(fd)
 
 
 @contextlib.contextmanager
@@ -198,6 +246,9 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
     tmp = out.parent / f".{out.name}.partial"
     state = {"preset": preset.name, "seed": seed, "generator_version": GENERATOR_VERSION,
              "preset_fingerprint": fingerprint(preset)}
+    if _is_complete(tmp, preset, seed):  # dataset.json is written last: killed while tidying up or renaming
+        _finish(tmp, out)
+        return
     if tmp.exists():
         try:
             same = json.loads((tmp / _STATE).read_text()) == state
@@ -230,14 +281,19 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
         else:
             ctx = multiprocessing.get_context("spawn")
             with _without_main_module():
-                pool = ctx.Pool(n_workers, initializer=_pool_init, initargs=(preset, seed))
+                pool = ctx.Pool(n_workers, initializer=_pool_init, initargs=(preset, seed, os.getpid()))
             with pool:
                 for n in pool.imap_unordered(_render_task, tasks):
                     bar.update(n)
     meta = metadata(preset, seed, kfs, path.length)
     (tmp / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
-    shutil.rmtree(tmp / _DONE)
-    (tmp / _STATE).unlink()
+    _finish(tmp, out)
+
+
+def _finish(tmp: Path, out: Path) -> None:
+    """Remove the resume bookkeeping from a complete temporary folder and rename it into place (atomic)."""
+    shutil.rmtree(tmp / _DONE, ignore_errors=True)
+    (tmp / _STATE).unlink(missing_ok=True)
     os.rename(tmp, out)
 
 
