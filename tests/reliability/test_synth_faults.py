@@ -80,14 +80,8 @@ def alive(pid: int) -> bool:
         return False
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The tiny preset generated undisturbed, in this process."""
-    return synth.generate("tiny", tmp_path_factory.mktemp("ref") / "tiny", seed=0, workers=1, progress=False)
-
-
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc to find the render workers")
-def test_generator_killed_mid_write_then_ensure_dataset_finishes_it(tmp_path, reference):
+def test_generator_killed_mid_write_then_ensure_dataset_finishes_it(tmp_path, tiny_synth):
     cache = tmp_path / "cache"
     out = synth.cached_path("tiny", 0, DataConfig(cache_dir=str(cache)))
     partial = out.parent / f".{out.name}.partial"
@@ -110,10 +104,10 @@ def test_generator_killed_mid_write_then_ensure_dataset_finishes_it(tmp_path, re
         time.sleep(0.05)
     assert not any(alive(w) for w in workers)
     assert synth.ensure_dataset(DataConfig(preset="tiny", cache_dir=str(cache))) == out
-    assert_one_complete_dataset(out, reference)
+    assert_one_complete_dataset(out, tiny_synth)
 
 
-def test_two_generators_on_one_cache_folder_give_one_dataset(tmp_path, reference):
+def test_two_generators_on_one_cache_folder_give_one_dataset(tmp_path, tiny_synth):
     cache = tmp_path / "cache"
     procs = [start_generator(cache) for _ in range(2)]
     results = []
@@ -124,18 +118,18 @@ def test_two_generators_on_one_cache_folder_give_one_dataset(tmp_path, reference
     out = Path(results[0]["path"])
     assert results[1]["path"] == str(out) == str(synth.cached_path("tiny", 0, DataConfig(cache_dir=str(cache))))
     assert sum(r["rendered"] for r in results) == 1  # the second waited on the lock and reused the first's
-    assert_one_complete_dataset(out, reference)
+    assert_one_complete_dataset(out, tiny_synth)
 
 
-def test_killed_between_the_last_write_and_the_rename(tmp_path, reference, monkeypatch):
+def test_killed_between_the_last_write_and_the_rename(tmp_path, tiny_synth, monkeypatch):
     """Everything written, the rename not done: the rerun only renames (renders nothing)."""
     out = tmp_path / "tiny"
     partial = tmp_path / ".tiny.partial"
-    shutil.copytree(reference, partial)
+    shutil.copytree(tiny_synth, partial)
     (partial / ".chunks").mkdir()
     monkeypatch.setattr(dataset, "_render_task", lambda task: pytest.fail("rendered again"))
     assert synth.generate("tiny", out, seed=0, workers=1, progress=False) == out
-    assert_one_complete_dataset(out, reference)
+    assert_one_complete_dataset(out, tiny_synth)
 
 
 def test_a_waiter_on_a_removed_lock_file_does_not_run_beside_the_new_holder(tmp_path, monkeypatch):
