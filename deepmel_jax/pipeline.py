@@ -274,8 +274,9 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
         for f in [executor.submit(fill, b) for b in range(B)]:
             f.result()
     for b in sorted(failed):
-        mask[b] = False
-        bad_images.append(failed[b])
+        if mask[b]:  # a padding row (already masked) is no sample lost
+            mask[b] = False
+            bad_images.append(failed[b])
     return {"images": images, "labels": labels.astype(np.float32), "mask": mask}
 
 

@@ -191,3 +191,17 @@ def test_counts_follow_the_consumer_not_the_prefetch(data):
         next(it)
         assert pipe.skipped_samples >= 1 and len(pipe.bad_images) == 1
         it.close()
+
+
+def test_a_bad_image_in_evaluation_padding_is_not_counted(data):
+    """The last evaluation batch is padded with copies of row 0 (mask False): losing one loses no sample."""
+    graph, table = data
+    n = (len(table) - 1) // 4 * 4 + 1  # one real row in the last batch, three padding rows
+    sub = table[:n]
+    v = tuple(int(x) for x in vertices(sub[:1])[0][0])  # row 0's repeat vertex: in no other row
+    assert len(rows_touching(sub, v)) == 1 and n % 4 == 1
+    damage(graph, v, "left", "empty")
+    with Pipeline(graph, make_cfg(skip=True)) as pipe:
+        batches = list(pipe.eval_batches(sub))
+        assert pipe.skipped_samples == 1 and len(pipe.bad_images) == 1  # row 0 itself, once
+    assert sum(int(b["mask"].sum()) for b in batches) == n - 1
