@@ -47,6 +47,11 @@ def report_fuzz_cases(request):
 
 SOAK_FACTOR = 25  # the soak variant of a property tries this many times the CI number of cases
 
+
+def fuzz_settings(n: int, soak: bool) -> settings:
+    """n cases, derandomized, for CI; SOAK_FACTOR * n random ones for the soak variant."""
+    return settings(max_examples=n * SOAK_FACTOR if soak else n, derandomize=not soak)
+
 # values that replace one field: other types, non-finite and huge numbers, negative, fractional, empty
 ODD_VALUES = ["nan", "NaN", "inf", "-inf", "1e308", "-1e308", "1e309", "-1", "-0", "1.5", "0.5", "2147483648",
               "4294967296", "9223372036854775807", "1e19", "", " ", "abc", "0x10", "1_0", "true", "None", "1e-320",

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from conftest import make_loop_world, write_world
@@ -25,7 +25,7 @@ from deepmel_jax.config import CONFIG_DIR, Config, DataConfig, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
 from deepmel_jax.pipeline import ImageCache
 from deepmel_jax.posegraph import PoseGraph, image_path, run_dir
-from reliability_helpers import (FUZZ_CASES, SOAK_FACTOR, mutate_binary_file, mutate_text_file, no_hang, one_line,
+from reliability_helpers import (FUZZ_CASES, fuzz_settings, mutate_binary_file, mutate_text_file, no_hang, one_line,
                                  report_fuzz_cases)  # noqa: F401 (an autouse fixture)
 
 N_TEACH = 12
@@ -104,7 +104,7 @@ def _read_mutated(root, path, raw: bytes, check_images: bool = False):
 def _posegraph_property(n: int, soak: bool = False):
     kinds = sorted(_file_kinds(Path(".")))
 
-    @settings(max_examples=n * (SOAK_FACTOR if soak else 1))
+    @fuzz_settings(n, soak)
     @given(kind=st.sampled_from(kinds), data=st.data())
     def prop(loop_root, kind, data):
         path = _file_kinds(loop_root)[kind]
@@ -128,7 +128,7 @@ json_values = st.recursive(
 def _json_structure_property(n: int, soak: bool = False):
     """dataset.json that is valid JSON of the wrong shape: any subtree replaced by any JSON value."""
 
-    @settings(max_examples=n * (SOAK_FACTOR if soak else 1))
+    @fuzz_settings(n, soak)
     @given(data=st.data(), value=json_values)
     def prop(loop_root, data, value):
         path = loop_root / "dataset.json"
@@ -194,7 +194,7 @@ def test_harmless_variants_give_the_same_graph(loop_root, loop_graph, damage):
 
 
 def _image_property(n: int, soak: bool = False):
-    @settings(max_examples=n * (SOAK_FACTOR if soak else 1))
+    @fuzz_settings(n, soak)
     @given(data=st.data())
     def prop(loop_root, loop_graph, data):
         v = (1, 3)
@@ -254,7 +254,7 @@ CONFIG_FILES = sorted(p.name for p in CONFIG_DIR.glob("*.toml"))
 
 
 def _config_property(n: int, soak: bool = False):
-    @settings(max_examples=n * (SOAK_FACTOR if soak else 1))
+    @fuzz_settings(n, soak)
     @given(name=st.sampled_from(CONFIG_FILES), data=st.data())
     def prop(tmp_path_factory, name, data):
         raw, _ = mutate_text_file(data, (CONFIG_DIR / name).read_bytes())
@@ -294,7 +294,7 @@ def _override_property(n: int, soak: bool = False):
                     st.text(max_size=12), st.sampled_from(["data", "data.", ".data", "data..path", "a.b.c", ""]))
     value = st.one_of(st.sampled_from(VALUES), st.text(max_size=12))
 
-    @settings(max_examples=n * (SOAK_FACTOR if soak else 1))
+    @fuzz_settings(n, soak)
     @given(key=key, value=value, eq=st.sampled_from(["=", " = ", "", "=="]))
     def prop(key, value, eq):
         FUZZ_CASES["--set override"] += 1
