@@ -3,8 +3,12 @@ fields, and every array of every checkpoint (parameters, optimizer state, step, 
 
 The runs are fresh processes (as a user reruns a config) calling train.train_and_evaluate(cfg, workdir), and
 they differ in what must not matter: decode threads (pipeline.workers 1 vs 2) and prefetch depth (0 vs 4).
-Both use this process's XLA_FLAGS: XLA flags choose kernels (oneDNN or XNNPACK), and other kernels sum in
-another order, so a run is reproducible with the same flags, software and CPU, not across them.
+
+What does change the last bits of the losses (measured on the tiny config, 4 steps): XLA_FLAGS (the CLI sets
+xla.FAST_CPU_FLAGS, oneDNN kernels; a library call keeps XLA's defaults, so `python -m deepmel_jax.train` and
+train_and_evaluate from Python differ from step 2), and the number of CPU cores the process may use (taskset -c 0
+differs from step 1, with or without XNNPACK). --xla_cpu_multi_thread_eigen=false changes nothing. So a run is
+bit-reproducible with the same flags, software, CPU and core count; both runs here share this process's.
 """
 
 from __future__ import annotations
