@@ -6,6 +6,7 @@ Pipeline.bad_images / Pipeline.skipped_samples count what was dropped."""
 from __future__ import annotations
 
 import queue
+import re
 import shutil
 import threading
 
@@ -13,11 +14,13 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax.config import Config
+from deepmel_jax import train
+from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import DatasetError
 from deepmel_jax.pipeline import Pipeline, train_indices
 from deepmel_jax.posegraph import PoseGraph
 from deepmel_jax.sampling import compound_pairs, vertices
+from reliability_helpers import no_hang
 
 W, H = 32, 24
 CONSUMER_TIMEOUT_S = 60  # far above the milliseconds a batch takes here: only a hang gets near it
@@ -205,3 +208,18 @@ def test_a_bad_image_in_evaluation_padding_is_not_counted(data):
         batches = list(pipe.eval_batches(sub))
         assert pipe.skipped_samples == 1 and len(pipe.bad_images) == 1  # row 0 itself, once
     assert sum(int(b["mask"].sum()) for b in batches) == n - 1
+
+
+def test_training_stops_on_truncated_images_naming_the_vertex_and_file(tiny_synth, tmp_path):
+    """train_and_evaluate itself: the error of the prefetch thread ends the run as our one line, no hang."""
+    root = tmp_path / "tiny"
+    shutil.copytree(tiny_synth, root)
+    for p in (root / "run_000001" / "images" / "left").glob("*.png"):  # run 1 is the tiny preset's train run
+        p.write_bytes(p.read_bytes()[:200])
+    cfg = load_config("tiny", [f"data.path={root}", "sampling.loc_train_size=64", "sampling.loc_val_size=16",
+                               "train.max_steps=2"])
+    with no_hang(CONSUMER_TIMEOUT_S), pytest.raises(DatasetError) as e:
+        train.train_and_evaluate(cfg, tmp_path / "work")
+    msg = str(e.value)
+    assert re.search(r"run_000001/images/left/\d{6}\.png: not a readable PNG \(vertex \(1, \d+\) left image", msg)
+    assert "\n" not in msg
