@@ -7,6 +7,7 @@ This module does no learning and no image decoding beyond size checks.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -146,7 +147,9 @@ def _fast_parse(text: str, n_lines: int) -> np.ndarray | None:
     if n_lines == 0:
         return None
     try:
-        vals = np.loadtxt(io.StringIO(text), delimiter=",", comments=None, ndmin=2, dtype=np.float64)
+        with warnings.catch_warnings():  # "input contained no data" for a file of blank lines: the slow path says it
+            warnings.simplefilter("ignore")
+            vals = np.loadtxt(io.StringIO(text), delimiter=",", comments=None, ndmin=2, dtype=np.float64)
     except ValueError:
         return None
     if len(vals) != n_lines or vals.shape[1] not in (16, 20):
@@ -182,8 +185,9 @@ def _check_rows(path: Path, vals: np.ndarray, lineno: np.ndarray) -> tuple[np.nd
         if badb.any():
             i = int(np.flatnonzero(badb)[0])
             raise DatasetError(f"{path}:{lineno[i]}: the matrix's bottom row must be 0,0,0,1")
-    err = geometry.rotation_error(T[:, :3, :3])
-    badr = err > 1e-4
+    with np.errstate(over="ignore", invalid="ignore"):  # entries like 1e308 overflow; they fail the check below
+        err = geometry.rotation_error(T[:, :3, :3])
+    badr = ~(err <= 1e-4)  # NaN (from overflowing entries) fails too
     if badr.any():
         i = int(np.flatnonzero(badr)[0])
         raise DatasetError(f"{path}:{lineno[i]}: rotation is not orthonormal with det +1 (error {err[i]:.3g})")
@@ -478,7 +482,6 @@ class PoseGraph:
     def from_dataset(cls, root: Path | str, check_images: bool = True, drop_dangling: bool = False) -> "PoseGraph":
         """Read and validate a dataset root in the UTIAS VT&R layout (see DATA_FORMAT.md)."""
         import json
-        import warnings
 
         root = Path(root)
         if not root.is_dir():

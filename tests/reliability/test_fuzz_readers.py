@@ -12,6 +12,7 @@ import dataclasses
 import json
 import math
 import typing
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +87,8 @@ def _read_mutated(root, path, raw: bytes, check_images: bool = False):
     orig = path.read_bytes()
     path.write_bytes(raw)
     try:
-        with no_hang():
+        with no_hang(), warnings.catch_warnings():
+            warnings.simplefilter("error")  # a bare numpy warning is not our one-line message either
             g = PoseGraph.from_dataset(root, check_images=check_images)
             check_graph(g)
             return g

@@ -55,6 +55,9 @@ CASES = {
     "pose id beyond 2^31": (1, "transforms_spatial.txt", lambda r: r[:2] + [_set(r[2], 1, str(2**32 + 2))] + r[3:],
                             3, "ids must be integers"),
     "negative pose id": (1, "transforms_spatial.txt", lambda r: [_set(r[0], 1, "-1")] + r[1:], 1, "ids"),
+    "rotation 1e308": (2, "transforms_temporal.txt", lambda r: [_set(_set(r[0], 4, "1e308"), 9, "1e308")] + r[1:],
+                       1, "rotation is not orthonormal"),
+    "blank line only": (0, "transforms_temporal.txt", lambda r: [""], None, "empty file"),
     "fractional id": (1, "transforms_spatial.txt", lambda r: [_set(r[0], 3, "2.5")] + r[1:], 1, "ids"),
     "ts float time": (1, TS, lambda r: [_set(r[0], 1, "1.5e9")] + r[1:], 1, "integer"),
     "ts negative pose": (1, TS, lambda r: [_set(r[0], 0, "-1")] + r[1:], 1, "non-negative integer"),
@@ -75,7 +78,8 @@ def test_damage_is_reported_with_file_and_line(root, case):
     run, name, edit, line, words = CASES[case]
     path = run_dir(root, run) / name
     _edit(path, edit)
-    with pytest.raises(DatasetError) as e:
+    with warnings.catch_warnings(), pytest.raises(DatasetError) as e:
+        warnings.simplefilter("error")  # no numpy warning before our message
         _load(root)
     msg = str(e.value)
     where = f"{path}:{line}:" if line is not None else f"{path}:"
