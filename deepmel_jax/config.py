@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import json
+import math
 import os
 import tomllib
 import typing
@@ -36,6 +37,9 @@ class DataConfig:
     image_height: int = 96
     check_images: bool = True
     drop_dangling: bool = False  # drop spatial edges to missing teach vertices (as the public tools do)
+    # a corrupt, truncated or missing image drops its sample from the batch (mask False) and is counted in
+    # Pipeline.bad_images, instead of stopping the run with a DatasetError naming the vertex and file
+    skip_bad_images: bool = False
 
 
 @dataclass
@@ -145,6 +149,8 @@ def _coerce(value, tp, where: str):
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):  # TOML has nan and inf; no setting of ours means them
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -215,9 +221,11 @@ def _read_config(path: Traversable, chain: tuple[str, ...] = ()) -> dict:
     """The TOML at `path` with its `base` config (and that one's base, ...) merged underneath."""
     chain = chain + (_where(path),)
     try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
+        raw = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read ({e})") from None
     base = raw.pop("base", None)
     if base is None:
         return raw
@@ -242,9 +250,11 @@ def parse_override(text: str) -> tuple[list[str], object]:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     key, raw = text.split("=", 1)
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
+        doc = tomllib.loads(f"v = {raw}")
+    except (tomllib.TOMLDecodeError, RecursionError):
+        doc = {}
+    # "1\nname = 2" parses as two keys: that is one odd string, not a value plus a second, silent setting
+    value = doc["v"] if len(doc) == 1 else raw
     return key.strip().split("."), value
 
 
@@ -254,7 +264,10 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
     path = resolve_config_path(name_or_path)
     raw = _read_config(path)
     cfg = Config()
-    _apply(cfg, raw, "")
+    try:
+        _apply(cfg, raw, "")
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
     if "name" not in raw:
         cfg.name = Path(path.name).stem
     for text in overrides:
@@ -262,7 +275,10 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
         nested: dict = value  # type: ignore[assignment]
         for k in reversed(keys):
             nested = {k: nested}
-        _apply(cfg, nested, "")
+        try:
+            _apply(cfg, nested, "")
+        except ConfigError as e:
+            raise ConfigError(f"--set {text!r}: {e}") from None
     return cfg
 
 
