@@ -506,6 +506,8 @@ def make_summary(run: Run, final: dict | None) -> dict:
         "num_params": count_params(run.state.params), "devices": int(run.mesh.devices.size),
         "batch_size": cfg.train.batch_size, "samples_per_s": round(rate, 2) if rate else None,
         "wall_s": round(time.time() - run.t_start, 2), "backend": jax.default_backend(),
+        # data.skip_bad_images: the unreadable images met and the samples dropped for them (this session)
+        "bad_images": [b.to_json() for b in run.pipe.bad_images], "skipped_samples": run.pipe.skipped_samples,
     }
 
 

@@ -223,3 +223,11 @@ def test_training_stops_on_truncated_images_naming_the_vertex_and_file(tiny_synt
     msg = str(e.value)
     assert re.search(r"run_000001/images/left/\d{6}\.png: not a readable PNG \(vertex \(1, \d+\) left image", msg)
     assert "\n" not in msg
+    # data.skip_bad_images: the run finishes and its summary counts what it dropped and names the files
+    with no_hang(CONSUMER_TIMEOUT_S):
+        summary = train.train_and_evaluate(load_config("tiny", [f"data.path={root}", "sampling.loc_train_size=64",
+                                                                "sampling.loc_val_size=16", "train.max_steps=2",
+                                                                "data.skip_bad_images=true"]),
+                                           tmp_path / "skip", progress=False)
+    assert summary["skipped_samples"] > 0 and summary["bad_images"]
+    assert all("run_000001/images/left/" in b["path"] for b in summary["bad_images"])
