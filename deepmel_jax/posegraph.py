@@ -485,7 +485,10 @@ class PoseGraph:
                                f"image timestamp, `pose_id,t_ns` per row)")
         if poses is None:
             return d.t_ns
-        return d.t_ns[d.index(np.asarray(poses, np.int64).reshape(-1))]  # DatasetError names a missing vertex
+        try:
+            return d.t_ns[d.index(np.asarray(poses, np.int64).reshape(-1))]
+        except KeyError as e:
+            raise DatasetError(f"{run_dir(self.root, run) / 'timestamps_images.txt'}: {e.args[0]}") from None
 
     # ------------------------------------------------------------------ loading
 

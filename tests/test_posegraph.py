@@ -248,17 +248,21 @@ def test_timestamps_ns_follow_the_runs_keyframes_exactly(tmp_path):
     assert got.dtype == np.int64 and np.array_equal(got, t_ns)
     assert np.array_equal(g.timestamps_ns(1, [5, 2]), t_ns[[5, 2]])
     assert np.array_equal(g.timestamps_ns(0), np.arange(8) * 1_000_000_000)  # write_run's default: 1 s apart
+    with pytest.raises(DatasetError) as e:
+        g.timestamps_ns(1, [5, 99])
+    assert "99" in str(e.value)
+    # the file is validated when the graph is read: a missing row or a non-integer names the file (and line)
     path.write_text("".join(f"{k},{t_ns[k]}\n" for k in range(6)))
     with pytest.raises(DatasetError) as e:
-        g.timestamps_ns(1)
-    assert "vertex (1, 6)" in assert_one_line(e, path)
+        PoseGraph.from_dataset(root, check_images=False)
+    assert str(path) in str(e.value) and "\n" not in str(e.value)
     path.write_text("0,1\n1,2.5\n")
     with pytest.raises(DatasetError) as e:
-        g.timestamps_ns(1)
+        PoseGraph.from_dataset(root, check_images=False)
     assert_one_line(e, path, 2)
-    path.unlink()
+    path.unlink()  # a run without the file loads; asking for its timestamps names the file
     with pytest.raises(DatasetError) as e:
-        g.timestamps_ns(1)
+        PoseGraph.from_dataset(root, check_images=False).timestamps_ns(1)
     assert_one_line(e, path)
 
 

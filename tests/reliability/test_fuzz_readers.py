@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from conftest import make_loop_world, write_world
 from deepmel_jax import geometry, sampling
-from deepmel_jax.config import CONFIG_DIR, Config, DataConfig, load_config
+from deepmel_jax.config import Config, DataConfig, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
 from deepmel_jax.pipeline import ImageCache
 from deepmel_jax.posegraph import PoseGraph, image_path, run_dir
@@ -252,6 +252,7 @@ def check_config(cfg: Config) -> None:
     walk(cfg, "")
 
 
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"  # the checkout's configs, as files to mutate
 CONFIG_FILES = sorted(p.name for p in CONFIG_DIR.glob("*.toml"))
 
 
