@@ -98,10 +98,17 @@ class EvalConfig:
 
 @dataclass
 class DistributedConfig:
-    enabled: bool = False  # call jax.distributed.initialize (multi-host)
-    coordinator_address: str = ""
-    num_processes: int = 0
-    process_id: int = -1
+    """Multi-process training (docs/distributed.md): unset fields come from the cluster (SLURM, Open MPI) or
+    JAX_COORDINATOR_ADDRESS, as jax.distributed.initialize finds them."""
+
+    enabled: bool = False  # call jax.distributed.initialize (several processes: hosts, or one per GPU)
+    coordinator_address: str = ""  # "host:port" of process 0; "" = from the cluster / JAX_COORDINATOR_ADDRESS
+    num_processes: int = 0  # 0 = from the cluster
+    process_id: int = -1  # -1 = from the cluster
+    cpu_collectives: str = "gloo"  # cross-process collectives of the CPU backend: "gloo" or "mpi"
+    initialization_timeout_s: int = 300  # how long a process waits for the others to join
+    heartbeat_timeout_s: int = 100  # a process silent this long is dead: the others stop with an error
+    shutdown_timeout_s: int = 300  # how long a finished process waits for the others at exit
 
 
 @dataclass

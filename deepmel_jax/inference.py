@@ -11,15 +11,14 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
 from . import loss, workdirs
 from .checkpoints import Checkpoints
 from .config import Config
 from .errors import ConfigError
 from .model import DeepMEL, init_params, model_from_config
-from .pipeline import eval_indices
 
 
 def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Config]:
@@ -105,32 +104,41 @@ class TableResult:
 
 def run_table(evaluator: Callable, params, batches: Iterable[dict], cell_ids: np.ndarray, num_cells: int,
               put: Callable[[dict], dict] | None = None) -> TableResult:
-    """Feed a table's padded batches (in eval_indices order, as Pipeline.eval_batches gives them) through `evaluator`.
+    """Feed a table's padded batches (as Pipeline.eval_batches gives them: each with its rows' table "index")
+    through `evaluator`.
 
-    cell_ids [N] gives each table row's cell. `put` places a host batch on the devices (e.g. sharded over a mesh).
-    Sums stay on the device until the end; predictions are gathered once, not per sample.
+    cell_ids [N] gives each table row's cell. `put` places a host batch on the devices (e.g. sharded over a mesh);
+    with several processes each passes only its own rows and `put` assembles the global batch, so the sums (reduced
+    on the devices) and the predictions (gathered once at the end, not per sample) are the whole table's everywhere.
     """
     cell_ids = np.asarray(cell_ids, dtype=np.int32)
     n = len(cell_ids)
-    sq_sums = jnp.zeros((num_cells, 3), jnp.float32)
-    counts = jnp.zeros((num_cells,), jnp.float32)
+    sq_sums = counts = None
     preds, masks = [], []
-    for b, batch in enumerate(batches):
-        bs = int(np.shape(batch["mask"])[0])
-        idx, _ = eval_indices(n, bs, b)
-        host = {"images": batch["images"], "labels": batch["labels"], "mask": batch["mask"], "cell": cell_ids[idx]}
-        out = evaluator(params, put(host) if put is not None else host)
-        sq_sums = sq_sums + out["sq_sums"]
-        counts = counts + out["counts"]
+    for batch in batches:
+        host = {"images": batch["images"], "labels": batch["labels"], "mask": batch["mask"],
+                "cell": cell_ids[batch["index"]]}
+        placed = put(host) if put is not None else host
+        out = evaluator(params, placed)
+        sq_sums = out["sq_sums"] if sq_sums is None else sq_sums + out["sq_sums"]
+        counts = out["counts"] if counts is None else counts + out["counts"]
         preds.append(out["pred"])
-        masks.append(np.asarray(batch["mask"], bool))
+        masks.append(placed["mask"])
     if not preds:
         return TableResult(np.zeros((num_cells, 3)), np.zeros(num_cells, np.int64), np.zeros((0, 3), np.float32))
-    pred = np.concatenate([np.asarray(p) for p in preds])[np.concatenate(masks)]
+    preds, masks, sq_sums, counts = fetch_global((preds, masks, sq_sums, counts))
+    pred = np.concatenate(preds)[np.concatenate(masks)]
     if len(pred) != n:
         raise RuntimeError(f"evaluator saw {len(pred)} valid samples for a table of {n} rows")
-    return TableResult(np.asarray(sq_sums, np.float64), np.rint(np.asarray(counts)).astype(np.int64),
-                       pred.astype(np.float32))
+    return TableResult(np.asarray(sq_sums, np.float64), np.rint(counts).astype(np.int64), pred.astype(np.float32))
+
+
+def fetch_global(tree):
+    """A pytree of (global) arrays as numpy, whole: arrays spread over several processes are all-gathered (every
+    process must call this), the others are fetched."""
+    if all(getattr(x, "is_fully_addressable", True) for x in jax.tree_util.tree_leaves(tree)):
+        return jax.tree_util.tree_map(np.asarray, tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
 
 
 def predict_table(model: DeepMEL, params, pipeline, table: np.ndarray) -> np.ndarray:

@@ -201,13 +201,14 @@ def _photometric_luts(u: np.ndarray, augment) -> np.ndarray:
     return out.astype(np.uint8)[:, :, None]
 
 
-def _draw_augmentations(augment, seed: int, step: int, batch: int):
-    """Per sample: swap flag and photometric LUTs, from an RNG seeded by (seed, step, sample position).
-    All 21 uniforms are drawn whatever is enabled, so turning one augmentation on never changes the other."""
+def _draw_augmentations(augment, seed: int, step: int, batch: int, first: int = 0):
+    """Per sample: swap flag and photometric LUTs, from an RNG seeded by (seed, step, sample position in the global
+    batch: first + b). All 21 uniforms are drawn whatever is enabled, so turning one augmentation on never changes
+    the other, and a process loading only some rows of a batch draws what one process loading all would."""
     swap = np.zeros(batch, dtype=bool)
     if augment is None or not (augment.swap or augment.photometric):
         return swap, None
-    u = np.stack([np.random.default_rng([int(seed), int(step), b]).random(21) for b in range(batch)])
+    u = np.stack([np.random.default_rng([int(seed), int(step), first + b]).random(21) for b in range(batch)])
     if augment.swap:
         swap = u[:, 0] < 0.5
     luts = _photometric_luts(2.0 * u[:, 1:].reshape(batch, 4, 5) - 1.0, augment) if augment.photometric else None
@@ -215,12 +216,13 @@ def _draw_augmentations(augment, seed: int, step: int, batch: int):
 
 
 def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=None, seed: int = 0, step: int = 0,
-               executor: Executor | None = None) -> dict[str, np.ndarray]:
+               executor: Executor | None = None, first: int = 0) -> dict[str, np.ndarray]:
     """{"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B]} for table rows `idx`.
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
     AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse) and jitter each image;
-    both are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
+    both are decided by (seed, step, position in the batch), where idx[0] sits at position `first` (a process
+    loading rows 8..15 of a batch passes first=8). `executor` spreads the decoding over threads.
     """
     _check_table(table)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
@@ -229,7 +231,7 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     mask = np.ones(B, dtype=bool) if mask is None else np.array(mask, dtype=bool).reshape(-1)
     if mask.shape != (B,):
         raise ValueError(f"mask has {mask.size} entries for {B} rows")
-    swap, luts = _draw_augmentations(augment, seed, step, B)
+    swap, luts = _draw_augmentations(augment, seed, step, B, first)
     # float64 until the end so the swapped label is the exact inverse (sampling.labels rounds to float32 first)
     labels = np.stack([rows["x_m"], rows["y_m"], rows["theta_rad"]], axis=-1).astype(np.float64)
     if swap.any():
@@ -264,9 +266,12 @@ class Pipeline:
 
     Sizes come from the full Config: data.image_width/height, train.batch_size and train.seed (training),
     eval.batch_size (evaluation), pipeline.cache_mb/workers/prefetch, augment (training only).
+
+    `local_rows(batch_size) -> slice` names the rows of each global batch this process loads (several processes
+    each decode only their own share); the batches hold those rows only. None: every row.
     """
 
-    def __init__(self, graph, cfg):
+    def __init__(self, graph, cfg, local_rows: Callable[[int], slice] | None = None):
         p = cfg.pipeline
         if p.workers < 1:
             raise ConfigError(f"pipeline.workers must be >= 1, got {p.workers}")
@@ -281,16 +286,19 @@ class Pipeline:
         self.seed = cfg.train.seed
         self.augment = cfg.augment if (cfg.augment.swap or cfg.augment.photometric) else None
         self.prefetch = p.prefetch
+        self.local_rows = local_rows or (lambda batch_size: slice(0, batch_size))
         self.cache = ImageCache(graph, cfg.data.image_width, cfg.data.image_height, p.cache_mb * 2**20)
         self._decode_pool = ThreadPoolExecutor(p.workers, thread_name_prefix="deepmel-decode")
         # one assembler thread: batches come out in order, each using every decode thread
         self._batch_pool = ThreadPoolExecutor(1, thread_name_prefix="deepmel-batch")
 
     def train_batch(self, table: np.ndarray, step: int) -> dict[str, np.ndarray]:
-        """Training batch `step` (augmented per cfg.augment): the same arrays whenever it is asked for."""
-        idx = train_indices(len(table), self.batch_size, self.seed, step)
+        """This process's rows of training batch `step` (augmented per cfg.augment): the same arrays whenever and
+        by however many processes it is asked for."""
+        rows = self.local_rows(self.batch_size)
+        idx = train_indices(len(table), self.batch_size, self.seed, step)[rows]
         return load_batch(self.cache, table, idx, augment=self.augment, seed=self.seed, step=step,
-                          executor=self._decode_pool)
+                          executor=self._decode_pool, first=rows.start)
 
     def train_batches(self, table: np.ndarray, start_step: int, num_steps: int | None) -> Iterator[tuple[int, dict]]:
         """(step, batch) for steps start_step .. start_step + num_steps - 1 (forever if None), prefetched."""
@@ -302,7 +310,8 @@ class Pipeline:
 
     def eval_batches(self, table: np.ndarray, max_samples: int = 0,
                      batch_size: int | None = None) -> Iterator[dict[str, np.ndarray]]:
-        """Padded, masked, unaugmented batches covering the table once, in order, prefetched.
+        """Padded, masked, unaugmented batches covering the table once, in order, prefetched; each also holds
+        "index", int64 [B]: the table row of each of its rows (padding: row 0), as this process loads only its own.
 
         max_samples > 0 keeps an evenly spaced subset of that many rows (still in table order).
         """
@@ -311,9 +320,12 @@ class Pipeline:
         table = eval_subset(table, max_samples)
         n = len(table)
 
+        rows = self.local_rows(bs)
+
         def job(i):
             idx, mask = eval_indices(n, bs, i)
-            return load_batch(self.cache, table, idx, mask, executor=self._decode_pool)
+            batch = load_batch(self.cache, table, idx[rows], mask[rows], executor=self._decode_pool)
+            return {**batch, "index": idx[rows]}
 
         jobs = ((i, (job, i)) for i in range(num_eval_batches(n, bs)))
         return (batch for _, batch in self._prefetched(jobs))

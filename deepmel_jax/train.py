@@ -27,10 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from . import inference, metrics, report, sampling, workdirs
+from . import inference, metrics, report, sampling, workdirs, xla
 from .checkpoints import Checkpoints
 from .config import Config, load_config
 from .errors import ConfigError, DeepMELError
@@ -130,14 +131,42 @@ def make_train_step(loss_weights):
 
 
 def make_mesh() -> Mesh:
-    """A 1-D mesh over every JAX device (all hosts): the batch is split along 'data', parameters are replicated."""
-    return Mesh(np.asarray(jax.devices()), ("data",))
+    """A 1-D mesh over every JAX device (all processes): the batch is split along 'data', parameters are replicated.
+
+    Devices are ordered by process, so each process's devices hold one contiguous run of a batch's rows.
+    """
+    return Mesh(np.asarray(sorted(jax.devices(), key=lambda d: (d.process_index, d.id))), ("data",))
+
+
+def local_rows(mesh: Mesh, batch_size: int) -> slice:
+    """The rows of a global batch of `batch_size` that this process's devices hold: the only ones it loads."""
+    spans = sorted(idx[0].indices(batch_size)[:2] for idx in NamedSharding(mesh, P("data"))
+                   .addressable_devices_indices_map((batch_size,)).values())
+    if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
+        raise ConfigError(f"this process's devices hold rows {spans} of a batch of {batch_size}, not one run")
+    return slice(spans[0][0], spans[-1][1])
 
 
 def shard_batch(batch: dict, mesh: Mesh) -> dict:
-    """Host batch -> global arrays sharded on 'data'. Each process fills only its addressable shards (multi-host)."""
+    """This process's rows of a global batch (`local_rows`) -> global arrays sharded on 'data'.
+
+    With one process they are the whole batch; with several, each passes its own rows and none sees the others'.
+    """
     sharding = NamedSharding(mesh, P("data"))
-    return {k: jax.make_array_from_callback(v.shape, sharding, lambda idx, v=v: v[idx]) for k, v in batch.items()}
+    local = len(next(iter(batch.values())))
+    size = local * mesh.devices.size // len(mesh.local_devices)
+    rows = local_rows(mesh, size)
+    if rows.stop - rows.start != local:
+        raise ValueError(f"shard_batch: got {local} rows, this process holds {rows} of a batch of {size}")
+
+    def put(v):
+        def shard(idx):  # idx: a device's rows of the global batch; v holds rows.start onwards
+            start, stop, _ = idx[0].indices(size)
+            return v[start - rows.start:stop - rows.start]
+
+        return jax.make_array_from_callback((size,) + v.shape[1:], sharding, shard)
+
+    return {k: put(v) for k, v in batch.items()}
 
 
 def replicate(tree, mesh: Mesh):
@@ -145,9 +174,18 @@ def replicate(tree, mesh: Mesh):
 
 
 def maybe_initialize_distributed(cfg: Config) -> None:
+    """jax.distributed.initialize from the [distributed] section (unset fields: from the cluster); a second call
+    in one process (e.g. VO then loc in the demo) does nothing. Must run before anything starts a JAX backend."""
     d = cfg.distributed
-    if not d.enabled:
+    if not d.enabled or jax.distributed.is_initialized():
         return
+    if d.cpu_collectives not in ("gloo", "mpi"):
+        raise ConfigError(f"distributed.cpu_collectives: expected \"gloo\" or \"mpi\", got {d.cpu_collectives!r}")
+    if xla.backend_started():
+        raise ConfigError("distributed.enabled: a JAX backend already started in this process; train in a fresh "
+                          "process (python -m deepmel_jax.train) so jax.distributed.initialize comes first")
+    # read when the CPU backend starts, so it must be set before: the collectives of a multi-process CPU run
+    jax.config.update("jax_cpu_collectives_implementation", d.cpu_collectives)
     kwargs = {}
     if d.coordinator_address:
         kwargs["coordinator_address"] = d.coordinator_address
@@ -156,12 +194,19 @@ def maybe_initialize_distributed(cfg: Config) -> None:
     if d.process_id >= 0:
         kwargs["process_id"] = d.process_id
     try:
-        jax.distributed.initialize(**kwargs)
-    except RuntimeError as e:
-        if "already" not in str(e):  # a second call in one process (e.g. VO then loc in the demo) is fine
-            raise ConfigError(f"distributed: jax.distributed.initialize failed ({e}); check "
-                              "distributed.coordinator_address, num_processes and process_id") from None
+        jax.distributed.initialize(**kwargs, initialization_timeout=d.initialization_timeout_s,
+                                   heartbeat_timeout_seconds=d.heartbeat_timeout_s,
+                                   shutdown_timeout_seconds=d.shutdown_timeout_s)
+    except (RuntimeError, ValueError) as e:
+        raise ConfigError(f"distributed: jax.distributed.initialize failed ({e}); check "
+                          "distributed.coordinator_address, num_processes and process_id (or the cluster's "
+                          "environment)") from None
 
+
+def sync_processes(name: str) -> None:
+    """Wait until every process gets here (nothing with one process)."""
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(name)
 
 
 # --------------------------------------------------------------------------------------------------- resuming
@@ -370,7 +415,11 @@ def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
         # Only a workdir with a checkpoint pins its config; a run that failed before training did not.
         check_resumable(json.loads(cfg_path.read_text()), cfg, workdir)
 
+    if not primary:
+        sync_processes("deepmel dataset")  # process 0 generates a missing synthetic preset; the others then read it
     root = workdirs.data_root(cfg, data_root)
+    if primary:
+        sync_processes("deepmel dataset")
     graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
     train_table, val_table = sampling.task_tables(graph, cfg)
     if len(train_table) < cfg.train.batch_size:
@@ -389,7 +438,8 @@ def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
     start_step = int(state.step)
     return Run(cfg=cfg, workdir=workdir, root=root, graph=graph, train_table=train_table, val_table=val_table,
                label_mean=sampling.labels(train_table).astype(np.float64).mean(axis=0), mesh=mesh, model=model,
-               state=replicate(state, mesh), start_step=start_step, ckpt=ckpt, pipe=Pipeline(graph, cfg),
+               state=replicate(state, mesh), start_step=start_step, ckpt=ckpt,
+               pipe=Pipeline(graph, cfg, lambda batch_size: local_rows(mesh, batch_size)),
                log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary), es=es, primary=primary,
                t_start=t_start, throughput=Throughput(cfg.train.batch_size),
                evaluator=inference.model_evaluator(model, 1))

@@ -38,7 +38,7 @@ def test_segment_sum_evaluator_matches_numpy():
     batches = []
     for b in range(num_eval_batches(n, bs)):
         idx, mask = eval_indices(n, bs, b)
-        batches.append({"images": images[idx], "labels": target[idx], "mask": mask})
+        batches.append({"images": images[idx], "labels": target[idx], "mask": mask, "index": idx})
     evaluator = inference.make_evaluator(_toy_apply, S)
     res = inference.run_table(evaluator, params, batches, cells, S)
     sums, counts, pred = res.sq_sums, res.counts, res.pred
