@@ -11,7 +11,7 @@ import sys
 
 SUBCOMMANDS = {
     "posegraph": "load time of a paper-sized graph and 100k random relative_transform calls",
-    "pipeline": "batch pipeline samples/s, cold cache, at 128x96 and 512x384",
+    "pipeline": "batch pipeline samples/s, cold cache, at 128x96 and 512x384; --processes N: per process and aggregate",
     "synth": "synthetic world stereo keyframes/s at 512x384 including PNG writing",
     "train": "train-step samples/s at the default and paper sizes, XLA flag sets compared",
     "eval": "jitted evaluator samples/s at the default size and at 512x384",

@@ -1,4 +1,5 @@
-"""`python -m deepmel_jax.bench pipeline`: batch pipeline samples/s with a cold cache, then warm, per image size.
+"""`python -m deepmel_jax.bench pipeline`: batch pipeline samples/s with a cold cache, then warm, per image size;
+`--processes N`: N processes each decoding only its rows of the same global batches (as multi-process training does).
 
 Writes its own dataset of realistic-entropy PNGs in a temp dir (every vertex used once, so the first pass decodes
 every image from disk) and deletes it. It measures speed only; correctness lives in tests/test_pipeline.py.
@@ -7,6 +8,7 @@ every image from disk) and deletes it. It measures speed only; correctness lives
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import tempfile
 import time
@@ -20,6 +22,7 @@ from ..config import Config
 from ..pipeline import Pipeline, steps_per_epoch
 from ..posegraph import PoseGraph, image_path, write_run
 from ..sampling import compound_pairs
+
 
 def texture(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
     """A BGR uint8 image that compresses like a camera frame: smooth shading at several scales, hard-edged
@@ -98,6 +101,56 @@ def measure(width: int, height: int, batches: int, batch_size: int, workers: int
             "png_ratio": png_bytes / (width * height * 3)}
 
 
+def _one_process(root: str, table: np.ndarray, cfg: Config, p: int, n: int, barrier, results) -> None:
+    """Process p of n: one cold epoch of the global batches, decoding only rows [p/n, (p+1)/n) of each."""
+    rows = lambda size: slice(p * size // n, (p + 1) * size // n)  # noqa: E731  (train.local_rows of a 1-D mesh)
+    with Pipeline(PoseGraph.from_dataset(root), cfg, rows) as pipe:
+        barrier.wait()  # every process starts on the same batches at once
+        t0 = time.perf_counter()
+        samples = sum(len(batch["mask"]) for _, batch in pipe.train_batches(table, 0, len(table) // pipe.batch_size))
+        results.put((p, samples, time.perf_counter() - t0, pipe.cache.misses))
+
+
+def measure_processes(width: int, height: int, batches: int, batch_size: int, workers: int, prefetch: int,
+                      processes: int) -> dict:
+    """Cold-cache samples/s with `processes` processes sharing the global batches: per process (its own rows) and
+    aggregate (global batch samples over the slowest process's time)."""
+    cfg = Config()
+    cfg.data.image_width, cfg.data.image_height = width, height
+    cfg.train.batch_size = batch_size
+    cfg.pipeline.workers, cfg.pipeline.prefetch = workers, prefetch
+    num_pairs = batches * batch_size
+    cfg.pipeline.cache_mb = int(np.ceil(4 * num_pairs * width * height * 3 / 2**20)) + 1
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that holds threads
+    with tempfile.TemporaryDirectory(prefix="deepmel-bench-pipeline-") as d:
+        _, table, _ = write_dataset(Path(d), num_pairs, width, height)
+        barrier, results = ctx.Barrier(processes), ctx.Queue()
+        procs = [ctx.Process(target=_one_process, args=(d, table, cfg, p, processes, barrier, results))
+                 for p in range(processes)]
+        for proc in procs:
+            proc.start()
+        got = sorted(results.get(timeout=600) for _ in procs)
+        for proc in procs:
+            proc.join()
+    assert sum(g[3] for g in got) == 4 * num_pairs, "together the processes must decode every image exactly once"
+    return {"per_process": [g[1] / g[2] for g in got], "aggregate": sum(g[1] for g in got) / max(g[2] for g in got),
+            "decoded": [g[3] for g in got]}
+
+
+def main_processes(sizes, batches, args) -> int:
+    print(f"pipeline, {args.processes} processes: batch {args.batch_size} (global), {args.workers} decode threads "
+          f"and prefetch {args.prefetch} per process, cold cache, {os.cpu_count()} cores; "
+          f"load average before {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    for (w, h), nb in zip(sizes, batches):
+        for n in range(1, args.processes + 1):
+            r = measure_processes(w, h, nb, args.batch_size, args.workers, args.prefetch, n)
+            print(f"  {w}x{h}, {n} process(es): per process {', '.join(f'{x:.1f}' for x in r['per_process'])} "
+                  f"samples/s (its own rows; images decoded {', '.join(map(str, r['decoded']))}) | aggregate "
+                  f"{r['aggregate']:.1f} samples/s of global batches   [load average "
+                  f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}]")
+    return 0
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m deepmel_jax.bench pipeline", description=__doc__)
     ap.add_argument("--sizes", default="128x96,512x384", help="comma-separated WxH model resolutions")
@@ -105,10 +158,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=2, help="decode threads (pipeline.workers)")
     ap.add_argument("--prefetch", type=int, default=4)
+    ap.add_argument("--processes", type=int, default=0,
+                    help="measure 1..N processes, each decoding only its rows of the same global batches")
     args = ap.parse_args(argv)
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
     batches += [batches[-1]] * (len(sizes) - len(batches))
+    if args.processes > 0:
+        return main_processes(sizes, batches, args)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"pipeline: batch {args.batch_size}, {args.workers} decode threads, prefetch {args.prefetch}, "
           f"{cores} cores visible, cv2 {cv2.__version__} ({cv2.getNumThreads()} cv2 threads); "
