@@ -37,7 +37,7 @@ from .config import Config, load_config
 from .errors import ConfigError, DeepMELError
 from .loss import pose_loss
 from .model import DeepMEL, count_params, init_params, model_from_config
-from .pipeline import Pipeline, eval_subset
+from .pipeline import Pipeline, eval_indices, eval_subset
 from .posegraph import PoseGraph
 from .workdirs import MetricsLog, default_workdir
 
@@ -536,7 +536,10 @@ def final_evaluation(run: Run, progress: bool) -> dict | None:
         np.asarray, jax.device_get(_state_tree(run.state))))
     with tqdm(total=len(table), desc="final eval", unit="pair", disable=not (progress and run.primary),
               dynamic_ncols=True, mininterval=1.0) as bar:
-        batches = (bar.update(int(np.sum(b["mask"]))) or b for b in run.pipe.eval_batches(table))
+        # counted from the global batch: a process holds only its own rows of each
+        bs = run.cfg.eval.batch_size
+        batches = (bar.update(int(eval_indices(len(table), bs, i)[1].sum())) or b
+                   for i, b in enumerate(run.pipe.eval_batches(table)))
         return evaluate_params(run.evaluator, replicate(best_tree["params"], run.mesh), batches, table,
                                run.label_mean, t.loss_weights, run.mesh)
 
