@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -40,6 +41,12 @@ def start_processes(workdir, data, *sets, heartbeat_s=100):
     return [cli(workdir, data, *sets, *dist, f"distributed.process_id={i}") for i in range(2)]
 
 
+def communicate_all(procs, timeout):
+    """Every process's (stdout, stderr), read at once: one waiting on a full pipe would stall the other's collective."""
+    with ThreadPoolExecutor(len(procs)) as pool:
+        return list(pool.map(lambda p: p.communicate(timeout=timeout), procs))
+
+
 def without_timing(records):
     return [{k: v for k, v in r.items() if k not in ("time_s", "samples_per_s")} for r in records]
 
@@ -52,7 +59,7 @@ def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_da
     multi = start_processes(tmp_path / "two-processes", loop_data, *SHORT)
     single = cli(tmp_path / "two-devices", loop_data, *SHORT,
                  env_extra={"XLA_FLAGS": flags + " --xla_force_host_platform_device_count=2"})
-    outs = [p.communicate(timeout=600) for p in multi + [single]]
+    outs = communicate_all(multi + [single], timeout=600)
     for p, (_, err) in zip(multi + [single], outs):
         assert p.returncode == 0, err[-3000:]
     assert all("2 device(s)" in out for out, _ in (outs[0], outs[2]))
@@ -73,23 +80,26 @@ def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_da
 def test_a_killed_process_stops_the_other_with_an_error_not_a_hang(loop_data, tmp_path):
     workdir = tmp_path / "killed"
     procs = start_processes(workdir, loop_data, "train.max_steps=1000", "train.eval_every=1000", heartbeat_s=10)
-    started = workdir / "config.json"  # written by process 0 once both have joined and read the data
-    deadline = time.time() + 300
-    while time.time() < deadline and all(p.poll() is None for p in procs) and not started.exists():
-        time.sleep(0.05)
-    assert all(p.poll() is None for p in procs), procs[0].communicate()[1][-3000:]
-    procs[1].send_signal(signal.SIGKILL)  # mid-run: process 0 goes on to compile and to the first all-reduce
-    procs[1].wait()
-    t0 = time.time()
     try:
-        _, err = procs[0].communicate(timeout=120)  # heartbeat 10 s: it must be gone well before this
-    except subprocess.TimeoutExpired:
-        procs[0].kill()
-        pytest.fail("process 0 still runs 120 s after process 1 was killed: a hang")
-    assert procs[0].returncode != 0
-    assert "another task died" in err or "Gloo" in err, err[-3000:]
-    assert time.time() - t0 < 120
-    assert not (workdir / "summary.json").exists()
+        started = workdir / "config.json"  # written by process 0 once both have joined and read the data
+        deadline = time.time() + 300
+        while time.time() < deadline and all(p.poll() is None for p in procs) and not started.exists():
+            time.sleep(0.05)
+        assert all(p.poll() is None for p in procs), procs[0].communicate()[1][-3000:]
+        procs[1].send_signal(signal.SIGKILL)  # mid-run: process 0 goes on to compile and to the first all-reduce
+        procs[1].wait()
+        try:
+            _, err = procs[0].communicate(timeout=120)  # heartbeat 10 s: it must be gone well before this
+        except subprocess.TimeoutExpired:
+            pytest.fail("process 0 still runs 120 s after process 1 was killed: a hang")
+        assert procs[0].returncode != 0
+        assert "another task died" in err or "Gloo" in err, err[-3000:]
+        assert not (workdir / "summary.json").exists()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def test_each_process_decodes_only_its_rows_and_together_they_make_the_batch(loop_data):
