@@ -215,13 +215,14 @@ def _photometric_luts(u: np.ndarray, augment) -> np.ndarray:
     return out.astype(np.uint8)[:, :, None]
 
 
-def _draw_augmentations(augment, seed: int, step: int, batch: int):
-    """Per sample: swap flag and photometric LUTs, from an RNG seeded by (seed, step, sample position).
-    All 21 uniforms are drawn whatever is enabled, so turning one augmentation on never changes the other."""
+def _draw_augmentations(augment, seed: int, step: int, batch: int, first: int = 0):
+    """Per sample: swap flag and photometric LUTs, from an RNG seeded by (seed, step, sample position in the global
+    batch: first + b). All 21 uniforms are drawn whatever is enabled, so turning one augmentation on never changes
+    the other, and a process loading only some rows of a batch draws what one process loading all would."""
     swap = np.zeros(batch, dtype=bool)
     if augment is None or not (augment.swap or augment.photometric):
         return swap, None
-    u = np.stack([np.random.default_rng([int(seed), int(step), b]).random(21) for b in range(batch)])
+    u = np.stack([np.random.default_rng([int(seed), int(step), first + b]).random(21) for b in range(batch)])
     if augment.swap:
         swap = u[:, 0] < 0.5
     luts = _photometric_luts(2.0 * u[:, 1:].reshape(batch, 4, 5) - 1.0, augment) if augment.photometric else None
@@ -229,12 +230,14 @@ def _draw_augmentations(augment, seed: int, step: int, batch: int):
 
 
 def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=None, seed: int = 0, step: int = 0,
-               executor: Executor | None = None, bad_images: list | None = None) -> dict[str, np.ndarray]:
+               executor: Executor | None = None, first: int = 0,
+               bad_images: list | None = None) -> dict[str, np.ndarray]:
     """{"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B]} for table rows `idx`.
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
     AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse) and jitter each image;
-    both are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
+    both are decided by (seed, step, position in the batch), where idx[0] sits at position `first` (a process
+    loading rows 8..15 of a batch passes first=8). `executor` spreads the decoding over threads.
     An unreadable image raises DatasetError naming the vertex and file; when `bad_images` is a list, its sample
     is masked out instead (images zero, mask False: the batch keeps its shape and depends only on the files)
     and a BadImage is appended to the list, in batch order.
@@ -246,7 +249,7 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     mask = np.ones(B, dtype=bool) if mask is None else np.array(mask, dtype=bool).reshape(-1)
     if mask.shape != (B,):
         raise ValueError(f"mask has {mask.size} entries for {B} rows")
-    swap, luts = _draw_augmentations(augment, seed, step, B)
+    swap, luts = _draw_augmentations(augment, seed, step, B, first)
     # float64 until the end so the swapped label is the exact inverse (sampling.labels rounds to float32 first)
     labels = np.stack([rows["x_m"], rows["y_m"], rows["theta_rad"]], axis=-1).astype(np.float64)
     if swap.any():
@@ -258,9 +261,9 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     failed: dict[int, BadImage] = {}
 
     def fill(b: int) -> None:
-        first, second = (tgt[b], src[b]) if swap[b] else (src[b], tgt[b])
+        one, two = (tgt[b], src[b]) if swap[b] else (src[b], tgt[b])
         four = []
-        for v, side in ((first, "left"), (first, "right"), (second, "left"), (second, "right")):
+        for v, side in ((one, "left"), (one, "right"), (two, "left"), (two, "right")):
             try:
                 four.append(cache.get(v, side))
             except DatasetError as e:
@@ -300,9 +303,11 @@ class Pipeline:
     prefetch thread, re-raised by the iterator). With data.skip_bad_images its sample is masked out instead;
     `bad_images` then lists each bad image once (BadImage, in the order the consumer met them) and
     `skipped_samples` counts the samples dropped, both updated as batches are handed out, not as prefetched.
+    `local_rows(batch_size) -> slice` names the rows of each global batch this process loads (several processes
+    each decode only their own share); the batches hold those rows only. None: every row.
     """
 
-    def __init__(self, graph, cfg):
+    def __init__(self, graph, cfg, local_rows: Callable[[int], slice] | None = None):
         p = cfg.pipeline
         if p.workers < 1:
             raise ConfigError(f"pipeline.workers must be >= 1, got {p.workers}")
@@ -321,22 +326,25 @@ class Pipeline:
         self.bad_images: list[BadImage] = []
         self.skipped_samples = 0
         self._bad_seen: set[tuple[tuple[int, int], str]] = set()
+        self.local_rows = local_rows or (lambda batch_size: slice(0, batch_size))
         self.cache = ImageCache(graph, cfg.data.image_width, cfg.data.image_height, p.cache_mb * 2**20)
         self._decode_pool = ThreadPoolExecutor(p.workers, thread_name_prefix="deepmel-decode")
         # one assembler thread: batches come out in order, each using every decode thread
         self._batch_pool = ThreadPoolExecutor(1, thread_name_prefix="deepmel-batch")
 
     def train_batch(self, table: np.ndarray, step: int) -> dict[str, np.ndarray]:
-        """Training batch `step` (augmented per cfg.augment): the same arrays whenever it is asked for."""
+        """This process's rows of training batch `step` (augmented per cfg.augment): the same arrays whenever and
+        by however many processes it is asked for."""
         batch, bad = self._train_batch(table, step)
         self._count_bad(bad)
         return batch
 
     def _train_batch(self, table: np.ndarray, step: int) -> tuple[dict[str, np.ndarray], list[BadImage] | None]:
-        idx = train_indices(len(table), self.batch_size, self.seed, step)
+        rows = self.local_rows(self.batch_size)
+        idx = train_indices(len(table), self.batch_size, self.seed, step)[rows]
         bad = [] if self.skip_bad_images else None
         return load_batch(self.cache, table, idx, augment=self.augment, seed=self.seed, step=step,
-                          executor=self._decode_pool, bad_images=bad), bad
+                          executor=self._decode_pool, first=rows.start, bad_images=bad), bad
 
     def _count_bad(self, bad: list[BadImage] | None) -> None:
         for b in bad or ():
@@ -355,7 +363,8 @@ class Pipeline:
 
     def eval_batches(self, table: np.ndarray, max_samples: int = 0,
                      batch_size: int | None = None) -> Iterator[dict[str, np.ndarray]]:
-        """Padded, masked, unaugmented batches covering the table once, in order, prefetched.
+        """Padded, masked, unaugmented batches covering the table once, in order, prefetched; each also holds
+        "index", int64 [B]: the table row of each of its rows (padding: row 0), as this process loads only its own.
 
         max_samples > 0 keeps an evenly spaced subset of that many rows (still in table order).
         """
@@ -364,10 +373,13 @@ class Pipeline:
         table = eval_subset(table, max_samples)
         n = len(table)
 
+        rows = self.local_rows(bs)
+
         def job(i):
             idx, mask = eval_indices(n, bs, i)
             bad = [] if self.skip_bad_images else None
-            return load_batch(self.cache, table, idx, mask, executor=self._decode_pool, bad_images=bad), bad
+            batch = load_batch(self.cache, table, idx[rows], mask[rows], executor=self._decode_pool, bad_images=bad)
+            return {**batch, "index": idx[rows]}, bad
 
         jobs = ((i, (job, i)) for i in range(num_eval_batches(n, bs)))
         return (batch for _, batch in self._prefetched(jobs))
