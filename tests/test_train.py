@@ -179,16 +179,16 @@ def test_two_devices_equal_one(reference, loop_data, tmp_path):
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_data, tmp_path, monkeypatch):
     from deepmel_jax import pipeline
 
-    real = pipeline.Pipeline.train_batch
+    real = pipeline.Pipeline._train_batch  # what the prefetching train_batches calls
 
     def poisoned(self, table, step):
-        batch = real(self, table, step)
+        batch, bad = real(self, table, step)
         if step == 12:  # a NaN label (a corrupt row) at step index 12
             batch["labels"] = batch["labels"].copy()
             batch["labels"][3, 1] = np.nan
-        return batch
+        return batch, bad
 
-    monkeypatch.setattr(pipeline.Pipeline, "train_batch", poisoned)
+    monkeypatch.setattr(pipeline.Pipeline, "_train_batch", poisoned)
     workdir = tmp_path / "nan"
     with pytest.raises(train.TrainingDiverged, match="at step 12") as e:
         train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
