@@ -6,6 +6,7 @@ and the deployment comparison all call `run_table`. Imports no optimizer and no 
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import loss, workdirs
-from .checkpoints import Checkpoints
+from .checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from .config import Config
 from .errors import ConfigError
 from .model import DeepMEL, init_params, model_from_config
@@ -23,7 +24,11 @@ from .pipeline import eval_indices
 
 
 def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Config]:
-    """(model, params, cfg) of a trained workdir: the best parameters (`which="latest"`: the last saved ones)."""
+    """(model, params, cfg) of a trained workdir: the best parameters (`which="latest"`: the last saved ones).
+
+    A step that does not read back is skipped for the one before it (a CheckpointWarning says which); when no best
+    step reads, the latest parameters are used, with a warning saying so.
+    """
     if which not in ("best", "latest"):
         raise ValueError(f"load: which must be 'best' or 'latest', got {which!r}")
     workdir = Path(workdir)
@@ -31,15 +36,20 @@ def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Confi
     model = model_from_config(cfg.model)
     shapes = jax.eval_shape(lambda: init_params(model, jax.random.key(0), cfg.data.image_height,
                                                 cfg.data.image_width))
-    with Checkpoints(workdir) as ckpt:
-        manager = ckpt.best if which == "best" else ckpt.latest
-        if manager.latest_step() is None:
-            manager = ckpt.latest  # no validation ran yet: fall back to the last parameters
-        params = ckpt.restore_params(manager, shapes)
-    if params is None:
+    with Checkpoints(workdir, read_only=True) as ckpt:  # read-only: safe beside a run still training it
+        found = None
+        if which == "best":
+            try:
+                found = ckpt.restore_params(ckpt.best, shapes)  # None: no validation ran yet
+            except CheckpointError as e:
+                warnings.warn(f"{e}; using the latest parameters instead of the best", CheckpointWarning,
+                              stacklevel=2)
+        if found is None:
+            found = ckpt.restore_params(ckpt.latest, shapes)
+    if found is None:
         raise ConfigError(f"{workdir}: holds no checkpoint yet; train it with "
                           f"`python -m deepmel_jax.train --workdir {workdir}`")
-    return model, params, cfg
+    return model, found[1], cfg
 
 
 def _apply_eval(model: DeepMEL, params, images):
