@@ -1,7 +1,8 @@
 """Training a DeepMEL network (VO or localization): jitted Adam steps, validation, early stopping, orbax checkpoints.
 
 `train_and_evaluate(cfg, workdir)` owns the loop and the workdir; the CLI (`python -m deepmel_jax.train`) only parses
-arguments. Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically.
+arguments. Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A
+run holds its workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at the current step.
 """
 
 from __future__ import annotations
@@ -14,9 +15,15 @@ if __name__ == "__main__":
 
 import argparse
 import contextlib
+import fcntl
 import json
 import math
+import os
+import shlex
+import signal
+import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,15 +43,31 @@ from .config import Config, load_config
 from .errors import ConfigError, DeepMELError
 from .loss import pose_loss
 from .model import DeepMEL, count_params, init_params, model_from_config
-from .pipeline import Pipeline, eval_subset
+from .pipeline import Pipeline, eval_subset, train_indices
 from .posegraph import PoseGraph
 from .workdirs import MetricsLog, default_workdir
 
 DOFS = metrics.SKILL_KEYS
 
 
+LOCK_FILE = "train.lock"
+
+
 class TrainingDiverged(DeepMELError):
-    """The loss became NaN or inf: the message names the step; the last good checkpoint is kept."""
+    """A label, the loss or a norm became NaN or inf: the message names the step and the batch's vertices; the last
+    good checkpoint is kept."""
+
+
+class WorkdirInUse(DeepMELError):
+    """Another training process holds the workdir's lock."""
+
+
+class Interrupted(DeepMELError):
+    """SIGINT or SIGTERM stopped training after a checkpoint at the current step (`signum`, `step`)."""
+
+    def __init__(self, message: str, signum: int, step: int):
+        super().__init__(message)
+        self.signum, self.step = signum, step
 
 
 # --------------------------------------------------------------------------------------------------- state
@@ -268,6 +291,86 @@ class Throughput:
         return self.batch_size * self.steps / self.seconds if self.seconds > 0 else None
 
 
+# --------------------------------------------------------------------------------------------------- run control
+
+
+@contextlib.contextmanager
+def workdir_lock(workdir: Path, process_index: int = 0):
+    """Hold workdir/train.lock (an exclusive fcntl.flock) for a run's life; a second run on the workdir is refused.
+
+    The kernel drops the lock when the process dies, however it dies, so a killed run never leaves a stale one.
+    """
+    workdir.mkdir(parents=True, exist_ok=True)
+    path = workdir / (LOCK_FILE if process_index == 0 else f"train-{process_index}.lock")
+    f = open(path, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise WorkdirInUse(f"{workdir}: a training run is already using it ({holder}, holding {path}); wait for it "
+                           "to finish or stop it, or pick another --workdir") from None
+    try:
+        f.truncate(0)
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        yield
+    finally:
+        f.close()  # releases the lock; the file stays (removing it would race a run that just opened it)
+
+
+@dataclass
+class StopRequest:
+    """Set by SIGINT/SIGTERM while stop_signals() is active; the loop reads it after every step."""
+
+    signum: int | None = None
+
+
+@contextlib.contextmanager
+def stop_signals():
+    """SIGINT and SIGTERM ask the loop to stop after a checkpoint at the current step; a second one stops at once.
+
+    Outside the main thread (where Python cannot set handlers) it changes nothing.
+    """
+    stop = StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, frame):
+        if stop.signum is not None:  # asked twice: the signal's own default action, now
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
+        stop.signum = signum
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def batch_vertices(rows: np.ndarray, limit: int = 4) -> str:
+    """'(1, 3) -> (0, 5), ... and 6 more': the (run, pose) vertices of label-table rows, for messages."""
+    shown = ", ".join(f"({r['src_run']}, {r['src_pose']}) -> ({r['tgt_run']}, {r['tgt_pose']})" for r in rows[:limit])
+    return shown + (f" and {len(rows) - limit} more" if len(rows) > limit else "")
+
+
+def check_batch_labels(run: "Run", step: int, labels: np.ndarray) -> None:
+    """A non-finite label stops training before the step runs, naming the rows' vertices (their labels are wrong)."""
+    bad = ~np.all(np.isfinite(labels), axis=1)
+    if bad.any():
+        rows = run.train_rows(step)[bad]
+        run.log.write({"kind": "bad_labels", "step": step, "vertices": [
+            [int(r[k]) for k in ("src_run", "src_pose", "tgt_run", "tgt_pose")] for r in rows]})
+        raise TrainingDiverged(
+            f"training stopped at step {step} ({run.workdir}): non-finite label(s) for (src run, pose) -> "
+            f"(tgt run, pose) {batch_vertices(rows)}; the last good checkpoint is step {run.last_checkpoint()}; "
+            "fix those vertices' transforms in the dataset")
+
+
 # --------------------------------------------------------------------------------------------------- the run
 
 
@@ -294,7 +397,7 @@ class Run:
     t_start: float
     throughput: Throughput
     evaluator: Any = None
-    window: list = field(default_factory=list)  # fetched train metrics of the current log window
+    window: list = field(default_factory=list)  # fetched train metrics of the current log window (saved in meta)
     last_loss: float = float("nan")
 
     @property
@@ -304,7 +407,16 @@ class Run:
     def meta(self) -> dict:
         es = {k: getattr(self.es, k) for k in ("best_val_loss", "best_step", "evals_since_best", "stopped_early",
                                                "best_eval")}
-        return {"early_stopping": es, "config": self.cfg.to_dict()}
+        return {"early_stopping": es, "log_window": self.window, "config": self.cfg.to_dict()}
+
+    def train_rows(self, step: int) -> np.ndarray:
+        """The training-table rows batch `step` is made of (before augmentation)."""
+        t = self.cfg.train
+        return self.train_table[train_indices(len(self.train_table), t.batch_size, t.seed, step)]
+
+    def last_checkpoint(self) -> int | str:
+        step = self.ckpt.latest.latest_step()
+        return step if step is not None else "none"
 
     def close(self) -> None:
         self.pipe.close()
@@ -345,25 +457,26 @@ def initial_state(cfg: Config, model: DeepMEL, init_from) -> TrainState:
     return create_train_state(cfg, model, init)
 
 
-def resume(state: TrainState, ckpt: Checkpoints, es: EarlyStopping) -> TrainState:
-    """The latest checkpoint's state (and early-stopping record) if the workdir has one, else `state`."""
-    resumed = ckpt.restore(ckpt.latest, jax.tree_util.tree_map(np.asarray, jax.device_get(_state_tree(state))))
+def resume(state: TrainState, ckpt: Checkpoints, es: EarlyStopping) -> tuple[TrainState, list]:
+    """The newest readable latest checkpoint's state, early-stopping record and log window if the workdir has one,
+    else (`state`, []). Unreadable newer steps are set aside (with a warning) and best steps past it dropped: the
+    resumed run computes those steps again."""
+    resumed = ckpt.restore(ckpt.latest, jax.tree_util.tree_map(np.asarray, jax.device_get(_state_tree(state))),
+                           set_aside=True)
     if resumed is None:
-        return state
+        return state, []
     tree, meta = resumed
     for k, v in meta["early_stopping"].items():
         setattr(es, k, v)
+    ckpt.discard_after(ckpt.best, int(tree["step"]))
     return state.replace(step=jnp.asarray(tree["step"], jnp.int32), params=tree["params"],
-                         opt_state=tree["opt_state"], rng=jnp.asarray(tree["rng"]))
+                         opt_state=tree["opt_state"], rng=jnp.asarray(tree["rng"])), meta.get("log_window", [])
 
 
-def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
-    """Check the config, read the data, build or resume the state; write config.json. Nothing trains yet."""
+def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> Run:
+    """Read the data, build or resume the state; write config.json. Nothing trains yet."""
     t_start = time.time()
-    check_train_config(cfg)
-    mesh = make_mesh_for(cfg)
     primary = jax.process_index() == 0
-    workdir = Path(workdir) if workdir is not None else default_workdir(cfg)
     cfg_path = workdir / workdirs.CONFIG_FILE
     latest_dir = workdir / "checkpoints" / "latest"
     if cfg_path.exists() and latest_dir.is_dir() and any(p.name.isdigit() for p in latest_dir.iterdir()):
@@ -372,6 +485,7 @@ def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
 
     root = workdirs.data_root(cfg, data_root)
     graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
+    workdirs.check_image_size(cfg, graph, "the config")
     train_table, val_table = sampling.task_tables(graph, cfg)
     if len(train_table) < cfg.train.batch_size:
         raise ConfigError(f"training table has {len(train_table)} pairs, fewer than train.batch_size="
@@ -385,14 +499,18 @@ def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
         cfg_path.write_text(cfg.to_json())
     ckpt = Checkpoints(workdir)
     es = EarlyStopping()
-    state = resume(state, ckpt, es)
+    try:
+        state, window = resume(state, ckpt, es)
+    except BaseException:
+        ckpt.close()
+        raise
     start_step = int(state.step)
     return Run(cfg=cfg, workdir=workdir, root=root, graph=graph, train_table=train_table, val_table=val_table,
                label_mean=sampling.labels(train_table).astype(np.float64).mean(axis=0), mesh=mesh, model=model,
                state=replicate(state, mesh), start_step=start_step, ckpt=ckpt, pipe=Pipeline(graph, cfg),
                log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary), es=es, primary=primary,
                t_start=t_start, throughput=Throughput(cfg.train.batch_size),
-               evaluator=inference.model_evaluator(model, 1))
+               evaluator=inference.model_evaluator(model, 1), window=window)
 
 
 def say(run: Run, text: str) -> None:
@@ -415,16 +533,16 @@ def validate(run: Run, step: int) -> dict:
 
 
 def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, schedule) -> None:
-    """Fetch queued step metrics, stop on the first non-finite loss, write a train line per log window."""
+    """Fetch queued step metrics, stop on the first non-finite loss or norm, write a train line per log window."""
     t = run.cfg.train
     for (s, _), m in zip(pending, jax.device_get([m for _, m in pending])):
-        if not np.isfinite(m["loss"]):
-            good = run.ckpt.latest.latest_step()
+        bad = sorted((k for k, v in m.items() if not np.isfinite(v)), key=lambda k: k != "loss")  # loss first
+        if bad:
             run.log.write({"kind": "diverged", "step": s, "loss": float(m["loss"])})
             raise TrainingDiverged(
-                f"training diverged: loss is {float(m['loss'])} at step {s} ({run.workdir}); the last good "
-                f"checkpoint is step {good if good is not None else 'none'}; lower train.learning_rate "
-                f"(now {t.learning_rate}) or check the labels")
+                f"training diverged: {bad[0]} is {float(m[bad[0]])} at step {s} ({run.workdir}), batch (src run, "
+                f"pose) -> (tgt run, pose) {batch_vertices(run.train_rows(s))}; the last good checkpoint is step "
+                f"{run.last_checkpoint()}; lower train.learning_rate (now {t.learning_rate}) or check the labels")
         run.window.append({k: float(v) for k, v in m.items()})
         run.last_loss = run.window[-1]["loss"]
     pending.clear()
@@ -436,8 +554,9 @@ def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, sche
         run.window = []
 
 
-def train_loop(run: Run, progress: bool) -> None:
-    """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early."""
+def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> None:
+    """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early; on a stop
+    request (stop_signals) checkpoint the current step and raise Interrupted."""
     t = run.cfg.train
     train_step = jax.jit(make_train_step(t.loss_weights), donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
@@ -445,6 +564,7 @@ def train_loop(run: Run, progress: bool) -> None:
     with tqdm(total=t.max_steps, initial=run.start_step, desc=f"train {t.task}", unit="step",
               disable=not (progress and run.primary), dynamic_ncols=True, mininterval=1.0) as bar:
         for step_idx, batch in run.pipe.train_batches(run.train_table, run.start_step, t.max_steps - run.start_step):
+            check_batch_labels(run, step_idx, batch["labels"])
             run.state, step_metrics = train_step(run.state, shard_batch(batch, run.mesh))
             pending.append((step_idx, step_metrics))
             step = step_idx + 1
@@ -469,6 +589,11 @@ def train_loop(run: Run, progress: bool) -> None:
                 say(run, f"[train] early stop at step {step}: no validation improvement in {t.patience} "
                          f"evaluations (best step {run.es.best_step})")
                 break
+            if stop is not None and stop.signum is not None:
+                flush_metrics(run, pending, step, schedule)  # a NaN is reported, not saved; the window is kept
+                run.ckpt.save(run.ckpt.latest, step, _state_tree(run.state), run.meta())
+                raise Interrupted(f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
+                                  f"saved in {run.workdir / 'checkpoints' / 'latest'}", stop.signum, step)
 
 
 def final_evaluation(run: Run, progress: bool) -> dict | None:
@@ -528,19 +653,21 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     Rerunning on a workdir resumes from its latest checkpoint (or only rewrites the summary when training is over).
     `init_from` starts a fresh run from another workdir's best parameters (same architecture and input size).
     """
-    run = setup_run(cfg, workdir, data_root, init_from)
-    try:
+    check_train_config(cfg)
+    mesh = make_mesh_for(cfg)
+    workdir = Path(workdir) if workdir is not None else default_workdir(cfg)
+    with workdir_lock(workdir, jax.process_index()), \
+            contextlib.closing(setup_run(cfg, mesh, workdir, data_root, init_from)) as run:
         where = f"resuming at step {run.start_step}" if run.start_step else "fresh"
         say(run, f"[train] {cfg.name} {cfg.train.task}: {len(run.train_table)} train / {len(run.val_table)} val "
                  f"pairs, {count_params(run.state.params):,} params, {run.mesh.devices.size} device(s), data "
                  f"{run.root}, workdir {run.workdir} ({where})")
         if not run.done:
-            train_loop(run, progress)
+            with stop_signals() as stop:
+                train_loop(run, progress, stop)
         summary = make_summary(run, final_evaluation(run, progress))
         write_summary(run, summary)
         return summary
-    finally:
-        run.close()
 
 
 def format_summary(s: dict) -> str:
@@ -578,6 +705,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, overrides)
         train_and_evaluate(cfg, args.workdir, data_root=args.data, init_from=args.init_from,
                            progress=not args.no_progress)
+    except Interrupted as e:
+        # the same command resumes: the workdir (given or default) holds the checkpoint just saved
+        command = shlex.join(["python", "-m", "deepmel_jax.train", *(sys.argv[1:] if argv is None else argv)])
+        print(f"error: {e}; resume with: {command}", file=sys.stderr)
+        return 128 + e.signum
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -195,7 +195,10 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_
     assert "last good checkpoint is step 10" in str(e.value)
     _, params, _ = inference.load(workdir, which="latest")
     assert all(np.all(np.isfinite(x)) for x in leaves(params))
-    assert metrics(workdir)[-1] == {"kind": "diverged", "step": 12, "loss": metrics(workdir)[-1]["loss"]}
+    # caught in the batch, before the step: the record names the one poisoned row's (src run, pose, tgt run, pose)
+    last = metrics(workdir)[-1]
+    assert last["kind"] == "bad_labels" and last["step"] == 12 and len(last["vertices"]) == 1
+    assert "non-finite label(s) for (src run, pose) -> (tgt run, pose) (" in str(e.value)
 
 
 def test_cli_reports_config_errors_in_one_line(loop_data, tmp_path):
