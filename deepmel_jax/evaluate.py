@@ -165,13 +165,6 @@ def write_outputs(out: Path, result: dict, predictions: dict) -> None:
 # ----------------------------------------------------------------------------------------------- the whole job
 
 
-def check_network(cfg, workdir, task: str, flag: str) -> None:
-    """A workdir given as --vo must hold a VO network and one given as --loc a localization network."""
-    if cfg.train.task != task:
-        raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
-                          f"pass the {task} workdir to {flag}")
-
-
 def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, cell_ids: np.ndarray,
              num_cells: int) -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
@@ -218,12 +211,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
-    networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
-    check_network(networks["vo"][3], vo_workdir, "vo", "--vo")
-    check_network(networks["loc"][3], loc_workdir, "loc", "--loc")
-    loc_cfg = networks["loc"][3]
+    _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     out = Path(out) if out else Path(loc_workdir) / "eval"
-    graph = workdirs.load_graph(loc_cfg, data_root)
     runs = sampling.test_runs(graph, loc_cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
     cells = cell_index(runs)
@@ -233,6 +222,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         if cell not in set(cells):
             raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
     tables = cell_tables(graph, runs)
+    networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
     parts = []
     for kind, (wd, model, params, cfg) in networks.items():

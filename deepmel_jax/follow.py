@@ -171,22 +171,22 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
 
     Returns the follow.json dict plus "out". With teach_run/repeat_run None, the first two test runs are used.
     """
-    vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
-    loc_model, loc_params, loc_cfg = inference.load(loc_workdir)
-    graph = workdirs.load_graph(loc_cfg, data_root)
+    _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     if teach_run is None or repeat_run is None:
         teach_run, repeat_run = default_pair(graph, loc_cfg)
     teach_run, repeat_run = int(teach_run), int(repeat_run)
     if teach_run == repeat_run:
         raise ConfigError(f"--teach and --repeat are both run {teach_run}; path following needs two runs")
     graph.run(teach_run), graph.run(repeat_run)
-    out = Path(out) if out else Path(loc_workdir) / f"follow_{repeat_run}_on_{teach_run}"
-    out.mkdir(parents=True, exist_ok=True)
     window = loc_cfg.eval.follow_window
     weight_loc = loc_cfg.eval.follow_weight_loc
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
+    vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
+    loc_model, loc_params, loc_cfg = inference.load(loc_workdir)
+    out = Path(out) if out else Path(loc_workdir) / f"follow_{repeat_run}_on_{teach_run}"
+    out.mkdir(parents=True, exist_ok=True)
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])

@@ -41,6 +41,32 @@ def load_graph(cfg: Config, root: str | Path | None = None) -> PoseGraph:
                                   drop_dangling=cfg.data.drop_dangling)
 
 
+def data_image_size(graph: PoseGraph) -> tuple[int, int, str] | None:
+    """(width, height, what says so) of a dataset's images: dataset.json's camera, else the PNGs' headers when the
+    graph checked them; None when the data does not say."""
+    cam = graph.meta.get("camera") if isinstance(graph.meta, dict) else None
+    if isinstance(cam, dict) and isinstance(cam.get("width"), int) and isinstance(cam.get("height"), int):
+        return cam["width"], cam["height"], f"{graph.root / 'dataset.json'} (camera)"
+    if graph.image_size is not None:
+        return graph.image_size[0], graph.image_size[1], f"the images under {graph.root}"
+    return None
+
+
+def check_image_size(cfg: Config, graph: PoseGraph, what: str) -> None:
+    """The network's input (data.image_width x image_height) must have the width/height ratio of the dataset's images
+    when the data says what they are: the pipeline resizes every image to the input, and another ratio stretches it."""
+    size = data_image_size(graph)
+    if size is None:
+        return
+    w, h, source = size
+    W, H = cfg.data.image_width, cfg.data.image_height
+    if abs(W * h - H * w) > 0.01 * H * w:
+        raise ConfigError(f"{what} takes {W}x{H} images (data.image_width/height) but {source} says the images are "
+                          f"{w}x{h}: resizing would stretch them (width/height {W / H:.3f} vs {w / h:.3f}); use data "
+                          f"of the network's aspect ratio, or a network trained with data.image_width/height in "
+                          f"the ratio {w}:{h}")
+
+
 def read_config(workdir: Path | str) -> Config:
     """The Config a workdir was trained with, with a one-line error when it is not a training workdir."""
     workdir = Path(workdir)
@@ -52,6 +78,25 @@ def read_config(workdir: Path | str) -> Config:
         return config_from_dict(json.loads(path.read_text()))
     except ValueError as e:
         raise ConfigError(f"{path}: not valid JSON ({e})") from None
+
+
+def check_network(cfg: Config, workdir, task: str, flag: str) -> None:
+    """A workdir given as --vo must hold a VO network and one given as --loc a localization network."""
+    if cfg.train.task != task:
+        raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
+                          f"pass the {task} workdir to {flag}")
+
+
+def read_network_pair(vo_workdir, loc_workdir, data_root=None) -> tuple[Config, Config, PoseGraph]:
+    """(VO config, localization config, the graph evaluated on) of an --vo/--loc pair, checked before anything is
+    loaded or computed: each workdir holds the network its flag names, and both take the data's image shape."""
+    vo_cfg, loc_cfg = read_config(vo_workdir), read_config(loc_workdir)
+    check_network(vo_cfg, vo_workdir, "vo", "--vo")
+    check_network(loc_cfg, loc_workdir, "loc", "--loc")
+    graph = load_graph(loc_cfg, data_root)
+    for flag, workdir, cfg in (("--vo", vo_workdir, vo_cfg), ("--loc", loc_workdir, loc_cfg)):
+        check_image_size(cfg, graph, f"{flag} {workdir}")
+    return vo_cfg, loc_cfg, graph
 
 
 def read_summary(workdir: Path | str) -> dict:
