@@ -149,11 +149,13 @@ class Checkpoints:
     def newest_readable(self, manager, read: Callable[[int], T], set_aside: bool = False) -> tuple[int, T] | None:
         """(step, read(step)) for the newest step of `manager` that reads back whole, or None when it has none.
 
-        Steps that do not read are skipped with a CheckpointWarning; `set_aside` moves them to checkpoints/unreadable/
-        (a resumed run saves those steps again). A CheckpointError when steps exist but none reads.
+        Steps that do not read are skipped with a CheckpointWarning; with `set_aside`, once an older step has read,
+        they are moved to checkpoints/unreadable/ (the resumed run saves those steps again). A CheckpointError when
+        steps exist but none reads (then nothing is moved).
         """
         skipped = []
         for step in sorted(manager.all_steps(), reverse=True):
+            where = Path(manager.directory) / str(step)
             try:
                 with _orbax_quiet():
                     out = read(step)
@@ -161,22 +163,21 @@ class Checkpoints:
                 with _orbax_quiet():
                     gc.collect()  # the failed read's futures report themselves when collected: now, quietly
                 skipped.append(step)
-                where = Path(manager.directory) / str(step)
-                moved = ""
-                if set_aside and not self.read_only:
-                    dest = self.root / "unreadable" / f"{where.parent.name}-{step}"
-                    shutil.rmtree(dest, ignore_errors=True)
-                    dest.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.move(str(where), dest)
-                    moved = f"; moved to {dest}"
-                warnings.warn(f"checkpoint {where} does not read back ({_reason(e)}); skipped it{moved}",
-                              CheckpointWarning, stacklevel=3)
+                warnings.warn(f"checkpoint {where} does not read back ({_reason(e)}); skipped it", CheckpointWarning,
+                              stacklevel=3)
                 continue
             if skipped:
-                warnings.warn(f"using checkpoint {Path(manager.directory) / str(step)} instead of the unreadable "
-                              f"step(s) {skipped}", CheckpointWarning, stacklevel=3)
-            if set_aside and skipped:
-                manager.reload()
+                moved = ""
+                if set_aside and not self.read_only:
+                    for s in skipped:
+                        dest = self.root / "unreadable" / f"{where.parent.name}-{s}"
+                        shutil.rmtree(dest, ignore_errors=True)
+                        dest.parent.mkdir(parents=True, exist_ok=True)
+                        shutil.move(str(where.parent / str(s)), dest)
+                    manager.reload()
+                    moved = f" (moved to {self.root / 'unreadable'})"
+                warnings.warn(f"using checkpoint {where} instead of the unreadable step(s) {skipped}{moved}",
+                              CheckpointWarning, stacklevel=3)
             return step, out
         if skipped:
             raise CheckpointError(f"{manager.directory}: no checkpoint reads back (step(s) {skipped} are truncated or "

@@ -481,7 +481,12 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     latest_dir = workdir / "checkpoints" / "latest"
     if cfg_path.exists() and latest_dir.is_dir() and any(p.name.isdigit() for p in latest_dir.iterdir()):
         # Only a workdir with a checkpoint pins its config; a run that failed before training did not.
-        check_resumable(json.loads(cfg_path.read_text()), cfg, workdir)
+        try:
+            saved = json.loads(cfg_path.read_text())
+        except ValueError as e:
+            raise ConfigError(f"{cfg_path}: not valid JSON ({e}); the checkpoints' meta holds the same config: "
+                              "restore the file, or delete it to resume under this run's config") from None
+        check_resumable(saved, cfg, workdir)
 
     root = workdirs.data_root(cfg, data_root)
     graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
@@ -496,7 +501,7 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     state = initial_state(cfg, model, init_from)
     workdir.mkdir(parents=True, exist_ok=True)
     if primary:
-        cfg_path.write_text(cfg.to_json())
+        workdirs.write_atomic(cfg_path, cfg.to_json())
     ckpt = Checkpoints(workdir)
     es = EarlyStopping()
     try:
@@ -638,7 +643,7 @@ def write_summary(run: Run, summary: dict) -> None:
     """summary.json and loss_curve.png (process 0 only); a plotting failure never loses a finished run."""
     if not run.primary:
         return
-    (run.workdir / workdirs.SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    workdirs.write_atomic(run.workdir / workdirs.SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     try:
         report.plot_loss_curve(run.log.read(), run.workdir / "loss_curve.png", f"{run.cfg.name} {run.cfg.train.task}")
     except Exception as e:  # noqa: BLE001

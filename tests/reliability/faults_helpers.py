@@ -124,6 +124,15 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 240, what: str 
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def trained_past(workdir: Path, step: int) -> bool:
+    """Whether metrics.jsonl has a line past `step` (read while a run appends to it)."""
+    try:
+        return any(json.loads(line).get("step", 0) > step
+                   for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines())
+    except (OSError, ValueError):
+        return False
+
+
 def metric_records(workdir: Path) -> list[dict]:
     """metrics.jsonl without its wall-clock fields."""
     lines = (Path(workdir) / "metrics.jsonl").read_text().splitlines()

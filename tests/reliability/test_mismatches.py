@@ -7,8 +7,6 @@ The workdirs here hold a config and no checkpoint: a check that came after loadi
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -18,7 +16,6 @@ from deepmel_jax import evaluate, follow, train
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
 
-REPO = Path(__file__).resolve().parents[2]
 RUNNERS = {"evaluate": lambda vo, loc, data, **kw: evaluate.evaluate(vo, loc, data_root=data, progress=False, **kw),
            "follow": lambda vo, loc, data, **kw: follow.follow(vo, loc, data_root=data, progress=False,
                                                                teach_run=kw.get("teach", 1),
@@ -93,10 +90,9 @@ def test_training_refuses_images_of_another_aspect_ratio_before_any_step(data, t
     assert not (tmp_path / "wd" / "checkpoints").exists()
 
 
-def test_the_cli_says_it_in_one_line(data, tmp_path):
+def test_the_cli_says_it_in_one_line(data, tmp_path, capsys):
     vo = workdir(tmp_path / "vo", "vo")
-    out = subprocess.run([sys.executable, "-m", "deepmel_jax.follow", "--vo", str(vo), "--loc", str(vo), "--data",
-                          str(data), "--teach", "1", "--repeat", "2"], cwd=REPO, capture_output=True, text=True,
-                         timeout=120)
-    assert out.returncode == 2
-    assert out.stderr.strip().splitlines() == [out.stderr.strip()] and "holds a 'vo' network" in out.stderr
+    rc = follow.main(["--vo", str(vo), "--loc", str(vo), "--data", str(data), "--teach", "1", "--repeat", "2"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert err.strip().splitlines() == [err.strip()] and "holds a 'vo' network" in err

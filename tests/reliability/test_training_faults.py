@@ -79,8 +79,7 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
     for kill in range(2):
         before = max(fh.steps_on_disk(workdir), default=0)
         proc = fh.start(args, cache)
-        trained = fh.wait_for(lambda: any(r["step"] > before for r in fh.metric_records(workdir)), proc,
-                              what="training to go on")
+        trained = fh.wait_for(lambda: fh.trained_past(workdir, before), proc, what="training to go on")
         time.sleep(rng.uniform(0.0, 0.6))
         proc.send_signal(signal.SIGKILL)  # the lock dies with it: the next run starts
         proc.wait()
@@ -162,6 +161,25 @@ def test_a_flipped_byte_is_caught_by_the_checksum_not_restored_silently(tmp_path
     with Checkpoints(tmp_path) as ck, pytest.warns(CheckpointWarning, match="checksum mismatch"):
         restored, _ = ck.restore(ck.latest, tree)
     np.testing.assert_array_equal(restored["params"]["w"], tree["params"]["w"])  # step 1
+
+
+def test_a_resume_sets_unreadable_steps_aside_only_when_an_older_one_reads(tmp_path):
+    tree = {"step": np.asarray(1, np.int32), "params": {"w": np.arange(64, dtype=np.float32)}}
+    for name, broken in (("none-left", (2, 1)), ("one-left", (2,))):
+        with Checkpoints(tmp_path / name) as ck:
+            ck.save(ck.latest, 1, tree, {})
+            ck.save(ck.latest, 2, tree, {})
+        for step in broken:
+            _corrupt_step(tmp_path / name / "checkpoints" / "latest" / str(step))
+    with Checkpoints(tmp_path / "none-left") as ck, pytest.warns(CheckpointWarning):
+        with pytest.raises(CheckpointError, match=r"latest: no checkpoint reads back \(step\(s\) \[2, 1\]"):
+            ck.restore(ck.latest, tree, set_aside=True)
+    assert fh.steps_on_disk(tmp_path / "none-left") == [1, 2]  # nothing moved: a rerun says so again, not afresh
+    with Checkpoints(tmp_path / "one-left") as ck:
+        with pytest.warns(CheckpointWarning, match=r"instead of the unreadable step\(s\) \[2\] \(moved to"):
+            assert ck.restore(ck.latest, tree, set_aside=True) is not None
+        assert ck.latest.all_steps() == [1]
+    assert (tmp_path / "one-left" / "checkpoints" / "unreadable" / "latest-2").is_dir()
 
 
 def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_holder_died(loop_data, tmp_path):
