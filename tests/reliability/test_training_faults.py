@@ -268,7 +268,7 @@ def test_soak_twenty_random_sigkills_end_identical(reference, loop_data, cache, 
     args = fh.train_args(workdir, loop_data)
     seed = random.randrange(2**32)
     rng = random.Random(seed)
-    kills = 0
+    kills, landed = 0, []  # the newest latest step on disk after each kill (0: none yet)
     while kills < 20:
         proc = fh.start(args, cache)
         time.sleep(rng.uniform(2.0, 12.0))  # anywhere: imports, data, restore, steps, saves, validation
@@ -280,6 +280,8 @@ def test_soak_twenty_random_sigkills_end_identical(reference, loop_data, cache, 
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         kills += 1
+        landed.append(max(fh.steps_on_disk(workdir), default=0))
+    print(f"soak seed {seed}: latest step after each kill {landed}")
     rc, _, err = fh.finish(fh.start(args, cache))
     assert rc == 0, f"seed {seed}: {err[-2000:]}"
     fh.assert_same_run(workdir, reference)
