@@ -587,16 +587,17 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
                     ev = validate(run, step)
                 bar.set_postfix(val_loss=f"{ev['val_loss']:.4g}",
                                 skill="/".join(f"{ev['skill'][d]:.2f}" for d in DOFS), refresh=False)
-            if is_ckpt or run.es.stopped_early:
+            stopping = stop is not None and stop.signum is not None
+            if stopping:
+                flush_metrics(run, pending, step, schedule)  # a NaN is reported, not saved; the window is kept
+            if is_ckpt or run.es.stopped_early or stopping:
                 with run.throughput.paused():
                     run.ckpt.save(run.ckpt.latest, step, _state_tree(run.state), run.meta())
             if run.es.stopped_early:
                 say(run, f"[train] early stop at step {step}: no validation improvement in {t.patience} "
                          f"evaluations (best step {run.es.best_step})")
                 break
-            if stop is not None and stop.signum is not None:
-                flush_metrics(run, pending, step, schedule)  # a NaN is reported, not saved; the window is kept
-                run.ckpt.save(run.ckpt.latest, step, _state_tree(run.state), run.meta())
+            if stopping:
                 raise Interrupted(f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
                                   f"saved in {run.workdir / 'checkpoints' / 'latest'}", stop.signum, step)
 
