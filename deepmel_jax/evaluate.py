@@ -282,12 +282,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
-    networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
-    workdirs.check_task(networks["vo"][3], vo_workdir, "vo", "--vo")
-    workdirs.check_task(networks["loc"][3], loc_workdir, "loc", "--loc")
-    loc_cfg = networks["loc"][3]
+    _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     out = Path(out) if out else Path(loc_workdir) / "eval"
-    graph = workdirs.load_graph(loc_cfg, data_root)
     runs = sampling.test_runs(graph, loc_cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
     cells = cell_index(runs)
@@ -297,6 +293,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         if cell not in set(cells):
             raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
     tables = cell_tables(graph, runs)
+    networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
     parts = []
     for kind, (wd, model, params, cfg) in networks.items():

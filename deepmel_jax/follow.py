@@ -226,27 +226,25 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
     if localizer == "network" and loc_workdir is None:
         raise ConfigError("--loc WORKDIR is needed with the network localizer (or pass --localizer baseline)")
-    vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
-    workdirs.check_task(vo_cfg, vo_workdir, "vo", "--vo")
-    loc = inference.load(loc_workdir) if localizer == "network" else None
-    if loc is not None:
-        workdirs.check_task(loc[2], loc_workdir, "loc", "--loc")
-    cfg = loc[2] if loc is not None else vo_cfg  # the follow window and weights, and the data
-    graph = workdirs.load_graph(cfg, data_root)
+    vo_cfg, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir if localizer == "network" else None,
+                                                        data_root)
+    cfg = loc_cfg or vo_cfg  # the follow window and weights, and the data
     if teach_run is None or repeat_run is None:
         teach_run, repeat_run = default_pair(graph, cfg)
     teach_run, repeat_run = int(teach_run), int(repeat_run)
     if teach_run == repeat_run:
         raise ConfigError(f"--teach and --repeat are both run {teach_run}; path following needs two runs")
     graph.run(teach_run), graph.run(repeat_run)
-    home = Path(loc_workdir) if loc_workdir is not None else Path(vo_workdir)
-    out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
     window = cfg.eval.follow_window
     weight_loc = cfg.eval.follow_weight_loc
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
-    calib = baseline.load_calibration(graph.root, calibration) if loc is None else None
+    calib = baseline.load_calibration(graph.root, calibration) if loc_cfg is None else None
+    vo_model, vo_params, _ = inference.load(vo_workdir)
+    loc = inference.load(loc_workdir) if loc_cfg is not None else None
+    home = Path(loc_workdir) if loc is not None else Path(vo_workdir)
+    out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
     out.mkdir(parents=True, exist_ok=True)
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen

@@ -7,6 +7,7 @@ workdir recorded about itself. No model code, no JAX.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,13 @@ from .posegraph import PoseGraph
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
 METRICS_FILE = "metrics.jsonl"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write a file whole or not at all (a sibling temporary renamed over it): a kill mid-write leaves the old one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def default_workdir(cfg: Config) -> Path:
@@ -51,6 +59,32 @@ def read_json(path: Path, if_missing: str, error: type[DeepMELError] = ConfigErr
         raise error(f"{path}: not readable JSON ({e})") from None
 
 
+def data_image_size(graph: PoseGraph) -> tuple[int, int, str] | None:
+    """(width, height, what says so) of a dataset's images: dataset.json's camera, else the PNGs' headers when the
+    graph checked them; None when the data does not say."""
+    cam = graph.meta.get("camera") if isinstance(graph.meta, dict) else None
+    if isinstance(cam, dict) and isinstance(cam.get("width"), int) and isinstance(cam.get("height"), int):
+        return cam["width"], cam["height"], f"{graph.root / 'dataset.json'} (camera)"
+    if graph.image_size is not None:
+        return graph.image_size[0], graph.image_size[1], f"the images under {graph.root}"
+    return None
+
+
+def check_image_size(cfg: Config, graph: PoseGraph, what: str) -> None:
+    """The network's input (data.image_width x image_height) must have the width/height ratio of the dataset's images
+    when the data says what they are: the pipeline resizes every image to the input, and another ratio stretches it."""
+    size = data_image_size(graph)
+    if size is None:
+        return
+    w, h, source = size
+    W, H = cfg.data.image_width, cfg.data.image_height
+    if abs(W * h - H * w) > 0.01 * H * w:
+        raise ConfigError(f"{what} takes {W}x{H} images (data.image_width/height) but {source} says the images are "
+                          f"{w}x{h}: resizing would stretch them (width/height {W / H:.3f} vs {w / h:.3f}); use data "
+                          f"of the network's aspect ratio, or a network trained with data.image_width/height in "
+                          f"the ratio {w}:{h}")
+
+
 def read_config(workdir: Path | str) -> Config:
     """The Config a workdir was trained with, with a one-line error when it is not a training workdir."""
     workdir = Path(workdir)
@@ -69,6 +103,23 @@ def check_task(cfg: Config, workdir: Path | str, task: str, flag: str) -> None:
     if cfg.train.task != task:
         raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
                           f"pass the {task} workdir to {flag}")
+
+
+def read_network_pair(vo_workdir, loc_workdir, data_root=None) -> tuple[Config, Config | None, PoseGraph]:
+    """(VO config, localization config or None, the graph evaluated on) of an --vo/--loc pair, checked before
+    anything is loaded or computed: each workdir holds the network its flag names, and both take the data's image
+    shape. loc_workdir None (a classical localizer): the VO config names the data."""
+    vo_cfg = read_config(vo_workdir)
+    check_task(vo_cfg, vo_workdir, "vo", "--vo")
+    loc_cfg = None
+    if loc_workdir is not None:
+        loc_cfg = read_config(loc_workdir)
+        check_task(loc_cfg, loc_workdir, "loc", "--loc")
+    graph = load_graph(loc_cfg or vo_cfg, data_root)
+    for flag, workdir, cfg in (("--vo", vo_workdir, vo_cfg), ("--loc", loc_workdir, loc_cfg)):
+        if cfg is not None:
+            check_image_size(cfg, graph, f"{flag} {workdir}")
+    return vo_cfg, loc_cfg, graph
 
 
 def read_summary(workdir: Path | str) -> dict:
@@ -125,7 +176,7 @@ class MetricsLog:
         self.path, self.primary = path, primary
         if primary and path.exists():
             kept = [line for line, rec in self._records() if rec.get("step", 0) <= resume_step]
-            path.write_text("".join(f"{k}\n" for k in kept))
+            write_atomic(path, "".join(f"{k}\n" for k in kept))  # a kill here must not empty the log
 
     def _records(self):
         if self.path.exists():
