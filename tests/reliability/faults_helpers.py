@@ -41,18 +41,18 @@ from orbax.checkpoint._src.path import atomicity
 from deepmel_jax import pipeline, train
 
 fault, at = os.environ.get("FAULT", ""), int(os.environ.get("FAULT_STEP", "-1"))
-real_batch = pipeline.Pipeline.train_batch
+real_batch = pipeline.Pipeline._train_batch  # what the prefetching train_batches calls
 
 def train_batch(self, table, step):
-    batch = real_batch(self, table, step)
+    batch, bad = real_batch(self, table, step)
     if step == at and fault in ("SIGTERM", "SIGINT"):
         os.kill(os.getpid(), getattr(signal, fault))
     if step == at and fault in ("nan_label", "huge_label"):
         batch["labels"] = batch["labels"].copy()
         batch["labels"][2, 1] = np.nan if fault == "nan_label" else 1e38
-    return batch
+    return batch, bad
 
-pipeline.Pipeline.train_batch = train_batch
+pipeline.Pipeline._train_batch = train_batch
 real_finalize = atomicity.AtomicRenameTemporaryPath.finalize
 
 async def finalize(self):
