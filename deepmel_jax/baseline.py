@@ -10,7 +10,6 @@ import argparse
 import collections
 import csv
 import io
-import json
 import multiprocessing
 import os
 import sys

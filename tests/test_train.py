@@ -1,14 +1,13 @@
-"""The training loop for real at tiny sizes: a step lowers the loss, resume and SIGKILL-resume are bitwise identical,
+"""The training loop for real at tiny sizes: a step lowers the loss, resume is bitwise identical (SIGKILL, SIGTERM
+and corrupt checkpoints: tests/reliability/test_training_faults.py),
 two devices match one, a NaN stops training naming its step; load/predict and the CLI's one-line errors."""
 
 from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -136,29 +135,6 @@ def test_save_and_resume_is_identical(reference, loop_data, tmp_path):
     # Resuming with a config that changes the result is refused.
     with pytest.raises(ConfigError, match="different config"):
         train.train_and_evaluate(tiny_cfg("train.learning_rate=0.5"), workdir, data_root=loop_data, progress=False)
-
-
-def test_sigkill_then_rerun_ends_identical(reference, loop_data, tmp_path):
-    workdir = tmp_path / "killed"
-    proc = cli(workdir, loop_data)
-    latest = workdir / "checkpoints" / "latest"
-    deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None:
-        if latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir()):
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, f"training ended before it could be killed: {proc.communicate()[1][-2000:]}"
-    time.sleep(0.1)  # land somewhere after the first checkpoint, likely mid-step or mid-save
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    assert metrics(workdir)[-1]["step"] < 40  # it really was cut short
-    rerun = cli(workdir, loop_data)
-    out, err = rerun.communicate(timeout=300)
-    assert rerun.returncode == 0, err[-2000:]
-    assert "resuming at step" in out
-    assert_trees_equal(inference.load(workdir, which="latest")[1], reference[2])
-    assert json.loads((workdir / "summary.json").read_text())["val_rmse"] == reference[1]["val_rmse"]
 
 
 def test_two_devices_equal_one(reference, loop_data, tmp_path):

@@ -7,7 +7,6 @@ Each faulted run is rerun to the end and compared with one uninterrupted run: bi
 from __future__ import annotations
 
 import errno
-import json
 import random
 import shlex
 import shutil
