@@ -84,11 +84,11 @@ class DeepMEL(nn.Module):
         x = nn.relu(Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
         if self.use_lrn:
             x = local_response_norm(x)
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
+        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
         x = nn.relu(Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")(x))
         if self.use_lrn:
             x = local_response_norm(x)
-        x = nn.max_pool(x, (3, 3), strides=(2, 2), padding="VALID")
+        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
         x = nn.relu(Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
         x = nn.relu(Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
         x = nn.relu(Conv(c5, (3, 3), padding=((1, 1), (1, 1)), name="conv5")(x))

@@ -1,0 +1,116 @@
+"""`python -m deepmel_jax.export --workdir RUN --out DIR`: a trained network as ONNX (jax2onnx) plus a JSON beside it.
+
+The JSON says what deployment needs (input shape, dtype and channel order, output units, config, checkpoint step,
+data fingerprint); deepmel_jax.deploy.Localizer runs the result. Export only: it never trains or evaluates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from . import load
+from .deploy import META_FILE, MODEL_FILE, require
+from .errors import DeepMELError
+
+CHANNELS = [f"{frame}_{side}_{c}" for frame in ("source", "target") for side in ("left", "right") for c in "RGB"]
+
+
+def checkpoint_step(workdir: Path) -> int | None:
+    """The step deepmel_jax.load(workdir) restores: the best checkpoint's, else the latest's."""
+    for which in ("best", "latest"):
+        d = workdir / "checkpoints" / which
+        steps = [int(p.name) for p in d.iterdir() if p.name.isdigit()] if d.is_dir() else []
+        if steps:
+            return max(steps)
+    return None
+
+
+def data_fingerprint(workdir: Path) -> str | None:
+    """A `data_fingerprint` recorded in the workdir's summary.json or config.json, if the run wrote one."""
+    for name in ("summary.json", "config.json"):
+        p = workdir / name
+        if p.is_file():
+            found = _find_key(json.loads(p.read_text()), "data_fingerprint")
+            if found is not None:
+                return found
+    return None
+
+
+def _find_key(tree, key: str):
+    if isinstance(tree, dict):
+        if key in tree:
+            return tree[key]
+        for v in tree.values():
+            found = _find_key(v, key)
+            if found is not None:
+                return found
+    return None
+
+
+def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | None = None,
+           width: int | None = None) -> Path:
+    """Write out/deepmel.onnx (+ .onnx.data) and out/deepmel.json for the workdir's best parameters; return `out`.
+
+    The graph takes uint8 [batch, height, width, 12] (default: the training size) and returns float32 [batch, 3];
+    the uint8 normalisation is inside it, dropout is off.
+    """
+    jax2onnx = require("jax2onnx", "python -m deepmel_jax.export")
+    require("onnx", "python -m deepmel_jax.export")
+    workdir, out = Path(workdir), Path(out)
+    model, params, cfg = load(workdir)
+    height = int(height or cfg.data.image_height)
+    width = int(width or cfg.data.image_width)
+    if batch < 1 or height < 1 or width < 1:
+        raise DeepMELError(f"export: batch, height and width must be positive, got {batch}, {height}, {width}")
+    out.mkdir(parents=True, exist_ok=True)
+    shape = (int(batch), height, width, 12)
+    try:
+        jax2onnx.to_onnx(lambda x: model.apply(params, x, train=False), [jax.ShapeDtypeStruct(shape, jnp.uint8)],
+                         model_name="deepmel", return_mode="file", output_path=str(out / MODEL_FILE),
+                         input_names=["images"], output_names=["pose"])
+    except ValueError as e:  # e.g. an image too small for the pyramid's finest level
+        raise DeepMELError(f"export at {width}x{height}: {e}") from None
+    meta = {
+        "format": "deepmel-onnx/1",
+        "model_file": MODEL_FILE,
+        "input": {"name": "images", "shape": list(shape), "dtype": "uint8", "layout": "NHWC", "channels": CHANNELS,
+                  "range": [0, 255], "note": "RGB, resized to height x width; the network normalises to [-0.5, 0.5]"},
+        "output": {"name": "pose", "shape": [int(batch), 3], "dtype": "float32", "fields": ["x_m", "y_m", "theta_rad"],
+                   "frame": "T_tgt_src: the source keyframe's planar pose in the target keyframe's frame"},
+        "config": cfg.to_dict(),
+        "checkpoint_step": checkpoint_step(workdir),
+        "data_fingerprint": data_fingerprint(workdir),
+        "workdir": str(workdir.resolve()),
+        "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "jax_version": jax.__version__,
+    }
+    (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m deepmel_jax.export", description=__doc__)
+    p.add_argument("--workdir", required=True, help="a training workdir (its best checkpoint is exported)")
+    p.add_argument("--out", required=True, help="output folder for deepmel.onnx, deepmel.onnx.data, deepmel.json")
+    p.add_argument("--batch", type=int, default=8, help="the graph's fixed batch (Localizer pads to it; default 8)")
+    p.add_argument("--height", type=int, help="input height (default: the training config's)")
+    p.add_argument("--width", type=int, help="input width (default: the training config's)")
+    args = p.parse_args(argv)
+    try:
+        out = export(args.workdir, args.out, args.batch, args.height, args.width)
+    except DeepMELError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"[export] {out / MODEL_FILE} and {out / META_FILE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
