@@ -1,6 +1,7 @@
-"""`python -m deepmel_jax.bench SUBCOMMAND [args]`: one entry point, a subcommand per measured figure.
+"""`python -m deepmel_jax.bench SUBCOMMAND [SUBCOMMAND ...] [args]`: one entry point, a subcommand per measured figure.
 
-Each subcommand lives in deepmel_jax/benchmarks/<name>.py as `main(argv)` and prints its figures.
+Each subcommand lives in deepmel_jax/benchmarks/<name>.py as `main(argv)` and prints its figures; several
+subcommands in one run (`bench train infer --vs-torch --json P`) each get the same arguments, in order.
 Benchmarks measure speed and memory; tests never time anything.
 """
 
@@ -13,20 +14,27 @@ SUBCOMMANDS = {
     "posegraph": "load time of a paper-sized graph and 100k random relative_transform calls",
     "pipeline": "batch pipeline samples/s, cold cache, at 128x96 and 512x384",
     "synth": "synthetic world stereo keyframes/s at 512x384 including PNG writing",
-    "train": "train-step samples/s at the default and paper sizes, XLA flag sets compared",
+    "train": "train-step samples/s at the paper and default sizes, fp32/bf16, [--vs-torch]",
+    "infer": "inference samples/s per backend (JAX, ONNX Runtime, OpenVINO f32/bf16), [--vs-torch]",
     "eval": "jitted evaluator samples/s at the default size and at 512x384",
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
-        print("usage: python -m deepmel_jax.bench SUBCOMMAND [args]\n\nsubcommands:")
+    names = []
+    while argv and argv[0] in SUBCOMMANDS:
+        names.append(argv.pop(0))
+    if not names:
+        print("usage: python -m deepmel_jax.bench SUBCOMMAND [SUBCOMMAND ...] [args]\n\nsubcommands:")
         for name, what in SUBCOMMANDS.items():
             print(f"  {name:10s} {what}")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
-    module = importlib.import_module(f"deepmel_jax.benchmarks.{argv[0]}")
-    return int(module.main(argv[1:]) or 0)
+    rc = 0
+    for name in names:
+        module = importlib.import_module(f"deepmel_jax.benchmarks.{name}")
+        rc = max(rc, int(module.main(list(argv)) or 0))
+    return rc
 
 
 if __name__ == "__main__":

@@ -54,23 +54,19 @@ def _find_key(tree, key: str):
     return None
 
 
-def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | None = None,
-           width: int | None = None) -> Path:
-    """Write out/deepmel.onnx (+ .onnx.data) and out/deepmel.json for the workdir's best parameters; return `out`.
+def export_model(model, params, out: str | Path, batch: int, height: int, width: int, extra: dict) -> Path:
+    """Write out/deepmel.onnx (+ .onnx.data) and out/deepmel.json for `model` with `params`; return `out`.
 
-    The graph takes uint8 [batch, height, width, 12] (default: the training size) and returns float32 [batch, 3];
-    the uint8 normalisation is inside it, dropout is off.
+    The graph takes uint8 [batch, height, width, 12] and returns float32 [batch, 3]; the uint8 normalisation is
+    inside it, dropout is off. `extra` joins the JSON (config, checkpoint step, ...).
     """
     jax2onnx = require("jax2onnx", "python -m deepmel_jax.export")
     require("onnx", "python -m deepmel_jax.export")
-    workdir, out = Path(workdir), Path(out)
-    model, params, cfg = load(workdir)
-    height = int(height or cfg.data.image_height)
-    width = int(width or cfg.data.image_width)
     if batch < 1 or height < 1 or width < 1:
         raise DeepMELError(f"export: batch, height and width must be positive, got {batch}, {height}, {width}")
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    shape = (int(batch), height, width, 12)
+    shape = (int(batch), int(height), int(width), 12)
     try:
         jax2onnx.to_onnx(lambda x: model.apply(params, x, train=False), [jax.ShapeDtypeStruct(shape, jnp.uint8)],
                          model_name="deepmel", return_mode="file", output_path=str(out / MODEL_FILE),
@@ -84,15 +80,24 @@ def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | N
                   "range": [0, 255], "note": "RGB, resized to height x width; the network normalises to [-0.5, 0.5]"},
         "output": {"name": "pose", "shape": [int(batch), 3], "dtype": "float32", "fields": ["x_m", "y_m", "theta_rad"],
                    "frame": "T_tgt_src: the source keyframe's planar pose in the target keyframe's frame"},
-        "config": cfg.to_dict(),
-        "checkpoint_step": checkpoint_step(workdir),
-        "data_fingerprint": data_fingerprint(workdir),
-        "workdir": str(workdir.resolve()),
+        **extra,
         "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax_version": jax.__version__,
     }
     (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
     return out
+
+
+def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | None = None,
+           width: int | None = None) -> Path:
+    """Export the workdir's best parameters (what deepmel_jax.load restores) at `batch` x `height` x `width`
+    (default: the training size) into folder `out`; return `out`."""
+    require("jax2onnx", "python -m deepmel_jax.export")
+    workdir = Path(workdir)
+    model, params, cfg = load(workdir)
+    return export_model(model, params, out, batch, height or cfg.data.image_height, width or cfg.data.image_width,
+                        {"config": cfg.to_dict(), "checkpoint_step": checkpoint_step(workdir),
+                         "data_fingerprint": data_fingerprint(workdir), "workdir": str(workdir.resolve())})
 
 
 def main(argv: list[str] | None = None) -> int:

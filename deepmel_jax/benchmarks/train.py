@@ -1,7 +1,8 @@
-"""`python -m deepmel_jax.bench train`: train-step samples/s at the default and paper sizes, per XLA flag set.
+"""`python -m deepmel_jax.bench train [--vs-torch]`: samples/s of the real jitted update step, per size, batch and dtype.
 
-Each (size, flag set) runs in a fresh subprocess because XLA_FLAGS only take effect before JAX starts; random
-uint8 batches, no data on disk. It measures the jitted update only (no input pipeline, no validation).
+Each figure runs in a fresh subprocess (XLA_FLAGS apply before JAX starts; peak RSS is the figure's own) on random
+uint8 batches already in memory: it times train.make_train_step's update only (no input pipeline, no validation),
+after compilation, which is reported apart. --vs-torch alternates each figure with the PyTorch twin at its best.
 """
 
 from __future__ import annotations
@@ -9,87 +10,141 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
-import time
 
+from . import harness
 from ..xla import FAST_CPU_FLAGS
 
 FLAG_SETS = {
-    "xla-default": "",
     "onednn": FAST_CPU_FLAGS,  # what deepmel_jax.xla applies
+    "xla-default": "",
     "onednn-keep-ynn": "--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false",
 }
 
-SIZES = {
-    # name: (config, batch) -- the config supplies image size and widths
-    "default": ("default", 0),
-    "paper": ("paper", 8),
-}
+
+def _config(spec: dict):
+    from ..config import load_config
+
+    cfg = load_config(spec["config"], list(spec.get("set", [])) + [f'model.dtype="{spec["dtype"]}"'])
+    cfg.train.batch_size = int(spec["batch"])
+    return cfg
 
 
-def worker(config: str, batch: int, steps: int, overrides: list[str]) -> dict:
-    import jax
+def _batch(b: int, h: int, w: int):
     import numpy as np
 
-    from ..config import load_config
-    from ..model import count_params
+    rng = np.random.default_rng(0)
+    return {"images": rng.integers(0, 256, (b, h, w, 12), dtype=np.uint8),
+            "labels": (0.1 * rng.normal(size=(b, 3))).astype(np.float32), "mask": np.ones(b, bool)}
+
+
+def jax_worker(spec: dict) -> dict:
+    import time
+
+    import jax
+
     from ..train import create_model, create_train_state, make_train_step
 
-    cfg = load_config(config, overrides)
-    if batch:
-        cfg.train.batch_size = batch
+    cfg = _config(spec)
     b, h, w = cfg.train.batch_size, cfg.data.image_height, cfg.data.image_width
-    model = create_model(cfg)
-    state = create_train_state(cfg, model)
-    step = jax.jit(make_train_step(cfg.train.loss_weights), donate_argnums=(0,))
-    rng = np.random.default_rng(0)
-    batch_ = {"images": rng.integers(0, 256, (b, h, w, 12), dtype=np.uint8),
-              "labels": rng.normal(size=(b, 3)).astype(np.float32), "mask": np.ones(b, bool)}
+    state = create_train_state(cfg, create_model(cfg))
+    batch = jax.device_put(_batch(b, h, w))
     t0 = time.perf_counter()
-    state, m = step(state, batch_)
-    jax.block_until_ready(m["loss"])
+    step = jax.jit(make_train_step(cfg.train.loss_weights), donate_argnums=(0,)).lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
+    cost = step.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    box = {"state": step(state, batch)[0]}  # warm-up: first-run allocations stay out of the timing
+
+    def one():
+        box["state"], m = step(box["state"], batch)
+        jax.block_until_ready(m["loss"])
+
+    iters, dt = harness.timed(one, spec["min_steps"], spec["min_seconds"])
+    return {"samples_per_s": b * iters / dt, "compile_s": compile_s, "steps": iters,
+            "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb()}
+
+
+def torch_worker(spec: dict) -> dict:
+    import time
+
+    import torch
+
+    from .torch_deepmel import TorchDeepMEL, make_train_step
+
+    torch.manual_seed(0)
+    cfg = _config(dict(spec, dtype="float32"))
+    b, h, w = cfg.train.batch_size, cfg.data.image_height, cfg.data.image_width
+    m = cfg.model  # torch's own initialisation: the timing does not depend on the weights' values
+    net = TorchDeepMEL(m.conv_features, m.fc_features, m.spp_levels, m.dropout_rate)
+    net = net.to(memory_format=torch.channels_last).train()
+    step = make_train_step(net, cfg.train.loss_weights, cfg.train.learning_rate, bf16=spec["dtype"] == "bfloat16")
+    batch = _batch(b, h, w)
+    images, labels = torch.from_numpy(batch["images"]), torch.from_numpy(batch["labels"])
     t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = step(state, batch_)
-    jax.block_until_ready(m["loss"])
-    dt = time.perf_counter() - t0
-    return {"config": config, "image": f"{w}x{h}", "batch": b, "params": count_params(state.params),
-            "conv": list(cfg.model.conv_features), "fc": list(cfg.model.fc_features),
-            "first_step_s": round(compile_s, 2), "step_s": round(dt / steps, 4),
-            "samples_per_s": round(b * steps / dt, 1), "devices": jax.device_count(), "backend": jax.default_backend()}
+    step(images, labels)  # warm-up: oneDNN primitive creation (torch's "compile")
+    warm_s = time.perf_counter() - t0
+    iters, dt = harness.timed(lambda: step(images, labels).item(), spec["min_steps"], spec["min_seconds"])
+    return {"samples_per_s": b * iters / dt, "compile_s": warm_s, "steps": iters, "threads": torch.get_num_threads(),
+            "peak_mem_mb": harness.peak_rss_mb()}
+
+
+def figures(args) -> list[dict]:
+    records = []
+    for size in args.sizes.split(","):
+        config = harness.SIZES[size]
+        for batch in (int(b) for b in args.batches.split(",")):
+            for dtype in args.dtypes.split(","):
+                spec = {"config": config, "batch": batch, "dtype": dtype, "set": args.set,
+                        "min_steps": args.steps, "min_seconds": args.min_seconds}
+                for flag_name in args.flags.split(","):
+                    r = harness.run_worker("train", dict(spec, backend="jax"), FLAG_SETS[flag_name])
+                    rec = _record(spec, "jax" if flag_name == "onednn" else f"jax[{flag_name}]", r)
+                    if args.vs_torch and flag_name == "onednn":
+                        t = harness.run_worker("train", dict(spec, backend="torch"))
+                        rec["torch_samples_per_s"] = t.get("samples_per_s")
+                        rec["torch_peak_mem_mb"] = t.get("peak_mem_mb")
+                        rec["torch_error"] = t.get("error")
+                        if rec.get("samples_per_s") and t.get("samples_per_s"):
+                            rec["ratio"] = round(rec["samples_per_s"] / t["samples_per_s"], 3)
+                    records.append(rec)
+                    harness.print_table([rec], args.vs_torch, header=False)
+    return records
+
+
+def _record(spec: dict, backend: str, r: dict) -> dict:
+    from ..config import load_config
+
+    cfg = load_config(spec["config"], list(spec.get("set", [])))
+    rec = {"task": "train", "backend": backend, "height": cfg.data.image_height, "width": cfg.data.image_width,
+           "batch": spec["batch"], "dtype": spec["dtype"], "samples_per_s": r.get("samples_per_s"),
+           "compile_s": r.get("compile_s"), "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
+           "steps": r.get("steps"), "load_avg": r.get("load_avg"), "error": r.get("error")}
+    for k in ("samples_per_s", "compile_s", "peak_mem_mb"):
+        if rec[k] is not None:
+            rec[k] = round(rec[k], 3 if k == "samples_per_s" else 1)
+    harness.add_flops(rec, r.get("flops_per_sample"))
+    return rec
 
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.bench train", description=__doc__)
-    p.add_argument("--sizes", default="default,paper", help="comma list of: " + ", ".join(SIZES))
-    p.add_argument("--flags", default=",".join(FLAG_SETS), help="comma list of: " + ", ".join(FLAG_SETS))
-    p.add_argument("--steps", type=int, default=10, help="timed steps per measurement (after one warm-up step)")
-    p.add_argument("--paper-steps", type=int, default=3, help="timed steps at the paper size")
+    harness.add_common_arguments(p)
+    p.add_argument("--flags", default="onednn", help="comma list of XLA flag sets: " + ", ".join(FLAG_SETS))
+    p.add_argument("--steps", type=int, default=1, help="timed steps per figure at least (after one warm-up step)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every size")
-    p.add_argument("--worker", nargs=2, metavar=("CONFIG", "BATCH"), help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args, _ = p.parse_known_args(argv)  # `bench train infer` passes infer's options too
 
     if args.worker:
-        print(json.dumps(worker(args.worker[0], int(args.worker[1]), args.steps, args.set)))
+        spec = json.loads(args.worker)
+        print(json.dumps(torch_worker(spec) if spec["backend"] == "torch" else jax_worker(spec)))
         return 0
 
-    print(f"train-step throughput, {os.cpu_count()} CPU(s); XLA_FLAGS per row, fresh process each", flush=True)
-    for size in args.sizes.split(","):
-        config, batch = SIZES[size]
-        steps = args.paper_steps if size == "paper" else args.steps
-        for flag_name in args.flags.split(","):
-            env = dict(os.environ, XLA_FLAGS=FLAG_SETS[flag_name], TF_CPP_MIN_LOG_LEVEL="3")
-            cmd = [sys.executable, "-m", "deepmel_jax.bench", "train", "--worker", config, str(batch),
-                   "--steps", str(steps)] + [a for s in args.set for a in ("--set", s)]
-            out = subprocess.run(cmd, env=env, capture_output=True, text=True)
-            lines = [ln for ln in out.stdout.splitlines() if ln.startswith("{")]
-            if out.returncode or not lines:
-                print(f"  {size:8s} {flag_name:16s} FAILED: {out.stderr.strip().splitlines()[-1:]}")
-                continue
-            r = json.loads(lines[-1])
-            print(f"  {size:8s} {flag_name:16s} {r['image']:>8s} batch {r['batch']:3d} {r['params']:>11,} params  "
-                  f"{r['samples_per_s']:8.1f} samples/s  ({r['step_s'] * 1000:.0f} ms/step, first step "
-                  f"{r['first_step_s']:.1f} s)", flush=True)
+    print(harness.banner("train") + f"; XLA_FLAGS of row 'jax': {FAST_CPU_FLAGS!r}", flush=True)
+    print("train: samples/s of one jitted Adam update (state donated) on in-memory uint8 batches; compile_s is XLA's "
+          "compile (torch: its first step); peak_MB = the figure's process max RSS; GFLOP/s from XLA's cost "
+          f"analysis of the step; {os.cpu_count()} CPU(s)", flush=True)
+    harness.print_table([], args.vs_torch, header=True)
+    records = figures(args)
+    if args.json:
+        harness.write_records(args.json, "train", records)
     return 0
