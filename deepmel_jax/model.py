@@ -58,6 +58,71 @@ def normalize_images(x: jax.Array) -> jax.Array:
     return x.astype(jnp.float32)
 
 
+@jax.custom_vjp
+def _matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    return x @ w
+
+
+def _matmul_fwd(x, w):
+    return x @ w, (x, w)
+
+
+def _matmul_bwd(res, g):
+    x, w = res
+    # dx = g @ w.T, written as (w @ g.T).T with barriers that keep XLA from folding the transposes back: with the
+    # YNN fusions off (deepmel_jax.xla), XLA's CPU dot runs the [B, N] x [K, N]^T form ~20x slower than this
+    # [K, N] x [N, B] one (fc1 at 512x384, batch 8: 600 -> 28 ms single-core). Same products, same sums.
+    dx = jax.lax.optimization_barrier(w @ jax.lax.optimization_barrier(g.T)).T
+    return dx, x.T @ g
+
+
+_matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None):
+    """lax.dot_general for nn.Dense's [..., K] x [K, N] with a CPU-fast gradient (_matmul_bwd); same values."""
+    (lc, rc), (lb, rb) = dimension_numbers
+    if tuple(lc) != (x.ndim - 1,) or tuple(rc) != (0,) or lb or rb or x.ndim != 2 or preferred_element_type:
+        return jax.lax.dot_general(x, w, dimension_numbers, precision=precision,
+                                   preferred_element_type=preferred_element_type)
+    return _matmul(x, w)
+
+
+class SpaceToDepthConv(nn.Module):
+    """AlexNet's conv1 (k x k, stride s, zero padding p) computed as a ceil(k/s)-square stride-1 conv over s*s*C
+    channels: the same result (float rounding aside) with the same `kernel` [k, k, C, F] and `bias` [F] params as
+    nn.Conv, so checkpoints and the architecture are unchanged.
+
+    A stride-4 11x11 conv over 12 channels keeps a CPU's vector units a quarter busy (12 input channels, strided
+    reads); the rearranged 3x3 conv over 192 channels is a dense GEMM. The kernel is zero-padded to 12x12.
+    """
+
+    features: int
+    kernel_size: int = 11
+    stride: int = 4
+    padding: int = 2
+    dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s, p, dt = self.kernel_size, self.stride, self.padding, jnp.dtype(self.dtype)
+        b, h, w, c = x.shape
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        kb = -(-k // s)  # kernel side in blocks
+        oh, ow = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
+        # Zero-pad the input so that (oh - 1 + kb) blocks of s rows cover it (the original padding p included).
+        hb, wb = oh - 1 + kb, ow - 1 + kb
+        x = jnp.pad(x.astype(dt), ((0, 0), (p, max(0, hb * s - h - p)), (p, max(0, wb * s - w - p)), (0, 0)))
+        x = x[:, :hb * s, :wb * s]
+        x = x.reshape(b, hb, s, wb, s, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, s * s * c)
+        kp = jnp.pad(kernel, ((0, kb * s - k), (0, kb * s - k), (0, 0), (0, 0)))
+        kp = kp.reshape(kb, s, kb, s, c, self.features).transpose(0, 2, 1, 3, 4, 5).reshape(kb, kb, s * s * c, -1)
+        y = jax.lax.conv_general_dilated(x, kp.astype(dt), (1, 1), "VALID",
+                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + bias.astype(dt)
+
+
 class DeepMEL(nn.Module):
     """AlexNet conv1-5 (+ optional LRN) -> SPP -> FC, FC (ReLU, dropout) -> Dense(3) = (x_m, y_m, theta_rad).
 
@@ -71,6 +136,7 @@ class DeepMEL(nn.Module):
     dropout_rate: float = 0.5
     use_lrn: bool = False
     dtype: str = "float32"  # compute dtype ("bfloat16": AMX/tensor-core matmuls); parameters stay float32
+    conv1_space_to_depth: bool = False  # conv1 as SpaceToDepthConv (same params and result; measured no faster)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -81,7 +147,10 @@ class DeepMEL(nn.Module):
         c1, c2, c3, c4, c5 = self.conv_features
         Conv = functools.partial(nn.Conv, dtype=dt)
         # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
-        x = nn.relu(Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
+        if self.conv1_space_to_depth:
+            x = nn.relu(SpaceToDepthConv(c1, 11, 4, 2, dtype=self.dtype, name="conv1")(x))
+        else:
+            x = nn.relu(Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
         if self.use_lrn:
             x = local_response_norm(x)
         x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
@@ -95,7 +164,7 @@ class DeepMEL(nn.Module):
         # No pool after conv5: the pyramid replaces it and fixes the FC input size for any image size.
         x = spatial_pyramid_pool(x, tuple(self.spp_levels))
         for i, width in enumerate(self.fc_features):
-            x = nn.relu(nn.Dense(width, dtype=dt, name=f"fc{i + 1}")(x))
+            x = nn.relu(nn.Dense(width, dtype=dt, dot_general=dense_dot_general, name=f"fc{i + 1}")(x))
             x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
         # The pose head runs in float32 whatever the compute dtype: 3 outputs, and the loss needs the precision.
         return nn.Dense(3, name="pose")(x.astype(jnp.float32))

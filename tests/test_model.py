@@ -7,8 +7,8 @@ import pytest
 
 from deepmel_jax.config import ModelConfig
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.model import (DeepMEL, adaptive_bin_edges, count_params, init_params, model_from_config,
-                               num_spp_features, spatial_pyramid_pool)
+from deepmel_jax.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general,
+                               init_params, model_from_config, num_spp_features, spatial_pyramid_pool)
 
 TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
 
@@ -116,3 +116,32 @@ def test_bfloat16_compute_keeps_float32_params_and_output():
     y16, y32 = jax.jit(bf16.apply)(params, x), jax.jit(f32.apply)(params, x)
     assert y16.dtype == jnp.float32
     np.testing.assert_allclose(y16, y32, rtol=0.1, atol=0.02)  # same network, bfloat16 rounding only
+
+
+
+def test_space_to_depth_conv1_equals_the_plain_conv_with_the_same_params():
+    import flax.linen as nn
+
+    rng = np.random.default_rng(0)
+    for h, w in ((96, 128), (97, 131)):  # an odd size exercises the block padding
+        x = jnp.asarray(rng.normal(size=(2, h, w, 12)).astype(np.float32))
+        plain = nn.Conv(16, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)))
+        params = plain.init(jax.random.key(0), x)
+        s2d = SpaceToDepthConv(16, 11, 4, 2)
+        assert jax.tree_util.tree_all(jax.tree_util.tree_map(  # same pytree and initial values as nn.Conv's
+            lambda a, b: a.shape == b.shape and bool((a == b).all()), params, s2d.init(jax.random.key(0), x)))
+        ref = np.asarray(jax.jit(plain.apply)(params, x))
+        np.testing.assert_allclose(np.asarray(jax.jit(s2d.apply)(params, x)), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_dense_gradient_form_equals_plain_matmul():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(5, 40)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(40, 24)).astype(np.float32))
+    dn = (((1,), (0,)), ((), ()))
+    loss = lambda dot: lambda x, w: jnp.sum(jnp.sin(dot(x, w, dn)))  # noqa: E731
+    got = jax.grad(loss(dense_dot_general), argnums=(0, 1))(x, w)
+    want = jax.grad(loss(jax.lax.dot_general), argnums=(0, 1))(x, w)
+    np.testing.assert_allclose(dense_dot_general(x, w, dn), x @ w, rtol=1e-6)
+    for g, r in zip(got, want):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
