@@ -92,13 +92,14 @@ def run_worker(subcommand: str, spec: dict, flags: str = FAST_CPU_FLAGS, timeout
     return r
 
 
-def timed(fn, min_iters: int, min_seconds: float) -> tuple[int, float]:
-    """Call fn() (which must block until its result is ready) until both limits are reached; (iters, seconds)."""
-    iters, t0 = 0, time.perf_counter()
+def timed(fn, min_iters: int, min_seconds: float) -> tuple[int, float, float]:
+    """Call fn() (which must block until its result is ready) until both limits are reached; (iters, wall seconds,
+    CPU seconds of this process, all threads: steadier than wall time when other jobs share the cores)."""
+    iters, t0, c0 = 0, time.perf_counter(), time.process_time()
     while iters < min_iters or time.perf_counter() - t0 < min_seconds:
         fn()
         iters += 1
-    return iters, time.perf_counter() - t0
+    return iters, time.perf_counter() - t0, time.process_time() - c0
 
 
 def write_records(path: str | Path, task: str, records: list[dict]) -> None:
@@ -128,18 +129,21 @@ def fmt(v, spec: str = "") -> str:
 
 def print_table(records: list[dict], vs_torch: bool, header: bool = True) -> None:
     cols = [("backend", 13, ""), ("size", 8, ""), ("batch", 5, ""), ("dtype", 8, ""), ("samples/s", 9, ".2f"),
+            ("per_cpu_s", 9, ".2f"),
             ("compile_s", 9, ".1f"), ("peak_MB", 7, ".0f"), ("GFLOP/s", 7, ".1f"), ("%peak", 5, ".1f"),
             ("max|diff|", 9, ".2e")]
     if vs_torch:
-        cols += [("torch/s", 8, ".2f"), ("ratio", 5, ".2f")]
+        cols += [("torch/s", 8, ".2f"), ("ratio", 5, ".2f"), ("cpu_ratio", 9, ".2f")]
     cols += [("load", 9, "")]
     if header:
         print("  ".join(f"{c:>{w}s}" for c, w, _ in cols), flush=True)
     for r in records:
         vals = {"backend": r["backend"], "size": f"{r['width']}x{r['height']}", "batch": r["batch"],
-                "dtype": r["dtype"], "samples/s": r.get("samples_per_s"), "compile_s": r.get("compile_s"),
+                "dtype": r["dtype"], "samples/s": r.get("samples_per_s"), "per_cpu_s": r.get("samples_per_cpu_s"),
+                "compile_s": r.get("compile_s"),
                 "peak_MB": r.get("peak_mem_mb"), "GFLOP/s": r.get("gflops_per_s"), "%peak": r.get("peak_fraction_pct"),
                 "max|diff|": r.get("max_abs_diff"), "torch/s": r.get("torch_samples_per_s"), "ratio": r.get("ratio"),
+                "cpu_ratio": r.get("cpu_ratio"),
                 "load": r.get("load_avg")}
         if r.get("error"):
             print(f"{r['backend']:>13s}  {vals['size']:>8s}  {r['batch']:>5}  {r['dtype']:>8s}  FAILED: {r['error']}")

@@ -62,8 +62,9 @@ def jax_worker(spec: dict) -> dict:
     cost = fn.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     np.save(spec["pred_path"], np.asarray(fn(params, x)))  # also the warm-up
-    iters, dt = harness.timed(lambda: jax.block_until_ready(fn(params, x)), spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "compile_s": compile_s, "iters": iters,
+    iters, dt, cpu = harness.timed(lambda: jax.block_until_ready(fn(params, x)), spec["min_iters"], spec["min_seconds"])
+    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
+            "compile_s": compile_s, "iters": iters,
             "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"], "peak_mem_mb": harness.peak_rss_mb()}
 
 
@@ -78,8 +79,9 @@ def deploy_worker(spec: dict) -> dict:
     x = _images(spec, loc.height, loc.width)
     np.save(spec["pred_path"], loc.predict(x))  # also the warm-up
     compile_s = time.perf_counter() - t0
-    iters, dt = harness.timed(lambda: loc.predict(x), spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "compile_s": compile_s, "iters": iters,
+    iters, dt, cpu = harness.timed(lambda: loc.predict(x), spec["min_iters"], spec["min_seconds"])
+    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
+            "compile_s": compile_s, "iters": iters,
             "peak_mem_mb": harness.peak_rss_mb()}
 
 
@@ -103,8 +105,9 @@ def torch_worker(spec: dict) -> dict:
     t0 = time.perf_counter()
     np.save(spec["pred_path"], run())  # warm-up: oneDNN primitive creation
     compile_s = time.perf_counter() - t0
-    iters, dt = harness.timed(run, spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "compile_s": compile_s, "iters": iters,
+    iters, dt, cpu = harness.timed(run, spec["min_iters"], spec["min_seconds"])
+    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
+            "compile_s": compile_s, "iters": iters,
             "peak_mem_mb": harness.peak_rss_mb()}
 
 
@@ -138,7 +141,8 @@ def figures(args, tmp: Path) -> list[dict]:
                 r = harness.run_worker("infer", dict(base, backend=backend, dtype=dtype, pred_path=str(pred)))
                 rec = {"task": "infer", "backend": backend, "height": cfg.data.image_height,
                        "width": cfg.data.image_width, "batch": batch, "dtype": dtype,
-                       "samples_per_s": r.get("samples_per_s"), "compile_s": r.get("compile_s"),
+                       "samples_per_s": r.get("samples_per_s"), "samples_per_cpu_s": r.get("samples_per_cpu_s"),
+                       "compile_s": r.get("compile_s"),
                        "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
                        "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample")}
                 if args.vs_torch and _installed("torch") and dtype not in torch_rate:
@@ -162,11 +166,14 @@ def figures(args, tmp: Path) -> list[dict]:
                     rec["torch_peak_mem_mb"] = t.get("peak_mem_mb")
                     rec["torch_max_abs_diff"] = t.get("max_abs_diff")
                     rec["torch_load_avg"] = t.get("load_avg")
+                    rec["torch_samples_per_cpu_s"] = t.get("samples_per_cpu_s")
                     if rec.get("samples_per_s") and t.get("samples_per_s"):
                         rec["ratio"] = round(rec["samples_per_s"] / t["samples_per_s"], 3)
+                    if rec.get("samples_per_cpu_s") and t.get("samples_per_cpu_s"):
+                        rec["cpu_ratio"] = round(rec["samples_per_cpu_s"] / t["samples_per_cpu_s"], 3)
                 # the network's work (XLA's fp32 count) at each backend's rate
                 harness.add_flops(rec, flops)
-                for k, nd in (("samples_per_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):
+                for k, nd in (("samples_per_s", 3), ("samples_per_cpu_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):
                     if rec.get(k) is not None:
                         rec[k] = round(rec[k], nd)
             harness.print_table(group, args.vs_torch, header=False)

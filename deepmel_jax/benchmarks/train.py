@@ -1,4 +1,4 @@
-"""`python -m deepmel_jax.bench train [--vs-torch]`: samples/s of the real jitted update step, per size, batch and dtype.
+"""`python -m deepmel_jax.bench train [--vs-torch]`: samples/s of the real jitted update step per size, batch, dtype.
 
 Each figure runs in a fresh subprocess (XLA_FLAGS apply before JAX starts; peak RSS is the figure's own) on random
 uint8 batches already in memory: it times train.make_train_step's update only (no input pipeline, no validation),
@@ -59,8 +59,9 @@ def jax_worker(spec: dict) -> dict:
         box["state"], m = step(box["state"], batch)
         jax.block_until_ready(m["loss"])
 
-    iters, dt = harness.timed(one, spec["min_steps"], spec["min_seconds"])
-    return {"samples_per_s": b * iters / dt, "compile_s": compile_s, "steps": iters,
+    iters, dt, cpu = harness.timed(one, spec["min_steps"], spec["min_seconds"])
+    return {"samples_per_s": b * iters / dt, "samples_per_cpu_s": b * iters / cpu,
+            "compile_s": compile_s, "steps": iters,
             "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb()}
 
 
@@ -83,8 +84,9 @@ def torch_worker(spec: dict) -> dict:
     t0 = time.perf_counter()
     step(images, labels)  # warm-up: oneDNN primitive creation (torch's "compile")
     warm_s = time.perf_counter() - t0
-    iters, dt = harness.timed(lambda: step(images, labels).item(), spec["min_steps"], spec["min_seconds"])
-    return {"samples_per_s": b * iters / dt, "compile_s": warm_s, "steps": iters, "threads": torch.get_num_threads(),
+    iters, dt, cpu = harness.timed(lambda: step(images, labels).item(), spec["min_steps"], spec["min_seconds"])
+    return {"samples_per_s": b * iters / dt, "samples_per_cpu_s": b * iters / cpu,
+            "compile_s": warm_s, "steps": iters, "threads": torch.get_num_threads(),
             "peak_mem_mb": harness.peak_rss_mb()}
 
 
@@ -104,6 +106,9 @@ def figures(args) -> list[dict]:
                         rec["torch_samples_per_s"] = t.get("samples_per_s")
                         rec["torch_peak_mem_mb"] = t.get("peak_mem_mb")
                         rec["torch_error"] = t.get("error")
+                        rec["torch_samples_per_cpu_s"] = t.get("samples_per_cpu_s")
+                        if rec.get("samples_per_cpu_s") and t.get("samples_per_cpu_s"):
+                            rec["cpu_ratio"] = round(rec["samples_per_cpu_s"] / t["samples_per_cpu_s"], 3)
                         if rec.get("samples_per_s") and t.get("samples_per_s"):
                             rec["ratio"] = round(rec["samples_per_s"] / t["samples_per_s"], 3)
                     records.append(rec)
@@ -117,11 +122,12 @@ def _record(spec: dict, backend: str, r: dict) -> dict:
     cfg = load_config(spec["config"], list(spec.get("set", [])))
     rec = {"task": "train", "backend": backend, "height": cfg.data.image_height, "width": cfg.data.image_width,
            "batch": spec["batch"], "dtype": spec["dtype"], "samples_per_s": r.get("samples_per_s"),
-           "compile_s": r.get("compile_s"), "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
+           "samples_per_cpu_s": r.get("samples_per_cpu_s"), "compile_s": r.get("compile_s"),
+           "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
            "steps": r.get("steps"), "load_avg": r.get("load_avg"), "error": r.get("error")}
-    for k in ("samples_per_s", "compile_s", "peak_mem_mb"):
+    for k in ("samples_per_s", "samples_per_cpu_s", "compile_s", "peak_mem_mb"):
         if rec[k] is not None:
-            rec[k] = round(rec[k], 3 if k == "samples_per_s" else 1)
+            rec[k] = round(rec[k], 3 if k.startswith("samples") else 1)
     harness.add_flops(rec, r.get("flops_per_sample"))
     return rec
 
