@@ -169,3 +169,12 @@ def add_flops(r: dict, flops_per_sample: float | None) -> None:
         peak, _ = fp32_peak_gflops()
         r["gflops_per_s"] = round(flops_per_sample * r["samples_per_s"] / 1e9, 1)
         r["peak_fraction_pct"] = round(100.0 * r["gflops_per_s"] / peak, 1)
+
+
+def add_torch(rec: dict, t: dict) -> None:
+    """The PyTorch twin's figure `t` beside ours in `rec`, and ours/torch for wall and CPU-time rates."""
+    for k in ("samples_per_s", "samples_per_cpu_s", "peak_mem_mb", "max_abs_diff", "load_avg", "error"):
+        rec[f"torch_{k}"] = t.get(k)
+    for ratio, k in (("ratio", "samples_per_s"), ("cpu_ratio", "samples_per_cpu_s")):
+        if rec.get(k) and t.get(k):
+            rec[ratio] = round(rec[k] / t[k], 3)

@@ -162,15 +162,7 @@ def figures(args, tmp: Path) -> list[dict]:
             for rec in group:
                 t = torch_rate.get(rec["dtype"], {})
                 if t:
-                    rec["torch_samples_per_s"] = t.get("samples_per_s")
-                    rec["torch_peak_mem_mb"] = t.get("peak_mem_mb")
-                    rec["torch_max_abs_diff"] = t.get("max_abs_diff")
-                    rec["torch_load_avg"] = t.get("load_avg")
-                    rec["torch_samples_per_cpu_s"] = t.get("samples_per_cpu_s")
-                    if rec.get("samples_per_s") and t.get("samples_per_s"):
-                        rec["ratio"] = round(rec["samples_per_s"] / t["samples_per_s"], 3)
-                    if rec.get("samples_per_cpu_s") and t.get("samples_per_cpu_s"):
-                        rec["cpu_ratio"] = round(rec["samples_per_cpu_s"] / t["samples_per_cpu_s"], 3)
+                    harness.add_torch(rec, t)
                 # the network's work (XLA's fp32 count) at each backend's rate
                 harness.add_flops(rec, flops)
                 for k, nd in (("samples_per_s", 3), ("samples_per_cpu_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):

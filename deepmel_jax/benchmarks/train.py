@@ -102,15 +102,7 @@ def figures(args) -> list[dict]:
                     r = harness.run_worker("train", dict(spec, backend="jax"), FLAG_SETS[flag_name])
                     rec = _record(spec, "jax" if flag_name == "onednn" else f"jax[{flag_name}]", r)
                     if args.vs_torch and flag_name == "onednn":
-                        t = harness.run_worker("train", dict(spec, backend="torch"))
-                        rec["torch_samples_per_s"] = t.get("samples_per_s")
-                        rec["torch_peak_mem_mb"] = t.get("peak_mem_mb")
-                        rec["torch_error"] = t.get("error")
-                        rec["torch_samples_per_cpu_s"] = t.get("samples_per_cpu_s")
-                        if rec.get("samples_per_cpu_s") and t.get("samples_per_cpu_s"):
-                            rec["cpu_ratio"] = round(rec["samples_per_cpu_s"] / t["samples_per_cpu_s"], 3)
-                        if rec.get("samples_per_s") and t.get("samples_per_s"):
-                            rec["ratio"] = round(rec["samples_per_s"] / t["samples_per_s"], 3)
+                        harness.add_torch(rec, harness.run_worker("train", dict(spec, backend="torch")))
                     records.append(rec)
                     harness.print_table([rec], args.vs_torch, header=False)
     return records
