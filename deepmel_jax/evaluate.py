@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import compare, geometry, inference, metrics, report, sampling, trajectories, workdirs
+from . import compare, deploy, geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
@@ -171,12 +171,28 @@ def write_outputs(out: Path, result: dict, predictions: dict) -> None:
 # ----------------------------------------------------------------------------------------------- the whole job
 
 
+EXPORT_DIR = "onnx"  # where `python -m deepmel_jax.export --workdir W --out W/onnx` puts a workdir's export
+
+
+def network_evaluator(workdir, model, num_cells: int, runtime: str | None, precision: str):
+    """The jitted JAX evaluator of `model`, or (runtime given) its ONNX export in WORKDIR/onnx run by that runtime:
+    the evaluation of what will be deployed."""
+    if runtime is None:
+        return inference.model_evaluator(model, num_cells)
+    export_dir = Path(workdir) / EXPORT_DIR
+    if not (export_dir / deploy.META_FILE).is_file():
+        raise ConfigError(f"--runtime {runtime}: {workdir} has no export in {export_dir}; write it with "
+                          f"`python -m deepmel_jax.export --workdir {workdir} --out {export_dir}`")
+    return inference.host_evaluator(deploy.Localizer.open(export_dir, runtime=runtime, precision=precision),
+                                    num_cells)
+
+
 def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, cell_ids: np.ndarray,
-             num_cells: int) -> dict:
+             num_cells: int, runtime: str | None = None, precision: str = "f32") -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
+    evaluator = network_evaluator(workdir, model, num_cells, runtime, precision)
     with Pipeline(graph, cfg) as pipe:
-        res = inference.run_table(inference.model_evaluator(model, num_cells), params, pipe.eval_batches(table),
-                                  cell_ids, num_cells)
+        res = inference.run_table(evaluator, params, pipe.eval_batches(table), cell_ids, num_cells)
     target = sampling.labels(table)
     mu = workdirs.train_label_mean(workdir, graph, cfg)
     return {"sq_sums": res.sq_sums, "counts": res.counts, "pred": res.pred, "target": target,
@@ -275,11 +291,13 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
 
 
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
-             baseline=None) -> dict:
+             baseline=None, runtime: str | None = None, precision: str = "f32") -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
     `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
+    `runtime` ("openvino" | "onnxruntime") evaluates each workdir's ONNX export (WORKDIR/onnx) at `precision`
+    instead of the JAX network: the table of what will be deployed.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
     _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
@@ -302,7 +320,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
             continue
         if progress:
             print(f"[evaluate] {kind}: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
-        parts.append(run_kind(graph, wd, model, params, cfg, table, cell_ids, S))
+        parts.append(run_kind(graph, wd, model, params, cfg, table, cell_ids, S, runtime, precision))
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)
@@ -319,6 +337,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
+        "network_runtime": {"runtime": runtime or "jax", "precision": precision if runtime else "f32"},
         "vo": workdirs.provenance(vo_workdir),
         "loc": workdirs.provenance(loc_workdir),
         "follow_pair": list(follow_pair) if follow_pair else None,
@@ -356,10 +375,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="the cell whose y and θ are plotted along the path (default: the median localization cell)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a `python -m deepmel_jax.baseline` output folder to put side by side with the network")
+    p.add_argument("--runtime", choices=deploy.RUNTIMES, default=None,
+                   help="evaluate each workdir's ONNX export (WORKDIR/onnx) with this runtime instead of JAX")
+    p.add_argument("--precision", choices=deploy.PRECISIONS, default="f32", help="the runtime's precision")
     args = p.parse_args(argv)
     try:
         res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell,
-                       baseline=args.baseline)
+                       baseline=args.baseline, runtime=args.runtime, precision=args.precision)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

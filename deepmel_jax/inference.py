@@ -15,7 +15,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from . import loss, workdirs
+from . import loss, metrics, workdirs
 from .checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from .config import Config
 from .errors import ConfigError
@@ -96,6 +96,21 @@ def make_evaluator(apply_fn: Callable, num_cells: int) -> Callable:
         return {"sq_sums": sums, "counts": counts, "pred": pred}
 
     return jax.jit(evaluate_batch)
+
+
+def host_evaluator(predict_fn: Callable[[np.ndarray], np.ndarray], num_cells: int) -> Callable:
+    """make_evaluator's contract for a network run outside JAX (e.g. deploy.Localizer): `predict_fn(images) -> [B,3]`
+    on the host, the same squared-error sums in numpy (float64). `params` is ignored."""
+
+    def evaluate_batch(params, batch):
+        pred = np.asarray(predict_fn(np.asarray(batch["images"])), np.float32)
+        mask = np.asarray(batch["mask"], bool)
+        cell = np.asarray(batch["cell"], np.int64)
+        se = metrics.squared_errors(pred, batch["labels"]) * mask[:, None]
+        return {"sq_sums": metrics.segment_sums(se, cell, num_cells), "pred": pred,
+                "counts": np.bincount(cell, weights=mask.astype(np.float64), minlength=num_cells)}
+
+    return evaluate_batch
 
 
 def model_evaluator(model: DeepMEL, num_cells: int) -> Callable:

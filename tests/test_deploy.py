@@ -22,7 +22,8 @@ BF16_BOUND_FRACTION = 0.03
 
 def _needs_deploy_extra():
     for module in ("jax2onnx", "onnx", "onnxruntime", "openvino"):
-        pytest.importorskip(module, reason=f"{module} missing: the [deploy] extra is not installed")
+        pytest.importorskip(module, reason=f"{module} missing: the [export] extra is not installed (it pins an older "
+                                           f"orbax, so it lives in an environment of its own: see README)")
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,27 @@ def test_f32_runtimes_match_jax_predict(exported, reference, runtime):
     assert np.abs(ref).max() > 1e-3  # a network that outputs zeros would match anything
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(localizer.predict(images[:3]), ref[:3], rtol=1e-4, atol=1e-5)
+
+
+def test_evaluate_through_the_runtime_matches_the_jax_table(exported, tiny_synth, tmp_path):
+    """evaluate --runtime onnxruntime: the RMSE table of the export equals the JAX network's to float rounding."""
+    from conftest import random_workdir
+    from deepmel_jax import evaluate
+
+    workdir, onnx_dir = exported
+    vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
+    export.export(vo, vo / evaluate.EXPORT_DIR, batch=4)
+    (workdir / evaluate.EXPORT_DIR).symlink_to(onnx_dir, target_is_directory=True)
+    kw = dict(data_root=tiny_synth, runs=[0, 3], progress=False)
+    jax_res = evaluate.evaluate(vo, workdir, out=tmp_path / "jax", **kw)
+    ort_res = evaluate.evaluate(vo, workdir, out=tmp_path / "ort", runtime="onnxruntime", **kw)
+    assert ort_res["network_runtime"] == {"runtime": "onnxruntime", "precision": "f32"}
+    for a, b in zip(jax_res["cells"], ort_res["cells"]):
+        assert a["n"] == b["n"] > 0
+        np.testing.assert_allclose([b["rmse"][k] for k in a["rmse"]], [a["rmse"][k] for k in a["rmse"]], rtol=1e-4)
+    unexported, _ = random_workdir(tmp_path / "loc", "loc", 2)
+    with pytest.raises(DeepMELError, match="python -m deepmel_jax.export"):
+        evaluate.evaluate(vo, unexported, out=tmp_path / "x", runtime="openvino", **kw)
 
 
 def test_openvino_bf16_within_bound(exported, reference):
