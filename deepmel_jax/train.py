@@ -27,7 +27,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import flax
 import jax
@@ -652,6 +652,14 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
                                   f"saved in {run.workdir / 'checkpoints' / 'latest'}", stop.signum, step)
 
 
+def counted(batches: Iterable[dict], n: int, batch_size: int, bar) -> Iterator[dict]:
+    """The eval batches of an n-row table, advancing `bar` by each batch's valid rows of the global batch (a process
+    holds only its own rows of each)."""
+    for i, batch in enumerate(batches):
+        bar.update(int(eval_indices(n, batch_size, i)[1].sum()))
+        yield batch
+
+
 def final_evaluation(run: Run, progress: bool) -> dict | None:
     """The best parameters' figures for the summary: the selection's own evaluation, or a new one on the
     validation rows train.final_eval_samples asks for (-1: as selection did; 0: every row; N: N rows)."""
@@ -667,10 +675,7 @@ def final_evaluation(run: Run, progress: bool) -> dict | None:
         np.asarray, jax.device_get(_state_tree(run.state))))
     with tqdm(total=len(table), desc="final eval", unit="pair", disable=not (progress and run.primary),
               dynamic_ncols=True, mininterval=1.0) as bar:
-        # counted from the global batch: a process holds only its own rows of each
-        bs = run.cfg.eval.batch_size
-        batches = (bar.update(int(eval_indices(len(table), bs, i)[1].sum())) or b
-                   for i, b in enumerate(run.pipe.eval_batches(table)))
+        batches = counted(run.pipe.eval_batches(table), len(table), run.cfg.eval.batch_size, bar)
         return evaluate_params(run.evaluator, replicate(best_tree["params"], run.mesh), batches, table,
                                run.label_mean, t.loss_weights, run.mesh)
 

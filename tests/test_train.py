@@ -197,7 +197,8 @@ def test_xla_flags_leave_a_users_setting_alone(monkeypatch):
 def test_init_from_starts_at_the_other_runs_best_params(reference, loop_data, tmp_path):
     # One step at a vanishing learning rate: the result is the source's best parameters to float precision.
     cfg = tiny_cfg("train.max_steps=1", "train.learning_rate=1e-12")
-    train.train_and_evaluate(cfg, tmp_path / "ft", data_root=loop_data, init_from=reference[0], progress=False)
+    # (with progress on: the bars, the final evaluation's included, run as a user sees them)
+    train.train_and_evaluate(cfg, tmp_path / "ft", data_root=loop_data, init_from=reference[0], progress=True)
     _, src, _ = inference.load(reference[0])
     for a, b in zip(leaves(inference.load(tmp_path / "ft", which="latest")[1]), leaves(src)):
         np.testing.assert_allclose(a, b, atol=1e-6)
@@ -230,3 +231,17 @@ def test_load_imports_neither_the_trainer_nor_optax(reference):
     out = subprocess.run([sys.executable, "-c", code, str(reference[0])], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]"
+
+
+def test_final_evaluation_progress_passes_every_batch_through_and_counts_valid_rows():
+    class Bar:  # tqdm's update returns True when it redrew: the batches must not become that
+        n = 0
+
+        def update(self, k):
+            self.n += k
+            return True
+
+    batches = [{"i": 0}, {"i": 1}, {"i": 2}]
+    bar = Bar()
+    assert list(train.counted(iter(batches), 10, 4, bar)) == batches
+    assert bar.n == 10  # 4 + 4 + 2 valid rows; the last batch's padding is not counted
