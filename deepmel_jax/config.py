@@ -74,6 +74,7 @@ class ModelConfig:
     dropout_rate: float = 0.5
     use_lrn: bool = False
     dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (parameters stay float32)
+    fast_dense_grad: bool = False  # Dense input gradient as (W g^T)^T: faster on CPU at 512x384 (see model.py)
 
 
 @dataclass

@@ -137,6 +137,10 @@ class DeepMEL(nn.Module):
     use_lrn: bool = False
     dtype: str = "float32"  # compute dtype ("bfloat16": AMX/tensor-core matmuls); parameters stay float32
     conv1_space_to_depth: bool = False  # conv1 as SpaceToDepthConv (same params and result; measured no faster)
+    # The Dense layers' input gradient as (W g^T)^T (dense_dot_general): +21 % train samples/CPU-s at 512x384 batch
+    # 8 on the CPU flags of deepmel_jax.xla, same values on one device; off by default because it grows the
+    # 1-vs-2-device parameter difference of tests/test_train.py ~50x (1e-4 -> 5e-3 after 40 steps), not understood.
+    fast_dense_grad: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -164,7 +168,8 @@ class DeepMEL(nn.Module):
         # No pool after conv5: the pyramid replaces it and fixes the FC input size for any image size.
         x = spatial_pyramid_pool(x, tuple(self.spp_levels))
         for i, width in enumerate(self.fc_features):
-            x = nn.relu(nn.Dense(width, dtype=dt, dot_general=dense_dot_general, name=f"fc{i + 1}")(x))
+            dot = dense_dot_general if self.fast_dense_grad else jax.lax.dot_general
+            x = nn.relu(nn.Dense(width, dtype=dt, dot_general=dot, name=f"fc{i + 1}")(x))
             x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
         # The pose head runs in float32 whatever the compute dtype: 3 outputs, and the loss needs the precision.
         return nn.Dense(3, name="pose")(x.astype(jnp.float32))
@@ -182,7 +187,7 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
         raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
     return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
                    spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
-                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype)
+                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype, fast_dense_grad=model_cfg.fast_dense_grad)
 
 
 def num_spp_features(model: DeepMEL) -> int:

@@ -256,7 +256,9 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 
 def check_resumable(saved: dict, cfg: Config, workdir: Path) -> None:
-    a, b = _flatten(saved), _flatten(cfg.to_dict())
+    # A key the saved config lacks (added to the schema since) was trained at its default value.
+    a = {**_flatten(Config().to_dict()), **_flatten(saved)}
+    b = _flatten(cfg.to_dict())
     free = set(_RESUMABLE_DIFFS)
     if cfg.train.lr_schedule != "constant":
         free.discard("train.max_steps")  # the cosine decay is laid out over max_steps
