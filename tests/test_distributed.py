@@ -79,7 +79,7 @@ def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_da
 
 def test_a_killed_process_stops_the_other_with_an_error_not_a_hang(loop_data, tmp_path):
     workdir = tmp_path / "killed"
-    procs = start_processes(workdir, loop_data, "train.max_steps=1000", "train.eval_every=1000", heartbeat_s=10)
+    procs = start_processes(workdir, loop_data, "train.max_steps=1000", "train.eval_every=1000", heartbeat_s=3)
     try:
         started = workdir / "config.json"  # written by process 0 once both have joined and read the data
         deadline = time.time() + 300
@@ -89,7 +89,7 @@ def test_a_killed_process_stops_the_other_with_an_error_not_a_hang(loop_data, tm
         procs[1].send_signal(signal.SIGKILL)  # mid-run: process 0 goes on to compile and to the first all-reduce
         procs[1].wait()
         try:
-            _, err = procs[0].communicate(timeout=120)  # heartbeat 10 s: it must be gone well before this
+            _, err = procs[0].communicate(timeout=120)  # heartbeat 3 s: it must be gone well before this
         except subprocess.TimeoutExpired:
             pytest.fail("process 0 still runs 120 s after process 1 was killed: a hang")
         assert procs[0].returncode != 0

@@ -44,12 +44,28 @@ def test_readme_shows_the_commands():
     assert ["bin/demo"] in shell_commands() and ["bin/test"] in shell_commands()
 
 
+HELP_ALL = """
+import contextlib, io, runpy, sys
+for module in sys.argv[1:]:
+    out, code = io.StringIO(), None
+    sys.argv = [module, "--help"]
+    with contextlib.redirect_stdout(out):
+        try:
+            runpy.run_module(module, run_name="__main__", alter_sys=True)
+        except SystemExit as e:
+            code = e.code
+    print(module, code or 0, "usage:" in out.getvalue())
+"""
+
+
 def test_every_module_readme_names_answers_help():
+    """`python -m MODULE --help` of each, as runpy runs it, in one interpreter (JAX imported once, not per module)."""
     env = dict(os.environ, XLA_FLAGS="")  # the flags are the trainer's business, not --help's: no probe
-    for module in sorted({m for m, _ in module_commands()}):
-        proc = subprocess.run([sys.executable, "-m", module, "--help"], env=env, capture_output=True, text=True,
-                              timeout=300)
-        assert proc.returncode == 0 and "usage:" in proc.stdout, f"python -m {module} --help: {proc.stderr[-2000:]}"
+    modules = sorted({m for m, _ in module_commands()})
+    proc = subprocess.run([sys.executable, "-c", HELP_ALL, *modules], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == [w for m in modules for w in (m, "0", "True")], proc.stdout + proc.stderr[-2000:]
 
 
 def test_every_config_and_override_readme_passes_loads():
