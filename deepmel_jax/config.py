@@ -97,6 +97,21 @@ class EvalConfig:
     batch_size: int = 64
     follow_window: int = 5  # candidate teach keyframes either side of the propagated one
     follow_weight_loc: float = 0.7  # weight of the localized estimate in the fusion (paper: 0.7)
+    # Loss-of-localization detection (always reported in follow.json; it changes no estimate unless
+    # follow_recovery): a keyframe is bad when its localization is farther than these from the VO-propagated pose,
+    # or from the last accepted localization carried by VO, or than follow_max_teach_distance_m from its teach
+    # keyframe; follow_lost_after bad keyframes in a row are lost, fewer are uncertain.
+    follow_gate_m: float = 0.3  # ~4x the default network's lateral RMSE, about one teach keyframe spacing
+    follow_gate_deg: float = 5.0  # ~2x its heading RMSE
+    follow_max_teach_distance_m: float = 1.0
+    follow_lost_after: int = 3
+    # Recovery (off = the paper: every localization is fused at follow_weight_loc, nothing is searched): a bad
+    # localization is not fused (VO alone carries the estimate), and a lost keyframe searches the teach run for
+    # the most self-consistent teach keyframe (follow.relocalize) to start again from.
+    follow_recovery: bool = False
+    follow_search_window: int = 0  # teach keyframes either side of the current one searched; 0 = the whole run
+    follow_search_stride: int = 1  # every n-th teach keyframe of the search
+    follow_relocalize_support: int = 1  # other candidates that must agree with the winner
 
 
 @dataclass

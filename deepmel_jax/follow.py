@@ -1,6 +1,7 @@
-"""The paper's path-following experiment: VO propagation, teach-keyframe choice in a window, localization, fusion.
+"""The paper's path-following experiment: VO propagation, teach-keyframe choice in a window, localization, fusion;
+plus a per-keyframe status (tracking / uncertain / lost) and, as an option, recovery by a wide search of the teach run.
 
-The algorithm is `follow_path` (networks passed in as arrays/callables, so a test can feed it perfect ones);
+The algorithm is `follow_path` (networks passed in as arrays/callables, so a test can feed it perfect or broken ones);
 `follow` loads the two workdirs, runs it and writes follow.json and the figures. It never trains anything.
 """
 
@@ -21,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
+from .config import EvalConfig
 from .errors import ConfigError, DeepMELError
 from .pipeline import Pipeline, load_batch
 
@@ -70,16 +72,86 @@ def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
     return np.searchsorted(graph.poses(teach_run), sampling.matched_poses(graph, repeat_run, teach_run))
 
 
+STATUS_NAMES = ("tracking", "uncertain", "lost")
+TRACKING, UNCERTAIN, LOST = range(3)
+
+
+def pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(translation m, |heading| deg) between planar poses a and b [..., 3] expressed in the same frame."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return (np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]),
+            np.degrees(np.abs(geometry.wrap_angle(a[..., 2] - b[..., 2]))))
+
+
+def teach_in_first_frame(graph, teach_run: int) -> np.ndarray:
+    """[n, 3] T_{0, c}: every teach keyframe in the first teach keyframe's frame, through the teach chain."""
+    teach = graph.poses(teach_run)
+    a = np.stack([np.full(len(teach), teach_run), teach], 1)
+    b = np.stack([np.full(len(teach), teach_run), np.full(len(teach), teach[0])], 1)
+    return geometry.se3_to_xytheta(graph.relative_transforms(a, b))
+
+
+def search_candidates(c: int, n: int, search_window: int, stride: int, loop: bool) -> np.ndarray:
+    """Teach indices a relocalization tries: every `stride`-th of the whole run (search_window 0) or of c's
+    neighbourhood (wrapping on a loop route)."""
+    if search_window <= 0:
+        return np.arange(0, n, max(1, stride))
+    idx = c + np.arange(-search_window, search_window + 1, max(1, stride))
+    return np.unique(idx % n) if loop else np.unique(idx[(idx >= 0) & (idx < n)])
+
+
+def relocalize(T_0_teach: np.ndarray, cands: np.ndarray, loc: np.ndarray, loc_before: np.ndarray,
+               prior_0: np.ndarray, tol_m: float, tol_deg: float, max_dist_m: float, neighbours: int,
+               min_support: int, num_teach: int, loop: bool) -> tuple[int, int] | None:
+    """The most self-consistent candidate of a wide search, or None: (row into cands, its support).
+
+    loc [m, 3]: the localization network's T_{s, k} against each candidate teach keyframe s at this live keyframe;
+    loc_before [m, 3]: its T_{s, k} from the previous live keyframe's search carried by VO (NaN where there was none).
+    A candidate counts only when it claims to be near (translation <= max_dist_m: beyond that the network has no
+    say) and agrees with itself across the two keyframes (within tol_m and tol_deg): a network that is right about
+    s stays right as the vehicle moves, random answers almost never do, and a constant answer (blank images) does
+    not follow the motion. Each candidate places the live keyframe in the teach frame (T_{0,s} T_{s,k}); its
+    support is the number of counting candidates within `neighbours` teach keyframes that place it within tol_m
+    and tol_deg of the same pose (tol_m is below the keyframe spacing, so a constant answer placed from two
+    neighbours never agrees). The winner has the most support, ties broken by the placement nearest `prior_0` (the
+    VO-propagated pose in the teach frame), and needs at least `min_support`.
+    """
+    steady_m, steady_deg = pose_gap(loc, loc_before)
+    counts = (np.hypot(loc[:, 0], loc[:, 1]) <= max_dist_m) & (steady_m <= tol_m) & (steady_deg <= tol_deg)
+    if not counts.any():
+        return None
+    placed = geometry.se2_compose(T_0_teach[cands], loc)
+    d_m, d_deg = pose_gap(placed[:, None], placed[None, :])
+    gap = np.abs(cands[:, None] - cands[None, :])
+    if loop:
+        gap = np.minimum(gap, num_teach - gap)
+    agree = (d_m <= tol_m) & (d_deg <= tol_deg) & (gap <= neighbours) & counts[:, None] & counts[None, :]
+    np.fill_diagonal(agree, False)
+    support = np.where(counts, agree.sum(1), -1)
+    to_prior = np.hypot(placed[:, 0] - prior_0[0], placed[:, 1] - prior_0[1])
+    best = int(np.lexsort((to_prior, -support))[0])
+    return (best, int(support[best])) if support[best] >= min_support else None
+
+
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
-                localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float) -> dict:
+                localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float,
+                gates: EvalConfig | None = None,
+                localize_many: Callable[[int, np.ndarray], np.ndarray] | None = None) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
-    localize(k, c) -> [3]: the localization network's T_{(teach, c), (live, k)} for live index k, teach index c.
+    localize(k, c) -> [3]: the localization network's T_{(teach, c), (live, k)} for live index k, teach index c;
+    localize_many(k, cs) -> [m, 3] the same for many teach indices at once (default: localize in a loop).
     Step k: propagate the last fused T_{c, k-1} by VO to T_{c, k}, move it to every teach keyframe c' within
     `window` of c through the teach chain, pick the c' with the smallest propagated translation, localize against
     it, and fuse (weight_loc on the localization).
+
+    gates (an EvalConfig; default: its defaults) sets the detection: each keyframe is tracking, uncertain or lost
+    ("status", see EvalConfig.follow_gate_m). With gates.follow_recovery, a bad localization is not fused, and at a
+    lost keyframe `relocalize` searches the teach run; when it finds a winner, the estimate restarts from that
+    teach keyframe's localization. Without it (the paper) the estimates are the fused ones whatever the status.
     """
+    g = gates if gates is not None else EvalConfig()
     live = graph.poses(repeat_run)
     teach = graph.poses(teach_run)
     n = len(live)
@@ -88,8 +160,15 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     vo_steps = np.asarray(vo_steps, np.float64).reshape(-1, 3)
     if len(vo_steps) != n - 1:
         raise ValueError(f"vo_steps has {len(vo_steps)} rows for {n} live keyframes")
+    if localize_many is None:
+        def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
+            return np.stack([np.asarray(localize(k, int(s)), np.float64) for s in cs])
     gt_c = ground_truth_teach(graph, repeat_run, teach_run)
     cand_idx, cand_valid, cand_rel = teach_window(graph, teach_run, window)
+    T_0_teach = teach_in_first_frame(graph, teach_run)
+    spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
+    # below the keyframe spacing, so a constant answer placed from two neighbours never agrees with itself
+    tol_m = min(g.follow_gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else g.follow_gate_m
 
     def gt_rel(k_idx: np.ndarray, c_idx: np.ndarray) -> np.ndarray:
         a = np.stack([np.full(len(k_idx), repeat_run), live[k_idx]], 1)
@@ -98,24 +177,83 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
 
     c = int(gt_c[0])
     est = gt_rel(np.array([0]), np.array([c]))[0]  # T_{c, live 0}: the initial estimate
+    carried = est  # the last accepted localization, carried by VO: what the next localization should agree with
+    bad_run = 0
+    last_search: dict[int, np.ndarray] = {}  # the previous keyframe's search: teach index -> T_{s, k-1}
+    out = {key: np.empty((n - 1, 3)) for key in ("propagated", "localized", "fused")}
     chosen = np.empty(n - 1, np.int64)
-    prop = np.empty((n - 1, 3))
-    loc = np.empty((n - 1, 3))
-    fused = np.empty((n - 1, 3))
+    status = np.empty(n - 1, np.int8)
+    signals = {key: np.empty(n - 1) for key in ("innovation_m", "innovation_deg", "consistency_m",
+                                                 "consistency_deg", "teach_distance_m")}
+    relocalized = np.zeros(n - 1, bool)
+    support = np.full(n - 1, -1, np.int64)
     for k in range(1, n):
-        p = geometry.se2_compose(est, geometry.se2_invert(vo_steps[k - 1]))  # T_{c, k}
+        step_back = geometry.se2_invert(vo_steps[k - 1])
+        p = geometry.se2_compose(est, step_back)  # T_{c, k}
         cands = geometry.se2_compose(cand_rel[c], p[None])  # T_{c', k} for every candidate c'
         dist = np.where(cand_valid[c], np.hypot(cands[:, 0], cands[:, 1]), np.inf)
         o = int(np.argmin(dist))
+        carried = geometry.se2_compose(cand_rel[c, o], geometry.se2_compose(carried, step_back))
         c = int(cand_idx[c, o])
-        prop[k - 1] = cands[o]
-        loc[k - 1] = np.asarray(localize(k, c), np.float64)
-        fused[k - 1] = est = fuse(cands[o], loc[k - 1], weight_loc)
-        chosen[k - 1] = c
+        p = cands[o]
+        loc = np.asarray(localize(k, c), np.float64)
+        inn_m, inn_deg = pose_gap(loc, p)
+        con_m, con_deg = pose_gap(loc, carried)
+        far = max(float(dist[o]), float(np.hypot(loc[0], loc[1])))
+        good = bool(np.isfinite(loc).all() and max(inn_m, con_m) <= g.follow_gate_m
+                    and max(inn_deg, con_deg) <= g.follow_gate_deg and far <= g.follow_max_teach_distance_m)
+        bad_run = 0 if good else bad_run + 1
+        st = TRACKING if good else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
+        est = fuse(p, loc, weight_loc) if good or not g.follow_recovery else p
+        if good:
+            carried = loc
+        searched, last_search = last_search, {}
+        if g.follow_recovery and st == LOST:
+            tries = search_candidates(c, len(teach), g.follow_search_window, g.follow_search_stride,
+                                      graph.closed_loop)
+            found_loc = np.asarray(localize_many(k, tries), np.float64).reshape(len(tries), 3)
+            last_search = dict(zip(tries.tolist(), found_loc))
+            before = np.stack([geometry.se2_compose(searched[s], step_back) if s in searched else np.full(3, np.nan)
+                               for s in tries.tolist()])
+            prior_0 = geometry.se2_compose(T_0_teach[c], p)
+            found = relocalize(T_0_teach, tries, found_loc, before, prior_0, tol_m, g.follow_gate_deg,
+                               g.follow_max_teach_distance_m, max(window, g.follow_search_stride),
+                               g.follow_relocalize_support, len(teach), graph.closed_loop)
+            if found is not None:
+                row, support[k - 1] = found
+                s = int(tries[row])
+                # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
+                p = geometry.se2_compose(geometry.se2_invert(T_0_teach[s]), prior_0)
+                c, loc = s, found_loc[row]
+                est = carried = loc
+                bad_run = 0
+                relocalized[k - 1] = True
+        out["propagated"][k - 1], out["localized"][k - 1], out["fused"][k - 1] = p, loc, est
+        chosen[k - 1], status[k - 1] = c, st
+        for key, v in zip(signals, (inn_m, inn_deg, con_m, con_deg, float(dist[o]))):
+            signals[key][k - 1] = v
     target = gt_rel(np.arange(1, n), chosen)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
-            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]], "propagated": prop, "localized": loc,
-            "fused": fused, "target": target}
+            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]], **out, "target": target,
+            "status": status, "relocalized": relocalized, "relocalize_support": support, **signals}
+
+
+def status_summary(path: dict) -> dict:
+    """follow.json's account of the detection: keyframes per status, relocalizations, the first and longest loss."""
+    st = np.asarray(path["status"])
+    lost = st == LOST
+    longest, run = 0, 0
+    for flag in lost:
+        run = run + 1 if flag else 0
+        longest = max(longest, run)
+    return {
+        "status_counts": {name: int((st == i).sum()) for i, name in enumerate(STATUS_NAMES)},
+        "lost_fraction": float(lost.mean()) if len(st) else 0.0,
+        "first_lost_keyframe": int(np.argmax(lost)) + 1 if lost.any() else None,
+        "longest_lost_run": int(longest),
+        "relocalizations": int(np.sum(path["relocalized"])),
+        "status_codes": {str(i): name for i, name in enumerate(STATUS_NAMES)},
+    }
 
 
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
@@ -139,17 +277,32 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_choice_offset_mean": float(off.mean()) if len(off) else 0.0,
         "teach_choice_offset_max": int(off.max()) if len(off) else 0,
         "units": "x_m, y_m in metres; theta_deg in degrees; against the ground truth to the chosen teach keyframe",
+        **(status_summary(path) if "status" in path else {}),
     }
+
+
+def check_gates(gates: EvalConfig) -> None:
+    """ConfigError naming the eval.follow_* detection setting that cannot work."""
+    for key in ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m"):
+        if not getattr(gates, key) > 0:
+            raise ConfigError(f"eval.{key} must be > 0, got {getattr(gates, key)}")
+    for key, low in (("follow_lost_after", 1), ("follow_search_stride", 1), ("follow_search_window", 0),
+                     ("follow_relocalize_support", 0)):
+        if getattr(gates, key) < low:
+            raise ConfigError(f"eval.{key} must be >= {low}, got {getattr(gates, key)}")
+
+
+def detection_settings(gates: EvalConfig) -> dict:
+    """The eval.follow_* settings of the detection and recovery, as follow.json records them."""
+    keys = ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m", "follow_lost_after", "follow_recovery",
+            "follow_search_window", "follow_search_stride", "follow_relocalize_support")
+    return {k.removeprefix("follow_"): getattr(gates, k) for k in keys}
 
 
 def in_teach_frame(graph, teach_run: int, path: dict) -> dict[str, np.ndarray]:
     """The followed path as one trajectory in the first teach keyframe's frame: T_{0,k} = T_{0,c} T_{c,k} for the
     fused estimate, localization alone and the ground truth (each relative to the chosen teach keyframe c)."""
-    teach = graph.poses(teach_run)
-    c = path["chosen_teach_pose"]
-    a = np.stack([np.full(len(c), teach_run), c], 1)
-    b = np.stack([np.full(len(c), teach_run), np.full(len(c), teach[0])], 1)
-    T_0_c = geometry.se3_to_xytheta(graph.relative_transforms(a, b))
+    T_0_c = teach_in_first_frame(graph, teach_run)[path["chosen_teach_index"]]
     return {k: geometry.se2_compose(T_0_c, path[k]) for k in ("fused", "localized", "target")}
 
 
@@ -169,7 +322,8 @@ def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
              f"{summary['teach_name']} (run {summary['teach']})")
     figs = {"follow_path.png": report.fig_along_path(
         {"localization alone": path["localized"], "fused": path["fused"]}, path["target"], title,
-        out / "follow_path.png")}
+        out / "follow_path.png", marks={"lost": np.asarray(path["status"]) == LOST,
+                                        "relocalized": np.asarray(path["relocalized"], bool)})}
     groups = {}
     for label, key in (("localization alone", "localized"), ("fused", "fused")):
         d = path[key] - path["target"]
@@ -209,6 +363,7 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
+    check_gates(loc_cfg.eval)
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
@@ -227,10 +382,18 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
             batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
             return inference.predict(loc_model, loc_params, batch["images"])[0]
 
-        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc)
+        def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
+            many = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
+            many["src_run"], many["src_pose"], many["tgt_run"], many["tgt_pose"] = repeat_run, live[k], teach_run, teach[cs]
+            batch = load_batch(pipe.cache, many, np.arange(len(cs)))
+            return inference.predict(loc_model, loc_params, batch["images"])
+
+        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc, loc_cfg.eval,
+                           localize_many)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
     summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(teach), graph.closed_loop)
+    summary["detection"] = detection_settings(loc_cfg.eval)
     summary["vo"] = str(Path(vo_workdir).resolve())
     summary["loc"] = str(Path(loc_workdir).resolve())
     summary["data_root"] = str(graph.root)
@@ -242,6 +405,10 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
         f, lo = summary["rmse_fused"], summary["rmse_loc"]
         print(f"[follow] {summary['n']} keyframes; y RMSE fused {f['y_m']:.4f} m vs loc {lo['y_m']:.4f} m; "
               f"θ fused {f['theta_deg']:.3f}° vs loc {lo['theta_deg']:.3f}°; wrote {out / 'follow.json'}", flush=True)
+        sc = summary["status_counts"]
+        print(f"[follow] status: {sc['tracking']} tracking, {sc['uncertain']} uncertain, {sc['lost']} lost; "
+              f"{summary['relocalizations']} relocalization(s) (eval.follow_recovery={loc_cfg.eval.follow_recovery})",
+              flush=True)
     return {**summary, "out": str(out)}
 
 
@@ -260,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "rmse_loc", "rmse_fused",
-                                          "teach_choice_differs_fraction", "teach_choice_offset_mean")},
+                                          "teach_choice_differs_fraction", "teach_choice_offset_mean", "status_counts",
+                                          "relocalizations")},
                      indent=2))
     return 0
 

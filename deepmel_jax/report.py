@@ -116,10 +116,22 @@ def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path
 
 
 def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str, path: Path | None = None,
-                   xlabel: str = "live keyframe") -> bytes:
-    """y (m) and θ (deg) along a path: target [n,3] (x m, y m, theta rad) against each estimate in `series`."""
+                   xlabel: str = "live keyframe", marks: dict[str, np.ndarray] | None = None) -> bytes:
+    """y (m) and θ (deg) along a path: target [n,3] (x m, y m, theta rad) against each estimate in `series`.
+
+    marks: {label: bool [n]} keyframes to shade (the first label, e.g. "lost") or to draw a line at (the others).
+    """
     fig, axes = plt.subplots(2, 1, figsize=(10, 5.2), sharex=True)
     k = np.arange(len(target))
+    for i, (label, flags) in enumerate((marks or {}).items()):
+        at = k[np.asarray(flags, bool)]
+        for ax in axes:
+            for j, x in enumerate(at):
+                kw = {"label": f"{label} ({len(at)})"} if j == 0 and ax is axes[0] else {}
+                if i == 0:
+                    ax.axvspan(x - 0.5, x + 0.5, color="tab:red", alpha=0.15, lw=0, **kw)
+                else:
+                    ax.axvline(x, color="tab:purple", ls="--", lw=0.8, **kw)
     axes[0].plot(k, target[:, 1], "k-", lw=1.8, label="target")
     axes[1].plot(k, np.degrees(target[:, 2]), "k-", lw=1.8, label="target")
     for (label, est), color in zip(series.items(), ("tab:blue", "tab:red", "tab:green", "tab:orange")):

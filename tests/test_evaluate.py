@@ -330,6 +330,10 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     assert res["teach_choice_differs_fraction"] == pytest.approx(
         np.mean(path["chosen_teach_index"] != path["gt_teach_index"]))
     assert (tmp_path / "follow_path.png").stat().st_size > 0 and (tmp_path / "follow_cdf.png").stat().st_size > 0
+    # the detection's account: every keyframe has a status, and the settings it ran with (recovery off: the paper)
+    assert sum(saved["status_counts"].values()) == saved["n"]
+    assert saved["status_counts"]["lost"] == int(np.sum(path["status"] == fo.LOST))
+    assert saved["detection"]["recovery"] is False and saved["relocalizations"] == 0
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
     from deepmel_jax import trajectories
 

@@ -1,12 +1,15 @@
-"""Path following: the fusion's weights and circular mean, perfect networks giving zero error, and the teach choice."""
+"""Path following: the fusion's weights and circular mean, perfect networks giving zero error, the teach choice, and
+the loss-of-localization detection and recovery against broken networks."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from conftest import make_loop_world, write_world
 from deepmel_jax import follow as fo
 from deepmel_jax import geometry
+from deepmel_jax.config import EvalConfig
 from deepmel_jax.posegraph import PoseGraph
 
 
@@ -49,7 +52,9 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
     vo, localize = _perfect(graph, teach_run, repeat_run)
-    path = fo.follow_path(graph, teach_run, repeat_run, vo, localize, window=3, weight_loc=0.7)
+    # this loop's keyframes are 1.6-1.8 m apart: the live one may be more than the default 1 m from every teach one
+    gates = EvalConfig(follow_max_teach_distance_m=2.0)
+    path = fo.follow_path(graph, teach_run, repeat_run, vo, localize, window=3, weight_loc=0.7, gates=gates)
     n = len(graph.poses(repeat_run)) - 1
     assert path["target"].shape == (n, 3)
     for key in ("propagated", "localized", "fused"):
@@ -58,6 +63,12 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
         assert np.abs(d).max() < 1e-9, key
     s = fo.summarize(path, teach_run, repeat_run, {teach_run: "t", repeat_run: "r"}, 3, 0.7)
     assert s["rmse_fused"]["y_m"] < 1e-9 and s["rmse_loc"]["theta_deg"] < 1e-7
+    # perfect networks track everywhere, and recovery (which acts only on bad keyframes) changes nothing
+    assert s["status_counts"] == {"tracking": n, "uncertain": 0, "lost": 0} and s["relocalizations"] == 0
+    rec = fo.follow_path(graph, teach_run, repeat_run, vo, localize, window=3, weight_loc=0.7,
+                         gates=EvalConfig(follow_max_teach_distance_m=2.0, follow_recovery=True))
+    for key in ("fused", "chosen_teach_index", "status"):
+        np.testing.assert_array_equal(rec[key], path[key])
     # the chosen teach keyframe is the one nearest the live keyframe among the window around the last choice
     teach = graph.poses(teach_run)
     live = graph.poses(repeat_run)
@@ -91,3 +102,114 @@ def test_fusion_beats_noisy_localization_with_good_vo(loop_dataset):
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"]
     assert s["rmse_fused"]["theta_deg"] < s["rmse_loc"]["theta_deg"]
     assert 0 <= s["teach_choice_differs_fraction"] <= 1
+
+
+# ----------------------------------------------------------------------------------------------- detection, recovery
+
+N_TEACH, N_LIVE = 64, 60  # teach keyframes 0.39 m apart on a 4 m loop, live ones 0.42 m apart
+
+
+@pytest.fixture(scope="module")
+def dense_loop(tmp_path_factory):
+    """(graph, noisy VO steps T_{k,k-1}, the true localization (k, c) -> T_{c,k}, garbage [N_LIVE, N_TEACH, 3]) on a
+    loop whose teach keyframes are closer together than a broken network's errors."""
+    root = tmp_path_factory.mktemp("dense") / "loop"
+    W, loc = make_loop_world(n_teach=N_TEACH, n_repeats=1, n_repeat_keyframes=N_LIVE)
+    write_world(root, W, loc, N_TEACH, images=False)
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, truth = _perfect(graph, 0, 1)
+    rng = np.random.default_rng(0)
+    vo = vo + rng.normal(0.0, [0.01, 0.01, 0.005], vo.shape)
+    # what a network says about images it cannot place (shuffled or unseen): answers spread like the labels
+    garbage = rng.uniform([-1.0, -1.0, -0.5], [1.0, 1.0, 0.5], (N_LIVE, N_TEACH, 3))
+    return graph, vo, truth, garbage
+
+
+def _teach_offset(path) -> np.ndarray:
+    off = np.abs(path["chosen_teach_index"] - path["gt_teach_index"])
+    return np.minimum(off, N_TEACH - off)  # a loop
+
+
+@pytest.mark.parametrize("recovery", [False, True])
+def test_status_turns_lost_when_nothing_can_be_localized(dense_loop, recovery):
+    graph, vo, _, garbage = dense_loop
+    gates = EvalConfig(follow_recovery=recovery)
+    path = fo.follow_path(graph, 0, 1, vo, lambda k, c: garbage[k, c], 5, 0.7, gates)
+    st = path["status"]
+    # lost from the third bad keyframe on (follow_lost_after = 3), uncertain before; a rare garbage answer that
+    # happens to agree with VO resets the count, nothing more
+    assert st[0] != fo.TRACKING and st[2] == fo.LOST
+    assert np.mean(st == fo.LOST) > 0.85 and np.mean(st == fo.TRACKING) < 0.05
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, 0.7)
+    assert s["status_counts"]["lost"] == int(np.sum(st == fo.LOST)) and s["first_lost_keyframe"] == 3
+    assert sum(s["status_counts"].values()) == s["n"]
+    # random answers never agree with themselves across keyframes: the search relocalizes nowhere
+    assert s["relocalizations"] == 0
+    if recovery:  # and a localization that fails the gates is not fused: VO alone keeps to the path
+        assert _teach_offset(path).max() <= 2  # VO's own drift over 60 keyframes
+    else:  # the paper fuses every answer and is pulled off the path
+        np.testing.assert_allclose(path["fused"], fo.fuse(path["propagated"], path["localized"], 0.7), atol=1e-12)
+        assert _teach_offset(path).max() >= 5
+
+
+def test_recovery_relocalizes_after_a_blackout(dense_loop):
+    """Blank images for 20 keyframes: VO says the vehicle stands still, the localizer answers zero. That agrees with
+    itself (no test can tell it from a stop), so the estimate is left 20 teach keyframes behind. Afterwards the
+    localizer is right again, but only near its teach keyframe: the paper never finds the path again; recovery
+    searches the whole teach run and comes back to the right keyframe."""
+    graph, vo, truth, garbage = dense_loop
+    blind = np.zeros_like(vo)
+    blind[4:24] = 0.0
+    vo_blind = np.where(np.arange(len(vo))[:, None] < 4, vo, np.where(np.arange(len(vo))[:, None] < 24, blind, vo))
+
+    def localize(k, c):
+        if 5 <= k < 25:
+            return np.zeros(3)
+        t = truth(k, c)
+        return t if np.hypot(t[0], t[1]) <= 0.6 else garbage[k, c]
+
+    paper = fo.follow_path(graph, 0, 1, vo_blind, localize, 5, 0.7)
+    rec = fo.follow_path(graph, 0, 1, vo_blind, localize, 5, 0.7, EvalConfig(follow_recovery=True))
+    for path in (paper, rec):
+        assert _teach_offset(path)[22] >= 15  # both left behind by the blackout, where nothing looked wrong
+        assert np.all(path["status"][:20] == fo.TRACKING)
+        # and both see it once the localizer is right again: uncertain twice, then lost (follow_lost_after = 3)
+        np.testing.assert_array_equal(path["status"][24:27], [fo.UNCERTAIN, fo.UNCERTAIN, fo.LOST])
+    assert _teach_offset(paper)[30:].min() >= 5 and np.mean(paper["status"][30:] == fo.LOST) > 0.8
+    assert paper["relocalized"].sum() == 0
+    # the first lost keyframe searches; the second confirms a teach keyframe that agrees with itself and VO
+    assert rec["relocalized"].sum() == 1
+    back = int(np.argmax(rec["relocalized"]))
+    assert back == 27 and rec["relocalize_support"][back] >= 1
+    np.testing.assert_array_equal(_teach_offset(rec)[back:], 0)
+    assert np.all(rec["status"][back + 1:] == fo.TRACKING)
+    s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, 0.7)
+    assert s["relocalizations"] == 1 and s["status_counts"]["lost"] == 2 and s["longest_lost_run"] == 2
+    assert np.abs(rec["fused"][back:, :2] - rec["target"][back:, :2]).max() < 0.05  # metres, VO noise 0.01 m/step
+
+
+def test_relocalize_rule():
+    """The search's choice, on hand-made answers along a straight teach run (keyframes 1 m apart)."""
+    T_0 = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], 1)
+    cands = np.arange(10)
+    truth = np.array([4.3, 0.1, 0.02])  # the live keyframe in the teach frame
+    loc = geometry.se2_compose(geometry.se2_invert(T_0), truth)  # T_{s,k} a perfect network gives
+    wild = np.tile([0.2, 0.0, 0.0], (10, 1))  # a constant answer: consistent over time only if the vehicle stood
+    args = dict(tol_m=0.3, tol_deg=5.0, max_dist_m=1.0, neighbours=2, min_support=1, num_teach=10, loop=False)
+    prior = np.zeros(3)
+    # right only near the truth (4 and 5 within 1 m), steady over the two keyframes: 4 and 5 support each other;
+    # 5 places the vehicle 0.1 m further on, so a prior behind picks 4 and a prior ahead picks 5
+    ans = np.where(np.hypot(loc[:, 0], loc[:, 1])[:, None] <= 1.0, loc, wild)
+    ans[5, 0] += 0.1
+    assert fo.relocalize(T_0, cands, ans, ans, prior, **args) == (4, 1)
+    assert fo.relocalize(T_0, cands, ans, ans, np.array([9.0, 0, 0]), **args) == (5, 1)
+    # without last keyframe's answers (first lost keyframe) or when they moved, nothing counts yet
+    assert fo.relocalize(T_0, cands, ans, np.full((10, 3), np.nan), prior, **args) is None
+    assert fo.relocalize(T_0, cands, ans, ans + [0.5, 0, 0], prior, **args) is None
+    # the constant answer alone, steady as it is, places the vehicle 1 m apart from each keyframe: no support
+    assert fo.relocalize(T_0, cands, wild, wild, prior, **args) is None
+    # a lone right answer is not enough with min_support 1, and is with 0
+    lone, lone_before = wild.copy(), wild + [0.5, 0.0, 0.0]  # the others not steady
+    lone[4] = lone_before[4] = loc[4]
+    assert fo.relocalize(T_0, cands, lone, lone_before, prior, **args) is None
+    assert fo.relocalize(T_0, cands, lone, lone_before, prior, **{**args, "min_support": 0}) == (4, 0)
