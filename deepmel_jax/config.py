@@ -97,6 +97,9 @@ class EvalConfig:
     batch_size: int = 64
     follow_window: int = 5  # candidate teach keyframes either side of the propagated one
     follow_weight_loc: float = 0.7  # weight of the localized estimate in the fusion (paper: 0.7)
+    # test-time symmetry (validation, evaluate, follow): average the prediction for (a, b) with the SE(2) inverse
+    # of the prediction for (b, a); costs a second forward pass. Off = the paper.
+    symmetric: bool = False
     # Loss-of-localization detection (always reported in follow.json; it changes no estimate unless
     # follow_recovery): a keyframe is bad when its localization is farther than these from the VO-propagated pose,
     # or from the last accepted localization carried by VO, or than follow_max_teach_distance_m from its teach

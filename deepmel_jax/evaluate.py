@@ -182,7 +182,8 @@ def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, c
              num_cells: int) -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
     with Pipeline(graph, cfg) as pipe:
-        res = inference.run_table(inference.model_evaluator(model, num_cells), params, pipe.eval_batches(table),
+        res = inference.run_table(inference.model_evaluator(model, num_cells, cfg.eval.symmetric), params,
+                                  pipe.eval_batches(table),
                                   cell_ids, num_cells)
     target = sampling.labels(table)
     mu = workdirs.train_label_mean(workdir, graph, cfg)

@@ -368,7 +368,7 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     with Pipeline(graph, vo_cfg) as pipe:
-        vo_steps = inference.predict_table(vo_model, vo_params, pipe, vo_table)
+        vo_steps = inference.predict_table(vo_model, vo_params, pipe, vo_table, vo_cfg.eval.symmetric)
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
@@ -376,17 +376,18 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
     # localization needs the teach keyframe chosen at that step: one fixed-shape call per step
     teach = graph.poses(teach_run)
     one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+    symmetric = loc_cfg.eval.symmetric
     with Pipeline(graph, loc_cfg) as pipe:
         def localize(k: int, c: int) -> np.ndarray:
             one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
             batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
-            return inference.predict(loc_model, loc_params, batch["images"])[0]
+            return inference.predict(loc_model, loc_params, batch["images"], symmetric=symmetric)[0]
 
         def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
             many = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
             many["src_run"], many["src_pose"], many["tgt_run"], many["tgt_pose"] = repeat_run, live[k], teach_run, teach[cs]
             batch = load_batch(pipe.cache, many, np.arange(len(cs)))
-            return inference.predict(loc_model, loc_params, batch["images"])
+            return inference.predict(loc_model, loc_params, batch["images"], symmetric=symmetric)
 
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc, loc_cfg.eval,
                            localize_many)

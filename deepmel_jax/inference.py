@@ -42,20 +42,56 @@ def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Confi
     return model, params, cfg
 
 
+def swap_pairs(images: jax.Array) -> jax.Array:
+    """Images [..., 12] with source and target exchanged: channels 6:12 (target left, right) first."""
+    return jnp.concatenate([images[..., 6:12], images[..., 0:6]], axis=-1)
+
+
+def average_with_swapped(pred_ab: jax.Array, pred_ba: jax.Array) -> jax.Array:
+    """Test-time symmetry: the mean of T_b_a predicted from (a, b) and the SE(2) inverse of T_a_b predicted from
+    (b, a); x, y averaged linearly, theta on the circle. [B, 3] (x_m, y_m, theta_rad) each."""
+    x, y, th = pred_ba[..., 0], pred_ba[..., 1], pred_ba[..., 2]
+    c, s = jnp.cos(th), jnp.sin(th)
+    inv_x, inv_y, inv_th = -(c * x + s * y), s * x - c * y, -th
+    a_th = pred_ab[..., 2]
+    theta = jnp.arctan2(jnp.sin(a_th) + jnp.sin(inv_th), jnp.cos(a_th) + jnp.cos(inv_th))
+    return jnp.stack([0.5 * (pred_ab[..., 0] + inv_x), 0.5 * (pred_ab[..., 1] + inv_y), theta], axis=-1)
+
+
+def symmetrized(apply_fn: Callable) -> Callable:
+    """`(params, images) -> [B, 3]` averaged with the inverted prediction of the swapped pairs (one call of 2B)."""
+
+    def apply(params, images):
+        b = images.shape[0]
+        both = apply_fn(params, jnp.concatenate([images, swap_pairs(images)], axis=0))
+        return average_with_swapped(both[:b], both[b:])
+
+    return apply
+
+
 def _apply_eval(model: DeepMEL, params, images):
     return model.apply(params, images, train=False)
 
 
-# jax's own compilation cache keys this on the (hashable) module and the input shape: no cache of ours
+def _apply_eval_symmetric(model: DeepMEL, params, images):
+    return symmetrized(lambda p, x: _apply_eval(model, p, x))(params, images)
+
+
+# jax's own compilation cache keys these on the (hashable) module and the input shape: no cache of ours
 _jit_apply = jax.jit(_apply_eval, static_argnums=0)
+_jit_apply_symmetric = jax.jit(_apply_eval_symmetric, static_argnums=0)
 
 
-def predict(model: DeepMEL, params, images, batch_size: int = 64) -> np.ndarray:
-    """np.float32 [B, 3] = (x_m, y_m, theta_rad) for uint8 images [B, H, W, 12]; any B (padded to a fixed shape)."""
+def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: bool = False) -> np.ndarray:
+    """np.float32 [B, 3] = (x_m, y_m, theta_rad) for uint8 images [B, H, W, 12]; any B (padded to a fixed shape).
+
+    symmetric: average with the inverted prediction of the swapped pairs (eval.symmetric; the paper: off).
+    """
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 12:
         raise ValueError(f"predict: expected images [B, H, W, 12], got shape {images.shape}")
-    return predict_batches(lambda x: _jit_apply(model, params, x), images, batch_size)
+    fn = _jit_apply_symmetric if symmetric else _jit_apply
+    return predict_batches(lambda x: fn(model, params, x), images, batch_size)
 
 
 def predict_batches(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, batch_size: int) -> np.ndarray:
@@ -89,9 +125,12 @@ def make_evaluator(apply_fn: Callable, num_cells: int) -> Callable:
     return jax.jit(evaluate_batch)
 
 
-def model_evaluator(model: DeepMEL, num_cells: int) -> Callable:
-    """make_evaluator for a DeepMEL module in inference mode (no dropout)."""
-    return make_evaluator(lambda p, x: model.apply(p, x, train=False), num_cells)
+def model_evaluator(model: DeepMEL, num_cells: int, symmetric: bool = False) -> Callable:
+    """make_evaluator for a DeepMEL module in inference mode (no dropout); `symmetric`: see `symmetrized`."""
+    def apply_fn(params, images):
+        return model.apply(params, images, train=False)
+
+    return make_evaluator(symmetrized(apply_fn) if symmetric else apply_fn, num_cells)
 
 
 @dataclass
@@ -133,9 +172,9 @@ def run_table(evaluator: Callable, params, batches: Iterable[dict], cell_ids: np
                        pred.astype(np.float32))
 
 
-def predict_table(model: DeepMEL, params, pipeline, table: np.ndarray) -> np.ndarray:
+def predict_table(model: DeepMEL, params, pipeline, table: np.ndarray, symmetric: bool = False) -> np.ndarray:
     """[N,3] predictions for every row of a label table (one cell; the sums are not needed)."""
     if len(table) == 0:
         return np.zeros((0, 3), np.float32)
-    return run_table(model_evaluator(model, 1), params, pipeline.eval_batches(table),
+    return run_table(model_evaluator(model, 1, symmetric), params, pipeline.eval_batches(table),
                      np.zeros(len(table), np.int32), 1).pred

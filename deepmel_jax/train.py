@@ -392,7 +392,7 @@ def setup_run(cfg: Config, workdir, data_root, init_from) -> Run:
                state=replicate(state, mesh), start_step=start_step, ckpt=ckpt, pipe=Pipeline(graph, cfg),
                log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary), es=es, primary=primary,
                t_start=t_start, throughput=Throughput(cfg.train.batch_size),
-               evaluator=inference.model_evaluator(model, 1))
+               evaluator=inference.model_evaluator(model, 1, cfg.eval.symmetric))
 
 
 def say(run: Run, text: str) -> None:
