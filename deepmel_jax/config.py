@@ -57,6 +57,9 @@ class PipelineConfig:
 class AugmentConfig:
     swap: bool = False  # swap source and target, invert the label
     photometric: bool = False  # brightness/contrast/colour jitter per image
+    # mirror both stereo pairs (left and right swapped, each flipped horizontally; label y, theta negated): the
+    # mirrored world, for a rig symmetric about the vehicle's x-z plane with a central principal point (pipeline.py)
+    mirror: bool = False
     brightness: float = 0.2
     contrast: float = 0.2
     color: float = 0.05

@@ -201,17 +201,35 @@ def _photometric_luts(u: np.ndarray, augment) -> np.ndarray:
     return out.astype(np.uint8)[:, :, None]
 
 
+def _enabled(augment) -> bool:
+    return augment is not None and (augment.swap or augment.photometric or augment.mirror)
+
+
 def _draw_augmentations(augment, seed: int, step: int, batch: int):
-    """Per sample: swap flag and photometric LUTs, from an RNG seeded by (seed, step, sample position).
-    All 21 uniforms are drawn whatever is enabled, so turning one augmentation on never changes the other."""
+    """Per sample: swap flag, mirror flag and photometric LUTs, from an RNG seeded by (seed, step, sample position).
+    All 22 uniforms are drawn whatever is enabled, so turning one augmentation on never changes the others (the
+    mirror's is the 22nd: the first 21 are what they were before it existed)."""
     swap = np.zeros(batch, dtype=bool)
-    if augment is None or not (augment.swap or augment.photometric):
-        return swap, None
-    u = np.stack([np.random.default_rng([int(seed), int(step), b]).random(21) for b in range(batch)])
+    mirror = np.zeros(batch, dtype=bool)
+    if not _enabled(augment):
+        return swap, mirror, None
+    u = np.stack([np.random.default_rng([int(seed), int(step), b]).random(22) for b in range(batch)])
     if augment.swap:
         swap = u[:, 0] < 0.5
-    luts = _photometric_luts(2.0 * u[:, 1:].reshape(batch, 4, 5) - 1.0, augment) if augment.photometric else None
-    return swap, luts
+    if augment.mirror:
+        mirror = u[:, 21] < 0.5
+    luts = _photometric_luts(2.0 * u[:, 1:21].reshape(batch, 4, 5) - 1.0, augment) if augment.photometric else None
+    return swap, mirror, luts
+
+
+# The horizontal mirror: the world reflected in the vehicle's x-z plane, seen by the same rig, is the four images
+# flipped left-right with left and right exchanged, and T_tgt_src = (x, y, theta) becomes (x, -y, -theta). That
+# holds when the rig is symmetric about that plane with a central principal point. The synthetic rig
+# (synth/render.py make_rig, T_S_V): cameras at y = +-0.120 m (to 1e-6 m), x 0.159 m and 1.528 m up for both,
+# yawed 0.046 deg; principal point cu = W/2 with pixel centres at integer u, half a pixel right of the flip axis
+# (W-1)/2. So a mirrored sample is the mirrored world seen through a rig whose image is shifted by 1.1-1.2 px
+# (1 px from cu, the rest from the yaw; rows agree to 0.1 px; tests/test_pipeline.py checks it): the same shift in
+# source and target, a slightly different camera, not a wrong label. On real data, check the calibration first.
 
 
 def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=None, seed: int = 0, step: int = 0,
@@ -219,8 +237,8 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     """{"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B]} for table rows `idx`.
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
-    AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse) and jitter each image;
-    both are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
+    AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse), mirror both pairs (label y and
+    theta negated) and jitter each image; all are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
     """
     _check_table(table)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
@@ -229,12 +247,13 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
     mask = np.ones(B, dtype=bool) if mask is None else np.array(mask, dtype=bool).reshape(-1)
     if mask.shape != (B,):
         raise ValueError(f"mask has {mask.size} entries for {B} rows")
-    swap, luts = _draw_augmentations(augment, seed, step, B)
+    swap, mirror, luts = _draw_augmentations(augment, seed, step, B)
     # float64 until the end so the swapped label is the exact inverse (sampling.labels rounds to float32 first)
     labels = np.stack([rows["x_m"], rows["y_m"], rows["theta_rad"]], axis=-1).astype(np.float64)
     if swap.any():
         # planar labels: the SE(2) inverse is exactly the label of T_src_tgt
         labels[swap] = geometry.se2_invert(labels[swap])
+    labels[mirror, 1:] *= -1.0  # reflected in the x-z plane (commutes with the swap's inverse)
     src, tgt = (v.tolist() for v in sampling.vertices(rows))
     images = np.empty((B, cache.height, cache.width, 12), dtype=np.uint8)
 
@@ -242,6 +261,8 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
         first, second = (tgt[b], src[b]) if swap[b] else (src[b], tgt[b])
         four = [cache.get(v, side) for v, side in ((first, "left"), (first, "right"), (second, "left"),
                                                     (second, "right"))]
+        if mirror[b]:
+            four = [cv2.flip(four[k], 1) for k in (1, 0, 3, 2)]
         if luts is not None:
             four = [cv2.LUT(img, luts[b, k]) for k, img in enumerate(four)]
         # one pass writing all 12 channels in place: ~5x faster than four strided numpy slice copies
@@ -279,7 +300,7 @@ class Pipeline:
         self.batch_size = cfg.train.batch_size
         self.eval_batch_size = cfg.eval.batch_size
         self.seed = cfg.train.seed
-        self.augment = cfg.augment if (cfg.augment.swap or cfg.augment.photometric) else None
+        self.augment = cfg.augment if _enabled(cfg.augment) else None
         self.prefetch = p.prefetch
         self.cache = ImageCache(graph, cfg.data.image_width, cfg.data.image_height, p.cache_mb * 2**20)
         self._decode_pool = ThreadPoolExecutor(p.workers, thread_name_prefix="deepmel-decode")

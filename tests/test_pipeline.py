@@ -309,6 +309,67 @@ def test_photometric_jitter_is_deterministic_per_seed_and_step(data):
     np.testing.assert_array_equal(s1["labels"], s2["labels"])
 
 
+def test_mirror_flips_and_exchanges_each_pair_and_negates_y_and_theta(data):
+    graph, table = data
+    cache = ImageCache(graph, W, H, 2**24)
+    idx = np.arange(len(table))
+    plain = load_batch(cache, table, idx)
+    mir = load_batch(cache, table, idx, augment=AugmentConfig(mirror=True), seed=1, step=4)
+    m = mir["labels"][:, 1] != plain["labels"][:, 1]
+    assert 0 < m.sum() < len(idx) and np.all(plain["labels"][:, 1] != 0)
+    np.testing.assert_array_equal(mir["labels"][m], plain["labels"][m] * np.float32([1, -1, -1]))
+    np.testing.assert_array_equal(mir["labels"][~m], plain["labels"][~m])
+    # slot by slot: new source left = old source right flipped left-right, and so on
+    for new_slot, old_slot in enumerate((1, 0, 3, 2)):
+        np.testing.assert_array_equal(mir["images"][m][..., 3 * new_slot:3 * new_slot + 3],
+                                      plain["images"][m][:, :, ::-1, 3 * old_slot:3 * old_slot + 3])
+    np.testing.assert_array_equal(mir["images"][~m], plain["images"][~m])
+    # with the swap: the mirror of the inverse (they commute), and turning the mirror on changes no swap
+    both = load_batch(cache, table, idx, augment=AugmentConfig(swap=True, mirror=True), seed=1, step=4)
+    swap = load_batch(cache, table, idx, augment=AugmentConfig(swap=True), seed=1, step=4)
+    np.testing.assert_array_equal(both["labels"][m], swap["labels"][m] * np.float32([1, -1, -1]))
+    np.testing.assert_array_equal(both["labels"][~m], swap["labels"][~m])
+    # nor any photometric draw
+    jit = load_batch(cache, table, idx, augment=AugmentConfig(photometric=True), seed=1, step=4)
+    jit_mir = load_batch(cache, table, idx, augment=AugmentConfig(photometric=True, mirror=True), seed=1, step=4)
+    np.testing.assert_array_equal(jit_mir["images"][~m], jit["images"][~m])
+    with Pipeline(graph, make_cfg(mirror=True)) as pipe:  # the mirror alone turns augmentation on
+        assert pipe.augment is not None
+        np.testing.assert_array_equal(pipe.train_batch(table, 3)["labels"], pipe.train_batch(table, 3)["labels"])
+
+
+def test_mirror_is_the_mirrored_world_for_the_synthetic_rig():
+    """What the pipeline's comment claims, from the rig's numbers (the image op and the label are tested above):
+    a point reflected in the vehicle's x-z plane lands, in the other camera, where the flipped image puts it."""
+    from deepmel_jax.synth.render import make_rig
+
+    rig = make_rig(W, H)
+    rng = np.random.default_rng(0)
+    p = np.stack([rng.uniform(2, 20, 2000), rng.uniform(-5, 5, 2000), rng.uniform(0, 3, 2000), np.ones(2000)], 1)
+    reflect = np.diag([1.0, -1.0, 1.0, 1.0])
+
+    def project(side, pts):
+        pc = pts @ rig.T_cam_v(side).T
+        return rig.f * pc[:, 0] / pc[:, 2] + rig.cu, rig.f * pc[:, 1] / pc[:, 2] + rig.cv
+
+    for side, other in (("left", "right"), ("right", "left")):
+        u, v = project(side, p)
+        u_m, v_m = project(other, p @ reflect.T)
+        seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        assert seen.sum() > 500
+        shift = (W - 1 - u[seen]) - u_m[seen]  # where the flip puts it minus where the mirrored world is seen
+        # one constant pixel from cu = W/2 (the flip axis is (W-1)/2), a tenth or two from the rig's 0.046 deg yaw
+        assert 2 * rig.cu - (W - 1) == 1.0
+        assert np.all(np.abs(np.abs(shift) - 1.0) < 0.3) and np.ptp(shift) < 0.15
+        assert np.abs(v[seen] - v_m[seen]).max() < 0.15
+    # and the label: the relative pose of two reflected vehicle poses is (x, -y, -theta)
+    a, b = rng.uniform(-3, 3, (2, 50, 3))
+    T = geometry.invert(reflect @ geometry.xytheta_to_se3(b) @ reflect) @ (reflect @ geometry.xytheta_to_se3(a)
+                                                                          @ reflect)
+    want = geometry.se3_to_xytheta(geometry.invert(geometry.xytheta_to_se3(b)) @ geometry.xytheta_to_se3(a))
+    np.testing.assert_allclose(geometry.se3_to_xytheta(T), want * [1, -1, -1], atol=1e-9)
+
+
 # ----------------------------------------------------------------------------------------------- bad images
 
 
