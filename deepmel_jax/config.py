@@ -84,6 +84,7 @@ class TrainConfig:
     warmup_steps: int = 0  # linear warm-up from 0 to learning_rate
     grad_clip_norm: float = 0.0  # clip the global gradient norm; 0 = off (paper: off)
     loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
+    vo_loss_weights: list[float] = field(default_factory=list)  # W of the VO network; empty = loss_weights (paper)
     max_steps: int = 1000
     eval_every: int = 100
     patience: int = 5  # evaluations without improvement before stopping

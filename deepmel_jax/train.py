@@ -105,6 +105,13 @@ def create_train_state(cfg: Config, model: DeepMEL, params=None) -> TrainState:
 # --------------------------------------------------------------------------------------------------- steps
 
 
+def task_loss_weights(cfg: Config) -> list[float]:
+    """The loss's W for the task being trained: train.vo_loss_weights for the VO network when set, else
+    train.loss_weights (the paper uses one W for both networks)."""
+    t = cfg.train
+    return list(t.vo_loss_weights) if t.task == "vo" and t.vo_loss_weights else list(t.loss_weights)
+
+
 def make_train_step(loss_weights):
     """The update `(state, batch) -> (state, metrics)`; dropout key = fold_in(run key, step), so a step is repeatable."""
     weights = tuple(float(w) for w in loss_weights)
@@ -320,6 +327,9 @@ def check_train_config(cfg: Config) -> None:
             raise ConfigError(f"train.{key}: expected a positive integer, got {getattr(t, key)}")
     if len(t.loss_weights) != 3:
         raise ConfigError(f"train.loss_weights: expected 3 weights (x, y, theta), got {t.loss_weights}")
+    if t.vo_loss_weights and len(t.vo_loss_weights) != 3:
+        raise ConfigError(f"train.vo_loss_weights: expected 3 weights (x, y, theta) or [] (= train.loss_weights), "
+                          f"got {t.vo_loss_weights}")
     if t.final_eval_samples < -1:
         raise ConfigError(f"train.final_eval_samples: expected -1, 0 or a positive count, got {t.final_eval_samples}")
 
@@ -405,7 +415,7 @@ def validate(run: Run, step: int) -> dict:
     t = run.cfg.train
     table = eval_subset(run.val_table, t.max_eval_samples)
     ev = evaluate_params(run.evaluator, run.state.params, run.pipe.eval_batches(table), table, run.label_mean,
-                         t.loss_weights, run.mesh)
+                         task_loss_weights(run.cfg), run.mesh)
     improved = run.es.update(ev, step, t.patience)
     if improved:
         run.ckpt.save(run.ckpt.best, step, _state_tree(run.state), run.meta())
@@ -439,7 +449,7 @@ def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, sche
 def train_loop(run: Run, progress: bool) -> None:
     """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early."""
     t = run.cfg.train
-    train_step = jax.jit(make_train_step(t.loss_weights), donate_argnums=(0,))
+    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg)), donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
     pending: list[tuple[int, dict]] = []  # device metrics not yet fetched (fetching every step would stall a GPU)
     with tqdm(total=t.max_steps, initial=run.start_step, desc=f"train {t.task}", unit="step",
@@ -488,7 +498,7 @@ def final_evaluation(run: Run, progress: bool) -> dict | None:
               dynamic_ncols=True, mininterval=1.0) as bar:
         batches = (bar.update(int(np.sum(b["mask"]))) or b for b in run.pipe.eval_batches(table))
         return evaluate_params(run.evaluator, replicate(best_tree["params"], run.mesh), batches, table,
-                               run.label_mean, t.loss_weights, run.mesh)
+                               run.label_mean, task_loss_weights(run.cfg), run.mesh)
 
 
 def make_summary(run: Run, final: dict | None) -> dict:

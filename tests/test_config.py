@@ -49,6 +49,9 @@ def test_paper_config_is_the_papers_setup():
     assert cfg.train.lr_schedule == "constant" and cfg.train.loss_weights == [1.0, 1.0, 10.0]
     assert cfg.train.patience > 0 and cfg.train.max_steps > cfg.train.eval_every  # early stopping can act
     assert (cfg.sampling.loc_train_size, cfg.sampling.loc_val_size) == (360000, 40000)
+    # what departs from the paper is off: one W for both networks, no mirror, no test-time symmetry, no recovery
+    assert cfg.train.vo_loss_weights == [] and not cfg.augment.mirror
+    assert not cfg.eval.symmetric and not cfg.eval.follow_recovery
 
 
 @pytest.mark.parametrize("name", ["multiseason", "inthedark"])

@@ -19,7 +19,7 @@ import pytest
 from conftest import make_loop_world, write_world
 import deepmel_jax
 from deepmel_jax import inference, train, xla
-from deepmel_jax.config import load_config
+from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.loss import pose_loss
 
@@ -83,6 +83,22 @@ def tiny_state_and_batch(lr=1e-3, b=8):
     batch = {"images": rng.integers(0, 256, (b, 96, 128, 12), dtype=np.uint8),
              "labels": rng.normal(size=(b, 3)).astype(np.float32), "mask": np.ones(b, bool)}
     return cfg, state, batch
+
+
+def test_the_vo_network_has_its_own_loss_weights_when_given():
+    cfg = Config()
+    cfg.train.loss_weights = [1.0, 2.0, 3.0]
+    for task in ("vo", "loc"):  # unset: one W for both (the paper)
+        cfg.train.task = task
+        assert train.task_loss_weights(cfg) == [1.0, 2.0, 3.0]
+    cfg.train.vo_loss_weights = [4.0, 5.0, 6.0]
+    assert train.task_loss_weights(cfg) == [1.0, 2.0, 3.0]  # still loc
+    cfg.train.task = "vo"
+    assert train.task_loss_weights(cfg) == [4.0, 5.0, 6.0]
+    train.check_train_config(cfg)
+    cfg.train.vo_loss_weights = [4.0, 5.0]
+    with pytest.raises(ConfigError, match="train.vo_loss_weights"):
+        train.check_train_config(cfg)
 
 
 def test_one_train_step_lowers_the_loss_on_a_fixed_batch():

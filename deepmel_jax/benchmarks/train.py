@@ -34,7 +34,7 @@ def worker(config: str, batch: int, steps: int, overrides: list[str]) -> dict:
 
     from ..config import load_config
     from ..model import count_params
-    from ..train import create_model, create_train_state, make_train_step
+    from ..train import create_model, create_train_state, make_train_step, task_loss_weights
 
     cfg = load_config(config, overrides)
     if batch:
@@ -42,7 +42,7 @@ def worker(config: str, batch: int, steps: int, overrides: list[str]) -> dict:
     b, h, w = cfg.train.batch_size, cfg.data.image_height, cfg.data.image_width
     model = create_model(cfg)
     state = create_train_state(cfg, model)
-    step = jax.jit(make_train_step(cfg.train.loss_weights), donate_argnums=(0,))
+    step = jax.jit(make_train_step(task_loss_weights(cfg)), donate_argnums=(0,))
     rng = np.random.default_rng(0)
     batch_ = {"images": rng.integers(0, 256, (b, h, w, 12), dtype=np.uint8),
               "labels": rng.normal(size=(b, 3)).astype(np.float32), "mask": np.ones(b, bool)}
