@@ -259,12 +259,18 @@ def test_augmentations_are_off_by_default(data):
     np.testing.assert_array_equal(batch["labels"], table_labels(table[idx]))
 
 
-def test_swap_inverts_the_label_exactly_and_swaps_the_image_halves(data):
+def plain_and_augmented(data, **augment):
+    """(cache, every row, the plain batch, the batch augmented by AugmentConfig(**augment) at seed 1, step 4)."""
     graph, table = data
     cache = ImageCache(graph, W, H, 2**24)
     idx = np.arange(len(table))
-    plain = load_batch(cache, table, idx)
-    swapped = load_batch(cache, table, idx, augment=AugmentConfig(swap=True), seed=1, step=4)
+    return cache, idx, load_batch(cache, table, idx), load_batch(cache, table, idx, augment=AugmentConfig(**augment),
+                                                                 seed=1, step=4)
+
+
+def test_swap_inverts_the_label_exactly_and_swaps_the_image_halves(data):
+    graph, table = data
+    cache, idx, plain, swapped = plain_and_augmented(data, swap=True)
     flipped = np.any(swapped["labels"] != plain["labels"], axis=1)
     assert 0 < flipped.sum() < len(idx)  # some swapped, some not
     label64 = np.stack([table["x_m"], table["y_m"], table["theta_rad"]], axis=-1)
@@ -311,10 +317,7 @@ def test_photometric_jitter_is_deterministic_per_seed_and_step(data):
 
 def test_mirror_flips_and_exchanges_each_pair_and_negates_y_and_theta(data):
     graph, table = data
-    cache = ImageCache(graph, W, H, 2**24)
-    idx = np.arange(len(table))
-    plain = load_batch(cache, table, idx)
-    mir = load_batch(cache, table, idx, augment=AugmentConfig(mirror=True), seed=1, step=4)
+    cache, idx, plain, mir = plain_and_augmented(data, mirror=True)
     m = mir["labels"][:, 1] != plain["labels"][:, 1]
     assert 0 < m.sum() < len(idx) and np.all(plain["labels"][:, 1] != 0)
     np.testing.assert_array_equal(mir["labels"][m], plain["labels"][m] * np.float32([1, -1, -1]))
