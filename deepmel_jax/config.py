@@ -279,6 +279,11 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
     _apply(cfg, raw, "")
     if "name" not in raw:
         cfg.name = Path(path.name).stem
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg: Config, overrides: typing.Sequence[str]) -> Config:
+    """Apply `section.key=value` overrides to `cfg` in order (in place); returns it."""
     for text in overrides:
         keys, value = parse_override(text)
         nested: dict = value  # type: ignore[assignment]

@@ -17,12 +17,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
 from . import geometry, inference, metrics, report, sampling, trajectories, workdirs
-from .config import EvalConfig
+from .config import EvalConfig, apply_overrides
 from .errors import ConfigError, DeepMELError
 from .pipeline import Pipeline, load_batch
 
@@ -342,13 +342,19 @@ def default_pair(graph, cfg) -> tuple[int, int]:
 
 
 def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=None, out=None,
-           progress: bool = True) -> dict:
+           progress: bool = True, overrides: Sequence[str] = ()) -> dict:
     """Run path following of `repeat_run` along `teach_run` with the two trained networks; write `out`.
 
     Returns the follow.json dict plus "out". With teach_run/repeat_run None, the first two test runs are used.
+    `overrides`: `eval.key=value` settings over both workdirs' own (e.g. eval.follow_recovery=true).
     """
     vo_model, vo_params, vo_cfg = inference.load(vo_workdir)
     loc_model, loc_params, loc_cfg = inference.load(loc_workdir)
+    for text in overrides:
+        if not text.startswith("eval."):
+            raise ConfigError(f"--set {text!r}: follow takes eval.* settings only (the networks are trained)")
+    apply_overrides(vo_cfg, overrides)
+    apply_overrides(loc_cfg, overrides)
     graph = workdirs.load_graph(loc_cfg, data_root)
     if teach_run is None or repeat_run is None:
         teach_run, repeat_run = default_pair(graph, loc_cfg)
@@ -421,9 +427,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=None, metavar="RUN", help="run followed live")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
+    p.add_argument("--set", action="append", default=[], metavar="eval.KEY=VALUE",
+                   help="an eval setting over the workdirs' own, e.g. --set eval.follow_recovery=true (repeatable)")
     args = p.parse_args(argv)
     try:
-        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out)
+        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out,
+                     overrides=args.set)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -17,6 +17,7 @@ import pytest
 from deepmel_jax import evaluate as ev
 from deepmel_jax import checkpoints, geometry, inference, metrics, report
 from deepmel_jax.config import Config
+from deepmel_jax.errors import ConfigError
 from deepmel_jax.model import init_params, model_from_config
 from deepmel_jax.pipeline import eval_indices, num_eval_batches
 
@@ -334,6 +335,13 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     assert sum(saved["status_counts"].values()) == saved["n"]
     assert saved["status_counts"]["lost"] == int(np.sum(path["status"] == fo.LOST))
     assert saved["detection"]["recovery"] is False and saved["relocalizations"] == 0
+    # eval settings over the workdirs' own, from the command line; only eval.* ones
+    again = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "rec", progress=False,
+                      overrides=["eval.follow_recovery=true", "eval.symmetric=true"])
+    assert again["detection"]["recovery"] is True and sum(again["status_counts"].values()) == 13
+    with pytest.raises(ConfigError, match="eval"):
+        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "x", progress=False,
+                  overrides=["train.max_steps=3"])
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
     from deepmel_jax import trajectories
 
