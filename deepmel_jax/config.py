@@ -108,8 +108,8 @@ class EvalConfig:
     # follow_recovery): a keyframe is bad when its localization is farther than these from the VO-propagated pose,
     # or from the last accepted localization carried by VO, or than follow_max_teach_distance_m from its teach
     # keyframe; follow_lost_after bad keyframes in a row are lost, fewer are uncertain.
-    follow_gate_m: float = 0.3  # ~4x the default network's lateral RMSE, about one teach keyframe spacing
-    follow_gate_deg: float = 5.0  # ~2x its heading RMSE
+    follow_gate_m: float = 0.3  # ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)
+    follow_gate_deg: float = 8.0  # ~3x the RMS gap in heading (theta RMSE ~2 deg each side)
     follow_max_teach_distance_m: float = 1.0
     follow_lost_after: int = 3
     # Recovery (off = the paper: every localization is fused at follow_weight_loc, nothing is searched): a bad
