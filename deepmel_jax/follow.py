@@ -391,7 +391,8 @@ def follow(vo_workdir, loc_workdir, teach_run=None, repeat_run=None, data_root=N
 
         def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
             many = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
-            many["src_run"], many["src_pose"], many["tgt_run"], many["tgt_pose"] = repeat_run, live[k], teach_run, teach[cs]
+            many["src_run"], many["src_pose"] = repeat_run, live[k]
+            many["tgt_run"], many["tgt_pose"] = teach_run, teach[cs]
             batch = load_batch(pipe.cache, many, np.arange(len(cs)))
             return inference.predict(loc_model, loc_params, batch["images"], symmetric=symmetric)
 

@@ -225,7 +225,7 @@ def _draw_augmentations(augment, seed: int, step: int, batch: int):
 # The horizontal mirror: the world reflected in the vehicle's x-z plane, seen by the same rig, is the four images
 # flipped left-right with left and right exchanged, and T_tgt_src = (x, y, theta) becomes (x, -y, -theta). That
 # holds when the rig is symmetric about that plane with a central principal point. The synthetic rig
-# (synth/render.py make_rig, T_S_V): cameras at y = +-0.120 m (to 1e-6 m), x 0.159 m and 1.528 m up for both,
+# (synth/render.py make_rig, T_S_V): cameras at y = +-0.120 m (to 1e-6 m), x 0.159 m (to 0.2 mm), 1.528 m up,
 # yawed 0.046 deg; principal point cu = W/2 with pixel centres at integer u, half a pixel right of the flip axis
 # (W-1)/2. So a mirrored sample is the mirrored world seen through a rig whose image is shifted by 1.1-1.2 px
 # (1 px from cu, the rest from the yaw; rows agree to 0.1 px; tests/test_pipeline.py checks it): the same shift in
@@ -238,7 +238,8 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
     AugmentConfig, or None) may swap source and target (label -> its SE(2) inverse), mirror both pairs (label y and
-    theta negated) and jitter each image; all are decided by (seed, step, position in batch). `executor` spreads the decoding over threads.
+    theta negated) and jitter each image; all are decided by (seed, step, position in batch). `executor` spreads
+    the decoding over threads.
     """
     _check_table(table)
     idx = np.asarray(idx, dtype=np.int64).reshape(-1)
