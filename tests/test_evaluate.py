@@ -337,8 +337,10 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     assert saved["detection"]["recovery"] is False and saved["relocalizations"] == 0
     # eval settings over the workdirs' own, from the command line; only eval.* ones
     again = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "rec", progress=False,
-                      overrides=["eval.follow_recovery=true", "eval.symmetric=true"])
+                      overrides=["eval.follow_recovery=true", "eval.symmetric=true", "eval.follow_gate_m=1e-6"])
     assert again["detection"]["recovery"] is True and sum(again["status_counts"].values()) == 13
+    # a gate no network passes: lost from the third keyframe on, each one searching the teach run (batched)
+    assert again["status_counts"]["lost"] == 11 and again["first_lost_keyframe"] == 3
     with pytest.raises(ConfigError, match="eval"):
         fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "x", progress=False,
                   overrides=["train.max_steps=3"])
