@@ -61,6 +61,9 @@ class PipelineConfig:
 class AugmentConfig:
     swap: bool = False  # swap source and target, invert the label
     photometric: bool = False  # brightness/contrast/colour jitter per image
+    # mirror both stereo pairs (left and right swapped, each flipped horizontally; label y, theta negated): the
+    # mirrored world, for a rig symmetric about the vehicle's x-z plane with a central principal point (pipeline.py)
+    mirror: bool = False
     brightness: float = 0.2
     contrast: float = 0.2
     color: float = 0.05
@@ -86,6 +89,7 @@ class TrainConfig:
     warmup_steps: int = 0  # linear warm-up from 0 to learning_rate
     grad_clip_norm: float = 0.0  # clip the global gradient norm; 0 = off (paper: off)
     loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
+    vo_loss_weights: list[float] = field(default_factory=list)  # W of the VO network; empty = loss_weights (paper)
     max_steps: int = 1000
     eval_every: int = 100
     patience: int = 5  # evaluations without improvement before stopping
@@ -102,6 +106,24 @@ class EvalConfig:
     batch_size: int = 64
     follow_window: int = 5  # candidate teach keyframes either side of the propagated one
     follow_weight_loc: float = 0.7  # weight of the localized estimate in the fusion (paper: 0.7)
+    # test-time symmetry (validation, evaluate, follow): average the prediction for (a, b) with the SE(2) inverse
+    # of the prediction for (b, a); costs a second forward pass. Off = the paper.
+    symmetric: bool = False
+    # Loss-of-localization detection (always reported in follow.json; it changes no estimate unless
+    # follow_recovery): a keyframe is bad when its localization is farther than these from the VO-propagated pose,
+    # or from the last accepted localization carried by VO, or than follow_max_teach_distance_m from its teach
+    # keyframe; follow_lost_after bad keyframes in a row are lost, fewer are uncertain.
+    follow_gate_m: float = 0.3  # ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)
+    follow_gate_deg: float = 8.0  # ~3x the RMS gap in heading (theta RMSE ~2 deg each side)
+    follow_max_teach_distance_m: float = 1.0
+    follow_lost_after: int = 3
+    # Recovery (off = the paper: every localization is fused at follow_weight_loc, nothing is searched): a bad
+    # localization is not fused (VO alone carries the estimate), and a lost keyframe searches the teach run for
+    # the most self-consistent teach keyframe (follow.relocalize) to start again from.
+    follow_recovery: bool = False
+    follow_search_window: int = 0  # teach keyframes either side of the current one searched; 0 = the whole run
+    follow_search_stride: int = 1  # every n-th teach keyframe of the search
+    follow_relocalize_support: int = 1  # other candidates that must agree with the winner
 
 
 @dataclass
@@ -278,6 +300,11 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
         raise ConfigError(f"{path}: {e}") from None
     if "name" not in raw:
         cfg.name = Path(path.name).stem
+    return apply_overrides(cfg, overrides)
+
+
+def apply_overrides(cfg: Config, overrides: typing.Sequence[str]) -> Config:
+    """Apply `section.key=value` overrides to `cfg` in order (in place); returns it."""
     for text in overrides:
         keys, value = parse_override(text)
         nested: dict = value  # type: ignore[assignment]

@@ -174,11 +174,15 @@ def write_outputs(out: Path, result: dict, predictions: dict) -> None:
 EXPORT_DIR = "onnx"  # where `python -m deepmel_jax.export --workdir W --out W/onnx` puts a workdir's export
 
 
-def network_evaluator(workdir, model, num_cells: int, runtime: str | None, precision: str):
-    """The jitted JAX evaluator of `model`, or (runtime given) its ONNX export in WORKDIR/onnx run by that runtime:
-    the evaluation of what will be deployed."""
+def network_evaluator(workdir, model, num_cells: int, runtime: str | None, precision: str,
+                      symmetric: bool = False):
+    """The jitted JAX evaluator of `model` (test-time symmetric if asked), or (runtime given) its ONNX export in
+    WORKDIR/onnx run by that runtime: the evaluation of what will be deployed."""
     if runtime is None:
-        return inference.model_evaluator(model, num_cells)
+        return inference.model_evaluator(model, num_cells, symmetric)
+    if symmetric:
+        raise ConfigError(f"--runtime {runtime}: eval.symmetric is set in {workdir}'s config, but the exported "
+                          "graph runs one order only; evaluate it with JAX, or without eval.symmetric")
     export_dir = Path(workdir) / EXPORT_DIR
     if not (export_dir / deploy.META_FILE).is_file():
         raise ConfigError(f"--runtime {runtime}: {workdir} has no export in {export_dir}; write it with "
@@ -190,7 +194,7 @@ def network_evaluator(workdir, model, num_cells: int, runtime: str | None, preci
 def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, cell_ids: np.ndarray,
              num_cells: int, runtime: str | None = None, precision: str = "f32") -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
-    evaluator = network_evaluator(workdir, model, num_cells, runtime, precision)
+    evaluator = network_evaluator(workdir, model, num_cells, runtime, precision, cfg.eval.symmetric)
     with Pipeline(graph, cfg) as pipe:
         res = inference.run_table(evaluator, params, pipe.eval_batches(table), cell_ids, num_cells)
     target = sampling.labels(table)

@@ -18,6 +18,7 @@ import pytest
 from deepmel_jax import evaluate as ev
 from conftest import random_workdir
 from deepmel_jax import geometry, inference, metrics, report
+from deepmel_jax.errors import ConfigError
 from deepmel_jax.pipeline import eval_indices, num_eval_batches
 
 
@@ -329,6 +330,19 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     assert res["teach_choice_differs_fraction"] == pytest.approx(
         np.mean(path["chosen_teach_index"] != path["gt_teach_index"]))
     assert (tmp_path / "follow_path.png").stat().st_size > 0 and (tmp_path / "follow_cdf.png").stat().st_size > 0
+    # the detection's account: every keyframe has a status, and the settings it ran with (recovery off: the paper)
+    assert sum(saved["status_counts"].values()) == saved["n"]
+    assert saved["status_counts"]["lost"] == int(np.sum(path["status"] == fo.LOST))
+    assert saved["detection"]["recovery"] is False and saved["relocalizations"] == 0
+    # eval settings over the workdirs' own, from the command line; only eval.* ones
+    again = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "rec", progress=False,
+                      overrides=["eval.follow_recovery=true", "eval.symmetric=true", "eval.follow_gate_m=1e-6"])
+    assert again["detection"]["recovery"] is True and sum(again["status_counts"].values()) == 13
+    # a gate no network passes: lost from the third keyframe on, each one searching the teach run (batched)
+    assert again["status_counts"]["lost"] == 11 and again["first_lost_keyframe"] == 3
+    with pytest.raises(ConfigError, match="eval"):
+        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "x", progress=False,
+                  overrides=["train.max_steps=3"])
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
     from deepmel_jax import trajectories
 

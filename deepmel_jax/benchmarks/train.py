@@ -42,14 +42,14 @@ def jax_worker(spec: dict) -> dict:
 
     import jax
 
-    from ..train import create_model, create_train_state, make_train_step
+    from ..train import create_model, create_train_state, make_train_step, task_loss_weights
 
     cfg = _config(spec)
     b, h, w = cfg.train.batch_size, cfg.data.image_height, cfg.data.image_width
     state = create_train_state(cfg, create_model(cfg))
     batch = jax.device_put(_batch(b, h, w))
     t0 = time.perf_counter()
-    step = jax.jit(make_train_step(cfg.train.loss_weights), donate_argnums=(0,)).lower(state, batch).compile()
+    step = jax.jit(make_train_step(task_loss_weights(cfg)), donate_argnums=(0,)).lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
