@@ -23,7 +23,7 @@ import numpy as np
 
 from . import geometry, sampling, workdirs
 from .config import load_config
-from .errors import ConfigError, DatasetError, DeepMELError
+from .errors import ConfigError, DatasetError, DeepMELError, read_json
 from .evaluate import cell_index, cell_tables, column_mean_predictor
 from .evaluate import write_outputs as write_eval_outputs
 from .metrics import DOF_KEYS, SKILL_KEYS, dof_dict, rmse_from_sums, segment_sums, squared_errors, to_reported_units
@@ -101,7 +101,7 @@ def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
             raise ConfigError(f"--calibration {name!r}: unknown; choose one of {', '.join(CALIBRATIONS)}")
         return CALIBRATIONS[name]
     path = Path(root) / "dataset.json"
-    meta = workdirs.read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
+    meta = read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
                                     f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)")
     return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
 

@@ -7,13 +7,13 @@ training code, so a deployment needs only numpy and one runtime (the optional `[
 from __future__ import annotations
 
 import importlib
-import json
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .errors import DeepMELError
+from .chunks import run_in_chunks
+from .errors import DeepMELError, read_json
 
 MODEL_FILE = "deepmel.onnx"  # jax2onnx writes the weights beside it as deepmel.onnx.data
 META_FILE = "deepmel.json"
@@ -37,10 +37,7 @@ def read_meta(path: str | Path) -> dict:
     if not meta_path.is_file() or not (Path(path) / MODEL_FILE).is_file():
         raise DeepMELError(f"{path}: not an exported DeepMEL model (no {META_FILE} and {MODEL_FILE}); export one "
                            f"with `python -m deepmel_jax.export --workdir RUN --out {path}`")
-    try:
-        return json.loads(meta_path.read_text())
-    except ValueError as e:
-        raise DeepMELError(f"{meta_path}: not valid JSON ({e}); export the model again") from None
+    return read_json(meta_path, f"{meta_path}: missing", DeepMELError)
 
 
 def _openvino_runner(model_path: Path, precision: str, threads: int | None) -> Callable[[np.ndarray], np.ndarray]:
@@ -107,15 +104,7 @@ class Localizer:
         if images.dtype != np.uint8:
             raise DeepMELError(f"Localizer.predict: expected uint8 images (0-255, normalised inside the network), "
                                f"got {images.dtype}")
-        n, bs = images.shape[0], self.batch_size
-        out = np.empty((n, 3), np.float32)
-        for i in range(0, n, bs):
-            chunk = images[i:i + bs]
-            k = len(chunk)
-            if k < bs:  # pad to the compiled batch; the padding rows' outputs are dropped
-                chunk = np.concatenate([chunk, np.repeat(chunk[:1], bs - k, axis=0)])
-            out[i:i + k] = self._run(np.ascontiguousarray(chunk))[:k]
-        return out
+        return run_in_chunks(lambda x: self._run(np.ascontiguousarray(x)), images, self.batch_size)
 
     __call__ = predict
 

@@ -3,6 +3,11 @@
 Library code converts numpy/cv2/TOML failures on user input into these; it never lets them escape raw.
 """
 
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
 
 class DeepMELError(Exception):
     """Base class: a problem the user can fix (bad data, bad config). The message is one line."""
@@ -21,3 +26,13 @@ class ConfigError(DeepMELError):
 
 class TrajectoryError(DeepMELError):
     """A trajectory file (TUM, KITTI) or the poses given to its writer are malformed: names the file and line."""
+
+
+def read_json(path: Path, if_missing: str, error: type[DeepMELError] = ConfigError):
+    """The JSON in `path`, or a one-line `error` naming the file: `if_missing` says what to do when it is absent."""
+    if not path.is_file():
+        raise error(if_missing)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise error(f"{path}: not readable JSON ({e})") from None

@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from . import compare, deploy, geometry, inference, metrics, report, sampling, trajectories, workdirs
-from .errors import ConfigError, DeepMELError
+from .errors import ConfigError, DeepMELError, read_json
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
 from .posegraph import PoseGraph
@@ -108,7 +108,7 @@ def rmse_markdown(result: dict) -> str:
     by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
     head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
     lines = [
-        f"# RMSE per (repeat, teach) pair: x, y in m, θ in degrees",
+        "# RMSE per (repeat, teach) pair: x, y in m, θ in degrees",
         "",
         "Diagonal (VO): the VO network on the run's adjacent keyframes; elsewhere the localization network.",
         "",
@@ -275,7 +275,7 @@ def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
 def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     """A baseline output's rmse.json (python -m deepmel_jax.baseline --out DIR), checked to hold the same cells."""
     f = Path(path) / "rmse.json"
-    base = workdirs.read_json(f, f"--baseline {path}: no rmse.json there; write one with "
+    base = read_json(f, f"--baseline {path}: no rmse.json there; write one with "
                                  f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`")
     if [int(r) for r in base.get("runs", [])] != list(runs):
         raise ConfigError(f"{f}: the baseline was run on runs {base.get('runs')}, this evaluation on {list(runs)}; "

@@ -93,6 +93,38 @@ def se2_invert(xi_b_a: np.ndarray) -> np.ndarray:
     return np.stack([-(c * x + s * y), s * x - c * y, wrap_angle(-xi_b_a[..., 2])], axis=-1)
 
 
+def rotation_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions [..., 4] as (qx, qy, qz, qw) with qw >= 0 from rotation matrices [..., 3, 3].
+
+    Uses 4 q q^T (w, x, y, z order), whose entries are sums and differences of R's entries, and reads q off the row
+    with the largest diagonal entry, so no division by a small component (Shepperd's method).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    m = [[R[..., i, j] for j in range(3)] for i in range(3)]
+    diag = [1 + m[0][0] + m[1][1] + m[2][2], 1 + m[0][0] - m[1][1] - m[2][2],
+            1 - m[0][0] + m[1][1] - m[2][2], 1 - m[0][0] - m[1][1] + m[2][2]]
+    wx, wy, wz = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
+    xy, xz, yz = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
+    Q = np.stack([np.stack(row, axis=-1) for row in (
+        [diag[0], wx, wy, wz], [wx, diag[1], xy, xz], [wy, xy, diag[2], yz], [wz, xz, yz, diag[3]])], axis=-2)
+    i = np.argmax(np.stack(diag, axis=-1), axis=-1)[..., None, None]
+    q_wxyz = np.take_along_axis(Q, np.broadcast_to(i, i.shape[:-2] + (1, 4)), axis=-2)[..., 0, :]
+    q_wxyz /= np.linalg.norm(q_wxyz, axis=-1, keepdims=True)
+    q_wxyz *= np.where(q_wxyz[..., :1] < 0, -1.0, 1.0)
+    return np.concatenate([q_wxyz[..., 1:], q_wxyz[..., :1]], axis=-1)
+
+
+def quaternion_xyzw_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] from quaternions [..., 4] (qx, qy, qz, qw), normalised first."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
 def rot_z(theta_rad: float) -> np.ndarray:
     c, s = np.cos(theta_rad), np.sin(theta_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from . import loss, metrics, workdirs
+from . import chunks, loss, metrics, workdirs
 from .checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from .config import Config
 from .errors import ConfigError
@@ -101,20 +101,8 @@ def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: boo
     if images.ndim != 4 or images.shape[-1] != 12:
         raise ValueError(f"predict: expected images [B, H, W, 12], got shape {images.shape}")
     fn = _jit_apply_symmetric if symmetric else _jit_apply
-    return predict_batches(lambda x: fn(model, params, x), images, batch_size)
-
-
-def predict_batches(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, batch_size: int) -> np.ndarray:
-    """Run `forward` over `images` in chunks of one fixed size (the last chunk padded), return float32 [B, 3]."""
-    n = images.shape[0]
-    bs = max(1, min(batch_size, n))
-    out = []
-    for i in range(0, n, bs):
-        chunk = images[i:i + bs]
-        if len(chunk) < bs:  # pad the last chunk so one compiled shape serves every call
-            chunk = np.concatenate([chunk, np.repeat(chunk[:1], bs - len(chunk), axis=0)])
-        out.append(np.asarray(forward(chunk))[: min(bs, n - i)])
-    return np.concatenate(out).astype(np.float32) if out else np.zeros((0, 3), np.float32)
+    # a small call is not padded up to batch_size: its own (smaller) shape compiles once
+    return chunks.run_in_chunks(lambda x: fn(model, params, x), images, max(1, min(batch_size, len(images))))
 
 
 # ----------------------------------------------------------------------------------------------- table evaluator

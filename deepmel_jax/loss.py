@@ -43,12 +43,6 @@ def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
     return d * d
 
 
-def squared_error_sums(pred: jax.Array, target: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-    """[3] sums over valid rows of the squared x, y (m^2) and wrapped theta (rad^2) errors."""
-    se = squared_errors(pred, target)
-    return jnp.sum(se * _mask_or_ones(mask, se.shape[0])[:, None], axis=0)
-
-
 def segment_squared_error_sums(pred: jax.Array, target: jax.Array, mask: jax.Array | None,
                                segment_ids: jax.Array, num_segments: int) -> tuple[jax.Array, jax.Array]:
     """Per-segment ([S, 3] squared-error sums, [S] counts) of valid rows; segment_ids int [B] in [0, S).

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import sampling, synth
 from .config import Config, config_from_dict
-from .errors import ConfigError, DeepMELError
+from .errors import ConfigError, read_json
 from .posegraph import PoseGraph
 
 CONFIG_FILE = "config.json"
@@ -49,16 +49,6 @@ def load_graph(cfg: Config, root: str | Path | None = None) -> PoseGraph:
                                   drop_dangling=cfg.data.drop_dangling)
 
 
-def read_json(path: Path, if_missing: str, error: type[DeepMELError] = ConfigError):
-    """The JSON in `path`, or a one-line `error` naming the file: `if_missing` says what to do when it is absent."""
-    if not path.is_file():
-        raise error(if_missing)
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise error(f"{path}: not readable JSON ({e})") from None
-
-
 def data_image_size(graph: PoseGraph) -> tuple[int, int, str] | None:
     """(width, height, what says so) of a dataset's images: dataset.json's camera, else the PNGs' headers when the
     graph checked them; None when the data does not say."""
@@ -88,14 +78,8 @@ def check_image_size(cfg: Config, graph: PoseGraph, what: str) -> None:
 def read_config(workdir: Path | str) -> Config:
     """The Config a workdir was trained with, with a one-line error when it is not a training workdir."""
     workdir = Path(workdir)
-    path = workdir / CONFIG_FILE
-    if not path.is_file():
-        raise ConfigError(f"{workdir}: not a training workdir (no {CONFIG_FILE}); train one with "
-                          f"`python -m deepmel_jax.train --workdir {workdir}`")
-    try:
-        return config_from_dict(json.loads(path.read_text()))
-    except ValueError as e:
-        raise ConfigError(f"{path}: not valid JSON ({e})") from None
+    return config_from_dict(read_json(workdir / CONFIG_FILE, f"{workdir}: not a training workdir (no {CONFIG_FILE}); "
+                                      f"train one with `python -m deepmel_jax.train --workdir {workdir}`"))
 
 
 def check_task(cfg: Config, workdir: Path | str, task: str, flag: str) -> None:

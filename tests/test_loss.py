@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from deepmel_jax.loss import pose_loss, segment_squared_error_sums, squared_error_sums
+from deepmel_jax.loss import pose_loss, segment_squared_error_sums
 
 
 def _data(n=7, seed=0):
@@ -33,10 +33,12 @@ def test_pose_loss_masked_mean_ignores_padding():
 def test_squared_error_sums_wrap_theta():
     pred = np.array([[1.0, 2.0, np.pi - 0.1], [0.0, 0.0, 0.0]], np.float32)
     target = np.array([[0.5, 0.0, -np.pi + 0.1], [1.0, -1.0, 0.3]], np.float32)
-    got = np.asarray(squared_error_sums(pred, target))
-    np.testing.assert_allclose(got, [0.25 + 1.0, 4.0 + 1.0, 0.2 ** 2 + 0.3 ** 2], rtol=1e-4)
-    got_masked = np.asarray(squared_error_sums(pred, target, mask=np.array([False, True])))
-    np.testing.assert_allclose(got_masked, [1.0, 1.0, 0.09], rtol=1e-5)
+    one_cell = np.zeros(2, np.int32)
+    got, counts = segment_squared_error_sums(pred, target, None, one_cell, 1)
+    np.testing.assert_allclose(np.asarray(got)[0], [0.25 + 1.0, 4.0 + 1.0, 0.2 ** 2 + 0.3 ** 2], rtol=1e-4)
+    assert np.asarray(counts).tolist() == [2]
+    got_masked, _ = segment_squared_error_sums(pred, target, np.array([False, True]), one_cell, 1)
+    np.testing.assert_allclose(np.asarray(got_masked)[0], [1.0, 1.0, 0.09], rtol=1e-5)
 
 
 def test_segment_sums_match_a_loop():

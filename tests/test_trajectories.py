@@ -16,7 +16,7 @@ T0_NS = 1_577_836_800_000_000_000  # the synthetic world's epoch; float64 second
 def random_poses(rng, n):
     """SE(3) poses with random rotations, plus the cases a quaternion conversion gets wrong: identity, half turns."""
     q = rng.normal(size=(n, 4))
-    R = trajectories.quaternion_xyzw_to_rotation(q)
+    R = geometry.quaternion_xyzw_to_rotation(q)
     R[:4] = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
     T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
     T[:, :3, :3] = R
@@ -64,7 +64,7 @@ def test_se3_round_trip_is_exact_in_time_and_tight_in_pose(tmp_path):
     assert t_back.dtype == np.int64 and np.array_equal(t_back, t_ns)
     assert np.abs(T_tum - T).max() < 1e-12
     assert np.array_equal(trajectories.read_kitti(trajectories.write_kitti(tmp_path / "x.kitti", T)), T)
-    q = trajectories.rotation_to_quaternion_xyzw(T[:, :3, :3])
+    q = geometry.rotation_to_quaternion_xyzw(T[:, :3, :3])
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0) and np.all(q[:, 3] >= 0)
 
 

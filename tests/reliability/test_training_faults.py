@@ -249,7 +249,7 @@ def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, lo
     assert rc == 2
     rows = _batch_rows(loop_data, 7)
     if fault == "nan_label":  # caught before the step runs: the row whose label is NaN
-        assert f"training stopped at step 7" in line and f"non-finite label(s) for (src run, pose) -> (tgt run, " \
+        assert "training stopped at step 7" in line and f"non-finite label(s) for (src run, pose) -> (tgt run, " \
                f"pose) {_vertex(rows[2])};" in line
         assert fh.metric_records(workdir)[-1]["kind"] == "bad_labels"
     else:  # a finite label of 1e38 overflows the loss: the batch's vertices, first four

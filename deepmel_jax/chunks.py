@@ -1,0 +1,23 @@
+"""Run a fixed-batch forward function over any number of samples: numpy only, so the JAX path
+(`inference.predict`) and the exported-runtime path (`deploy.Localizer`) share it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+
+def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, chunk: int) -> np.ndarray:
+    """float32 [B, 3]: `forward` over `images` in chunks of exactly `chunk` rows, the last one padded with copies of
+    its first row (their outputs dropped), so one compiled shape serves every call."""
+    n = images.shape[0]
+    out = np.empty((n, 3), np.float32)
+    for i in range(0, n, chunk):
+        part = images[i:i + chunk]
+        k = len(part)
+        if k < chunk:
+            part = np.concatenate([part, np.repeat(part[:1], chunk - k, axis=0)])
+        out[i:i + k] = np.asarray(forward(part))[:k]
+    return out
