@@ -51,6 +51,16 @@ def local_response_norm(x: jax.Array, size: int = 5, alpha: float = 1e-4, beta: 
     return (x / jnp.power(k + (alpha / size) * window, beta)).astype(dtype)
 
 
+def local_correlation(a: jax.Array, b: jax.Array, max_disp: int) -> jax.Array:
+    """[B, H, W, (2d+1)^2]: the channel mean of a[y, x] * b[y + dy, x + dx] for every |dy|, |dx| <= d (b zero outside
+    its map), displacements row-major from (-d, -d): FlowNetC's correlation layer with a 1x1 patch."""
+    d = max_disp
+    h, w = a.shape[1], a.shape[2]
+    bp = jnp.pad(b, ((0, 0), (d, d), (d, d), (0, 0)))
+    return jnp.stack([jnp.mean(a * bp[:, dy:dy + h, dx:dx + w], axis=-1)
+                      for dy in range(2 * d + 1) for dx in range(2 * d + 1)], axis=-1)
+
+
 def normalize_images(x: jax.Array) -> jax.Array:
     """uint8 [0, 255] -> float32 [-0.5, 0.5]; float input is taken as already normalised."""
     if jnp.issubdtype(x.dtype, jnp.integer):
@@ -141,6 +151,11 @@ class DeepMEL(nn.Module):
     # 8 on the CPU flags of deepmel_jax.xla, same values on one device; off by default because it grows the
     # 1-vs-2-device parameter difference of tests/test_train.py ~50x (1e-4 -> 5e-3 after 40 steps), not understood.
     fast_dense_grad: bool = False
+    # "early" (the paper): conv1 sees all 12 channels at once. "correlation": conv1-conv2 run, with shared weights,
+    # on each stereo pair (6 channels) apart; the local correlation of the two conv2 maps (displacements up to
+    # corr_max_disp conv2 cells each way) and both conv2 maps feed conv3. Same widths, SPP and head.
+    fusion: str = "early"
+    corr_max_disp: int = 3
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -152,15 +167,24 @@ class DeepMEL(nn.Module):
         Conv = functools.partial(nn.Conv, dtype=dt)
         # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
         if self.conv1_space_to_depth:
-            x = nn.relu(SpaceToDepthConv(c1, 11, 4, 2, dtype=self.dtype, name="conv1")(x))
+            conv1 = SpaceToDepthConv(c1, 11, 4, 2, dtype=self.dtype, name="conv1")
         else:
-            x = nn.relu(Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")(x))
-        if self.use_lrn:
-            x = local_response_norm(x)
-        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
-        x = nn.relu(Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")(x))
-        if self.use_lrn:
-            x = local_response_norm(x)
+            conv1 = Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")
+        conv2 = Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")
+
+        def lower(x):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
+            x = nn.relu(conv1(x))
+            if self.use_lrn:
+                x = local_response_norm(x)
+            x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
+            x = nn.relu(conv2(x))
+            return local_response_norm(x) if self.use_lrn else x
+
+        if self.fusion == "correlation":
+            src, tgt = lower(x[..., :6]), lower(x[..., 6:])  # one set of weights, each stereo pair apart
+            x = jnp.concatenate([local_correlation(src, tgt, self.corr_max_disp), src, tgt], axis=-1)
+        else:
+            x = lower(x)
         x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
         x = nn.relu(Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
         x = nn.relu(Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
@@ -185,9 +209,15 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
         raise ConfigError(f"model.dtype: expected \"float32\" or \"bfloat16\", got {model_cfg.dtype!r}")
     if not 0.0 <= model_cfg.dropout_rate < 1.0:
         raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
+    if model_cfg.fusion not in ("early", "correlation"):
+        raise ConfigError(f"model.fusion: expected \"early\" (the paper) or \"correlation\", got {model_cfg.fusion!r}")
+    if model_cfg.corr_max_disp < 1:
+        raise ConfigError(f"model.corr_max_disp: expected a positive number of conv2 cells, got "
+                          f"{model_cfg.corr_max_disp}")
     return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
                    spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
-                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype, fast_dense_grad=model_cfg.fast_dense_grad)
+                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype, fast_dense_grad=model_cfg.fast_dense_grad,
+                   fusion=model_cfg.fusion, corr_max_disp=model_cfg.corr_max_disp)
 
 
 def num_spp_features(model: DeepMEL) -> int:

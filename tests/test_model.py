@@ -8,7 +8,8 @@ import pytest
 from deepmel_jax.config import ModelConfig
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general,
-                               init_params, model_from_config, num_spp_features, spatial_pyramid_pool)
+                               init_params, local_correlation, model_from_config, num_spp_features,
+                               spatial_pyramid_pool)
 
 TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
 
@@ -104,6 +105,44 @@ def test_model_from_config_and_its_errors():
         model_from_config(ModelConfig(conv_features=[4, 6, 8]))
     with pytest.raises(ConfigError, match="model.dropout_rate"):
         model_from_config(ModelConfig(dropout_rate=1.0))
+    with pytest.raises(ConfigError, match="model.fusion"):
+        model_from_config(ModelConfig(fusion="late"))
+    with pytest.raises(ConfigError, match="model.corr_max_disp"):
+        model_from_config(ModelConfig(fusion="correlation", corr_max_disp=0))
+
+
+def test_local_correlation_matches_a_loop():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(2, 2, 5, 7, 3)).astype(np.float32)
+    d = 2
+    got = np.asarray(local_correlation(jnp.asarray(a), jnp.asarray(b), d))
+    assert got.shape == (2, 5, 7, 25)
+    want = np.zeros_like(got)
+    for k, (dy, dx) in enumerate((dy, dx) for dy in range(-d, d + 1) for dx in range(-d, d + 1)):
+        for y in range(5):
+            for x in range(7):
+                if 0 <= y + dy < 5 and 0 <= x + dx < 7:
+                    want[:, y, x, k] = (a[:, y, x] * b[:, y + dy, x + dx]).mean(-1)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_correlation_fusion_runs_one_set_of_lower_convs_on_each_stereo_pair():
+    conv, d = (4, 6, 8, 8, 5), 3
+    m = model_from_config(ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="correlation",
+                                      corr_max_disp=d))
+    params = init_params(m, jax.random.key(0), 96, 128)
+    p = params["params"]
+    assert p["conv1"]["kernel"].shape == (11, 11, 6, 4)  # one stereo pair's 6 channels, shared by both pairs
+    assert p["conv3"]["kernel"].shape == (3, 3, (2 * d + 1) ** 2 + 2 * 6, 8)  # correlation + both conv2 maps
+    # the early-fusion network's count with conv1 on 6 channels and conv3 on the wider input
+    early = expected_params(conv, (16, 12))
+    assert count_params(params) == early - 11 * 11 * 6 * 4 + 3 * 3 * ((2 * d + 1) ** 2 + 12 - 6) * 8
+    x = jax.random.randint(jax.random.key(1), (3, 96, 128, 12), 0, 256).astype(jnp.uint8)
+    y = jax.jit(m.apply)(params, x)
+    assert y.shape == (3, 3) and np.isfinite(np.asarray(y)).all()
+    # the two pairs are not interchangeable: swapping source and target changes the answer
+    swapped = jnp.concatenate([x[..., 6:], x[..., :6]], axis=-1)
+    assert not np.allclose(np.asarray(jax.jit(m.apply)(params, swapped)), np.asarray(y))
 
 
 def test_bfloat16_compute_keeps_float32_params_and_output():
