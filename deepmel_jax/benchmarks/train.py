@@ -3,6 +3,8 @@
 Each figure runs in a fresh subprocess (XLA_FLAGS apply before JAX starts; peak RSS is the figure's own) on random
 uint8 batches already in memory: it times train.make_train_step's update only (no input pipeline, no validation),
 after compilation, which is reported apart. --vs-torch alternates each figure with the PyTorch twin at its best.
+--loop adds, per figure, the real training loop (train.train_and_evaluate on the config's data: input pipeline,
+augmentation, label checks, metrics) for --loop-steps steps, and its rate as a fraction of the bare step's.
 """
 
 from __future__ import annotations
@@ -65,6 +67,25 @@ def jax_worker(spec: dict) -> dict:
             "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb()}
 
 
+def loop_worker(spec: dict) -> dict:
+    """The training loop's own samples/s (train.Throughput: after the first logged steps, so compilation and the
+    validation/checkpoint at the end are not counted) on the config's data, from a cold image cache."""
+    import tempfile
+    from pathlib import Path
+
+    from ..train import train_and_evaluate
+
+    cfg = _config(spec)
+    t = cfg.train
+    t.max_steps = int(spec["loop_steps"])
+    t.eval_every = t.checkpoint_every = t.max_steps  # one validation and one save, at the end (paused, not timed)
+    t.log_every, t.max_eval_samples, t.final_eval_samples = 25, 64, -1
+    with tempfile.TemporaryDirectory() as d:
+        summary = train_and_evaluate(cfg, Path(d) / "loop", progress=False)
+    return {"samples_per_s": summary["samples_per_s"], "steps": summary["steps"],
+            "peak_mem_mb": harness.peak_rss_mb()}
+
+
 def torch_worker(spec: dict) -> dict:
     import time
 
@@ -105,6 +126,16 @@ def figures(args) -> list[dict]:
                         harness.add_torch(rec, harness.run_worker("train", dict(spec, backend="torch")))
                     records.append(rec)
                     harness.print_table([rec], args.vs_torch, header=False)
+                    if args.loop and flag_name == "onednn":
+                        loop = _record(spec, "jax loop", harness.run_worker(
+                            "train", dict(spec, backend="loop", loop_steps=args.loop_steps), FLAG_SETS[flag_name]))
+                        if loop["samples_per_s"] and rec["samples_per_s"]:
+                            loop["loop_ratio"] = round(loop["samples_per_s"] / rec["samples_per_s"], 3)
+                        records.append(loop)
+                        harness.print_table([loop], args.vs_torch, header=False)
+                        if loop.get("loop_ratio"):
+                            print(f"{'':>13s}  loop / step = {loop['loop_ratio']:.2f} ({args.loop_steps} steps, "
+                                  f"cold image cache)", flush=True)
     return records
 
 
@@ -130,11 +161,15 @@ def main(argv: list[str]) -> int:
     p.add_argument("--flags", default="onednn", help="comma list of XLA flag sets: " + ", ".join(FLAG_SETS))
     p.add_argument("--steps", type=int, default=1, help="timed steps per figure at least (after one warm-up step)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override for every size")
+    p.add_argument("--loop", action="store_true", help="also run the real training loop on the config's data and "
+                   "report its samples/s against the bare step's")
+    p.add_argument("--loop-steps", type=int, default=300, help="steps of the --loop run")
     args, _ = p.parse_known_args(argv)  # `bench train infer` passes infer's options too
 
     if args.worker:
         spec = json.loads(args.worker)
-        print(json.dumps(torch_worker(spec) if spec["backend"] == "torch" else jax_worker(spec)))
+        workers = {"torch": torch_worker, "loop": loop_worker, "jax": jax_worker}
+        print(json.dumps(workers[spec["backend"]](spec)))
         return 0
 
     print(harness.banner("train") + f"; XLA_FLAGS of row 'jax': {FAST_CPU_FLAGS!r}", flush=True)
