@@ -78,7 +78,8 @@ class ModelConfig:
     use_lrn: bool = False
     dtype: str = "float32"  # compute dtype: "float32" or "bfloat16" (parameters stay float32)
     fast_dense_grad: bool = False  # Dense input gradient as (W g^T)^T: faster on CPU at 512x384 (see model.py)
-    fusion: str = "early"  # "early" (paper: 12 channels into conv1) or "correlation" (siamese conv1-2 + correlation)
+    # "early" (paper: 12 channels into conv1), "correlation" (siamese conv1-2 + their correlation) or "hybrid" (both)
+    fusion: str = "early"
     corr_max_disp: int = 3  # fusion="correlation": displacements up to this many conv2 cells each way
 
 

@@ -153,7 +153,8 @@ class DeepMEL(nn.Module):
     fast_dense_grad: bool = False
     # "early" (the paper): conv1 sees all 12 channels at once. "correlation": conv1-conv2 run, with shared weights,
     # on each stereo pair (6 channels) apart; the local correlation of the two conv2 maps (displacements up to
-    # corr_max_disp conv2 cells each way) and both conv2 maps feed conv3. Same widths, SPP and head.
+    # corr_max_disp conv2 cells each way) and both conv2 maps feed conv3. "hybrid": both, the pairs' lower layers
+    # (pair_conv1-2) beside the early-fusion ones (conv1-2), all four maps into conv3. Same widths, SPP and head.
     fusion: str = "early"
     corr_max_disp: int = 3
 
@@ -172,17 +173,23 @@ class DeepMEL(nn.Module):
             conv1 = Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")
         conv2 = Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")
 
-        def lower(x):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
-            x = nn.relu(conv1(x))
+        def lower(x, first=conv1, second=conv2):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
+            x = nn.relu(first(x))
             if self.use_lrn:
                 x = local_response_norm(x)
             x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
-            x = nn.relu(conv2(x))
+            x = nn.relu(second(x))
             return local_response_norm(x) if self.use_lrn else x
 
-        if self.fusion == "correlation":
-            src, tgt = lower(x[..., :6]), lower(x[..., 6:])  # one set of weights, each stereo pair apart
-            x = jnp.concatenate([local_correlation(src, tgt, self.corr_max_disp), src, tgt], axis=-1)
+        if self.fusion in ("correlation", "hybrid"):
+            if self.fusion == "hybrid":  # the early-fusion lower layers too, beside the pair's own
+                pair = (Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="pair_conv1"),
+                        Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="pair_conv2"))
+            else:
+                pair = (conv1, conv2)
+            src, tgt = lower(x[..., :6], *pair), lower(x[..., 6:], *pair)  # one set of weights, each pair apart
+            parts = [local_correlation(src, tgt, self.corr_max_disp), src, tgt]
+            x = jnp.concatenate(parts + ([lower(x)] if self.fusion == "hybrid" else []), axis=-1)
         else:
             x = lower(x)
         x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
@@ -209,7 +216,7 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
         raise ConfigError(f"model.dtype: expected \"float32\" or \"bfloat16\", got {model_cfg.dtype!r}")
     if not 0.0 <= model_cfg.dropout_rate < 1.0:
         raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
-    if model_cfg.fusion not in ("early", "correlation"):
+    if model_cfg.fusion not in ("early", "correlation", "hybrid"):
         raise ConfigError(f"model.fusion: expected \"early\" (the paper) or \"correlation\", got {model_cfg.fusion!r}")
     if model_cfg.corr_max_disp < 1:
         raise ConfigError(f"model.corr_max_disp: expected a positive number of conv2 cells, got "

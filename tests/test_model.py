@@ -143,6 +143,12 @@ def test_correlation_fusion_runs_one_set_of_lower_convs_on_each_stereo_pair():
     # the two pairs are not interchangeable: swapping source and target changes the answer
     swapped = jnp.concatenate([x[..., 6:], x[..., :6]], axis=-1)
     assert not np.allclose(np.asarray(jax.jit(m.apply)(params, swapped)), np.asarray(y))
+    # hybrid: the early-fusion conv1-2 (12 channels) beside the pairs' own, all four maps into conv3
+    h = model_from_config(ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="hybrid",
+                                      corr_max_disp=d))
+    hp = jax.eval_shape(lambda k: init_params(h, k, 96, 128), jax.random.key(0))["params"]
+    assert hp["conv1"]["kernel"].shape == (11, 11, 12, 4) and hp["pair_conv1"]["kernel"].shape == (11, 11, 6, 4)
+    assert hp["conv3"]["kernel"].shape == (3, 3, (2 * d + 1) ** 2 + 3 * 6, 8)
 
 
 def test_bfloat16_compute_keeps_float32_params_and_output():
