@@ -80,9 +80,11 @@ def _orbax_quiet():
 
 def _silence_orbax_for_good() -> None:
     """After a failed save the process is about to end with our message, but orbax's other writer threads are still
-    running: their own failures (ERROR logs with tracebacks, and tensorstore's callbacks into a closed event loop,
-    reported as unraisable) would bury it. Silence those two, and only those, for the rest of the process."""
+    running: their own failures (ERROR logs with tracebacks, tensorstore's callbacks into a closed event loop,
+    reported as unraisable, and, at exit, a RuntimeWarning for each write coroutine the failure left unawaited)
+    would bury it. Silence those three, and only those, for the rest of the process."""
     logging.getLogger("absl").setLevel(logging.CRITICAL)
+    warnings.filterwarnings("ignore", message=r"coroutine '.*' was never awaited", category=RuntimeWarning)
     previous = sys.unraisablehook
     if getattr(previous, "drops_closed_loop_reports", False):
         return

@@ -2,17 +2,30 @@
 
 from __future__ import annotations
 
+import atexit
 import json
+import os
+import shutil
+import tempfile
 
-import cv2
-import jax
-import numpy as np
-import pytest
+# One persistent XLA compilation cache for this test session, set before JAX is imported: the many subprocess runs
+# of the same tiny configs (CLI, faults, determinism, multi-process) then compile each program once. The cache key
+# holds the XLA flags and the program, so a hit is the same executable (the same numerics); the folder goes at exit.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _xla_cache = tempfile.mkdtemp(prefix="deepmel-tests-xla-cache-")
+    atexit.register(shutil.rmtree, _xla_cache, ignore_errors=True)
+    os.environ.update(JAX_COMPILATION_CACHE_DIR=_xla_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+                      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
-from deepmel_jax import checkpoints, geometry
-from deepmel_jax.config import Config
-from deepmel_jax.model import init_params, model_from_config
-from deepmel_jax.posegraph import image_path, write_run
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from deepmel_jax import checkpoints, geometry  # noqa: E402
+from deepmel_jax.config import Config  # noqa: E402
+from deepmel_jax.model import init_params, model_from_config  # noqa: E402
+from deepmel_jax.posegraph import image_path, write_run  # noqa: E402
 
 
 def make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14, seed=0):

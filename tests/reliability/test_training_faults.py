@@ -201,6 +201,16 @@ def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_hold
         pass
 
 
+def test_after_a_failed_save_the_exit_adds_nothing_to_the_one_line():
+    # A failed save leaves orbax's write coroutines unawaited; at exit Python would report each (seen in CI, now
+    # and then, under the full-disk line below). The same situation, made certain: one unawaited coroutine at exit.
+    code = ("import sys\nfrom deepmel_jax import checkpoints\nasync def write_fragment(): pass\n"
+            "left = write_fragment()\nif sys.argv[1] == 'failed': checkpoints._silence_orbax_for_good()\n")
+    run = lambda arg: subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True)  # noqa: E731
+    assert "was never awaited" in run("ok").stderr  # the check can fail: Python does report it otherwise
+    assert run("failed").stderr == ""
+
+
 def test_full_disk_during_a_save_is_one_line_and_keeps_the_previous_step(loop_data, cache, tmp_path):
     workdir = tmp_path / "full"
     rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), cache, "disk_full", FAULT_STEP=6))
