@@ -167,11 +167,14 @@ class DeepMEL(nn.Module):
         c1, c2, c3, c4, c5 = self.conv_features
         Conv = functools.partial(nn.Conv, dtype=dt)
         # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
-        if self.conv1_space_to_depth:
-            conv1 = SpaceToDepthConv(c1, 11, 4, 2, dtype=self.dtype, name="conv1")
-        else:
-            conv1 = Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="conv1")
-        conv2 = Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="conv2")
+        def lower_convs(prefix: str, space_to_depth: bool = False):  # conv1 and conv2 under one name prefix
+            if space_to_depth:
+                first = SpaceToDepthConv(c1, 11, 4, 2, dtype=self.dtype, name=f"{prefix}conv1")
+            else:
+                first = Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name=f"{prefix}conv1")
+            return first, Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name=f"{prefix}conv2")
+
+        conv1, conv2 = lower_convs("", self.conv1_space_to_depth)
 
         def lower(x, first=conv1, second=conv2):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
             x = nn.relu(first(x))
@@ -182,11 +185,8 @@ class DeepMEL(nn.Module):
             return local_response_norm(x) if self.use_lrn else x
 
         if self.fusion in ("correlation", "hybrid"):
-            if self.fusion == "hybrid":  # the early-fusion lower layers too, beside the pair's own
-                pair = (Conv(c1, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)), name="pair_conv1"),
-                        Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name="pair_conv2"))
-            else:
-                pair = (conv1, conv2)
+            # hybrid: the pairs get lower layers of their own, beside the early-fusion ones
+            pair = lower_convs("pair_") if self.fusion == "hybrid" else (conv1, conv2)
             src, tgt = lower(x[..., :6], *pair), lower(x[..., 6:], *pair)  # one set of weights, each pair apart
             parts = [local_correlation(src, tgt, self.corr_max_disp), src, tgt]
             x = jnp.concatenate(parts + ([lower(x)] if self.fusion == "hybrid" else []), axis=-1)
@@ -217,7 +217,8 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
     if not 0.0 <= model_cfg.dropout_rate < 1.0:
         raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
     if model_cfg.fusion not in ("early", "correlation", "hybrid"):
-        raise ConfigError(f"model.fusion: expected \"early\" (the paper) or \"correlation\", got {model_cfg.fusion!r}")
+        raise ConfigError(f"model.fusion: expected \"early\" (the paper), \"correlation\" or \"hybrid\", got "
+                          f"{model_cfg.fusion!r}")
     if model_cfg.corr_max_disp < 1:
         raise ConfigError(f"model.corr_max_disp: expected a positive number of conv2 cells, got "
                           f"{model_cfg.corr_max_disp}")
