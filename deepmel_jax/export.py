@@ -15,21 +15,11 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from . import load
+from .inference import load_checkpoint
 from .deploy import META_FILE, MODEL_FILE, require
 from .errors import DeepMELError
 
 CHANNELS = [f"{frame}_{side}_{c}" for frame in ("source", "target") for side in ("left", "right") for c in "RGB"]
-
-
-def checkpoint_step(workdir: Path) -> int | None:
-    """The step deepmel_jax.load(workdir) restores: the best checkpoint's, else the latest's."""
-    for which in ("best", "latest"):
-        d = workdir / "checkpoints" / which
-        steps = [int(p.name) for p in d.iterdir() if p.name.isdigit()] if d.is_dir() else []
-        if steps:
-            return max(steps)
-    return None
 
 
 def data_fingerprint(workdir: Path) -> str | None:
@@ -94,9 +84,9 @@ def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | N
     (default: the training size) into folder `out`; return `out`."""
     require("jax2onnx", "python -m deepmel_jax.export", "export")
     workdir = Path(workdir)
-    model, params, cfg = load(workdir)
+    model, params, cfg, step = load_checkpoint(workdir)
     return export_model(model, params, out, batch, height or cfg.data.image_height, width or cfg.data.image_width,
-                        {"config": cfg.to_dict(), "checkpoint_step": checkpoint_step(workdir),
+                        {"config": cfg.to_dict(), "checkpoint_step": step,
                          "data_fingerprint": data_fingerprint(workdir), "workdir": str(workdir.resolve())})
 
 

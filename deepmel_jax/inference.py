@@ -29,6 +29,12 @@ def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Confi
     A step that does not read back is skipped for the one before it (a CheckpointWarning says which); when no best
     step reads, the latest parameters are used, with a warning saying so.
     """
+    model, params, cfg, _ = load_checkpoint(workdir, which)
+    return model, params, cfg
+
+
+def load_checkpoint(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Config, int]:
+    """`load`, plus the checkpoint step the parameters were restored from."""
     if which not in ("best", "latest"):
         raise ValueError(f"load: which must be 'best' or 'latest', got {which!r}")
     workdir = Path(workdir)
@@ -49,7 +55,7 @@ def load(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, dict, Confi
     if found is None:
         raise ConfigError(f"{workdir}: holds no checkpoint yet; train it with "
                           f"`python -m deepmel_jax.train --workdir {workdir}`")
-    return model, found[1], cfg
+    return model, found[1], cfg, found[0]
 
 
 def swap_pairs(images: jax.Array) -> jax.Array:
