@@ -33,6 +33,6 @@ def read_json(path: Path, if_missing: str, error: type[DeepMELError] = ConfigErr
     if not path.is_file():
         raise error(if_missing)
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8-sig"))  # BOM too (posegraph)
     except (OSError, ValueError) as e:
         raise error(f"{path}: not readable JSON ({e})") from None

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax.errors import DatasetError
+from deepmel_jax.errors import ConfigError, DatasetError, read_json
 from deepmel_jax.posegraph import PoseGraph, run_dir
 
 
@@ -131,3 +131,16 @@ def test_dataset_json_of_the_wrong_shape(root, doc):
 def test_dataset_json_with_a_bom_loads(root):
     (root / "dataset.json").write_text("\ufeff" + json.dumps({"runs": [{"run": 1, "name": "Night"}]}))
     assert _load(root).run_name(1) == "Night"
+
+
+def test_the_shared_json_reader_accepts_a_bom_as_the_pose_graph_does(tmp_path):
+    # dataset.json with a BOM loads into the graph (posegraph) and must read the same through read_json (the
+    # baseline's calibration, deploy's meta, a workdir's config)
+    p = tmp_path / "dataset.json"
+    p.write_bytes(b"\xef\xbb\xbf" + json.dumps({"camera": {"width": 128}}).encode())
+    assert read_json(p, "missing") == {"camera": {"width": 128}}
+    with pytest.raises(ConfigError, match="no such file here"):
+        read_json(tmp_path / "absent.json", "no such file here")
+    p.write_text("{not json")
+    with pytest.raises(DatasetError, match="dataset.json: not readable JSON"):
+        read_json(p, "missing", DatasetError)
