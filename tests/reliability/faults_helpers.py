@@ -1,7 +1,8 @@
 """Helpers for the training-fault tests: a tiny 12-step run on the loop dataset, the CLI in a subprocess (optionally
 through a driver that injects one fault), and the comparison of a faulted run with an uninterrupted one.
 
-Every subprocess shares one persistent XLA compilation cache, so only the first run of a session compiles.
+Every subprocess shares the session's persistent XLA compilation cache (tests/conftest.py), so only the first run
+of a session compiles.
 """
 
 from __future__ import annotations
@@ -86,18 +87,18 @@ def train_args(workdir, data, *sets) -> list[str]:
         a for s in OVERRIDES + list(sets) for a in ("--set", s)]
 
 
-def env_for(cache_dir: Path, **extra) -> dict:
-    """This process's XLA flags (so numerics match across runs) and the shared compilation cache."""
-    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""), JAX_COMPILATION_CACHE_DIR=str(cache_dir),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+def env_for(**extra) -> dict:
+    """This process's environment, with its XLA flags (so numerics match across runs) and the session's compilation
+    cache (tests/conftest.py)."""
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""))
     env.update({k: str(v) for k, v in extra.items()})
     return env
 
 
-def start(args: list[str], cache_dir: Path, fault: str | None = None, **fault_env) -> subprocess.Popen:
+def start(args: list[str], fault: str | None = None, **fault_env) -> subprocess.Popen:
     """`python -m deepmel_jax.train ARGS`, or the fault driver with the same ARGS when `fault` is given."""
     head = [sys.executable, "-c", DRIVER] if fault else [sys.executable, "-m", "deepmel_jax.train"]
-    env = env_for(cache_dir, **({"FAULT": fault, **fault_env} if fault else {}))
+    env = env_for(**({"FAULT": fault, **fault_env} if fault else {}))
     return subprocess.Popen(head + args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

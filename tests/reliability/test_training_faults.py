@@ -37,15 +37,10 @@ def loop_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("xla-cache")
-
-
-@pytest.fixture(scope="module")
-def reference(loop_data, cache, tmp_path_factory):
+def reference(loop_data, tmp_path_factory):
     """The workdir of one uninterrupted run of the CLI."""
     workdir = tmp_path_factory.mktemp("faults") / "ref"
-    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), cache))
+    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data)))
     assert rc == 0, err[-2000:]
     return workdir
 
@@ -57,15 +52,15 @@ def error_line(err: str) -> str:
     return lines[0]
 
 
-def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, loop_data, cache, tmp_path):
+def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, loop_data, tmp_path):
     workdir = tmp_path / "killed"
     args = fh.train_args(workdir, loop_data)
     # 1: killed inside the save of latest step 6, after orbax wrote it and before it renamed it into place.
     mark = tmp_path / "in-save"
-    proc = fh.start(args, cache, "pause_in_save", FAULT_STEP=6, FAULT_MARK=mark)
+    proc = fh.start(args, "pause_in_save", FAULT_STEP=6, FAULT_MARK=mark)
     assert fh.wait_for(mark.exists, proc, what="the save of step 6"), proc.communicate()[1][-2000:]
     # While it runs, a second run on its workdir is refused at once and leaves it alone.
-    busy = subprocess.run([sys.executable, "-m", "deepmel_jax.train", *args], cwd=fh.REPO, env=fh.env_for(cache),
+    busy = subprocess.run([sys.executable, "-m", "deepmel_jax.train", *args], cwd=fh.REPO, env=fh.env_for(),
                           capture_output=True, text=True, timeout=120)
     assert busy.returncode == 2
     assert "already using it" in error_line(busy.stderr) and f"pid {proc.pid}" in busy.stderr
@@ -77,37 +72,36 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
     rng = random.Random()
     for kill in range(2):
         before = max(fh.steps_on_disk(workdir), default=0)
-        proc = fh.start(args, cache)
+        proc = fh.start(args)
         trained = fh.wait_for(lambda: fh.trained_past(workdir, before), proc, what="training to go on")
         time.sleep(rng.uniform(0.0, 0.6))
         proc.send_signal(signal.SIGKILL)  # the lock dies with it: the next run starts
         proc.wait()
         assert trained or proc.returncode == 0, proc.communicate()[1][-2000:]
-    rc, out, err = fh.finish(fh.start(args, cache))
+    rc, out, err = fh.finish(fh.start(args))
     assert rc == 0, err[-2000:]
     assert not list((workdir / "checkpoints" / "latest").glob("*tmp*"))  # the killed save's folder was cleaned up
     fh.assert_same_run(workdir, reference)
 
 
-def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_back(reference, loop_data, cache,
-                                                                                  tmp_path):
+def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_back(reference, loop_data, tmp_path):
     workdir = tmp_path / "stopped"
     args = fh.train_args(workdir, loop_data, "pipeline.prefetch=0")  # batch s is made while step s - 1 is done
-    rc, _, err = fh.finish(fh.start(args, cache, "SIGTERM", FAULT_STEP=7))
+    rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))
     line = error_line(err)
     assert rc == 128 + signal.SIGTERM, err[-2000:]
     assert "interrupted by SIGTERM at step 8" in line
     assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
     command = shlex.split(line.split("resume with: ", 1)[1])
     assert command == ["python", "-m", "deepmel_jax.train", *args]
-    rc, out, err = fh.finish(fh.start(command[3:], cache, "SIGINT", FAULT_STEP=10))
+    rc, out, err = fh.finish(fh.start(command[3:], "SIGINT", FAULT_STEP=10))
     assert rc == 128 + signal.SIGINT, err[-2000:]
     assert "resuming at step 8" in out and "interrupted by SIGINT at step 11" in error_line(err)
     assert fh.steps_on_disk(workdir) == [9, 11]
     # The user's case: a truncated file in the newest checkpoint (a JSONDecodeError on resume, before).
     meta = workdir / "checkpoints" / "latest" / "11" / "meta" / "metadata"
     meta.write_bytes(meta.read_bytes()[:40])
-    rc, out, err = fh.finish(fh.start(command[3:], cache))
+    rc, out, err = fh.finish(fh.start(command[3:]))
     assert rc == 0, err[-2000:]
     assert "resuming at step 9" in out
     assert "checkpoints/latest/11 does not read back (JSONDecodeError" in err and "using checkpoint" in err
@@ -211,9 +205,9 @@ def test_after_a_failed_save_the_exit_adds_nothing_to_the_one_line():
     assert run("failed").stderr == ""
 
 
-def test_full_disk_during_a_save_is_one_line_and_keeps_the_previous_step(loop_data, cache, tmp_path):
+def test_full_disk_during_a_save_is_one_line_and_keeps_the_previous_step(loop_data, tmp_path):
     workdir = tmp_path / "full"
-    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), cache, "disk_full", FAULT_STEP=6))
+    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), "disk_full", FAULT_STEP=6))
     line = error_line(err)  # orbax's own ERROR log lines and tracebacks are kept off the terminal
     assert rc == 2
     assert "could not save step 6 (No space left on device); step 3 is intact" in line
@@ -252,9 +246,9 @@ def _vertex(row) -> str:
 
 
 @pytest.mark.parametrize("fault", ["nan_label", "huge_label"])
-def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, loop_data, cache, tmp_path):
+def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, loop_data, tmp_path):
     workdir = tmp_path / fault
-    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), cache, fault, FAULT_STEP=7))
+    rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), fault, FAULT_STEP=7))
     line = error_line(err)
     assert rc == 2
     rows = _batch_rows(loop_data, 7)
@@ -272,14 +266,14 @@ def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, lo
 
 
 @pytest.mark.soak
-def test_soak_twenty_random_sigkills_end_identical(reference, loop_data, cache, tmp_path):
+def test_soak_twenty_random_sigkills_end_identical(reference, loop_data, tmp_path):
     workdir = tmp_path / "soak"
     args = fh.train_args(workdir, loop_data)
     seed = random.randrange(2**32)
     rng = random.Random(seed)
     kills, landed = 0, []  # the newest latest step on disk after each kill (0: none yet)
     while kills < 20:
-        proc = fh.start(args, cache)
+        proc = fh.start(args)
         time.sleep(rng.uniform(2.0, 12.0))  # anywhere: imports, data, restore, steps, saves, validation
         if proc.poll() is not None:  # it finished first: start again from scratch
             assert proc.returncode == 0, proc.communicate()[1][-2000:]
@@ -291,6 +285,6 @@ def test_soak_twenty_random_sigkills_end_identical(reference, loop_data, cache, 
         kills += 1
         landed.append(max(fh.steps_on_disk(workdir), default=0))
     print(f"soak seed {seed}: latest step after each kill {landed}")
-    rc, _, err = fh.finish(fh.start(args, cache))
+    rc, _, err = fh.finish(fh.start(args))
     assert rc == 0, f"seed {seed}: {err[-2000:]}"
     fh.assert_same_run(workdir, reference)
