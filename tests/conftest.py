@@ -28,6 +28,18 @@ from deepmel_jax.model import init_params, model_from_config  # noqa: E402
 from deepmel_jax.posegraph import image_path, write_run  # noqa: E402
 
 
+def leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def assert_trees_equal(a, b):
+    """Two pytrees (parameters, states) with the same leaves, bit for bit."""
+    la, lb = leaves(a), leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(x, y)
+
+
 def make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14, seed=0):
     """World poses T_w_v of a closed teach loop and repeats near it, plus which teach vertex each localizes to."""
     rng = np.random.default_rng(seed)

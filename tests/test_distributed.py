@@ -15,7 +15,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from test_train import assert_trees_equal, cli, loop_data, metrics  # noqa: F401  (loop_data: the fixture)
+from conftest import assert_trees_equal
+from test_train import cli, loop_data, metrics  # noqa: F401  (loop_data: the fixture)
 from deepmel_jax import inference, sampling
 from deepmel_jax.config import load_config
 from deepmel_jax.pipeline import Pipeline, train_indices

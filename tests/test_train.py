@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
+from conftest import assert_trees_equal, leaves, make_loop_world, write_world
 import deepmel_jax
 from deepmel_jax import inference, train, xla
 from deepmel_jax.config import Config, load_config
@@ -31,17 +31,6 @@ OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=40", "
 
 def tiny_cfg(*extra):
     return load_config("tiny", OVERRIDES + list(extra))
-
-
-def leaves(tree):
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
-
-
-def assert_trees_equal(a, b):
-    la, lb = leaves(a), leaves(b)
-    assert len(la) == len(lb)
-    for x, y in zip(la, lb):
-        np.testing.assert_array_equal(x, y)
 
 
 def cli(workdir, data, *sets, env_extra=None, **popen):

@@ -14,10 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import numpy as np
-
-from conftest import make_loop_world, write_world
+from conftest import assert_trees_equal, make_loop_world, write_world
 from deepmel_jax import inference
 
 REPO = Path(__file__).resolve().parents[2]
@@ -142,13 +139,6 @@ def metric_records(workdir: Path) -> list[dict]:
 
 def final_params(workdir: Path):
     return inference.load(workdir, which="latest")[1]
-
-
-def assert_trees_equal(a, b) -> None:
-    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert len(la) == len(lb)
-    for x, y in zip(la, lb):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def assert_same_run(workdir: Path, reference: Path) -> None:
