@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # One persistent XLA compilation cache for this test session, set before JAX is imported: the many subprocess runs
 # of the same tiny configs (CLI, faults, determinism, multi-process) then compile each program once. The cache key
@@ -38,6 +39,19 @@ def assert_trees_equal(a, b):
     assert len(la) == len(lb)
     for x, y in zip(la, lb):
         np.testing.assert_array_equal(x, y)
+
+
+TIMING_KEYS = {"time_s", "samples_per_s"}  # the wall-clock fields of metrics.jsonl lines
+
+
+def metrics(workdir):
+    """A workdir's metrics.jsonl, one dict per line."""
+    return [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def metric_records(workdir) -> list[dict]:
+    """metrics.jsonl without its wall-clock fields: what two runs of one config must share to the bit."""
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in metrics(workdir)]
 
 
 def make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14, seed=0):

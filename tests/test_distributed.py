@@ -15,8 +15,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from conftest import assert_trees_equal
-from test_train import cli, loop_data, metrics  # noqa: F401  (loop_data: the fixture)
+from conftest import assert_trees_equal, metric_records
+from test_train import cli, loop_data  # noqa: F401  (loop_data: the fixture)
 from deepmel_jax import inference, sampling
 from deepmel_jax.config import load_config
 from deepmel_jax.pipeline import Pipeline, train_indices
@@ -48,10 +48,6 @@ def communicate_all(procs, timeout):
         return list(pool.map(lambda p: p.communicate(timeout=timeout), procs))
 
 
-def without_timing(records):
-    return [{k: v for k, v in r.items() if k not in ("time_s", "samples_per_s")} for r in records]
-
-
 def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_data, tmp_path):
     # The same global batches and the same reduction tree (two partial sums, then one all-reduce of two), so the
     # same bits. One device sums the 8 rows in one reduction instead: ulp-level differences that Adam's normalised
@@ -68,8 +64,8 @@ def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_da
     for which in ("latest", "best"):
         assert_trees_equal(inference.load(tmp_path / "two-processes", which)[1],
                            inference.load(tmp_path / "two-devices", which)[1])
-    got, want = metrics(tmp_path / "two-processes"), metrics(tmp_path / "two-devices")
-    assert without_timing(got) == without_timing(want)  # losses and validation figures to the bit, no line twice
+    got, want = metric_records(tmp_path / "two-processes"), metric_records(tmp_path / "two-devices")
+    assert got == want  # losses and validation figures to the bit, no line twice
     assert [(m["kind"], m["step"]) for m in got] == [("train", 1), ("train", 2), ("eval", 2)]
     summary = json.loads((tmp_path / "two-processes" / "summary.json").read_text())
     assert summary["val_rmse"] == json.loads((tmp_path / "two-devices" / "summary.json").read_text())["val_rmse"]

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_trees_equal, leaves, make_loop_world, write_world
+from conftest import assert_trees_equal, leaves, make_loop_world, metrics, write_world
 import deepmel_jax
 from deepmel_jax import inference, train, xla
 from deepmel_jax.config import Config, load_config
@@ -41,10 +41,6 @@ def cli(workdir, data, *sets, env_extra=None, **popen):
             str(workdir), "--no-progress"] + [a for s in OVERRIDES + list(sets) for a in ("--set", s)]
     return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             **popen)
-
-
-def metrics(workdir):
-    return [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import assert_trees_equal, make_loop_world, write_world
+from conftest import assert_trees_equal, make_loop_world, metric_records, write_world
 from deepmel_jax import inference
 
 REPO = Path(__file__).resolve().parents[2]
@@ -23,8 +23,6 @@ REPO = Path(__file__).resolve().parents[2]
 OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=12", "train.eval_every=6",
              "train.checkpoint_every=3", "train.log_every=3", "sampling.loc_train_size=96",
              "sampling.loc_val_size=24", "train.max_eval_samples=16", "train.final_eval_samples=0"]
-TIMING_KEYS = {"time_s", "samples_per_s"}
-
 # Runs the training CLI with one fault injected from outside the library (FAULT, FAULT_STEP): a signal sent to
 # itself while batch FAULT_STEP is made, a non-finite or huge label in that batch, a save of latest step FAULT_STEP
 # that pauses just before orbax renames it into place (FAULT_MARK is written then), or one that finds the disk full.
@@ -129,12 +127,6 @@ def trained_past(workdir: Path, step: int) -> bool:
                    for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines())
     except (OSError, ValueError):
         return False
-
-
-def metric_records(workdir: Path) -> list[dict]:
-    """metrics.jsonl without its wall-clock fields."""
-    lines = (Path(workdir) / "metrics.jsonl").read_text().splitlines()
-    return [{k: v for k, v in json.loads(line).items() if k not in TIMING_KEYS} for line in lines]
 
 
 def final_params(workdir: Path):

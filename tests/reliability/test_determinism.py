@@ -22,6 +22,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from conftest import metric_records
+
 RUN = """
 import json, sys
 from deepmel_jax import train
@@ -31,11 +33,6 @@ train.train_and_evaluate(load_config("tiny", json.loads(sys.argv[2])), sys.argv[
 COMMON = ["train.max_steps=4", "train.eval_every=2", "train.checkpoint_every=2", "train.log_every=1",
           "sampling.loc_train_size=64", "sampling.loc_val_size=16", "train.seed=7"]
 WAIT_S = 900  # two compilations and a few steps take well under a minute on 2 idle cores
-
-
-def metrics_without_timing(workdir: Path) -> list[dict]:
-    recs = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    return [{k: v for k, v in r.items() if not k.endswith("_s")} for r in recs]  # time_s, samples_per_s
 
 
 def checkpoint_arrays(workdir: Path) -> dict[str, np.ndarray]:
@@ -59,7 +56,7 @@ def test_same_seed_gives_bit_identical_metrics_and_parameters(tiny_synth, tmp_pa
     for p in procs:  # both at once: the two compilations share the cores
         out, err = p.communicate(timeout=WAIT_S)
         assert p.returncode == 0, err[-3000:]
-    m0, m1 = (metrics_without_timing(w) for w in workdirs)
+    m0, m1 = (metric_records(w) for w in workdirs)
     assert [r["kind"] for r in m0].count("eval") == 2 and len(m0) == 6
     assert m0 == m1
     a0, a1 = (checkpoint_arrays(w) for w in workdirs)
