@@ -212,7 +212,8 @@ def test_full_disk_during_a_save_is_one_line_and_keeps_the_previous_step(loop_da
     assert rc == 2
     assert "could not save step 6 (No space left on device); step 3 is intact" in line
     assert fh.steps_on_disk(workdir) == [3]
-    assert inference.load(workdir, which="latest")[1]  # step 3 loads
+    _, params, _, step = inference.load_checkpoint(workdir, which="latest")  # step 3 loads, whole
+    assert step == 3 and all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
 
 
 def test_full_disk_in_process_names_the_folder_and_keeps_the_step_before(tmp_path, monkeypatch):
