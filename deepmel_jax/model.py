@@ -61,6 +61,48 @@ def local_correlation(a: jax.Array, b: jax.Array, max_disp: int) -> jax.Array:
                       for dy in range(2 * d + 1) for dx in range(2 * d + 1)], axis=-1)
 
 
+def _max_pool(x: jax.Array, window: int, stride: int) -> jax.Array:
+    return nn.max_pool(x, window_shape=(window, window), strides=(stride, stride), padding="VALID")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def max_pool_fast_grad(x: jax.Array, window: int = 3, stride: int = 2) -> jax.Array:
+    """nn.max_pool (square window, VALID, NHWC) with the same values and a gradient XLA's CPU backend runs fast.
+
+    JAX differentiates max pooling through select-and-scatter, which XLA's CPU backend lowers to an argmax
+    reduce-window plus a scatter (~10x the forward's time). Here the gradient is one elementwise pass per window
+    offset: an output's gradient goes to the first input (row-major in its window) that equals the max, as
+    select-and-scatter does, so the result is the same up to the order in which overlapping windows are summed.
+    """
+    return _max_pool(x, window, stride)
+
+
+def _max_pool_fwd(x, window, stride):
+    y = _max_pool(x, window, stride)
+    return y, (x, y)
+
+
+def _max_pool_bwd(window, stride, res, g):
+    x, y = res
+    b, h, w, c = x.shape
+    oh, ow = y.shape[1], y.shape[2]
+    taken = jnp.zeros(y.shape, bool)
+    dx = jnp.zeros_like(x)
+    zero = jnp.zeros((), g.dtype)
+    for di in range(window):
+        for dj in range(window):
+            hi, wi = di + stride * (oh - 1) + 1, dj + stride * (ow - 1) + 1
+            xs = jax.lax.slice(x, (0, di, dj, 0), (b, hi, wi, c), (1, stride, stride, 1))
+            hit = (xs == y) & ~taken
+            taken = taken | hit
+            dx = dx + jax.lax.pad(jnp.where(hit, g, zero), zero,
+                                  ((0, 0, 0), (di, h - hi, stride - 1), (dj, w - wi, stride - 1), (0, 0, 0)))
+    return (dx,)
+
+
+max_pool_fast_grad.defvjp(_max_pool_fwd, _max_pool_bwd)
+
+
 def normalize_images(x: jax.Array) -> jax.Array:
     """uint8 [0, 255] -> float32 [-0.5, 0.5]; float input is taken as already normalised."""
     if jnp.issubdtype(x.dtype, jnp.integer):
@@ -175,12 +217,15 @@ class DeepMEL(nn.Module):
             return first, Conv(c2, (5, 5), padding=((2, 2), (2, 2)), name=f"{prefix}conv2")
 
         conv1, conv2 = lower_convs("", self.conv1_space_to_depth)
+        # Training differentiates the pools; max_pool_fast_grad has the same values. Inference and export keep
+        # nn.max_pool (jax2onnx converts it).
+        pool = max_pool_fast_grad if train else _max_pool
 
         def lower(x, first=conv1, second=conv2):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
             x = nn.relu(first(x))
             if self.use_lrn:
                 x = local_response_norm(x)
-            x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
+            x = pool(x, 3, 2)
             x = nn.relu(second(x))
             return local_response_norm(x) if self.use_lrn else x
 
@@ -192,7 +237,7 @@ class DeepMEL(nn.Module):
             x = jnp.concatenate(parts + ([lower(x)] if self.fusion == "hybrid" else []), axis=-1)
         else:
             x = lower(x)
-        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")
+        x = pool(x, 3, 2)
         x = nn.relu(Conv(c3, (3, 3), padding=((1, 1), (1, 1)), name="conv3")(x))
         x = nn.relu(Conv(c4, (3, 3), padding=((1, 1), (1, 1)), name="conv4")(x))
         x = nn.relu(Conv(c5, (3, 3), padding=((1, 1), (1, 1)), name="conv5")(x))

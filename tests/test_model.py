@@ -8,8 +8,8 @@ import pytest
 from deepmel_jax.config import ModelConfig
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general,
-                               init_params, local_correlation, model_from_config, num_spp_features,
-                               spatial_pyramid_pool)
+                               init_params, local_correlation, max_pool_fast_grad, model_from_config,
+                               num_spp_features, spatial_pyramid_pool)
 
 TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
 
@@ -190,3 +190,21 @@ def test_dense_gradient_form_equals_plain_matmul():
     np.testing.assert_allclose(dense_dot_general(x, w, dn), x @ w, rtol=1e-6)
     for g, r in zip(got, want):
         np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape, ties", [((2, 23, 31, 5), False), ((2, 11, 15, 4), True), ((1, 12, 12, 3), True)])
+def test_fast_max_pool_gradient_equals_select_and_scatter(shape, ties):
+    import flax.linen as nn
+
+    x = jax.random.normal(jax.random.key(0), shape)
+    if ties:  # ReLU zeros and repeated values: the gradient must go to the first max of each window, as XLA's
+        x = jnp.round(jax.nn.relu(x) * 2) / 2
+    oh, ow = (shape[1] - 3) // 2 + 1, (shape[2] - 3) // 2 + 1
+    g = jax.random.normal(jax.random.key(1), (shape[0], oh, ow, shape[3]))
+    plain = lambda x: nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="VALID")  # noqa: E731
+    np.testing.assert_array_equal(max_pool_fast_grad(x, 3, 2), plain(x))
+    got = jax.grad(lambda x: jnp.sum(max_pool_fast_grad(x, 3, 2) * g))(x)
+    want = jax.grad(lambda x: jnp.sum(plain(x) * g))(x)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)  # overlapping windows summed in another order
+    if ties:
+        assert int(jnp.sum(got != 0)) <= g.size  # one input per window at most, ties or not
