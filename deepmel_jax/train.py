@@ -150,8 +150,10 @@ def make_train_step(loss_weights):
         loss, grads = jax.value_and_grad(loss_fn)(state.params)
         updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "param_norm": optax.tree.norm(params),
-                   "update_norm": optax.tree.norm(updates)}
+        # grad_norm rides on the g^2 that Adam computes anyway. The parameter norm is logged at validation
+        # (validate): in the step, it and the update's norm each cost another pass over all parameters (with the
+        # update's norm: 1.61 -> 1.45 s per step at 512x384, batch 8, on 2 CPU cores).
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
@@ -585,6 +587,9 @@ def say(run: Run, text: str) -> None:
         tqdm.write(text)
 
 
+_param_norm = jax.jit(optax.tree.norm)
+
+
 def validate(run: Run, step: int) -> dict:
     """Evaluate on the (bounded) validation table, keep the best parameters, log the evaluation."""
     t = run.cfg.train
@@ -595,7 +600,8 @@ def validate(run: Run, step: int) -> dict:
     if improved:
         run.ckpt.save(run.ckpt.best, step, _state_tree(run.state), run.meta())
     run.log.write({"kind": "eval", "step": step, **{k: ev[k] for k in ("val_loss", "val_rmse", "skill")},
-                   "best": improved, "time_s": round(time.time() - run.t_start, 3)})
+                   "param_norm": float(_param_norm(run.state.params)), "best": improved,
+                   "time_s": round(time.time() - run.t_start, 3)})
     return ev
 
 

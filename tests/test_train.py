@@ -94,8 +94,8 @@ def test_one_train_step_lowers_the_loss_on_a_fixed_batch():
     after = float(loss(state.params))
     assert int(state.step) == 1
     assert after < before
-    assert {"loss", "grad_norm", "param_norm", "update_norm"} <= set(m)
-    assert float(m["grad_norm"]) > 0 and np.isfinite(float(m["param_norm"]))
+    assert set(m) == {"loss", "grad_norm"}  # the parameter norm is logged at validation, off the step
+    assert float(m["grad_norm"]) > 0
 
 
 def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
@@ -114,6 +114,10 @@ def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
     assert kinds.count("eval") == 2 and kinds.count("train") == 8
 
     model, params, cfg = deepmel_jax.load(workdir)
+    _, best, _, best_step = deepmel_jax.inference.load_checkpoint(workdir, "best")
+    logged = {m["step"]: m["param_norm"] for m in metrics(workdir) if m["kind"] == "eval"}
+    norm = np.sqrt(sum(float(np.sum(np.square(np.asarray(v, np.float64)))) for v in jax.tree_util.tree_leaves(best)))
+    np.testing.assert_allclose(logged[best_step], norm, rtol=1e-5)  # validation logs the norm it evaluated
     assert cfg.model.conv_features == [8, 8, 16, 16, 8]
     images = np.random.default_rng(1).integers(0, 256, (5, 96, 128, 12), dtype=np.uint8)
     pred = deepmel_jax.predict(model, params, images, batch_size=4)  # 5 = one full chunk + a padded one
