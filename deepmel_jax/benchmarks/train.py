@@ -55,7 +55,9 @@ def jax_worker(spec: dict) -> dict:
     compile_s = time.perf_counter() - t0
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    box = {"state": step(state, batch)[0]}  # warm-up: first-run allocations stay out of the timing
+    # warm-up: first-run allocations stay out of the timing. Block on it: JAX dispatches asynchronously, and an
+    # unfinished warm-up step would be timed as part of the first timed one.
+    box = {"state": jax.block_until_ready(step(state, batch)[0])}
 
     def one():
         box["state"], m = step(box["state"], batch)
