@@ -70,9 +70,10 @@ def max_pool_fast_grad(x: jax.Array, window: int = 3, stride: int = 2) -> jax.Ar
     """nn.max_pool (square window, VALID, NHWC) with the same values and a gradient XLA's CPU backend runs fast.
 
     JAX differentiates max pooling through select-and-scatter, which XLA's CPU backend lowers to an argmax
-    reduce-window plus a scatter (~10x the forward's time). Here the gradient is one elementwise pass per window
-    offset: an output's gradient goes to the first input (row-major in its window) that equals the max, as
-    select-and-scatter does, so the result is the same up to the order in which overlapping windows are summed.
+    reduce-window plus a scatter (~10x the forward's time). Here an output's gradient goes to the first input
+    (row-major in its window) that equals the max, as select-and-scatter does, so the result is the same up to the
+    order in which overlapping windows are summed; it is built at the output's resolution, one stride-phase plane
+    of the input at a time, and the planes interleave into the input's gradient.
     """
     return _max_pool(x, window, stride)
 
@@ -86,18 +87,36 @@ def _max_pool_bwd(window, stride, res, g):
     x, y = res
     b, h, w, c = x.shape
     oh, ow = y.shape[1], y.shape[2]
-    taken = jnp.zeros(y.shape, bool)
-    dx = jnp.zeros_like(x)
+    hs, ws = -(-h // stride), -(-w // stride)  # rows and columns of each stride-phase plane of dx
+    if hs - oh < (window - 1) // stride or ws - ow < (window - 1) // stride:
+        raise ValueError(f"max_pool_fast_grad: window {window} > 2 x stride {stride} is not supported")
     zero = jnp.zeros((), g.dtype)
+    # hit[di][dj]: where the window's max is its (di, dj) input, first in row-major order (as select-and-scatter)
+    taken = jnp.zeros(y.shape, bool)
+    part = {}
     for di in range(window):
         for dj in range(window):
-            hi, wi = di + stride * (oh - 1) + 1, dj + stride * (ow - 1) + 1
-            xs = jax.lax.slice(x, (0, di, dj, 0), (b, hi, wi, c), (1, stride, stride, 1))
+            xs = jax.lax.slice(x, (0, di, dj, 0), (b, di + stride * (oh - 1) + 1, dj + stride * (ow - 1) + 1, c),
+                               (1, stride, stride, 1))
             hit = (xs == y) & ~taken
             taken = taken | hit
-            dx = dx + jax.lax.pad(jnp.where(hit, g, zero), zero,
-                                  ((0, 0, 0), (di, h - hi, stride - 1), (dj, w - wi, stride - 1), (0, 0, 0)))
-    return (dx,)
+            part[di, dj] = jnp.where(hit, g, zero)
+    # dx[s*m + ph, s*n + pw] sums the parts with di = ph + s*qi, dj = pw + s*qj from output (m - qi, n - qj): each
+    # phase plane is a sum of shifted output-sized arrays, and the planes interleave into dx (no scatter, and no
+    # full-size array per window offset).
+    planes = []
+    for ph in range(stride):
+        row = []
+        for pw in range(stride):
+            acc = jnp.zeros((b, hs, ws, c), g.dtype)
+            for di in range(ph, window, stride):
+                for dj in range(pw, window, stride):
+                    qi, qj = (di - ph) // stride, (dj - pw) // stride
+                    acc = acc + jnp.pad(part[di, dj], ((0, 0), (qi, hs - oh - qi), (qj, ws - ow - qj), (0, 0)))
+            row.append(acc)
+        planes.append(jnp.stack(row, axis=3))  # [B, hs, ws, s(pw), C]
+    dx = jnp.stack(planes, axis=2).reshape(b, hs * stride, ws * stride, c)  # [B, hs, s(ph), ws, s(pw), C]
+    return (dx[:, :h, :w],)
 
 
 max_pool_fast_grad.defvjp(_max_pool_fwd, _max_pool_bwd)
