@@ -23,7 +23,8 @@ CHANNELS = [f"{frame}_{side}_{c}" for frame in ("source", "target") for side in 
 
 
 def data_fingerprint(workdir: Path) -> str | None:
-    """A `data_fingerprint` recorded in the workdir's summary.json or config.json, if the run wrote one."""
+    """The `data_fingerprint` (posegraph.dataset_fingerprint) that training wrote in summary.json; None for a
+    workdir trained before it was recorded."""
     for name in ("summary.json", "config.json"):
         p = workdir / name
         if p.is_file():

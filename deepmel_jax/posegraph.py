@@ -7,6 +7,7 @@ This module does no learning and no image decoding beyond size checks.
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +97,19 @@ def _read_text(path: Path) -> str:
         return path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as e:
         raise DatasetError(f"{path}: cannot read ({e.__class__.__name__}: {e})") from None
+
+
+def dataset_fingerprint(root: str | Path) -> str:
+    """"sha256:<hex>" over the dataset's pose graph as stored: dataset.json (when there is one) and the text files
+    of every run folder (transforms, timestamps), each by its path relative to root. Images are not read, so a
+    re-encoded image set keeps its fingerprint; any changed edge, pose id or timestamp changes it."""
+    root = Path(root)
+    files = [root / "dataset.json"] if (root / "dataset.json").is_file() else []
+    files += sorted(p for d in sorted(root.glob("run_*")) if d.is_dir() for p in d.glob("*.txt") if p.is_file())
+    h = hashlib.sha256()
+    for p in files:
+        h.update(p.relative_to(root).as_posix().encode() + b"\0" + hashlib.sha256(p.read_bytes()).digest())
+    return "sha256:" + h.hexdigest()
 
 
 def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

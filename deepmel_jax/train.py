@@ -45,7 +45,7 @@ from .errors import ConfigError, DeepMELError
 from .loss import pose_loss
 from .model import DeepMEL, count_params, init_params, model_from_config
 from .pipeline import Pipeline, eval_indices, eval_subset, train_indices
-from .posegraph import PoseGraph
+from .posegraph import PoseGraph, dataset_fingerprint
 from .workdirs import MetricsLog, default_workdir
 
 DOFS = metrics.SKILL_KEYS
@@ -703,6 +703,7 @@ def make_summary(run: Run, final: dict | None) -> dict:
     rate = run.throughput.samples_per_s
     return {
         "config": cfg.name, "task": cfg.train.task, "workdir": str(run.workdir.resolve()), "data": str(run.root),
+        "data_fingerprint": dataset_fingerprint(run.root),
         "steps": int(run.state.step), "resumed_from_step": run.start_step, "best_step": run.es.best_step,
         "stopped_early": run.es.stopped_early,
         "val_loss": best.get("val_loss"), "val_rmse": best.get("val_rmse"), "skill": best.get("skill"),

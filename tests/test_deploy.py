@@ -13,6 +13,7 @@ import pytest
 from deepmel_jax import deploy, export, load, predict
 from deepmel_jax.config import load_config
 from deepmel_jax.errors import DeepMELError
+from deepmel_jax.posegraph import dataset_fingerprint
 from deepmel_jax.train import train_and_evaluate
 
 # OpenVINO's bf16 rounds activations and weights to 8 mantissa bits (~0.4 % each) through 8 layers; measured
@@ -94,6 +95,8 @@ def test_export_json_describes_the_graph(exported):
     assert meta["output"]["fields"] == ["x_m", "y_m", "theta_rad"]
     assert meta["checkpoint_step"] == 2
     assert meta["config"] == json.loads((workdir / "config.json").read_text())
+    summary = json.loads((workdir / "summary.json").read_text())
+    assert meta["data_fingerprint"] == summary["data_fingerprint"] == dataset_fingerprint(summary["data"])
 
 
 def test_wrong_input_is_one_line_error(exported):

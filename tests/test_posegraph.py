@@ -12,7 +12,8 @@ import pytest
 from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
 from deepmel_jax.errors import DatasetError
-from deepmel_jax.posegraph import PoseGraph, image_path, run_dir, write_run, write_transforms
+from deepmel_jax.posegraph import (PoseGraph, dataset_fingerprint, image_path, run_dir, write_run,
+                                   write_transforms)
 
 
 # ------------------------------------------------------------------ an independent reference
@@ -518,3 +519,16 @@ def test_write_transforms_creates_folders(tmp_path):
     p = tmp_path / "a" / "b" / "t.txt"
     write_transforms(p, [(0, 0, 0, 1, np.eye(4))])
     assert p.read_text().count(",") == 15
+
+
+def test_dataset_fingerprint_follows_the_graph_files_not_the_images(loop_dataset):
+    root = loop_dataset[0]
+    before = dataset_fingerprint(root)
+    assert before.startswith("sha256:") and dataset_fingerprint(root) == before
+    image = next((root / "run_000001").rglob("*.png"))
+    image.write_bytes(image.read_bytes() + b"\0")  # the images are not part of it
+    assert dataset_fingerprint(root) == before
+    edges = run_dir(root, 1) / "transforms_spatial.txt"
+    lines = edges.read_text().splitlines()
+    edges.write_text("\n".join(lines[:-1]) + "\n")  # one spatial edge fewer
+    assert dataset_fingerprint(root) != before

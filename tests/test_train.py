@@ -21,6 +21,7 @@ from deepmel_jax import inference, train, xla
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.loss import pose_loss
+from deepmel_jax.posegraph import dataset_fingerprint
 
 REPO = Path(__file__).resolve().parent.parent
 # The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
@@ -106,6 +107,7 @@ def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
     assert on_disk["steps"] == summary["steps"] == 40
     assert set(on_disk["val_rmse"]) == {"x_m", "y_m", "theta_deg"} and set(on_disk["skill"]) == {"x", "y", "theta"}
     assert on_disk["samples_per_s"] > 0 and on_disk["wall_s"] > 0
+    assert on_disk["data_fingerprint"] == dataset_fingerprint(on_disk["data"])  # export copies it (test_deploy)
     assert on_disk["val_samples_evaluated"] == 24  # selection on 16, the summary on the whole table
     # skill = val RMSE / RMSE of the train-mean predictor, per DOF
     r, base = on_disk["val_rmse"], on_disk["mean_predictor_val_rmse"]
