@@ -31,11 +31,25 @@ def main(argv: list[str] | None = None) -> int:
         for name, what in SUBCOMMANDS.items():
             print(f"  {name:10s} {what}")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
+    modules = [importlib.import_module(f"deepmel_jax.benchmarks.{name}") for name in names]
+    unknown = unknown_arguments([m.parser() for m in modules if hasattr(m, "parser")], argv)
+    if unknown:
+        print(f"python -m deepmel_jax.bench {' '.join(names)}: unrecognized arguments: {' '.join(unknown)}",
+              file=sys.stderr)
+        return 2
     rc = 0
-    for name in names:
-        module = importlib.import_module(f"deepmel_jax.benchmarks.{name}")
+    for module in modules:
         rc = max(rc, int(module.main(list(argv)) or 0))
     return rc
+
+
+def unknown_arguments(parsers: list, argv: list[str]) -> list[str]:
+    """The arguments of argv that none of the parsers accepts (subcommands that share one command line parse it
+    leniently; a mistyped option must still be an error, not silently ignored)."""
+    if not parsers:
+        return []
+    left = [p.parse_known_args(argv)[1] for p in parsers]
+    return [a for a in left[0] if all(a in rest for rest in left[1:])]
 
 
 if __name__ == "__main__":

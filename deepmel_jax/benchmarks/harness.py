@@ -105,6 +105,10 @@ def timed(fn, min_iters: int, min_seconds: float) -> tuple[int, float, float]:
 def write_records(path: str | Path, task: str, records: list[dict]) -> None:
     """Put `records` into the JSON list at `path`, replacing that task's earlier records (so `bench train infer
     --json P` writes both into one file)."""
+    for r in records:  # the fields issue readers and scripts rely on, in every record (None when not measured)
+        missing = [f for f in RECORD_FIELDS if f not in r]
+        if missing:
+            raise ValueError(f"bench {task}: record {r.get('backend')} lacks {missing}")
     path = Path(path)
     old = []
     if path.is_file():

@@ -177,11 +177,16 @@ def figures(args, tmp: Path) -> list[dict]:
     return records
 
 
-def main(argv: list[str]) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.bench infer", description=__doc__)
     harness.add_common_arguments(p)
     p.add_argument("--min-iters", type=int, default=2, help="timed batches per figure at least (after a warm-up)")
-    args, _ = p.parse_known_args(argv)  # `bench train infer` passes train's options too
+    return p
+
+
+def main(argv: list[str]) -> int:
+    # `bench train infer` passes train's options too; bench.main rejects what neither knows
+    args, _ = parser().parse_known_args(argv)
 
     if args.worker:
         spec = json.loads(args.worker)

@@ -157,7 +157,7 @@ def _record(spec: dict, backend: str, r: dict) -> dict:
     return rec
 
 
-def main(argv: list[str]) -> int:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.bench train", description=__doc__)
     harness.add_common_arguments(p)
     p.add_argument("--flags", default="onednn", help="comma list of XLA flag sets: " + ", ".join(FLAG_SETS))
@@ -166,7 +166,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--loop", action="store_true", help="also run the real training loop on the config's data and "
                    "report its samples/s against the bare step's")
     p.add_argument("--loop-steps", type=int, default=300, help="steps of the --loop run")
-    args, _ = p.parse_known_args(argv)  # `bench train infer` passes infer's options too
+    return p
+
+
+def main(argv: list[str]) -> int:
+    # `bench train infer` passes infer's options too; bench.main rejects what neither knows
+    args, _ = parser().parse_known_args(argv)
 
     if args.worker:
         spec = json.loads(args.worker)

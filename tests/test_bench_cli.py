@@ -1,0 +1,18 @@
+"""The bench entry point's argument handling (no benchmark runs here: tests never time anything)."""
+
+from __future__ import annotations
+
+from deepmel_jax import bench
+from deepmel_jax.benchmarks import infer, train
+
+
+def test_a_mistyped_option_is_an_error_even_when_subcommands_share_the_command_line(capsys):
+    assert bench.main(["train", "infer", "--vs-torhc", "--sizes", "default"]) == 2
+    assert "unrecognized arguments: --vs-torhc" in capsys.readouterr().err
+
+
+def test_an_option_of_the_other_subcommand_is_accepted_only_when_that_subcommand_runs():
+    argv = ["--min-iters", "3", "--loop-steps", "10", "--vs-torch"]
+    assert bench.unknown_arguments([train.parser(), infer.parser()], argv) == []
+    assert bench.unknown_arguments([train.parser()], argv) == ["--min-iters", "3"]
+    assert bench.unknown_arguments([infer.parser()], argv) == ["--loop-steps", "10"]
