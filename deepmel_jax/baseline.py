@@ -512,11 +512,9 @@ def rmse_csv(cells: list[dict]) -> str:
 
 
 def write_outputs(out: Path, result: dict, predictions: dict) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`: evaluate's writer, then the baseline's own
-    rmse.csv and rmse.md over evaluate's (the same cells plus the success and fail-as-mean columns)."""
-    write_eval_outputs(out, result, predictions)
-    (out / "rmse.csv").write_text(rmse_csv(result["cells"]))
-    (out / "rmse.md").write_text(rmse_markdown(result))
+    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out` through evaluate's writer, with the baseline's
+    own rmse.csv and rmse.md (the same cells plus the success and fail-as-mean columns)."""
+    write_eval_outputs(out, result, predictions, csv_text=rmse_csv(result["cells"]), md_text=rmse_markdown(result))
 
 
 # ----------------------------------------------------------------------------------------------- the whole job

@@ -159,13 +159,17 @@ def rmse_csv(cells: list[dict]) -> str:
     return buf.getvalue()
 
 
-def write_outputs(out: Path, result: dict, predictions: dict) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`."""
+def write_outputs(out: Path, result: dict, predictions: dict, csv_text: str | None = None,
+                  md_text: str | None = None) -> None:
+    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`, each written whole or not at all; csv_text and
+    md_text replace evaluate's own tables (the baseline writes its own; evaluate --baseline adds a section)."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "rmse.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "rmse.csv").write_text(rmse_csv(result["cells"]))
-    (out / "rmse.md").write_text(rmse_markdown(result))
-    np.savez_compressed(out / "predictions.npz", **predictions)
+    workdirs.write_atomic(out / "rmse.json", json.dumps(result, indent=2) + "\n")
+    workdirs.write_atomic(out / "rmse.csv", rmse_csv(result["cells"]) if csv_text is None else csv_text)
+    workdirs.write_atomic(out / "rmse.md", rmse_markdown(result) if md_text is None else md_text)
+    tmp = out / ".predictions.tmp.npz"
+    np.savez_compressed(tmp, **predictions)
+    tmp.replace(out / "predictions.npz")
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
@@ -355,10 +359,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         (out / "success_vs_condition.png").parent.mkdir(parents=True, exist_ok=True)
         (out / "success_vs_condition.png").write_bytes(png)
         sections.append(("Network against the classical baseline", body))
-    write_outputs(out, result, predictions)
-    if baseline is not None:
-        with (out / "rmse.md").open("a") as f:
-            f.write("\n" + md)
+    write_outputs(out, result, predictions,
+                  md_text=None if baseline is None else rmse_markdown(result) + "\n" + md)
     report.write_report(out, result, predictions, cell=cell,
                         vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
                         extra_sections=sections)

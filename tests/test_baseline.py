@@ -159,6 +159,8 @@ def test_the_whole_table_on_the_tiny_world(tiny_synth, tiny_table):
     res, out = tiny_table
     for name in ("rmse.json", "rmse.md", "rmse.csv", "predictions.npz"):
         assert (out / name).is_file()
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []  # no temporary file left
+    assert (out / "rmse.md").read_text() == bl.rmse_markdown(res)  # the baseline's own tables, written once
     assert json.loads((out / "rmse.json").read_text())["cells"] == res["cells"]
     p = dict(np.load(out / "predictions.npz"))
     ok = p["success"]
@@ -203,6 +205,8 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
     res = evaluate.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False,
                             baseline=base_out)
     md = (tmp_path / "eval" / "rmse.md").read_text()
+    assert md.startswith(evaluate.rmse_markdown(res))  # the network's tables, then the comparison section
+    assert md.count("# The network against the classical baseline") == 1
     k = int(re.search(r"network beats baseline in (\d+) of 2 localization cells", md).group(1))
     assert res["baseline"]["beats"] == f"network beats baseline in {k} of 2 localization cells"
     page = (tmp_path / "eval" / "report.html").read_text()
