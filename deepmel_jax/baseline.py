@@ -414,13 +414,8 @@ MEAN_PREDICTOR = ("the training-label mean of the data's train split, per task a
 
 def train_label_means(graph, cfg) -> dict[str, np.ndarray]:
     """{"vo", "loc"}: mean (x_m, y_m, theta_rad) of each task's training labels under `cfg` (see MEAN_PREDICTOR)."""
-    out = {}
-    for task in ("vo", "loc"):
-        table = sampling.task_tables(graph, replace(cfg, train=replace(cfg.train, task=task)))[0]
-        if len(table) == 0:
-            raise ConfigError(f"the {task} training table is empty; the mean predictor needs training runs")
-        out[task] = sampling.labels(table).astype(np.float64).mean(axis=0)
-    return out
+    return {task: sampling.train_label_mean(graph, replace(cfg, train=replace(cfg.train, task=task)))
+            for task in ("vo", "loc")}
 
 
 def build_cells(runs: Sequence[int], names: dict[int, str], target: np.ndarray, pred: np.ndarray,

@@ -294,6 +294,16 @@ def _ranges(ids: list[int]) -> str:
     return ", ".join(parts)
 
 
+def train_label_mean(graph: PoseGraph, cfg, where: str = "") -> np.ndarray:
+    """The mean (x_m, y_m, theta_rad, float64) of cfg.train.task's training labels: the mean predictor's constant
+    answer. `where` prefixes the error for an empty training table (e.g. the workdir)."""
+    table = task_tables(graph, cfg)[0]
+    if len(table) == 0:
+        raise ConfigError(f"{where + ': ' if where else ''}the {cfg.train.task} training table is empty; the mean "
+                          "predictor needs training runs")
+    return labels(table).astype(np.float64).mean(axis=0)
+
+
 def task_tables(graph: PoseGraph, cfg) -> tuple[np.ndarray, np.ndarray]:
     """(train_table, val_table) for cfg.train.task.
 

@@ -122,10 +122,7 @@ def train_label_mean(workdir: Path | str, graph: PoseGraph, cfg: Config) -> np.n
     mu = read_summary(workdir).get("train_label_mean")
     if isinstance(mu, dict) and len(mu) == 3:
         return np.asarray([mu[k] for k in ("x_m", "y_m", "theta_rad")], np.float64)
-    train_table = sampling.task_tables(graph, cfg)[0]
-    if len(train_table) == 0:
-        raise ConfigError(f"{workdir}: its config gives an empty training table; cannot form the mean predictor")
-    return sampling.labels(train_table).astype(np.float64).mean(axis=0)
+    return sampling.train_label_mean(graph, cfg, str(workdir))
 
 
 def label_dict(v) -> dict:
