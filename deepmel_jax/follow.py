@@ -134,6 +134,11 @@ def relocalize(T_0_teach: np.ndarray, cands: np.ndarray, loc: np.ndarray, loc_be
     return (best, int(support[best])) if support[best] >= min_support else None
 
 
+def pose_or_nan(z) -> np.ndarray:
+    """A localizer's answer as a float64 (x, y, theta); None (no estimate) as NaNs."""
+    return np.full(3, np.nan) if z is None else np.asarray(z, np.float64)
+
+
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                 localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float,
                 gates: EvalConfig | None = None,
@@ -164,8 +169,7 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
         raise ValueError(f"vo_steps has {len(vo_steps)} rows for {n} live keyframes")
     if localize_many is None:
         def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
-            return np.stack([np.full(3, np.nan) if (z := localize(k, int(s))) is None else np.asarray(z, np.float64)
-                             for s in cs])
+            return np.stack([pose_or_nan(localize(k, int(s))) for s in cs])
     gt_c = ground_truth_teach(graph, repeat_run, teach_run)
     cand_idx, cand_valid, cand_rel = teach_window(graph, teach_run, window)
     T_0_teach = teach_in_first_frame(graph, teach_run)
@@ -200,7 +204,7 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
         c = int(cand_idx[c, o])
         p = cands[o]
         z = localize(k, c)  # None: no estimate (a classical localizer's failure)
-        loc = np.full(3, np.nan) if z is None else np.asarray(z, np.float64)
+        loc = pose_or_nan(z)
         inn_m, inn_deg = pose_gap(loc, p)
         con_m, con_deg = pose_gap(loc, carried)
         far = max(float(dist[o]), float(np.hypot(loc[0], loc[1])))
