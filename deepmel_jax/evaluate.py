@@ -26,7 +26,7 @@ from . import compare, deploy, geometry, inference, metrics, report, sampling, t
 from .errors import ConfigError, DeepMELError, read_json
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
-from .posegraph import PoseGraph
+from .posegraph import TEACH_RUN, PoseGraph
 from .report import cell_text, run_label
 
 
@@ -70,16 +70,42 @@ def build_cells(runs: Sequence[int], names: dict[int, str], sq_sums: np.ndarray,
     return cells
 
 
-def pooled(runs: Sequence[int], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray) -> dict:
+def pooled(runs: Sequence[int], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray,
+           select: np.ndarray | None = None) -> dict:
     """{"vo": ..., "loc": ...}: RMSE, mean-predictor RMSE and skill over all pairs of each kind's cells together
-    (the pooled skill: one figure per DOF for the whole table, n-weighted, not a mean of per-cell skills)."""
+    (the pooled skill: one figure per DOF for the whole table, n-weighted, not a mean of per-cell skills).
+    `select` (a bool per cell) pools only those cells."""
     kinds = np.array(["vo" if r == m else "loc" for r, m in cell_index(runs)])
+    keep = np.ones(len(kinds), bool) if select is None else np.asarray(select, bool)
     out = {}
     for kind in ("vo", "loc"):
-        sel = kinds == kind
+        sel = (kinds == kind) & keep
         if counts[sel].sum() > 0:
             out[kind] = metrics.summarize_sums(sq_sums[sel].sum(0), mean_sq_sums[sel].sum(0), counts[sel].sum())
     return out
+
+
+def run_conditions(graph: PoseGraph) -> dict[int, str]:
+    """Run id -> its condition, "season / weather", from dataset.json's runs list (the synthetic world writes
+    both); {} when the dataset does not describe its runs' conditions."""
+    runs = graph.meta.get("runs", []) if isinstance(graph.meta, dict) else []
+    return {int(r["run"]): f"{r.get('season', '?')} / {r.get('weather', '?')}" for r in runs
+            if isinstance(r, dict) and "run" in r and ("season" in r or "weather" in r)}
+
+
+def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.ndarray | None:
+    """Per cell (cell_index order), whether one of its runs has a condition that none of the training runs of the
+    cell's network has (VO cells: the VO network's training runs; localization cells: the localization
+    network's, the teach run included when it trains on it). None when the dataset names no conditions."""
+    cond = run_conditions(graph)
+    if not cond or any(r not in cond for r in runs):
+        return None
+    seen = {}
+    for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg)):
+        train = sampling.split_runs(graph, cfg.data)["train"]
+        train = train + ([TEACH_RUN] if cfg.data.include_teach_in_train else [])
+        seen[kind] = {cond[r] for r in train if r in cond}
+    return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
 
 
 def column_mean_predictor(cells: list[dict], runs: Sequence[int]) -> dict[int, dict]:
@@ -119,17 +145,23 @@ def rmse_markdown(result: dict) -> str:
         row = [run_label(r, names[r])]
         for m in runs:
             c = by[(r, m)]
-            row.append(cell_text(c["rmse"]) + (" (VO)" if c["kind"] == "vo" else ""))
+            row.append(cell_text(c["rmse"]) + (" (VO)" if c["kind"] == "vo" else "")
+                       + (" †" if c.get("unseen_condition") else ""))
         lines.append("| " + " | ".join(row) + " |")
     mp = result["column_mean_predictor_rmse"]
     lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
-    for kind, what in (("loc", "localization"), ("vo", "VO")):
-        pool = result.get("pooled", {}).get(kind)
-        if pool:
-            sk = pool["skill"]
-            lines += ["", f"pooled {what} ({pool['n']} pairs): {cell_text(pool['rmse'])}; skill (RMSE / "
-                      f"mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, y {report.fmt_sig(sk['y'])}, "
-                      f"θ {report.fmt_sig(sk['theta'])}"]
+    if any(c.get("unseen_condition") for c in result["cells"]):
+        lines += ["", "†: a run of the cell has a condition (season / weather) that no training run of its network "
+                  "has."]
+    for key, which in (("pooled", ""), ("pooled_seen", ", conditions seen in training"),
+                       ("pooled_unseen", ", conditions no training run has")):
+        for kind, what in (("loc", "localization"), ("vo", "VO")):
+            pool = result.get(key, {}).get(kind)
+            if pool:
+                sk = pool["skill"]
+                lines += ["", f"pooled {what}{which} ({pool['n']} pairs): {cell_text(pool['rmse'])}; skill (RMSE / "
+                          f"mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, y {report.fmt_sig(sk['y'])}, "
+                          f"θ {report.fmt_sig(sk['theta'])}"]
     drift = result.get("vo_drift") or []
     if drift:
         lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
@@ -308,7 +340,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     instead of the JAX network: the table of what will be deployed.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
-    _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
+    vo_cfg, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     out = Path(out) if out else Path(loc_workdir) / "eval"
     runs = sampling.test_runs(graph, loc_cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
@@ -333,6 +365,9 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
 
     predictions = predictions_record(parts, cells)
     cell_records = build_cells(runs, names, sq_sums, counts, mean_sq)
+    unseen = unseen_cells(graph, runs, vo_cfg, loc_cfg)
+    for c, flag in zip(cell_records, unseen if unseen is not None else []):
+        c["unseen_condition"] = bool(flag)
     follow_pair = suggested_follow_pair(cell_records)
     paths = vo_paths(graph, predictions, runs)
     result = {
@@ -342,6 +377,10 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
         "cells": cell_records,
         "pooled": pooled(runs, sq_sums, counts, mean_sq),
+        # cells with a condition no training run has, pooled apart from the rest (absent when there are none)
+        **({"pooled_seen": pooled(runs, sq_sums, counts, mean_sq, ~unseen),
+            "pooled_unseen": pooled(runs, sq_sums, counts, mean_sq, unseen)}
+           if unseen is not None and unseen.any() else {}),
         "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},

@@ -187,11 +187,12 @@ def _loop_dataset_with_meta(root):
     n_teach = 16
     W, loc = make_loop_world(n_teach=n_teach, n_repeats=4, n_repeat_keyframes=14, seed=3)
     write_world(root, W, loc, n_teach, image_size=(128, 96), seed=3)
-    runs = [{"run": 0, "name": "Teach", "split": "teach"},
-            {"run": 1, "name": "Morning", "split": "train"},
-            {"run": 2, "name": "Overcast", "split": "val"},
-            {"run": 3, "name": "Sun Flare", "split": "test"},
-            {"run": 4, "name": "Snow / Sunny", "split": "test"}]
+    green, snow = {"season": "green", "weather": "sunny"}, {"season": "snow", "weather": "sunny"}
+    runs = [{"run": 0, "name": "Teach", "split": "teach", **green},
+            {"run": 1, "name": "Morning", "split": "train", **green},
+            {"run": 2, "name": "Overcast", "split": "val", "season": "green", "weather": "overcast"},
+            {"run": 3, "name": "Sun Flare", "split": "test", **green},
+            {"run": 4, "name": "Snow / Sunny", "split": "test", **snow}]  # snow: no training run has it
     (root / "dataset.json").write_text(json.dumps({"runs": runs}))
     return root
 
@@ -246,7 +247,8 @@ def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
 def test_evaluate_writes_table_report_and_figures(evaluated):
     result, out, _, _ = evaluated
     md = (out / "rmse.md").read_text()
-    assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md and md.count(" (VO) |") == 2
+    assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md
+    assert len(re.findall(r" \(VO\)( †)? \|", md)) == 2  # † marks the snow run's cells (no training run has snow)
     for name in ("rmse.csv", "report.html", "rmse_heatmap.png", "error_cdf.png", "vo_trajectories.png",
                  "cell_path.png"):
         assert (out / name).stat().st_size > 0, name
@@ -267,6 +269,28 @@ def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):
         assert pool["rmse"][k] == pytest.approx(want[k], rel=1e-4)
     assert pool["skill"]["x"] == pytest.approx(pool["rmse"]["x_m"] / pool["mean_predictor_rmse"]["x_m"])
     assert "pooled localization" in (out / "rmse.md").read_text()
+
+
+def test_cells_of_a_condition_no_training_run_has_are_marked_and_pooled_apart(evaluated):
+    result, out, _, _ = evaluated
+    flags = {(c["repeat"], c["teach"]): c["unseen_condition"] for c in result["cells"]}
+    assert flags == {(3, 3): False, (3, 4): True, (4, 3): True, (4, 4): True}  # run 4 is the snow run
+    n = {(c["repeat"], c["teach"]): c["n"] for c in result["cells"]}
+    assert result["pooled_unseen"]["loc"]["n"] == n[3, 4] + n[4, 3] == result["pooled"]["loc"]["n"]
+    assert result["pooled_unseen"]["vo"]["n"] == n[4, 4] and result["pooled_seen"]["vo"]["n"] == n[3, 3]
+    assert "loc" not in result["pooled_seen"]  # every localization cell involves the snow run
+    md = (out / "rmse.md").read_text()
+    assert "pooled localization, conditions no training run has" in md and md.count(" †") == 3
+
+
+def test_no_unseen_split_when_the_dataset_names_no_conditions(tmp_path):
+    from deepmel_jax.posegraph import PoseGraph
+
+    root = _loop_dataset_with_meta(tmp_path / "data")
+    meta = json.loads((root / "dataset.json").read_text())
+    meta["runs"] = [{k: v for k, v in r.items() if k not in ("season", "weather")} for r in meta["runs"]]
+    (root / "dataset.json").write_text(json.dumps(meta))
+    assert ev.run_conditions(PoseGraph.from_dataset(root, check_images=False)) == {}
 
 
 def test_evaluate_writes_each_runs_vo_path_for_evo(evaluated):
