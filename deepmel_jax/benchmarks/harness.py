@@ -8,6 +8,7 @@ resident set of that whole process: interpreter, runtime, weights, buffers, comp
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -25,36 +26,34 @@ RECORD_FIELDS = ("task", "backend", "height", "width", "batch", "dtype", "sample
                  "max_abs_diff")
 
 
-def cpu_model() -> str:
+@functools.lru_cache(maxsize=None)
+def cpuinfo_field(name: str) -> str | None:
+    """The first /proc/cpuinfo value of `name` ("model name", "flags", "cpu MHz"), read once per process."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith(name):
                 return line.split(":", 1)[1].strip()
     except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
-def cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def cpu_mhz() -> float | None:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("cpu MHz"):
-                return float(line.split(":", 1)[1])
-    except (OSError, ValueError):
         pass
     return None
 
 
+def cpu_model() -> str:
+    return cpuinfo_field("model name") or platform.processor() or "unknown CPU"
+
+
+def cpu_flags() -> set[str]:
+    return set((cpuinfo_field("flags") or "").split())
+
+
+def cpu_mhz() -> float | None:
+    try:
+        return float(cpuinfo_field("cpu MHz") or "")
+    except ValueError:
+        return None
+
+
+@functools.lru_cache(maxsize=None)
 def fp32_peak_gflops() -> tuple[float, str]:
     """(GFLOP/s, the assumption): cores x FMA units x fp32 lanes x 2 flops x the clock /proc/cpuinfo reports."""
     cores = os.cpu_count() or 1

@@ -10,6 +10,7 @@ augmentation, label checks, metrics) for --loop-steps steps, and its rate as a f
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 
@@ -141,11 +142,17 @@ def figures(args) -> list[dict]:
     return records
 
 
-def _record(spec: dict, backend: str, r: dict) -> dict:
+@functools.lru_cache(maxsize=None)
+def _image_size(config: str, sets: tuple[str, ...]) -> tuple[int, int]:
     from ..config import load_config
 
-    cfg = load_config(spec["config"], list(spec.get("set", [])))
-    rec = {"task": "train", "backend": backend, "height": cfg.data.image_height, "width": cfg.data.image_width,
+    cfg = load_config(config, list(sets))
+    return cfg.data.image_height, cfg.data.image_width
+
+
+def _record(spec: dict, backend: str, r: dict) -> dict:
+    h, w = _image_size(spec["config"], tuple(spec.get("set", [])))
+    rec = {"task": "train", "backend": backend, "height": h, "width": w,
            "batch": spec["batch"], "dtype": spec["dtype"], "samples_per_s": r.get("samples_per_s"),
            "samples_per_cpu_s": r.get("samples_per_cpu_s"), "compile_s": r.get("compile_s"),
            "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
