@@ -15,34 +15,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from . import workdirs
 from .inference import load_checkpoint
 from .deploy import META_FILE, MODEL_FILE, require
 from .errors import DeepMELError
 
 CHANNELS = [f"{frame}_{side}_{c}" for frame in ("source", "target") for side in ("left", "right") for c in "RGB"]
-
-
-def data_fingerprint(workdir: Path) -> str | None:
-    """The `data_fingerprint` (posegraph.dataset_fingerprint) that training wrote in summary.json; None for a
-    workdir trained before it was recorded."""
-    for name in ("summary.json", "config.json"):
-        p = workdir / name
-        if p.is_file():
-            found = _find_key(json.loads(p.read_text()), "data_fingerprint")
-            if found is not None:
-                return found
-    return None
-
-
-def _find_key(tree, key: str):
-    if isinstance(tree, dict):
-        if key in tree:
-            return tree[key]
-        for v in tree.values():
-            found = _find_key(v, key)
-            if found is not None:
-                return found
-    return None
 
 
 def export_model(model, params, out: str | Path, batch: int, height: int, width: int, extra: dict) -> Path:
@@ -88,7 +66,9 @@ def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | N
     model, params, cfg, step = load_checkpoint(workdir)
     return export_model(model, params, out, batch, height or cfg.data.image_height, width or cfg.data.image_width,
                         {"config": cfg.to_dict(), "checkpoint_step": step,
-                         "data_fingerprint": data_fingerprint(workdir), "workdir": str(workdir.resolve())})
+                         # posegraph.dataset_fingerprint, as training wrote it; None for older workdirs
+                         "data_fingerprint": workdirs.read_summary(workdir).get("data_fingerprint"),
+                         "workdir": str(workdir.resolve())})
 
 
 def main(argv: list[str] | None = None) -> int:
