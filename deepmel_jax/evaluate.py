@@ -26,7 +26,7 @@ from . import compare, deploy, geometry, inference, metrics, report, sampling, t
 from .errors import ConfigError, DeepMELError, read_json
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
-from .posegraph import TEACH_RUN, PoseGraph
+from .posegraph import PoseGraph
 from .report import cell_text, run_label
 
 
@@ -100,11 +100,8 @@ def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.n
     cond = run_conditions(graph)
     if not cond or any(r not in cond for r in runs):
         return None
-    seen = {}
-    for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg)):
-        train = sampling.split_runs(graph, cfg.data)["train"]
-        train = train + ([TEACH_RUN] if cfg.data.include_teach_in_train else [])
-        seen[kind] = {cond[r] for r in train if r in cond}
+    seen = {kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
+            for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))}
     return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
 
 

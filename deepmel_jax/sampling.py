@@ -294,6 +294,13 @@ def _ranges(ids: list[int]) -> str:
     return ", ".join(parts)
 
 
+def training_runs(graph: PoseGraph, data_cfg, splits: dict[str, list[int]] | None = None) -> list[int]:
+    """The runs a network trains on: the teach run when data.include_teach_in_train, then the train split (a
+    ConfigError when it is empty). `splits`: split_runs(graph, data_cfg), when already at hand."""
+    train = require_split(graph, splits if splits is not None else split_runs(graph, data_cfg), "train")
+    return ([TEACH_RUN] if data_cfg.include_teach_in_train else []) + train
+
+
 def train_label_mean(graph: PoseGraph, cfg, where: str = "") -> np.ndarray:
     """The mean (x_m, y_m, theta_rad, float64) of cfg.train.task's training labels: the mean predictor's constant
     answer. `where` prefixes the error for an empty training table (e.g. the workdir)."""
@@ -315,12 +322,11 @@ def task_tables(graph: PoseGraph, cfg) -> tuple[np.ndarray, np.ndarray]:
     if task not in ("vo", "loc"):
         raise ConfigError(f"train.task: expected \"vo\" or \"loc\", got {task!r}")
     splits = split_runs(graph, cfg.data)
-    train_runs = require_split(graph, splits, "train")
+    train_runs = training_runs(graph, cfg.data, splits)
     val_runs = require_split(graph, splits, "val")
-    teach = [TEACH_RUN] if cfg.data.include_teach_in_train else []
     if task == "vo":
-        return vo_pairs(graph, teach + train_runs), vo_pairs(graph, val_runs)
+        return vo_pairs(graph, train_runs), vo_pairs(graph, val_runs)
     s = cfg.sampling
-    train = loc_pairs(graph, teach + train_runs, s.loc_train_size, s.seed, s.space_k)
+    train = loc_pairs(graph, train_runs, s.loc_train_size, s.seed, s.space_k)
     val = loc_pairs(graph, [TEACH_RUN] + val_runs, s.loc_val_size, s.seed + 1, s.space_k)
     return train, val
