@@ -24,7 +24,7 @@ import numpy as np
 from . import geometry, sampling, workdirs
 from .config import load_config
 from .errors import ConfigError, DatasetError, DeepMELError, read_json
-from .evaluate import cell_index, cell_tables, column_mean_predictor
+from .evaluate import cell_index, cell_tables, column_mean_predictor, pairs_record
 from .evaluate import write_outputs as write_eval_outputs
 from .metrics import DOF_KEYS, SKILL_KEYS, dof_dict, rmse_from_sums, segment_sums, squared_errors, to_reported_units
 from .report import cell_text, fmt_sig, run_label
@@ -578,11 +578,7 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
                     "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None},
     }
     predictions = {
-        "cell": cell_ids, "repeat": cell_arr[cell_ids, 0].astype(np.int32),
-        "teach": cell_arr[cell_ids, 1].astype(np.int32),
-        "src_run": table["src_run"], "src_pose": table["src_pose"],
-        "tgt_run": table["tgt_run"], "tgt_pose": table["tgt_pose"],
-        "target": target.astype(np.float32), "pred": parts["pred"].astype(np.float32), "success": success,
+        **pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,
         "pred_fail_as_mean": np.where(success[:, None], np.nan_to_num(parts["pred"]), mean_pred).astype(np.float32),
         "matches": parts["matches"].astype(np.int32), "inliers": parts["inliers"].astype(np.int32),
     }

@@ -62,10 +62,11 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{100 * v:.0f}%"
 
 
-def side_by_side_markdown(net_result: dict, base_result: dict) -> str:
+def side_by_side_markdown(net_result: dict, base_result: dict, rows: list[dict] | None = None) -> str:
     """Per cell: the network's RMSE, the baseline's RMSE (over its successes and with failures answered by the mean
-    predictor) and success rate, and which one wins; then the count of localization cells the network wins."""
-    rows = side_by_side(net_result, base_result)
+    predictor) and success rate, and which one wins; then the count of localization cells the network wins.
+    `rows`: side_by_side(net_result, base_result), when already at hand."""
+    rows = side_by_side(net_result, base_result) if rows is None else rows
     names = {int(k): v for k, v in net_result["run_names"].items()}
     lines = ["# The network against the classical baseline: x, y in m, θ in degrees", "",
              f"Winner: {WIN_RULE}.", "",
@@ -91,9 +92,10 @@ def _dof_html(rmse: dict | None) -> str:
                        (("x_m", "x", "m"), ("y_m", "y", "m"), ("theta_deg", "θ", "°")))
 
 
-def side_by_side_html(net_result: dict, base_result: dict) -> str:
-    """The side-by-side table for report.html (report.PAGE_CSS's table.rmse style), the count line below it."""
-    rows = side_by_side(net_result, base_result)
+def side_by_side_html(net_result: dict, base_result: dict, rows: list[dict] | None = None) -> str:
+    """The side-by-side table for report.html (report.PAGE_CSS's table.rmse style), the count line below it.
+    `rows`: side_by_side(net_result, base_result), when already at hand."""
+    rows = side_by_side(net_result, base_result) if rows is None else rows
     names = {int(k): v for k, v in net_result["run_names"].items()}
     h = ['<table class="rmse"><thead><tr><th>repeat</th><th>teach</th><th>kind</th><th>n</th><th>network</th>'
          '<th>baseline (successes)</th><th>baseline success</th><th>baseline (failures as mean)</th>'

@@ -28,12 +28,7 @@ def headline(ev: dict, fo: dict) -> list[str]:
     lines = []
     if ev.get("baseline"):
         lines.append(ev["baseline"]["beats"] + " (evaluate's rmse.md and report.html have the table)")
-    for key, which in (("pooled", "test pairs"), ("pooled_unseen", "test pairs of conditions no training run has")):
-        pool = ev.get(key, {}).get("loc")
-        if pool:
-            sk = pool["skill"]
-            lines.append(f"pooled localization skill over {pool['n']} {which} (RMSE / mean-predictor RMSE): "
-                         f"x {sk['x']:.2f}, y {sk['y']:.2f}, θ {sk['theta']:.2f}")
+    lines += [line for key in ("pooled", "pooled_unseen") if (line := evaluate.pooled_line(ev, key, "loc"))]
     for d in ev.get("vo_drift", []):
         lines.append(f"VO drift, {d['name']} (run {d['run']}): {d['end_error_m']:.2f} m after {d['path_length_m']:.1f} m "
                      f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°")

@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from . import compare, deploy, geometry, inference, metrics, report, sampling, trajectories, workdirs
+from . import atomic, compare, deploy, geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .errors import ConfigError, DeepMELError, read_json
 from .metrics import DOF_KEYS, SKILL_KEYS
 from .pipeline import Pipeline
@@ -124,6 +124,22 @@ def column_mean_predictor(cells: list[dict], runs: Sequence[int]) -> dict[int, d
 # ----------------------------------------------------------------------------------------------- writers
 
 
+# rmse.json's pooled figures: the whole table, and (when some cells have a condition no training run has) apart
+POOLS = {"pooled": "", "pooled_seen": "conditions seen in training", "pooled_unseen": "conditions no training run has"}
+
+
+def pooled_line(result: dict, key: str = "pooled", kind: str = "loc") -> str | None:
+    """One line for result[key][kind] (key in POOLS, kind "loc" or "vo"): pairs, RMSE and skill; None if absent."""
+    pool = result.get(key, {}).get(kind)
+    if not pool:
+        return None
+    which = POOLS[key]
+    sk = pool["skill"]
+    return (f"pooled {'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''} ({pool['n']} pairs): "
+            f"{cell_text(pool['rmse'])}; skill (RMSE / mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, "
+            f"y {report.fmt_sig(sk['y'])}, θ {report.fmt_sig(sk['theta'])}")
+
+
 def rmse_markdown(result: dict) -> str:
     """rmse.md: rows are repeat runs, columns teach runs (as the paper's tables), plus the mean-predictor row."""
     runs = result["runs"]
@@ -150,15 +166,11 @@ def rmse_markdown(result: dict) -> str:
     if any(c.get("unseen_condition") for c in result["cells"]):
         lines += ["", "†: a run of the cell has a condition (season / weather) that no training run of its network "
                   "has."]
-    for key, which in (("pooled", ""), ("pooled_seen", ", conditions seen in training"),
-                       ("pooled_unseen", ", conditions no training run has")):
-        for kind, what in (("loc", "localization"), ("vo", "VO")):
-            pool = result.get(key, {}).get(kind)
-            if pool:
-                sk = pool["skill"]
-                lines += ["", f"pooled {what}{which} ({pool['n']} pairs): {cell_text(pool['rmse'])}; skill (RMSE / "
-                          f"mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, y {report.fmt_sig(sk['y'])}, "
-                          f"θ {report.fmt_sig(sk['theta'])}"]
+    for key in POOLS:
+        for kind in ("loc", "vo"):
+            line = pooled_line(result, key, kind)
+            if line:
+                lines += ["", line]
     drift = result.get("vo_drift") or []
     if drift:
         lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
@@ -193,12 +205,11 @@ def write_outputs(out: Path, result: dict, predictions: dict, csv_text: str | No
     """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`, each written whole or not at all; csv_text and
     md_text replace evaluate's own tables (the baseline writes its own; evaluate --baseline adds a section)."""
     out.mkdir(parents=True, exist_ok=True)
-    workdirs.write_atomic(out / "rmse.json", json.dumps(result, indent=2) + "\n")
-    workdirs.write_atomic(out / "rmse.csv", rmse_csv(result["cells"]) if csv_text is None else csv_text)
-    workdirs.write_atomic(out / "rmse.md", rmse_markdown(result) if md_text is None else md_text)
-    tmp = out / ".predictions.tmp.npz"
-    np.savez_compressed(tmp, **predictions)
-    tmp.replace(out / "predictions.npz")
+    atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
+    atomic.write_text(out / "rmse.csv", rmse_csv(result["cells"]) if csv_text is None else csv_text)
+    atomic.write_text(out / "rmse.md", rmse_markdown(result) if md_text is None else md_text)
+    with atomic.replacing(out / "predictions.npz") as tmp:
+        np.savez_compressed(tmp, **predictions)
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
@@ -237,21 +248,28 @@ def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, c
             "table": table, "cell_ids": cell_ids}
 
 
+def pairs_record(table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[int, int]], target: np.ndarray,
+                 pred: np.ndarray) -> dict:
+    """predictions.npz's columns, row for row: cell index, its repeat and teach run, the pair's vertices, target
+    and prediction (float32; the baseline adds its own columns)."""
+    cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
+    return {
+        "cell": cell_ids.astype(np.int32),
+        "repeat": cell_arr[cell_ids, 0].astype(np.int32),
+        "teach": cell_arr[cell_ids, 1].astype(np.int32),
+        "src_run": table["src_run"], "src_pose": table["src_pose"],
+        "tgt_run": table["tgt_run"], "tgt_pose": table["tgt_pose"],
+        "target": np.asarray(target, np.float32), "pred": np.asarray(pred, np.float32),
+    }
+
+
 def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
     """predictions.npz: every evaluated pair in cell order (VO and loc rows interleaved as the grid is)."""
-    table = np.concatenate([p["table"] for p in parts])
     cell_ids = np.concatenate([p["cell_ids"] for p in parts])
     order = np.argsort(cell_ids, kind="stable")
-    cell_arr = np.asarray(cells, np.int64)
-    return {
-        "cell": cell_ids[order].astype(np.int32),
-        "repeat": cell_arr[cell_ids[order], 0].astype(np.int32),
-        "teach": cell_arr[cell_ids[order], 1].astype(np.int32),
-        "src_run": table["src_run"][order], "src_pose": table["src_pose"][order],
-        "tgt_run": table["tgt_run"][order], "tgt_pose": table["tgt_pose"][order],
-        "target": np.concatenate([p["target"] for p in parts])[order].astype(np.float32),
-        "pred": np.concatenate([p["pred"] for p in parts])[order].astype(np.float32),
-    }
+    return pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
+                        np.concatenate([p["target"] for p in parts])[order],
+                        np.concatenate([p["pred"] for p in parts])[order])
 
 
 def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
@@ -318,13 +336,15 @@ def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     return base
 
 
-def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str, bytes]:
-    """(markdown, html, success-vs-condition png) of the network against the classical baseline, cell by cell."""
+def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str, bytes, str]:
+    """(markdown, html, success-vs-condition png, the count line) of the network against the classical baseline,
+    cell by cell."""
+    rows = compare.side_by_side(result, base)
     png = compare.fig_success_vs_condition(base, conditions)
-    body = (compare.side_by_side_html(result, base) + "<p class=\"note\">The baseline's success rate (pairs with an "
+    body = (compare.side_by_side_html(result, base, rows) + "<p class=\"note\">The baseline's success rate (pairs with an "
             f"estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
             + report.img_html(png, "success_vs_condition.png"))
-    return compare.side_by_side_markdown(result, base), body, png
+    return compare.side_by_side_markdown(result, base, rows), body, png, compare.beats_line(rows)
 
 
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
@@ -389,11 +409,10 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     sections = []
     if baseline is not None:
         base = read_baseline(baseline, runs, graph.root)
-        md, body, png = baseline_comparison(result, base, graph.meta.get("runs", []))
-        result["baseline"] = {"dir": str(Path(baseline).resolve()), "summary": base.get("summary"),
-                              "beats": compare.beats_line(compare.side_by_side(result, base))}
-        (out / "success_vs_condition.png").parent.mkdir(parents=True, exist_ok=True)
-        (out / "success_vs_condition.png").write_bytes(png)
+        md, body, png, beats = baseline_comparison(result, base, graph.meta.get("runs", []))
+        result["baseline"] = {"dir": str(Path(baseline).resolve()), "summary": base.get("summary"), "beats": beats}
+        out.mkdir(parents=True, exist_ok=True)
+        atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
     write_outputs(out, result, predictions,
                   md_text=None if baseline is None else rmse_markdown(result) + "\n" + md)

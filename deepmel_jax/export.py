@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from . import workdirs
+from . import atomic, workdirs
 from .inference import load_checkpoint
 from .deploy import META_FILE, MODEL_FILE, require
 from .errors import DeepMELError
@@ -53,7 +53,7 @@ def export_model(model, params, out: str | Path, batch: int, height: int, width:
         "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax_version": jax.__version__,
     }
-    (out / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    atomic.write_text(out / META_FILE, json.dumps(meta, indent=2) + "\n")
     return out
 
 

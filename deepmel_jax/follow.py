@@ -22,7 +22,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from . import baseline, geometry, inference, metrics, report, sampling, trajectories, workdirs
+from . import atomic, baseline, geometry, inference, metrics, report, sampling, trajectories, workdirs
 from .config import EvalConfig, apply_overrides
 from .errors import ConfigError, DeepMELError
 from .pipeline import Pipeline, load_batch
@@ -449,8 +449,9 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     summary["loc"] = str(Path(loc_workdir).resolve()) if loc is not None else None
     summary["data_root"] = str(graph.root)
     summary["trajectories"] = write_trajectories(out, graph, teach_run, repeat_run, path)
-    (out / "follow.json").write_text(json.dumps(summary, indent=2) + "\n")
-    np.savez_compressed(out / "follow.npz", **path)
+    atomic.write_text(out / "follow.json", json.dumps(summary, indent=2) + "\n")
+    with atomic.replacing(out / "follow.npz") as tmp:
+        np.savez_compressed(tmp, **path)
     write_figures(out, path, summary)
     if progress:
         f, lo = summary["rmse_fused"], summary["rmse_loc"]

@@ -18,7 +18,7 @@ import numpy as np
 matplotlib.use("Agg")  # files only, never a window: this module is imported by headless command-line jobs
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
-from . import geometry  # noqa: E402
+from . import atomic, geometry  # noqa: E402
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
@@ -30,7 +30,7 @@ def save_png(fig, path: Path | None) -> bytes:
     plt.close(fig)
     data = buf.getvalue()
     if path is not None:
-        Path(path).write_bytes(data)
+        atomic.write_bytes(path, data)
     return data
 
 
@@ -255,7 +255,8 @@ def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path)
+    with atomic.replacing(path) as tmp:  # the loss curve is redrawn while training: a kill must not leave half
+        fig.savefig(tmp)
     plt.close(fig)
 
 
@@ -337,5 +338,5 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
                  provenance_html(result.get("loc", {}), "Localization network"))]
     page = html_page("DeepMEL evaluation", sections)
     path = out / "report.html"
-    path.write_text(page)
+    atomic.write_text(path, page)
     return path

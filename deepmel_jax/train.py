@@ -38,7 +38,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from tqdm import tqdm
 
-from . import inference, metrics, report, sampling, workdirs, xla
+from . import atomic, inference, metrics, report, sampling, workdirs, xla
 from .checkpoints import Checkpoints
 from .config import Config, load_config
 from .errors import ConfigError, DeepMELError
@@ -564,7 +564,7 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     state = initial_state(cfg, model, init_from)
     workdir.mkdir(parents=True, exist_ok=True)
     if primary:
-        workdirs.write_atomic(cfg_path, cfg.to_json())
+        atomic.write_text(cfg_path, cfg.to_json())
     ckpt = Checkpoints(workdir)
     es = EarlyStopping()
     try:
@@ -723,7 +723,7 @@ def write_summary(run: Run, summary: dict) -> None:
     """summary.json and loss_curve.png (process 0 only); a plotting failure never loses a finished run."""
     if not run.primary:
         return
-    workdirs.write_atomic(run.workdir / workdirs.SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
+    atomic.write_text(run.workdir / workdirs.SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     try:
         report.plot_loss_curve(run.log.read(), run.workdir / "loss_curve.png", f"{run.cfg.name} {run.cfg.train.task}")
     except Exception as e:  # noqa: BLE001

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import geometry
+from . import atomic, geometry
 from .errors import TrajectoryError
 
 TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
@@ -82,7 +82,7 @@ def parse_seconds(text: str) -> int:
 def _write_lines(path: Path | str, lines: list[str]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    atomic.write_text(path, "\n".join(lines) + "\n")
     return path
 
 

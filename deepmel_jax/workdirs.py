@@ -7,12 +7,11 @@ workdir recorded about itself. No model code, no JAX.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
-from . import sampling, synth
+from . import atomic, sampling, synth
 from .config import Config, config_from_dict
 from .errors import ConfigError, read_json
 from .posegraph import PoseGraph
@@ -20,13 +19,6 @@ from .posegraph import PoseGraph
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
 METRICS_FILE = "metrics.jsonl"
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write a file whole or not at all (a sibling temporary renamed over it): a kill mid-write leaves the old one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def default_workdir(cfg: Config) -> Path:
@@ -157,7 +149,7 @@ class MetricsLog:
         self.path, self.primary = path, primary
         if primary and path.exists():
             kept = [line for line, rec in self._records() if rec.get("step", 0) <= resume_step]
-            write_atomic(path, "".join(f"{k}\n" for k in kept))  # a kill here must not empty the log
+            atomic.write_text(path, "".join(f"{k}\n" for k in kept))  # a kill here must not empty the log
 
     def _records(self):
         if self.path.exists():

@@ -15,6 +15,7 @@ import pkgutil
 import subprocess
 import sys
 
+from . import atomic
 from .config import cache_root
 
 # oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions. Measured with
@@ -89,9 +90,7 @@ def accepted_flags(flags: str) -> str:
     known[key] = accepted
     try:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(f".{cache.name}.{os.getpid()}")
-        tmp.write_text(json.dumps(known, indent=1, sort_keys=True) + "\n")
-        os.replace(tmp, cache)
+        atomic.write_text(cache, json.dumps(known, indent=1, sort_keys=True) + "\n")
     except OSError:
         pass  # a read-only cache only costs the probe again next time
     return accepted

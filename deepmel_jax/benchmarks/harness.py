@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from .. import atomic
 from ..xla import FAST_CPU_FLAGS
 
 # name: (config in configs/, the image size and widths come from it)
@@ -115,7 +116,7 @@ def write_records(path: str | Path, task: str, records: list[dict]) -> None:
             old = [r for r in json.loads(path.read_text()) if r.get("task") != task]
         except ValueError:
             old = []
-    path.write_text(json.dumps(old + records, indent=1) + "\n")
+    atomic.write_text(path, json.dumps(old + records, indent=1) + "\n")
 
 
 def banner(task: str) -> str:
