@@ -34,8 +34,8 @@ def headline(ev: dict, fo: dict) -> list[str]:
                      f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°")
     f, lo = fo["rmse_fused"], fo["rmse_loc"]
     lines.append(f"path following, {fo['repeat_name']} on {fo['teach_name']} ({fo['n']} keyframes): fused y "
-                 f"{f['y_m']:.3f} m / θ {f['theta_deg']:.2f}° vs localization alone y {lo['y_m']:.3f} m / "
-                 f"θ {lo['theta_deg']:.2f}°")
+                 f"{follow.fmt(f['y_m'], '.3f')} m / θ {follow.fmt(f['theta_deg'], '.2f')}° vs localization alone "
+                 f"y {follow.fmt(lo['y_m'], '.3f')} m / θ {follow.fmt(lo['theta_deg'], '.2f')}°")
     return lines
 
 

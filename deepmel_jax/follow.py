@@ -455,14 +455,20 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     write_figures(out, path, summary)
     if progress:
         f, lo = summary["rmse_fused"], summary["rmse_loc"]
-        print(f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {f['y_m']:.4f} m vs loc "
-              f"{lo['y_m']:.4f} m; θ fused {f['theta_deg']:.3f}° vs loc {lo['theta_deg']:.3f}°; "
+        print(f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {fmt(f['y_m'], '.4f')} m vs "
+              f"loc {fmt(lo['y_m'], '.4f')} m; θ fused {fmt(f['theta_deg'], '.3f')}° vs loc "
+              f"{fmt(lo['theta_deg'], '.3f')}°; "
               f"{summary['localization_failures']} without a localization; wrote {out / 'follow.json'}", flush=True)
         sc = summary["status_counts"]
         print(f"[follow] status: {sc['tracking']} tracking, {sc['uncertain']} uncertain, {sc['lost']} lost; "
               f"{summary['relocalizations']} relocalization(s) (eval.follow_recovery={cfg.eval.follow_recovery})",
               flush=True)
     return {**summary, "out": str(out)}
+
+
+def fmt(v: float | None, spec: str) -> str:
+    """A figure of follow.json formatted by `spec`; "-" where it is null (no keyframe had a localization)."""
+    return "-" if v is None else format(v, spec)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -60,8 +60,10 @@ def skill(rmse: np.ndarray, mean_rmse: np.ndarray) -> np.ndarray:
 
 
 def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
-    """{x_m, y_m, theta_deg} RMSE of estimates [N,3] against targets [N,3] (theta difference wrapped)."""
-    return rmse_dict(np.sqrt(squared_errors(est, target).mean(axis=0)))
+    """{x_m, y_m, theta_deg} RMSE of estimates [N,3] against targets [N,3] (theta difference wrapped); None per DOF
+    when N is 0 (e.g. a path whose keyframes all went without a localization)."""
+    sq = squared_errors(est, target).reshape(-1, 3)
+    return rmse_dict(rmse_from_sums(sq.sum(axis=0), np.float64(len(sq))))
 
 
 def mean_predictor_sums(label_mean: np.ndarray, target: np.ndarray, cell_ids: np.ndarray | None = None,

@@ -218,7 +218,7 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
 
     # the whole command with a random VO network: it drifts, so the baseline often has nothing to match
     fo = follow.follow(vo, None, teach_run=0, repeat_run=3, data_root=tiny_synth, out=tmp_path / "follow",
-                       progress=False, localizer="baseline")
+                       progress=True, localizer="baseline")  # prints null figures too
     path = np.load(tmp_path / "follow" / "follow.npz")
     failed = ~np.isfinite(path["localized"]).all(axis=1)
     assert fo["localizer"] == "baseline (sift)" and fo["localization_failures"] == int(failed.sum())

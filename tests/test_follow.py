@@ -213,3 +213,16 @@ def test_relocalize_rule():
     lone[4] = lone_before[4] = loc[4]
     assert fo.relocalize(T_0, cands, lone, lone_before, prior, **args) is None
     assert fo.relocalize(T_0, cands, lone, lone_before, prior, **{**args, "min_support": 0}) == (4, 0)
+
+
+def test_summary_lines_survive_a_path_without_any_localization():
+    """follow.json holds null RMSEs when no keyframe was localized; the printed lines say "-" instead of failing."""
+    from deepmel_jax import demo
+
+    none = {"x_m": None, "y_m": None, "theta_deg": None}
+    summary = {"repeat_name": "Night", "teach_name": "Morning", "n": 12, "rmse_fused": {"x_m": 1.0, "y_m": 0.25,
+               "theta_deg": 3.5}, "rmse_loc": none}
+    line = demo.headline({}, summary)[-1]
+    assert line == ("path following, Night on Morning (12 keyframes): fused y 0.250 m / θ 3.50° vs localization "
+                    "alone y - m / θ -°")
+    assert fo.fmt(None, ".4f") == "-" and fo.fmt(0.5, ".2f") == "0.50"
