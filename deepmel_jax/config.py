@@ -109,6 +109,11 @@ class EvalConfig:
     batch_size: int = 64
     follow_window: int = 5  # candidate teach keyframes either side of the propagated one
     follow_weight_loc: float = 0.7  # weight of the localized estimate in the fusion (paper: 0.7)
+    # "fixed" (the paper): every DOF fused at follow_weight_loc. "kalman": one weight per DOF, the steady-state
+    # Kalman gain of a filter whose process noise is the VO network's validation RMSE per step (the lateral one
+    # plus the step length times the fused heading error) and whose measurement noise is the localization
+    # network's validation RMSE (follow.steady_state_gains; both from the workdirs' summary.json).
+    follow_fusion: str = "fixed"
     # test-time symmetry (validation, evaluate, follow): average the prediction for (a, b) with the SE(2) inverse
     # of the prediction for (b, a); costs a second forward pass. Off = the paper.
     symmetric: bool = False

@@ -31,15 +31,59 @@ INITIAL_ESTIMATE = ("ground truth: the graph's relative pose from the first live
                     "localized to the same teach vertex (the paper starts from a known first localization)")
 
 
-def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc: float) -> np.ndarray:
-    """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos)."""
+def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarray:
+    """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos).
+    weight_loc: the localization's weight, one for all DOF (the paper's 0.7) or one per DOF (x, y, theta)."""
     p = np.asarray(propagated, np.float64)
     q = np.asarray(localized, np.float64)
-    w = float(weight_loc)
-    xy = (1.0 - w) * p[..., :2] + w * q[..., :2]
-    s = (1.0 - w) * np.sin(p[..., 2]) + w * np.sin(q[..., 2])
-    c = (1.0 - w) * np.cos(p[..., 2]) + w * np.cos(q[..., 2])
+    w = np.broadcast_to(np.asarray(weight_loc, np.float64), (3,))
+    xy = (1.0 - w[:2]) * p[..., :2] + w[:2] * q[..., :2]
+    s = (1.0 - w[2]) * np.sin(p[..., 2]) + w[2] * np.sin(q[..., 2])
+    c = (1.0 - w[2]) * np.cos(p[..., 2]) + w[2] * np.cos(q[..., 2])
     return np.concatenate([xy, np.arctan2(s, c)[..., None]], axis=-1)
+
+
+def steady_state_gains(vo_rmse: np.ndarray, loc_rmse: np.ndarray, step_m: float) -> np.ndarray:
+    """Per-DOF weights of the localization (x, y, theta) for eval.follow_fusion = "kalman".
+
+    Each DOF as a scalar random walk observed every keyframe: process noise Q = the VO network's per-step error
+    variance, measurement noise R = the localization network's; the steady-state prior variance solves
+    P = P R / (P + R) + Q, i.e. P = (Q + sqrt(Q^2 + 4 Q R)) / 2, and the gain is K = Q / P. The heading error left
+    after fusing, P_theta (1 - K_theta), turns a step of length step_m into a lateral error, so y's Q adds
+    step_m^2 times it. vo_rmse, loc_rmse: (x_m, y_m, theta_rad) RMSE, e.g. from validation.
+    """
+    q = np.asarray(vo_rmse, np.float64) ** 2
+    r = np.asarray(loc_rmse, np.float64) ** 2
+    if q.shape != (3,) or r.shape != (3,) or not (np.all(q > 0) and np.all(r > 0) and np.isfinite(q + r).all()):
+        raise ConfigError(f"kalman fusion needs positive, finite VO and localization RMSEs per DOF; got {vo_rmse} "
+                          f"and {loc_rmse}")
+
+    def prior(q, r):
+        return (q + np.sqrt(q * q + 4.0 * q * r)) / 2.0
+
+    p = prior(q, r)
+    q = q.copy()
+    q[1] += float(step_m) ** 2 * (p[2] - q[2])  # the posterior heading variance P (1 - K) = P - Q
+    return q / prior(q, r)
+
+
+def fusion_weights(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndarray):
+    """The localization's fusion weight: eval.follow_weight_loc ("fixed"), or steady_state_gains [3] from both
+    workdirs' validation RMSE and the live run's median VO step ("kalman")."""
+    if cfg_eval.follow_fusion == "fixed":
+        return float(cfg_eval.follow_weight_loc)
+    if loc_workdir is None:
+        raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
+                          "classical localizer has none (use eval.follow_fusion = \"fixed\")")
+    rmse = []
+    for w in (vo_workdir, loc_workdir):
+        v = workdirs.read_summary(w).get("val_rmse")
+        if not v:
+            raise ConfigError(f"{Path(w) / workdirs.SUMMARY_FILE}: no val_rmse (training has not finished); "
+                              f"eval.follow_fusion = \"kalman\" takes its noise from it")
+        rmse.append([v["x_m"], v["y_m"], np.radians(v["theta_deg"])])
+    step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
+    return steady_state_gains(rmse[0], rmse[1], step)
 
 
 def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -265,6 +309,15 @@ def status_summary(path: dict) -> dict:
     }
 
 
+def weights_record(weight_loc) -> dict:
+    """follow.json's weights: one number each (fixed fusion), or {x, y, theta} each (kalman)."""
+    w = np.asarray(weight_loc, np.float64)
+    if w.ndim == 0:
+        return {"weight_loc": float(w), "weight_propagated": round(1.0 - float(w), 12)}
+    return {"weight_loc": dict(zip(("x", "y", "theta"), w.tolist())),
+            "weight_propagated": dict(zip(("x", "y", "theta"), (1.0 - w).round(12).tolist()))}
+
+
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
               num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
@@ -277,7 +330,7 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_name": names[teach_run], "repeat_name": names[repeat_run],
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
-        "window": int(window), "weight_loc": float(weight_loc), "weight_propagated": round(1.0 - float(weight_loc), 12),
+        "window": int(window), **weights_record(weight_loc),
         "rmse_loc": metrics.error_rmse(path["localized"][has_loc], path["target"][has_loc]),
         "localization_failures": int((~has_loc).sum()),
         "rmse_fused": metrics.error_rmse(path["fused"], path["target"]),
@@ -412,6 +465,8 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
+    if cfg.eval.follow_fusion not in ("fixed", "kalman"):
+        raise ConfigError(f"eval.follow_fusion: expected \"fixed\" or \"kalman\", got {cfg.eval.follow_fusion!r}")
     check_gates(cfg.eval)
     calib = baseline.load_calibration(graph.root, calibration) if loc_cfg is None else None
     vo_model, vo_params, _ = inference.load(vo_workdir)
@@ -427,6 +482,7 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
+    weight_loc = fusion_weights(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps)
 
     with contextlib.ExitStack() as stack:
         if loc is not None:

@@ -367,6 +367,26 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     with pytest.raises(ConfigError, match="eval"):
         fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "x", progress=False,
                   overrides=["train.max_steps=3"])
+    # kalman fusion takes its noise from the workdirs' validation RMSE: none yet, so a clear error ...
+    with pytest.raises(ConfigError, match="summary.json: no val_rmse"):
+        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k0", progress=False,
+                  overrides=['eval.follow_fusion="kalman"'])
+    # ... and with it, one weight per DOF from follow.steady_state_gains, used for every fused keyframe
+    rmse = {"vo": {"x_m": 0.03, "y_m": 0.003, "theta_deg": 1.0}, "loc": {"x_m": 0.04, "y_m": 0.06, "theta_deg": 1.7}}
+    copies = {}
+    for name, w in (("vo", vo), ("loc", loc)):
+        copies[name] = shutil.copytree(w, tmp_path / f"wd_{name}")
+        summary = json.loads((w / "summary.json").read_text()) if (w / "summary.json").exists() else {}
+        (copies[name] / "summary.json").write_text(json.dumps({**summary, "val_rmse": rmse[name]}))
+    kal = fo.follow(copies["vo"], copies["loc"], teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k",
+                    progress=False, overrides=['eval.follow_fusion="kalman"'])
+    kp = np.load(tmp_path / "k" / "follow.npz")
+    w = np.array([kal["weight_loc"][k] for k in ("x", "y", "theta")])
+    assert np.all((w > 0) & (w < 1)) and w[1] < w[0]  # VO's lateral error is 10x smaller than its forward one
+    np.testing.assert_allclose(kp["fused"], fo.fuse(kp["propagated"], kp["localized"], w), atol=1e-12)
+    with pytest.raises(ConfigError, match="follow_fusion"):
+        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k1", progress=False,
+                  overrides=['eval.follow_fusion="best"'])
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
     from deepmel_jax import trajectories
 

@@ -10,6 +10,7 @@ from conftest import make_loop_world, write_world
 from deepmel_jax import follow as fo
 from deepmel_jax import geometry
 from deepmel_jax.config import EvalConfig
+from deepmel_jax.errors import ConfigError
 from deepmel_jax.posegraph import PoseGraph
 
 
@@ -226,3 +227,38 @@ def test_summary_lines_survive_a_path_without_any_localization():
     assert line == ("path following, Night on Morning (12 keyframes): fused y 0.250 m / θ 3.50° vs localization "
                     "alone y - m / θ -°")
     assert fo.fmt(None, ".4f") == "-" and fo.fmt(0.5, ".2f") == "0.50"
+
+
+def test_steady_state_gains_solve_the_riccati_fixed_point_and_minimise_a_simulated_error():
+    vo = np.array([0.026, 0.0028, np.radians(1.0)])
+    loc = np.array([0.035, 0.057, np.radians(1.7)])
+    k = fo.steady_state_gains(vo, loc, step_m=0.0)
+    q, r = vo**2, loc**2
+    prior = q / k  # K = Q / P-
+    np.testing.assert_allclose(prior, prior * r / (prior + r) + q, rtol=1e-12)  # P- = P+ + Q, P+ = P- R / (P- + R)
+    assert np.all((0 < k) & (k < 1)) and k[1] < 0.1  # VO's lateral error is 20x smaller than localization's
+    # the heading error left after fusing moves the lateral one along each step: more weight on localizing y
+    coupled = fo.steady_state_gains(vo, loc, step_m=0.27)
+    assert coupled[1] > k[1] and coupled[0] == k[0] and coupled[2] == k[2]
+    # the error of a constant-gain filter: VO adds white noise of variance Q each step, then the estimate is
+    # averaged with a localization of white noise R. K gives the smallest error, and its variance is (1 - K) P-.
+    rng = np.random.default_rng(0)
+    n, qs, rs = 100_000, 0.01, 0.05
+    e, v = rng.normal(0, qs, n), rng.normal(0, rs, n)
+    kk = fo.steady_state_gains(np.full(3, qs), np.full(3, rs), 0.0)[0]
+
+    def filtered_mse(gain):
+        err, sq = 0.0, 0.0
+        for i in range(n):
+            err = (1 - gain) * (err + e[i]) + gain * v[i]
+            sq += err * err if i >= 1000 else 0.0
+        return sq / (n - 1000)
+
+    mse = {g: filtered_mse(g) for g in (kk, 0.5 * kk, 2 * kk, 0.7)}
+    assert min(mse, key=mse.get) == kk
+    assert mse[kk] == pytest.approx((1 - kk) * qs**2 / kk, rel=0.05)
+
+
+def test_steady_state_gains_reject_a_missing_rmse():
+    with pytest.raises(ConfigError, match="kalman"):
+        fo.steady_state_gains([0.01, 0.0, 0.02], [0.03, 0.05, 0.03], 0.2)
