@@ -81,6 +81,9 @@ class ModelConfig:
     # "early" (paper: 12 channels into conv1), "correlation" (siamese conv1-2 + their correlation) or "hybrid" (both)
     fusion: str = "early"
     corr_max_disp: int = 3  # fusion="correlation": displacements up to this many conv2 cells each way
+    # a second head predicting each DOF's log-variance, trained by Gaussian NLL on the detached features and
+    # errors, so the pose head trains exactly as without it; eval.follow_fusion = "variance" fuses by it
+    variance_head: bool = False
 
 
 @dataclass

@@ -72,6 +72,8 @@ def fusion_weights(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.n
     workdirs' validation RMSE and the live run's median VO step ("kalman")."""
     if cfg_eval.follow_fusion == "fixed":
         return float(cfg_eval.follow_weight_loc)
+    if cfg_eval.follow_fusion == "variance":
+        return "variance"
     if loc_workdir is None:
         raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
                           "classical localizer has none (use eval.follow_fusion = \"fixed\")")
@@ -186,7 +188,8 @@ def pose_or_nan(z) -> np.ndarray:
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                 localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float,
                 gates: EvalConfig | None = None,
-                localize_many: Callable[[int, np.ndarray], np.ndarray] | None = None) -> dict:
+                localize_many: Callable[[int, np.ndarray], np.ndarray] | None = None,
+                noise: tuple[np.ndarray, Callable[[int, int], np.ndarray]] | None = None) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
@@ -197,6 +200,10 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     `window` of c through the teach chain, pick the c' with the smallest propagated translation, localize against
     it, and fuse (weight_loc on the localization).
 
+    noise = (q [n-1, 3], r(k, c) -> [3]): fuse by variance instead of weight_loc (eval.follow_fusion = "variance"):
+    a Kalman filter per DOF whose prior variance grows by q (the VO step's error variance, x m^2, y m^2, theta
+    rad^2; y also by the step length^2 times the heading variance) and whose measurement variance is r, the
+    localization's; the gains are recorded ("gain"). The initial estimate is exact (variance 0).
     gates (an EvalConfig; default: its defaults) sets the detection: each keyframe is tracking, uncertain or lost
     ("status", see EvalConfig.follow_gate_m). With gates.follow_recovery, a bad localization is not fused, and at a
     lost keyframe `relocalize` searches the teach run; when it finds a winner, the estimate restarts from that
@@ -238,6 +245,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                                                  "consistency_deg", "teach_distance_m")}
     relocalized = np.zeros(n - 1, bool)
     support = np.full(n - 1, -1, np.int64)
+    var = np.zeros(3)  # the fused estimate's error variance per DOF (noise given)
+    gains = np.full((n - 1, 3), np.nan)
     for k in range(1, n):
         step_back = geometry.se2_invert(vo_steps[k - 1])
         p = geometry.se2_compose(est, step_back)  # T_{c, k}
@@ -256,8 +265,17 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                     and max(inn_deg, con_deg) <= g.follow_gate_deg and far <= g.follow_max_teach_distance_m)
         bad_run = 0 if good else bad_run + 1
         st = TRACKING if good else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
+        fused = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
+        w = weight_loc
+        if noise is not None:
+            step_m = float(np.hypot(vo_steps[k - 1, 0], vo_steps[k - 1, 1]))
+            var = var + np.asarray(noise[0][k - 1], np.float64) + np.array([0.0, step_m**2 * var[2], 0.0])
+            if fused:
+                r = np.asarray(noise[1](k, c), np.float64)
+                w = gains[k - 1] = var / (var + r)
+                var = (1.0 - w) * var
         # without an estimate the step keeps the propagated pose (VO alone), recovery or not
-        est = fuse(p, loc, weight_loc) if (good or not g.follow_recovery) and np.isfinite(loc).all() else p
+        est = fuse(p, loc, w) if fused else p
         if good:
             carried = loc
         searched, last_search = last_search, {}
@@ -281,6 +299,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                 est = carried = loc
                 bad_run = 0
                 relocalized[k - 1] = True
+                if noise is not None:
+                    var = np.asarray(noise[1](k, c), np.float64)
         out["propagated"][k - 1], out["localized"][k - 1], out["fused"][k - 1] = p, loc, est
         chosen[k - 1], status[k - 1] = c, st
         for key, v in zip(signals, (inn_m, inn_deg, con_m, con_deg, float(dist[o]))):
@@ -288,7 +308,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     target = gt_rel(np.arange(1, n), chosen)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
             "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]], **out, "target": target,
-            "status": status, "relocalized": relocalized, "relocalize_support": support, **signals}
+            "status": status, "relocalized": relocalized, "relocalize_support": support, **signals,
+            **({"gain": gains} if noise is not None else {})}
 
 
 def status_summary(path: dict) -> dict:
@@ -310,7 +331,10 @@ def status_summary(path: dict) -> dict:
 
 
 def weights_record(weight_loc) -> dict:
-    """follow.json's weights: one number each (fixed fusion), or {x, y, theta} each (kalman)."""
+    """follow.json's weights: one number each (fixed fusion), {x, y, theta} each (kalman), or "variance" (a gain
+    per keyframe: follow.npz "gain")."""
+    if isinstance(weight_loc, str):
+        return {"weight_loc": weight_loc, "weight_propagated": weight_loc}
     w = np.asarray(weight_loc, np.float64)
     if w.ndim == 0:
         return {"weight_loc": float(w), "weight_propagated": round(1.0 - float(w), 12)}
@@ -431,6 +455,37 @@ def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repe
     return localize, localize_many
 
 
+def network_variance(graph, model, params, pipe: Pipeline, teach_run: int,
+                     repeat_run: int) -> Callable[[int, int], np.ndarray]:
+    """r(k, c) -> [3]: the localization network's predicted error variance for live index k against teach index
+    c (its variance head, one order)."""
+    live, teach = graph.poses(repeat_run), graph.poses(teach_run)
+    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+
+    def r(k: int, c: int) -> np.ndarray:
+        one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
+        images = load_batch(pipe.cache, one, np.zeros(1, np.int64))["images"]
+        return inference.predict_variance(model, params, images)[0]
+
+    return r
+
+
+def vo_step_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir) -> np.ndarray:
+    """[n-1, 3] error variance of each VO step: the VO network's variance head, or (without one) its validation
+    RMSE squared (summary.json) for every step."""
+    if model.variance_head:
+        out = np.empty((len(vo_table), 3), np.float32)
+        for batch in pipe.eval_batches(vo_table):
+            keep = np.asarray(batch["mask"], bool)
+            out[batch["index"][keep]] = inference.predict_variance(model, params, batch["images"])[keep]
+        return out
+    v = workdirs.read_summary(vo_workdir).get("val_rmse")
+    if not v:
+        raise ConfigError(f"{Path(vo_workdir) / workdirs.SUMMARY_FILE}: no val_rmse, and the VO network has no "
+                          f"variance head; eval.follow_fusion = \"variance\" needs one of them")
+    return np.tile(np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])]) ** 2, (len(vo_table), 1))
+
+
 def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
            progress: bool = True, localizer: str = "network", features: str = "sift", calibration=None,
            overrides: Sequence[str] = ()) -> dict:
@@ -465,8 +520,9 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     if window < 0 or not 0.0 <= weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {window} and {weight_loc}")
-    if cfg.eval.follow_fusion not in ("fixed", "kalman"):
-        raise ConfigError(f"eval.follow_fusion: expected \"fixed\" or \"kalman\", got {cfg.eval.follow_fusion!r}")
+    if cfg.eval.follow_fusion not in ("fixed", "kalman", "variance"):
+        raise ConfigError(f"eval.follow_fusion: expected \"fixed\", \"kalman\" or \"variance\", got "
+                          f"{cfg.eval.follow_fusion!r}")
     check_gates(cfg.eval)
     calib = baseline.load_calibration(graph.root, calibration) if loc_cfg is None else None
     vo_model, vo_params, _ = inference.load(vo_workdir)
@@ -483,18 +539,28 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
     weight_loc = fusion_weights(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps)
+    noise = None
+    if isinstance(weight_loc, str):
+        if loc is None or not loc[0].variance_head:
+            where = loc_workdir if loc is not None else "the classical localizer has none"
+            raise ConfigError(f"eval.follow_fusion = \"variance\" needs a localization network trained with "
+                              f"model.variance_head = true ({where})")
+        with Pipeline(graph, vo_cfg) as pipe:
+            q = vo_step_variance(vo_model, vo_params, pipe, vo_table, vo_workdir)
 
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
             localize, localize_many = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
                                                         loc_cfg.eval.symmetric)
+            if isinstance(weight_loc, str):
+                noise = (q, network_variance(graph, loc[0], loc[1], pipe, teach_run, repeat_run))
         else:
             localize = baseline.make_localizer(graph, calib, teach_run, repeat_run,
                                                baseline.BaselineParams(features=features))
             localize_many = None
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc, cfg.eval,
-                           localize_many)
+                           localize_many, noise)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
     summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(graph.poses(teach_run)),

@@ -111,6 +111,26 @@ def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: boo
     return chunks.run_in_chunks(lambda x: fn(model, params, x), images, max(1, min(batch_size, len(images))))
 
 
+def _apply_variance(model: DeepMEL, params, images):
+    return jnp.exp(model.apply(params, images, train=False, with_variance=True)[1])
+
+
+_jit_variance = jax.jit(_apply_variance, static_argnums=0)
+
+
+def predict_variance(model: DeepMEL, params, images, batch_size: int = 64) -> np.ndarray:
+    """np.float32 [B, 3]: the variance head's error variance per DOF (x m^2, y m^2, theta rad^2) for uint8 images
+    [B, H, W, 12], one order (a, b); a ValueError for a network trained without model.variance_head."""
+    if not getattr(model, "variance_head", False):
+        raise ValueError("predict_variance: this network has no variance head (train it with "
+                         "--set model.variance_head=true)")
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 12:
+        raise ValueError(f"predict_variance: expected images [B, H, W, 12], got shape {images.shape}")
+    return chunks.run_in_chunks(lambda x: _jit_variance(model, params, x), images,
+                                max(1, min(batch_size, len(images))))
+
+
 # ----------------------------------------------------------------------------------------------- table evaluator
 
 

@@ -36,6 +36,15 @@ def pose_loss(pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEF
     return jnp.sum(per_sample * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
+def gaussian_nll(log_var: jax.Array, sq_err: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Mean over the (masked) batch of 0.5 sum_d (e_d^2 exp(-s_d) + s_d): the negative log-likelihood (constant
+    dropped) of errors e under N(0, exp(s)). log_var s, sq_err e^2: [B, 3]; pass e^2 with its gradient stopped to
+    train only the variance (its minimum is s = log e^2)."""
+    per_sample = 0.5 * jnp.sum(sq_err * jnp.exp(-log_var) + log_var, axis=-1)
+    m = _mask_or_ones(mask, per_sample.shape[0])
+    return jnp.sum(per_sample * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
 def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
     """[B, 3] per-DOF squared errors; the theta difference is wrapped to [-pi, pi) first."""
     d = jnp.asarray(pred, jnp.float32) - jnp.asarray(target, jnp.float32)

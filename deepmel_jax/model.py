@@ -218,9 +218,14 @@ class DeepMEL(nn.Module):
     # (pair_conv1-2) beside the early-fusion ones (conv1-2), all four maps into conv3. Same widths, SPP and head.
     fusion: str = "early"
     corr_max_disp: int = 3
+    # "log_var": Dense(3) on the last hidden features with their gradient stopped, the log-variance of each DOF's
+    # error (x m^2, y m^2, theta rad^2). The pose head, and every other parameter, trains as without it (its
+    # gradient reaches only log_var's own kernel and bias), and __call__ still returns the pose alone unless
+    # with_variance: (pose [B, 3], log_var [B, 3]).
+    variance_head: bool = False
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, x: jax.Array, train: bool = False, with_variance: bool = False):
         if len(self.conv_features) != 5:
             raise ValueError(f"DeepMEL: conv_features needs 5 widths (AlexNet), got {list(self.conv_features)}")
         dt = jnp.dtype(self.dtype)
@@ -267,7 +272,14 @@ class DeepMEL(nn.Module):
             x = nn.relu(nn.Dense(width, dtype=dt, dot_general=dot, name=f"fc{i + 1}")(x))
             x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
         # The pose head runs in float32 whatever the compute dtype: 3 outputs, and the loss needs the precision.
-        return nn.Dense(3, name="pose")(x.astype(jnp.float32))
+        x = x.astype(jnp.float32)
+        pose = nn.Dense(3, name="pose")(x)
+        if not self.variance_head:
+            if with_variance:
+                raise ValueError("DeepMEL: with_variance needs variance_head=True (model.variance_head)")
+            return pose
+        log_var = nn.Dense(3, name="log_var")(jax.lax.stop_gradient(x))
+        return (pose, log_var) if with_variance else pose
 
 
 def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
@@ -289,7 +301,8 @@ def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
     return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
                    spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
                    use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype, fast_dense_grad=model_cfg.fast_dense_grad,
-                   fusion=model_cfg.fusion, corr_max_disp=model_cfg.corr_max_disp)
+                   fusion=model_cfg.fusion, corr_max_disp=model_cfg.corr_max_disp,
+                   variance_head=model_cfg.variance_head)
 
 
 def num_spp_features(model: DeepMEL) -> int:

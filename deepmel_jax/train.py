@@ -42,7 +42,7 @@ from . import atomic, inference, metrics, report, sampling, workdirs, xla
 from .checkpoints import Checkpoints
 from .config import Config, load_config
 from .errors import ConfigError, DeepMELError
-from .loss import pose_loss
+from .loss import gaussian_nll, pose_loss, squared_errors
 from .model import DeepMEL, count_params, init_params, model_from_config
 from .pipeline import Pipeline, eval_indices, eval_subset, train_indices
 from .posegraph import PoseGraph, dataset_fingerprint
@@ -136,24 +136,36 @@ def task_loss_weights(cfg: Config) -> list[float]:
     return list(t.vo_loss_weights) if t.task == "vo" and t.vo_loss_weights else list(t.loss_weights)
 
 
-def make_train_step(loss_weights):
-    """The update `(state, batch) -> (state, metrics)`; dropout key = fold_in(run key, step), so a step is repeatable."""
+def make_train_step(loss_weights, variance_head: bool = False):
+    """The update `(state, batch) -> (state, metrics)`; dropout key = fold_in(run key, step), so a step is repeatable.
+
+    variance_head (model.variance_head): the loss adds the log-variance head's Gaussian NLL of the detached squared
+    errors, logged as "nll"; "loss" stays the pose loss.
+    """
     weights = tuple(float(w) for w in loss_weights)
 
     def train_step(state: TrainState, batch):
         dropout_key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
         def loss_fn(params):
-            pred = state.apply_fn(params, batch["images"], train=True, rngs={"dropout": dropout_key})
-            return pose_loss(pred, batch["labels"], weights, batch["mask"])
+            out = state.apply_fn(params, batch["images"], train=True, with_variance=variance_head,
+                                 rngs={"dropout": dropout_key})
+            pred, log_var = out if variance_head else (out, None)
+            pose = pose_loss(pred, batch["labels"], weights, batch["mask"])
+            if not variance_head:
+                return pose, {}
+            nll = gaussian_nll(log_var, jax.lax.stop_gradient(squared_errors(pred, batch["labels"])), batch["mask"])
+            return pose + nll, {"nll": nll, "pose": pose}
 
-        loss, grads = jax.value_and_grad(loss_fn)(state.params)
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        loss = aux.get("pose", loss)
         updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # grad_norm rides on the g^2 that Adam computes anyway. The parameter norm is logged at validation
         # (validate): in the step, it and the update's norm each cost another pass over all parameters (with the
         # update's norm: 1.61 -> 1.45 s per step at 512x384, batch 8, on 2 CPU cores).
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads)}
+        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
+                   **({"nll": aux["nll"]} if variance_head else {})}
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
@@ -631,7 +643,7 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
     """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early; on a stop
     request (stop_signals) checkpoint the current step and raise Interrupted."""
     t = run.cfg.train
-    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg)), donate_argnums=(0,))
+    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head), donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
     pending: list[tuple[int, dict]] = []  # device metrics not yet fetched (fetching every step would stall a GPU)
     with tqdm(total=t.max_steps, initial=run.start_step, desc=f"train {t.task}", unit="step",

@@ -262,3 +262,31 @@ def test_steady_state_gains_solve_the_riccati_fixed_point_and_minimise_a_simulat
 def test_steady_state_gains_reject_a_missing_rmse():
     with pytest.raises(ConfigError, match="kalman"):
         fo.steady_state_gains([0.01, 0.0, 0.02], [0.03, 0.05, 0.03], 0.2)
+
+
+def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gains(loop_dataset):
+    """eval.follow_fusion = "variance" with constant noise: the per-keyframe gains converge to
+    steady_state_gains (the same filter's fixed point), and with noisy VO and localization it beats both."""
+    root, W, loc, n_teach = loop_dataset
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, perfect_loc = _perfect(graph, 0, 1)
+    sd_vo, sd_loc = np.array([0.01, 0.002, 0.004]), np.array([0.05, 0.05, 0.02])
+    rng = np.random.default_rng(1)
+    vo_noisy = vo + rng.normal(0.0, sd_vo, size=vo.shape)
+    loc_noise = rng.normal(0.0, sd_loc, size=(64, 3))
+
+    def noisy(k, c):
+        return perfect_loc(k, c) + loc_noise[k]
+
+    q = np.tile(sd_vo**2, (len(vo), 1))
+    path = fo.follow_path(graph, 0, 1, vo_noisy, noisy, window=2, weight_loc=0.7, noise=(q, lambda k, c: sd_loc**2))
+    gains = path["gain"]
+    step = float(np.hypot(vo_noisy[-1, 0], vo_noisy[-1, 1]))
+    np.testing.assert_allclose(gains[-1], fo.steady_state_gains(sd_vo, sd_loc, step), rtol=0.05)
+    assert np.all(np.diff(gains[:5, 1]) > 0)  # from an exact start, the prior variance grows: more weight each step
+    for k in range(len(gains)):  # each keyframe fused with its own gains
+        np.testing.assert_allclose(path["fused"][k], fo.fuse(path["propagated"][k], path["localized"][k], gains[k]),
+                                   atol=1e-12)
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, "variance")
+    assert s["weight_loc"] == "variance"
+    assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"] and s["rmse_fused"]["y_m"] < s["rmse_propagated"]["y_m"]

@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from deepmel_jax.loss import pose_loss, segment_squared_error_sums
 
@@ -52,3 +53,16 @@ def test_segment_sums_match_a_loop():
         rows = (seg == s) & mask
         np.testing.assert_allclose(np.asarray(sums)[s], (d[rows] ** 2).sum(axis=0), rtol=1e-5, atol=1e-7)
         assert float(counts[s]) == rows.sum()
+
+
+def test_gaussian_nll_is_smallest_at_the_squared_error_and_ignores_masked_rows():
+    from deepmel_jax.loss import gaussian_nll
+
+    sq = jnp.array([[0.04, 0.01, 0.0009], [0.09, 0.04, 0.0004]])
+    best = float(gaussian_nll(jnp.log(sq), sq))
+    for shift in (-0.5, 0.5):
+        assert float(gaussian_nll(jnp.log(sq) + shift, sq)) > best
+    # 0.5 sum (1 + log e^2) per row at the minimum, averaged over rows
+    assert best == pytest.approx(float(jnp.mean(0.5 * jnp.sum(1.0 + jnp.log(sq), axis=-1))), rel=1e-6)
+    masked = gaussian_nll(jnp.log(sq), sq.at[1].set(1e6), jnp.array([True, False]))
+    assert float(masked) == pytest.approx(float(0.5 * jnp.sum(1.0 + jnp.log(sq[0]))), rel=1e-6)
