@@ -116,11 +116,20 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
 
 
-def create_train_state(cfg: Config, model: DeepMEL, params=None) -> TrainState:
-    """A fresh state: parameters initialised from train.seed (or the given ones), Adam state zero, step 0."""
+def create_train_state(cfg: Config, model: DeepMEL, params=None, label_variance=None) -> TrainState:
+    """A fresh state: parameters initialised from train.seed (or the given ones), Adam state zero, step 0.
+
+    label_variance [3] (x m^2, y m^2, theta rad^2), with model.variance_head: its log starts the head's bias, so
+    the predicted variance starts at the mean predictor's error (the labels' spread) instead of 1 m^2 and 1 rad^2,
+    which it would take thousands of Adam steps to come down from. Nothing else depends on it.
+    """
     key = jax.random.key(cfg.train.seed)
     if params is None:
         params = init_params(model, jax.random.fold_in(key, 0x1417), cfg.data.image_height, cfg.data.image_width)
+        if label_variance is not None and "log_var" in params["params"]:
+            head = dict(params["params"]["log_var"])
+            head["bias"] = jnp.log(jnp.maximum(jnp.asarray(label_variance, jnp.float32), 1e-12))
+            params = {**params, "params": {**params["params"], "log_var": head}}
     tx = make_optimizer(cfg)
     return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
                       rng=jax.random.key_data(key), apply_fn=model.apply, tx=tx)
@@ -517,15 +526,16 @@ def make_mesh_for(cfg: Config) -> Mesh:
     return mesh
 
 
-def initial_state(cfg: Config, model: DeepMEL, init_from) -> TrainState:
-    """A fresh state, from train.seed or from another workdir's best parameters (same architecture only)."""
+def initial_state(cfg: Config, model: DeepMEL, init_from, label_variance=None) -> TrainState:
+    """A fresh state, from train.seed or from another workdir's best parameters (same architecture only);
+    label_variance: see create_train_state."""
     init = None
     if init_from is not None:
         _, init, src_cfg = inference.load(init_from)
         if src_cfg.model != cfg.model:
             raise ConfigError(f"--init-from {init_from}: its [model] section differs from this config's; "
                               "initialise only from a network of the same architecture")
-    return create_train_state(cfg, model, init)
+    return create_train_state(cfg, model, init, label_variance)
 
 
 def resume(state: TrainState, ckpt: Checkpoints, es: EarlyStopping) -> tuple[TrainState, list]:
@@ -573,7 +583,7 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     if len(val_table) == 0:
         raise ConfigError("validation table is empty: check data.val_runs / the dataset's val split")
     model = create_model(cfg)
-    state = initial_state(cfg, model, init_from)
+    state = initial_state(cfg, model, init_from, sampling.labels(train_table).astype(np.float64).var(axis=0))
     workdir.mkdir(parents=True, exist_ok=True)
     if primary:
         atomic.write_text(cfg_path, cfg.to_json())

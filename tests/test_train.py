@@ -127,6 +127,15 @@ def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_erro
                                rtol=1e-5)
     with pytest.raises(ValueError, match="variance head"):
         inference.predict_variance(train.create_model(cfg), state.params, batch["images"])
+    # training starts the head at the labels' spread (the mean predictor's error), every other value as before
+    spread = np.array([0.01, 0.04, 0.008])
+    started = train.create_train_state(vcfg, model, label_variance=spread).params["params"]
+    np.testing.assert_allclose(np.asarray(started["log_var"]["bias"]), np.log(spread), rtol=1e-6)
+    fresh = train.create_train_state(vcfg, model).params["params"]
+    for name in fresh:
+        for key in fresh[name]:
+            if (name, key) != ("log_var", "bias"):
+                np.testing.assert_array_equal(np.asarray(started[name][key]), np.asarray(fresh[name][key]))
 
 
 def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
