@@ -52,7 +52,9 @@ def jax_worker(spec: dict) -> dict:
     state = create_train_state(cfg, create_model(cfg))
     batch = jax.device_put(_batch(b, h, w))
     t0 = time.perf_counter()
-    step = jax.jit(make_train_step(task_loss_weights(cfg)), donate_argnums=(0,)).lower(state, batch).compile()
+    # the step training runs, the variance head included when the config has one (a 3-wide Dense: no cost to see)
+    step = jax.jit(make_train_step(task_loss_weights(cfg), cfg.model.variance_head),
+                   donate_argnums=(0,)).lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
