@@ -10,8 +10,9 @@ import numpy as np
 
 
 def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, chunk: int) -> np.ndarray:
-    """float32 [B, 3]: `forward` over `images` in chunks of exactly `chunk` rows, the last one padded with copies of
-    its first row (their outputs dropped), so one compiled shape serves every call."""
+    """float32 [B, D] (D = the forward's output width, 3 for a pose): `forward` over `images` in chunks of exactly
+    `chunk` rows, the last one padded with copies of its first row (their outputs dropped), so one compiled shape
+    serves every call. No images: [0, 3]."""
     n = images.shape[0]
     out = np.empty((n, 3), np.float32)
     for i in range(0, n, chunk):
@@ -19,5 +20,8 @@ def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarra
         k = len(part)
         if k < chunk:
             part = np.concatenate([part, np.repeat(part[:1], chunk - k, axis=0)])
-        out[i:i + k] = np.asarray(forward(part))[:k]
+        y = np.asarray(forward(part))[:k]
+        if i == 0 and y.shape[1:] != out.shape[1:]:
+            out = np.empty((n,) + y.shape[1:], np.float32)
+        out[i:i + k] = y
     return out

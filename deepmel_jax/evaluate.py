@@ -341,8 +341,8 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
     cell by cell."""
     rows = compare.side_by_side(result, base)
     png = compare.fig_success_vs_condition(base, conditions)
-    body = (compare.side_by_side_html(result, base, rows) + "<p class=\"note\">The baseline's success rate (pairs with an "
-            f"estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
+    body = (compare.side_by_side_html(result, base, rows) + "<p class=\"note\">The baseline's success rate (pairs "
+            f"with an estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
             + report.img_html(png, "success_vs_condition.png"))
     return compare.side_by_side_markdown(result, base, rows), body, png, compare.beats_line(rows)
 

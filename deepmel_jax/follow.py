@@ -69,23 +69,25 @@ def steady_state_gains(vo_rmse: np.ndarray, loc_rmse: np.ndarray, step_m: float)
 
 def fusion_weights(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndarray):
     """The localization's fusion weight: eval.follow_weight_loc ("fixed"), or steady_state_gains [3] from both
-    workdirs' validation RMSE and the live run's median VO step ("kalman")."""
+    workdirs' validation RMSE and the live run's median VO step ("kalman"). "variance" has no fixed weight: follow
+    passes follow_path its noise instead."""
     if cfg_eval.follow_fusion == "fixed":
         return float(cfg_eval.follow_weight_loc)
-    if cfg_eval.follow_fusion == "variance":
-        return "variance"
     if loc_workdir is None:
         raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
                           "classical localizer has none (use eval.follow_fusion = \"fixed\")")
-    rmse = []
-    for w in (vo_workdir, loc_workdir):
-        v = workdirs.read_summary(w).get("val_rmse")
-        if not v:
-            raise ConfigError(f"{Path(w) / workdirs.SUMMARY_FILE}: no val_rmse (training has not finished); "
-                              f"eval.follow_fusion = \"kalman\" takes its noise from it")
-        rmse.append([v["x_m"], v["y_m"], np.radians(v["theta_deg"])])
+    why = "training has not finished; eval.follow_fusion = \"kalman\" takes its noise from it"
     step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
-    return steady_state_gains(rmse[0], rmse[1], step)
+    return steady_state_gains(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step)
+
+
+def val_rmse(workdir, why: str) -> np.ndarray:
+    """A workdir's validation RMSE (x_m, y_m, theta_rad) from summary.json; a ConfigError saying `why` it is
+    needed when there is none."""
+    v = workdirs.read_summary(workdir).get("val_rmse")
+    if not v:
+        raise ConfigError(f"{Path(workdir) / workdirs.SUMMARY_FILE}: no val_rmse ({why})")
+    return np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])])
 
 
 def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -434,40 +436,37 @@ def default_pair(graph, cfg) -> tuple[int, int]:
 
 
 def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repeat_run: int,
-                      symmetric: bool = False) -> tuple[Callable, Callable]:
-    """(localize(k, c), localize_many(k, cs)) with the localization network: one fixed-shape call per step (the teach
-    keyframe chosen at that step decides the pair), and one batch for a relocalization search."""
+                      symmetric: bool = False, variance: bool = False) -> tuple[Callable, Callable, Callable | None]:
+    """(localize(k, c), localize_many(k, cs), r(k, c) or None) with the localization network: one fixed-shape call
+    per step (the teach keyframe chosen at that step decides the pair), and one batch for a relocalization search.
+    variance: r(k, c) -> [3] is the variance head's error variance of that localization; localize(k, c) computes
+    both in one forward pass and r(k, c) right after it reuses it."""
     live, teach = graph.poses(repeat_run), graph.poses(teach_run)
-    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+    last: dict[tuple[int, int], np.ndarray] = {}  # the variance of the last single localization
+
+    def images(k: int, cs) -> np.ndarray:
+        pairs = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
+        pairs["src_run"], pairs["src_pose"] = repeat_run, live[k]
+        pairs["tgt_run"], pairs["tgt_pose"] = teach_run, teach[np.asarray(cs)]
+        return load_batch(pipe.cache, pairs, np.arange(len(cs)))["images"]
 
     def localize(k: int, c: int) -> np.ndarray:
-        one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
-        batch = load_batch(pipe.cache, one, np.zeros(1, np.int64))
-        return inference.predict(model, params, batch["images"], symmetric=symmetric)[0]
+        if not variance:
+            return inference.predict(model, params, images(k, [c]), symmetric=symmetric)[0]
+        pose, var = inference.predict_with_variance(model, params, images(k, [c]), symmetric=symmetric)
+        last.clear()
+        last[(k, c)] = var[0]
+        return pose[0]
 
     def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
-        many = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
-        many["src_run"], many["src_pose"] = repeat_run, live[k]
-        many["tgt_run"], many["tgt_pose"] = teach_run, teach[cs]
-        batch = load_batch(pipe.cache, many, np.arange(len(cs)))
-        return inference.predict(model, params, batch["images"], symmetric=symmetric)
-
-    return localize, localize_many
-
-
-def network_variance(graph, model, params, pipe: Pipeline, teach_run: int,
-                     repeat_run: int) -> Callable[[int, int], np.ndarray]:
-    """r(k, c) -> [3]: the localization network's predicted error variance for live index k against teach index
-    c (its variance head, one order)."""
-    live, teach = graph.poses(repeat_run), graph.poses(teach_run)
-    one = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+        return inference.predict(model, params, images(k, cs), symmetric=symmetric)
 
     def r(k: int, c: int) -> np.ndarray:
-        one[0] = (repeat_run, live[k], teach_run, teach[c], 0.0, 0.0, 0.0)
-        images = load_batch(pipe.cache, one, np.zeros(1, np.int64))["images"]
-        return inference.predict_variance(model, params, images)[0]
+        if (k, c) not in last:
+            localize(k, c)
+        return last[(k, c)]
 
-    return r
+    return localize, localize_many, (r if variance else None)
 
 
 def vo_step_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir) -> np.ndarray:
@@ -479,11 +478,9 @@ def vo_step_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_wor
             keep = np.asarray(batch["mask"], bool)
             out[batch["index"][keep]] = inference.predict_variance(model, params, batch["images"])[keep]
         return out
-    v = workdirs.read_summary(vo_workdir).get("val_rmse")
-    if not v:
-        raise ConfigError(f"{Path(vo_workdir) / workdirs.SUMMARY_FILE}: no val_rmse, and the VO network has no "
-                          f"variance head; eval.follow_fusion = \"variance\" needs one of them")
-    return np.tile(np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])]) ** 2, (len(vo_table), 1))
+    rmse = val_rmse(vo_workdir, "and the VO network has no variance head; eval.follow_fusion = \"variance\" "
+                                "needs one of them")
+    return np.tile(rmse**2, (len(vo_table), 1))
 
 
 def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
@@ -531,30 +528,30 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
     out.mkdir(parents=True, exist_ok=True)
 
+    by_variance = cfg.eval.follow_fusion == "variance"
+    if by_variance and (loc is None or not loc[0].variance_head):
+        where = loc_workdir if loc is not None else "the classical localizer has none"
+        raise ConfigError(f"eval.follow_fusion = \"variance\" needs a localization network trained with "
+                          f"model.variance_head = true ({where})")
+
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     with Pipeline(graph, vo_cfg) as pipe:
         vo_steps = inference.predict_table(vo_model, vo_params, pipe, vo_table, vo_cfg.eval.symmetric)
+        q = vo_step_variance(vo_model, vo_params, pipe, vo_table, vo_workdir) if by_variance else None
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
-    weight_loc = fusion_weights(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps)
+    weight_loc = ("variance" if by_variance
+                  else fusion_weights(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps))
     noise = None
-    if isinstance(weight_loc, str):
-        if loc is None or not loc[0].variance_head:
-            where = loc_workdir if loc is not None else "the classical localizer has none"
-            raise ConfigError(f"eval.follow_fusion = \"variance\" needs a localization network trained with "
-                              f"model.variance_head = true ({where})")
-        with Pipeline(graph, vo_cfg) as pipe:
-            q = vo_step_variance(vo_model, vo_params, pipe, vo_table, vo_workdir)
 
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
-            localize, localize_many = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
-                                                        loc_cfg.eval.symmetric)
-            if isinstance(weight_loc, str):
-                noise = (q, network_variance(graph, loc[0], loc[1], pipe, teach_run, repeat_run))
+            localize, localize_many, r = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
+                                                           loc_cfg.eval.symmetric, by_variance)
+            noise = (q, r) if by_variance else None
         else:
             localize = baseline.make_localizer(graph, calib, teach_run, repeat_run,
                                                baseline.BaselineParams(features=features))

@@ -75,12 +75,14 @@ def average_with_swapped(pred_ab: jax.Array, pred_ba: jax.Array) -> jax.Array:
 
 
 def symmetrized(apply_fn: Callable) -> Callable:
-    """`(params, images) -> [B, 3]` averaged with the inverted prediction of the swapped pairs (one call of 2B)."""
+    """`(params, images) -> [B, 3]` averaged with the inverted prediction of the swapped pairs (one call of 2B).
+    Columns past the pose (apply_fn's [2B, 3 + k], e.g. the variance) are kept from the (a, b) order."""
 
     def apply(params, images):
         b = images.shape[0]
         both = apply_fn(params, jnp.concatenate([images, swap_pairs(images)], axis=0))
-        return average_with_swapped(both[:b], both[b:])
+        pose = average_with_swapped(both[:b, :3], both[b:, :3])
+        return pose if both.shape[-1] == 3 else jnp.concatenate([pose, both[:b, 3:]], axis=-1)
 
     return apply
 
@@ -93,9 +95,28 @@ def _apply_eval_symmetric(model: DeepMEL, params, images):
     return symmetrized(lambda p, x: _apply_eval(model, p, x))(params, images)
 
 
+def _apply_with_variance(model: DeepMEL, params, images):
+    pose, log_var = model.apply(params, images, train=False, with_variance=True)
+    return jnp.concatenate([pose, jnp.exp(log_var)], axis=-1)
+
+
+def _apply_with_variance_symmetric(model: DeepMEL, params, images):
+    return symmetrized(lambda p, x: _apply_with_variance(model, p, x))(params, images)
+
+
 # jax's own compilation cache keys these on the (hashable) module and the input shape: no cache of ours
 _jit_apply = jax.jit(_apply_eval, static_argnums=0)
 _jit_apply_symmetric = jax.jit(_apply_eval_symmetric, static_argnums=0)
+_jit_with_variance = jax.jit(_apply_with_variance, static_argnums=0)
+_jit_with_variance_symmetric = jax.jit(_apply_with_variance_symmetric, static_argnums=0)
+
+
+def _run(fn, model: DeepMEL, params, images, batch_size: int, who: str) -> np.ndarray:
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 12:
+        raise ValueError(f"{who}: expected images [B, H, W, 12], got shape {images.shape}")
+    # a small call is not padded up to batch_size: its own (smaller) shape compiles once
+    return chunks.run_in_chunks(lambda x: fn(model, params, x), images, max(1, min(batch_size, len(images))))
 
 
 def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: bool = False) -> np.ndarray:
@@ -103,32 +124,26 @@ def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: boo
 
     symmetric: average with the inverted prediction of the swapped pairs (eval.symmetric; the paper: off).
     """
-    images = np.asarray(images)
-    if images.ndim != 4 or images.shape[-1] != 12:
-        raise ValueError(f"predict: expected images [B, H, W, 12], got shape {images.shape}")
-    fn = _jit_apply_symmetric if symmetric else _jit_apply
-    # a small call is not padded up to batch_size: its own (smaller) shape compiles once
-    return chunks.run_in_chunks(lambda x: fn(model, params, x), images, max(1, min(batch_size, len(images))))
+    return _run(_jit_apply_symmetric if symmetric else _jit_apply, model, params, images, batch_size, "predict")
 
 
-def _apply_variance(model: DeepMEL, params, images):
-    return jnp.exp(model.apply(params, images, train=False, with_variance=True)[1])
-
-
-_jit_variance = jax.jit(_apply_variance, static_argnums=0)
-
-
-def predict_variance(model: DeepMEL, params, images, batch_size: int = 64) -> np.ndarray:
-    """np.float32 [B, 3]: the variance head's error variance per DOF (x m^2, y m^2, theta rad^2) for uint8 images
-    [B, H, W, 12], one order (a, b); a ValueError for a network trained without model.variance_head."""
+def predict_with_variance(model: DeepMEL, params, images, batch_size: int = 64,
+                          symmetric: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(predict's [B, 3], the variance head's error variance per DOF [B, 3]: x m^2, y m^2, theta rad^2) from one
+    forward pass; the variance is the (a, b) order's also when symmetric. A ValueError for a network trained
+    without model.variance_head."""
     if not getattr(model, "variance_head", False):
         raise ValueError("predict_variance: this network has no variance head (train it with "
                          "--set model.variance_head=true)")
-    images = np.asarray(images)
-    if images.ndim != 4 or images.shape[-1] != 12:
-        raise ValueError(f"predict_variance: expected images [B, H, W, 12], got shape {images.shape}")
-    return chunks.run_in_chunks(lambda x: _jit_variance(model, params, x), images,
-                                max(1, min(batch_size, len(images))))
+    fn = _jit_with_variance_symmetric if symmetric else _jit_with_variance
+    both = _run(fn, model, params, images, batch_size, "predict_with_variance")
+    return (both, both.copy()) if len(both) == 0 else (both[:, :3], both[:, 3:])
+
+
+def predict_variance(model: DeepMEL, params, images, batch_size: int = 64) -> np.ndarray:
+    """np.float32 [B, 3]: the variance head's error variance per DOF for uint8 images [B, H, W, 12], one order
+    (a, b); see predict_with_variance."""
+    return predict_with_variance(model, params, images, batch_size)[1]
 
 
 # ----------------------------------------------------------------------------------------------- table evaluator

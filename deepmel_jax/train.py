@@ -156,25 +156,23 @@ def make_train_step(loss_weights, variance_head: bool = False):
     def train_step(state: TrainState, batch):
         dropout_key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
-        def loss_fn(params):
+        def loss_fn(params):  # (the loss differentiated, the step's logged losses)
             out = state.apply_fn(params, batch["images"], train=True, with_variance=variance_head,
                                  rngs={"dropout": dropout_key})
             pred, log_var = out if variance_head else (out, None)
             pose = pose_loss(pred, batch["labels"], weights, batch["mask"])
             if not variance_head:
-                return pose, {}
+                return pose, {"loss": pose}
             nll = gaussian_nll(log_var, jax.lax.stop_gradient(squared_errors(pred, batch["labels"])), batch["mask"])
-            return pose + nll, {"nll": nll, "pose": pose}
+            return pose + nll, {"loss": pose, "nll": nll}
 
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        loss = aux.get("pose", loss)
+        (_, logged), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # grad_norm rides on the g^2 that Adam computes anyway. The parameter norm is logged at validation
         # (validate): in the step, it and the update's norm each cost another pass over all parameters (with the
         # update's norm: 1.61 -> 1.45 s per step at 512x384, batch 8, on 2 CPU cores).
-        metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads),
-                   **({"nll": aux["nll"]} if variance_head else {})}
+        metrics = {**logged, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     return train_step
@@ -583,7 +581,8 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     if len(val_table) == 0:
         raise ConfigError("validation table is empty: check data.val_runs / the dataset's val split")
     model = create_model(cfg)
-    state = initial_state(cfg, model, init_from, sampling.labels(train_table).astype(np.float64).var(axis=0))
+    train_labels = sampling.labels(train_table).astype(np.float64)
+    state = initial_state(cfg, model, init_from, train_labels.var(axis=0))
     workdir.mkdir(parents=True, exist_ok=True)
     if primary:
         atomic.write_text(cfg_path, cfg.to_json())
@@ -596,7 +595,7 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
         raise
     start_step = int(state.step)
     return Run(cfg=cfg, workdir=workdir, root=root, graph=graph, train_table=train_table, val_table=val_table,
-               label_mean=sampling.labels(train_table).astype(np.float64).mean(axis=0), mesh=mesh, model=model,
+               label_mean=train_labels.mean(axis=0), mesh=mesh, model=model,
                state=replicate(state, mesh), start_step=start_step, ckpt=ckpt,
                pipe=Pipeline(graph, cfg, lambda batch_size: local_rows(mesh, batch_size)),
                log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary), es=es, primary=primary,
@@ -653,7 +652,8 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
     """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early; on a stop
     request (stop_signals) checkpoint the current step and raise Interrupted."""
     t = run.cfg.train
-    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head), donate_argnums=(0,))
+    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head),
+                         donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
     pending: list[tuple[int, dict]] = []  # device metrics not yet fetched (fetching every step would stall a GPU)
     with tqdm(total=t.max_steps, initial=run.start_step, desc=f"train {t.task}", unit="step",

@@ -125,6 +125,11 @@ def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_erro
     np.testing.assert_allclose(inference.predict(model, vstate.params, batch["images"]), pose, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(inference.predict_variance(model, vstate.params, batch["images"]), np.exp(log_var),
                                rtol=1e-5)
+    # one forward pass for both, symmetric too: the pose as predict gives it, the variance of the (a, b) order
+    sym_pose, sym_var = inference.predict_with_variance(model, vstate.params, batch["images"], symmetric=True)
+    np.testing.assert_allclose(sym_pose, inference.predict(model, vstate.params, batch["images"], symmetric=True),
+                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(sym_var, np.exp(log_var), rtol=1e-5)
     with pytest.raises(ValueError, match="variance head"):
         inference.predict_variance(train.create_model(cfg), state.params, batch["images"])
     # training starts the head at the labels' spread (the mean predictor's error), every other value as before
