@@ -283,6 +283,20 @@ def test_presets_are_what_the_issue_asks():
     assert len({r.time_of_day for r in itd.runs[1:]}) == 45  # a day-night cycle, one repeat every ~30 min
 
 
+def test_default_256_is_the_default_world_at_twice_the_side():
+    import dataclasses
+
+    from deepmel_jax.synth import PRESETS
+
+    d, hr = PRESETS["default"], PRESETS["default-256"]
+    assert (hr.width, hr.height) == (2 * d.width, 2 * d.height)
+    same = {f.name for f in dataclasses.fields(d)} - {"name", "description", "width", "height"}
+    assert {k: getattr(hr, k) for k in same} == {k: getattr(d, k) for k in same}
+    # the renderer's size changes neither the keyframes nor the labels
+    (_, kd), (_, kh) = dataset.plan(d, 0), dataset.plan(hr, 0)
+    assert len(kd) == len(kh) and all(np.array_equal(a.T_w_v, b.T_w_v) for a, b in zip(kd, kh))
+
+
 def _golden_digest() -> str:
     """sha256 of what the generator decides for the `tiny` preset: every run's keyframe poses and localization
     labels, and one 16x12 stereo pair per run (so each run's conditions are rendered)."""
