@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from .. import atomic
-from ..xla import FAST_CPU_FLAGS
+from ..xla import FAST_CPU_FLAGS, runs_on_cpu
 
 # name: (config in configs/, the image size and widths come from it)
 SIZES = {"paper": "paper", "default": "default"}
@@ -75,8 +75,14 @@ def loadavg() -> str:
 
 
 def run_worker(subcommand: str, spec: dict, flags: str = FAST_CPU_FLAGS, timeout_s: float = 1800) -> dict:
-    """Run `python -m deepmel_jax.bench SUBCOMMAND --worker SPEC` fresh; its last JSON line, or {"error": ...}."""
-    env = dict(os.environ, XLA_FLAGS=flags, TF_CPP_MIN_LOG_LEVEL="3")
+    """Run `python -m deepmel_jax.bench SUBCOMMAND --worker SPEC` fresh; its last JSON line, or {"error": ...}.
+
+    `flags` (CPU XLA flags) apply only where JAX computes on the CPU: on a GPU machine the worker gets the
+    environment's own XLA_FLAGS (another jaxlib may not know the CPU flags, and XLA aborts on an unknown one).
+    """
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    if runs_on_cpu():
+        env["XLA_FLAGS"] = flags
     cmd = [sys.executable, "-m", "deepmel_jax.bench", subcommand, "--worker", json.dumps(spec)]
     load = os.getloadavg()[0]
     try:
@@ -168,11 +174,30 @@ def add_common_arguments(p) -> None:
 
 
 def add_flops(r: dict, flops_per_sample: float | None) -> None:
-    """GFLOP/s achieved at the figure's rate for `flops_per_sample` (XLA's count of the network's work)."""
+    """GFLOP/s achieved at the figure's rate for `flops_per_sample` (XLA's count of the network's work), and its
+    fraction of the CPU's fp32 peak where the figure ran on the CPU."""
     if flops_per_sample and r.get("samples_per_s"):
         peak, _ = fp32_peak_gflops()
         r["gflops_per_s"] = round(flops_per_sample * r["samples_per_s"] / 1e9, 1)
-        r["peak_fraction_pct"] = round(100.0 * r["gflops_per_s"] / peak, 1)
+        if r.get("device", "cpu") == "cpu":
+            r["peak_fraction_pct"] = round(100.0 * r["gflops_per_s"] / peak, 1)
+
+
+def jax_device() -> tuple[str, str]:
+    """(platform, kind) of JAX's first device, e.g. ("cpu", "cpu") or ("gpu", "NVIDIA H100 80GB HBM3")."""
+    import jax
+
+    d = jax.devices()[0]
+    return d.platform, d.device_kind
+
+
+def jax_peak_device_mb() -> float | None:
+    """The accelerator's peak bytes in use by this process (None on the CPU, where peak_rss_mb is the figure)."""
+    import jax
+
+    d = jax.devices()[0]
+    stats = d.memory_stats() if d.platform != "cpu" else None
+    return stats["peak_bytes_in_use"] / 2**20 if stats and "peak_bytes_in_use" in stats else None
 
 
 def add_torch(rec: dict, t: dict) -> None:

@@ -65,7 +65,9 @@ def jax_worker(spec: dict) -> dict:
     iters, dt, cpu = harness.timed(lambda: jax.block_until_ready(fn(params, x)), spec["min_iters"], spec["min_seconds"])
     return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
             "compile_s": compile_s, "iters": iters,
-            "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"], "peak_mem_mb": harness.peak_rss_mb()}
+            "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"], "peak_mem_mb": harness.peak_rss_mb(),
+            "device": harness.jax_device()[0], "device_kind": harness.jax_device()[1],
+            "peak_device_mem_mb": harness.jax_peak_device_mb()}
 
 
 def deploy_worker(spec: dict) -> dict:
@@ -82,7 +84,7 @@ def deploy_worker(spec: dict) -> dict:
     iters, dt, cpu = harness.timed(lambda: loc.predict(x), spec["min_iters"], spec["min_seconds"])
     return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
             "compile_s": compile_s, "iters": iters,
-            "peak_mem_mb": harness.peak_rss_mb()}
+            "peak_mem_mb": harness.peak_rss_mb(), "device": "cpu"}  # Localizer runs the CPU runtimes
 
 
 def torch_worker(spec: dict) -> dict:
@@ -90,17 +92,18 @@ def torch_worker(spec: dict) -> dict:
 
     import torch
 
-    from .torch_deepmel import from_flax
+    from .torch_deepmel import device, from_flax, peak_device_mb
 
+    dev = device()
     model, params, h, w = _model(spec)
-    net = from_flax(model, params).eval()
+    net = from_flax(model, params).to(dev).eval()
     del params
-    x = torch.from_numpy(_images(spec, h, w))
+    x = torch.from_numpy(_images(spec, h, w)).to(dev)
     bf16 = spec["dtype"] == "bfloat16"
 
     def run():
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            return net(x).float().numpy()
+        with torch.inference_mode(), torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
+            return net(x).float().cpu().numpy()
 
     t0 = time.perf_counter()
     np.save(spec["pred_path"], run())  # warm-up: oneDNN primitive creation
@@ -108,7 +111,7 @@ def torch_worker(spec: dict) -> dict:
     iters, dt, cpu = harness.timed(run, spec["min_iters"], spec["min_seconds"])
     return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
             "compile_s": compile_s, "iters": iters,
-            "peak_mem_mb": harness.peak_rss_mb()}
+            "peak_mem_mb": harness.peak_rss_mb(), "device": dev, "peak_device_mem_mb": peak_device_mb(dev)}
 
 
 def _installed(backend: str) -> bool:
@@ -144,7 +147,8 @@ def figures(args, tmp: Path) -> list[dict]:
                        "samples_per_s": r.get("samples_per_s"), "samples_per_cpu_s": r.get("samples_per_cpu_s"),
                        "compile_s": r.get("compile_s"),
                        "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
-                       "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample")}
+                       "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample"),
+                       "device": r.get("device"), "peak_device_mem_mb": r.get("peak_device_mem_mb")}
                 if args.vs_torch and _installed("torch") and dtype not in torch_rate:
                     # the torch twin right after our first row of this dtype: alternating, same minute
                     tpred = tmp / f"{size}-b{batch}-torch-{dtype}.npy"

@@ -60,14 +60,28 @@ def from_flax(model, params) -> TorchDeepMEL:
     return net.to(memory_format=torch.channels_last)
 
 
-def make_train_step(net: TorchDeepMEL, loss_weights, learning_rate: float = 1e-3, bf16: bool = False):
-    """`(images uint8 [B,H,W,12], labels [B,3]) -> loss`: one Adam step on pose_loss's weighted 0.5 d^T W d."""
+def device() -> str:
+    """"cuda" where PyTorch sees a GPU (the twin then runs there, cuDNN autotuned), else "cpu"."""
+    if torch.cuda.is_available():
+        torch.backends.cudnn.benchmark = True
+        return "cuda"
+    return "cpu"
+
+
+def peak_device_mb(dev: str) -> float | None:
+    return torch.cuda.max_memory_allocated() / 2**20 if dev == "cuda" else None
+
+
+def make_train_step(net: TorchDeepMEL, loss_weights, learning_rate: float = 1e-3, bf16: bool = False,
+                    dev: str = "cpu"):
+    """`(images uint8 [B,H,W,12], labels [B,3]) -> loss`: one Adam step on pose_loss's weighted 0.5 d^T W d, on the
+    device `dev` that net, images and labels are on."""
     opt = torch.optim.Adam(net.parameters(), lr=learning_rate)
-    w = torch.tensor(loss_weights, dtype=torch.float32)
+    w = torch.tensor(loss_weights, dtype=torch.float32, device=dev)
 
     def step(images: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         opt.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
             pred = net(images)
         d = pred.float() - labels
         loss = (0.5 * (w * d * d).sum(dim=1)).mean()

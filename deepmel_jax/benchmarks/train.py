@@ -69,7 +69,9 @@ def jax_worker(spec: dict) -> dict:
     iters, dt, cpu = harness.timed(one, spec["min_steps"], spec["min_seconds"])
     return {"samples_per_s": b * iters / dt, "samples_per_cpu_s": b * iters / cpu,
             "compile_s": compile_s, "steps": iters,
-            "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb()}
+            "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb(),
+            "device": harness.jax_device()[0], "device_kind": harness.jax_device()[1],
+            "peak_device_mem_mb": harness.jax_peak_device_mb()}
 
 
 def loop_worker(spec: dict) -> dict:
@@ -96,24 +98,26 @@ def torch_worker(spec: dict) -> dict:
 
     import torch
 
-    from .torch_deepmel import TorchDeepMEL, make_train_step
+    from .torch_deepmel import TorchDeepMEL, device, make_train_step, peak_device_mb
 
     torch.manual_seed(0)
+    dev = device()
     cfg = _config(dict(spec, dtype="float32"))
     b, h, w = cfg.train.batch_size, cfg.data.image_height, cfg.data.image_width
     m = cfg.model  # torch's own initialisation: the timing does not depend on the weights' values
     net = TorchDeepMEL(m.conv_features, m.fc_features, m.spp_levels, m.dropout_rate)
-    net = net.to(memory_format=torch.channels_last).train()
-    step = make_train_step(net, cfg.train.loss_weights, cfg.train.learning_rate, bf16=spec["dtype"] == "bfloat16")
+    net = net.to(dev, memory_format=torch.channels_last).train()
+    step = make_train_step(net, cfg.train.loss_weights, cfg.train.learning_rate, bf16=spec["dtype"] == "bfloat16",
+                           dev=dev)
     batch = _batch(b, h, w)
-    images, labels = torch.from_numpy(batch["images"]), torch.from_numpy(batch["labels"])
+    images, labels = torch.from_numpy(batch["images"]).to(dev), torch.from_numpy(batch["labels"]).to(dev)
     t0 = time.perf_counter()
     step(images, labels)  # warm-up: oneDNN primitive creation (torch's "compile")
     warm_s = time.perf_counter() - t0
     iters, dt, cpu = harness.timed(lambda: step(images, labels).item(), spec["min_steps"], spec["min_seconds"])
     return {"samples_per_s": b * iters / dt, "samples_per_cpu_s": b * iters / cpu,
             "compile_s": warm_s, "steps": iters, "threads": torch.get_num_threads(),
-            "peak_mem_mb": harness.peak_rss_mb()}
+            "peak_mem_mb": harness.peak_rss_mb(), "device": dev, "peak_device_mem_mb": peak_device_mb(dev)}
 
 
 def figures(args) -> list[dict]:
@@ -158,7 +162,9 @@ def _record(spec: dict, backend: str, r: dict) -> dict:
            "batch": spec["batch"], "dtype": spec["dtype"], "samples_per_s": r.get("samples_per_s"),
            "samples_per_cpu_s": r.get("samples_per_cpu_s"), "compile_s": r.get("compile_s"),
            "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
-           "steps": r.get("steps"), "load_avg": r.get("load_avg"), "error": r.get("error")}
+           "steps": r.get("steps"), "load_avg": r.get("load_avg"), "error": r.get("error"),
+           "device": r.get("device"), "device_kind": r.get("device_kind"),
+           "peak_device_mem_mb": r.get("peak_device_mem_mb")}
     for k in ("samples_per_s", "samples_per_cpu_s", "compile_s", "peak_mem_mb"):
         if rec[k] is not None:
             rec[k] = round(rec[k], 3 if k.startswith("samples") else 1)
