@@ -183,21 +183,16 @@ def add_flops(r: dict, flops_per_sample: float | None) -> None:
             r["peak_fraction_pct"] = round(100.0 * r["gflops_per_s"] / peak, 1)
 
 
-def jax_device() -> tuple[str, str]:
-    """(platform, kind) of JAX's first device, e.g. ("cpu", "cpu") or ("gpu", "NVIDIA H100 80GB HBM3")."""
-    import jax
-
-    d = jax.devices()[0]
-    return d.platform, d.device_kind
-
-
-def jax_peak_device_mb() -> float | None:
-    """The accelerator's peak bytes in use by this process (None on the CPU, where peak_rss_mb is the figure)."""
+def jax_device_fields() -> dict:
+    """A JAX worker's device record: JAX's first device's platform ("cpu", "gpu") and kind (e.g. "NVIDIA H100
+    80GB HBM3"), and the accelerator's peak MiB in use by this process (None on the CPU, where peak_rss_mb is the
+    figure)."""
     import jax
 
     d = jax.devices()[0]
     stats = d.memory_stats() if d.platform != "cpu" else None
-    return stats["peak_bytes_in_use"] / 2**20 if stats and "peak_bytes_in_use" in stats else None
+    peak = stats["peak_bytes_in_use"] / 2**20 if stats and "peak_bytes_in_use" in stats else None
+    return {"device": d.platform, "device_kind": d.device_kind, "peak_device_mem_mb": peak}
 
 
 def add_torch(rec: dict, t: dict) -> None:

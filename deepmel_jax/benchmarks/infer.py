@@ -66,8 +66,7 @@ def jax_worker(spec: dict) -> dict:
     return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
             "compile_s": compile_s, "iters": iters,
             "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"], "peak_mem_mb": harness.peak_rss_mb(),
-            "device": harness.jax_device()[0], "device_kind": harness.jax_device()[1],
-            "peak_device_mem_mb": harness.jax_peak_device_mb()}
+            **harness.jax_device_fields()}
 
 
 def deploy_worker(spec: dict) -> dict:
@@ -148,7 +147,8 @@ def figures(args, tmp: Path) -> list[dict]:
                        "compile_s": r.get("compile_s"),
                        "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
                        "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample"),
-                       "device": r.get("device"), "peak_device_mem_mb": r.get("peak_device_mem_mb")}
+                       "device": r.get("device"), "device_kind": r.get("device_kind"),
+                       "peak_device_mem_mb": r.get("peak_device_mem_mb")}
                 if args.vs_torch and _installed("torch") and dtype not in torch_rate:
                     # the torch twin right after our first row of this dtype: alternating, same minute
                     tpred = tmp / f"{size}-b{batch}-torch-{dtype}.npy"

@@ -70,8 +70,7 @@ def jax_worker(spec: dict) -> dict:
     return {"samples_per_s": b * iters / dt, "samples_per_cpu_s": b * iters / cpu,
             "compile_s": compile_s, "steps": iters,
             "flops_per_sample": float(cost.get("flops", 0.0)) / b, "peak_mem_mb": harness.peak_rss_mb(),
-            "device": harness.jax_device()[0], "device_kind": harness.jax_device()[1],
-            "peak_device_mem_mb": harness.jax_peak_device_mb()}
+            **harness.jax_device_fields()}
 
 
 def loop_worker(spec: dict) -> dict:
