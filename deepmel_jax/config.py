@@ -115,7 +115,8 @@ class EvalConfig:
     # "fixed" (the paper): every DOF fused at follow_weight_loc. "kalman": one weight per DOF, the steady-state
     # Kalman gain of a filter whose process noise is the VO network's validation RMSE per step (the lateral one
     # plus the step length times the fused heading error) and whose measurement noise is the localization
-    # network's validation RMSE (follow.steady_state_gains; both from the workdirs' summary.json).
+    # network's validation RMSE (follow.steady_state_gains; both from the workdirs' summary.json). "variance": a
+    # Kalman filter per DOF on the networks' predicted variances, keyframe by keyframe (model.variance_head).
     follow_fusion: str = "fixed"
     # test-time symmetry (validation, evaluate, follow): average the prediction for (a, b) with the SE(2) inverse
     # of the prediction for (b, a); costs a second forward pass. Off = the paper.

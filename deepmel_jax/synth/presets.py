@@ -165,12 +165,6 @@ PRESETS: dict[str, Preset] = {
                                     "seasons, 128x96, ~36 m loop",
         width=128, height=96, path_length_m=36.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
         texel_m=0.03),
-    # The same world, runs and pose graph as "default" (the renderer's size changes nothing else), at twice the
-    # side: more pixels per degree for configs/long.toml, 4x the per-step cost of the default's 128x96.
-    "default-256": Preset(
-        name="default-256", description="the default world, runs and pose graph rendered at 256x192",
-        width=256, height=192, path_length_m=36.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
-        texel_m=0.03),
     "in-the-dark": Preset(
         name="in-the-dark", description="paper-scale analogue of UTIAS In The Dark: 45 repeats over 24 hours, "
                                         "~250 m path, 512x384",
@@ -182,6 +176,11 @@ PRESETS: dict[str, Preset] = {
         width=512, height=384, path_length_m=160.0, path_aspect=1.8, runs=_multi_season_runs(),
         margin_m=30.0, texel_m=0.03, view_dist_m=80.0, chunk=32),
 }
+
+# The same world, runs and pose graph as "default" (the renderer's size changes nothing else), at twice the side:
+# more pixels per degree for configs/long.toml, 4x the per-step cost of the default's 128x96.
+PRESETS["default-256"] = replace(PRESETS["default"], name="default-256", width=256, height=192,
+                                 description="the default world, runs and pose graph rendered at 256x192")
 
 
 def get_preset(name: str, **overrides) -> Preset:
