@@ -4,10 +4,24 @@ conditions (day to night, green to snow) and the runs are written in the UTIAS V
 Entry points: `generate(preset, out)`, `ensure_dataset(cfg.data)`, `preview(root)`; presets in PRESETS.
 """
 
-from .dataset import GENERATOR_VERSION, cache_root, cached_path, ensure_dataset, generate
-from .presets import PRESETS, Preset, RunSpec, get_preset
-from .preview import preview
+import importlib
+
+# Loaded on first use (PEP 562): training, evaluation and the baseline import this package for a name or two, and
+# the generator's dependencies (scipy's KD-tree, matplotlib for the preview) cost ~0.7 s at every process start.
+_LAZY = {"GENERATOR_VERSION": "dataset", "cache_root": "dataset", "cached_path": "dataset",
+         "ensure_dataset": "dataset", "generate": "dataset", "PRESETS": "presets", "Preset": "presets",
+         "RunSpec": "presets", "get_preset": "presets", "preview": "preview"}
+
+__all__ = sorted(_LAZY)
 
 
-__all__ = ["GENERATOR_VERSION", "PRESETS", "Preset", "RunSpec", "cache_root", "cached_path", "ensure_dataset",
-           "generate", "get_preset", "preview"]
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

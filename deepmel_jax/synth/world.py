@@ -6,13 +6,24 @@ Everything here is a pure function of (preset, seed, run). Rendering lives in re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree  # scipy ships with jax
 
 from .. import geometry
 from .presets import Preset, RunSpec
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
+
+
+def _kdtree(points: np.ndarray) -> "cKDTree":
+    """scipy's KD-tree (scipy ships with jax), imported on first use: ~0.2 s that no process outside the generator
+    needs at start-up."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points)
 
 PATH_DS_M = 0.02  # arc-length spacing of the sampled loop
 
@@ -222,7 +233,7 @@ def run_keyframes(path: LoopPath, preset: Preset, spec: RunSpec, run: int, seed:
 
 def localize(teach: Keyframes, rep: Keyframes) -> tuple[np.ndarray, np.ndarray]:
     """Each repeat keyframe's nearest teach keyframe j (by position) and the exact spatial edge T_{(0,j),(r,k)}."""
-    tree = cKDTree(teach.T_w_v[:, :2, 3])
+    tree = _kdtree(teach.T_w_v[:, :2, 3])
     _, j = tree.query(rep.T_w_v[:, :2, 3])
     T = geometry.invert(teach.T_w_v[j]) @ rep.T_w_v
     return j.astype(np.int64), T
@@ -300,7 +311,7 @@ class _Occupancy:
         self.res = 0.25
         shape = np.ceil((hi - lo) / self.res).astype(int)[::-1]
         self.grid = np.zeros(shape, np.uint8)
-        self.tree = cKDTree(path.xy)
+        self.tree = _kdtree(path.xy)
         self.clear_m = clear_m
 
     def _poly(self, corners: np.ndarray) -> np.ndarray:
@@ -515,7 +526,7 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
     hi = path.xy.max(0) + preset.margin_m
     W = int(np.ceil((hi[0] - lo[0]) / texel))
     H = int(np.ceil((hi[1] - lo[1]) / texel))
-    tree = cKDTree(path.xy)
+    tree = _kdtree(path.xy)
     nseed = int(rng.integers(1 << 30))
     grid, joint, bar, zebra, patch, periph = _transverse_profile(path, rng)
     rw = preset.road_half_width_m
