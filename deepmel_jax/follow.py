@@ -469,18 +469,24 @@ def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repe
     return localize, localize_many, (r if variance else None)
 
 
-def vo_step_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir) -> np.ndarray:
-    """[n-1, 3] error variance of each VO step: the VO network's variance head, or (without one) its validation
-    RMSE squared (summary.json) for every step."""
-    if model.variance_head:
-        out = np.empty((len(vo_table), 3), np.float32)
-        for batch in pipe.eval_batches(vo_table):
-            keep = np.asarray(batch["mask"], bool)
-            out[batch["index"][keep]] = inference.predict_variance(model, params, batch["images"])[keep]
-        return out
-    rmse = val_rmse(vo_workdir, "and the VO network has no variance head; eval.follow_fusion = \"variance\" "
-                                "needs one of them")
-    return np.tile(rmse**2, (len(vo_table), 1))
+def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool,
+                          with_variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Every VO step of the live run [n-1, 3] and, with_variance, each step's error variance [n-1, 3]: the VO
+    network's variance head (from the same forward pass), or without one its validation RMSE squared (summary.json)
+    for every step; None without with_variance."""
+    if not (with_variance and model.variance_head):
+        steps = inference.predict_table(model, params, pipe, vo_table, symmetric)
+        if not with_variance:
+            return steps, None
+        rmse = val_rmse(vo_workdir, "and the VO network has no variance head; eval.follow_fusion = \"variance\" "
+                                    "needs one of them")
+        return steps, np.tile(rmse**2, (len(vo_table), 1))
+    steps, var = (np.empty((len(vo_table), 3), np.float32) for _ in range(2))
+    for batch in pipe.eval_batches(vo_table):
+        keep = np.asarray(batch["mask"], bool)
+        pose, v = inference.predict_with_variance(model, params, batch["images"], symmetric=symmetric)
+        steps[batch["index"][keep]], var[batch["index"][keep]] = pose[keep], v[keep]
+    return steps, var
 
 
 def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
@@ -537,8 +543,8 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     with Pipeline(graph, vo_cfg) as pipe:
-        vo_steps = inference.predict_table(vo_model, vo_params, pipe, vo_table, vo_cfg.eval.symmetric)
-        q = vo_step_variance(vo_model, vo_params, pipe, vo_table, vo_workdir) if by_variance else None
+        vo_steps, q = vo_steps_and_variance(vo_model, vo_params, pipe, vo_table, vo_workdir, vo_cfg.eval.symmetric,
+                                            by_variance)
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
