@@ -47,6 +47,7 @@ class SamplingConfig:
     loc_train_size: int = 20000  # paper: 360000
     loc_val_size: int = 2000  # paper: 40000
     space_k: int = 0  # localization sampled in space: +-k teach keyframes; 0 = sampled in time (paper)
+    space_fraction: float = 1.0  # with space_k: the fraction of pairs moved in space, the rest in time
     seed: int = 0
 
 

@@ -116,19 +116,24 @@ class _Pool:
         return self.order[pos], valid
 
 
-def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k: int = 0) -> np.ndarray:
+def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k: int = 0,
+              space_fraction: float = 1.0) -> np.ndarray:
     """n localization pairs sampled in time (the paper) or, with space_k > 0, in space.
 
     Time: pick a vertex of `runs` uniformly at random, take the teach vertex j it localized to, then pick
     uniformly a vertex of ANOTHER run of `runs` localized to j. The teach run, when in `runs`, is an experience
     whose vertex j localized to itself. Space: before the second pick, move j by a uniform offset in [-k, k]
-    teach keyframes (wrapping around a closed loop; off the ends of an open chain the draw is repeated).
-    Draws with no partner are repeated, so the table has exactly n rows. Pure: same inputs, same table.
+    teach keyframes (wrapping around a closed loop; off the ends of an open chain the draw is repeated); with
+    space_fraction < 1 only that fraction of the draws is moved, the others are sampled in time (1: all, the
+    table space_k alone gives, to the bit). Draws with no partner are repeated, so the table has exactly n rows.
+    Pure: same inputs, same table.
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ConfigError(f"loc_pairs: the number of pairs must be a non-negative integer, got {n!r}")
     if isinstance(space_k, bool) or not isinstance(space_k, (int, np.integer)) or space_k < 0:
         raise ConfigError(f"sampling.space_k: expected a non-negative integer, got {space_k!r}")
+    if not 0.0 <= space_fraction <= 1.0:
+        raise ConfigError(f"sampling.space_fraction: expected a fraction in [0, 1], got {space_fraction!r}")
     runs = _run_list(graph, runs, "loc_pairs runs")
     if len(runs) < 2:
         raise ConfigError(f"loc_pairs needs at least two runs (experiences) to pair, got {runs}; check the run "
@@ -146,7 +151,10 @@ def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k:
         s = rng.integers(0, n_pool, m)
         j = pool.teach[s]
         if space_k:
-            j = j + rng.integers(-space_k, space_k + 1, m)
+            offset = rng.integers(-space_k, space_k + 1, m)
+            if space_fraction < 1.0:  # drawn only then: space_fraction = 1 keeps the old stream
+                offset = np.where(rng.random(m) < space_fraction, offset, 0)
+            j = j + offset
             if graph.closed_loop:
                 j = j % num_teach
         on_chain = (j >= 0) & (j < num_teach)
@@ -327,6 +335,6 @@ def task_tables(graph: PoseGraph, cfg) -> tuple[np.ndarray, np.ndarray]:
     if task == "vo":
         return vo_pairs(graph, train_runs), vo_pairs(graph, val_runs)
     s = cfg.sampling
-    train = loc_pairs(graph, train_runs, s.loc_train_size, s.seed, s.space_k)
-    val = loc_pairs(graph, [TEACH_RUN] + val_runs, s.loc_val_size, s.seed + 1, s.space_k)
+    train = loc_pairs(graph, train_runs, s.loc_train_size, s.seed, s.space_k, s.space_fraction)
+    val = loc_pairs(graph, [TEACH_RUN] + val_runs, s.loc_val_size, s.seed + 1, s.space_k, s.space_fraction)
     return train, val

@@ -107,6 +107,28 @@ def test_loc_pairs_in_space(world):
     assert (np.abs(j_src - j_tgt) > k).any()  # some pairs wrap around the loop's seam
 
 
+def test_loc_pairs_partly_in_space(world):
+    g, W, loc = world
+    k = 2
+
+    def moved(t):
+        j_src, j_tgt = teach_of(g, t["src_run"], t["src_pose"]), teach_of(g, t["tgt_run"], t["tgt_pose"])
+        return g.chain_distance(j_src, j_tgt) > 0
+
+    every = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k)
+    np.testing.assert_array_equal(sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=1.0),
+                                  every)  # 1 is space_k alone, to the bit
+    half = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=0.5)
+    none = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=0.0)
+    assert_labels_match_world(W, half)
+    assert not moved(none).any()  # every pair in time
+    # a draw moves with probability 4/5 (offsets -2..2); half of the draws are offered the move
+    assert 0.25 < moved(half).mean() < 0.55 < moved(every).mean()
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="space_fraction"):
+            sampling.loc_pairs(g, [1, 2], 10, seed=0, space_k=1, space_fraction=bad)
+
+
 def test_loc_pairs_errors(world, tmp_path):
     g, W, loc = world
     with pytest.raises(ConfigError, match="at least two runs"):
