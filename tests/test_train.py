@@ -102,14 +102,14 @@ def test_one_train_step_lowers_the_loss_on_a_fixed_batch():
 def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_error_variance():
     """model.variance_head: the pose head and the trunk take exactly the steps they take without it (its
     gradient stops at the features), while its own NLL falls towards the batch's squared errors."""
-    cfg, state, batch = tiny_state_and_batch()  # lr 1e-3 and donation as above: that step's program, compiled once
-    vcfg = load_config("tiny", ["train.learning_rate=1e-3", "train.batch_size=8", "model.variance_head=true"])
+    cfg, state, batch = tiny_state_and_batch(lr=3e-3)
+    vcfg = load_config("tiny", ["train.learning_rate=3e-3", "train.batch_size=8", "model.variance_head=true"])
     vstate = train.create_train_state(vcfg, train.create_model(vcfg))
     assert set(vstate.params["params"]) == set(state.params["params"]) | {"log_var"}
     for name, p in state.params["params"].items():  # the same initial values: flax seeds each layer by its name
         assert_trees_equal(p, vstate.params["params"][name])
-    step = jax.jit(train.make_train_step(cfg.train.loss_weights), donate_argnums=(0,))
-    vstep = jax.jit(train.make_train_step(vcfg.train.loss_weights, variance_head=True), donate_argnums=(0,))
+    step = jax.jit(train.make_train_step(cfg.train.loss_weights))
+    vstep = jax.jit(train.make_train_step(vcfg.train.loss_weights, variance_head=True))
     nll = []
     for _ in range(25):
         state, m = step(state, batch)
@@ -119,7 +119,7 @@ def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_erro
     for name, p in state.params["params"].items():
         for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(vstate.params["params"][name])):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    assert nll[-1] < nll[0] - 0.75  # 1.16 -> 0.15 nats here
+    assert nll[-1] < nll[0] - 1.0
     model = train.create_model(vcfg)
     pose, log_var = jax.jit(lambda p, x: model.apply(p, x, with_variance=True))(vstate.params, batch["images"])
     np.testing.assert_allclose(inference.predict(model, vstate.params, batch["images"]), pose, rtol=1e-5, atol=1e-6)
