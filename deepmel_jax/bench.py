@@ -1,6 +1,6 @@
 """`python -m deepmel_jax.bench SUBCOMMAND [SUBCOMMAND ...] [args]`: one entry point, a subcommand per measured figure.
 
-Each subcommand lives in deepmel_jax/benchmarks/<name>.py as `main(argv)` and prints its figures; several
+Each subcommand lives in deepmel_jax/benchmarks/bench_<name>.py as `main(argv)` and prints its figures; several
 subcommands in one run (`bench train infer --vs-torch --json P`) each get the same arguments, in order.
 Benchmarks measure speed and memory; tests never time anything.
 """
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, what in SUBCOMMANDS.items():
             print(f"  {name:10s} {what}")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
-    modules = [importlib.import_module(f"deepmel_jax.benchmarks.{name}") for name in names]
+    modules = [importlib.import_module(f"deepmel_jax.benchmarks.bench_{name}") for name in names]
     unknown = unknown_arguments([m.parser() for m in modules if hasattr(m, "parser")], argv)
     if unknown:
         print(f"python -m deepmel_jax.bench {' '.join(names)}: unrecognized arguments: {' '.join(unknown)}",

@@ -18,7 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-from . import baseline, evaluate, follow, synth, train
+from .evaluation import baseline, evaluate, follow
+from .data import synth
+from .training import train
 from .config import load_config
 from .errors import DeepMELError
 

@@ -23,10 +23,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from deepmel_jax import checkpoints, geometry  # noqa: E402
+from deepmel_jax.nets import checkpoints
+from deepmel_jax import geometry  # noqa: E402
 from deepmel_jax.config import Config  # noqa: E402
-from deepmel_jax.model import init_params, model_from_config  # noqa: E402
-from deepmel_jax.posegraph import image_path, write_run  # noqa: E402
+from deepmel_jax.nets.model import init_params, model_from_config  # noqa: E402
+from deepmel_jax.data.posegraph import image_path, write_run  # noqa: E402
 
 
 def leaves(tree):
@@ -105,7 +106,7 @@ def loop_dataset(tmp_path):
 @pytest.fixture(scope="session")
 def tiny_synth(tmp_path_factory):
     """The synthetic world's `tiny` preset, generated once per test session."""
-    from deepmel_jax import synth
+    from deepmel_jax.data import synth
 
     out = tmp_path_factory.mktemp("synth") / "tiny"
     return synth.generate("tiny", out, seed=0, workers=1, progress=False)

@@ -10,13 +10,16 @@ import cv2
 import numpy as np
 import pytest
 
-from deepmel_jax import baseline as bl
-from deepmel_jax import compare, geometry, synth
+from deepmel_jax.evaluation import baseline as bl
+from deepmel_jax import baseline as baseline_cli
+from deepmel_jax.evaluation import compare
+from deepmel_jax import geometry
+from deepmel_jax.data import synth
 from deepmel_jax.config import load_config
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.evaluate import cell_tables
-from deepmel_jax.posegraph import PoseGraph, image_path, write_run
-from deepmel_jax.synth import dataset, render, world
+from deepmel_jax.evaluation.evaluate import cell_tables
+from deepmel_jax.data.posegraph import PoseGraph, image_path, write_run
+from deepmel_jax.data.synth import dataset, render, world
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +141,7 @@ def test_calibration_comes_from_dataset_json(tiny_world, tmp_path):
     assert (itd.f, itd.baseline_m, itd.width) == (387.777, 0.239965, 512)
     with pytest.raises(DatasetError, match="256x192 image, but the calibration"):
         bl.make_localizer(graph, itd, 0, 1)(0, 0)  # 512x384 intrinsics on 256x192 images
-    assert bl.main(["--data", str(root), "--out", str(tmp_path / "out")]) == 2
+    assert baseline_cli.main(["--data", str(root), "--out", str(tmp_path / "out")]) == 2
 
 
 @pytest.fixture(scope="module")
@@ -196,7 +199,7 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
     """evaluate --baseline DIR: the side-by-side table, the winner count line and the success figure; follow
     --localizer baseline: the classical pipeline steers, and a step without an estimate keeps the VO pose."""
     from conftest import random_workdir
-    from deepmel_jax import evaluate, follow
+    from deepmel_jax.evaluation import evaluate, follow
 
     graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
     base_out = tiny_table[1]

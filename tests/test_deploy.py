@@ -10,11 +10,12 @@ import sys
 import numpy as np
 import pytest
 
-from deepmel_jax import deploy, export, load, predict
+from deepmel_jax.deploy import runtime as deploy, export
+from deepmel_jax import load, predict
 from deepmel_jax.config import load_config
 from deepmel_jax.errors import DeepMELError
-from deepmel_jax.posegraph import dataset_fingerprint
-from deepmel_jax.train import train_and_evaluate
+from deepmel_jax.data.posegraph import dataset_fingerprint
+from deepmel_jax.training.train import train_and_evaluate
 
 # OpenVINO's bf16 rounds activations and weights to 8 mantissa bits (~0.4 % each) through 8 layers; measured
 # largest differences are ~1 % of the largest output (tiny net here, 0.7 % for the paper's net at 512x384).
@@ -62,7 +63,7 @@ def test_f32_runtimes_match_jax_predict(exported, reference, runtime):
 def test_evaluate_through_the_runtime_matches_the_jax_table(exported, tiny_synth, tmp_path):
     """evaluate --runtime onnxruntime: the RMSE table of the export equals the JAX network's to float rounding."""
     from conftest import random_workdir
-    from deepmel_jax import evaluate
+    from deepmel_jax.evaluation import evaluate
 
     workdir, onnx_dir = exported
     vo, _ = random_workdir(tmp_path / "vo", "vo", 1)

@@ -17,10 +17,11 @@ import pytest
 
 from conftest import assert_trees_equal, metric_records
 from test_train import cli, loop_data  # noqa: F401  (loop_data: the fixture)
-from deepmel_jax import inference, sampling
+from deepmel_jax.nets import inference
+from deepmel_jax.data import sampling
 from deepmel_jax.config import load_config
-from deepmel_jax.pipeline import Pipeline, train_indices
-from deepmel_jax.posegraph import PoseGraph
+from deepmel_jax.data.pipeline import Pipeline, train_indices
+from deepmel_jax.data.posegraph import PoseGraph
 
 # Two steps, a validation and a checkpoint at step 2, and a final evaluation on the whole validation table.
 SHORT = ["train.max_steps=2", "train.eval_every=2", "train.checkpoint_every=2", "train.log_every=1"]

@@ -15,11 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from deepmel_jax import evaluate as ev
+from deepmel_jax.evaluation import evaluate as ev
 from conftest import random_workdir
-from deepmel_jax import geometry, inference, metrics, report
+from deepmel_jax import geometry
+from deepmel_jax.nets import inference, metrics
+from deepmel_jax.evaluation import report
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.pipeline import eval_indices, num_eval_batches
+from deepmel_jax.data.pipeline import eval_indices, num_eval_batches
 
 
 def _toy_apply(params, images):
@@ -209,9 +211,9 @@ def evaluated(tmp_path_factory):
 
 
 def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
-    from deepmel_jax import sampling
+    from deepmel_jax.data import sampling
     from deepmel_jax.config import config_from_dict
-    from deepmel_jax.posegraph import PoseGraph
+    from deepmel_jax.data.posegraph import PoseGraph
 
     result, out, root, (vo, _) = evaluated
     saved = json.loads((out / "rmse.json").read_text())
@@ -284,7 +286,7 @@ def test_cells_of_a_condition_no_training_run_has_are_marked_and_pooled_apart(ev
 
 
 def test_no_unseen_split_when_the_dataset_names_no_conditions(tmp_path):
-    from deepmel_jax.posegraph import PoseGraph
+    from deepmel_jax.data.posegraph import PoseGraph
 
     root = _loop_dataset_with_meta(tmp_path / "data")
     meta = json.loads((root / "dataset.json").read_text())
@@ -294,7 +296,7 @@ def test_no_unseen_split_when_the_dataset_names_no_conditions(tmp_path):
 
 
 def test_evaluate_writes_each_runs_vo_path_for_evo(evaluated):
-    from deepmel_jax import trajectories
+    from deepmel_jax.evaluation import trajectories
 
     result, out, root, _ = evaluated
     pr = np.load(out / "predictions.npz")
@@ -341,7 +343,7 @@ def test_readme_evo_commands_give_the_projects_figures(evaluated):
 
 
 def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
-    from deepmel_jax import follow as fo
+    from deepmel_jax.evaluation import follow as fo
 
     _, _, root, (vo, loc) = evaluated
     res = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path, progress=False)
@@ -388,7 +390,7 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
         fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k1", progress=False,
                   overrides=['eval.follow_fusion="best"'])
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
-    from deepmel_jax import trajectories
+    from deepmel_jax.evaluation import trajectories
 
     _, est = trajectories.read_tum(saved["trajectories"]["follow_fused_est_tum"])
     _, gt = trajectories.read_tum(saved["trajectories"]["follow_fused_gt_tum"])

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import follow as fo
+from deepmel_jax.evaluation import follow as fo
 from deepmel_jax import geometry
 from deepmel_jax.config import EvalConfig
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.posegraph import PoseGraph
+from deepmel_jax.data.posegraph import PoseGraph
 
 
 def test_fuse_weights_and_circular_mean():

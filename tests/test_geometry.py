@@ -139,7 +139,7 @@ def test_rot_z_and_make_se3():
 def test_loss_wrap_angle_equals_numpy(rng):
     import jax.numpy as jnp
 
-    from deepmel_jax import loss
+    from deepmel_jax.nets import loss
 
     theta = rng.uniform(-20, 20, 50)
     got = np.asarray(loss.wrap_angle(jnp.asarray(theta, jnp.float32)))

@@ -6,8 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from deepmel_jax import geometry, inference
-from deepmel_jax.model import DeepMEL, init_params
+from deepmel_jax import geometry
+from deepmel_jax.nets import inference
+from deepmel_jax.nets.model import DeepMEL, init_params
 
 H, W = 32, 32  # with a one-level pyramid: the smallest model, fast to compile
 

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from deepmel_jax.loss import pose_loss, segment_squared_error_sums
+from deepmel_jax.nets.loss import pose_loss, segment_squared_error_sums
 
 
 def _data(n=7, seed=0):
@@ -56,7 +56,7 @@ def test_segment_sums_match_a_loop():
 
 
 def test_gaussian_nll_is_smallest_at_the_squared_error_and_ignores_masked_rows():
-    from deepmel_jax.loss import gaussian_nll
+    from deepmel_jax.nets.loss import gaussian_nll
 
     sq = jnp.array([[0.04, 0.01, 0.0009], [0.09, 0.04, 0.0004]])
     best = float(gaussian_nll(jnp.log(sq), sq))

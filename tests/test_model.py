@@ -7,9 +7,7 @@ import pytest
 
 from deepmel_jax.config import ModelConfig
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general,
-                               init_params, local_correlation, max_pool_fast_grad, model_from_config,
-                               num_spp_features, spatial_pyramid_pool)
+from deepmel_jax.nets.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general, init_params, local_correlation, max_pool_fast_grad, model_from_config, num_spp_features, spatial_pyramid_pool)
 
 TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
 

@@ -12,18 +12,10 @@ import pytest
 from deepmel_jax import geometry
 from deepmel_jax.config import AugmentConfig, Config
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.pipeline import (
-    ImageCache,
-    Pipeline,
-    eval_indices,
-    load_batch,
-    num_eval_batches,
-    steps_per_epoch,
-    train_indices,
-)
-from deepmel_jax.posegraph import PoseGraph
-from deepmel_jax.sampling import compound_pairs
-from deepmel_jax.sampling import labels as table_labels
+from deepmel_jax.data.pipeline import (ImageCache, Pipeline, eval_indices, load_batch, num_eval_batches, steps_per_epoch, train_indices)
+from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.data.sampling import compound_pairs
+from deepmel_jax.data.sampling import labels as table_labels
 
 W, H = 128, 96
 
@@ -344,7 +336,7 @@ def test_mirror_flips_and_exchanges_each_pair_and_negates_y_and_theta(data):
 def test_mirror_is_the_mirrored_world_for_the_synthetic_rig():
     """What the pipeline's comment claims, from the rig's numbers (the image op and the label are tested above):
     a point reflected in the vehicle's x-z plane lands, in the other camera, where the flipped image puts it."""
-    from deepmel_jax.synth.render import make_rig
+    from deepmel_jax.data.synth.render import make_rig
 
     rig = make_rig(W, H)
     rng = np.random.default_rng(0)

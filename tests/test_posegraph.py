@@ -12,8 +12,7 @@ import pytest
 from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
 from deepmel_jax.errors import DatasetError
-from deepmel_jax.posegraph import (PoseGraph, dataset_fingerprint, image_path, run_dir, write_run,
-                                   write_transforms)
+from deepmel_jax.data.posegraph import PoseGraph, dataset_fingerprint, image_path, run_dir, write_run, write_transforms
 
 
 # ------------------------------------------------------------------ an independent reference

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import geometry, sampling
+from deepmel_jax import geometry
+from deepmel_jax.data import sampling
 from deepmel_jax.config import Config
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.posegraph import PoseGraph, write_run
+from deepmel_jax.data.posegraph import PoseGraph, write_run
 
 N_TEACH = 16
 

@@ -10,7 +10,7 @@ PKG = Path(__file__).resolve().parent.parent / "deepmel_jax"
 # Function-local imports that are there on purpose, each for a reason an import at the top cannot serve:
 # the package's lazy reuse API (import deepmel_jax must not start JAX before a CLI sets XLA's flags), and the
 # command-line modules' `if __name__ == "__main__"` blocks that set those flags before jax loads.
-ALLOWED_LOCAL = {("deepmel_jax", "deepmel_jax.inference")}
+ALLOWED_LOCAL = {("deepmel_jax", "deepmel_jax.nets"), ("deepmel_jax", "deepmel_jax.nets.inference")}
 
 
 def module_name(path: Path) -> str:
@@ -81,7 +81,7 @@ def test_package_imports_form_no_cycle():
     for m in graph:
         if m not in state:
             visit(m)
-    assert "deepmel_jax.train" in graph and "deepmel_jax.inference" in graph  # the walk saw the package
+    assert "deepmel_jax.training.train" in graph and "deepmel_jax.nets.inference" in graph  # the walk saw the package
 
 
 def test_package_modules_import_each_other_at_module_level():
@@ -92,11 +92,54 @@ def test_package_modules_import_each_other_at_module_level():
     assert local == [], f"function-local imports of package modules (move them to the top): {local}"
 
 
-def test_library_layers_run_one_way():
-    """Inference and metrics never reach up into training, evaluation or reports."""
+# The layers, lowest first: a module imports only from its own layer or a lower one. The tree is the map: every
+# subpackage is one layer, and the top level holds the foundation and the command-line modules.
+LAYERS = [
+    ("foundation", {"deepmel_jax.errors", "deepmel_jax.atomic", "deepmel_jax.config", "deepmel_jax.geometry",
+                    "deepmel_jax.xla", "deepmel_jax.cpu", "deepmel_jax.configs"}),
+    ("data", {"deepmel_jax.data"}),
+    ("nets", {"deepmel_jax.nets"}),
+    ("deploy", {"deepmel_jax.deploy"}),
+    ("evaluation", {"deepmel_jax.evaluation"}),
+    ("training", {"deepmel_jax.training"}),
+    ("command line", {"deepmel_jax", "deepmel_jax.train", "deepmel_jax.evaluate", "deepmel_jax.follow",
+                      "deepmel_jax.baseline", "deepmel_jax.synth", "deepmel_jax.export", "deepmel_jax.bench",
+                      "deepmel_jax.demo"}),
+]
+
+
+def layer_of(mod: str) -> int | None:
+    for i, (_, roots) in enumerate(LAYERS):
+        if mod in roots or any(mod.startswith(r + ".") for r in roots if r != "deepmel_jax"):
+            return i
+    return None
+
+
+def test_every_module_belongs_to_a_layer():
     graph = package_imports()
-    for low in ("deepmel_jax.inference", "deepmel_jax.metrics", "deepmel_jax.model", "deepmel_jax.workdirs",
-                "deepmel_jax.checkpoints", "deepmel_jax.report"):
-        ups = {t for t, _, _ in graph[low]} & {"deepmel_jax.train", "deepmel_jax.evaluate", "deepmel_jax.follow",
-                                                "deepmel_jax.demo"}
-        assert not ups, f"{low} imports {ups}"
+    unplaced = [m for m in graph if layer_of(m) is None and not m.startswith("deepmel_jax.benchmarks")]
+    assert unplaced == [], f"modules in no layer (put them in a subpackage, or name them in LAYERS): {unplaced}"
+
+
+def test_library_layers_run_one_way():
+    """No import reaches up a layer: data never imports a network, networks never the evaluation or the trainer."""
+    graph = package_imports()
+    ups = []
+    for mod, edges in graph.items():
+        low = layer_of(mod)
+        if low is None:  # the benchmarks: measurement harnesses over any layer, in subprocesses of their own
+            continue
+        for target, _, line in edges:
+            high = layer_of(target)
+            if high is not None and high > low and target != "deepmel_jax":  # `from .. import x` names the root too
+                ups.append(f"{mod}:{line} ({LAYERS[low][0]}) imports {target} ({LAYERS[high][0]})")
+    assert ups == [], "imports that run up the layers:\n" + "\n".join(ups)
+    assert layer_of("deepmel_jax.nets.inference") < layer_of("deepmel_jax.training.train")  # the order is the map's
+
+
+def test_command_line_modules_only_parse_and_call():
+    """Each `python -m deepmel_jax.X` module is argparse plus one library call: no library code defined there."""
+    for name in ("train", "evaluate", "follow", "baseline", "synth", "export"):
+        tree = ast.parse((PKG / f"{name}.py").read_text())
+        defs = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
+        assert defs == ["main"], f"deepmel_jax/{name}.py defines {defs}: library code belongs in a subpackage"

@@ -11,11 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from deepmel_jax import geometry, synth
+from deepmel_jax import geometry
+from deepmel_jax.data import synth
 from deepmel_jax.config import DataConfig
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.posegraph import PoseGraph
-from deepmel_jax.synth import dataset, render, world
+from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.data.synth import dataset, render, world
 
 
 def _files(root):
@@ -256,7 +257,7 @@ def test_preview_writes_sheet_and_plot(tiny_synth, tmp_path):
 
 
 def test_cli_generate_and_preview(tmp_path, capsys):
-    from deepmel_jax.synth.__main__ import main
+    from deepmel_jax.synth import main
 
     with pytest.raises(SystemExit):
         main(["--preset", "nope", "--out", str(tmp_path / "a")])
@@ -267,7 +268,7 @@ def test_cli_generate_and_preview(tmp_path, capsys):
 
 
 def test_presets_are_what_the_issue_asks():
-    from deepmel_jax.synth import PRESETS
+    from deepmel_jax.data.synth import PRESETS
 
     d = PRESETS["default"]
     names = [r.name for r in d.runs if r.split == "test"]
@@ -286,7 +287,7 @@ def test_presets_are_what_the_issue_asks():
 def test_default_256_is_the_default_world_at_twice_the_side():
     import dataclasses
 
-    from deepmel_jax.synth import PRESETS
+    from deepmel_jax.data.synth import PRESETS
 
     d, hr = PRESETS["default"], PRESETS["default-256"]
     assert (hr.width, hr.height) == (2 * d.width, 2 * d.height)
@@ -319,7 +320,7 @@ def test_generator_output_matches_its_version():
     """The cache key is GENERATOR_VERSION, not the source: a change to what the generator writes must bump it."""
     digest = _golden_digest()
     assert (synth.GENERATOR_VERSION, digest) == (GOLDEN_VERSION, GOLDEN_DIGEST), (
-        "the synthetic generator's output changed: bump GENERATOR_VERSION in deepmel_jax/synth/dataset.py (so caches "
+        "the synthetic generator's output changed: bump GENERATOR_VERSION in deepmel_jax/data/synth/dataset.py (so caches "
         "of the old output are not reused), then set this test's GOLDEN_VERSION to it and GOLDEN_DIGEST to "
         f"{digest!r}")
 

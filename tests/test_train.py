@@ -17,11 +17,13 @@ import pytest
 
 from conftest import assert_trees_equal, leaves, make_loop_world, metrics, write_world
 import deepmel_jax
-from deepmel_jax import inference, train, xla
+from deepmel_jax.nets import inference
+from deepmel_jax.training import train
+from deepmel_jax import xla
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.loss import pose_loss
-from deepmel_jax.posegraph import dataset_fingerprint
+from deepmel_jax.nets.loss import pose_loss
+from deepmel_jax.data.posegraph import dataset_fingerprint
 
 REPO = Path(__file__).resolve().parent.parent
 # The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
@@ -160,7 +162,7 @@ def test_run_writes_the_workdir_and_load_predict_reuse_it(reference):
     assert kinds.count("eval") == 2 and kinds.count("train") == 8
 
     model, params, cfg = deepmel_jax.load(workdir)
-    _, best, _, best_step = deepmel_jax.inference.load_checkpoint(workdir, "best")
+    _, best, _, best_step = deepmel_jax.nets.inference.load_checkpoint(workdir, "best")
     logged = {m["step"]: m["param_norm"] for m in metrics(workdir) if m["kind"] == "eval"}
     norm = np.sqrt(sum(float(np.sum(np.square(np.asarray(v, np.float64)))) for v in jax.tree_util.tree_leaves(best)))
     np.testing.assert_allclose(logged[best_step], norm, rtol=1e-5)  # validation logs the norm it evaluated
@@ -211,7 +213,7 @@ def test_two_devices_equal_one(reference, loop_data, tmp_path):
 
 
 def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_data, tmp_path, monkeypatch):
-    from deepmel_jax import pipeline
+    from deepmel_jax.data import pipeline
 
     real = pipeline.Pipeline._train_batch  # what the prefetching train_batches calls
 
@@ -285,7 +287,7 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
 
 def test_load_imports_neither_the_trainer_nor_optax(reference):
     code = ("import sys, deepmel_jax; m, p, c = deepmel_jax.load(sys.argv[1]); "
-            "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.train'))))")
+            "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.training'))))")
     out = subprocess.run([sys.executable, "-c", code, str(reference[0])], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]"

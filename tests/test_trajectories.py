@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deepmel_jax import geometry, trajectories
+from deepmel_jax import geometry
+from deepmel_jax.evaluation import trajectories
 from deepmel_jax.errors import TrajectoryError
 from deepmel_jax.geometry import integrate_steps
 

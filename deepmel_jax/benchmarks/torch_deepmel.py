@@ -1,5 +1,5 @@
 """DeepMEL in PyTorch, for `python -m deepmel_jax.bench train|infer --vs-torch` only: the same layers as
-deepmel_jax.model.DeepMEL (no LRN), NCHW channels_last, and a copy of a Flax params pytree into it.
+deepmel_jax.nets.model.DeepMEL (no LRN), NCHW channels_last, and a copy of a Flax params pytree into it.
 
 Needs the optional `[bench]` extra (torch); nothing in the package imports this file but the benchmarks.
 """

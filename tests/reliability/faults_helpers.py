@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from conftest import assert_trees_equal, make_loop_world, metric_records, write_world
-from deepmel_jax import inference
+from deepmel_jax.nets import inference
 
 REPO = Path(__file__).resolve().parents[2]
 # 12 steps of batch 8, a checkpoint every 3, validation every 6, a log line every 3 (the loop dataset has no
@@ -34,7 +34,8 @@ xla.configure_cpu_flags()
 import numpy as np
 from orbax.checkpoint._src.handlers import json_checkpoint_handler as jch
 from orbax.checkpoint._src.path import atomicity
-from deepmel_jax import pipeline, train
+from deepmel_jax import train
+from deepmel_jax.data import pipeline
 
 fault, at = os.environ.get("FAULT", ""), int(os.environ.get("FAULT_STEP", "-1"))
 real_batch = pipeline.Pipeline._train_batch  # what the prefetching train_batches calls

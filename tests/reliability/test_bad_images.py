@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import train
+from deepmel_jax.training import train
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import DatasetError
-from deepmel_jax.pipeline import Pipeline, train_indices
-from deepmel_jax.posegraph import PoseGraph
-from deepmel_jax.sampling import compound_pairs, vertices
+from deepmel_jax.data.pipeline import Pipeline, train_indices
+from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.data.sampling import compound_pairs, vertices
 from reliability_helpers import no_hang
 
 W, H = 32, 24

@@ -21,11 +21,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import geometry, sampling
+from deepmel_jax import geometry
+from deepmel_jax.data import sampling
 from deepmel_jax.config import Config, DataConfig, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.pipeline import ImageCache
-from deepmel_jax.posegraph import PoseGraph, image_path, run_dir
+from deepmel_jax.data.pipeline import ImageCache
+from deepmel_jax.data.posegraph import PoseGraph, image_path, run_dir
 from reliability_helpers import (FUZZ_CASES, fuzz_settings, mutate_binary_file, mutate_text_file, no_hang, one_line,
                                  report_fuzz_cases)  # noqa: F401 (an autouse fixture)
 

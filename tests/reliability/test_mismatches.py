@@ -12,7 +12,9 @@ from pathlib import Path
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax import evaluate, follow, train
+from deepmel_jax.evaluation import evaluate, follow
+from deepmel_jax.training import train
+from deepmel_jax import follow as follow_cli
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
 
@@ -92,7 +94,7 @@ def test_training_refuses_images_of_another_aspect_ratio_before_any_step(data, t
 
 def test_the_cli_says_it_in_one_line(data, tmp_path, capsys):
     vo = workdir(tmp_path / "vo", "vo")
-    rc = follow.main(["--vo", str(vo), "--loc", str(vo), "--data", str(data), "--teach", "1", "--repeat", "2"])
+    rc = follow_cli.main(["--vo", str(vo), "--loc", str(vo), "--data", str(data), "--teach", "1", "--repeat", "2"])
     err = capsys.readouterr().err
     assert rc == 2
     assert err.strip().splitlines() == [err.strip()] and "holds a 'vo' network" in err

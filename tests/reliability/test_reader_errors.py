@@ -13,7 +13,7 @@ import pytest
 
 from conftest import make_loop_world, write_world
 from deepmel_jax.errors import ConfigError, DatasetError, read_json
-from deepmel_jax.posegraph import PoseGraph, run_dir
+from deepmel_jax.data.posegraph import PoseGraph, run_dir
 
 
 @pytest.fixture(scope="module")

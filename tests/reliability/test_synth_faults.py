@@ -17,10 +17,10 @@ from pathlib import Path
 import cv2
 import pytest
 
-from deepmel_jax import synth
+from deepmel_jax.data import synth
 from deepmel_jax.config import DataConfig
-from deepmel_jax.posegraph import PoseGraph
-from deepmel_jax.synth import dataset
+from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.data.synth import dataset
 
 WAIT_S = 120  # far above the seconds the tiny preset takes: only a hang gets near it
 

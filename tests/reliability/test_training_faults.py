@@ -24,11 +24,13 @@ try:
     import faults_helpers as fh
 except ImportError:  # tests/reliability became a package
     from . import faults_helpers as fh
-from deepmel_jax import inference, sampling, train
-from deepmel_jax.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
+from deepmel_jax.nets import inference
+from deepmel_jax.data import sampling
+from deepmel_jax.training import train
+from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from deepmel_jax.config import load_config
-from deepmel_jax.pipeline import train_indices
-from deepmel_jax.posegraph import PoseGraph
+from deepmel_jax.data.pipeline import train_indices
+from deepmel_jax.data.posegraph import PoseGraph
 
 
 @pytest.fixture(scope="module")

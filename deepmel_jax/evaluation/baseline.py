@@ -1,0 +1,600 @@
+"""The hand-engineered baseline: classical VT&R localization (sparse stereo features, PnP + RANSAC) on evaluate's cells.
+
+Writes rmse.json/.md/.csv and predictions.npz in evaluate's formats plus per-cell success rates. It never uses a
+network or JAX, and never invents a pose: a pair the geometry cannot solve is a counted "no estimate".
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import io
+import multiprocessing
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from .. import geometry
+from ..data import sampling, workdirs
+from ..config import load_config
+from ..errors import ConfigError, DatasetError, read_json
+from .evaluate import cell_index, cell_tables, column_mean_predictor, pairs_record
+from .evaluate import write_outputs as write_eval_outputs
+from ..nets.metrics import (DOF_KEYS, SKILL_KEYS, dof_dict, rmse_from_sums, segment_sums, squared_errors, to_reported_units)
+from .report import cell_text, fmt_sig, run_label
+from ..data.posegraph import image_path
+from ..data.synth.render import T_S_V as UTIAS_T_S_V  # the published real-rig transform, which the synthetic rig copies
+
+FEATURES = ("sift", "orb")
+
+
+# ----------------------------------------------------------------------------------------------- calibration
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """A rectified stereo rig: pinhole (f, cu, cv) in px for images of width x height, baseline in m, and
+    T_s_v (left camera <- vehicle). `source` says where the numbers came from (a file or a named preset)."""
+
+    width: int
+    height: int
+    f: float
+    cu: float
+    cv: float
+    baseline_m: float
+    T_s_v: np.ndarray
+    source: str
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.f, 0.0, self.cu], [0.0, self.f, self.cv], [0.0, 0.0, 1.0]])
+
+    def as_json(self) -> dict:
+        return {"width": self.width, "height": self.height, "f": self.f, "cu": self.cu, "cv": self.cv,
+                "baseline_m": self.baseline_m, "T_s_v": np.asarray(self.T_s_v).tolist(), "source": self.source}
+
+
+# The stereo intrinsics published with the UTIAS 2020 VT&R datasets (in no file of theirs), 512x384 images.
+CALIBRATIONS = {
+    "multiseason": Calibration(512, 384, 388.425, 253.502, 196.822, 0.239946, UTIAS_T_S_V,
+                               "published UTIAS Multi Season calibration (--calibration multiseason)"),
+    "inthedark": Calibration(512, 384, 387.777, 257.446, 197.718, 0.239965, UTIAS_T_S_V,
+                             "published UTIAS In The Dark calibration (--calibration inthedark)"),
+}
+
+
+def calibration_from_meta(meta: dict, where: str) -> Calibration:
+    """The rig of a dataset.json dict (keys "camera": {width, height, f, cu, cv, baseline_m} and "T_s_v")."""
+    cam = meta.get("camera")
+    missing = [] if isinstance(cam, dict) else ["camera"]
+    if isinstance(cam, dict):
+        missing = [f"camera.{k}" for k in ("width", "height", "f", "cu", "cv", "baseline_m") if k not in cam]
+    if "T_s_v" not in meta:
+        missing.append("T_s_v")
+    if missing:
+        raise DatasetError(f"{where}: no stereo calibration ({', '.join(missing)} missing); add them, or pass "
+                           f"--calibration NAME for a published rig ({', '.join(CALIBRATIONS)})")
+    try:
+        vals = {k: float(cam[k]) for k in ("width", "height", "f", "cu", "cv", "baseline_m")}
+        T = np.asarray(meta["T_s_v"], np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: camera / T_s_v must be numbers (a 4x4 list for T_s_v)") from None
+    if T.shape != (4, 4) or not geometry.is_se3(T, 1e-4):
+        raise DatasetError(f"{where}: T_s_v is not a 4x4 rigid transform")
+    if not all(np.isfinite(v) and v > 0 for v in vals.values()):
+        raise DatasetError(f"{where}: camera width, height, f, cu, cv and baseline_m must be positive numbers")
+    return Calibration(int(vals["width"]), int(vals["height"]), vals["f"], vals["cu"], vals["cv"],
+                       vals["baseline_m"], T, where)
+
+
+def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
+    """The named published rig when `name` is given, else the rig in `root`/dataset.json; a one-line error when
+    there is neither (never a silent default)."""
+    if name:
+        if name not in CALIBRATIONS:
+            raise ConfigError(f"--calibration {name!r}: unknown; choose one of {', '.join(CALIBRATIONS)}")
+        return CALIBRATIONS[name]
+    path = Path(root) / "dataset.json"
+    meta = read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
+                                    f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)")
+    return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
+
+
+# ----------------------------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class BaselineParams:
+    """The pipeline's settings. Pixel tolerances are at the calibration's own resolution."""
+
+    features: str = "sift"
+    max_features: int = 2000
+    sift_contrast: float = 0.02  # below OpenCV's 0.04: dusk and night frames have little contrast
+    stereo_row_tol_px: float = 1.0  # rectified: a stereo match lies on the same row
+    min_depth_m: float = 0.5  # disparity range of the rig: f * baseline / depth
+    max_depth_m: float = 60.0
+    stereo_ratio: float = 0.9  # ratio test among the candidates on the row (few, so it can be loose)
+    match_ratio: float = 0.8  # Lowe's ratio test between the keyframes
+    ransac_reproj_px: float = 1.5
+    ransac_iterations: int = 1000
+    ransac_confidence: float = 0.999
+    min_inliers: int = 12
+    seed: int = 0  # cv2's RNG is reseeded per pair: a result never depends on which worker solved it
+
+    def __post_init__(self):
+        if self.features not in FEATURES:
+            raise ConfigError(f"--features {self.features!r}: choose one of {', '.join(FEATURES)}")
+        if self.min_inliers < 4:
+            raise ConfigError(f"min_inliers must be >= 4 (a PnP solve needs 4 points), got {self.min_inliers}")
+
+
+# ----------------------------------------------------------------------------------------------- one keyframe
+
+
+@dataclass(frozen=True, eq=False)
+class StereoFrame:
+    """A stereo keyframe's left-image features: uv [N,2] px, descriptors [N,D], xyz [N,3] in the left camera frame
+    (NaN where the feature found no stereo partner)."""
+
+    uv: np.ndarray
+    desc: np.ndarray
+    xyz: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return self.uv.nbytes + self.desc.nbytes + self.xyz.nbytes
+
+
+def make_detector(params: BaselineParams, width: int):
+    if params.features == "sift":
+        return cv2.SIFT_create(nfeatures=params.max_features, contrastThreshold=params.sift_contrast)
+    patch = int(np.clip(width // 8, 15, 31))  # ORB's 31 px patch leaves little of a 128 px wide image
+    return cv2.ORB_create(nfeatures=params.max_features, edgeThreshold=patch, patchSize=patch, fastThreshold=10)
+
+
+def _detect(detector, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    kps, desc = detector.detectAndCompute(gray, None)
+    uv = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+    if desc is None:
+        desc = np.zeros((0, detector.descriptorSize()), np.float32 if detector.descriptorType() == cv2.CV_32F
+                        else np.uint8)
+    return uv, desc
+
+
+def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[Na, Nb] float32 distances: L2 for float descriptors (SIFT), Hamming for uint8 ones (ORB).
+
+    The dot products go through cv2.gemm, which keeps to cv2.setNumThreads: numpy's OpenBLAS spins a thread per
+    core and, on a shared machine, took 50 ms for a 90 x 90 product that needs 0.1 ms.
+    """
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), np.float32)
+    if a.dtype == np.uint8:
+        a, b = (np.unpackbits(x, axis=1).astype(np.float32) for x in (a, b))
+        return a.sum(1)[:, None] + b.sum(1)[None, :] - 2.0 * cv2.gemm(a, b, 1.0, None, 0.0, flags=cv2.GEMM_2_T)
+    a = np.ascontiguousarray(a, np.float32)
+    b = np.ascontiguousarray(b, np.float32)
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * cv2.gemm(a, b, 1.0, None, 0.0, flags=cv2.GEMM_2_T)
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
+def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float,
+                      allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(ia, ib) of mutual nearest neighbours that pass the ratio test, among `allowed` [Na, Nb] pairs if given."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    D = descriptor_distances(a, b)
+    if allowed is not None:
+        D = np.where(allowed, D, np.inf)
+    best = np.argmin(D, axis=1)
+    rows = np.arange(len(a))
+    d1 = D[rows, best]
+    if D.shape[1] > 1:
+        D2 = D.copy()
+        D2[rows, best] = np.inf
+        d2 = D2.min(axis=1)
+    else:
+        d2 = np.full(len(a), np.inf)
+    mutual = np.argmin(D, axis=0)[best] == rows
+    keep = np.isfinite(d1) & (d1 < ratio * d2) & mutual
+    return rows[keep], best[keep]
+
+
+def stereo_frame(left_gray: np.ndarray, right_gray: np.ndarray, calib: Calibration, params: BaselineParams,
+                 detector=None) -> StereoFrame:
+    """Detect in both images, match along rows within the rig's disparity range, triangulate in the left camera."""
+    detector = detector or make_detector(params, calib.width)
+    uv_l, d_l = _detect(detector, left_gray)
+    uv_r, d_r = _detect(detector, right_gray)
+    fb = calib.f * calib.baseline_m
+    disp = uv_l[:, None, 0] - uv_r[None, :, 0]
+    allowed = ((np.abs(uv_l[:, None, 1] - uv_r[None, :, 1]) <= params.stereo_row_tol_px)
+               & (disp >= fb / params.max_depth_m) & (disp <= fb / params.min_depth_m))
+    il, ir = match_descriptors(d_l, d_r, params.stereo_ratio, allowed)
+    xyz = np.full((len(uv_l), 3), np.nan)
+    z = fb / (uv_l[il, 0] - uv_r[ir, 0])
+    v = 0.5 * (uv_l[il, 1] + uv_r[ir, 1])
+    xyz[il] = np.stack([(uv_l[il, 0] - calib.cu) * z / calib.f, (v - calib.cv) * z / calib.f, z], axis=1)
+    return StereoFrame(uv=uv_l, desc=d_l, xyz=xyz)
+
+
+def read_gray(path: Path, calib: Calibration) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise DatasetError(f"{path}: missing or not a readable image; restore it or regenerate the dataset")
+    if img.shape != (calib.height, calib.width):
+        raise DatasetError(f"{path}: {img.shape[1]}x{img.shape[0]} image, but the calibration ({calib.source}) is "
+                           f"for {calib.width}x{calib.height}; use the calibration of these images")
+    return img
+
+
+class FrameCache:
+    """StereoFrames of a dataset's vertices, computed on first use at the images' native resolution; LRU bounded
+    by `budget_bytes`. One per process (cv2 detectors are not shared between processes)."""
+
+    def __init__(self, root: Path | str, calib: Calibration, params: BaselineParams, budget_bytes: int = 512 << 20):
+        self.root = Path(root)
+        self.calib = calib
+        self.params = params
+        self.detector = make_detector(params, calib.width)
+        self.budget_bytes = int(budget_bytes)
+        self.nbytes = 0
+        self._items: collections.OrderedDict[tuple[int, int], StereoFrame] = collections.OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, v) -> StereoFrame:
+        key = (int(v[0]), int(v[1]))
+        frame = self._items.get(key)
+        if frame is not None:
+            self._items.move_to_end(key)
+            return frame
+        left, right = (read_gray(image_path(self.root, key, side), self.calib) for side in ("left", "right"))
+        frame = stereo_frame(left, right, self.calib, self.params, self.detector)
+        self._items[key] = frame
+        self.nbytes += frame.nbytes
+        while len(self._items) > 1 and self.nbytes > self.budget_bytes:
+            _, old = self._items.popitem(last=False)
+            self.nbytes -= old.nbytes
+        return frame
+
+
+# ----------------------------------------------------------------------------------------------- one pair
+
+
+@dataclass(frozen=True)
+class PairEstimate:
+    """T_{target, source} in the vehicle frame as (x_m, y_m, theta_rad), or None with the reason it failed."""
+
+    xytheta: np.ndarray | None
+    matches: int
+    inliers: int
+    reason: str  # "ok", "too few matches", "too few inliers", "degenerate"
+
+
+def estimate_pair(src: StereoFrame, tgt: StereoFrame, calib: Calibration, params: BaselineParams) -> PairEstimate:
+    """The source keyframe's stereo points against the target's left image: PnP + RANSAC, then Levenberg-Marquardt
+    on the inliers (re-selected once after refining), moved to the vehicle frame with the rig's T_s_v."""
+    q = np.flatnonzero(np.isfinite(src.xyz[:, 0]))
+    ia, ib = match_descriptors(src.desc[q], tgt.desc, params.match_ratio)
+    n = len(ia)
+    if n < params.min_inliers:
+        return PairEstimate(None, n, 0, "too few matches")
+    obj = np.ascontiguousarray(src.xyz[q[ia]], np.float64)
+    img = np.ascontiguousarray(tgt.uv[ib], np.float64)
+    K = calib.K
+    cv2.setRNGSeed(params.seed)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, K, None, iterationsCount=params.ransac_iterations, reprojectionError=params.ransac_reproj_px,
+            confidence=params.ransac_confidence, flags=cv2.SOLVEPNP_AP3P)
+    except cv2.error:
+        return PairEstimate(None, n, 0, "degenerate")
+    if not ok or inl is None or len(inl) < params.min_inliers:
+        return PairEstimate(None, n, 0 if inl is None else len(inl), "too few inliers")
+    inl = inl.ravel()
+    try:
+        for _ in range(2):  # refine on the inliers, re-select them with the refined pose, refine again
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+            proj = cv2.projectPoints(obj, rvec, tvec, K, None)[0].reshape(-1, 2)
+            inl = np.flatnonzero(np.linalg.norm(proj - img, axis=1) < params.ransac_reproj_px)
+            if len(inl) < params.min_inliers:
+                return PairEstimate(None, n, len(inl), "too few inliers")
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    except cv2.error:
+        return PairEstimate(None, n, len(inl), "degenerate")
+    # inliers on (nearly) one line leave a rotation about it unconstrained
+    s = np.linalg.svd(obj[inl] - obj[inl].mean(0), compute_uv=False)
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))) or s[1] < 1e-2 * s[0]:
+        return PairEstimate(None, n, len(inl), "degenerate")
+    T_ct_cs = geometry.make_se3(cv2.Rodrigues(rvec)[0], np.ravel(tvec))
+    T_vt_vs = geometry.invert(calib.T_s_v) @ T_ct_cs @ calib.T_s_v
+    return PairEstimate(geometry.se3_to_xytheta(T_vt_vs), n, len(inl), "ok")
+
+
+def make_localizer(graph, calib: Calibration, teach_run: int, repeat_run: int,
+                   params: BaselineParams | None = None) -> Callable[[int, int], np.ndarray | None]:
+    """A `localize(k, c)` for follow.follow_path: T_{(teach, c), (live, k)} as float64 [3] (x_m, y_m, theta_rad)
+    for live index k into graph.poses(repeat_run) and teach index c into graph.poses(teach_run).
+
+    Returns None where the baseline has no estimate (too few matches or inliers, or a degenerate solve): the
+    caller must then keep its propagated pose, as VT&R dead-reckons on VO; it must not read None as zero.
+    Features are computed once per keyframe and kept (LRU) for the localizer's lifetime.
+    """
+    params = params or BaselineParams()
+    live = graph.poses(int(repeat_run))
+    teach = graph.poses(int(teach_run))
+    frames = FrameCache(graph.root, calib, params)
+
+    def localize(k: int, c: int) -> np.ndarray | None:
+        est = estimate_pair(frames.get((repeat_run, live[k])), frames.get((teach_run, teach[c])), calib, params)
+        return None if est.xytheta is None else np.asarray(est.xytheta, np.float64)
+
+    return localize
+
+
+def localize_table(frames: FrameCache, table: np.ndarray) -> dict[str, np.ndarray]:
+    """Baseline estimates for every row of a PAIR_DTYPE table: pred [N,3] (NaN where none), success [N],
+    matches [N], inliers [N]."""
+    n = len(table)
+    out = {"pred": np.full((n, 3), np.nan), "success": np.zeros(n, bool), "matches": np.zeros(n, np.int32),
+           "inliers": np.zeros(n, np.int32)}
+    src, tgt = sampling.vertices(table)
+    for i in range(n):
+        est = estimate_pair(frames.get(src[i]), frames.get(tgt[i]), frames.calib, frames.params)
+        out["matches"][i], out["inliers"][i] = est.matches, est.inliers
+        if est.xytheta is not None:
+            out["pred"][i] = est.xytheta
+            out["success"][i] = True
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- workers
+
+_WORKER: dict = {}
+_ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+
+
+def _init_worker(root: str, calib: Calibration, params: BaselineParams, budget_bytes: int) -> None:
+    cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would only contend
+    _WORKER["frames"] = FrameCache(root, calib, params, budget_bytes)
+
+
+def _cell_task(task: tuple[int, np.ndarray]) -> tuple[int, dict]:
+    c, table = task
+    return c, localize_table(_WORKER["frames"], table)
+
+
+def localize_cells(root: Path | str, calib: Calibration, params: BaselineParams, tasks: list[tuple[int, np.ndarray]],
+                   workers: int = 1, budget_bytes: int = 512 << 20,
+                   progress: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
+    """{cell: localize_table output} for (cell, table) tasks, over `workers` spawned processes (1: this one)."""
+    results: dict[int, dict] = {}
+    if workers <= 1 or len(tasks) <= 1:
+        frames = FrameCache(root, calib, params, budget_bytes)
+        for c, table in tasks:
+            results[c] = localize_table(frames, table)
+            if progress:
+                progress(c, results[c])
+        return results
+    ctx = multiprocessing.get_context("spawn")  # not fork: a caller may hold JAX's threads
+    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+    os.environ.update(_ONE_THREAD)  # spawned workers read it when they import numpy: one BLAS thread each
+    try:
+        pool = ctx.Pool(min(workers, len(tasks)), initializer=_init_worker,
+                        initargs=(str(root), calib, params, budget_bytes))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    with pool:
+        for c, res in pool.imap_unordered(_cell_task, tasks):
+            results[c] = res
+            if progress:
+                progress(c, res)
+    return results
+
+
+# ----------------------------------------------------------------------------------------------- the table
+
+
+MEAN_PREDICTOR = ("the training-label mean of the data's train split, per task as evaluate uses it: for VO cells the "
+                  "VO pairs of the train runs, for localization cells the localization pairs the config samples "
+                  "from them (sampling.task_tables)")
+
+
+def train_label_means(graph, cfg) -> dict[str, np.ndarray]:
+    """{"vo", "loc"}: mean (x_m, y_m, theta_rad) of each task's training labels under `cfg` (see MEAN_PREDICTOR)."""
+    return {task: sampling.train_label_mean(graph, replace(cfg, train=replace(cfg.train, task=task)))
+            for task in ("vo", "loc")}
+
+
+def build_cells(runs: Sequence[int], names: dict[int, str], target: np.ndarray, pred: np.ndarray,
+                success: np.ndarray, mean_pred: np.ndarray, cell_ids: np.ndarray) -> list[dict]:
+    """rmse.json cell records: RMSE over successes, RMSE with failures answered by the mean predictor, and the mean
+    predictor's own RMSE, all in x_m, y_m, theta_deg. mean_pred [N,3] is the mean predictor's answer per row."""
+    S = len(cell_index(runs))
+    filled = np.where(success[:, None], np.nan_to_num(pred), mean_pred)
+    n = np.bincount(cell_ids, minlength=S)
+    n_ok = np.bincount(cell_ids, weights=success, minlength=S).astype(np.int64)
+    ok = success.astype(bool)
+    rmse = to_reported_units(rmse_from_sums(segment_sums(squared_errors(pred[ok], target[ok]), cell_ids[ok], S),
+                                            n_ok))
+    fam = to_reported_units(rmse_from_sums(segment_sums(squared_errors(filled, target), cell_ids, S), n))
+    mp = to_reported_units(rmse_from_sums(segment_sums(squared_errors(mean_pred, target), cell_ids, S), n))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        skill, skill_fam = rmse / mp, fam / mp
+    cells = []
+    for c, (r, m) in enumerate(cell_index(runs)):
+        cells.append({
+            "repeat": int(r), "teach": int(m), "repeat_name": names[r], "teach_name": names[m],
+            "kind": "vo" if r == m else "loc", "n": int(n[c]), "n_success": int(n_ok[c]),
+            "success_rate": float(n_ok[c] / n[c]) if n[c] else None,
+            "rmse": dof_dict(rmse[c], DOF_KEYS), "rmse_fail_as_mean": dof_dict(fam[c], DOF_KEYS),
+            "mean_predictor_rmse": dof_dict(mp[c], DOF_KEYS),
+            "skill": dof_dict(skill[c], SKILL_KEYS), "skill_fail_as_mean": dof_dict(skill_fam[c], SKILL_KEYS),
+        })
+    return cells
+
+
+def _pooled_success(cells: list[dict], kind: str) -> float | None:
+    n = sum(c["n"] for c in cells if c["kind"] == kind)
+    return sum(c["n_success"] for c in cells if c["kind"] == kind) / n if n else None
+
+
+def rmse_markdown(result: dict) -> str:
+    """rmse.md: three grids (rows repeat runs, columns teach runs): success rate, RMSE over successes, and RMSE
+    with failures answered by the mean predictor."""
+    runs = result["runs"]
+    names = {int(k): v for k, v in result["run_names"].items()}
+    by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
+    head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
+
+    def grid(text: Callable[[dict], str]) -> list[str]:
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in runs:
+            row = [run_label(r, names[r])] + [text(by[(r, m)]) + (" (VO)" if r == m else "") for m in runs]
+            lines.append("| " + " | ".join(row) + " |")
+        return lines
+
+    def pct(c: dict) -> str:
+        return "-" if c["success_rate"] is None else f"{100 * c['success_rate']:.0f}% of {c['n']}"
+
+    s = result["summary"]
+    lines = [f"# Classical baseline ({result['params']['features'].upper()} stereo features, PnP + RANSAC): "
+             f"x, y in m, θ in degrees", "",
+             f"Diagonal (VO): each run's adjacent keyframes; elsewhere localization against the other run's keyframe. "
+             f"Success: a pose estimate with >= {result['params']['min_inliers']} inliers; otherwise no estimate. "
+             f"Pooled success: VO {fmt_sig(100 * (s['vo_success_rate'] or 0))}%, localization "
+             f"{fmt_sig(100 * (s['loc_success_rate'] or 0))}%.", "",
+             "## Success rate", ""] + grid(pct)
+    lines += ["", "## RMSE over the successful pairs", ""] + grid(lambda c: cell_text(c["rmse"]))
+    lines += ["", "## RMSE with each failure answered by the mean predictor", ""]
+    lines += grid(lambda c: cell_text(c["rmse_fail_as_mean"]))
+    mp = result["column_mean_predictor_rmse"]
+    lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
+    lines += ["", f"mean predictor: {result['mean_predictor']['what']}; the last row pools it over each column's "
+              f"localization cells.", ""]
+    return "\n".join(lines)
+
+
+CSV_FIELDS = (["repeat", "teach", "repeat_name", "teach_name", "kind", "n", "n_success", "success_rate"]
+              + [f"{g}_{k}" for g in ("rmse", "rmse_fail_as_mean", "mean_predictor_rmse") for k in DOF_KEYS]
+              + [f"{g}_{k}" for g in ("skill", "skill_fail_as_mean") for k in SKILL_KEYS])
+
+
+def rmse_csv(cells: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(CSV_FIELDS)
+    for c in cells:
+        row = [c["repeat"], c["teach"], c["repeat_name"], c["teach_name"], c["kind"], c["n"], c["n_success"],
+               "" if c["success_rate"] is None else repr(c["success_rate"])]
+        for g, keys in (("rmse", DOF_KEYS), ("rmse_fail_as_mean", DOF_KEYS), ("mean_predictor_rmse", DOF_KEYS),
+                        ("skill", SKILL_KEYS), ("skill_fail_as_mean", SKILL_KEYS)):
+            row += ["" if c[g][k] is None else repr(c[g][k]) for k in keys]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+def write_outputs(out: Path, result: dict, predictions: dict) -> None:
+    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out` through evaluate's writer, with the baseline's
+    own rmse.csv and rmse.md (the same cells plus the success and fail-as-mean columns)."""
+    write_eval_outputs(out, result, predictions, csv_text=rmse_csv(result["cells"]), md_text=rmse_markdown(result))
+
+
+# ----------------------------------------------------------------------------------------------- the whole job
+
+
+def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=None, out=None,
+                 workers: int | None = None, progress: bool = True) -> dict:
+    """The baseline on every (repeat, teach) cell of the test runs; writes the outputs to `out` when given.
+
+    Returns the rmse.json dict. predictions.npz holds evaluate's keys (pred NaN where no estimate) plus success,
+    matches, inliers and pred_fail_as_mean.
+    """
+    t0 = time.perf_counter()
+    runs = sampling.test_runs(graph, cfg.data, runs)
+    names = {r: graph.run_name(r) for r in runs}
+    cells = cell_index(runs)
+    tables = cell_tables(graph, runs)
+    means = train_label_means(graph, cfg)
+    tasks = []
+    for kind in ("vo", "loc"):
+        table, ids = tables[kind]
+        tasks += [(int(c), table[ids == c]) for c in np.unique(ids)]
+    tasks.sort(key=lambda t: t[0])
+    workers = workers or os.cpu_count() or 1
+    done = [0]
+
+    def report(c: int, res: dict) -> None:
+        done[0] += 1
+        r, m = cells[c]
+        if progress:
+            print(f"[baseline] {done[0]}/{len(tasks)} cell repeat {r} / teach {m}: "
+                  f"{int(res['success'].sum())}/{len(res['success'])} estimated "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    res = localize_cells(graph.root, calib, params, tasks, workers, progress=report)
+    table = np.concatenate([t for _, t in tasks]) if tasks else np.zeros(0, sampling.PAIR_DTYPE)
+    cell_ids = np.concatenate([np.full(len(t), c, np.int32) for c, t in tasks]) if tasks else np.zeros(0, np.int32)
+    parts = {k: np.concatenate([res[c][k] for c, _ in tasks]) if tasks else np.zeros(0)
+             for k in ("pred", "success", "matches", "inliers")}
+    target = sampling.labels(table).astype(np.float64)
+    cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
+    is_vo = cell_arr[cell_ids, 0] == cell_arr[cell_ids, 1]
+    mean_pred = np.where(is_vo[:, None], means["vo"], means["loc"])
+    success = parts["success"].astype(bool)
+    records = build_cells(runs, names, target, parts["pred"], success, mean_pred, cell_ids)
+    wall = time.perf_counter() - t0
+    result = {
+        "method": f"classical VT&R baseline: {params.features.upper()} features, stereo matching along rows, "
+                  f"keyframe matching (ratio test, mutual check), PnP + RANSAC + LM refinement, T_s_v to vehicle",
+        "runs": runs,
+        "run_names": {str(r): names[r] for r in runs},
+        "data_root": str(graph.root),
+        "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
+        "failure": "no estimate: too few matches or inliers, or a degenerate solve; never replaced by zero or by "
+                   "the previous pose. 'rmse' is over the successes only; 'rmse_fail_as_mean' answers each "
+                   "failure with the mean predictor",
+        "mean_predictor": {"what": MEAN_PREDICTOR, **{k: dof_dict(v, ("x_m", "y_m", "theta_rad"))
+                                                      for k, v in means.items()}},
+        "params": asdict(params),
+        "calibration": calib.as_json(),
+        "cells": records,
+        "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(records, runs).items()},
+        "summary": {"vo_success_rate": _pooled_success(records, "vo"),
+                    "loc_success_rate": _pooled_success(records, "loc"),
+                    "pairs": int(len(table)), "wall_time_s": round(wall, 2), "workers": int(workers),
+                    "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None},
+    }
+    predictions = {
+        **pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,
+        "pred_fail_as_mean": np.where(success[:, None], np.nan_to_num(parts["pred"]), mean_pred).astype(np.float32),
+        "matches": parts["matches"].astype(np.int32), "inliers": parts["inliers"].astype(np.int32),
+    }
+    if out is not None:
+        write_outputs(Path(out), result, predictions)
+    return result
+
+
+def baseline(data_root=None, config: str = "default", runs=None, features: str = "sift", calibration=None,
+             out=None, workers: int | None = None, progress: bool = True) -> dict:
+    """Load the config and the data, then run_baseline; returns the rmse.json dict plus "out"."""
+    cfg = load_config(config)
+    graph = workdirs.load_graph(cfg, data_root)
+    calib = load_calibration(graph.root, calibration)
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers: expected a positive number of processes, got {workers}")
+    out = Path(out) if out else Path("runs") / f"baseline-{features}"
+    result = run_baseline(graph, cfg, calib, BaselineParams(features=features), runs=runs, out=out,
+                          workers=workers, progress=progress)
+    return {**result, "out": str(out)}

@@ -1,0 +1,44 @@
+"""`python -m deepmel_jax.synth --preset NAME --out DIR [--seed N] [--workers N]` or `--preview DIR`.
+
+Parses arguments and calls one library function of `deepmel_jax.data.synth` (generate or preview); prints where the result is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from .data.synth import generate, preview
+from .data.synth.presets import PRESETS
+from .errors import DeepMELError
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m deepmel_jax.synth", description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="default",
+                    help="; ".join(f"{k}: {p.description}" for k, p in PRESETS.items()))
+    ap.add_argument("--out", help="dataset folder to create (must not exist, or be a finished/interrupted run)")
+    ap.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    ap.add_argument("--workers", type=int, default=None, help="render processes (default: one per CPU core)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--preview", metavar="DIR", help="write the contact sheet and path plot of dataset DIR")
+    args = ap.parse_args(argv)
+    try:
+        if args.preview:
+            for p in preview(args.preview):
+                print(p)
+            return 0
+        if not args.out:
+            ap.error("--out DIR is required (or --preview DIR)")
+        t0 = time.time()
+        out = generate(args.preset, args.out, seed=args.seed, workers=args.workers, progress=not args.no_progress)
+        print(f"synth: '{args.preset}' seed {args.seed} in {out} ({time.time() - t0:.1f} s)")
+        return 0
+    except DeepMELError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
