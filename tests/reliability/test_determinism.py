@@ -26,7 +26,7 @@ from conftest import metric_records
 
 RUN = """
 import json, sys
-from deepmel_jax import train
+from deepmel_jax.training import train
 from deepmel_jax.config import load_config
 train.train_and_evaluate(load_config("tiny", json.loads(sys.argv[2])), sys.argv[1])
 """

@@ -184,7 +184,7 @@ def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_hold
         with pytest.raises(train.WorkdirInUse, match=r"already using it \(pid \d+ on .*train.lock"):
             train.train_and_evaluate(cfg, workdir, data_root=loop_data, progress=False)
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
-                               "from deepmel_jax.train import workdir_lock\n"
+                               "from deepmel_jax.training.train import workdir_lock\n"
                                "with workdir_lock(Path(sys.argv[1])): print('held', flush=True); time.sleep(300)",
                                str(workdir)], cwd=fh.REPO, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
