@@ -2,8 +2,9 @@
 
 A bare name ("tiny") is one of the configs shipped with the package (configs/ in the checkout, installed as
 deepmel_jax.configs); a config may start from another with a top-level `base = "paper"` and restate only what
-differs. One `Config` object flows everywhere; modules read their own section. Unknown keys and wrong types raise
-ConfigError naming the key. Nothing here touches data or models.
+differs. One `Config` object flows everywhere; modules read their own section. Unknown keys, wrong types and values
+that cannot work (a choice, a range, a rule between keys: `validate`) raise ConfigError naming the key, before any
+work starts. Nothing here touches data or models.
 """
 
 from __future__ import annotations
@@ -22,6 +23,10 @@ from pathlib import Path
 from .errors import ConfigError
 
 
+# The defaults are the paper's setup (Gridseth & Barfoot, ICRA 2020), and configs/paper.toml states the same values
+# (tests/test_config.py holds them equal): a config file, or a Config built in code, changes what departs from it.
+
+
 @dataclass
 class DataConfig:
     path: str = ""  # dataset root in the UTIAS layout; "" = generate `preset` into the cache folder
@@ -33,8 +38,8 @@ class DataConfig:
     val_runs: list[int] = field(default_factory=list)
     test_runs: list[int] = field(default_factory=list)
     include_teach_in_train: bool = True  # the teach run is an experience too (paper: all runs localize to it)
-    image_width: int = 128  # the model's input size; images are resized with INTER_AREA when different
-    image_height: int = 96
+    image_width: int = 512  # the model's input size; images are resized with INTER_AREA when different
+    image_height: int = 384
     check_images: bool = True
     drop_dangling: bool = False  # drop spatial edges to missing teach vertices (as the public tools do)
     # a corrupt, truncated or missing image drops its sample from the batch (mask False) and is counted in
@@ -44,8 +49,8 @@ class DataConfig:
 
 @dataclass
 class SamplingConfig:
-    loc_train_size: int = 20000  # paper: 360000
-    loc_val_size: int = 2000  # paper: 40000
+    loc_train_size: int = 360000  # localization training pairs (the paper's 360k)
+    loc_val_size: int = 40000  # and validation pairs (the paper's 40k)
     space_k: int = 0  # localization sampled in space: +-k teach keyframes; 0 = sampled in time (paper)
     space_fraction: float = 1.0  # with space_k: the fraction of pairs moved in space, the rest in time
     seed: int = 0
@@ -53,9 +58,9 @@ class SamplingConfig:
 
 @dataclass
 class PipelineConfig:
-    cache_mb: int = 2048  # decoded-image cache budget
-    workers: int = 2  # decode threads
-    prefetch: int = 4  # batches prepared ahead
+    cache_mb: int = 16384  # decoded-image cache budget (a decoded 512x384 image is 0.6 MB)
+    workers: int = 8  # decode threads
+    prefetch: int = 8  # batches prepared ahead
 
 
 @dataclass
@@ -97,11 +102,11 @@ class TrainConfig:
     grad_clip_norm: float = 0.0  # clip the global gradient norm; 0 = off (paper: off)
     loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
     vo_loss_weights: list[float] = field(default_factory=list)  # W of the VO network; empty = loss_weights (paper)
-    max_steps: int = 1000
-    eval_every: int = 100
+    max_steps: int = 56250  # 10 epochs of 360k pairs at batch 64; early stopping may end it sooner
+    eval_every: int = 2000
     patience: int = 5  # evaluations without improvement before stopping
-    checkpoint_every: int = 100
-    log_every: int = 10
+    checkpoint_every: int = 2000
+    log_every: int = 100
     seed: int = 0
     max_eval_samples: int = 0  # validation rows used for model selection; 0 = the whole validation table
     # rows the summary's final figures are computed on: -1 = the selection's own (max_eval_samples), 0 = all of them
@@ -313,11 +318,16 @@ def load_config(name_or_path: str | Path = "default", overrides: typing.Sequence
         raise ConfigError(f"{path}: {e}") from None
     if "name" not in raw:
         cfg.name = Path(path.name).stem
-    return apply_overrides(cfg, overrides)
+    apply_overrides(cfg, overrides, check=False)
+    try:  # once, after every override: a rule between two keys may need two --set to hold again
+        return validate(cfg)
+    except ConfigError as e:
+        raise ConfigError(f"{path}{' with --set overrides' if overrides else ''}: {e}") from None
 
 
-def apply_overrides(cfg: Config, overrides: typing.Sequence[str]) -> Config:
-    """Apply `section.key=value` overrides to `cfg` in order (in place); returns it."""
+def apply_overrides(cfg: Config, overrides: typing.Sequence[str], check: bool = True) -> Config:
+    """Apply `section.key=value` overrides to `cfg` in order (in place), then `validate` it (unless not `check`);
+    returns it."""
     for text in overrides:
         keys, value = parse_override(text)
         nested: dict = value  # type: ignore[assignment]
@@ -327,6 +337,11 @@ def apply_overrides(cfg: Config, overrides: typing.Sequence[str]) -> Config:
             _apply(cfg, nested, "")
         except ConfigError as e:
             raise ConfigError(f"--set {text!r}: {e}") from None
+    if check and overrides:
+        try:
+            validate(cfg)
+        except ConfigError as e:
+            raise ConfigError(f"--set {' '.join(overrides)}: {e}") from None
     return cfg
 
 
@@ -334,4 +349,92 @@ def config_from_dict(raw: dict) -> Config:
     """Rebuild a Config from `Config.to_dict()` output (e.g. the copy stored in a checkpoint)."""
     cfg = Config()
     _apply(cfg, raw, "")
+    return validate(cfg)
+
+
+# ---------------------------------------------------------------------------------------------- validation
+# Every value a config can hold wrongly is checked here, once, before any work starts: the modules that read a
+# section trust it. Each rule names its key; a cross-field rule names both.
+
+CHOICES: dict[str, tuple[str, ...]] = {
+    "model.dtype": ("float32", "bfloat16"),
+    "model.fusion": ("early", "correlation", "hybrid"),
+    "train.task": ("vo", "loc"),
+    "train.lr_schedule": ("constant", "cosine"),
+    "eval.follow_fusion": ("fixed", "kalman", "variance"),
+    "distributed.cpu_collectives": ("gloo", "mpi"),
+}
+
+# key -> (predicate, what it must be)
+RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
+    "data.image_width": (lambda v: v >= 1, "a positive number of pixels"),
+    "data.image_height": (lambda v: v >= 1, "a positive number of pixels"),
+    "sampling.loc_train_size": (lambda v: v >= 1, "a positive count"),
+    "sampling.loc_val_size": (lambda v: v >= 0, ">= 0"),
+    "sampling.space_k": (lambda v: v >= 0, ">= 0 (0 = sampled in time)"),
+    "sampling.space_fraction": (lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+    "pipeline.cache_mb": (lambda v: v >= 0, ">= 0"),
+    "pipeline.workers": (lambda v: v >= 1, "a positive number of threads"),
+    "pipeline.prefetch": (lambda v: v >= 1, "a positive number of batches"),
+    "augment.brightness": (lambda v: v >= 0, ">= 0"),
+    "augment.contrast": (lambda v: v >= 0, ">= 0"),
+    "augment.color": (lambda v: v >= 0, ">= 0"),
+    "model.conv_features": (lambda v: len(v) == 5 and min(v) >= 1, "5 positive widths (AlexNet conv1-5)"),
+    "model.fc_features": (lambda v: len(v) >= 1 and min(v) >= 1, "one or more positive widths"),
+    "model.spp_levels": (lambda v: len(v) >= 1 and min(v) >= 1, "positive grid sizes"),
+    "model.dropout_rate": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+    "model.corr_max_disp": (lambda v: v >= 1, "a positive number of conv2 cells"),
+    "train.batch_size": (lambda v: v >= 1, "a positive integer"),
+    # lr=inf is a config error; a merely huge lr is allowed (it diverges and the NaN stop reports it)
+    "train.learning_rate": (lambda v: v > 0, "a positive finite number"),
+    "train.warmup_steps": (lambda v: v >= 0, ">= 0"),
+    "train.grad_clip_norm": (lambda v: v >= 0, ">= 0 (0 = off)"),
+    "train.loss_weights": (lambda v: len(v) == 3 and min(v) >= 0, "3 weights >= 0 (x, y, theta)"),
+    "train.vo_loss_weights": (lambda v: len(v) in (0, 3) and min(v, default=0) >= 0,
+                              "3 weights >= 0 (x, y, theta) or [] (= train.loss_weights)"),
+    "train.max_steps": (lambda v: v >= 1, "a positive integer"),
+    "train.eval_every": (lambda v: v >= 1, "a positive integer"),
+    "train.patience": (lambda v: v >= 1, "a positive integer"),
+    "train.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
+    "train.log_every": (lambda v: v >= 1, "a positive integer"),
+    "train.max_eval_samples": (lambda v: v >= 0, ">= 0 (0 = the whole validation table)"),
+    "train.final_eval_samples": (lambda v: v >= -1, "-1, 0 or a positive count"),
+    "eval.batch_size": (lambda v: v >= 1, "a positive integer"),
+    "eval.follow_window": (lambda v: v >= 0, ">= 0"),
+    "eval.follow_weight_loc": (lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+    "eval.follow_gate_m": (lambda v: v > 0, "> 0"),
+    "eval.follow_gate_deg": (lambda v: v > 0, "> 0"),
+    "eval.follow_max_teach_distance_m": (lambda v: v > 0, "> 0"),
+    "eval.follow_lost_after": (lambda v: v >= 1, ">= 1"),
+    "eval.follow_search_window": (lambda v: v >= 0, ">= 0 (0 = the whole teach run)"),
+    "eval.follow_search_stride": (lambda v: v >= 1, ">= 1"),
+    "eval.follow_relocalize_support": (lambda v: v >= 0, ">= 0"),
+    "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),
+    "distributed.process_id": (lambda v: v >= -1, ">= -1 (-1 = from the cluster)"),
+    "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
+    "distributed.heartbeat_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
+    "distributed.shutdown_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
+}
+
+
+def check_section(section: str, values) -> None:
+    """ConfigError naming the first key of one section (`"model"`, a ModelConfig) whose value cannot work: what
+    `validate` checks of that section, for a library call given one section alone (`model_from_config`)."""
+    for key, allowed in CHOICES.items():
+        if key.startswith(section + ".") and (v := getattr(values, key.split(".")[1])) not in allowed:
+            raise ConfigError(f"{key}: expected one of {', '.join(repr(a) for a in allowed)}, got {v!r}")
+    for key, (ok, what) in RANGES.items():
+        if key.startswith(section + ".") and not ok(v := getattr(values, key.split(".")[1])):
+            raise ConfigError(f"{key}: expected {what}, got {v!r}")
+
+
+def validate(cfg: Config) -> Config:
+    """ConfigError naming the first key whose value cannot work (a choice, a range, a rule between two keys);
+    returns cfg."""
+    for f in dataclasses.fields(cfg):
+        if dataclasses.is_dataclass(section := getattr(cfg, f.name)):
+            check_section(f.name, section)
+    if cfg.eval.follow_fusion == "variance" and not cfg.model.variance_head:
+        raise ConfigError("eval.follow_fusion = \"variance\" needs model.variance_head = true (the networks' "
+                          "predicted variances are what it fuses)")
     return cfg

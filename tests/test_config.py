@@ -3,6 +3,7 @@ base; --set overrides; bad keys/types name the key."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 import sys
@@ -12,8 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from deepmel_jax.config import Config, config_from_dict, config_names, load_config, resolve_config_path
+from deepmel_jax.config import (CHOICES, RANGES, Config, ModelConfig, config_from_dict, config_names, load_config,
+                                resolve_config_path, validate)
 from deepmel_jax.errors import ConfigError
+from deepmel_jax.nets.model import DeepMEL, model_from_config
 
 CONFIGS = [Path(str(resolve_config_path(name))) for name in config_names()]
 REPO = Path(__file__).resolve().parent.parent
@@ -198,3 +201,75 @@ def test_configs_load_by_name_from_a_non_editable_install(tmp_path):
     in_tree = {p.relative_to(REPO) for p in (REPO / "deepmel_jax").glob("**/*.py") if "__pycache__" not in p.parts}
     in_tree |= {Path("deepmel_jax/configs") / p.name for p in (REPO / "configs").iterdir() if p.suffix in (".toml", ".py")}
     assert in_tree <= installed, f"not in the wheel (add the package to pyproject.toml): {sorted(in_tree - installed)}"
+
+
+def test_the_schema_defaults_are_the_papers_setup():
+    # one source of defaults: a Config built in code is the paper's setup, as configs/paper.toml states it
+    paper, schema = load_config("paper").to_dict(), Config().to_dict()
+    paper.pop("name"), schema.pop("name")
+    assert schema == paper
+
+
+@pytest.mark.parametrize("key", sorted(CHOICES))
+def test_every_choice_is_checked_when_the_config_loads_naming_the_key_and_the_allowed_values(key):
+    with pytest.raises(ConfigError) as e:
+        load_config("tiny", [f'{key}="nonsense"'])
+    msg = str(e.value)
+    assert key in msg and all(repr(a) in msg for a in CHOICES[key]) and "'nonsense'" in msg and "\n" not in msg
+
+
+@pytest.mark.parametrize("override, key", [
+    ("model.dropout_rate=1.0", "model.dropout_rate"),
+    ("model.conv_features=[8, 8, 8]", "model.conv_features"),
+    ("model.spp_levels=[5, 0]", "model.spp_levels"),
+    ("train.max_steps=0", "train.max_steps"),
+    ("train.learning_rate=0", "train.learning_rate"),
+    ("train.loss_weights=[1.0, 1.0]", "train.loss_weights"),
+    ("train.vo_loss_weights=[1.0]", "train.vo_loss_weights"),
+    ("train.final_eval_samples=-2", "train.final_eval_samples"),
+    ("sampling.space_fraction=1.5", "sampling.space_fraction"),
+    ("eval.follow_weight_loc=1.2", "eval.follow_weight_loc"),
+    ("eval.follow_gate_m=0", "eval.follow_gate_m"),
+    ("eval.follow_lost_after=0", "eval.follow_lost_after"),
+    ("data.image_width=0", "data.image_width"),
+])
+def test_an_out_of_range_value_fails_at_load_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=rf"{key}: expected") as e:
+        load_config("tiny", [override])
+    assert "\n" not in str(e.value)
+
+
+def test_every_range_rule_names_a_key_of_the_schema_and_accepts_the_shipped_configs():
+    for key in list(RANGES) + list(CHOICES):
+        section, name = key.split(".")
+        assert name in getattr(Config(), section).__dataclass_fields__, key
+    for name in config_names():
+        validate(load_config(name))
+
+
+def test_a_rule_between_two_keys_is_checked_after_every_override():
+    cfg = load_config("default")
+    assert cfg.eval.follow_fusion == "variance" and cfg.model.variance_head
+    with pytest.raises(ConfigError, match=r'eval.follow_fusion = "variance" needs model.variance_head = true'):
+        load_config("default", ["model.variance_head=false"])
+    # the two overrides together make a valid config again, in either order
+    for order in (["model.variance_head=false", 'eval.follow_fusion="fixed"'],
+                  ['eval.follow_fusion="fixed"', "model.variance_head=false"]):
+        assert load_config("default", order).eval.follow_fusion == "fixed"
+
+
+def test_a_mistyped_choice_stops_train_before_any_work_with_one_line():
+    out = subprocess.run([sys.executable, "-m", "deepmel_jax.train", "--set", "eval.follow_fusion=varience"],
+                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "eval.follow_fusion" in out.stderr and "'variance'" in out.stderr
+    assert out.stdout == ""  # nothing started: no data generated, no workdir announced
+
+
+def test_the_network_takes_every_model_option_under_its_name_with_the_schemas_default():
+    schema = ModelConfig()
+    for f in dataclasses.fields(ModelConfig):
+        default = getattr(DeepMEL, f.name)
+        assert (list(default) if isinstance(default, tuple) else default) == getattr(schema, f.name), f.name
+    m = model_from_config(ModelConfig(conv_features=[4, 6, 8, 8, 5], variance_head=True, fusion="hybrid"))
+    assert (m.conv_features, m.variance_head, m.fusion) == ((4, 6, 8, 8, 5), True, "hybrid")

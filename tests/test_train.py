@@ -20,7 +20,7 @@ import deepmel_jax
 from deepmel_jax.nets import inference
 from deepmel_jax.training import train
 from deepmel_jax import xla
-from deepmel_jax.config import Config, load_config
+from deepmel_jax.config import Config, load_config, validate
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.nets.loss import pose_loss
 from deepmel_jax.data.posegraph import dataset_fingerprint
@@ -82,10 +82,10 @@ def test_the_vo_network_has_its_own_loss_weights_when_given():
     assert train.task_loss_weights(cfg) == [1.0, 2.0, 3.0]  # still loc
     cfg.train.task = "vo"
     assert train.task_loss_weights(cfg) == [4.0, 5.0, 6.0]
-    train.check_train_config(cfg)
+    validate(cfg)
     cfg.train.vo_loss_weights = [4.0, 5.0]
     with pytest.raises(ConfigError, match="train.vo_loss_weights"):
-        train.check_train_config(cfg)
+        validate(cfg)
 
 
 def test_one_train_step_lowers_the_loss_on_a_fixed_batch():

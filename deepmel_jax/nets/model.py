@@ -5,6 +5,7 @@ A pure Flax Linen module (params pytree only, no batch statistics); it knows not
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Sequence
 
@@ -12,8 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from ..config import ModelConfig
-from ..errors import ConfigError
+from ..config import ModelConfig, check_section
 
 
 def adaptive_bin_edges(size: int, n: int) -> list[tuple[int, int]]:
@@ -194,6 +194,8 @@ class SpaceToDepthConv(nn.Module):
         return y + bias.astype(dt)
 
 
+_SCHEMA = ModelConfig()  # the [model] section's defaults: the paper's network
+
 class DeepMEL(nn.Module):
     """AlexNet conv1-5 (+ optional LRN) -> SPP -> FC, FC (ReLU, dropout) -> Dense(3) = (x_m, y_m, theta_rad).
 
@@ -201,28 +203,29 @@ class DeepMEL(nn.Module):
     Defaults are the paper's network: 61,543,907 parameters at 512x384.
     """
 
-    conv_features: Sequence[int] = (96, 256, 384, 384, 256)
-    fc_features: Sequence[int] = (4096, 4096)
-    spp_levels: Sequence[int] = (5, 3, 2, 1)
-    dropout_rate: float = 0.5
-    use_lrn: bool = False
-    dtype: str = "float32"  # compute dtype ("bfloat16": AMX/tensor-core matmuls); parameters stay float32
-    conv1_space_to_depth: bool = False  # conv1 as SpaceToDepthConv (same params and result; measured no faster)
-    # The Dense layers' input gradient as (W g^T)^T (dense_dot_general): +21 % train samples/CPU-s at 512x384 batch
-    # 8 on the CPU flags of deepmel_jax.xla, same values on one device; off by default because it grows the
-    # 1-vs-2-device parameter difference of tests/test_train.py ~50x (1e-4 -> 5e-3 after 40 steps), not understood.
-    fast_dense_grad: bool = False
+    # Every option of the [model] config section, under its name and with its default (the paper's network):
+    # config.ModelConfig documents them, model_from_config maps one onto the other.
+    conv_features: Sequence[int] = tuple(_SCHEMA.conv_features)
+    fc_features: Sequence[int] = tuple(_SCHEMA.fc_features)
+    spp_levels: Sequence[int] = tuple(_SCHEMA.spp_levels)
+    dropout_rate: float = _SCHEMA.dropout_rate
+    use_lrn: bool = _SCHEMA.use_lrn
+    dtype: str = _SCHEMA.dtype  # "bfloat16": AMX/tensor-core matmuls; parameters stay float32
+    # The Dense layers' input gradient as (W g^T)^T (dense_dot_general): faster on the CPU at 512x384, same values
+    # on one device; off by default because it grows tests/test_train.py's 1-vs-2-device parameter difference.
+    fast_dense_grad: bool = _SCHEMA.fast_dense_grad
     # "early" (the paper): conv1 sees all 12 channels at once. "correlation": conv1-conv2 run, with shared weights,
     # on each stereo pair (6 channels) apart; the local correlation of the two conv2 maps (displacements up to
     # corr_max_disp conv2 cells each way) and both conv2 maps feed conv3. "hybrid": both, the pairs' lower layers
     # (pair_conv1-2) beside the early-fusion ones (conv1-2), all four maps into conv3. Same widths, SPP and head.
-    fusion: str = "early"
-    corr_max_disp: int = 3
+    fusion: str = _SCHEMA.fusion
+    corr_max_disp: int = _SCHEMA.corr_max_disp
     # "log_var": Dense(3) on the last hidden features with their gradient stopped, the log-variance of each DOF's
     # error (x m^2, y m^2, theta rad^2). The pose head, and every other parameter, trains as without it (its
     # gradient reaches only log_var's own kernel and bias), and __call__ still returns the pose alone unless
     # with_variance: (pose [B, 3], log_var [B, 3]).
-    variance_head: bool = False
+    variance_head: bool = _SCHEMA.variance_head
+    conv1_space_to_depth: bool = False  # not a config option: conv1 as SpaceToDepthConv (same params and result)
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False, with_variance: bool = False):
@@ -283,26 +286,10 @@ class DeepMEL(nn.Module):
 
 
 def model_from_config(model_cfg: ModelConfig) -> DeepMEL:
-    """The module a config's [model] section describes."""
-    if len(model_cfg.conv_features) != 5:
-        raise ConfigError(f"model.conv_features: expected 5 widths (AlexNet conv1-5), got {model_cfg.conv_features}")
-    if not model_cfg.spp_levels or min(model_cfg.spp_levels) < 1:
-        raise ConfigError(f"model.spp_levels: expected positive grid sizes, got {model_cfg.spp_levels}")
-    if model_cfg.dtype not in ("float32", "bfloat16"):
-        raise ConfigError(f"model.dtype: expected \"float32\" or \"bfloat16\", got {model_cfg.dtype!r}")
-    if not 0.0 <= model_cfg.dropout_rate < 1.0:
-        raise ConfigError(f"model.dropout_rate: expected a value in [0, 1), got {model_cfg.dropout_rate}")
-    if model_cfg.fusion not in ("early", "correlation", "hybrid"):
-        raise ConfigError(f"model.fusion: expected \"early\" (the paper), \"correlation\" or \"hybrid\", got "
-                          f"{model_cfg.fusion!r}")
-    if model_cfg.corr_max_disp < 1:
-        raise ConfigError(f"model.corr_max_disp: expected a positive number of conv2 cells, got "
-                          f"{model_cfg.corr_max_disp}")
-    return DeepMEL(conv_features=tuple(model_cfg.conv_features), fc_features=tuple(model_cfg.fc_features),
-                   spp_levels=tuple(model_cfg.spp_levels), dropout_rate=model_cfg.dropout_rate,
-                   use_lrn=model_cfg.use_lrn, dtype=model_cfg.dtype, fast_dense_grad=model_cfg.fast_dense_grad,
-                   fusion=model_cfg.fusion, corr_max_disp=model_cfg.corr_max_disp,
-                   variance_head=model_cfg.variance_head)
+    """The module a config's [model] section describes: each option passed under its own name."""
+    check_section("model", model_cfg)
+    options = {f.name: getattr(model_cfg, f.name) for f in dataclasses.fields(model_cfg)}
+    return DeepMEL(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items()})
 
 
 def num_spp_features(model: DeepMEL) -> int:
