@@ -13,7 +13,8 @@ import shlex
 import sys
 
 from .training import train as library
-from .training.train import Interrupted, train_and_evaluate
+from .training.control import Interrupted
+from .training.train import train_and_evaluate
 from .config import load_config
 from .errors import DeepMELError
 

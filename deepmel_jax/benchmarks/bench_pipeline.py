@@ -103,7 +103,7 @@ def measure(width: int, height: int, batches: int, batch_size: int, workers: int
 
 def _one_process(root: str, table: np.ndarray, cfg: Config, p: int, n: int, barrier, results) -> None:
     """Process p of n: one cold epoch of the global batches, decoding only rows [p/n, (p+1)/n) of each."""
-    rows = lambda size: slice(p * size // n, (p + 1) * size // n)  # noqa: E731  (train.local_rows of a 1-D mesh)
+    rows = lambda size: slice(p * size // n, (p + 1) * size // n)  # noqa: E731  (training.devices.local_rows of a 1-D mesh)
     with Pipeline(PoseGraph.from_dataset(root), cfg, rows) as pipe:
         barrier.wait()  # every process starts on the same batches at once
         t0 = time.perf_counter()

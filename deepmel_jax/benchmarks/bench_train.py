@@ -74,7 +74,7 @@ def jax_worker(spec: dict) -> dict:
 
 
 def loop_worker(spec: dict) -> dict:
-    """The training loop's own samples/s (train.Throughput: after the first logged steps, so compilation and the
+    """The training loop's own samples/s (training.control.Throughput: after the first logged steps, so compilation and the
     validation/checkpoint at the end are not counted) on the config's data, from a cold image cache."""
     import tempfile
     from pathlib import Path

@@ -1,7 +1,7 @@
 """Training a DeepMEL network (VO or localization): jitted Adam steps, validation, early stopping, orbax checkpoints.
 
 `train_and_evaluate(cfg, workdir)` owns the loop and the workdir; the CLI (`python -m deepmel_jax.train`) only parses
-arguments. Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A
+arguments; devices.py holds the mesh and multi-process plumbing, control.py the lock, signals and throughput. Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A
 run holds its workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at the current step.
 """
 
@@ -9,14 +9,9 @@ from __future__ import annotations
 
 
 import contextlib
-import fcntl
 import json
-import math
-import os
 import signal
-import socket
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,44 +22,31 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh
 from tqdm import tqdm
 
-from .. import atomic, xla
+from .. import atomic
 from ..nets import inference, metrics
 from ..evaluation import report
 from ..data import sampling, workdirs
 from ..nets.checkpoints import Checkpoints
 from ..config import Config
+from ..config import validate as validate_config
 from ..errors import ConfigError, DeepMELError
 from ..nets.loss import gaussian_nll, pose_loss, squared_errors
 from ..nets.model import DeepMEL, count_params, init_params, model_from_config
 from ..data.pipeline import Pipeline, eval_indices, eval_subset, train_indices
 from ..data.posegraph import PoseGraph, dataset_fingerprint
 from ..data.workdirs import MetricsLog, default_workdir
+from .control import Interrupted, StopRequest, Throughput, stop_signals, workdir_lock
+from .devices import local_rows, make_mesh_for, replicate, shard_batch, sync_processes
 
 DOFS = metrics.SKILL_KEYS
-
-
-LOCK_FILE = "train.lock"
 
 
 class TrainingDiverged(DeepMELError):
     """A label, the loss or a norm became NaN or inf: the message names the step and the batch's vertices; the last
     good checkpoint is kept."""
-
-
-class WorkdirInUse(DeepMELError):
-    """Another training process holds the workdir's lock."""
-
-
-class Interrupted(DeepMELError):
-    """SIGINT or SIGTERM stopped training after a checkpoint at the current step (`signum`, `step`)."""
-
-    def __init__(self, message: str, signum: int, step: int):
-        super().__init__(message)
-        self.signum, self.step = signum, step
 
 
 # --------------------------------------------------------------------------------------------------- state
@@ -89,16 +71,9 @@ def create_model(cfg: Config) -> DeepMEL:
 def make_schedule(cfg: Config) -> optax.Schedule:
     """Learning rate per step: constant (the paper) or warm-up + cosine decay to 0 at train.max_steps."""
     t = cfg.train
-    if t.learning_rate <= 0 or not math.isfinite(t.learning_rate):
-        # lr=inf is a config error; a merely huge lr is allowed (it diverges and the NaN stop reports it).
-        raise ConfigError(f"train.learning_rate: expected a positive finite number, got {t.learning_rate}")
-    if t.warmup_steps < 0:
-        raise ConfigError(f"train.warmup_steps: expected >= 0, got {t.warmup_steps}")
     if t.lr_schedule == "cosine":
         return optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, t.warmup_steps,
                                                   max(t.max_steps, t.warmup_steps + 1))
-    if t.lr_schedule != "constant":
-        raise ConfigError(f"train.lr_schedule: expected \"constant\" or \"cosine\", got {t.lr_schedule!r}")
     if t.warmup_steps == 0:
         return optax.constant_schedule(t.learning_rate)
     return optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps),
@@ -174,88 +149,6 @@ def make_train_step(loss_weights, variance_head: bool = False):
     return train_step
 
 
-# --------------------------------------------------------------------------------------------------- devices
-
-
-def make_mesh() -> Mesh:
-    """A 1-D mesh over every JAX device (all processes): the batch is split along 'data', parameters are replicated.
-
-    Devices are ordered by process, so each process's devices hold one contiguous run of a batch's rows.
-    """
-    return Mesh(np.asarray(sorted(jax.devices(), key=lambda d: (d.process_index, d.id))), ("data",))
-
-
-def local_rows(mesh: Mesh, batch_size: int) -> slice:
-    """The rows of a global batch of `batch_size` that this process's devices hold: the only ones it loads."""
-    spans = sorted(idx[0].indices(batch_size)[:2] for idx in NamedSharding(mesh, P("data"))
-                   .addressable_devices_indices_map((batch_size,)).values())
-    if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
-        raise ConfigError(f"this process's devices hold rows {spans} of a batch of {batch_size}, not one run")
-    return slice(spans[0][0], spans[-1][1])
-
-
-def shard_batch(batch: dict, mesh: Mesh) -> dict:
-    """This process's rows of a global batch (`local_rows`) -> global arrays sharded on 'data'.
-
-    With one process they are the whole batch; with several, each passes its own rows and none sees the others'.
-    """
-    sharding = NamedSharding(mesh, P("data"))
-    local = len(next(iter(batch.values())))
-    size = local * mesh.devices.size // len(mesh.local_devices)
-    rows = local_rows(mesh, size)
-    if rows.stop - rows.start != local:
-        raise ValueError(f"shard_batch: got {local} rows, this process holds {rows} of a batch of {size}")
-
-    def put(v):
-        def shard(idx):  # idx: a device's rows of the global batch; v holds rows.start onwards
-            start, stop, _ = idx[0].indices(size)
-            return v[start - rows.start:stop - rows.start]
-
-        return jax.make_array_from_callback((size,) + v.shape[1:], sharding, shard)
-
-    return {k: put(v) for k, v in batch.items()}
-
-
-def replicate(tree, mesh: Mesh):
-    return jax.device_put(tree, NamedSharding(mesh, P()))
-
-
-def maybe_initialize_distributed(cfg: Config) -> None:
-    """jax.distributed.initialize from the [distributed] section (unset fields: from the cluster); a second call
-    in one process (e.g. VO then loc in the demo) does nothing. Must run before anything starts a JAX backend."""
-    d = cfg.distributed
-    if not d.enabled or jax.distributed.is_initialized():
-        return
-    if d.cpu_collectives not in ("gloo", "mpi"):
-        raise ConfigError(f"distributed.cpu_collectives: expected \"gloo\" or \"mpi\", got {d.cpu_collectives!r}")
-    if xla.backend_started():
-        raise ConfigError("distributed.enabled: a JAX backend already started in this process; train in a fresh "
-                          "process (python -m deepmel_jax.train) so jax.distributed.initialize comes first")
-    # read when the CPU backend starts, so it must be set before: the collectives of a multi-process CPU run
-    jax.config.update("jax_cpu_collectives_implementation", d.cpu_collectives)
-    kwargs = {}
-    if d.coordinator_address:
-        kwargs["coordinator_address"] = d.coordinator_address
-    if d.num_processes > 0:
-        kwargs["num_processes"] = d.num_processes
-    if d.process_id >= 0:
-        kwargs["process_id"] = d.process_id
-    try:
-        jax.distributed.initialize(**kwargs, initialization_timeout=d.initialization_timeout_s,
-                                   heartbeat_timeout_seconds=d.heartbeat_timeout_s,
-                                   shutdown_timeout_seconds=d.shutdown_timeout_s)
-    except (RuntimeError, ValueError) as e:
-        raise ConfigError(f"distributed: jax.distributed.initialize failed ({e}); check "
-                          "distributed.coordinator_address, num_processes and process_id (or the cluster's "
-                          "environment)") from None
-
-
-def sync_processes(name: str) -> None:
-    """Wait until every process gets here (nothing with one process)."""
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices(name)
-
-
 # --------------------------------------------------------------------------------------------------- resuming
 
 
@@ -294,8 +187,6 @@ def check_resumable(saved: dict, cfg: Config, workdir: Path) -> None:
                           "rerun with the same config to resume, or pick a new --workdir")
 
 
-
-
 # --------------------------------------------------------------------------------------------------- validation
 
 
@@ -331,96 +222,6 @@ class EarlyStopping:
         self.evals_since_best += 1
         self.stopped_early = self.evals_since_best >= patience
         return False
-
-
-class Throughput:
-    """Training samples/s over completed steps; compilation (before the first mark), validation and checkpoint
-    time (inside `paused()`) are not training time."""
-
-    def __init__(self, batch_size: int):
-        self.batch_size, self.seconds, self.steps, self._mark = batch_size, 0.0, 0, None
-
-    def mark(self, steps: int) -> None:
-        """`steps` steps completed since the last mark (the caller blocked on their results)."""
-        now = time.perf_counter()
-        if self._mark is not None:
-            self.seconds += now - self._mark
-            self.steps += steps
-        self._mark = now
-
-    @contextlib.contextmanager
-    def paused(self):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            if self._mark is not None:
-                self._mark += time.perf_counter() - t0
-
-    @property
-    def samples_per_s(self) -> float | None:
-        return self.batch_size * self.steps / self.seconds if self.seconds > 0 else None
-
-
-# --------------------------------------------------------------------------------------------------- run control
-
-
-@contextlib.contextmanager
-def workdir_lock(workdir: Path, process_index: int = 0):
-    """Hold workdir/train.lock (an exclusive fcntl.flock) for a run's life; a second run on the workdir is refused.
-
-    The kernel drops the lock when the process dies, however it dies, so a killed run never leaves a stale one.
-    """
-    workdir.mkdir(parents=True, exist_ok=True)
-    path = workdir / (LOCK_FILE if process_index == 0 else f"train-{process_index}.lock")
-    f = open(path, "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        holder = f.read().strip() or "another process"
-        f.close()
-        raise WorkdirInUse(f"{workdir}: a training run is already using it ({holder}, holding {path}); wait for it "
-                           "to finish or stop it, or pick another --workdir") from None
-    try:
-        f.truncate(0)
-        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
-        f.flush()
-        yield
-    finally:
-        f.close()  # releases the lock; the file stays (removing it would race a run that just opened it)
-
-
-@dataclass
-class StopRequest:
-    """Set by SIGINT/SIGTERM while stop_signals() is active; the loop reads it after every step."""
-
-    signum: int | None = None
-
-
-@contextlib.contextmanager
-def stop_signals():
-    """SIGINT and SIGTERM ask the loop to stop after a checkpoint at the current step; a second one stops at once.
-
-    Outside the main thread (where Python cannot set handlers) it changes nothing.
-    """
-    stop = StopRequest()
-    if threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-
-    def handler(signum, frame):
-        if stop.signum is not None:  # asked twice: the signal's own default action, now
-            signal.signal(signum, signal.SIG_DFL)
-            signal.raise_signal(signum)
-        stop.signum = signum
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield stop
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def batch_vertices(rows: np.ndarray, limit: int = 4) -> str:
@@ -492,32 +293,6 @@ class Run:
     def close(self) -> None:
         self.pipe.close()
         self.ckpt.close()
-
-
-def check_train_config(cfg: Config) -> None:
-    t = cfg.train
-    if t.task not in ("vo", "loc"):
-        raise ConfigError(f"train.task: expected \"vo\" or \"loc\", got {t.task!r}")
-    for key in ("max_steps", "eval_every", "checkpoint_every", "log_every", "batch_size"):
-        if getattr(t, key) < 1:
-            raise ConfigError(f"train.{key}: expected a positive integer, got {getattr(t, key)}")
-    if len(t.loss_weights) != 3:
-        raise ConfigError(f"train.loss_weights: expected 3 weights (x, y, theta), got {t.loss_weights}")
-    if t.vo_loss_weights and len(t.vo_loss_weights) != 3:
-        raise ConfigError(f"train.vo_loss_weights: expected 3 weights (x, y, theta) or [] (= train.loss_weights), "
-                          f"got {t.vo_loss_weights}")
-    if t.final_eval_samples < -1:
-        raise ConfigError(f"train.final_eval_samples: expected -1, 0 or a positive count, got {t.final_eval_samples}")
-
-
-def make_mesh_for(cfg: Config) -> Mesh:
-    maybe_initialize_distributed(cfg)
-    mesh = make_mesh()
-    ndev = mesh.devices.size
-    for key, bs in (("train.batch_size", cfg.train.batch_size), ("eval.batch_size", cfg.eval.batch_size)):
-        if bs % ndev:
-            raise ConfigError(f"{key}={bs} is not divisible by the {ndev} devices; pick a multiple of {ndev}")
-    return mesh
 
 
 def initial_state(cfg: Config, model: DeepMEL, init_from, label_variance=None) -> TrainState:
@@ -756,7 +531,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     Rerunning on a workdir resumes from its latest checkpoint (or only rewrites the summary when training is over).
     `init_from` starts a fresh run from another workdir's best parameters (same architecture and input size).
     """
-    check_train_config(cfg)
+    validate_config(cfg)  # a Config built in code has not been through load_config's check
     mesh = make_mesh_for(cfg)
     workdir = Path(workdir) if workdir is not None else default_workdir(cfg)
     with workdir_lock(workdir, jax.process_index()), \

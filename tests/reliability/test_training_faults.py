@@ -26,7 +26,7 @@ except ImportError:  # tests/reliability became a package
     from . import faults_helpers as fh
 from deepmel_jax.nets import inference
 from deepmel_jax.data import sampling
-from deepmel_jax.training import train
+from deepmel_jax.training import control, train
 from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from deepmel_jax.config import load_config
 from deepmel_jax.data.pipeline import train_indices
@@ -180,20 +180,20 @@ def test_a_resume_sets_unreadable_steps_aside_only_when_an_older_one_reads(tmp_p
 def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_holder_died(loop_data, tmp_path):
     workdir = tmp_path / "busy"
     cfg = load_config("tiny", fh.OVERRIDES)
-    with train.workdir_lock(workdir):
-        with pytest.raises(train.WorkdirInUse, match=r"already using it \(pid \d+ on .*train.lock"):
+    with control.workdir_lock(workdir):
+        with pytest.raises(control.WorkdirInUse, match=r"already using it \(pid \d+ on .*train.lock"):
             train.train_and_evaluate(cfg, workdir, data_root=loop_data, progress=False)
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
-                               "from deepmel_jax.training.train import workdir_lock\n"
+                               "from deepmel_jax.training.control import workdir_lock\n"
                                "with workdir_lock(Path(sys.argv[1])): print('held', flush=True); time.sleep(300)",
                                str(workdir)], cwd=fh.REPO, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
-    with pytest.raises(train.WorkdirInUse, match=f"pid {holder.pid} "):
-        with train.workdir_lock(workdir):
+    with pytest.raises(control.WorkdirInUse, match=f"pid {holder.pid} "):
+        with control.workdir_lock(workdir):
             pass
     holder.send_signal(signal.SIGKILL)
     holder.wait()
-    with train.workdir_lock(workdir):  # the kernel released it with the process: no stale lock
+    with control.workdir_lock(workdir):  # the kernel released it with the process: no stale lock
         pass
 
 
