@@ -28,9 +28,9 @@ WAIT_S = 120  # far above the seconds the tiny preset takes: only a hang gets ne
 # It prints one JSON line: the path it returned and how many times it rendered (0 when it reused a dataset).
 GENERATOR = """
 import json, sys
-from deepmel_jax import synth
+from deepmel_jax.data import synth
 from deepmel_jax.config import DataConfig
-from deepmel_jax.synth import dataset
+from deepmel_jax.data.synth import dataset
 calls = []
 inner = dataset._generate_locked
 dataset._generate_locked = lambda *a, **k: (calls.append(1), inner(*a, **k))[1]

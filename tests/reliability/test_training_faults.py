@@ -200,7 +200,7 @@ def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_hold
 def test_after_a_failed_save_the_exit_adds_nothing_to_the_one_line():
     # A failed save leaves orbax's write coroutines unawaited; at exit Python would report each (seen in CI, now
     # and then, under the full-disk line below). The same situation, made certain: one unawaited coroutine at exit.
-    code = ("import sys\nfrom deepmel_jax import checkpoints\nasync def write_fragment(): pass\n"
+    code = ("import sys\nfrom deepmel_jax.nets import checkpoints\nasync def write_fragment(): pass\n"
             "left = write_fragment()\nif sys.argv[1] == 'failed': checkpoints._silence_orbax_for_good()\n")
     run = lambda arg: subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True)  # noqa: E731
     assert "was never awaited" in run("ok").stderr  # the check can fail: Python does report it otherwise
