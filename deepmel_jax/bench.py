@@ -10,6 +10,8 @@ from __future__ import annotations
 import importlib
 import sys
 
+from .benchmarks import harness
+
 SUBCOMMANDS = {
     "posegraph": "load time of a paper-sized graph and 100k random relative_transform calls",
     "pipeline": "batch pipeline samples/s, cold cache, at 128x96 and 512x384; --processes N: per process and aggregate",
@@ -37,6 +39,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"python -m deepmel_jax.bench {' '.join(names)}: unrecognized arguments: {' '.join(unknown)}",
               file=sys.stderr)
         return 2
+    plans = [(name, m.plan_lines(list(argv))) for name, m in zip(names, modules) if hasattr(m, "plan_lines")]
+    if plans:
+        total = sum(harness.print_plan(name, lines) for name, lines in plans)
+        args, _ = modules[0].parser().parse_known_args(list(argv))
+        harness.settle_options(args)
+        print(f"[bench] ~{total / 60:.1f} min estimated in all; {harness.estimate_note(args)}", flush=True)
+        if args.plan:
+            return 0
     rc = 0
     for module in modules:
         rc = max(rc, int(module.main(list(argv)) or 0))

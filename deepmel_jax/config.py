@@ -103,6 +103,9 @@ class TrainConfig:
     loss_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 10.0])
     vo_loss_weights: list[float] = field(default_factory=list)  # W of the VO network; empty = loss_weights (paper)
     max_steps: int = 56250  # 10 epochs of 360k pairs at batch 64; early stopping may end it sooner
+    # a wall-clock budget for this session's training loop (compilation included): at the first step past it the
+    # run validates, checkpoints and ends as at max_steps; 0 = none (the paper: max_steps and early stopping only)
+    max_minutes: float = 0.0
     eval_every: int = 2000
     patience: int = 5  # evaluations without improvement before stopping
     checkpoint_every: int = 2000
@@ -393,6 +396,7 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "train.vo_loss_weights": (lambda v: len(v) in (0, 3) and min(v, default=0) >= 0,
                               "3 weights >= 0 (x, y, theta) or [] (= train.loss_weights)"),
     "train.max_steps": (lambda v: v >= 1, "a positive integer"),
+    "train.max_minutes": (lambda v: 0 <= v < math.inf, ">= 0 minutes (0 = no time budget)"),
     "train.eval_every": (lambda v: v >= 1, "a positive integer"),
     "train.patience": (lambda v: v >= 1, "a positive integer"),
     "train.checkpoint_every": (lambda v: v >= 1, "a positive integer"),

@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="a `python -m deepmel_jax.baseline` output folder to put side by side with the network")
     p.add_argument("--runtime", choices=deploy.RUNTIMES, default=None,
                    help="evaluate each workdir's ONNX export (WORKDIR/onnx) with this runtime instead of JAX")
-    p.add_argument("--precision", choices=deploy.PRECISIONS, default="f32", help="the runtime's precision")
+    p.add_argument("--precision", choices=deploy.PRECISIONS, default="auto",
+                   help="the runtime's precision (auto: bf16 only where the CPU has native bf16)")
     args = p.parse_args(argv)
     try:
         res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell,

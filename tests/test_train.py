@@ -285,6 +285,22 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
     assert summary["val_samples_evaluated"] == 16 and summary["val_loss"] == evals[0]["val_loss"]
 
 
+def test_max_minutes_ends_the_run_validated_and_checkpointed_at_the_first_step_past_it(loop_data, tmp_path,
+                                                                                     monkeypatch):
+    clock = iter(range(0, 6000, 60))  # one minute per reading: t0, then one reading after every step
+    monkeypatch.setattr(train, "_clock", lambda: next(clock))
+    workdir = tmp_path / "budget"
+    summary = train.train_and_evaluate(tiny_cfg("train.max_steps=100", "train.eval_every=50", "train.max_minutes=2.5"),
+                                       workdir, data_root=loop_data, progress=False)
+    assert summary["steps"] == 3 and summary["time_budget_reached"] is True and summary["stopped_early"] is False
+    lines = metrics(workdir)
+    assert [(m["kind"], m["step"]) for m in lines if m["kind"] in ("eval", "train")] == [("train", 3), ("eval", 3)]
+    assert inference.load(workdir, which="latest")[1] is not None and summary["best_step"] == 3
+    assert summary["cpu_model"] and summary["cpu_cores"] >= 1  # the machine the figures were measured on
+    with pytest.raises(ConfigError, match="train.max_minutes"):
+        tiny_cfg("train.max_minutes=-1")
+
+
 def test_load_imports_neither_the_trainer_nor_optax(reference):
     code = ("import sys, deepmel_jax; m, p, c = deepmel_jax.load(sys.argv[1]); "
             "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.training'))))")

@@ -119,65 +119,114 @@ def _installed(backend: str) -> bool:
     return all(importlib.util.find_spec(m) is not None for m in need)
 
 
-def figures(args, tmp: Path) -> list[dict]:
+def plan(args) -> list[dict]:
+    """The figure groups this run starts, one per (size, batch): its backend rows in order (bfloat16 left out where
+    it is not native: harness.keep_row; the runtimes always run on the CPU) and each row's estimated seconds, the
+    torch twin's included."""
     from ..config import load_config
+    from ..xla import runs_on_cpu
 
-    records = []
-    dtypes = args.dtypes.split(",")
+    on_cpu, groups = runs_on_cpu(), []
     for size in args.sizes.split(","):
         config = harness.SIZES[size]
         cfg = load_config(config)
+        fwd = harness.forward_flops_per_sample(cfg)
         for batch in (int(b) for b in args.batches.split(",")):
-            base = {"config": config, "batch": batch, "min_iters": args.min_iters, "min_seconds": args.min_seconds,
-                    "onnx_dir": str(tmp / f"{size}-b{batch}")}
-            if _installed("onnxruntime") or _installed("openvino"):
-                e = harness.run_worker("infer", dict(base, backend="export", dtype="float32"))
-                if e.get("error"):
-                    print(f"  export {size} batch {batch} FAILED: {e['error']}")
-            ref_path = tmp / f"{size}-b{batch}-jax-float32.npy"
-            torch_rate = {}
+            rows, torch_dtypes = [], set()
+            export = _installed("onnxruntime") or _installed("openvino")
             for backend, dtype in ROWS:
-                if dtype not in dtypes or not _installed(backend):
+                where_cpu = on_cpu or backend not in ("jax", "torch")
+                if dtype not in args.dtypes.split(",") or not _installed(backend) or \
+                        not harness.keep_row(args, dtype, where_cpu):
                     continue
-                pred = tmp / f"{size}-b{batch}-{backend}-{dtype}.npy"
-                r = harness.run_worker("infer", dict(base, backend=backend, dtype=dtype, pred_path=str(pred)))
-                rec = {"task": "infer", "backend": backend, "height": cfg.data.image_height,
-                       "width": cfg.data.image_width, "batch": batch, "dtype": dtype,
-                       "samples_per_s": r.get("samples_per_s"), "samples_per_cpu_s": r.get("samples_per_cpu_s"),
-                       "compile_s": r.get("compile_s"),
-                       "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
-                       "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample"),
-                       "device": r.get("device"), "device_kind": r.get("device_kind"),
-                       "peak_device_mem_mb": r.get("peak_device_mem_mb")}
-                if args.vs_torch and _installed("torch") and dtype not in torch_rate:
-                    # the torch twin right after our first row of this dtype: alternating, same minute
-                    tpred = tmp / f"{size}-b{batch}-torch-{dtype}.npy"
-                    t = harness.run_worker("infer", dict(base, backend="torch", dtype=dtype, pred_path=str(tpred)))
-                    torch_rate[dtype] = t
-                    if ref_path.is_file() and tpred.is_file() and not t.get("error"):
-                        t["max_abs_diff"] = float(np.abs(np.load(tpred) - np.load(ref_path)).max())
-                if ref_path.is_file() and pred.is_file() and not r.get("error"):
-                    rec["max_abs_diff"] = float(np.abs(np.load(pred) - np.load(ref_path)).max())
-                records.append(rec)
-            flops = next((r["flops_per_sample"] for r in records[::-1] if r.get("flops_per_sample")
-                          and r["backend"] == "jax" and r["dtype"] == "float32" and r["batch"] == batch
-                          and r["height"] == cfg.data.image_height), None)
-            group = [r for r in records if r["batch"] == batch and r["height"] == cfg.data.image_height]
-            for rec in group:
-                t = torch_rate.get(rec["dtype"], {})
-                if t:
-                    harness.add_torch(rec, t)
-                # the network's work (XLA's fp32 count) at each backend's rate
-                harness.add_flops(rec, flops)
-                for k, nd in (("samples_per_s", 3), ("samples_per_cpu_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):
-                    if rec.get(k) is not None:
-                        rec[k] = round(rec[k], nd)
-            harness.print_table(group, args.vs_torch, header=False)
-            for dtype, t in torch_rate.items():
-                print(f"  {'torch':>11s}  {cfg.data.image_width}x{cfg.data.image_height} batch {batch} {dtype}: "
-                      f"{t.get('samples_per_s') or 0:.2f} samples/s, peak {t.get('peak_mem_mb') or 0:.0f} MB, "
-                      f"max|diff| to jax fp32 {t.get('max_abs_diff') or 0:.2e}, load {t.get('load_avg')}"
-                      + (f" FAILED: {t['error']}" if t.get("error") else ""), flush=True)
+                start = ("jax-paper" if size == "paper" else "jax") if backend == "jax" else "runtime"
+                est = harness.estimate_s(fwd * batch, dtype, where_cpu, harness.ASSUMED_START_S[start],
+                                         args.min_iters, args.min_seconds)
+                twin = args.vs_torch and _installed("torch") and dtype not in torch_dtypes
+                if twin:  # the torch twin right after our first row of this dtype: alternating, same minute
+                    torch_dtypes.add(dtype)
+                    est += harness.estimate_s(fwd * batch, dtype, on_cpu, harness.ASSUMED_START_S["torch"],
+                                              args.min_iters, args.min_seconds)
+                rows.append({"backend": backend, "dtype": dtype, "torch": twin, "estimate_s": est,
+                             "label": f"{backend}{'+torch' if twin else ''} {size} b{batch} {dtype}"})
+            if rows:
+                if export:
+                    rows[0]["estimate_s"] += harness.ASSUMED_START_S["runtime"]
+                groups.append({"size": size, "config": config, "cfg": cfg, "batch": batch, "export": export,
+                               "rows": rows})
+    return groups
+
+
+def plan_lines(argv: list[str]) -> list[tuple[str, float]]:
+    """(figure, estimated s) of what `main(argv)` will run: bench prints every subcommand's plan first."""
+    args, _ = parser().parse_known_args(argv)
+    harness.settle_options(args)
+    return [(r["label"], r["estimate_s"]) for g in plan(args) for r in g["rows"]]
+
+
+def _row_record(cfg, batch: int, backend: str, dtype: str, r: dict) -> dict:
+    return {"task": "infer", "backend": backend, "height": cfg.data.image_height,
+            "width": cfg.data.image_width, "batch": batch, "dtype": dtype,
+            "samples_per_s": r.get("samples_per_s"), "samples_per_cpu_s": r.get("samples_per_cpu_s"),
+            "compile_s": r.get("compile_s"),
+            "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
+            "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample"),
+            "device": r.get("device"), "device_kind": r.get("device_kind"),
+            "peak_device_mem_mb": r.get("peak_device_mem_mb"),
+            "bf16_native": harness.bf16_native(r.get("device", "cpu") == "cpu") if dtype == "bfloat16" else None}
+
+
+def figures(args, tmp: Path, groups: list[dict]) -> list[dict]:
+    records = []
+    for g in groups:
+        size, config, cfg, batch = g["size"], g["config"], g["cfg"], g["batch"]
+        base = {"config": config, "batch": batch, "min_iters": args.min_iters, "min_seconds": args.min_seconds,
+                "onnx_dir": str(tmp / f"{size}-b{batch}")}
+        if g["export"] and not harness.skip_for_budget(args, g["rows"][0]["estimate_s"]):
+            e = harness.run_worker("infer", dict(base, backend="export", dtype="float32"),
+                                   timeout_s=harness.worker_timeout_s(args))
+            if e.get("error"):
+                print(f"  export {size} batch {batch} FAILED: {e['error']}")
+        ref_path = tmp / f"{size}-b{batch}-jax-float32.npy"
+        torch_rate = {}
+        group = []
+        for row in g["rows"]:
+            backend, dtype = row["backend"], row["dtype"]
+            pred = tmp / f"{size}-b{batch}-{backend}-{dtype}.npy"
+            skipped = harness.skip_for_budget(args, row["estimate_s"])
+            r = {"error": skipped} if skipped else harness.run_worker(
+                "infer", dict(base, backend=backend, dtype=dtype, pred_path=str(pred)),
+                timeout_s=harness.worker_timeout_s(args))
+            rec = _row_record(cfg, batch, backend, dtype, r)
+            if row["torch"]:
+                tpred = tmp / f"{size}-b{batch}-torch-{dtype}.npy"
+                t = {"error": skipped} if skipped else harness.run_worker(
+                    "infer", dict(base, backend="torch", dtype=dtype, pred_path=str(tpred)),
+                    timeout_s=harness.worker_timeout_s(args))
+                torch_rate[dtype] = t
+                if ref_path.is_file() and tpred.is_file() and not t.get("error"):
+                    t["max_abs_diff"] = float(np.abs(np.load(tpred) - np.load(ref_path)).max())
+            if ref_path.is_file() and pred.is_file() and not r.get("error"):
+                rec["max_abs_diff"] = float(np.abs(np.load(pred) - np.load(ref_path)).max())
+            group.append(rec)
+        flops = next((r["flops_per_sample"] for r in group[::-1] if r.get("flops_per_sample")
+                      and r["backend"] == "jax" and r["dtype"] == "float32"), None)
+        for rec in group:
+            t = torch_rate.get(rec["dtype"], {})
+            if t:
+                harness.add_torch(rec, t)
+            # the network's work (XLA's fp32 count) at each backend's rate
+            harness.add_flops(rec, flops)
+            for k, nd in (("samples_per_s", 3), ("samples_per_cpu_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):
+                if rec.get(k) is not None:
+                    rec[k] = round(rec[k], nd)
+        records += group
+        harness.print_table(group, args.vs_torch, header=False)
+        for dtype, t in torch_rate.items():
+            print(f"  {'torch':>11s}  {cfg.data.image_width}x{cfg.data.image_height} batch {batch} {dtype}: "
+                  f"{t.get('samples_per_s') or 0:.2f} samples/s, peak {t.get('peak_mem_mb') or 0:.0f} MB, "
+                  f"max|diff| to jax fp32 {t.get('max_abs_diff') or 0:.2e}, load {t.get('load_avg')}"
+                  + (f" FAILED: {t['error']}" if t.get("error") else ""), flush=True)
     return records
 
 
@@ -198,14 +247,16 @@ def main(argv: list[str]) -> int:
         print(json.dumps(fn(spec)))
         return 0
 
+    harness.settle_options(args)
     print(harness.banner("infer"), flush=True)
+    groups = plan(args)
     print("infer: samples/s of one fixed-batch call on in-memory uint8 images; compile_s = XLA compile (jax) or "
           "model compile + first call (runtimes, torch); max|diff| = largest |prediction - jax float32| on the "
           f"same batch; GFLOP/s = XLA's fp32 count of the network at the row's rate; {os.cpu_count()} CPU(s)",
           flush=True)
     harness.print_table([], args.vs_torch, header=True)
     with tempfile.TemporaryDirectory(prefix="deepmel-bench-infer-") as tmp:
-        records = figures(args, Path(tmp))
+        records = figures(args, Path(tmp), groups)
     if args.json:
         harness.write_records(args.json, "infer", records)
     return 0

@@ -119,31 +119,85 @@ def torch_worker(spec: dict) -> dict:
             "peak_mem_mb": harness.peak_rss_mb(), "device": dev, "peak_device_mem_mb": peak_device_mb(dev)}
 
 
-def figures(args) -> list[dict]:
-    records = []
+def plan(args) -> list[dict]:
+    """The figures this run starts, in order: one group per (size, batch, dtype) with bfloat16 left out where it is
+    not native (harness.keep_row), each figure's kind ("jax", "torch", "loop"), flag set, spec and estimated s."""
+    from ..config import load_config
+    from ..xla import runs_on_cpu
+
+    on_cpu, out = runs_on_cpu(), []
     for size in args.sizes.split(","):
         config = harness.SIZES[size]
+        fwd = harness.forward_flops_per_sample(load_config(config, list(args.set)))
         for batch in (int(b) for b in args.batches.split(",")):
             for dtype in args.dtypes.split(","):
+                if not harness.keep_row(args, dtype, on_cpu):
+                    continue
                 spec = {"config": config, "batch": batch, "dtype": dtype, "set": args.set,
                         "min_steps": args.steps, "min_seconds": args.min_seconds}
+                step_flops = 3.0 * fwd * batch  # forward and the two products of the backward pass
+
+                def est(start: str, steps: int = args.steps) -> float:
+                    return harness.estimate_s(step_flops, dtype, on_cpu, harness.ASSUMED_START_S[start], steps,
+                                              args.min_seconds)
+
+                jax_start = "jax-paper" if size == "paper" else "jax"
                 for flag_name in args.flags.split(","):
-                    r = harness.run_worker("train", dict(spec, backend="jax"), FLAG_SETS[flag_name])
-                    rec = _record(spec, "jax" if flag_name == "onednn" else f"jax[{flag_name}]", r)
-                    if args.vs_torch and flag_name == "onednn":
-                        harness.add_torch(rec, harness.run_worker("train", dict(spec, backend="torch")))
-                    records.append(rec)
-                    harness.print_table([rec], args.vs_torch, header=False)
-                    if args.loop and flag_name == "onednn":
-                        loop = _record(spec, "jax loop", harness.run_worker(
-                            "train", dict(spec, backend="loop", loop_steps=args.loop_steps), FLAG_SETS[flag_name]))
-                        if loop["samples_per_s"] and rec["samples_per_s"]:
-                            loop["loop_ratio"] = round(loop["samples_per_s"] / rec["samples_per_s"], 3)
-                        records.append(loop)
-                        harness.print_table([loop], args.vs_torch, header=False)
-                        if loop.get("loop_ratio"):
-                            print(f"{'':>13s}  loop / step = {loop['loop_ratio']:.2f} ({args.loop_steps} steps, "
-                                  f"cold image cache)", flush=True)
+                    out.append({"kind": "jax", "flags": flag_name, "spec": spec, "estimate_s": est(jax_start),
+                                "label": f"jax {size} b{batch} {dtype}"
+                                         + ("" if flag_name == "onednn" else f" [{flag_name}]")})
+                    if flag_name != "onednn":
+                        continue
+                    if args.vs_torch:
+                        out.append({"kind": "torch", "flags": flag_name, "spec": spec, "estimate_s": est("torch"),
+                                    "label": f"torch {size} b{batch} {dtype}"})
+                    if args.loop:
+                        out.append({"kind": "loop", "flags": flag_name, "spec": spec,
+                                    "estimate_s": est(jax_start, args.loop_steps),
+                                    "label": f"loop {size} b{batch} {dtype}"})
+    return out
+
+
+def plan_lines(argv: list[str]) -> list[tuple[str, float]]:
+    """(figure, estimated s) of what `main(argv)` will run: bench prints every subcommand's plan first."""
+    args, _ = parser().parse_known_args(argv)
+    harness.settle_options(args)
+    return [(f["label"], f["estimate_s"]) for f in plan(args)]
+
+
+def figures(args, planned: list[dict]) -> list[dict]:
+    """Run the planned figures (a figure that would end after the budget is recorded as skipped, not run)."""
+    records = []
+    for i, fig in enumerate(planned):
+        spec, kind = fig["spec"], fig["kind"]
+        skipped = harness.skip_for_budget(args, fig["estimate_s"])
+        if kind == "torch":
+            t = {"error": skipped} if skipped else harness.run_worker(
+                "train", dict(spec, backend="torch"), timeout_s=harness.worker_timeout_s(args))
+            rec = records[-1]
+            harness.add_torch(rec, t)
+            harness.print_table([rec], args.vs_torch, header=False)
+            continue
+        if kind == "loop":
+            r = {"error": skipped} if skipped else harness.run_worker(
+                "train", dict(spec, backend="loop", loop_steps=args.loop_steps), FLAG_SETS[fig["flags"]],
+                timeout_s=harness.worker_timeout_s(args))
+            loop = _record(spec, "jax loop", r)
+            jax_rec = next(x for x in records[::-1] if x["backend"] == "jax")
+            if loop["samples_per_s"] and jax_rec["samples_per_s"]:
+                loop["loop_ratio"] = round(loop["samples_per_s"] / jax_rec["samples_per_s"], 3)
+            records.append(loop)
+            harness.print_table([loop], args.vs_torch, header=False)
+            if loop.get("loop_ratio"):
+                print(f"{'':>13s}  loop / step = {loop['loop_ratio']:.2f} ({args.loop_steps} steps, "
+                      f"cold image cache)", flush=True)
+            continue
+        r = {"error": skipped} if skipped else harness.run_worker(
+            "train", dict(spec, backend="jax"), FLAG_SETS[fig["flags"]], timeout_s=harness.worker_timeout_s(args))
+        rec = _record(spec, "jax" if fig["flags"] == "onednn" else f"jax[{fig['flags']}]", r)
+        records.append(rec)
+        if i + 1 == len(planned) or planned[i + 1]["kind"] != "torch":  # else printed with its torch twin's
+            harness.print_table([rec], args.vs_torch, header=False)
     return records
 
 
@@ -159,6 +213,7 @@ def _record(spec: dict, backend: str, r: dict) -> dict:
     h, w = _image_size(spec["config"], tuple(spec.get("set", [])))
     rec = {"task": "train", "backend": backend, "height": h, "width": w,
            "batch": spec["batch"], "dtype": spec["dtype"], "samples_per_s": r.get("samples_per_s"),
+           "bf16_native": harness.bf16_native(r.get("device", "cpu") == "cpu") if spec["dtype"] == "bfloat16" else None,
            "samples_per_cpu_s": r.get("samples_per_cpu_s"), "compile_s": r.get("compile_s"),
            "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None,
            "steps": r.get("steps"), "load_avg": r.get("load_avg"), "error": r.get("error"),
@@ -193,12 +248,14 @@ def main(argv: list[str]) -> int:
         print(json.dumps(workers[spec["backend"]](spec)))
         return 0
 
+    harness.settle_options(args)
     print(harness.banner("train") + f"; XLA_FLAGS of row 'jax': {FAST_CPU_FLAGS!r}", flush=True)
+    planned = plan(args)
     print("train: samples/s of one jitted Adam update (state donated) on in-memory uint8 batches; compile_s is XLA's "
           "compile (torch: its first step); peak_MB = the figure's process max RSS; GFLOP/s from XLA's cost "
           f"analysis of the step; {os.cpu_count()} CPU(s)", flush=True)
     harness.print_table([], args.vs_torch, header=True)
-    records = figures(args)
+    records = figures(args, planned)
     if args.json:
         harness.write_records(args.json, "train", records)
     return 0

@@ -18,49 +18,35 @@ import sys
 import time
 from pathlib import Path
 
-from .. import atomic
+from .. import atomic, cpu
 from ..xla import FAST_CPU_FLAGS, runs_on_cpu
 
 # name: (config in configs/, the image size and widths come from it)
 SIZES = {"paper": "paper", "default": "default"}
+# What `bench train|infer` runs when no --sizes/--batches/--dtypes is given: the cheaper size first, so a budget
+# that runs out leaves out the dearest figures, not the cheap ones; --quick: a check that takes a few minutes.
+DEFAULTS = {"sizes": "default,paper", "batches": "8,64", "dtypes": "float32,bfloat16"}
+QUICK = {"sizes": "default,paper", "batches": "8", "dtypes": "float32,bfloat16"}
+DEFAULT_BUDGET_MIN, QUICK_BUDGET_MIN = 10.0, 2.0
+# The plan's time estimate: the network's arithmetic at this fraction of the CPU's fp32 peak (emulated bf16: this
+# factor slower again), plus this start-up and compile per figure (a fresh process imports JAX or torch and
+# compiles). Assumptions for a rough forecast, printed with it; the budget, not the estimate, bounds the run.
+ASSUMED_PEAK_FRACTION = 0.4
+ASSUMED_EMULATED_BF16_SLOWDOWN = 20.0
+ASSUMED_START_S = {"jax": 15.0, "jax-paper": 25.0, "torch": 8.0, "runtime": 15.0}
 RECORD_FIELDS = ("task", "backend", "height", "width", "batch", "dtype", "samples_per_s", "compile_s", "peak_mem_mb",
-                 "max_abs_diff")
-
-
-@functools.lru_cache(maxsize=None)
-def cpuinfo_field(name: str) -> str | None:
-    """The first /proc/cpuinfo value of `name` ("model name", "flags", "cpu MHz"), read once per process."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(name):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return None
-
-
-def cpu_model() -> str:
-    return cpuinfo_field("model name") or platform.processor() or "unknown CPU"
-
-
-def cpu_flags() -> set[str]:
-    return set((cpuinfo_field("flags") or "").split())
-
-
-def cpu_mhz() -> float | None:
-    try:
-        return float(cpuinfo_field("cpu MHz") or "")
-    except ValueError:
-        return None
+                 "max_abs_diff", "cpu_model")
+START = time.monotonic()  # the bench process's start: --budget-minutes counts from here, across its subcommands
 
 
 @functools.lru_cache(maxsize=None)
 def fp32_peak_gflops() -> tuple[float, str]:
     """(GFLOP/s, the assumption): cores x FMA units x fp32 lanes x 2 flops x the clock /proc/cpuinfo reports."""
-    cores = os.cpu_count() or 1
-    lanes = 16 if "avx512f" in cpu_flags() else 8
+    machine = cpu.this_cpu()
+    cores = machine.cores
+    lanes = 16 if machine.avx512f else 8
     units = 2  # two 512-bit FMA ports per core (Xeon Gold/Platinum, Sapphire Rapids); a 1-FMA SKU has half
-    ghz = (cpu_mhz() or 2000.0) / 1000.0
+    ghz = (machine.mhz or 2000.0) / 1000.0
     peak = cores * units * lanes * 2 * ghz
     return peak, (f"{cores} cores x {units} FMA units x {lanes} fp32 lanes x 2 flops x {ghz:.2f} GHz "
                   f"(/proc/cpuinfo clock, no turbo) = {peak:.0f} GFLOP/s")
@@ -74,7 +60,7 @@ def loadavg() -> str:
     return "/".join(f"{v:.1f}" for v in os.getloadavg())
 
 
-def run_worker(subcommand: str, spec: dict, flags: str = FAST_CPU_FLAGS, timeout_s: float = 1800) -> dict:
+def run_worker(subcommand: str, spec: dict, flags: str = FAST_CPU_FLAGS, timeout_s: float = 1800.0) -> dict:
     """Run `python -m deepmel_jax.bench SUBCOMMAND --worker SPEC` fresh; its last JSON line, or {"error": ...}.
 
     `flags` (CPU XLA flags) apply only where JAX computes on the CPU: on a GPU machine the worker gets the
@@ -110,7 +96,10 @@ def timed(fn, min_iters: int, min_seconds: float) -> tuple[int, float, float]:
 
 def write_records(path: str | Path, task: str, records: list[dict]) -> None:
     """Put `records` into the JSON list at `path`, replacing that task's earlier records (so `bench train infer
-    --json P` writes both into one file)."""
+    --json P` writes both into one file). Every record names the CPU it was measured on (cpu.this_cpu().record())."""
+    for r in records:
+        for k, v in cpu.this_cpu().record().items():
+            r.setdefault(k, v)
     for r in records:  # the fields issue readers and scripts rely on, in every record (None when not measured)
         missing = [f for f in RECORD_FIELDS if f not in r]
         if missing:
@@ -127,7 +116,7 @@ def write_records(path: str | Path, task: str, records: list[dict]) -> None:
 
 def banner(task: str) -> str:
     peak, assumption = fp32_peak_gflops()
-    return (f"[bench {task}] {cpu_model()}, {os.cpu_count()} CPU(s), python {platform.python_version()}; fp32 peak "
+    return (f"[bench {task}] {cpu.this_cpu().describe()}, python {platform.python_version()}; fp32 peak "
             f"{assumption}; load average {loadavg()} (1/5/15 min) at start; figures are taken on a shared machine")
 
 
@@ -162,15 +151,129 @@ def print_table(records: list[dict], vs_torch: bool, header: bool = True) -> Non
 
 
 def add_common_arguments(p) -> None:
-    p.add_argument("--sizes", default="paper,default", help="comma list of: paper (512x384, AlexNet widths), "
-                   "default (configs/default.toml: 128x96, reduced widths)")
-    p.add_argument("--batches", default="8,64", help="comma list of batch sizes")
-    p.add_argument("--dtypes", default="float32,bfloat16", help="comma list of float32, bfloat16")
+    p.add_argument("--sizes", help="comma list of: paper (512x384, AlexNet widths), default (configs/default.toml: "
+                   f"128x96, reduced widths); default {DEFAULTS['sizes']}")
+    p.add_argument("--batches", help=f"comma list of batch sizes; default {DEFAULTS['batches']}")
+    p.add_argument("--dtypes", help="comma list of float32, bfloat16; default both, bfloat16 only where it is native "
+                   "(a GPU, or a CPU with AMX / AVX-512-bf16); given, bfloat16 runs anyway and is marked emulated")
+    p.add_argument("--quick", action="store_true", help=f"a short check: sizes {QUICK['sizes']}, batch "
+                   f"{QUICK['batches']}, 1 timed second per figure, a {QUICK_BUDGET_MIN:.0f}-minute budget")
+    p.add_argument("--plan", action="store_true", help="print the plan and its estimated time, run nothing")
+    p.add_argument("--budget-minutes", type=float, help="start no figure that would end after this many minutes "
+                   f"of the bench run (0: no limit); default {DEFAULT_BUDGET_MIN:.0f} without --sizes/--batches/"
+                   "--dtypes, else no limit")
     p.add_argument("--vs-torch", action="store_true", help="also time the PyTorch twin (the [bench] extra), "
                    "alternating with ours, and report ours/torch")
     p.add_argument("--json", metavar="PATH", help="write one record per figure to PATH (other tasks' kept)")
     p.add_argument("--min-seconds", type=float, default=3.0, help="timed seconds per figure at least")
     p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
+
+
+def settle_options(args) -> None:
+    """Fill in the options `args` leaves open: the size, batch and dtype lists, the timed seconds and the budget
+    (DEFAULTS, or QUICK with --quick). `args.dtypes_given` records whether bfloat16 was asked for by name."""
+    chosen = any(getattr(args, k) is not None for k in DEFAULTS)
+    args.dtypes_given = args.dtypes is not None
+    for k, v in (QUICK if args.quick else DEFAULTS).items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.quick:
+        args.min_seconds = min(args.min_seconds, 1.0)
+    if args.budget_minutes is None:
+        args.budget_minutes = QUICK_BUDGET_MIN if args.quick else (0.0 if chosen else DEFAULT_BUDGET_MIN)
+
+
+def bf16_native(on_cpu: bool) -> bool:
+    """Whether a bf16 figure runs natively: on an accelerator always, on the CPU only with AMX or AVX-512-bf16."""
+    return not on_cpu or cpu.this_cpu().native_bf16
+
+
+_said_bf16: set[str] = set()
+
+
+def keep_row(args, dtype: str, on_cpu: bool) -> bool:
+    """Whether a figure in `dtype` runs: bfloat16 where it is not native only when --dtypes named it. Says why,
+    once per process, the first time a bf16 figure is left out or runs emulated."""
+    if dtype != "bfloat16" or bf16_native(on_cpu):
+        return True
+    line = (f"bfloat16 rows run emulated (marked bf16_native=false): {cpu.this_cpu().describe()} (no AMX, no "
+            "AVX-512-bf16)" if args.dtypes_given else
+            f"bfloat16 rows left out: {cpu.this_cpu().describe()} (no AMX, no AVX-512-bf16), where bf16 is emulated "
+            "and slower than float32; --dtypes float32,bfloat16 times them anyway")
+    if line not in _said_bf16:
+        _said_bf16.add(line)
+        print(line, flush=True)
+    return args.dtypes_given
+
+
+def time_left_s(args) -> float | None:
+    """Seconds of the --budget-minutes left (None: no budget)."""
+    if not args.budget_minutes:
+        return None
+    return args.budget_minutes * 60.0 - (time.monotonic() - START)
+
+
+def skip_for_budget(args, estimate_s: float) -> str | None:
+    """Why a figure estimated at `estimate_s` does not start (it would end after the budget), or None."""
+    left = time_left_s(args)
+    if left is None or left >= estimate_s:
+        return None
+    return (f"skipped: ~{estimate_s:.0f} s estimated, {max(left, 0):.0f} s of the {args.budget_minutes:g}-minute "
+            "budget left (--budget-minutes 0: no limit)")
+
+
+def worker_timeout_s(args, default: float = 1800.0) -> float:
+    left = time_left_s(args)
+    return default if left is None else max(1.0, min(default, left))
+
+
+def forward_flops_per_sample(cfg) -> float:
+    """The early-fusion network's multiply-adds x 2 for one sample at the config's size (convolutions and dense
+    layers; the plan's estimate, not a measurement: the records carry XLA's own count)."""
+    m, h, w = cfg.model, cfg.data.image_height, cfg.data.image_width
+    c1, c2, c3, c4, c5 = m.conv_features
+
+    def pool(n):
+        return (n - 3) // 2 + 1
+
+    h, w = (h + 4 - 11) // 4 + 1, (w + 4 - 11) // 4 + 1
+    flops = 2 * h * w * c1 * 11 * 11 * 12
+    h, w = pool(h), pool(w)
+    flops += 2 * h * w * c2 * 25 * c1
+    h, w = pool(h), pool(w)
+    flops += 2 * h * w * 9 * (c3 * c2 + c4 * c3 + c5 * c4)
+    width = c5 * sum(n * n for n in m.spp_levels)
+    for f in list(m.fc_features) + [3]:
+        flops += 2 * width * f
+        width = f
+    return float(flops)
+
+
+def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start_s: float, min_steps: int,
+               min_seconds: float) -> float:
+    """A figure's forecast wall time: start-up and compile, one warm-up step, then the timed steps (at least
+    `min_steps` and `min_seconds`), at ASSUMED_PEAK_FRACTION of the fp32 peak (on an accelerator: start-up only)."""
+    if not on_cpu:
+        return start_s + min_seconds
+    step_s = flops_per_step / (fp32_peak_gflops()[0] * 1e9 * ASSUMED_PEAK_FRACTION)
+    if dtype == "bfloat16" and not cpu.this_cpu().native_bf16:
+        step_s *= ASSUMED_EMULATED_BF16_SLOWDOWN
+    timed_steps = max(min_steps, int(min_seconds / step_s) + 1)
+    return start_s + (1 + timed_steps) * step_s
+
+
+def print_plan(task: str, plan: list[tuple[str, float]]) -> float:
+    """One line: the figures a subcommand will run and their estimated total; returns the total seconds."""
+    total = sum(e for _, e in plan)
+    print(f"[bench {task}] plan: {len(plan)} figure(s), ~{total / 60:.1f} min estimated ({', '.join(n for n, _ in plan)})",
+          flush=True)
+    return total
+
+
+def estimate_note(args) -> str:
+    return (f"estimates assume {ASSUMED_PEAK_FRACTION:.0%} of the fp32 peak and a start-up and compile per figure; "
+            + (f"budget {args.budget_minutes:g} min: a figure that would end after it is skipped"
+               if args.budget_minutes else "no budget"))
 
 
 def add_flops(r: dict, flops_per_sample: float | None) -> None:

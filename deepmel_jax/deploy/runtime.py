@@ -12,14 +12,22 @@ from typing import Callable
 
 import numpy as np
 
-from ..nets.chunks import run_in_chunks
+from .. import cpu
 from ..errors import DeepMELError, read_json
+from ..nets.chunks import run_in_chunks
 
 MODEL_FILE = "deepmel.onnx"  # jax2onnx writes the weights beside it as deepmel.onnx.data
 META_FILE = "deepmel.json"
 EXTRA_HINT = "pip install 'deepmel-jax[{extra}]'"
 RUNTIMES = ("openvino", "onnxruntime")
-PRECISIONS = ("f32", "bf16")
+PRECISIONS = ("auto", "f32", "bf16")
+
+
+def auto_precision(runtime: str, machine: cpu.CPU | None = None) -> str:
+    """The precision precision="auto" runs at: "bf16" on OpenVINO where the CPU has native bf16 (AMX or
+    AVX-512-bf16), else "f32" (emulated bf16 is slower than f32; ONNX Runtime's CPU provider runs f32 only)."""
+    machine = machine or cpu.this_cpu()
+    return "bf16" if runtime == "openvino" and machine.native_bf16 else "f32"
 
 
 def require(module: str, what: str, extra: str = "deploy"):
@@ -83,14 +91,18 @@ class Localizer:
         self.batch_size, self.height, self.width, self.channels = (int(n) for n in meta["input"]["shape"])
 
     @classmethod
-    def open(cls, path: str | Path, runtime: str = "openvino", precision: str = "f32",
+    def open(cls, path: str | Path, runtime: str = "openvino", precision: str = "auto",
              threads: int | None = None) -> "Localizer":
         """Compile the export in folder `path` for `runtime` ("openvino"|"onnxruntime") at `precision`
-        ("f32"|"bf16": OpenVINO's INFERENCE_PRECISION_HINT; bf16 uses AMX/AVX-512-bf16 where the CPU has it)."""
+        ("f32"|"bf16": OpenVINO's INFERENCE_PRECISION_HINT, bf16 on AMX/AVX-512-bf16 where the CPU has it, emulated
+        and slow where not; "auto": bf16 only where it is native, see auto_precision). `.precision` is the one
+        chosen."""
         if runtime not in RUNTIMES:
             raise DeepMELError(f"runtime={runtime!r}: expected one of {', '.join(RUNTIMES)}")
         if precision not in PRECISIONS:
             raise DeepMELError(f"precision={precision!r}: expected one of {', '.join(PRECISIONS)}")
+        if precision == "auto":
+            precision = auto_precision(runtime)
         meta = read_meta(path)
         return cls(_RUNNERS[runtime](Path(path) / MODEL_FILE, precision, threads), meta, runtime, precision)
 

@@ -345,15 +345,18 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
 
 
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
-             baseline=None, runtime: str | None = None, precision: str = "f32") -> dict:
+             baseline=None, runtime: str | None = None, precision: str = "auto") -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
     `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
     `runtime` ("openvino" | "onnxruntime") evaluates each workdir's ONNX export (WORKDIR/onnx) at `precision`
-    instead of the JAX network: the table of what will be deployed.
+    instead of the JAX network: the table of what will be deployed ("auto": bf16 only where the CPU runs it natively,
+    deploy.auto_precision).
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
+    if runtime is not None and precision == "auto":
+        precision = deploy.auto_precision(runtime)
     vo_cfg, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     out = Path(out) if out else Path(loc_workdir) / "eval"
     runs = sampling.test_runs(graph, loc_cfg.data, runs)

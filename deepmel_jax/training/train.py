@@ -25,7 +25,7 @@ import optax
 from jax.sharding import Mesh
 from tqdm import tqdm
 
-from .. import atomic
+from .. import atomic, cpu
 from ..nets import inference, metrics
 from ..evaluation import report
 from ..data import sampling, workdirs
@@ -42,6 +42,9 @@ from .control import Interrupted, StopRequest, Throughput, stop_signals, workdir
 from .devices import local_rows, make_mesh_for, replicate, shard_batch, sync_processes
 
 DOFS = metrics.SKILL_KEYS
+
+
+_clock = time.monotonic  # train.max_minutes' clock (a test steps it)
 
 
 class TrainingDiverged(DeepMELError):
@@ -157,8 +160,8 @@ def _state_tree(state: TrainState) -> dict:
 
 
 # Fields that may change between a run and its resumption: they do not change what is computed.
-_RESUMABLE_DIFFS = {"train.max_steps", "train.patience", "train.log_every", "train.checkpoint_every",
-                    "train.final_eval_samples", "data.path", "data.cache_dir", "data.check_images", "name"}
+_RESUMABLE_DIFFS = {"train.max_steps", "train.max_minutes", "train.patience", "train.log_every",
+                    "train.checkpoint_every", "train.final_eval_samples", "data.path", "data.cache_dir", "data.check_images", "name"}
 _RESUMABLE_SECTIONS = ("pipeline.", "eval.", "distributed.")
 
 
@@ -271,6 +274,7 @@ class Run:
     evaluator: Any = None
     window: list = field(default_factory=list)  # fetched train metrics of the current log window (saved in meta)
     last_loss: float = float("nan")
+    out_of_time: bool = False  # this session's loop ended at train.max_minutes
 
     @property
     def done(self) -> bool:
@@ -397,8 +401,9 @@ def validate(run: Run, step: int) -> dict:
     return ev
 
 
-def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, schedule) -> None:
-    """Fetch queued step metrics, stop on the first non-finite loss or norm, write a train line per log window."""
+def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, schedule, last: bool = False) -> None:
+    """Fetch queued step metrics, stop on the first non-finite loss or norm, write a train line per log window
+    (and for the partial window of the `last` step)."""
     t = run.cfg.train
     for (s, _), m in zip(pending, jax.device_get([m for _, m in pending])):
         bad = sorted((k for k, v in m.items() if not np.isfinite(v)), key=lambda k: k != "loss")  # loss first
@@ -411,7 +416,7 @@ def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, sche
         run.window.append({k: float(v) for k, v in m.items()})
         run.last_loss = run.window[-1]["loss"]
     pending.clear()
-    if run.window and (step_now % t.log_every == 0 or step_now == t.max_steps):
+    if run.window and (step_now % t.log_every == 0 or step_now == t.max_steps or last):
         rec = {k: float(np.mean([w[k] for w in run.window])) for k in run.window[0]}
         rate = run.throughput.samples_per_s
         run.log.write({"kind": "train", "step": step_now, **rec, "lr": float(schedule(step_now - 1)),
@@ -420,9 +425,11 @@ def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, sche
 
 
 def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> None:
-    """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early; on a stop
-    request (stop_signals) checkpoint the current step and raise Interrupted."""
+    """Steps start_step .. max_steps: update, log, validate every eval_every, checkpoint, stop early or at
+    train.max_minutes (validated and checkpointed as at max_steps); on a stop request (stop_signals) checkpoint the
+    current step and raise Interrupted."""
     t = run.cfg.train
+    t0 = _clock()
     train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head),
                          donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
@@ -434,12 +441,13 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
             run.state, step_metrics = train_step(run.state, shard_batch(batch, run.mesh))
             pending.append((step_idx, step_metrics))
             step = step_idx + 1
-            is_eval = step % t.eval_every == 0 or step == t.max_steps
-            is_ckpt = step % t.checkpoint_every == 0 or step == t.max_steps
+            run.out_of_time = t.max_minutes > 0 and _clock() - t0 >= 60.0 * t.max_minutes
+            is_eval = step % t.eval_every == 0 or step == t.max_steps or run.out_of_time
+            is_ckpt = step % t.checkpoint_every == 0 or step == t.max_steps or run.out_of_time
             if step % t.log_every == 0 or is_eval or is_ckpt:
                 jax.block_until_ready(step_metrics["loss"])
                 run.throughput.mark(len(pending))
-                flush_metrics(run, pending, step, schedule)
+                flush_metrics(run, pending, step, schedule, last=run.out_of_time)
                 bar.set_postfix(loss=f"{run.last_loss:.4g}", samples_s=f"{run.throughput.samples_per_s or 0:.0f}",
                                 refresh=False)
             bar.update(1)
@@ -457,6 +465,10 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
             if run.es.stopped_early:
                 say(run, f"[train] early stop at step {step}: no validation improvement in {t.patience} "
                          f"evaluations (best step {run.es.best_step})")
+                break
+            if run.out_of_time:
+                say(run, f"[train] train.max_minutes={t.max_minutes:g} reached at step {step}: validated and "
+                         f"checkpointed; rerun the same command to train another {t.max_minutes:g} min")
                 break
             if stopping:
                 raise Interrupted(f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
@@ -498,7 +510,7 @@ def make_summary(run: Run, final: dict | None) -> dict:
         "config": cfg.name, "task": cfg.train.task, "workdir": str(run.workdir.resolve()), "data": str(run.root),
         "data_fingerprint": dataset_fingerprint(run.root),
         "steps": int(run.state.step), "resumed_from_step": run.start_step, "best_step": run.es.best_step,
-        "stopped_early": run.es.stopped_early,
+        "stopped_early": run.es.stopped_early, "time_budget_reached": run.out_of_time,
         "val_loss": best.get("val_loss"), "val_rmse": best.get("val_rmse"), "skill": best.get("skill"),
         "mean_predictor_val_rmse": best.get("mean_rmse"), "val_samples_evaluated": best.get("count"),
         "best_val_loss_selection": run.es.best_val_loss,
@@ -507,6 +519,7 @@ def make_summary(run: Run, final: dict | None) -> dict:
         "num_params": count_params(run.state.params), "devices": int(run.mesh.devices.size),
         "batch_size": cfg.train.batch_size, "samples_per_s": round(rate, 2) if rate else None,
         "wall_s": round(time.time() - run.t_start, 2), "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind, **cpu.this_cpu().record(),
         # data.skip_bad_images: the unreadable images met and the samples dropped for them (this session)
         "bad_images": [b.to_json() for b in run.pipe.bad_images], "skipped_samples": run.pipe.skipped_samples,
     }
