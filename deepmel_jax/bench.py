@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     plans = [(name, m.plan_lines(list(argv))) for name, m in zip(names, modules) if hasattr(m, "plan_lines")]
     if plans:
         total = sum(harness.print_plan(name, lines) for name, lines in plans)
+        harness.split_budget([(name, sum(e for _, e in lines)) for name, lines in plans])
         args, _ = modules[0].parser().parse_known_args(list(argv))
         harness.settle_options(args)
         print(f"[bench] ~{total / 60:.1f} min estimated in all; {harness.estimate_note(args)}", flush=True)

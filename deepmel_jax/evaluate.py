@@ -20,7 +20,8 @@ from .errors import DeepMELError
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.evaluate", description=library.__doc__)
-    p.add_argument("--vo", required=True, metavar="WORKDIR", help="workdir of the trained VO network")
+    p.add_argument("--vo", metavar="WORKDIR", help="workdir of the trained VO network (without it: the localization "
+                   "network alone, rmse.json of its cells and pooled figures only)")
     p.add_argument("--loc", required=True, metavar="WORKDIR", help="workdir of the trained localization network")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--runs", type=int, nargs="+", default=None, metavar="R",
@@ -36,6 +37,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="the runtime's precision (auto: bf16 only where the CPU has native bf16)")
     args = p.parse_args(argv)
     try:
+        if args.vo is None:
+            if args.baseline or args.runtime or args.cell:
+                p.error("--baseline, --runtime and --cell need --vo (the whole table and its report)")
+            library.evaluate_loc(args.loc, data_root=args.data, runs=args.runs, out=args.out)
+            return 0
         res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell,
                        baseline=args.baseline, runtime=args.runtime, precision=args.precision)
     except DeepMELError as e:

@@ -8,9 +8,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
 from .data.synth import generate, preview
-from .data.synth.presets import PRESETS
+from .data.synth.presets import PRESETS, get_preset
 from .errors import DeepMELError
 
 
@@ -20,6 +21,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="; ".join(f"{k}: {p.description}" for k, p in PRESETS.items()))
     ap.add_argument("--out", help="dataset folder to create (must not exist, or be a finished/interrupted run)")
     ap.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    ap.add_argument("--size", metavar="WxH", help="render the preset's world, runs and pose graph at this image size "
+                    "instead of its own (e.g. 512x384, the paper's)")
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: one per CPU core)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--preview", metavar="DIR", help="write the contact sheet and path plot of dataset DIR")
@@ -31,8 +34,17 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if not args.out:
             ap.error("--out DIR is required (or --preview DIR)")
+        preset = get_preset(args.preset)
+        if args.size:
+            try:
+                w, h = (int(v) for v in args.size.lower().split("x"))
+            except ValueError:
+                ap.error(f"--size {args.size}: expected WIDTHxHEIGHT, e.g. 512x384")
+            if w < 32 or h < 32:
+                ap.error(f"--size {args.size}: images of at least 32x32")
+            preset = replace(preset, width=w, height=h, name=f"{args.preset}-{w}x{h}")
         t0 = time.time()
-        out = generate(args.preset, args.out, seed=args.seed, workers=args.workers, progress=not args.no_progress)
+        out = generate(preset, args.out, seed=args.seed, workers=args.workers, progress=not args.no_progress)
         print(f"synth: '{args.preset}' seed {args.seed} in {out} ({time.time() - t0:.1f} s)")
         return 0
     except DeepMELError as e:

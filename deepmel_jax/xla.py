@@ -47,6 +47,13 @@ def accelerator_plugins() -> list[str]:
         found += [m.name for m in pkgutil.iter_modules(spec.submodule_search_locations)]
     if importlib.util.find_spec("libtpu") is not None:
         found.append("libtpu")
+    # a GPU build installed as a distribution whose plugin registers no entry point here, or a jaxlib built with
+    # CUDA/ROCm inside (container builds): its CPU-only flags must not reach a GPU run either
+    for dist in importlib.metadata.distributions():
+        name = (dist.metadata["Name"] or "").lower().replace("_", "-")
+        if name.startswith(("jax-cuda", "jax-rocm")) or (name == "jaxlib" and ("cuda" in dist.version
+                                                                               or "rocm" in dist.version)):
+            found.append(f"{name} {dist.version}")
     return sorted(set(found))
 
 

@@ -72,9 +72,16 @@ def test_a_figure_that_would_end_after_the_budget_is_skipped_and_every_record_na
     from deepmel_jax.benchmarks import harness
 
     monkeypatch.setattr(harness, "START", harness.time.monotonic() - 540)  # 9 of the 10 minutes gone
+    monkeypatch.setattr(harness, "SHARES", {})
     args = SimpleNamespace(budget_minutes=10.0)
+    harness.begin("train")
     assert harness.skip_for_budget(args, 30.0) is None
     assert "skipped" in harness.skip_for_budget(args, 90.0) and harness.worker_timeout_s(args) <= 60
+    # two subcommands share the budget by their estimates: train's part ends at 6 of the 10 minutes
+    harness.split_budget([("train", 60.0), ("infer", 40.0)])
+    assert "skipped" in harness.skip_for_budget(args, 1.0)
+    harness.begin("infer")
+    assert harness.skip_for_budget(args, 30.0) is None
     assert harness.skip_for_budget(SimpleNamespace(budget_minutes=0.0), 1e9) is None
     rec = {k: None for k in harness.RECORD_FIELDS if k != "cpu_model"}
     harness.write_records(tmp_path / "b.json", "train", [dict(rec, task="train", backend="jax")])

@@ -47,7 +47,8 @@ def test_the_reader_finds_model_cores_and_features():
     assert intel.amx_bf16 and intel.avx512f and intel.native_bf16 and intel.vector_isa == "AMX"
     assert zen1.model == "AMD EPYC 7601 32-Core Processor" and zen1.cores == 1
     assert zen1.avx2 and not zen1.avx512f and not zen1.avx512_bf16 and not zen1.native_bf16
-    assert zen1.vector_isa == "AVX2" and zen1.describe() == "AMD EPYC 7601 32-Core Processor, 1 core, AVX2, no native bf16"
+    assert zen1.vector_isa == "AVX2"
+    assert zen1.describe() == "AMD EPYC 7601 32-Core Processor, 1 core, AVX2, no native bf16"
     assert zen4.avx512_bf16 and not zen4.amx_bf16 and zen4.native_bf16 and zen4.vector_isa == "AVX-512-bf16"
     # amx_bf16 without the tile unit's flag is not AMX (a hypervisor can hide one of them)
     assert not cpu.parse_cpuinfo(INTEL_SPR.replace("amx_tile", "").replace("avx512_bf16", "")).native_bf16

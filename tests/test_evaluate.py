@@ -273,6 +273,21 @@ def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):
     assert "pooled localization" in (out / "rmse.md").read_text()
 
 
+def test_the_localization_network_alone_gives_the_same_loc_cells_and_pool(evaluated, tmp_path, capsys):
+    """evaluate --loc W without --vo (bin/gpu-check trains no VO network): the full table's loc cells and pool."""
+    from deepmel_jax import evaluate as cli
+
+    result, _, root, (_, loc) = evaluated
+    assert cli.main(["--loc", str(loc), "--data", str(root), "--out", str(tmp_path / "loc")]) == 0
+    alone = json.loads((tmp_path / "loc" / "rmse.json").read_text())
+    assert "pooled localization (" in capsys.readouterr().out
+    assert alone["pooled"] == {"loc": result["pooled"]["loc"]}
+    full = [{k: v for k, v in c.items() if k != "unseen_condition"} for c in result["cells"] if c["kind"] == "loc"]
+    assert alone["cells"] == full and len(full) == 2
+    with pytest.raises(SystemExit):
+        cli.main(["--loc", str(loc), "--runtime", "openvino"])
+
+
 def test_cells_of_a_condition_no_training_run_has_are_marked_and_pooled_apart(evaluated):
     result, out, _, _ = evaluated
     flags = {(c["repeat"], c["teach"]): c["unseen_condition"] for c in result["cells"]}

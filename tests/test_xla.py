@@ -81,6 +81,22 @@ def test_plugins_are_found_without_importing_jax(tmp_path, monkeypatch):
     assert "xla_fakegpu" in xla.accelerator_plugins()
 
 
+@pytest.mark.parametrize("name, version", [("jax-cuda12-pjrt", "0.10.2"), ("jax_cuda13_plugin", "0.10.2"),
+                                           ("jaxlib", "0.10.2+cuda12.cudnn9")])
+def test_a_gpu_build_without_a_plugin_entry_point_counts_too(clean_env, monkeypatch, name, version):
+    class Dist:
+        metadata = {"Name": name}
+
+    Dist.version = version
+    monkeypatch.setattr(xla.importlib.metadata, "distributions", lambda: [Dist()])
+    monkeypatch.setattr(xla.importlib.metadata, "entry_points", lambda group: [])
+    monkeypatch.setattr(xla.importlib.util, "find_spec", lambda name: None)
+    assert xla.accelerator_plugins() == [f"{name.replace('_', '-')} {version}"]
+    assert not xla.runs_on_cpu() and xla.configure_cpu_flags() == "" and "XLA_FLAGS" not in os.environ
+    Dist.version = "0.10.2"
+    assert name != "jaxlib" or xla.runs_on_cpu()  # the plain CPU jaxlib is no accelerator
+
+
 @pytest.mark.parametrize("platforms", ["cpu", "cuda"])
 def test_a_users_xla_flags_are_never_touched(clean_env, monkeypatch, platforms):
     monkeypatch.setenv("JAX_PLATFORMS", platforms)

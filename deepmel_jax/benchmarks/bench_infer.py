@@ -248,6 +248,7 @@ def main(argv: list[str]) -> int:
         return 0
 
     harness.settle_options(args)
+    harness.begin("infer")
     print(harness.banner("infer"), flush=True)
     groups = plan(args)
     print("infer: samples/s of one fixed-batch call on in-memory uint8 images; compile_s = XLA compile (jax) or "

@@ -249,6 +249,7 @@ def main(argv: list[str]) -> int:
         return 0
 
     harness.settle_options(args)
+    harness.begin("train")
     print(harness.banner("train") + f"; XLA_FLAGS of row 'jax': {FAST_CPU_FLAGS!r}", flush=True)
     planned = plan(args)
     print("train: samples/s of one jitted Adam update (state donated) on in-memory uint8 batches; compile_s is XLA's "

@@ -206,11 +206,32 @@ def keep_row(args, dtype: str, on_cpu: bool) -> bool:
     return args.dtypes_given
 
 
+# subcommand -> the fraction of the budget by whose end it must be done: bench.main splits the budget between the
+# subcommands of one run in proportion to their estimates (cumulative, so time one leaves over passes to the next)
+SHARES: dict[str, float] = {}
+RESERVE_S = 10.0  # of the budget kept for the last records, the table and the JSON
+_current = [""]
+
+
+def begin(task: str) -> None:
+    """The subcommand whose figures run now (its share of the budget applies)."""
+    _current[0] = task
+
+
+def split_budget(plans: list[tuple[str, float]]) -> None:
+    """SHARES from (subcommand, estimated s) in run order."""
+    total, done = sum(e for _, e in plans) or 1.0, 0.0
+    for task, est in plans:
+        done += est
+        SHARES[task] = done / total
+
+
 def time_left_s(args) -> float | None:
-    """Seconds of the --budget-minutes left (None: no budget)."""
+    """Seconds left of the current subcommand's share of --budget-minutes (None: no budget)."""
     if not args.budget_minutes:
         return None
-    return args.budget_minutes * 60.0 - (time.monotonic() - START)
+    end_s = args.budget_minutes * 60.0 * SHARES.get(_current[0], 1.0) - RESERVE_S
+    return end_s - (time.monotonic() - START)
 
 
 def skip_for_budget(args, estimate_s: float) -> str | None:
@@ -218,8 +239,8 @@ def skip_for_budget(args, estimate_s: float) -> str | None:
     left = time_left_s(args)
     if left is None or left >= estimate_s:
         return None
-    return (f"skipped: ~{estimate_s:.0f} s estimated, {max(left, 0):.0f} s of the {args.budget_minutes:g}-minute "
-            "budget left (--budget-minutes 0: no limit)")
+    return (f"skipped: ~{estimate_s:.0f} s estimated, {max(left, 0):.0f} s left of this subcommand's share of the "
+            f"{args.budget_minutes:g}-minute budget (--budget-minutes 0: no limit)")
 
 
 def worker_timeout_s(args, default: float = 1800.0) -> float:
@@ -265,14 +286,15 @@ def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start_s: float, 
 def print_plan(task: str, plan: list[tuple[str, float]]) -> float:
     """One line: the figures a subcommand will run and their estimated total; returns the total seconds."""
     total = sum(e for _, e in plan)
-    print(f"[bench {task}] plan: {len(plan)} figure(s), ~{total / 60:.1f} min estimated ({', '.join(n for n, _ in plan)})",
-          flush=True)
+    print(f"[bench {task}] plan: {len(plan)} figure(s), ~{total / 60:.1f} min estimated "
+          f"({', '.join(n for n, _ in plan)})", flush=True)
     return total
 
 
 def estimate_note(args) -> str:
     return (f"estimates assume {ASSUMED_PEAK_FRACTION:.0%} of the fp32 peak and a start-up and compile per figure; "
-            + (f"budget {args.budget_minutes:g} min: a figure that would end after it is skipped"
+            + (f"budget {args.budget_minutes:g} min, shared between the subcommands in proportion to their "
+               "estimates: a figure that would end after its subcommand's share is skipped"
                if args.budget_minutes else "no budget"))
 
 

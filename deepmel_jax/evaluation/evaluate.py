@@ -344,6 +344,40 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
     return compare.side_by_side_markdown(result, base, rows), body, png, compare.beats_line(rows)
 
 
+def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: bool = True) -> dict:
+    """The localization network alone over every (repeat, teach) cell of the test runs, repeat != teach: rmse.json
+    in `out` (default LOC_WORKDIR/eval) with its cells and pooled figures; no VO network, so no diagonal, no VO
+    drift and no report. Returns the rmse.json dict plus "out"."""
+    cfg = workdirs.read_config(loc_workdir)
+    workdirs.check_task(cfg, loc_workdir, "loc", "--loc")
+    graph = workdirs.load_graph(cfg, data_root)
+    workdirs.check_image_size(cfg, graph, f"--loc {loc_workdir}")
+    out = Path(out) if out else Path(loc_workdir) / "eval"
+    runs = sampling.test_runs(graph, cfg.data, runs)
+    names = {r: graph.run_name(r) for r in runs}
+    table, cell_ids = cell_tables(graph, runs)["loc"]
+    if len(table) == 0:
+        raise ConfigError(f"test runs {runs}: no localization pairs (one test run has only its VO cell); give two "
+                          "or more test runs (--runs)")
+    if progress:
+        print(f"[evaluate] loc: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
+    model, params, cfg = inference.load(loc_workdir)
+    part = run_kind(graph, loc_workdir, model, params, cfg, table, cell_ids, len(cell_index(runs)))
+    cells = build_cells(runs, names, part["sq_sums"], part["counts"], part["mean_sq_sums"])
+    result = {
+        "runs": runs, "run_names": {str(r): names[r] for r in runs}, "data_root": str(graph.root),
+        "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
+        "cells": [c for c in cells if c["kind"] == "loc"],
+        "pooled": pooled(runs, part["sq_sums"], part["counts"], part["mean_sq_sums"]),
+        "network_runtime": {"runtime": "jax", "precision": "f32"}, "loc": workdirs.provenance(loc_workdir),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
+    if progress:
+        print(f"[evaluate] {pooled_line(result)}\n[evaluate] wrote {out / 'rmse.json'}", flush=True)
+    return {**result, "out": str(out)}
+
+
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
              baseline=None, runtime: str | None = None, precision: str = "auto") -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.

@@ -161,7 +161,8 @@ def _state_tree(state: TrainState) -> dict:
 
 # Fields that may change between a run and its resumption: they do not change what is computed.
 _RESUMABLE_DIFFS = {"train.max_steps", "train.max_minutes", "train.patience", "train.log_every",
-                    "train.checkpoint_every", "train.final_eval_samples", "data.path", "data.cache_dir", "data.check_images", "name"}
+                    "train.checkpoint_every", "train.final_eval_samples", "data.path", "data.cache_dir",
+                    "data.check_images", "name"}
 _RESUMABLE_SECTIONS = ("pipeline.", "eval.", "distributed.")
 
 
