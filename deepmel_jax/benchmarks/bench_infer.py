@@ -140,12 +140,12 @@ def plan(args) -> list[dict]:
                         not harness.keep_row(args, dtype, where_cpu):
                     continue
                 start = ("jax-paper" if size == "paper" else "jax") if backend == "jax" else "runtime"
-                est = harness.estimate_s(fwd * batch, dtype, where_cpu, harness.ASSUMED_START_S[start],
+                est = harness.estimate_s(fwd * batch, dtype, where_cpu, start,
                                          args.min_iters, args.min_seconds)
                 twin = args.vs_torch and _installed("torch") and dtype not in torch_dtypes
                 if twin:  # the torch twin right after our first row of this dtype: alternating, same minute
                     torch_dtypes.add(dtype)
-                    est += harness.estimate_s(fwd * batch, dtype, on_cpu, harness.ASSUMED_START_S["torch"],
+                    est += harness.estimate_s(fwd * batch, dtype, on_cpu, "torch",
                                               args.min_iters, args.min_seconds)
                 rows.append({"backend": backend, "dtype": dtype, "torch": twin, "estimate_s": est,
                              "label": f"{backend}{'+torch' if twin else ''} {size} b{batch} {dtype}"})

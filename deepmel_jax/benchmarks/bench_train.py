@@ -138,7 +138,7 @@ def plan(args) -> list[dict]:
                 step_flops = 3.0 * fwd * batch  # forward and the two products of the backward pass
 
                 def est(start: str, steps: int = args.steps) -> float:
-                    return harness.estimate_s(step_flops, dtype, on_cpu, harness.ASSUMED_START_S[start], steps,
+                    return harness.estimate_s(step_flops, dtype, on_cpu, start, steps,
                                               args.min_seconds)
 
                 jax_start = "jax-paper" if size == "paper" else "jax"

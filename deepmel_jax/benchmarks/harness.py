@@ -34,6 +34,8 @@ DEFAULT_BUDGET_MIN, QUICK_BUDGET_MIN = 10.0, 2.0
 ASSUMED_PEAK_FRACTION = 0.4
 ASSUMED_EMULATED_BF16_SLOWDOWN = 20.0
 ASSUMED_START_S = {"jax": 15.0, "jax-paper": 25.0, "torch": 8.0, "runtime": 15.0}
+# on an accelerator: the device's start (CUDA context, autotuning) and compile dominate a figure
+ASSUMED_ACCEL_START_S = {"jax": 40.0, "jax-paper": 45.0, "torch": 20.0}
 RECORD_FIELDS = ("task", "backend", "height", "width", "batch", "dtype", "samples_per_s", "compile_s", "peak_mem_mb",
                  "max_abs_diff", "cpu_model")
 START = time.monotonic()  # the bench process's start: --budget-minutes counts from here, across its subcommands
@@ -270,12 +272,14 @@ def forward_flops_per_sample(cfg) -> float:
     return float(flops)
 
 
-def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start_s: float, min_steps: int,
+def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start: str, min_steps: int,
                min_seconds: float) -> float:
     """A figure's forecast wall time: start-up and compile, one warm-up step, then the timed steps (at least
-    `min_steps` and `min_seconds`), at ASSUMED_PEAK_FRACTION of the fp32 peak (on an accelerator: start-up only)."""
+    `min_steps` and `min_seconds`), at ASSUMED_PEAK_FRACTION of the fp32 peak; on an accelerator, its start-up and
+    the timed seconds. `start`: the kind of figure, a key of ASSUMED_START_S."""
     if not on_cpu:
-        return start_s + min_seconds
+        return ASSUMED_ACCEL_START_S.get(start, ASSUMED_START_S[start]) + min_seconds
+    start_s = ASSUMED_START_S[start]
     step_s = flops_per_step / (fp32_peak_gflops()[0] * 1e9 * ASSUMED_PEAK_FRACTION)
     if dtype == "bfloat16" and not cpu.this_cpu().native_bf16:
         step_s *= ASSUMED_EMULATED_BF16_SLOWDOWN
