@@ -232,7 +232,7 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
     steps = geometry.se3_to_xytheta(graph.relative_transforms(np.stack([np.full(len(live) - 1, 3), live[:-1]], 1),
                                                               np.stack([np.full(len(live) - 1, 3), live[1:]], 1)))
     localize = bl.make_localizer(graph, bl.load_calibration(tiny_synth), 0, 3)
-    p = follow.follow_path(graph, 0, 3, steps, localize, window=2, weight_loc=0.7)
+    p = follow.follow_path(graph, 0, 3, steps, localize, follow.Fixed(0.7), window=2)
     ok = np.isfinite(p["localized"]).all(axis=1)
     assert ok.sum() >= 5  # run 3 is another condition of the tiny world: the baseline finds some of it
     np.testing.assert_allclose(p["fused"][ok], follow.fuse(p["propagated"][ok], p["localized"][ok], 0.7), atol=1e-12)

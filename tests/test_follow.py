@@ -55,18 +55,18 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
     vo, localize = _perfect(graph, teach_run, repeat_run)
     # this loop's keyframes are 1.6-1.8 m apart: the live one may be more than the default 1 m from every teach one
     gates = EvalConfig(follow_max_teach_distance_m=2.0)
-    path = fo.follow_path(graph, teach_run, repeat_run, vo, localize, window=3, weight_loc=0.7, gates=gates)
+    path = fo.follow_path(graph, teach_run, repeat_run, vo, localize, fo.Fixed(0.7), window=3, gates=gates)
     n = len(graph.poses(repeat_run)) - 1
     assert path["target"].shape == (n, 3)
     for key in ("propagated", "localized", "fused"):
         d = path[key] - path["target"]
         d[:, 2] = geometry.wrap_angle(d[:, 2])
         assert np.abs(d).max() < 1e-9, key
-    s = fo.summarize(path, teach_run, repeat_run, {teach_run: "t", repeat_run: "r"}, 3, 0.7)
+    s = fo.summarize(path, teach_run, repeat_run, {teach_run: "t", repeat_run: "r"}, 3, fo.Fixed(0.7))
     assert s["rmse_fused"]["y_m"] < 1e-9 and s["rmse_loc"]["theta_deg"] < 1e-7
     # perfect networks track everywhere, and recovery (which acts only on bad keyframes) changes nothing
     assert s["status_counts"] == {"tracking": n, "uncertain": 0, "lost": 0} and s["relocalizations"] == 0
-    rec = fo.follow_path(graph, teach_run, repeat_run, vo, localize, window=3, weight_loc=0.7,
+    rec = fo.follow_path(graph, teach_run, repeat_run, vo, localize, fo.Fixed(0.7), window=3,
                          gates=EvalConfig(follow_max_teach_distance_m=2.0, follow_recovery=True))
     for key in ("fused", "chosen_teach_index", "status"):
         np.testing.assert_array_equal(rec[key], path[key])
@@ -98,8 +98,8 @@ def test_fusion_beats_noisy_localization_with_good_vo(loop_dataset):
     def noisy(k, c):
         return perfect_loc(k, c) + noise[k]
 
-    path = fo.follow_path(graph, 0, 1, vo, noisy, window=2, weight_loc=0.7)
-    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, 0.7)
+    path = fo.follow_path(graph, 0, 1, vo, noisy, fo.Fixed(0.7), window=2)
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Fixed(0.7))
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"]
     assert s["rmse_fused"]["theta_deg"] < s["rmse_loc"]["theta_deg"]
     assert 0 <= s["teach_choice_differs_fraction"] <= 1
@@ -135,13 +135,13 @@ def _teach_offset(path) -> np.ndarray:
 def test_status_turns_lost_when_nothing_can_be_localized(dense_loop, recovery):
     graph, vo, _, garbage = dense_loop
     gates = EvalConfig(follow_recovery=recovery)
-    path = fo.follow_path(graph, 0, 1, vo, lambda k, c: garbage[k, c], 5, 0.7, gates)
+    path = fo.follow_path(graph, 0, 1, vo, lambda k, c: garbage[k, c], fo.Fixed(0.7), 5, gates)
     st = path["status"]
     # lost from the third bad keyframe on (follow_lost_after = 3), uncertain before; a rare garbage answer that
     # happens to agree with VO resets the count, nothing more
     assert st[0] != fo.TRACKING and st[2] == fo.LOST
     assert np.mean(st == fo.LOST) > 0.85 and np.mean(st == fo.TRACKING) < 0.05
-    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, 0.7)
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7))
     assert s["status_counts"]["lost"] == int(np.sum(st == fo.LOST)) and s["first_lost_keyframe"] == 3
     assert sum(s["status_counts"].values()) == s["n"]
     # random answers never agree with themselves across keyframes: the search relocalizes nowhere
@@ -169,8 +169,8 @@ def test_recovery_relocalizes_after_a_blackout(dense_loop):
         t = truth(k, c)
         return t if np.hypot(t[0], t[1]) <= 0.6 else garbage[k, c]
 
-    paper = fo.follow_path(graph, 0, 1, vo_blind, localize, 5, 0.7)
-    rec = fo.follow_path(graph, 0, 1, vo_blind, localize, 5, 0.7, EvalConfig(follow_recovery=True))
+    paper = fo.follow_path(graph, 0, 1, vo_blind, localize, fo.Fixed(0.7), 5)
+    rec = fo.follow_path(graph, 0, 1, vo_blind, localize, fo.Fixed(0.7), 5, EvalConfig(follow_recovery=True))
     for path in (paper, rec):
         assert _teach_offset(path)[22] >= 15  # both left behind by the blackout, where nothing looked wrong
         assert np.all(path["status"][:20] == fo.TRACKING)
@@ -184,7 +184,7 @@ def test_recovery_relocalizes_after_a_blackout(dense_loop):
     assert back == 27 and rec["relocalize_support"][back] >= 1
     np.testing.assert_array_equal(_teach_offset(rec)[back:], 0)
     assert np.all(rec["status"][back + 1:] == fo.TRACKING)
-    s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, 0.7)
+    s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7))
     assert s["relocalizations"] == 1 and s["status_counts"]["lost"] == 2 and s["longest_lost_run"] == 2
     assert np.abs(rec["fused"][back:, :2] - rec["target"][back:, :2]).max() < 0.05  # metres, VO noise 0.01 m/step
 
@@ -279,7 +279,8 @@ def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gai
         return perfect_loc(k, c) + loc_noise[k]
 
     q = np.tile(sd_vo**2, (len(vo), 1))
-    path = fo.follow_path(graph, 0, 1, vo_noisy, noisy, window=2, weight_loc=0.7, noise=(q, lambda k, c: sd_loc**2))
+    fusion = fo.Variance(q, lambda k, c: sd_loc**2)
+    path = fo.follow_path(graph, 0, 1, vo_noisy, noisy, fusion, window=2)
     gains = path["gain"]
     step = float(np.hypot(vo_noisy[-1, 0], vo_noisy[-1, 1]))
     np.testing.assert_allclose(gains[-1], fo.steady_state_gains(sd_vo, sd_loc, step), rtol=0.05)
@@ -287,6 +288,6 @@ def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gai
     for k in range(len(gains)):  # each keyframe fused with its own gains
         np.testing.assert_allclose(path["fused"][k], fo.fuse(path["propagated"][k], path["localized"][k], gains[k]),
                                    atol=1e-12)
-    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, "variance")
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fusion)
     assert s["weight_loc"] == "variance"
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"] and s["rmse_fused"]["y_m"] < s["rmse_propagated"]["y_m"]

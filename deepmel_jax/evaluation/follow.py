@@ -1,8 +1,9 @@
 """The paper's path-following experiment: VO propagation, teach-keyframe choice in a window, localization, fusion;
 plus a per-keyframe status (tracking / uncertain / lost) and, as an option, recovery by a wide search of the teach run.
 
-The algorithm is `follow_path` (networks passed in as arrays/callables, so a test can feed it perfect or broken ones);
-`follow` loads the two workdirs, runs it and writes follow.json and the figures. It never trains anything.
+The algorithm is `follow_path`, one `follow_step` per live keyframe (choose_teach, gate, a `Fusion` rule: Fixed,
+Kalman or Variance, and `search` when lost); networks come in as arrays/callables, so a test can feed it perfect or
+broken ones; `follow` loads the two workdirs, runs it and writes follow.json and the figures. It never trains anything.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
@@ -63,20 +65,6 @@ def steady_state_gains(vo_rmse: np.ndarray, loc_rmse: np.ndarray, step_m: float)
     return q / prior(q, r)
 
 
-def fusion_weights(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndarray):
-    """The localization's fusion weight: eval.follow_weight_loc ("fixed"), or steady_state_gains [3] from both
-    workdirs' validation RMSE and the live run's median VO step ("kalman"). "variance" has no fixed weight: follow
-    passes follow_path its noise instead."""
-    if cfg_eval.follow_fusion == "fixed":
-        return float(cfg_eval.follow_weight_loc)
-    if loc_workdir is None:
-        raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
-                          "classical localizer has none (use eval.follow_fusion = \"fixed\")")
-    why = "training has not finished; eval.follow_fusion = \"kalman\" takes its noise from it"
-    step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
-    return steady_state_gains(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step)
-
-
 def val_rmse(workdir, why: str) -> np.ndarray:
     """A workdir's validation RMSE (x_m, y_m, theta_rad) from summary.json; a ConfigError saying `why` it is
     needed when there is none."""
@@ -84,6 +72,128 @@ def val_rmse(workdir, why: str) -> np.ndarray:
     if not v:
         raise ConfigError(f"{Path(workdir) / workdirs.SUMMARY_FILE}: no val_rmse ({why})")
     return np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])])
+
+
+# ------------------------------------------------------------------------------------------------------------- fusion
+
+class Fusion:
+    """How a localization is weighed against the VO-propagated pose, one rule per subclass (as pixloc's optimizers).
+
+    follow_path calls `propagate` once per keyframe (VO moved the estimate), `fuse` for each localization it
+    accepts, `restart` when a relocalization replaces the estimate by a localization alone, then `record` and
+    `arrays` for follow.json and follow.npz. A refinement's covariance is one more subclass. A rule may keep
+    state (Variance: the filter's variance), so each followed path gets its own.
+    """
+
+    name = "fusion"
+
+    def propagate(self, k: int, vo_step: np.ndarray) -> None:
+        """Live keyframe k: the estimate was moved by the VO step T_{k, k-1}."""
+
+    def weights(self, k: int, c: int):
+        """The localization's weight (one, or one per DOF x, y, theta) at live keyframe k against teach index c."""
+        raise NotImplementedError
+
+    def fuse(self, k: int, c: int, propagated: np.ndarray, localized: np.ndarray) -> np.ndarray:
+        return fuse(propagated, localized, self.weights(k, c))
+
+    def restart(self, k: int, c: int) -> None:
+        """The estimate is now the localization of live keyframe k against teach index c alone."""
+
+    def record(self) -> dict:
+        """follow.json's account of the weights."""
+        raise NotImplementedError
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """follow.npz's per-keyframe arrays of this rule (none for a constant weight)."""
+        return {}
+
+
+class Fixed(Fusion):
+    """The paper's rule: every DOF at one weight (eval.follow_weight_loc, 0.7)."""
+
+    name = "fixed"
+
+    def __init__(self, weight_loc: float):
+        self.weight_loc = weight_loc
+
+    def weights(self, k: int, c: int):
+        return self.weight_loc
+
+    def record(self) -> dict:
+        w = float(self.weight_loc)
+        return {"weight_loc": w, "weight_propagated": round(1.0 - w, 12)}
+
+
+class Kalman(Fusion):
+    """One constant weight per DOF (x, y, theta): a filter's steady-state gains (steady_state_gains)."""
+
+    name = "kalman"
+
+    def __init__(self, gains: np.ndarray):
+        self.gains = np.asarray(gains, np.float64)
+
+    @classmethod
+    def from_rmse(cls, vo_rmse: np.ndarray, loc_rmse: np.ndarray, step_m: float) -> "Kalman":
+        return cls(steady_state_gains(vo_rmse, loc_rmse, step_m))
+
+    def weights(self, k: int, c: int):
+        return self.gains
+
+    def record(self) -> dict:
+        w = self.gains
+        return {"weight_loc": dict(zip(("x", "y", "theta"), w.tolist())),
+                "weight_propagated": dict(zip(("x", "y", "theta"), (1.0 - w).round(12).tolist()))}
+
+
+class Variance(Fusion):
+    """A Kalman filter per DOF on predicted variances, keyframe by keyframe (eval.follow_fusion = "variance").
+
+    q [n-1, 3]: each VO step's error variance (x m^2, y m^2, theta rad^2); the prior variance grows by it, and y's
+    also by the step length^2 times the heading variance. r(k, c) -> [3]: the localization's error variance. The
+    initial estimate is exact (variance 0); the gains are recorded ("gain", NaN where nothing was fused).
+    """
+
+    name = "variance"
+
+    def __init__(self, q: np.ndarray, r: Callable[[int, int], np.ndarray]):
+        self.q, self.r = np.asarray(q, np.float64), r
+        self.var = np.zeros(3)  # the estimate's error variance per DOF
+        self.gain = np.full((len(self.q), 3), np.nan)
+
+    def propagate(self, k: int, vo_step: np.ndarray) -> None:
+        step_m = float(np.hypot(vo_step[0], vo_step[1]))
+        self.var = self.var + self.q[k - 1] + np.array([0.0, step_m**2 * self.var[2], 0.0])
+
+    def weights(self, k: int, c: int):
+        w = self.gain[k - 1] = self.var / (self.var + np.asarray(self.r(k, c), np.float64))
+        self.var = (1.0 - w) * self.var
+        return w
+
+    def restart(self, k: int, c: int) -> None:
+        self.var = np.asarray(self.r(k, c), np.float64)
+
+    def record(self) -> dict:
+        return {"weight_loc": "variance", "weight_propagated": "variance"}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"gain": self.gain}
+
+
+def make_fusion(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndarray,
+                q: np.ndarray | None = None, r: Callable[[int, int], np.ndarray] | None = None) -> Fusion:
+    """The config's fusion rule: Fixed(eval.follow_weight_loc), Kalman from both workdirs' validation RMSE and the
+    live run's median VO step, or Variance(q, r) from the networks' predicted variances."""
+    if cfg_eval.follow_fusion == "fixed":
+        return Fixed(float(cfg_eval.follow_weight_loc))
+    if cfg_eval.follow_fusion == "variance":
+        return Variance(q, r)
+    if loc_workdir is None:
+        raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
+                          "classical localizer has none (use eval.follow_fusion = \"fixed\")")
+    why = "training has not finished; eval.follow_fusion = \"kalman\" takes its noise from it"
+    step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
+    return Kalman.from_rmse(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step)
 
 
 def teach_window(graph, teach_run: int, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -183,131 +293,203 @@ def pose_or_nan(z) -> np.ndarray:
     return np.full(3, np.nan) if z is None else np.asarray(z, np.float64)
 
 
+# ----------------------------------------------------------------------------------------------- the following loop
+
+@dataclass(frozen=True)
+class Localizer:
+    """The localizer path following asks: one(k, c) -> T_{(teach, c), (live, k)} [3] or None (no estimate), and
+    many(k, cs) -> [m, 3] for a relocalization search (default: `one` in a loop)."""
+
+    one: Callable[[int, int], np.ndarray | None]
+    many: Callable[[int, np.ndarray], np.ndarray] | None = None
+
+    def search(self, k: int, cs: np.ndarray) -> np.ndarray:
+        if self.many is not None:
+            return np.asarray(self.many(k, cs), np.float64).reshape(len(cs), 3)
+        return np.stack([pose_or_nan(self.one(k, int(s))) for s in cs]).reshape(len(cs), 3)
+
+
+@dataclass(frozen=True)
+class Route:
+    """The teach run as path following sees it: each keyframe's window of candidates (teach_window), every
+    keyframe in the first one's frame, and the agreement tolerance of a relocalization."""
+
+    cand_idx: np.ndarray
+    cand_valid: np.ndarray
+    cand_rel: np.ndarray
+    T_0_teach: np.ndarray
+    loop: bool
+    tol_m: float
+
+    @classmethod
+    def of(cls, graph, teach_run: int, window: int, gates: EvalConfig) -> "Route":
+        T_0_teach = teach_in_first_frame(graph, teach_run)
+        spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
+        # below the keyframe spacing, so a constant answer placed from two neighbours never agrees with itself
+        tol_m = min(gates.follow_gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else gates.follow_gate_m
+        return cls(*teach_window(graph, teach_run, window), T_0_teach, graph.closed_loop, tol_m)
+
+    @property
+    def size(self) -> int:
+        return len(self.T_0_teach)
+
+
+@dataclass
+class Track:
+    """What path following carries from one live keyframe to the next."""
+
+    c: int  # the teach index the estimate is relative to
+    est: np.ndarray  # T_{c, k}: the estimate
+    carried: np.ndarray  # the last accepted localization, carried by VO: what the next one should agree with
+    bad_run: int = 0  # bad keyframes in a row
+    last_search: dict = field(default_factory=dict)  # the previous keyframe's search: teach index -> T_{s, k-1}
+
+
+@dataclass
+class Step:
+    """One live keyframe's outcome, as follow.npz records it."""
+
+    propagated: np.ndarray
+    localized: np.ndarray
+    fused: np.ndarray
+    c: int
+    status: int
+    signals: tuple[float, ...]  # SIGNALS, in order
+    relocalized: bool = False
+    support: int = -1
+
+
+SIGNALS = ("innovation_m", "innovation_deg", "consistency_m", "consistency_deg", "teach_distance_m")
+
+
+def choose_teach(route: Route, track: Track, step_back: np.ndarray) -> tuple[np.ndarray, float]:
+    """Propagate the estimate by VO (step_back = T_{k-1, k}) and move it to the window's candidate teach keyframe
+    nearest it: (T_{c, k} at the new track.c, its distance m). The carried localization moves with it."""
+    p = geometry.se2_compose(track.est, step_back)  # T_{c, k}
+    cands = geometry.se2_compose(route.cand_rel[track.c], p[None])  # T_{c', k} for every candidate c'
+    dist = np.where(route.cand_valid[track.c], np.hypot(cands[:, 0], cands[:, 1]), np.inf)
+    o = int(np.argmin(dist))
+    track.carried = geometry.se2_compose(route.cand_rel[track.c, o], geometry.se2_compose(track.carried, step_back))
+    track.c = int(route.cand_idx[track.c, o])
+    return cands[o], float(dist[o])
+
+
+def gate(loc: np.ndarray, propagated: np.ndarray, carried: np.ndarray, teach_distance_m: float,
+         g: EvalConfig) -> tuple[bool, tuple[float, ...]]:
+    """(good, SIGNALS): a localization is good when it exists, is within eval.follow_gate_m / follow_gate_deg of
+    the propagated pose and of the carried one, and it and the teach keyframe are within
+    follow_max_teach_distance_m of the live keyframe."""
+    inn_m, inn_deg = pose_gap(loc, propagated)
+    con_m, con_deg = pose_gap(loc, carried)
+    far = max(teach_distance_m, float(np.hypot(loc[0], loc[1])))
+    good = bool(np.isfinite(loc).all() and max(inn_m, con_m) <= g.follow_gate_m
+                and max(inn_deg, con_deg) <= g.follow_gate_deg and far <= g.follow_max_teach_distance_m)
+    return good, (inn_m, inn_deg, con_m, con_deg, teach_distance_m)
+
+
+def status_after(bad_run: int, g: EvalConfig) -> int:
+    """tracking after a good keyframe, lost from eval.follow_lost_after bad ones in a row, uncertain before."""
+    return TRACKING if bad_run == 0 else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
+
+
+def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back: np.ndarray, searched: dict,
+           localizer: Localizer, window: int, g: EvalConfig) -> tuple[int, np.ndarray, np.ndarray, int] | None:
+    """A lost keyframe's relocalization: localize against the search candidates (recorded in track.last_search for
+    the next keyframe), and `relocalize` among them with the previous keyframe's answers (`searched`) carried by VO.
+    Returns (teach index s, T_{s, k} localized, T_{s, k} propagated, support) or None."""
+    tries = search_candidates(track.c, route.size, g.follow_search_window, g.follow_search_stride, route.loop)
+    found_loc = localizer.search(k, tries)
+    track.last_search = dict(zip(tries.tolist(), found_loc))
+    before = np.stack([geometry.se2_compose(searched[s], step_back) if s in searched else np.full(3, np.nan)
+                       for s in tries.tolist()])
+    prior_0 = geometry.se2_compose(route.T_0_teach[track.c], propagated)
+    found = relocalize(route.T_0_teach, tries, found_loc, before, prior_0, route.tol_m, g.follow_gate_deg,
+                       g.follow_max_teach_distance_m, max(window, g.follow_search_stride),
+                       g.follow_relocalize_support, route.size, route.loop)
+    if found is None:
+        return None
+    row, support = found
+    s = int(tries[row])
+    # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
+    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support
+
+
+def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localizer: Localizer, fusion: Fusion,
+                window: int, g: EvalConfig) -> Step:
+    """Live keyframe k: propagate, choose the teach keyframe, localize, gate, fuse, and relocalize when lost
+    (eval.follow_recovery). With recovery a bad localization is not fused; without it (the paper) every one is.
+    Without an estimate the step keeps the propagated pose (VO alone), recovery or not."""
+    step_back = geometry.se2_invert(vo_step)
+    p, teach_distance_m = choose_teach(route, track, step_back)
+    loc = pose_or_nan(localizer.one(k, track.c))
+    good, signals = gate(loc, p, track.carried, teach_distance_m, g)
+    track.bad_run = 0 if good else track.bad_run + 1
+    st = status_after(track.bad_run, g)
+    fusion.propagate(k, vo_step)
+    use = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
+    track.est = fusion.fuse(k, track.c, p, loc) if use else p
+    if good:
+        track.carried = loc
+    searched, track.last_search = track.last_search, {}
+    step = Step(p, loc, track.est, track.c, st, signals)
+    if g.follow_recovery and st == LOST:
+        found = search(route, track, k, p, step_back, searched, localizer, window, g)
+        if found is not None:
+            track.c, loc, p, step.support = found
+            track.est = track.carried = loc
+            track.bad_run = 0
+            fusion.restart(k, track.c)
+            step.propagated, step.localized, step.fused, step.c, step.relocalized = p, loc, loc, track.c, True
+    return step
+
+
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
-                localize: Callable[[int, int], np.ndarray], window: int, weight_loc: float,
-                gates: EvalConfig | None = None,
-                localize_many: Callable[[int, np.ndarray], np.ndarray] | None = None,
-                noise: tuple[np.ndarray, Callable[[int, int], np.ndarray]] | None = None) -> dict:
+                localizer: Localizer | Callable[[int, int], np.ndarray], fusion: Fusion, window: int,
+                gates: EvalConfig | None = None) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
-    localize(k, c) -> [3]: the localization network's T_{(teach, c), (live, k)} for live index k, teach index c;
-    localize_many(k, cs) -> [m, 3] the same for many teach indices at once (default: localize in a loop).
-    localize may return None for no estimate: the step keeps the propagated pose and `localized` holds NaN.
-    Step k: propagate the last fused T_{c, k-1} by VO to T_{c, k}, move it to every teach keyframe c' within
-    `window` of c through the teach chain, pick the c' with the smallest propagated translation, localize against
-    it, and fuse (weight_loc on the localization).
-
-    noise = (q [n-1, 3], r(k, c) -> [3]): fuse by variance instead of weight_loc (eval.follow_fusion = "variance"):
-    a Kalman filter per DOF whose prior variance grows by q (the VO step's error variance, x m^2, y m^2, theta
-    rad^2; y also by the step length^2 times the heading variance) and whose measurement variance is r, the
-    localization's; the gains are recorded ("gain"). The initial estimate is exact (variance 0).
-    gates (an EvalConfig; default: its defaults) sets the detection: each keyframe is tracking, uncertain or lost
-    ("status", see EvalConfig.follow_gate_m). With gates.follow_recovery, a bad localization is not fused, and at a
-    lost keyframe `relocalize` searches the teach run; when it finds a winner, the estimate restarts from that
-    teach keyframe's localization. Without it (the paper) the estimates are the fused ones whatever the status.
+    localizer: a Localizer, or its `one(k, c)` alone. Each step (follow_step) propagates the last fused T_{c, k-1}
+    by VO to T_{c, k}, moves it to the teach keyframe nearest it within `window` of c (choose_teach), localizes
+    against it, gates it (each keyframe tracking, uncertain or lost: "status", see EvalConfig.follow_gate_m) and
+    fuses by `fusion` (a Fusion: Fixed, Kalman, Variance); with gates.follow_recovery a lost keyframe searches the
+    teach run (`search`) and, when it finds a winner, restarts from that teach keyframe's localization.
+    gates: an EvalConfig (default: its defaults). The initial estimate is exact: the ground truth to the teach
+    keyframe matched with the first live one.
     """
     g = gates if gates is not None else EvalConfig()
-    live = graph.poses(repeat_run)
-    teach = graph.poses(teach_run)
+    localizer = localizer if isinstance(localizer, Localizer) else Localizer(localizer)
+    live, teach = graph.poses(repeat_run), graph.poses(teach_run)
     n = len(live)
     if n < 2:
         raise ConfigError(f"run {repeat_run} has {n} keyframe(s); path following needs at least 2")
     vo_steps = np.asarray(vo_steps, np.float64).reshape(-1, 3)
     if len(vo_steps) != n - 1:
         raise ValueError(f"vo_steps has {len(vo_steps)} rows for {n} live keyframes")
-    if localize_many is None:
-        def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
-            return np.stack([pose_or_nan(localize(k, int(s))) for s in cs])
+    route = Route.of(graph, teach_run, window, g)
     gt_c = ground_truth_teach(graph, repeat_run, teach_run)
-    cand_idx, cand_valid, cand_rel = teach_window(graph, teach_run, window)
-    T_0_teach = teach_in_first_frame(graph, teach_run)
-    spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
-    # below the keyframe spacing, so a constant answer placed from two neighbours never agrees with itself
-    tol_m = min(g.follow_gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else g.follow_gate_m
-
-    def gt_rel(k_idx: np.ndarray, c_idx: np.ndarray) -> np.ndarray:
-        a = np.stack([np.full(len(k_idx), repeat_run), live[k_idx]], 1)
-        b = np.stack([np.full(len(c_idx), teach_run), teach[c_idx]], 1)
-        return geometry.se3_to_xytheta(graph.relative_transforms(a, b))
-
     c = int(gt_c[0])
-    est = gt_rel(np.array([0]), np.array([c]))[0]  # T_{c, live 0}: the initial estimate
-    carried = est  # the last accepted localization, carried by VO: what the next localization should agree with
-    bad_run = 0
-    last_search: dict[int, np.ndarray] = {}  # the previous keyframe's search: teach index -> T_{s, k-1}
-    out = {key: np.empty((n - 1, 3)) for key in ("propagated", "localized", "fused")}
-    chosen = np.empty(n - 1, np.int64)
-    status = np.empty(n - 1, np.int8)
-    signals = {key: np.empty(n - 1) for key in ("innovation_m", "innovation_deg", "consistency_m",
-                                                 "consistency_deg", "teach_distance_m")}
-    relocalized = np.zeros(n - 1, bool)
-    support = np.full(n - 1, -1, np.int64)
-    var = np.zeros(3)  # the fused estimate's error variance per DOF (noise given)
-    gains = np.full((n - 1, 3), np.nan)
-    for k in range(1, n):
-        step_back = geometry.se2_invert(vo_steps[k - 1])
-        p = geometry.se2_compose(est, step_back)  # T_{c, k}
-        cands = geometry.se2_compose(cand_rel[c], p[None])  # T_{c', k} for every candidate c'
-        dist = np.where(cand_valid[c], np.hypot(cands[:, 0], cands[:, 1]), np.inf)
-        o = int(np.argmin(dist))
-        carried = geometry.se2_compose(cand_rel[c, o], geometry.se2_compose(carried, step_back))
-        c = int(cand_idx[c, o])
-        p = cands[o]
-        z = localize(k, c)  # None: no estimate (a classical localizer's failure)
-        loc = pose_or_nan(z)
-        inn_m, inn_deg = pose_gap(loc, p)
-        con_m, con_deg = pose_gap(loc, carried)
-        far = max(float(dist[o]), float(np.hypot(loc[0], loc[1])))
-        good = bool(np.isfinite(loc).all() and max(inn_m, con_m) <= g.follow_gate_m
-                    and max(inn_deg, con_deg) <= g.follow_gate_deg and far <= g.follow_max_teach_distance_m)
-        bad_run = 0 if good else bad_run + 1
-        st = TRACKING if good else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
-        fused = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
-        w = weight_loc
-        if noise is not None:
-            step_m = float(np.hypot(vo_steps[k - 1, 0], vo_steps[k - 1, 1]))
-            var = var + np.asarray(noise[0][k - 1], np.float64) + np.array([0.0, step_m**2 * var[2], 0.0])
-            if fused:
-                r = np.asarray(noise[1](k, c), np.float64)
-                w = gains[k - 1] = var / (var + r)
-                var = (1.0 - w) * var
-        # without an estimate the step keeps the propagated pose (VO alone), recovery or not
-        est = fuse(p, loc, w) if fused else p
-        if good:
-            carried = loc
-        searched, last_search = last_search, {}
-        if g.follow_recovery and st == LOST:
-            tries = search_candidates(c, len(teach), g.follow_search_window, g.follow_search_stride,
-                                      graph.closed_loop)
-            found_loc = np.asarray(localize_many(k, tries), np.float64).reshape(len(tries), 3)
-            last_search = dict(zip(tries.tolist(), found_loc))
-            before = np.stack([geometry.se2_compose(searched[s], step_back) if s in searched else np.full(3, np.nan)
-                               for s in tries.tolist()])
-            prior_0 = geometry.se2_compose(T_0_teach[c], p)
-            found = relocalize(T_0_teach, tries, found_loc, before, prior_0, tol_m, g.follow_gate_deg,
-                               g.follow_max_teach_distance_m, max(window, g.follow_search_stride),
-                               g.follow_relocalize_support, len(teach), graph.closed_loop)
-            if found is not None:
-                row, support[k - 1] = found
-                s = int(tries[row])
-                # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
-                p = geometry.se2_compose(geometry.se2_invert(T_0_teach[s]), prior_0)
-                c, loc = s, found_loc[row]
-                est = carried = loc
-                bad_run = 0
-                relocalized[k - 1] = True
-                if noise is not None:
-                    var = np.asarray(noise[1](k, c), np.float64)
-        out["propagated"][k - 1], out["localized"][k - 1], out["fused"][k - 1] = p, loc, est
-        chosen[k - 1], status[k - 1] = c, st
-        for key, v in zip(signals, (inn_m, inn_deg, con_m, con_deg, float(dist[o]))):
-            signals[key][k - 1] = v
-    target = gt_rel(np.arange(1, n), chosen)
+    est = relative_poses(graph, (repeat_run, live[:1]), (teach_run, teach[[c]]))[0]  # T_{c, live 0}
+    track = Track(c, est, est)
+    steps = [follow_step(route, track, k, vo_steps[k - 1], localizer, fusion, window, g) for k in range(1, n)]
+    chosen = np.array([s.c for s in steps], np.int64)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
-            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]], **out, "target": target,
-            "status": status, "relocalized": relocalized, "relocalize_support": support, **signals,
-            **({"gain": gains} if noise is not None else {})}
+            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]],
+            **{key: np.array([getattr(s, key) for s in steps]).reshape(n - 1, 3)
+               for key in ("propagated", "localized", "fused")},
+            "target": relative_poses(graph, (repeat_run, live[1:]), (teach_run, teach[chosen])),
+            "status": np.array([s.status for s in steps], np.int8),
+            "relocalized": np.array([s.relocalized for s in steps], bool),
+            "relocalize_support": np.array([s.support for s in steps], np.int64),
+            **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
+            **fusion.arrays()}
+
+
+def relative_poses(graph, a: tuple[int, np.ndarray], b: tuple[int, np.ndarray]) -> np.ndarray:
+    """[m, 3] T_{b_i, a_i} planar, for a = (run, poses [m]) and b = (run, poses [m])."""
+    (ra, pa), (rb, pb) = a, b
+    return geometry.se3_to_xytheta(graph.relative_transforms(np.stack([np.full(len(pa), ra), pa], 1),
+                                                             np.stack([np.full(len(pb), rb), pb], 1)))
 
 
 def status_summary(path: dict) -> dict:
@@ -328,20 +510,9 @@ def status_summary(path: dict) -> dict:
     }
 
 
-def weights_record(weight_loc) -> dict:
-    """follow.json's weights: one number each (fixed fusion), {x, y, theta} each (kalman), or "variance" (a gain
-    per keyframe: follow.npz "gain")."""
-    if isinstance(weight_loc, str):
-        return {"weight_loc": weight_loc, "weight_propagated": weight_loc}
-    w = np.asarray(weight_loc, np.float64)
-    if w.ndim == 0:
-        return {"weight_loc": float(w), "weight_propagated": round(1.0 - float(w), 12)}
-    return {"weight_loc": dict(zip(("x", "y", "theta"), w.tolist())),
-            "weight_propagated": dict(zip(("x", "y", "theta"), (1.0 - w).round(12).tolist()))}
-
-
-def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, weight_loc: float,
+def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, fusion: Fusion,
               num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
+    """follow.json's figures of a followed path (fusion: the rule it was fused by, for its weights)."""
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
     has_loc = np.isfinite(path["localized"]).all(axis=1)
     off = np.abs(path["chosen_teach_index"] - path["gt_teach_index"])
@@ -352,7 +523,7 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_name": names[teach_run], "repeat_name": names[repeat_run],
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
-        "window": int(window), **weights_record(weight_loc),
+        "window": int(window), **fusion.record(),
         "rmse_loc": metrics.error_rmse(path["localized"][has_loc], path["target"][has_loc]),
         "localization_failures": int((~has_loc).sum()),
         "rmse_fused": metrics.error_rmse(path["fused"], path["target"]),
@@ -367,8 +538,14 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
     }
 
 
-def check_gates(gates: EvalConfig) -> None:
-    """ConfigError naming the eval.follow_* detection setting that cannot work."""
+def check_settings(gates: EvalConfig) -> None:
+    """ConfigError naming the eval.follow_* setting (window, fusion, detection) that cannot work."""
+    if gates.follow_window < 0 or not 0.0 <= gates.follow_weight_loc <= 1.0:
+        raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
+                          f"got {gates.follow_window} and {gates.follow_weight_loc}")
+    if gates.follow_fusion not in ("fixed", "kalman", "variance"):
+        raise ConfigError(f"eval.follow_fusion: expected \"fixed\", \"kalman\" or \"variance\", got "
+                          f"{gates.follow_fusion!r}")
     for key in ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m"):
         if not getattr(gates, key) > 0:
             raise ConfigError(f"eval.{key} must be > 0, got {getattr(gates, key)}")
@@ -432,10 +609,10 @@ def default_pair(graph, cfg) -> tuple[int, int]:
 
 
 def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repeat_run: int,
-                      symmetric: bool = False, variance: bool = False) -> tuple[Callable, Callable, Callable | None]:
-    """(localize(k, c), localize_many(k, cs), r(k, c) or None) with the localization network: one fixed-shape call
-    per step (the teach keyframe chosen at that step decides the pair), and one batch for a relocalization search.
-    variance: r(k, c) -> [3] is the variance head's error variance of that localization; localize(k, c) computes
+                      symmetric: bool = False, variance: bool = False) -> tuple[Localizer, Callable | None]:
+    """(Localizer, r(k, c) or None) with the localization network: one fixed-shape call per step (the teach
+    keyframe chosen at that step decides the pair), and one batch for a relocalization search.
+    variance: r(k, c) -> [3] is the variance head's error variance of that localization; `one(k, c)` computes
     both in one forward pass and r(k, c) right after it reuses it."""
     live, teach = graph.poses(repeat_run), graph.poses(teach_run)
     last: dict[tuple[int, int], np.ndarray] = {}  # the variance of the last single localization
@@ -446,7 +623,7 @@ def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repe
         pairs["tgt_run"], pairs["tgt_pose"] = teach_run, teach[np.asarray(cs)]
         return load_batch(pipe.cache, pairs, np.arange(len(cs)))["images"]
 
-    def localize(k: int, c: int) -> np.ndarray:
+    def one(k: int, c: int) -> np.ndarray:
         if not variance:
             return inference.predict(model, params, images(k, [c]), symmetric=symmetric)[0]
         pose, var = inference.predict_with_variance(model, params, images(k, [c]), symmetric=symmetric)
@@ -454,15 +631,15 @@ def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repe
         last[(k, c)] = var[0]
         return pose[0]
 
-    def localize_many(k: int, cs: np.ndarray) -> np.ndarray:
+    def many(k: int, cs: np.ndarray) -> np.ndarray:
         return inference.predict(model, params, images(k, cs), symmetric=symmetric)
 
     def r(k: int, c: int) -> np.ndarray:
         if (k, c) not in last:
-            localize(k, c)
+            one(k, c)
         return last[(k, c)]
 
-    return localize, localize_many, (r if variance else None)
+    return Localizer(one, many), (r if variance else None)
 
 
 def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool,
@@ -514,15 +691,7 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     if teach_run == repeat_run:
         raise ConfigError(f"--teach and --repeat are both run {teach_run}; path following needs two runs")
     graph.run(teach_run), graph.run(repeat_run)
-    window = cfg.eval.follow_window
-    weight_loc = cfg.eval.follow_weight_loc
-    if window < 0 or not 0.0 <= weight_loc <= 1.0:
-        raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
-                          f"got {window} and {weight_loc}")
-    if cfg.eval.follow_fusion not in ("fixed", "kalman", "variance"):
-        raise ConfigError(f"eval.follow_fusion: expected \"fixed\", \"kalman\" or \"variance\", got "
-                          f"{cfg.eval.follow_fusion!r}")
-    check_gates(cfg.eval)
+    check_settings(cfg.eval)
     calib = baseline.load_calibration(graph.root, calibration) if loc_cfg is None else None
     vo_model, vo_params, _ = inference.load(vo_workdir)
     loc = inference.load(loc_workdir) if loc_cfg is not None else None
@@ -544,26 +713,22 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
-    weight_loc = ("variance" if by_variance
-                  else fusion_weights(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps))
-    noise = None
-
+    r = None
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
-            localize, localize_many, r = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
-                                                           loc_cfg.eval.symmetric, by_variance)
-            noise = (q, r) if by_variance else None
+            localize, r = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
+                                            loc_cfg.eval.symmetric, by_variance)
         else:
-            localize = baseline.make_localizer(graph, calib, teach_run, repeat_run,
-                                               baseline.BaselineParams(features=features))
-            localize_many = None
-        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, window, weight_loc, cfg.eval,
-                           localize_many, noise)
+            localize = Localizer(baseline.make_localizer(graph, calib, teach_run, repeat_run,
+                                                         baseline.BaselineParams(features=features)))
+        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps, q, r)
+        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window,
+                           cfg.eval)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
-    summary = summarize(path, teach_run, repeat_run, names, window, weight_loc, len(graph.poses(teach_run)),
-                        graph.closed_loop)
+    summary = summarize(path, teach_run, repeat_run, names, cfg.eval.follow_window, fusion,
+                        len(graph.poses(teach_run)), graph.closed_loop)
     summary["detection"] = detection_settings(cfg.eval)
     summary["localizer"] = "network" if loc is not None else f"baseline ({features})"
     summary["vo"] = str(Path(vo_workdir).resolve())
