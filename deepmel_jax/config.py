@@ -142,6 +142,14 @@ class EvalConfig:
     follow_search_window: int = 0  # teach keyframes either side of the current one searched; 0 = the whole run
     follow_search_stride: int = 1  # every n-th teach keyframe of the search
     follow_relocalize_support: int = 1  # other candidates that must agree with the winner
+    # Integrity (follow.json "integrity", evaluation/integrity.py): a keyframe is tracking only when the gates pass
+    # and its protection level (the error bound it claims) is within these alert limits (a ground robot's); a
+    # relocalization is accepted only then. The bound is kappa = Phi^-1(1 - risk / 6) predicted sigmas plus the
+    # disagreements it observes, with risk = follow_integrity_risk.
+    follow_alert_lateral_m: float = 0.3
+    follow_alert_heading_deg: float = 3.0
+    follow_alert_along_keyframes: float = 1.0  # teach keyframes between the chosen one and the true one
+    follow_integrity_risk: float = 1e-3
 
 
 @dataclass

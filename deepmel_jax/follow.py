@@ -33,7 +33,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
     p.add_argument("--set", action="append", default=[], metavar="eval.KEY=VALUE",
                    help="an eval setting over the workdirs' own, e.g. --set eval.follow_recovery=true (repeatable)")
+    p.add_argument("--all", action="store_true",
+                   help="every ordered pair of the test runs (network localizer), one integrity table in --out")
     args = p.parse_args(argv)
+    if args.all:
+        try:
+            res = library.follow_all(args.vo, args.loc, data_root=args.data, out=args.out, overrides=args.set)
+        except DeepMELError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(res["pooled"], indent=2))
+        return 0
     try:
         res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out,
                      localizer=args.localizer, features=args.features, calibration=args.calibration,
@@ -43,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "localizer", "rmse_loc", "rmse_fused",
                                           "localization_failures", "teach_choice_differs_fraction",
-                                          "teach_choice_offset_mean", "status_counts", "relocalizations")},
+                                          "teach_choice_offset_mean", "status_counts", "relocalizations",
+                                          "integrity")},
                      indent=2))
     return 0
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import make_loop_world, write_world
-from deepmel_jax.evaluation import follow as fo
+from deepmel_jax.evaluation import follow as fo, integrity
 from deepmel_jax import geometry
 from deepmel_jax.config import EvalConfig
 from deepmel_jax.errors import ConfigError
@@ -66,6 +66,9 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
     assert s["rmse_fused"]["y_m"] < 1e-9 and s["rmse_loc"]["theta_deg"] < 1e-7
     # perfect networks track everywhere, and recovery (which acts only on bad keyframes) changes nothing
     assert s["status_counts"] == {"tracking": n, "uncertain": 0, "lost": 0} and s["relocalizations"] == 0
+    # they claim no error (no variance) and show none (no gap to the fusion, no disagreement with neighbours)
+    assert np.abs(path["protection"]).max() < 1e-6
+    assert s["integrity"]["availability"] == 1.0 and s["integrity"]["hmi"] == 0
     rec = fo.follow_path(graph, teach_run, repeat_run, vo, localize, fo.Fixed(0.7), window=3,
                          gates=EvalConfig(follow_max_teach_distance_m=2.0, follow_recovery=True))
     for key in ("fused", "chosen_teach_index", "status"):
@@ -146,6 +149,7 @@ def test_status_turns_lost_when_nothing_can_be_localized(dense_loop, recovery):
     assert sum(s["status_counts"].values()) == s["n"]
     # random answers never agree with themselves across keyframes: the search relocalizes nowhere
     assert s["relocalizations"] == 0
+    assert fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7), N_TEACH, True)["integrity"]["hmi"] == 0
     if recovery:  # and a localization that fails the gates is not fused: VO alone keeps to the path
         assert _teach_offset(path).max() <= 2  # VO's own drift over 60 keyframes
     else:  # the paper fuses every answer and is pulled off the path
@@ -155,9 +159,11 @@ def test_status_turns_lost_when_nothing_can_be_localized(dense_loop, recovery):
 
 def test_recovery_relocalizes_after_a_blackout(dense_loop):
     """Blank images for 20 keyframes: VO says the vehicle stands still, the localizer answers zero. That agrees with
-    itself (no test can tell it from a stop), so the estimate is left 20 teach keyframes behind. Afterwards the
-    localizer is right again, but only near its teach keyframe: the paper never finds the path again; recovery
-    searches the whole teach run and comes back to the right keyframe."""
+    itself over time (no gate can tell it from a stop), so the estimate is left 20 teach keyframes behind; but a
+    constant answer disagrees with itself across neighbouring teach keyframes by their spacing, so the protection
+    level flags the blackout at once and nothing in it is `tracking`. Afterwards the localizer is right again, but
+    only near its teach keyframe: the paper never finds the path again; recovery searches the whole teach run and
+    comes back to the right keyframe."""
     graph, vo, truth, garbage = dense_loop
     blind = np.zeros_like(vo)
     blind[4:24] = 0.0
@@ -172,20 +178,25 @@ def test_recovery_relocalizes_after_a_blackout(dense_loop):
     paper = fo.follow_path(graph, 0, 1, vo_blind, localize, fo.Fixed(0.7), 5)
     rec = fo.follow_path(graph, 0, 1, vo_blind, localize, fo.Fixed(0.7), 5, EvalConfig(follow_recovery=True))
     for path in (paper, rec):
-        assert _teach_offset(path)[22] >= 15  # both left behind by the blackout, where nothing looked wrong
-        assert np.all(path["status"][:20] == fo.TRACKING)
-        # and both see it once the localizer is right again: uncertain twice, then lost (follow_lost_after = 3)
-        np.testing.assert_array_equal(path["status"][24:27], [fo.UNCERTAIN, fo.UNCERTAIN, fo.LOST])
+        assert _teach_offset(path)[22] >= 15  # both left behind by the blackout
+        assert np.all(path["status"][:4] == fo.TRACKING)
+        # the blackout's first keyframe is flagged: uncertain twice, then lost (follow_lost_after = 3) until it ends
+        np.testing.assert_array_equal(path["status"][4:7], [fo.UNCERTAIN, fo.UNCERTAIN, fo.LOST])
+        assert np.all(path["status"][6:27] == fo.LOST)
+        s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7), N_TEACH, True)
+        assert s["integrity"]["hmi"] == 0  # far off for most of the run, and never `tracking` while off
     assert _teach_offset(paper)[30:].min() >= 5 and np.mean(paper["status"][30:] == fo.LOST) > 0.8
     assert paper["relocalized"].sum() == 0
-    # the first lost keyframe searches; the second confirms a teach keyframe that agrees with itself and VO
+    # the first lost keyframe after the blackout searches; the second confirms a teach keyframe that agrees with
+    # itself and VO, and whose protection level is within the alert limits
     assert rec["relocalized"].sum() == 1
     back = int(np.argmax(rec["relocalized"]))
     assert back == 27 and rec["relocalize_support"][back] >= 1
+    assert np.all(rec["protection"][back] <= [0.3, 3.0, 1.0])
     np.testing.assert_array_equal(_teach_offset(rec)[back:], 0)
     assert np.all(rec["status"][back + 1:] == fo.TRACKING)
-    s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7))
-    assert s["relocalizations"] == 1 and s["status_counts"]["lost"] == 2 and s["longest_lost_run"] == 2
+    s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7), N_TEACH, True)
+    assert s["relocalizations"] == 1 and s["status_counts"]["lost"] == 22 and s["longest_lost_run"] == 22
     assert np.abs(rec["fused"][back:, :2] - rec["target"][back:, :2]).max() < 0.05  # metres, VO noise 0.01 m/step
 
 
@@ -291,3 +302,79 @@ def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gai
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fusion)
     assert s["weight_loc"] == "variance"
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"] and s["rmse_fused"]["y_m"] < s["rmse_propagated"]["y_m"]
+
+
+# ----------------------------------------------------------------------------------------------------- integrity
+
+@pytest.mark.parametrize("recovery", [False, True])
+@pytest.mark.parametrize("sequence", ["blank", "shuffled", "swapped"])
+def test_broken_image_sequences_end_lost_without_misleading(dense_loop, sequence, recovery):
+    """What a network answers for images it cannot place, from the second live keyframe on. blank: VO sees no
+    motion and the localizer answers a constant (zero). shuffled: the live images in a random order, so the
+    localizer answers the truth of some other keyframe when that one is near the teach keyframe asked, garbage
+    otherwise, and VO the motion between two random keyframes. swapped: the images of another run, out of step by
+    a quarter of the loop: true answers, of the wrong place. Each ends lost, and no keyframe is `tracking` with an
+    error above its alert limit (HMI)."""
+    graph, vo, truth, garbage = dense_loop
+    k_of = {"blank": np.arange(N_LIVE), "shuffled": np.random.default_rng(1).permutation(N_LIVE),
+            "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE}[sequence]
+    k_of[0] = 0
+    if sequence == "blank":
+        steps = np.zeros_like(vo)
+    else:
+        steps = vo.copy()
+        j = k_of[1:]
+        steps[1:] = [geometry.se2_compose(geometry.se2_invert(np.asarray(truth(a, 0), np.float64)),
+                                          np.asarray(truth(b, 0), np.float64)) for a, b in zip(j[:-1], j[1:])]
+
+    def localize(k, c):
+        if k == 0 or sequence == "blank":
+            return np.zeros(3) if k else truth(k, c)
+        t = truth(k_of[k], c)
+        return t if np.hypot(t[0], t[1]) <= 0.6 else garbage[k, c]
+
+    path = fo.follow_path(graph, 0, 1, steps, localize, fo.Fixed(0.7), 5, EvalConfig(follow_recovery=recovery))
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7), N_TEACH, True)
+    assert path["status"][-1] == fo.LOST and np.mean(path["status"] == fo.LOST) > 0.8
+    assert s["integrity"]["hmi"] == 0
+
+
+def test_relocalization_needs_a_protection_level_within_the_alert_limits(dense_loop):
+    """The blackout's recovery again, with a localizer that claims a heading sigma of 0.57 deg (kappa sigma =
+    2.05 deg): under the default 3 deg heading limit it relocalizes as before; under a 1 deg limit the search finds
+    the same winner, but its evidence cannot bound the error under the limit, so the path stays lost."""
+    graph, vo, truth, garbage = dense_loop
+    vo_blind = np.where((np.arange(len(vo)) >= 4)[:, None] & (np.arange(len(vo)) < 24)[:, None], 0.0, vo)
+
+    def localize(k, c):
+        t = truth(k, c)
+        return np.zeros(3) if 5 <= k < 25 else (t if np.hypot(t[0], t[1]) <= 0.6 else garbage[k, c])
+
+    claims = fo.Localizer(localize, variance=lambda k, c: np.array([1e-4, 1e-4, 1e-4]))
+    default = fo.follow_path(graph, 0, 1, vo_blind, claims, fo.Fixed(0.7), 5, EvalConfig(follow_recovery=True))
+    assert default["relocalized"].sum() == 1 and default["status"][-1] == fo.TRACKING
+    strict = EvalConfig(follow_recovery=True, follow_alert_heading_deg=1.0)
+    path = fo.follow_path(graph, 0, 1, vo_blind, claims, fo.Fixed(0.7), 5, strict)
+    assert path["relocalized"].sum() == 0 and np.all(path["status"][2:] == fo.LOST)
+
+
+def test_integrity_summary_counts_hmi_only_while_tracking():
+    """HMI: an error above its alert limit on a `tracking` keyframe; availability: the share tracking."""
+    fused = np.array([[0, 0.1, 0], [0, 0.5, 0], [0, 0.5, 0], [0, 0, np.radians(5.0)], [0, 0, 0]], np.float64)
+    path = {"fused": fused, "target": np.zeros((5, 3)), "chosen_teach_index": np.array([0, 1, 2, 3, 9]),
+            "gt_teach_index": np.array([0, 1, 2, 3, 6]), "status": np.array([0, 0, 2, 0, 0], np.int8)}
+    s = integrity.summary(path, integrity.Limits(0.3, 3.0, 1.0, 1e-3), num_teach=10, loop=True)
+    # keyframe 1: 0.5 m lateral while tracking; 3: 5 deg; 4: 3 keyframes off (wrapped: |9 - 6| = 3); 2 is lost
+    assert s["hmi"] == 3 and s["hmi_rate"] == pytest.approx(0.6) and s["availability"] == pytest.approx(0.8)
+    assert s["hmi_per_component"] == {"lateral_m": 1, "heading_deg": 1, "along_keyframes": 1}
+    assert s["flagged_over_limit"] == 1 and s["per_status"]["lost"]["n"] == 1
+    assert s["per_status"]["tracking"]["lateral_m"]["max"] == pytest.approx(0.5)
+    assert integrity.Limits(0.3, 3.0, 1.0, 1e-3).kappa == pytest.approx(3.588, abs=1e-3)
+
+
+@pytest.mark.parametrize("key,value", [("follow_alert_lateral_m", 0.0), ("follow_alert_heading_deg", -1.0),
+                                       ("follow_alert_along_keyframes", float("inf")),
+                                       ("follow_integrity_risk", 1.0)])
+def test_alert_limits_are_checked(key, value):
+    with pytest.raises(ConfigError, match=key):
+        fo.check_settings(EvalConfig(**{key: value}))

@@ -12,13 +12,15 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .. import atomic, geometry
-from . import baseline, report, trajectories
+from . import baseline, integrity, report, trajectories
+from .integrity import LOST, STATUS_NAMES, TRACKING, UNCERTAIN  # noqa: F401  (follow's status codes)
 from ..nets import inference, metrics
 from ..data import sampling, workdirs
 from ..config import EvalConfig, apply_overrides
@@ -227,10 +229,6 @@ def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
     return np.searchsorted(graph.poses(teach_run), sampling.matched_poses(graph, repeat_run, teach_run))
 
 
-STATUS_NAMES = ("tracking", "uncertain", "lost")
-TRACKING, UNCERTAIN, LOST = range(3)
-
-
 def pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(translation m, |heading| deg) between planar poses a and b [..., 3] expressed in the same frame."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -297,11 +295,21 @@ def pose_or_nan(z) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Localizer:
-    """The localizer path following asks: one(k, c) -> T_{(teach, c), (live, k)} [3] or None (no estimate), and
-    many(k, cs) -> [m, 3] for a relocalization search (default: `one` in a loop)."""
+    """The localizer path following asks: one(k, c) -> T_{(teach, c), (live, k)} [3] or None (no estimate),
+    many(k, cs) -> [m, 3] for a relocalization search and the neighbours' answers (default: `one` in a loop), and
+    variance(k, c) -> [3] the error variance of one(k, c) (x m^2, y m^2, theta rad^2), times variance_scale^2 in
+    the protection level (sigma). Without `variance` the localizer claims no error of its own: its protection
+    level is what it observes (integrity.protection_level)."""
 
     one: Callable[[int, int], np.ndarray | None]
     many: Callable[[int, np.ndarray], np.ndarray] | None = None
+    variance: Callable[[int, int], np.ndarray] | None = None
+    variance_scale: np.ndarray | float = 1.0
+
+    def sigma(self, k: int, c: int) -> np.ndarray:
+        if self.variance is None:
+            return np.zeros(3)
+        return np.sqrt(np.asarray(self.variance(k, c), np.float64)) * self.variance_scale
 
     def search(self, k: int, cs: np.ndarray) -> np.ndarray:
         if self.many is not None:
@@ -320,6 +328,7 @@ class Route:
     T_0_teach: np.ndarray
     loop: bool
     tol_m: float
+    spacing_m: np.ndarray  # [n] each teach keyframe's mean distance to its neighbours
 
     @classmethod
     def of(cls, graph, teach_run: int, window: int, gates: EvalConfig) -> "Route":
@@ -327,11 +336,22 @@ class Route:
         spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
         # below the keyframe spacing, so a constant answer placed from two neighbours never agrees with itself
         tol_m = min(gates.follow_gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else gates.follow_gate_m
-        return cls(*teach_window(graph, teach_run, window), T_0_teach, graph.closed_loop, tol_m)
+        if graph.closed_loop and len(spacing):
+            gaps = np.concatenate([[np.hypot(*(T_0_teach[0, :2] - T_0_teach[-1, :2]))], spacing])
+            each = (gaps + np.roll(gaps, -1)) / 2.0
+        else:
+            each = np.concatenate([spacing[:1], (spacing[:-1] + spacing[1:]) / 2.0, spacing[-1:]]) if len(spacing) \
+                else np.zeros(len(T_0_teach))
+        return cls(*teach_window(graph, teach_run, window), T_0_teach, graph.closed_loop, tol_m, each)
 
     @property
     def size(self) -> int:
         return len(self.T_0_teach)
+
+    def neighbours(self, c: int) -> np.ndarray:
+        """The teach keyframes either side of c (wrapping on a loop route)."""
+        nb = np.array([c - 1, c + 1])
+        return nb % self.size if self.loop else nb[(nb >= 0) & (nb < self.size)]
 
 
 @dataclass
@@ -355,6 +375,7 @@ class Step:
     c: int
     status: int
     signals: tuple[float, ...]  # SIGNALS, in order
+    protection: np.ndarray  # [3] the claimed bound: lateral m, heading deg, along-track teach keyframes
     relocalized: bool = False
     support: int = -1
 
@@ -392,11 +413,28 @@ def status_after(bad_run: int, g: EvalConfig) -> int:
     return TRACKING if bad_run == 0 else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
 
 
+def protect(route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray, fused: np.ndarray,
+            limits: integrity.Limits) -> np.ndarray:
+    """[3] the protection level of live keyframe k's fused estimate against teach keyframe c (lateral m, heading
+    deg, along-track keyframes; integrity.protection_level): its predicted sigma, the gap between the fused estimate
+    and the localization, and the localization's disagreement with the network's answers against c's neighbours."""
+    if not np.isfinite(loc).all():
+        return np.full(3, np.inf)
+    nb = route.neighbours(c)
+    T_c_nb = geometry.se2_compose(geometry.se2_invert(route.T_0_teach[c]), route.T_0_teach[nb])  # T_{c, c'}
+    placed = geometry.se2_compose(T_c_nb, localizer.search(k, nb)) if len(nb) else np.empty((0, 3))
+    return integrity.protection_level(loc, fused, localizer.sigma(k, c), integrity.neighbour_spread(loc, placed),
+                                      limits.kappa, float(route.spacing_m[c]))
+
+
 def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back: np.ndarray, searched: dict,
-           localizer: Localizer, window: int, g: EvalConfig) -> tuple[int, np.ndarray, np.ndarray, int] | None:
+           localizer: Localizer, window: int, g: EvalConfig,
+           limits: integrity.Limits) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray] | None:
     """A lost keyframe's relocalization: localize against the search candidates (recorded in track.last_search for
     the next keyframe), and `relocalize` among them with the previous keyframe's answers (`searched`) carried by VO.
-    Returns (teach index s, T_{s, k} localized, T_{s, k} propagated, support) or None."""
+    The winner is accepted only when its own protection level is within the alert limits (a wrong restart is worse
+    than staying lost). Returns (teach index s, T_{s, k} localized, T_{s, k} propagated, support, protection level)
+    or None."""
     tries = search_candidates(track.c, route.size, g.follow_search_window, g.follow_search_stride, route.loop)
     found_loc = localizer.search(k, tries)
     track.last_search = dict(zip(tries.tolist(), found_loc))
@@ -410,32 +448,37 @@ def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back
         return None
     row, support = found
     s = int(tries[row])
+    pl = protect(route, localizer, k, s, found_loc[row], found_loc[row], limits)
+    if not limits.within(pl):
+        return None
     # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
-    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support
+    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, pl
 
 
 def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localizer: Localizer, fusion: Fusion,
-                window: int, g: EvalConfig) -> Step:
-    """Live keyframe k: propagate, choose the teach keyframe, localize, gate, fuse, and relocalize when lost
-    (eval.follow_recovery). With recovery a bad localization is not fused; without it (the paper) every one is.
-    Without an estimate the step keeps the propagated pose (VO alone), recovery or not."""
+                window: int, g: EvalConfig, limits: integrity.Limits) -> Step:
+    """Live keyframe k: propagate, choose the teach keyframe, localize, gate, fuse, bound the error (protect), and
+    relocalize when lost (eval.follow_recovery). A keyframe is good when the gates pass and its protection level is
+    within the alert limits. With recovery a localization that fails the gates is not fused; without it (the paper)
+    every one is. Without an estimate the step keeps the propagated pose (VO alone), recovery or not."""
     step_back = geometry.se2_invert(vo_step)
     p, teach_distance_m = choose_teach(route, track, step_back)
     loc = pose_or_nan(localizer.one(k, track.c))
     good, signals = gate(loc, p, track.carried, teach_distance_m, g)
-    track.bad_run = 0 if good else track.bad_run + 1
-    st = status_after(track.bad_run, g)
     fusion.propagate(k, vo_step)
     use = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
     track.est = fusion.fuse(k, track.c, p, loc) if use else p
+    pl = protect(route, localizer, k, track.c, loc, track.est, limits)
+    track.bad_run = 0 if good and limits.within(pl) else track.bad_run + 1
+    st = status_after(track.bad_run, g)
     if good:
         track.carried = loc
     searched, track.last_search = track.last_search, {}
-    step = Step(p, loc, track.est, track.c, st, signals)
+    step = Step(p, loc, track.est, track.c, st, signals, pl)
     if g.follow_recovery and st == LOST:
-        found = search(route, track, k, p, step_back, searched, localizer, window, g)
+        found = search(route, track, k, p, step_back, searched, localizer, window, g, limits)
         if found is not None:
-            track.c, loc, p, step.support = found
+            track.c, loc, p, step.support, step.protection = found
             track.est = track.carried = loc
             track.bad_run = 0
             fusion.restart(k, track.c)
@@ -451,9 +494,11 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
     localizer: a Localizer, or its `one(k, c)` alone. Each step (follow_step) propagates the last fused T_{c, k-1}
     by VO to T_{c, k}, moves it to the teach keyframe nearest it within `window` of c (choose_teach), localizes
-    against it, gates it (each keyframe tracking, uncertain or lost: "status", see EvalConfig.follow_gate_m) and
-    fuses by `fusion` (a Fusion: Fixed, Kalman, Variance); with gates.follow_recovery a lost keyframe searches the
-    teach run (`search`) and, when it finds a winner, restarts from that teach keyframe's localization.
+    against it, gates it and fuses by `fusion` (a Fusion: Fixed, Kalman, Variance); "protection" [n-1, 3] is the
+    error bound each keyframe claims (lateral m, heading deg, along-track keyframes; `protect`), and each keyframe
+    is tracking, uncertain or lost ("status": the gates of EvalConfig.follow_gate_m and the alert limits); with
+    gates.follow_recovery a lost keyframe searches the teach run (`search`) and, when it finds a winner that the
+    alert limits accept, restarts from that teach keyframe's localization.
     gates: an EvalConfig (default: its defaults). The initial estimate is exact: the ground truth to the teach
     keyframe matched with the first live one.
     """
@@ -471,7 +516,9 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     c = int(gt_c[0])
     est = relative_poses(graph, (repeat_run, live[:1]), (teach_run, teach[[c]]))[0]  # T_{c, live 0}
     track = Track(c, est, est)
-    steps = [follow_step(route, track, k, vo_steps[k - 1], localizer, fusion, window, g) for k in range(1, n)]
+    limits = integrity.Limits.of(g)
+    steps = [follow_step(route, track, k, vo_steps[k - 1], localizer, fusion, window, g, limits)
+             for k in range(1, n)]
     chosen = np.array([s.c for s in steps], np.int64)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
             "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]],
@@ -481,6 +528,7 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
             "status": np.array([s.status for s in steps], np.int8),
             "relocalized": np.array([s.relocalized for s in steps], bool),
             "relocalize_support": np.array([s.support for s in steps], np.int64),
+            "protection": np.array([s.protection for s in steps], np.float64).reshape(n - 1, 3),
             **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
             **fusion.arrays()}
 
@@ -511,8 +559,10 @@ def status_summary(path: dict) -> dict:
 
 
 def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, fusion: Fusion,
-              num_teach_keyframes: int | None = None, loop: bool = False) -> dict:
-    """follow.json's figures of a followed path (fusion: the rule it was fused by, for its weights)."""
+              num_teach_keyframes: int | None = None, loop: bool = False,
+              limits: integrity.Limits | None = None) -> dict:
+    """follow.json's figures of a followed path (fusion: the rule it was fused by, for its weights; limits: the
+    alert limits its "integrity" is judged against, default EvalConfig's)."""
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
     has_loc = np.isfinite(path["localized"]).all(axis=1)
     off = np.abs(path["chosen_teach_index"] - path["gt_teach_index"])
@@ -535,11 +585,14 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_choice_offset_max": int(off.max()) if len(off) else 0,
         "units": "x_m, y_m in metres; theta_deg in degrees; against the ground truth to the chosen teach keyframe",
         **(status_summary(path) if "status" in path else {}),
+        **({"integrity": integrity.summary(path, limits or integrity.Limits.of(EvalConfig()),
+                                           num_teach_keyframes or 0, loop)} if "protection" in path else {}),
     }
 
 
 def check_settings(gates: EvalConfig) -> None:
-    """ConfigError naming the eval.follow_* setting (window, fusion, detection) that cannot work."""
+    """ConfigError naming the eval.follow_* setting (window, fusion, detection, alert limits) that cannot work."""
+    integrity.check_limits(gates)
     if gates.follow_window < 0 or not 0.0 <= gates.follow_weight_loc <= 1.0:
         raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
                           f"got {gates.follow_window} and {gates.follow_weight_loc}")
@@ -584,7 +637,7 @@ def write_trajectories(out: Path, graph, teach_run: int, repeat_run: int, path: 
     return files
 
 
-def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
+def write_figures(out: Path, path: dict, summary: dict, num_teach: int = 0, loop: bool = False) -> dict[str, bytes]:
     title = (f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
              f"{summary['teach_name']} (run {summary['teach']})")
     figs = {"follow_path.png": report.fig_along_path(
@@ -597,6 +650,12 @@ def write_figures(out: Path, path: dict, summary: dict) -> dict[str, bytes]:
         groups[label] = (d[:, 1], np.degrees(geometry.wrap_angle(d[:, 2])))
     figs["follow_cdf.png"] = report.fig_error_cdf(groups, out / "follow_cdf.png",
                                                   title="Path following: cumulative distribution of errors")
+    if "protection" in path:
+        it = summary["integrity"]
+        figs["follow_stanford.png"] = report.fig_stanford(
+            integrity.errors(path, num_teach, loop), path["protection"], np.asarray(path["status"]) == TRACKING,
+            (it["alert_lateral_m"], it["alert_heading_deg"], it["alert_along_keyframes"]), out / "follow_stanford.png",
+            title=f"{title}: error against protection level ({it['hmi']} HMI, availability {it['availability']:.1%})")
     return figs
 
 
@@ -609,11 +668,11 @@ def default_pair(graph, cfg) -> tuple[int, int]:
 
 
 def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repeat_run: int,
-                      symmetric: bool = False, variance: bool = False) -> tuple[Localizer, Callable | None]:
-    """(Localizer, r(k, c) or None) with the localization network: one fixed-shape call per step (the teach
-    keyframe chosen at that step decides the pair), and one batch for a relocalization search.
-    variance: r(k, c) -> [3] is the variance head's error variance of that localization; `one(k, c)` computes
-    both in one forward pass and r(k, c) right after it reuses it."""
+                      symmetric: bool = False, variance: bool = False) -> Localizer:
+    """The Localizer of the localization network: one fixed-shape call per step (the teach keyframe chosen at that
+    step decides the pair), and one batch for a relocalization search or the neighbours.
+    variance: its `variance(k, c)` -> [3] is the variance head's error variance of that localization; `one(k, c)`
+    computes both in one forward pass and variance(k, c) right after it reuses it."""
     live, teach = graph.poses(repeat_run), graph.poses(teach_run)
     last: dict[tuple[int, int], np.ndarray] = {}  # the variance of the last single localization
 
@@ -639,7 +698,49 @@ def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repe
             one(k, c)
         return last[(k, c)]
 
-    return Localizer(one, many), (r if variance else None)
+    return Localizer(one, many, r if variance else None)
+
+
+def variance_scale(model, params, pipe: Pipeline, table: np.ndarray, symmetric: bool, max_rows: int) -> np.ndarray:
+    """[3] the variance head's calibration on a validation table: per DOF, the RMS of error / predicted sigma over
+    (an evenly spaced subset of max_rows of) its rows. The protection level's sigma is the head's times this, so
+    a head that is overconfident on data it was not trained on claims accordingly more."""
+    ratio_sq, count = np.zeros(3), 0
+    for batch in pipe.eval_batches(table, max_rows):
+        keep = np.asarray(batch["mask"], bool)
+        pose, var = inference.predict_with_variance(model, params, batch["images"], symmetric=symmetric)
+        truth = sampling.labels(table[batch["index"][keep]]).astype(np.float64)
+        d = np.asarray(pose[keep], np.float64) - truth
+        d[:, 2] = geometry.wrap_angle(d[:, 2])
+        ratio_sq += (d**2 / np.asarray(var[keep], np.float64)).sum(axis=0)
+        count += int(keep.sum())
+    if not count:
+        raise ConfigError("the localization network's validation table is empty: no variance calibration")
+    return np.sqrt(ratio_sq / count)
+
+
+def with_sigma(localize: Localizer, graph, loc_cfg, loc, pipe: Pipeline, loc_workdir,
+               scale: np.ndarray | None = None) -> tuple[Localizer, dict]:
+    """The network's Localizer with the sigma its protection level claims, and follow.json's account of it: the
+    variance head's, times its calibration on the validation table (variance_scale over train.max_eval_samples
+    rows; `scale` given: that one); without a head, the validation RMSE (summary.json) for every localization;
+    without that either, no bound (never tracking)."""
+    model, params, _ = loc
+    if model.variance_head:
+        if scale is None:
+            val = sampling.task_tables(graph, loc_cfg)[1]
+            scale = variance_scale(model, params, pipe, val, loc_cfg.eval.symmetric, loc_cfg.train.max_eval_samples)
+        scale = np.asarray(scale, np.float64)
+        return (dataclasses.replace(localize, variance_scale=scale),
+                {"sigma_source": "the variance head, times its RMS error / sigma on the validation table",
+                 "variance_scale": dict(zip(("x", "y", "theta"), scale.tolist()))})
+    v = workdirs.read_summary(loc_workdir).get("val_rmse")
+    if not v:
+        return (dataclasses.replace(localize, variance=lambda k, c: np.full(3, np.inf)),
+                {"sigma_source": "none: no variance head and no validation RMSE (never tracking)"})
+    var = np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])]) ** 2
+    return (dataclasses.replace(localize, variance=lambda k, c: var),
+            {"sigma_source": "the validation RMSE (summary.json), for every localization"})
 
 
 def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool,
@@ -664,13 +765,14 @@ def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, v
 
 def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
            progress: bool = True, localizer: str = "network", features: str = "sift", calibration=None,
-           overrides: Sequence[str] = ()) -> dict:
+           overrides: Sequence[str] = (), variance_scale: np.ndarray | None = None) -> dict:
     """Run path following of `repeat_run` along `teach_run` with the VO network and a localizer; write `out`.
 
     localizer: "network" (the localization network of `loc_workdir`) or "baseline" (the classical stereo-feature
     pipeline, `features` sift|orb, calibration from dataset.json or the named preset). Returns the follow.json dict
     plus "out". With teach_run/repeat_run None, the first two test runs are used.
     `overrides`: `eval.key=value` settings over the workdirs' own (e.g. eval.follow_recovery=true).
+    variance_scale: the variance head's validation calibration (with_sigma) when already known (follow_all).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
@@ -713,22 +815,26 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
-    r = None
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
-            localize, r = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run,
-                                            loc_cfg.eval.symmetric, by_variance)
+            localize = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run, loc_cfg.eval.symmetric,
+                                         loc[0].variance_head)
+            localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, variance_scale)
         else:
             localize = Localizer(baseline.make_localizer(graph, calib, teach_run, repeat_run,
-                                                         baseline.BaselineParams(features=features)))
-        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps, q, r)
+                                                         baseline.BaselineParams(features=features)),
+                                 variance=lambda k, c: np.full(3, np.inf))
+            sigma = {"sigma_source": "none: the classical localizer claims no error bound (never tracking)"}
+        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps, q,
+                             localize.variance)
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window,
                            cfg.eval)
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
     summary = summarize(path, teach_run, repeat_run, names, cfg.eval.follow_window, fusion,
-                        len(graph.poses(teach_run)), graph.closed_loop)
+                        len(graph.poses(teach_run)), graph.closed_loop, integrity.Limits.of(cfg.eval))
+    summary["integrity"].update(sigma)
     summary["detection"] = detection_settings(cfg.eval)
     summary["localizer"] = "network" if loc is not None else f"baseline ({features})"
     summary["vo"] = str(Path(vo_workdir).resolve())
@@ -738,18 +844,104 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     atomic.write_text(out / "follow.json", json.dumps(summary, indent=2) + "\n")
     with atomic.replacing(out / "follow.npz") as tmp:
         np.savez_compressed(tmp, **path)
-    write_figures(out, path, summary)
+    write_figures(out, path, summary, len(graph.poses(teach_run)), graph.closed_loop)
     if progress:
         f, lo = summary["rmse_fused"], summary["rmse_loc"]
         print(f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {fmt(f['y_m'], '.4f')} m vs "
               f"loc {fmt(lo['y_m'], '.4f')} m; θ fused {fmt(f['theta_deg'], '.3f')}° vs loc "
               f"{fmt(lo['theta_deg'], '.3f')}°; "
               f"{summary['localization_failures']} without a localization; wrote {out / 'follow.json'}", flush=True)
-        sc = summary["status_counts"]
+        sc, it = summary["status_counts"], summary["integrity"]
         print(f"[follow] status: {sc['tracking']} tracking, {sc['uncertain']} uncertain, {sc['lost']} lost; "
               f"{summary['relocalizations']} relocalization(s) (eval.follow_recovery={cfg.eval.follow_recovery})",
               flush=True)
+        print(f"[follow] integrity: availability {it['availability']:.1%}, {it['hmi']} HMI ({it['hmi_rate']:.2%}) "
+              f"at alert limits {it['alert_lateral_m']} m / {it['alert_heading_deg']}° / "
+              f"{it['alert_along_keyframes']} keyframe(s)", flush=True)
     return {**summary, "out": str(out)}
+
+
+def follow_all(vo_workdir, loc_workdir, data_root=None, out=None, progress: bool = True,
+               overrides: Sequence[str] = ()) -> dict:
+    """Follow every ordered (teach, repeat) pair of the config's test runs with both networks (each pair's own
+    folder under `out`, default LOC/follow_all) and write one table of their integrity: follow_all.json and
+    follow_all.md. Returns the follow_all.json dict plus "out"."""
+    if loc_workdir is None:
+        raise ConfigError("follow --all needs --loc WORKDIR (it follows with the localization network)")
+    _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
+    runs = sampling.test_runs(graph, loc_cfg.data)
+    if len(runs) < 2:
+        raise ConfigError(f"follow --all needs two test runs or more; the config's split has {runs}")
+    out = Path(out) if out else Path(loc_workdir) / "follow_all"
+    rows, scale = [], None
+    for teach in runs:
+        for repeat in runs:
+            if teach == repeat:
+                continue
+            res = follow(vo_workdir, loc_workdir, teach, repeat, data_root=graph.root, out=out / f"{repeat}_on_{teach}",
+                         progress=False, overrides=overrides, variance_scale=scale)
+            it = res["integrity"]
+            if "variance_scale" in it:  # the validation calibration, computed once
+                scale = np.array([it["variance_scale"][k] for k in ("x", "y", "theta")])
+            rows.append(pair_row(res))
+            if progress:
+                r = rows[-1]
+                print(f"[follow --all] {r['repeat_name']} on {r['teach_name']}: availability "
+                      f"{r['availability']:.1%}, {r['hmi']} HMI of {r['n']}", flush=True)
+    n = sum(r["n"] for r in rows)
+    hmi = sum(r["hmi"] for r in rows)
+    pooled = {"pairs": len(rows), "n": n, "hmi": hmi, "hmi_rate": hmi / n if n else 0.0,
+              "availability": sum(r["tracking"] for r in rows) / n if n else 0.0,
+              "availability_min": min(r["availability"] for r in rows)}
+    result = {"vo": str(Path(vo_workdir).resolve()), "loc": str(Path(loc_workdir).resolve()),
+              "data_root": str(graph.root), "overrides": list(overrides), "test_runs": [int(r) for r in runs],
+              "limits": {k: v for k, v in rows[0].items() if k.startswith(("alert_", "integrity_", "kappa"))},
+              "pooled": pooled, "pairs": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out / "follow_all.json", json.dumps(result, indent=2) + "\n")
+    atomic.write_text(out / "follow_all.md", all_pairs_markdown(result))
+    if progress:
+        print(f"[follow --all] {len(rows)} pairs, {n} keyframes: {hmi} HMI ({pooled['hmi_rate']:.3%}), availability "
+              f"{pooled['availability']:.1%} (lowest pair {pooled['availability_min']:.1%}); wrote "
+              f"{out / 'follow_all.md'}", flush=True)
+    return {**result, "out": str(out)}
+
+
+def pair_row(res: dict) -> dict:
+    """One row of follow --all's table from a follow.json dict."""
+    it = res["integrity"]
+    return {"teach": res["teach"], "repeat": res["repeat"], "teach_name": res["teach_name"],
+            "repeat_name": res["repeat_name"], "n": it["n"], "tracking": res["status_counts"]["tracking"],
+            "availability": it["availability"], "hmi": it["hmi"], "hmi_rate": it["hmi_rate"],
+            "hmi_per_component": it["hmi_per_component"], "lost": res["status_counts"]["lost"],
+            "relocalizations": res["relocalizations"], "rmse_fused": res["rmse_fused"],
+            "tracking_error_max": {k: v["max"] for k, v in it["per_status"]["tracking"].items() if k != "n"},
+            **{k: it[k] for k in ("alert_lateral_m", "alert_heading_deg", "alert_along_keyframes", "integrity_risk",
+                                  "kappa")}}
+
+
+def all_pairs_markdown(result: dict) -> str:
+    """follow_all.md: one row per ordered pair and the pooled figures."""
+    p = result["pooled"]
+    lim = result["limits"]
+    lines = [f"# Path-following integrity, every ordered pair of test runs {result['test_runs']}", "",
+             f"Alert limits {lim['alert_lateral_m']} m lateral, {lim['alert_heading_deg']}° heading, "
+             f"{lim['alert_along_keyframes']} teach keyframe(s) along track; kappa {lim['kappa']:.3f} "
+             f"(integrity risk {lim['integrity_risk']}). HMI: an error above its alert limit while `tracking`.", "",
+             "| repeat on teach | keyframes | availability | HMI (lat / head / along) | lost | reloc. | "
+             "fused y RMSE (m) | fused θ RMSE (°) | max tracking error (m / ° / kf) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in result["pairs"]:
+        c, f, m = r["hmi_per_component"], r["rmse_fused"], r["tracking_error_max"]
+        worst = " / ".join(fmt(m[k], s) for k, s in (("lateral_m", ".3f"), ("heading_deg", ".2f"),
+                                                    ("along_keyframes", ".0f")))
+        lines.append(f"| {r['repeat_name']} ({r['repeat']}) on {r['teach_name']} ({r['teach']}) | {r['n']} | "
+                     f"{r['availability']:.1%} | {r['hmi']} ({c['lateral_m']} / {c['heading_deg']} / "
+                     f"{c['along_keyframes']}) | {r['lost']} | {r['relocalizations']} | {fmt(f['y_m'], '.3f')} | "
+                     f"{fmt(f['theta_deg'], '.2f')} | {worst} |")
+    lines += ["", f"Pooled: {p['pairs']} pairs, {p['n']} keyframes, {p['hmi']} HMI ({p['hmi_rate']:.3%}), "
+                  f"availability {p['availability']:.1%} (lowest pair {p['availability_min']:.1%}).", ""]
+    return "\n".join(lines)
 
 
 def fmt(v: float | None, spec: str) -> str:

@@ -147,6 +147,40 @@ def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str
     return save_png(fig, path)
 
 
+def fig_stanford(error: np.ndarray, protection: np.ndarray, tracking: np.ndarray, limits: Sequence[float],
+                 path: Path | None = None, title: str = "Stanford diagram",
+                 labels: Sequence[str] = ("lateral (m)", "heading (deg)", "along track (teach keyframes)")) -> bytes:
+    """Error against the protection level claimed, one panel per component: error [n, k], protection [n, k]
+    (inf: no bound), tracking bool [n], limits [k] (the alert limits). Points right of the limit with a protection
+    level within it while tracking are hazardously misleading (HMI, counted in the legend); points below the
+    diagonal claimed less than their error. Infinite protection levels are drawn at the top edge."""
+    error, protection = np.asarray(error, np.float64), np.asarray(protection, np.float64)
+    tracking = np.asarray(tracking, bool)
+    fig, axes = plt.subplots(1, len(limits), figsize=(4.4 * len(limits), 4.2), squeeze=False, layout="constrained")
+    for i, (ax, al, label) in enumerate(zip(axes[0], limits, labels)):
+        e, pl = error[:, i], protection[:, i]
+        finite = pl[np.isfinite(pl)]
+        top = max(3.0 * al, float(np.percentile(finite, 99)) * 1.05 if len(finite) else 0.0,
+                  float(e.max()) * 1.05 if len(e) else 0.0)
+        pl_drawn = np.where(np.isfinite(pl), np.minimum(pl, top), top)
+        hmi = tracking & (e > al)
+        for flags, color, name in ((~tracking, "tab:gray", "not tracking"), (tracking & ~hmi, "tab:blue", "tracking"),
+                                   (hmi, "tab:red", "HMI")):
+            ax.scatter(np.minimum(e[flags], top), pl_drawn[flags], s=8, color=color, alpha=0.6,
+                       label=f"{name} ({int(flags.sum())})")
+        ax.plot([0, top], [0, top], "k-", lw=0.8)
+        ax.axvline(al, color="tab:red", ls="--", lw=0.8)
+        ax.axhline(al, color="tab:red", ls="--", lw=0.8)
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, top * 1.02)
+        ax.set_xlabel(f"error, {label}")
+        ax.set_ylabel(f"protection level, {label}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(title)
+    return save_png(fig, path)
+
+
 # ----------------------------------------------------------------------------------------------- HTML
 
 

@@ -1,0 +1,140 @@
+"""Integrity of path following, measured like a navigation system's: the protection level a keyframe claims, the
+alert limits it is held to, and the hazardously misleading information (HMI) and availability that result.
+
+Pure numpy over the arrays follow_path records; it runs no network and reads no file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+from .. import geometry
+from ..config import EvalConfig
+from ..errors import ConfigError
+
+DOF = ("lateral_m", "heading_deg", "along_keyframes")  # the three components of a protection level, in order
+STATUS_NAMES = ("tracking", "uncertain", "lost")
+TRACKING, UNCERTAIN, LOST = range(3)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The alert limits (eval.follow_alert_*) and the integrity risk a protection level is sized for.
+
+    kappa: the protection level's multiple of the localization's predicted standard deviation, the stated rule
+    Phi^-1(1 - risk / 6): a two-sided Gaussian tail of risk / 3 for each of the three components, so that a
+    calibrated localization exceeds kappa sigma in any of them with probability <= risk.
+    """
+
+    lateral_m: float
+    heading_deg: float
+    along_keyframes: float
+    risk: float
+
+    @classmethod
+    def of(cls, g: EvalConfig) -> "Limits":
+        return cls(g.follow_alert_lateral_m, g.follow_alert_heading_deg, g.follow_alert_along_keyframes,
+                   g.follow_integrity_risk)
+
+    @property
+    def kappa(self) -> float:
+        return NormalDist().inv_cdf(1.0 - self.risk / 6.0)
+
+    def within(self, protection: np.ndarray) -> bool:
+        """Whether a protection level [3] (lateral m, heading deg, along-track keyframes) is within every limit."""
+        return bool(np.all(np.asarray(protection) <= self.as_array()))
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.lateral_m, self.heading_deg, self.along_keyframes], np.float64)
+
+    def record(self) -> dict:
+        return {"alert_lateral_m": self.lateral_m, "alert_heading_deg": self.heading_deg,
+                "alert_along_keyframes": self.along_keyframes, "integrity_risk": self.risk,
+                "kappa": round(self.kappa, 6)}
+
+
+def check_limits(g: EvalConfig) -> None:
+    """ConfigError naming the eval.follow_alert_* / follow_integrity_risk setting that cannot work."""
+    for key in ("follow_alert_lateral_m", "follow_alert_heading_deg", "follow_alert_along_keyframes"):
+        v = getattr(g, key)
+        if not (v > 0 and np.isfinite(v)):
+            raise ConfigError(f"eval.{key} must be a positive, finite alert limit, got {v}")
+    if not 0.0 < g.follow_integrity_risk < 1.0:
+        raise ConfigError(f"eval.follow_integrity_risk must be in (0, 1), got {g.follow_integrity_risk}")
+
+
+def neighbour_spread(loc: np.ndarray, placed: np.ndarray) -> np.ndarray:
+    """[3] |x| m, |y| m, |theta| rad: the largest gap between the localization T_{c,k} and the neighbouring teach
+    keyframes' localizations placed in c's frame (placed [m, 3]; NaN rows: no answer, an infinite gap); 0 for none."""
+    if len(placed) == 0:
+        return np.zeros(3)
+    d = np.abs(np.asarray(placed, np.float64) - loc)
+    d[:, 2] = np.abs(geometry.wrap_angle(d[:, 2]))
+    return np.where(np.isfinite(d), d, np.inf).max(axis=0)
+
+
+def protection_level(loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float,
+                     spacing_m: float) -> np.ndarray:
+    """[3] the bound (lateral m, heading deg, along-track teach keyframes) a keyframe claims on its fused error.
+
+    The fused estimate f and the localization z (both T_{c,k}) satisfy f = z - (z - f), so |e_f| <= |e_z| + |z - f|
+    per DOF, whatever the fusion did. |e_z| is bounded by kappa sigma (the localization's predicted standard
+    deviation, x m, y m, theta rad) plus `spread`, the disagreement of z with the same network's answers against
+    the neighbouring teach keyframes: a nominal network agrees with itself across neighbours, a broken one (blank,
+    shuffled, unseen images) does not, and a constant answer disagrees by the keyframe spacing. The along-track
+    component is the x bound in teach keyframes (spacing_m apart): the chosen keyframe is then at most that many
+    keyframes from the true one. No localization (NaN): an infinite bound.
+    """
+    z = np.asarray(loc, np.float64)
+    if not np.isfinite(z).all():
+        return np.full(3, np.inf)
+    gap = np.abs(z - np.asarray(fused, np.float64))
+    gap[2] = abs(float(geometry.wrap_angle(gap[2])))
+    bound = kappa * np.asarray(sigma, np.float64) + gap + spread  # x m, y m, theta rad
+    return np.array([bound[1], np.degrees(bound[2]), bound[0] / spacing_m if spacing_m > 0 else np.inf])
+
+
+def errors(path: dict, num_teach: int, loop: bool) -> np.ndarray:
+    """[n, 3] the fused estimate's true error per keyframe: |y| m, |theta| deg (against the ground truth to the
+    chosen teach keyframe) and the chosen keyframe's offset from the true one (teach keyframes, wrapped on a loop)."""
+    d = np.asarray(path["fused"], np.float64) - np.asarray(path["target"], np.float64)
+    off = np.abs(np.asarray(path["chosen_teach_index"]) - np.asarray(path["gt_teach_index"])).astype(np.float64)
+    if loop and num_teach:
+        off = np.minimum(off, num_teach - off)
+    return np.stack([np.abs(d[:, 1]), np.degrees(np.abs(geometry.wrap_angle(d[:, 2]))), off], axis=1)
+
+
+def distribution(e: np.ndarray) -> dict:
+    """median, 95th percentile and max of each error column; nulls for no keyframe."""
+    if len(e) == 0:
+        return {name: {"median": None, "p95": None, "max": None} for name in DOF}
+    return {name: {"median": float(np.median(e[:, i])), "p95": float(np.percentile(e[:, i], 95)),
+                   "max": float(e[:, i].max())} for i, name in enumerate(DOF)}
+
+
+def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
+    """follow.json's "integrity": per status the count and error distribution; HMI (an error above its alert
+    limit while `tracking`) in total and per component, as a count and a share of all keyframes; availability
+    (the share `tracking`); and the misleading information that was flagged (error above the limit, not tracking)."""
+    e = errors(path, num_teach, loop)
+    st = np.asarray(path["status"])
+    over = e > limits.as_array()
+    tracking = st == TRACKING
+    hmi = over.any(axis=1) & tracking
+    n = len(st)
+    return {
+        **limits.record(),
+        "n": int(n),
+        "availability": float(tracking.mean()) if n else 0.0,
+        "hmi": int(hmi.sum()),
+        "hmi_rate": float(hmi.mean()) if n else 0.0,
+        "hmi_per_component": {name: int((over[:, i] & tracking).sum()) for i, name in enumerate(DOF)},
+        "flagged_over_limit": int((over.any(axis=1) & ~tracking).sum()),
+        "per_status": {name: {"n": int((st == i).sum()), **distribution(e[st == i])}
+                       for i, name in enumerate(STATUS_NAMES)},
+        "units": "lateral_m: |y error| m; heading_deg: |theta error| deg; along_keyframes: chosen teach keyframe's "
+                 "offset from the true one",
+    }
