@@ -378,3 +378,41 @@ def test_integrity_summary_counts_hmi_only_while_tracking():
 def test_alert_limits_are_checked(key, value):
     with pytest.raises(ConfigError, match=key):
         fo.check_settings(EvalConfig(**{key: value}))
+
+
+def test_a_repeat_under_a_condition_absent_from_training_gives_no_hmi(tmp_path):
+    """The tiny world with a repeat rendered at night without headlights in a bare season (no run has either),
+    followed by an untrained network with a variance head through the real pieces: rendering, pipeline, VO steps
+    and their variances, the head's validation calibration (with_sigma), the neighbours' localizations and the
+    integrity account. A network that cannot place the images must not say `tracking` while off the path."""
+    from dataclasses import replace
+
+    import jax
+
+    from deepmel_jax.config import Config
+    from deepmel_jax.data import sampling, synth
+    from deepmel_jax.data.pipeline import Pipeline
+    from deepmel_jax.data.synth.presets import RunSpec, get_preset
+    from deepmel_jax.nets.model import init_params, model_from_config
+
+    tiny = get_preset("tiny")
+    dark = RunSpec("Night, no headlights", 23.0, "bare", "overcast", split="test", day_of_year=340)
+    runs = tuple(r for r in tiny.runs if r.split != "test") + (dark,)  # teach, train, val (the calibration), dark
+    root = synth.generate(replace(tiny, name="tiny-dark", runs=runs, path_length_m=5.0), tmp_path / "data", seed=0,
+                          workers=1, progress=False)
+    cfg = Config()
+    cfg.train.task, cfg.sampling.loc_val_size, cfg.pipeline.workers, cfg.eval.batch_size = "loc", 32, 1, 8
+    cfg.model.conv_features, cfg.model.fc_features, cfg.model.variance_head = [8, 8, 8, 8, 8], [16, 16], True
+    model = model_from_config(cfg.model)
+    params = init_params(model, jax.random.key(2), 96, 128)
+    graph = PoseGraph.from_dataset(root)
+    dark_run = len(runs) - 1
+    with Pipeline(graph, cfg) as pipe:
+        steps, q = fo.vo_steps_and_variance(model, params, pipe, sampling.vo_pairs(graph, [dark_run]), None, False,
+                                            True)
+        localize = fo.network_localizer(graph, model, params, pipe, 0, dark_run, variance=True)
+        localize, sigma = fo.with_sigma(localize, graph, cfg, (model, params, cfg), pipe, None)
+        path = fo.follow_path(graph, 0, dark_run, steps, localize, fo.Variance(q, localize.variance), 2, cfg.eval)
+    s = fo.summarize(path, 0, dark_run, {0: "t", dark_run: "d"}, 2, fo.Fixed(0.7), len(graph.poses(0)), True)
+    assert sigma["sigma_source"].startswith("the variance head") and s["n"] > 5
+    assert s["integrity"]["hmi"] == 0 and s["status_counts"]["lost"] > 0
