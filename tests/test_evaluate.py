@@ -398,3 +398,22 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     # the position error is frame-independent: |T_0c (fused - target)| = |fused - target| in the chosen frame
     np.testing.assert_allclose(np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1),
                                np.hypot(*(path["fused"][:, :2] - path["target"][:, :2]).T), atol=1e-6)
+
+
+def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
+    """follow --all: every ordered pair of the test runs, each in its own folder, pooled into one table."""
+    from deepmel_jax.evaluation import follow as fo
+
+    _, _, root, (vo, loc) = evaluated
+    res = fo.follow_all(vo, loc, data_root=root, out=tmp_path, progress=False)
+    assert [(r["teach"], r["repeat"]) for r in res["pairs"]] == [(3, 4), (4, 3)]
+    p = res["pooled"]
+    assert p["n"] == sum(r["n"] for r in res["pairs"]) and p["hmi"] == sum(r["hmi"] for r in res["pairs"])
+    assert p["availability"] == pytest.approx(sum(r["tracking"] for r in res["pairs"]) / p["n"])
+    # no variance head and no validation RMSE: these networks claim no bound, so they never say tracking
+    assert p["availability"] == 0.0 and p["hmi"] == 0
+    saved = json.loads((tmp_path / "3_on_4" / "follow.json").read_text())
+    assert saved["integrity"]["sigma_source"].startswith("none") and saved["teach"] == 4
+    assert (tmp_path / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"
+    table = (tmp_path / "follow_all.md").read_text()
+    assert table.count("\n| ") == 3 and "Pooled: 2 pairs" in table  # header and the two pairs
