@@ -376,6 +376,8 @@ class Step:
     status: int
     signals: tuple[float, ...]  # SIGNALS, in order
     protection: np.ndarray  # [3] the claimed bound: lateral m, heading deg, along-track teach keyframes
+    sigma_loc: np.ndarray  # [3] the localization's sigma it rests on: x m, y m, theta rad
+    neighbour_spread: np.ndarray  # [3] the localization's disagreement with its neighbours': x m, y m, theta rad
     relocalized: bool = False
     support: int = -1
 
@@ -414,17 +416,19 @@ def status_after(bad_run: int, g: EvalConfig) -> int:
 
 
 def protect(route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray, fused: np.ndarray,
-            limits: integrity.Limits) -> np.ndarray:
-    """[3] the protection level of live keyframe k's fused estimate against teach keyframe c (lateral m, heading
-    deg, along-track keyframes; integrity.protection_level): its predicted sigma, the gap between the fused estimate
-    and the localization, and the localization's disagreement with the network's answers against c's neighbours."""
+            limits: integrity.Limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(protection level [3], sigma [3], spread [3]) of live keyframe k's fused estimate against teach keyframe c:
+    the bound (lateral m, heading deg, along-track keyframes; integrity.protection_level) from the localization's
+    predicted sigma (x m, y m, theta rad), the gap between the fused estimate and the localization, and the
+    localization's disagreement with the network's answers against c's neighbours (spread, x m, y m, theta rad)."""
     if not np.isfinite(loc).all():
-        return np.full(3, np.inf)
+        return np.full(3, np.inf), np.full(3, np.nan), np.full(3, np.nan)
     nb = route.neighbours(c)
     T_c_nb = geometry.se2_compose(geometry.se2_invert(route.T_0_teach[c]), route.T_0_teach[nb])  # T_{c, c'}
     placed = geometry.se2_compose(T_c_nb, localizer.search(k, nb)) if len(nb) else np.empty((0, 3))
-    return integrity.protection_level(loc, fused, localizer.sigma(k, c), integrity.neighbour_spread(loc, placed),
-                                      limits.kappa, float(route.spacing_m[c]))
+    sigma, spread = localizer.sigma(k, c), integrity.neighbour_spread(loc, placed)
+    pl = integrity.protection_level(loc, fused, sigma, spread, limits.kappa, float(route.spacing_m[c]))
+    return pl, sigma, spread
 
 
 def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back: np.ndarray, searched: dict,
@@ -448,11 +452,11 @@ def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back
         return None
     row, support = found
     s = int(tries[row])
-    pl = protect(route, localizer, k, s, found_loc[row], found_loc[row], limits)
-    if not limits.within(pl):
+    evidence = protect(route, localizer, k, s, found_loc[row], found_loc[row], limits)
+    if not limits.within(evidence[0]):
         return None
     # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
-    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, pl
+    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, evidence
 
 
 def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localizer: Localizer, fusion: Fusion,
@@ -468,17 +472,17 @@ def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localiz
     fusion.propagate(k, vo_step)
     use = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
     track.est = fusion.fuse(k, track.c, p, loc) if use else p
-    pl = protect(route, localizer, k, track.c, loc, track.est, limits)
-    track.bad_run = 0 if good and limits.within(pl) else track.bad_run + 1
+    evidence = protect(route, localizer, k, track.c, loc, track.est, limits)
+    track.bad_run = 0 if good and limits.within(evidence[0]) else track.bad_run + 1
     st = status_after(track.bad_run, g)
     if good:
         track.carried = loc
     searched, track.last_search = track.last_search, {}
-    step = Step(p, loc, track.est, track.c, st, signals, pl)
+    step = Step(p, loc, track.est, track.c, st, signals, *evidence)
     if g.follow_recovery and st == LOST:
         found = search(route, track, k, p, step_back, searched, localizer, window, g, limits)
         if found is not None:
-            track.c, loc, p, step.support, step.protection = found
+            track.c, loc, p, step.support, (step.protection, step.sigma_loc, step.neighbour_spread) = found
             track.est = track.carried = loc
             track.bad_run = 0
             fusion.restart(k, track.c)
@@ -528,7 +532,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
             "status": np.array([s.status for s in steps], np.int8),
             "relocalized": np.array([s.relocalized for s in steps], bool),
             "relocalize_support": np.array([s.support for s in steps], np.int64),
-            "protection": np.array([s.protection for s in steps], np.float64).reshape(n - 1, 3),
+            **{key: np.array([getattr(s, key) for s in steps], np.float64).reshape(n - 1, 3)
+               for key in ("protection", "sigma_loc", "neighbour_spread")},
             **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
             **fusion.arrays()}
 
