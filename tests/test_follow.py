@@ -416,3 +416,26 @@ def test_a_repeat_under_a_condition_absent_from_training_gives_no_hmi(tmp_path):
     s = fo.summarize(path, 0, dark_run, {0: "t", dark_run: "d"}, 2, fo.Fixed(0.7), len(graph.poses(0)), True)
     assert sigma["sigma_source"].startswith("the variance head") and s["n"] > 5
     assert s["integrity"]["hmi"] == 0 and s["status_counts"]["lost"] > 0
+
+
+def test_model_based_bound_tracks_the_fused_variance(loop_dataset):
+    """The recorded model-based bound: the Joseph form equals the Kalman posterior at the Kalman gain, and a path
+    fused by variance with the same noise carries exactly that filter's variance (its gains' posterior)."""
+    p, r = np.array([0.04, 0.01, 0.002]), np.array([0.01, 0.03, 0.001])
+    k = p / (p + r)
+    np.testing.assert_allclose(integrity.fused_variance(p, k, r), (1 - k) * p, rtol=1e-12)
+    assert np.all(integrity.fused_variance(p, 0.0, r) == p) and np.all(integrity.fused_variance(p, 1.0, r) == r)
+    root, W, loc, n_teach = loop_dataset
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, perfect_loc = _perfect(graph, 0, 1)
+    sd_vo, sd_loc = np.array([0.01, 0.002, 0.004]), np.array([0.05, 0.05, 0.02])
+    q = np.tile(sd_vo**2, (len(vo), 1))
+    localizer = fo.Localizer(perfect_loc, variance=lambda k, c: sd_loc**2)
+    path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2,
+                          EvalConfig(follow_max_teach_distance_m=2.0), vo_variance=q)
+    kappa = integrity.Limits.of(EvalConfig()).kappa
+    # perfect answers: no disagreement, so the bound is kappa times the filter's own sigma, below the status's
+    post_var_y = (path["protection_filter"][:, 0] / kappa) ** 2
+    assert np.all(path["protection_filter"][:, 0] <= path["protection"][:, 0] + 1e-12)
+    assert post_var_y[-1] == pytest.approx(sd_loc[1] ** 2 * path["gain"][-1, 1], rel=1e-6)  # P+ = K R
+    assert path["gate_ok"].all()

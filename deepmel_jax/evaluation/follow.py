@@ -81,8 +81,8 @@ def val_rmse(workdir, why: str) -> np.ndarray:
 class Fusion:
     """How a localization is weighed against the VO-propagated pose, one rule per subclass (as pixloc's optimizers).
 
-    follow_path calls `propagate` once per keyframe (VO moved the estimate), `fuse` for each localization it
-    accepts, `restart` when a relocalization replaces the estimate by a localization alone, then `record` and
+    follow_path calls `propagate` once per keyframe (VO moved the estimate), `weights` for each localization it
+    fuses (by `fuse`), `restart` when a relocalization replaces the estimate by a localization alone, then `record` and
     `arrays` for follow.json and follow.npz. A refinement's covariance is one more subclass. A rule may keep
     state (Variance: the filter's variance), so each followed path gets its own.
     """
@@ -95,9 +95,6 @@ class Fusion:
     def weights(self, k: int, c: int):
         """The localization's weight (one, or one per DOF x, y, theta) at live keyframe k against teach index c."""
         raise NotImplementedError
-
-    def fuse(self, k: int, c: int, propagated: np.ndarray, localized: np.ndarray) -> np.ndarray:
-        return fuse(propagated, localized, self.weights(k, c))
 
     def restart(self, k: int, c: int) -> None:
         """The estimate is now the localization of live keyframe k against teach index c alone."""
@@ -362,6 +359,7 @@ class Track:
     est: np.ndarray  # T_{c, k}: the estimate
     carried: np.ndarray  # the last accepted localization, carried by VO: what the next one should agree with
     bad_run: int = 0  # bad keyframes in a row
+    var: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the fused estimate's error variance (integrity)
     last_search: dict = field(default_factory=dict)  # the previous keyframe's search: teach index -> T_{s, k-1}
 
 
@@ -378,6 +376,8 @@ class Step:
     protection: np.ndarray  # [3] the claimed bound: lateral m, heading deg, along-track teach keyframes
     sigma_loc: np.ndarray  # [3] the localization's sigma it rests on: x m, y m, theta rad
     neighbour_spread: np.ndarray  # [3] the localization's disagreement with its neighbours': x m, y m, theta rad
+    protection_filter: np.ndarray  # [3] the model-based bound recorded beside `protection` (integrity.filter_bound)
+    gate_ok: bool  # the gates passed (EvalConfig.follow_gate_m)
     relocalized: bool = False
     support: int = -1
 
@@ -431,6 +431,15 @@ def protect(route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray,
     return pl, sigma, spread
 
 
+def filter_protection(route: Route, track: Track, vo_var: np.ndarray | None, localizer: Localizer,
+                      spread: np.ndarray, limits: integrity.Limits) -> np.ndarray:
+    """The model-based bound of the current estimate (integrity.filter_bound), infinite without both networks'
+    variances."""
+    if vo_var is None or localizer.variance is None:
+        return np.full(3, np.inf)
+    return integrity.filter_bound(np.sqrt(track.var), spread, limits.kappa, float(route.spacing_m[track.c]))
+
+
 def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back: np.ndarray, searched: dict,
            localizer: Localizer, window: int, g: EvalConfig,
            limits: integrity.Limits) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray] | None:
@@ -459,31 +468,38 @@ def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back
     return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, evidence
 
 
-def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localizer: Localizer, fusion: Fusion,
-                window: int, g: EvalConfig, limits: integrity.Limits) -> Step:
+def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, vo_var: np.ndarray | None,
+                localizer: Localizer, fusion: Fusion, window: int, g: EvalConfig, limits: integrity.Limits) -> Step:
     """Live keyframe k: propagate, choose the teach keyframe, localize, gate, fuse, bound the error (protect), and
     relocalize when lost (eval.follow_recovery). A keyframe is good when the gates pass and its protection level is
     within the alert limits. With recovery a localization that fails the gates is not fused; without it (the paper)
-    every one is. Without an estimate the step keeps the propagated pose (VO alone), recovery or not."""
+    every one is. Without an estimate the step keeps the propagated pose (VO alone), recovery or not.
+    vo_var [3]: the VO step's calibrated error variance for the model-based bound (None: no such bound)."""
     step_back = geometry.se2_invert(vo_step)
     p, teach_distance_m = choose_teach(route, track, step_back)
     loc = pose_or_nan(localizer.one(k, track.c))
     good, signals = gate(loc, p, track.carried, teach_distance_m, g)
     fusion.propagate(k, vo_step)
     use = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
-    track.est = fusion.fuse(k, track.c, p, loc) if use else p
+    w = fusion.weights(k, track.c) if use else 0.0
+    track.est = fuse(p, loc, w) if use else p
     evidence = protect(route, localizer, k, track.c, loc, track.est, limits)
+    track.var = integrity.propagate_variance(track.var, vo_var, vo_step) if vo_var is not None else track.var
+    track.var = integrity.fused_variance(track.var, w, evidence[1] ** 2) if use else track.var
     track.bad_run = 0 if good and limits.within(evidence[0]) else track.bad_run + 1
     st = status_after(track.bad_run, g)
     if good:
         track.carried = loc
     searched, track.last_search = track.last_search, {}
-    step = Step(p, loc, track.est, track.c, st, signals, *evidence)
+    step = Step(p, loc, track.est, track.c, st, signals, *evidence, filter_protection(route, track, vo_var, localizer,
+                evidence[2], limits), good)
     if g.follow_recovery and st == LOST:
         found = search(route, track, k, p, step_back, searched, localizer, window, g, limits)
         if found is not None:
             track.c, loc, p, step.support, (step.protection, step.sigma_loc, step.neighbour_spread) = found
             track.est = track.carried = loc
+            track.var = step.sigma_loc ** 2
+            step.protection_filter = filter_protection(route, track, vo_var, localizer, step.neighbour_spread, limits)
             track.bad_run = 0
             fusion.restart(k, track.c)
             step.propagated, step.localized, step.fused, step.c, step.relocalized = p, loc, loc, track.c, True
@@ -492,7 +508,7 @@ def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, localiz
 
 def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
                 localizer: Localizer | Callable[[int, int], np.ndarray], fusion: Fusion, window: int,
-                gates: EvalConfig | None = None) -> dict:
+                gates: EvalConfig | None = None, vo_variance: np.ndarray | None = None) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
@@ -504,7 +520,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     gates.follow_recovery a lost keyframe searches the teach run (`search`) and, when it finds a winner that the
     alert limits accept, restarts from that teach keyframe's localization.
     gates: an EvalConfig (default: its defaults). The initial estimate is exact: the ground truth to the teach
-    keyframe matched with the first live one.
+    keyframe matched with the first live one. vo_variance [n-1, 3]: each VO step's calibrated error variance, for
+    the model-based bound recorded beside the status's ("protection_filter"; None: not recorded).
     """
     g = gates if gates is not None else EvalConfig()
     localizer = localizer if isinstance(localizer, Localizer) else Localizer(localizer)
@@ -521,8 +538,9 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     est = relative_poses(graph, (repeat_run, live[:1]), (teach_run, teach[[c]]))[0]  # T_{c, live 0}
     track = Track(c, est, est)
     limits = integrity.Limits.of(g)
-    steps = [follow_step(route, track, k, vo_steps[k - 1], localizer, fusion, window, g, limits)
-             for k in range(1, n)]
+    vo_var = None if vo_variance is None else np.asarray(vo_variance, np.float64).reshape(n - 1, 3)
+    steps = [follow_step(route, track, k, vo_steps[k - 1], None if vo_var is None else vo_var[k - 1], localizer,
+                         fusion, window, g, limits) for k in range(1, n)]
     chosen = np.array([s.c for s in steps], np.int64)
     return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
             "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]],
@@ -534,6 +552,8 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
             "relocalize_support": np.array([s.support for s in steps], np.int64),
             **{key: np.array([getattr(s, key) for s in steps], np.float64).reshape(n - 1, 3)
                for key in ("protection", "sigma_loc", "neighbour_spread")},
+            **({"protection_filter": np.array([s.protection_filter for s in steps], np.float64).reshape(n - 1, 3),
+                "gate_ok": np.array([s.gate_ok for s in steps], bool)} if vo_var is not None else {}),
             **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
             **fusion.arrays()}
 
@@ -770,14 +790,15 @@ def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, v
 
 def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
            progress: bool = True, localizer: str = "network", features: str = "sift", calibration=None,
-           overrides: Sequence[str] = (), variance_scale: np.ndarray | None = None) -> dict:
+           overrides: Sequence[str] = (), variance_scales: dict | None = None) -> dict:
     """Run path following of `repeat_run` along `teach_run` with the VO network and a localizer; write `out`.
 
     localizer: "network" (the localization network of `loc_workdir`) or "baseline" (the classical stereo-feature
     pipeline, `features` sift|orb, calibration from dataset.json or the named preset). Returns the follow.json dict
     plus "out". With teach_run/repeat_run None, the first two test runs are used.
     `overrides`: `eval.key=value` settings over the workdirs' own (e.g. eval.follow_recovery=true).
-    variance_scale: the variance head's validation calibration (with_sigma) when already known (follow_all).
+    variance_scales: {"loc": [3], "vo": [3]}, the variance heads' validation calibrations (variance_scale) when
+    already known (follow_all).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
@@ -814,9 +835,15 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
+    scales = dict(variance_scales or {})
     with Pipeline(graph, vo_cfg) as pipe:
         vo_steps, q = vo_steps_and_variance(vo_model, vo_params, pipe, vo_table, vo_workdir, vo_cfg.eval.symmetric,
-                                            by_variance)
+                                            by_variance or vo_model.variance_head)
+        if vo_model.variance_head and "vo" not in scales:
+            scales["vo"] = variance_scale(vo_model, vo_params, pipe, sampling.task_tables(graph, vo_cfg)[1],
+                                          vo_cfg.eval.symmetric, vo_cfg.train.max_eval_samples)
+    # the model-based bound's VO noise: the head's variances, calibrated on the VO validation table
+    vo_var = q * np.asarray(scales["vo"], np.float64) ** 2 if vo_model.variance_head else None
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
@@ -825,16 +852,18 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
             localize = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run, loc_cfg.eval.symmetric,
                                          loc[0].variance_head)
-            localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, variance_scale)
+            localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, scales.get("loc"))
         else:
             localize = Localizer(baseline.make_localizer(graph, calib, teach_run, repeat_run,
                                                          baseline.BaselineParams(features=features)),
                                  variance=lambda k, c: np.full(3, np.inf))
             sigma = {"sigma_source": "none: the classical localizer claims no error bound (never tracking)"}
-        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps, q,
-                             localize.variance)
+        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps,
+                             q if by_variance else None, localize.variance)
         path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window,
-                           cfg.eval)
+                           cfg.eval, vo_var)
+    if "vo" in scales:
+        sigma["vo_variance_scale"] = dict(zip(("x", "y", "theta"), np.asarray(scales["vo"]).tolist()))
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
     summary = summarize(path, teach_run, repeat_run, names, cfg.eval.follow_window, fusion,
@@ -878,16 +907,17 @@ def follow_all(vo_workdir, loc_workdir, data_root=None, out=None, progress: bool
     if len(runs) < 2:
         raise ConfigError(f"follow --all needs two test runs or more; the config's split has {runs}")
     out = Path(out) if out else Path(loc_workdir) / "follow_all"
-    rows, scale = [], None
+    rows, scales = [], {}
     for teach in runs:
         for repeat in runs:
             if teach == repeat:
                 continue
             res = follow(vo_workdir, loc_workdir, teach, repeat, data_root=graph.root, out=out / f"{repeat}_on_{teach}",
-                         progress=False, overrides=overrides, variance_scale=scale)
+                         progress=False, overrides=overrides, variance_scales=scales)
             it = res["integrity"]
-            if "variance_scale" in it:  # the validation calibration, computed once
-                scale = np.array([it["variance_scale"][k] for k in ("x", "y", "theta")])
+            for key, name in (("loc", "variance_scale"), ("vo", "vo_variance_scale")):  # computed once
+                if name in it:
+                    scales[key] = np.array([it[name][k] for k in ("x", "y", "theta")])
             rows.append(pair_row(res))
             if progress:
                 r = rows[-1]

@@ -97,6 +97,30 @@ def protection_level(loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spre
     return np.array([bound[1], np.degrees(bound[2]), bound[0] / spacing_m if spacing_m > 0 else np.inf])
 
 
+def propagate_variance(var: np.ndarray, vo_var: np.ndarray, vo_step: np.ndarray) -> np.ndarray:
+    """The estimate's error variance [3] after a VO step: plus the step's variance (x m^2, y m^2, theta rad^2), and
+    y's also plus the step length^2 times the heading variance (as fusion.Variance models it)."""
+    step_m = float(np.hypot(vo_step[0], vo_step[1]))
+    return var + vo_var + np.array([0.0, step_m**2 * var[2], 0.0])
+
+
+def fused_variance(prior: np.ndarray, weight, loc_var: np.ndarray) -> np.ndarray:
+    """The error variance [3] of (1 - w) propagated + w localized, for any weight w (one, or one per DOF): the
+    Joseph form (1 - w)^2 P + w^2 R, exact when the two errors are independent, whichever rule chose w."""
+    w = np.broadcast_to(np.asarray(weight, np.float64), (3,))
+    return (1.0 - w) ** 2 * prior + w**2 * np.asarray(loc_var, np.float64)
+
+
+def filter_bound(sigma_fused: np.ndarray, spread: np.ndarray, kappa: float, spacing_m: float) -> np.ndarray:
+    """[3] the tighter, model-based protection level recorded beside the status's (follow.npz
+    "protection_filter"; it sets no status): kappa times the fused estimate's own sigma (the calibrated VO and
+    localization variances through the gains used: fused_variance) plus the neighbours' disagreement (x m, y m,
+    theta rad); a NaN sigma (no variances) gives an infinite bound."""
+    b = kappa * np.asarray(sigma_fused, np.float64) + np.asarray(spread, np.float64)
+    b = np.where(np.isfinite(b), b, np.inf)
+    return np.array([b[1], np.degrees(b[2]), b[0] / spacing_m if spacing_m > 0 else np.inf])
+
+
 def errors(path: dict, num_teach: int, loop: bool) -> np.ndarray:
     """[n, 3] the fused estimate's true error per keyframe: |y| m, |theta| deg (against the ground truth to the
     chosen teach keyframe) and the chosen keyframe's offset from the true one (teach keyframes, wrapped on a loop)."""
@@ -125,6 +149,14 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
     tracking = st == TRACKING
     hmi = over.any(axis=1) & tracking
     n = len(st)
+    side = {}
+    if "protection_filter" in path:  # the model-based bound, judged the same way (it set no status)
+        ok = np.asarray(path["gate_ok"], bool) & np.all(np.asarray(path["protection_filter"]) <= limits.as_array(), 1)
+        side = {"filter_bound": {"availability": float(ok.mean()) if n else 0.0,
+                                 "hmi": int((over.any(axis=1) & ok).sum()),
+                                 "hmi_rate": float((over.any(axis=1) & ok).mean()) if n else 0.0,
+                                 "note": "kappa x the fused estimate's sigma + the neighbours' disagreement; "
+                                         "recorded beside the status, which does not use it"}}
     return {
         **limits.record(),
         "n": int(n),
@@ -137,4 +169,5 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
                        for i, name in enumerate(STATUS_NAMES)},
         "units": "lateral_m: |y error| m; heading_deg: |theta error| deg; along_keyframes: chosen teach keyframe's "
                  "offset from the true one",
+        **side,
     }
