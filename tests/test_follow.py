@@ -439,3 +439,11 @@ def test_model_based_bound_tracks_the_fused_variance(loop_dataset):
     assert np.all(path["protection_filter"][:, 0] <= path["protection"][:, 0] + 1e-12)
     assert post_var_y[-1] == pytest.approx(sd_loc[1] ** 2 * path["gain"][-1, 1], rel=1e-6)  # P+ = K R
     assert path["gate_ok"].all()
+
+
+def test_alert_limits_are_checked_when_the_config_loads():
+    from deepmel_jax.config import load_config
+
+    with pytest.raises(ConfigError, match="follow_alert_heading_deg"):
+        load_config("tiny", ["eval.follow_alert_heading_deg=0.0"])
+    assert load_config("tiny", ["eval.follow_integrity_risk=1e-4"]).eval.follow_integrity_risk == 1e-4
