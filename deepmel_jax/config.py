@@ -145,6 +145,14 @@ class EvalConfig:
     follow_search_window: int = 0  # teach keyframes either side of the current one searched; 0 = the whole run
     follow_search_stride: int = 1  # every n-th teach keyframe of the search
     follow_relocalize_support: int = 1  # other candidates that must agree with the winner
+    # Integrity (follow.json "integrity", evaluation/integrity.py): a keyframe is tracking only when the gates pass
+    # and its protection level (the error bound it claims) is within these alert limits (a ground robot's); a
+    # relocalization is accepted only then. The bound is kappa = Phi^-1(1 - risk / 6) predicted sigmas plus the
+    # disagreements it observes, with risk = follow_integrity_risk.
+    follow_alert_lateral_m: float = 0.3
+    follow_alert_heading_deg: float = 3.0
+    follow_alert_along_keyframes: float = 1.0  # teach keyframes between the chosen one and the true one
+    follow_integrity_risk: float = 1e-3
 
 
 @dataclass
@@ -413,6 +421,10 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "eval.follow_search_window": (lambda v: v >= 0, ">= 0 (0 = the whole teach run)"),
     "eval.follow_search_stride": (lambda v: v >= 1, ">= 1"),
     "eval.follow_relocalize_support": (lambda v: v >= 0, ">= 0"),
+    "eval.follow_alert_lateral_m": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (m)"),
+    "eval.follow_alert_heading_deg": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (deg)"),
+    "eval.follow_alert_along_keyframes": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (keyframes)"),
+    "eval.follow_integrity_risk": (lambda v: 0 < v < 1, "in (0, 1)"),
     "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),
     "distributed.process_id": (lambda v: v >= -1, ">= -1 (-1 = from the cluster)"),
     "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
