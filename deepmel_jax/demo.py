@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from .evaluation import baseline, evaluate, follow
+from .evaluation import baseline, evaluate, follow, tables
 from .data import synth
 from .training import train
 from .config import load_config
@@ -30,7 +30,7 @@ def headline(ev: dict, fo: dict) -> list[str]:
     lines = []
     if ev.get("baseline"):
         lines.append(ev["baseline"]["beats"] + " (evaluate's rmse.md and report.html have the table)")
-    lines += [line for key in ("pooled", "pooled_unseen") if (line := evaluate.pooled_line(ev, key, "loc"))]
+    lines += [line for key in ("pooled", "pooled_unseen") if (line := tables.pooled_line(ev, key, "loc"))]
     for d in ev.get("vo_drift", []):
         lines.append(f"VO drift, {d['name']} (run {d['run']}): {d['end_error_m']:.2f} m after {d['path_length_m']:.1f} m "
                      f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°")

@@ -17,7 +17,8 @@ from deepmel_jax import geometry
 from deepmel_jax.data import synth
 from deepmel_jax.config import load_config
 from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.evaluation.evaluate import cell_tables
+from deepmel_jax.evaluation import tables
+from deepmel_jax.evaluation.tables import cell_tables
 from deepmel_jax.data.posegraph import PoseGraph, image_path, write_run
 from deepmel_jax.data.synth import dataset, render, world
 
@@ -163,7 +164,7 @@ def test_the_whole_table_on_the_tiny_world(tiny_synth, tiny_table):
     for name in ("rmse.json", "rmse.md", "rmse.csv", "predictions.npz"):
         assert (out / name).is_file()
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []  # no temporary file left
-    assert (out / "rmse.md").read_text() == bl.rmse_markdown(res)  # the baseline's own tables, written once
+    assert (out / "rmse.md").read_text() == tables.baseline_markdown(res)  # the baseline's own tables, written once
     assert json.loads((out / "rmse.json").read_text())["cells"] == res["cells"]
     p = dict(np.load(out / "predictions.npz"))
     ok = p["success"]
@@ -208,7 +209,7 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
     res = evaluate.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False,
                             baseline=base_out)
     md = (tmp_path / "eval" / "rmse.md").read_text()
-    assert md.startswith(evaluate.rmse_markdown(res))  # the network's tables, then the comparison section
+    assert md.startswith(tables.network_markdown(res))  # the network's tables, then the comparison section
     assert md.count("# The network against the classical baseline") == 1
     k = int(re.search(r"network beats baseline in (\d+) of 2 localization cells", md).group(1))
     assert res["baseline"]["beats"] == f"network beats baseline in {k} of 2 localization cells"

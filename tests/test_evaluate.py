@@ -19,7 +19,7 @@ from deepmel_jax.evaluation import evaluate as ev
 from conftest import random_workdir
 from deepmel_jax import geometry
 from deepmel_jax.nets import inference, metrics
-from deepmel_jax.evaluation import report
+from deepmel_jax.evaluation import report, tables
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.data.pipeline import eval_indices, num_eval_batches
 
@@ -73,7 +73,7 @@ def fake_result(runs=(2, 5, 7), seed=0):
     """A result dict and predictions as evaluate() builds them, from random predictions per cell."""
     rng = np.random.default_rng(seed)
     names = {2: "Morning", 5: "Sun Flare", 7: "Snow / Sunny"}
-    cells = ev.cell_index(runs)
+    cells = tables.cell_index(runs)
     parts = {k: [] for k in ("cell", "repeat", "teach", "target", "pred")}
     for c, (r, m) in enumerate(cells):
         n = 12 + c
@@ -91,17 +91,17 @@ def fake_result(runs=(2, 5, 7), seed=0):
     mu = pr["target"].mean(axis=0)
     mean_sq = metrics.segment_sums(metrics.squared_errors(np.broadcast_to(mu, pr["target"].shape), pr["target"]),
                                  pr["cell"], S)
-    cell_records = ev.build_cells(list(runs), names, sq, counts, mean_sq)
+    cell_records = tables.network_cells(list(runs), names, sq, counts, mean_sq)
     result = {"runs": list(runs), "run_names": {str(r): names[r] for r in runs}, "data_root": "/nowhere",
               "cells": cell_records,
-              "column_mean_predictor_rmse": {str(m): v for m, v in ev.column_mean_predictor(cell_records, runs).items()},
+              "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
               "vo": {"workdir": "/tmp/vo"}, "loc": {"workdir": "/tmp/loc"}, "follow_pair": [runs[0], runs[1]]}
     return result, pr
 
 
 def test_rmse_markdown_has_every_row_and_column_with_names():
     result, _ = fake_result()
-    md = ev.rmse_markdown(result)
+    md = tables.network_markdown(result)
     rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
     header, body = rows[0], rows[1:]
     for name in ("Morning (run 2)", "Sun Flare (run 5)", "Snow / Sunny (run 7)"):
@@ -123,7 +123,7 @@ def test_csv_and_json_agree():
     import io
 
     result, _ = fake_result()
-    rows = list(csv.DictReader(io.StringIO(ev.rmse_csv(result["cells"]))))
+    rows = list(csv.DictReader(io.StringIO(tables.cells_csv(result["cells"]))))
     assert len(rows) == 9
     for row, c in zip(rows, result["cells"]):
         assert int(row["repeat"]) == c["repeat"] and row["teach_name"] == c["teach_name"]

@@ -7,14 +7,12 @@ network or JAX, and never invents a pose: a pair the geometry cannot solve is a 
 from __future__ import annotations
 
 import collections
-import csv
-import io
 import multiprocessing
 import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -23,10 +21,8 @@ from .. import geometry
 from ..data import sampling, workdirs
 from ..config import load_config
 from ..errors import ConfigError, DatasetError, read_json
-from .evaluate import cell_index, cell_tables, column_mean_predictor, pairs_record
-from .evaluate import write_outputs as write_eval_outputs
-from ..nets.metrics import (DOF_KEYS, SKILL_KEYS, dof_dict, rmse_from_sums, segment_sums, squared_errors, to_reported_units)
-from .report import cell_text, fmt_sig, run_label
+from . import tables
+from ..nets.metrics import dof_dict
 from ..data.posegraph import image_path
 from ..data.synth.render import T_S_V as UTIAS_T_S_V  # the published real-rig transform, which the synthetic rig copies
 
@@ -417,100 +413,6 @@ def train_label_means(graph, cfg) -> dict[str, np.ndarray]:
             for task in ("vo", "loc")}
 
 
-def build_cells(runs: Sequence[int], names: dict[int, str], target: np.ndarray, pred: np.ndarray,
-                success: np.ndarray, mean_pred: np.ndarray, cell_ids: np.ndarray) -> list[dict]:
-    """rmse.json cell records: RMSE over successes, RMSE with failures answered by the mean predictor, and the mean
-    predictor's own RMSE, all in x_m, y_m, theta_deg. mean_pred [N,3] is the mean predictor's answer per row."""
-    S = len(cell_index(runs))
-    filled = np.where(success[:, None], np.nan_to_num(pred), mean_pred)
-    n = np.bincount(cell_ids, minlength=S)
-    n_ok = np.bincount(cell_ids, weights=success, minlength=S).astype(np.int64)
-    ok = success.astype(bool)
-    rmse = to_reported_units(rmse_from_sums(segment_sums(squared_errors(pred[ok], target[ok]), cell_ids[ok], S),
-                                            n_ok))
-    fam = to_reported_units(rmse_from_sums(segment_sums(squared_errors(filled, target), cell_ids, S), n))
-    mp = to_reported_units(rmse_from_sums(segment_sums(squared_errors(mean_pred, target), cell_ids, S), n))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        skill, skill_fam = rmse / mp, fam / mp
-    cells = []
-    for c, (r, m) in enumerate(cell_index(runs)):
-        cells.append({
-            "repeat": int(r), "teach": int(m), "repeat_name": names[r], "teach_name": names[m],
-            "kind": "vo" if r == m else "loc", "n": int(n[c]), "n_success": int(n_ok[c]),
-            "success_rate": float(n_ok[c] / n[c]) if n[c] else None,
-            "rmse": dof_dict(rmse[c], DOF_KEYS), "rmse_fail_as_mean": dof_dict(fam[c], DOF_KEYS),
-            "mean_predictor_rmse": dof_dict(mp[c], DOF_KEYS),
-            "skill": dof_dict(skill[c], SKILL_KEYS), "skill_fail_as_mean": dof_dict(skill_fam[c], SKILL_KEYS),
-        })
-    return cells
-
-
-def _pooled_success(cells: list[dict], kind: str) -> float | None:
-    n = sum(c["n"] for c in cells if c["kind"] == kind)
-    return sum(c["n_success"] for c in cells if c["kind"] == kind) / n if n else None
-
-
-def rmse_markdown(result: dict) -> str:
-    """rmse.md: three grids (rows repeat runs, columns teach runs): success rate, RMSE over successes, and RMSE
-    with failures answered by the mean predictor."""
-    runs = result["runs"]
-    names = {int(k): v for k, v in result["run_names"].items()}
-    by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
-    head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
-
-    def grid(text: Callable[[dict], str]) -> list[str]:
-        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-        for r in runs:
-            row = [run_label(r, names[r])] + [text(by[(r, m)]) + (" (VO)" if r == m else "") for m in runs]
-            lines.append("| " + " | ".join(row) + " |")
-        return lines
-
-    def pct(c: dict) -> str:
-        return "-" if c["success_rate"] is None else f"{100 * c['success_rate']:.0f}% of {c['n']}"
-
-    s = result["summary"]
-    lines = [f"# Classical baseline ({result['params']['features'].upper()} stereo features, PnP + RANSAC): "
-             f"x, y in m, θ in degrees", "",
-             f"Diagonal (VO): each run's adjacent keyframes; elsewhere localization against the other run's keyframe. "
-             f"Success: a pose estimate with >= {result['params']['min_inliers']} inliers; otherwise no estimate. "
-             f"Pooled success: VO {fmt_sig(100 * (s['vo_success_rate'] or 0))}%, localization "
-             f"{fmt_sig(100 * (s['loc_success_rate'] or 0))}%.", "",
-             "## Success rate", ""] + grid(pct)
-    lines += ["", "## RMSE over the successful pairs", ""] + grid(lambda c: cell_text(c["rmse"]))
-    lines += ["", "## RMSE with each failure answered by the mean predictor", ""]
-    lines += grid(lambda c: cell_text(c["rmse_fail_as_mean"]))
-    mp = result["column_mean_predictor_rmse"]
-    lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
-    lines += ["", f"mean predictor: {result['mean_predictor']['what']}; the last row pools it over each column's "
-              f"localization cells.", ""]
-    return "\n".join(lines)
-
-
-CSV_FIELDS = (["repeat", "teach", "repeat_name", "teach_name", "kind", "n", "n_success", "success_rate"]
-              + [f"{g}_{k}" for g in ("rmse", "rmse_fail_as_mean", "mean_predictor_rmse") for k in DOF_KEYS]
-              + [f"{g}_{k}" for g in ("skill", "skill_fail_as_mean") for k in SKILL_KEYS])
-
-
-def rmse_csv(cells: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_FIELDS)
-    for c in cells:
-        row = [c["repeat"], c["teach"], c["repeat_name"], c["teach_name"], c["kind"], c["n"], c["n_success"],
-               "" if c["success_rate"] is None else repr(c["success_rate"])]
-        for g, keys in (("rmse", DOF_KEYS), ("rmse_fail_as_mean", DOF_KEYS), ("mean_predictor_rmse", DOF_KEYS),
-                        ("skill", SKILL_KEYS), ("skill_fail_as_mean", SKILL_KEYS)):
-            row += ["" if c[g][k] is None else repr(c[g][k]) for k in keys]
-        w.writerow(row)
-    return buf.getvalue()
-
-
-def write_outputs(out: Path, result: dict, predictions: dict) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out` through evaluate's writer, with the baseline's
-    own rmse.csv and rmse.md (the same cells plus the success and fail-as-mean columns)."""
-    write_eval_outputs(out, result, predictions, csv_text=rmse_csv(result["cells"]), md_text=rmse_markdown(result))
-
-
 # ----------------------------------------------------------------------------------------------- the whole job
 
 
@@ -524,12 +426,12 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
     t0 = time.perf_counter()
     runs = sampling.test_runs(graph, cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
-    cells = cell_index(runs)
-    tables = cell_tables(graph, runs)
+    cells = tables.cell_index(runs)
+    pairs = tables.cell_tables(graph, runs)
     means = train_label_means(graph, cfg)
     tasks = []
     for kind in ("vo", "loc"):
-        table, ids = tables[kind]
+        table, ids = pairs[kind]
         tasks += [(int(c), table[ids == c]) for c in np.unique(ids)]
     tasks.sort(key=lambda t: t[0])
     workers = workers or os.cpu_count() or 1
@@ -553,7 +455,7 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
     is_vo = cell_arr[cell_ids, 0] == cell_arr[cell_ids, 1]
     mean_pred = np.where(is_vo[:, None], means["vo"], means["loc"])
     success = parts["success"].astype(bool)
-    records = build_cells(runs, names, target, parts["pred"], success, mean_pred, cell_ids)
+    records = tables.baseline_cells(runs, names, target, parts["pred"], success, mean_pred, cell_ids)
     wall = time.perf_counter() - t0
     result = {
         "method": f"classical VT&R baseline: {params.features.upper()} features, stereo matching along rows, "
@@ -570,19 +472,20 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
         "params": asdict(params),
         "calibration": calib.as_json(),
         "cells": records,
-        "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(records, runs).items()},
-        "summary": {"vo_success_rate": _pooled_success(records, "vo"),
-                    "loc_success_rate": _pooled_success(records, "loc"),
+        "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(records, runs).items()},
+        "summary": {"vo_success_rate": tables.pooled_success(records, "vo"),
+                    "loc_success_rate": tables.pooled_success(records, "loc"),
                     "pairs": int(len(table)), "wall_time_s": round(wall, 2), "workers": int(workers),
                     "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None},
     }
     predictions = {
-        **pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,
+        **tables.pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,
         "pred_fail_as_mean": np.where(success[:, None], np.nan_to_num(parts["pred"]), mean_pred).astype(np.float32),
         "matches": parts["matches"].astype(np.int32), "inliers": parts["inliers"].astype(np.int32),
     }
     if out is not None:
-        write_outputs(Path(out), result, predictions)
+        tables.write_outputs(Path(out), result, predictions, tables.cells_csv(records, tables.BASELINE_COLUMNS),
+                             tables.baseline_markdown(result))
     return result
 
 

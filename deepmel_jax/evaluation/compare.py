@@ -13,7 +13,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..nets.metrics import DOF_KEYS
-from .report import cell_text, fmt_sig, plt, run_label, save_png
+from .report import plt, save_png
+from .tables import cell_text, fmt_sig, md_table, run_label
 
 WIN_RULE = ("the lower RMSE in at least 2 of x, y, θ, the baseline's with each failure answered by the mean "
             "predictor, so that both cover every pair of the cell")
@@ -68,19 +69,16 @@ def side_by_side_markdown(net_result: dict, base_result: dict, rows: list[dict] 
     `rows`: side_by_side(net_result, base_result), when already at hand."""
     rows = side_by_side(net_result, base_result) if rows is None else rows
     names = {int(k): v for k, v in net_result["run_names"].items()}
+    head = ["repeat", "teach", "kind", "n", "network", "baseline (successes)", "baseline success",
+            "baseline (failures as mean)", "winner"]
+    body = [[run_label(r["repeat"], names.get(r["repeat"], r["repeat_name"])),
+             run_label(r["teach"], names.get(r["teach"], r["teach_name"])), r["kind"].upper(), str(r["n"]),
+             cell_text(r["network_rmse"]),
+             cell_text(r["baseline_rmse"]) if r["baseline_rmse"] else "-", _pct(r["baseline_success_rate"]),
+             cell_text(r["baseline_rmse_fail_as_mean"]) if r["baseline_rmse_fail_as_mean"] else "-",
+             r["winner"] or "-"] for r in rows]
     lines = ["# The network against the classical baseline: x, y in m, θ in degrees", "",
-             f"Winner: {WIN_RULE}.", "",
-             "| repeat | teach | kind | n | network | baseline (successes) | baseline success | "
-             "baseline (failures as mean) | winner |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(" | ".join([
-            f"| {run_label(r['repeat'], names.get(r['repeat'], r['repeat_name']))}",
-            run_label(r["teach"], names.get(r["teach"], r["teach_name"])), r["kind"].upper(), str(r["n"]),
-            cell_text(r["network_rmse"]),
-            cell_text(r["baseline_rmse"]) if r["baseline_rmse"] else "-", _pct(r["baseline_success_rate"]),
-            cell_text(r["baseline_rmse_fail_as_mean"]) if r["baseline_rmse_fail_as_mean"] else "-",
-            r["winner"] or "-"]) + " |")
+             f"Winner: {WIN_RULE}.", ""] + md_table(head, body)
     lines += ["", beats_line(rows) + ".", ""]
     return "\n".join(lines)
 

@@ -7,79 +7,23 @@ rmse.json/.csv/.md and predictions.npz and asks report.py for the figures and HT
 from __future__ import annotations
 
 
-import csv
-import io
-import json
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from .. import atomic, geometry
-from . import compare, report, trajectories
+from . import compare, report, tables, trajectories
 from ..deploy import runtime as deploy
 from ..nets import inference, metrics
 from ..data import sampling, workdirs
 from ..errors import ConfigError, read_json
-from ..nets.metrics import DOF_KEYS, SKILL_KEYS
 from ..data.pipeline import Pipeline
 from ..data.posegraph import PoseGraph
-from .report import cell_text, run_label
+from .tables import cell_index, pooled
 
 
 # ----------------------------------------------------------------------------------------------- cells and tables
-
-
-def cell_index(runs: Sequence[int]) -> list[tuple[int, int]]:
-    """Row-major (repeat, teach) cells over `runs`; cell c = i * len(runs) + j."""
-    return [(r, m) for r in runs for m in runs]
-
-
-def cell_tables(graph, runs: Sequence[int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{"vo": (table, cell ids), "loc": (table, cell ids)}: the test pairs of every cell, in cell order."""
-    parts: dict[str, list] = {"vo": [], "loc": []}
-    for c, (r, m) in enumerate(cell_index(runs)):
-        table = sampling.test_pairs(graph, r, m)
-        parts["vo" if r == m else "loc"].append((table, np.full(len(table), c, np.int32)))
-    out = {}
-    for kind, items in parts.items():
-        if items:
-            out[kind] = (np.concatenate([t for t, _ in items]), np.concatenate([i for _, i in items]))
-        else:
-            out[kind] = (np.zeros(0, dtype=sampling.PAIR_DTYPE), np.zeros(0, np.int32))
-    return out
-
-
-def build_cells(runs: Sequence[int], names: dict[int, str], sq_sums: np.ndarray, counts: np.ndarray,
-                mean_sq_sums: np.ndarray) -> list[dict]:
-    """The rmse.json cell records from per-cell squared-error sums of the network and of the mean predictor."""
-    rmse = metrics.rmse_from_sums(sq_sums, counts)
-    mp = metrics.rmse_from_sums(mean_sq_sums, counts)
-    skill = metrics.skill(rmse, mp)
-    cells = []
-    for c, (r, m) in enumerate(cell_index(runs)):
-        cells.append({
-            "repeat": int(r), "teach": int(m), "repeat_name": names[r], "teach_name": names[m],
-            "kind": "vo" if r == m else "loc", "n": int(counts[c]),
-            "rmse": metrics.rmse_dict(rmse[c]), "mean_predictor_rmse": metrics.rmse_dict(mp[c]),
-            "skill": metrics.dof_dict(skill[c], SKILL_KEYS),
-        })
-    return cells
-
-
-def pooled(runs: Sequence[int], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray,
-           select: np.ndarray | None = None) -> dict:
-    """{"vo": ..., "loc": ...}: RMSE, mean-predictor RMSE and skill over all pairs of each kind's cells together
-    (the pooled skill: one figure per DOF for the whole table, n-weighted, not a mean of per-cell skills).
-    `select` (a bool per cell) pools only those cells."""
-    kinds = np.array(["vo" if r == m else "loc" for r, m in cell_index(runs)])
-    keep = np.ones(len(kinds), bool) if select is None else np.asarray(select, bool)
-    out = {}
-    for kind in ("vo", "loc"):
-        sel = (kinds == kind) & keep
-        if counts[sel].sum() > 0:
-            out[kind] = metrics.summarize_sums(sq_sums[sel].sum(0), mean_sq_sums[sel].sum(0), counts[sel].sum())
-    return out
 
 
 def run_conditions(graph: PoseGraph) -> dict[int, str]:
@@ -100,113 +44,6 @@ def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.n
     seen = {kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
             for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))}
     return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
-
-
-def column_mean_predictor(cells: list[dict], runs: Sequence[int]) -> dict[int, dict]:
-    """Per teach run, the mean predictor's RMSE pooled (n-weighted) over that column's localization cells: the
-    table's scale row. A column with no localization cell (a single test run) pools its VO cell instead."""
-    out = {}
-    for m in runs:
-        col = [c for c in cells if c["teach"] == m and c["n"] > 0 and c["mean_predictor_rmse"]["x_m"] is not None]
-        if any(c["kind"] == "loc" for c in col):
-            col = [c for c in col if c["kind"] == "loc"]
-        n = sum(c["n"] for c in col)
-        vals = {}
-        for k in DOF_KEYS:
-            vals[k] = float(np.sqrt(sum(c["n"] * c["mean_predictor_rmse"][k] ** 2 for c in col) / n)) if n else None
-        out[m] = vals
-    return out
-
-
-# ----------------------------------------------------------------------------------------------- writers
-
-
-# rmse.json's pooled figures: the whole table, and (when some cells have a condition no training run has) apart
-POOLS = {"pooled": "", "pooled_seen": "conditions seen in training", "pooled_unseen": "conditions no training run has"}
-
-
-def pooled_line(result: dict, key: str = "pooled", kind: str = "loc") -> str | None:
-    """One line for result[key][kind] (key in POOLS, kind "loc" or "vo"): pairs, RMSE and skill; None if absent."""
-    pool = result.get(key, {}).get(kind)
-    if not pool:
-        return None
-    which = POOLS[key]
-    sk = pool["skill"]
-    return (f"pooled {'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''} ({pool['n']} pairs): "
-            f"{cell_text(pool['rmse'])}; skill (RMSE / mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, "
-            f"y {report.fmt_sig(sk['y'])}, θ {report.fmt_sig(sk['theta'])}")
-
-
-def rmse_markdown(result: dict) -> str:
-    """rmse.md: rows are repeat runs, columns teach runs (as the paper's tables), plus the mean-predictor row."""
-    runs = result["runs"]
-    names = {int(k): v for k, v in result["run_names"].items()}
-    by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
-    head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
-    lines = [
-        "# RMSE per (repeat, teach) pair: x, y in m, θ in degrees",
-        "",
-        "Diagonal (VO): the VO network on the run's adjacent keyframes; elsewhere the localization network.",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-    ]
-    for r in runs:
-        row = [run_label(r, names[r])]
-        for m in runs:
-            c = by[(r, m)]
-            row.append(cell_text(c["rmse"]) + (" (VO)" if c["kind"] == "vo" else "")
-                       + (" †" if c.get("unseen_condition") else ""))
-        lines.append("| " + " | ".join(row) + " |")
-    mp = result["column_mean_predictor_rmse"]
-    lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
-    if any(c.get("unseen_condition") for c in result["cells"]):
-        lines += ["", "†: a run of the cell has a condition (season / weather) that no training run of its network "
-                  "has."]
-    for key in POOLS:
-        for kind in ("loc", "vo"):
-            line = pooled_line(result, key, kind)
-            if line:
-                lines += ["", line]
-    drift = result.get("vo_drift") or []
-    if drift:
-        lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
-        lines += [f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
-                  f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
-                  f"{d['end_heading_error_deg']:.1f}° off" for d in drift]
-    lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
-              "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
-    return "\n".join(lines)
-
-
-CSV_FIELDS = (["repeat", "teach", "repeat_name", "teach_name", "kind", "n"]
-              + [f"rmse_{k}" for k in DOF_KEYS] + [f"mean_predictor_rmse_{k}" for k in DOF_KEYS]
-              + [f"skill_{k}" for k in SKILL_KEYS])
-
-
-def rmse_csv(cells: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_FIELDS)
-    for c in cells:
-        w.writerow([c["repeat"], c["teach"], c["repeat_name"], c["teach_name"], c["kind"], c["n"]]
-                   + ["" if c["rmse"][k] is None else repr(c["rmse"][k]) for k in DOF_KEYS]
-                   + ["" if c["mean_predictor_rmse"][k] is None else repr(c["mean_predictor_rmse"][k])
-                      for k in DOF_KEYS]
-                   + ["" if c["skill"][k] is None else repr(c["skill"][k]) for k in SKILL_KEYS])
-    return buf.getvalue()
-
-
-def write_outputs(out: Path, result: dict, predictions: dict, csv_text: str | None = None,
-                  md_text: str | None = None) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`, each written whole or not at all; csv_text and
-    md_text replace evaluate's own tables (the baseline writes its own; evaluate --baseline adds a section)."""
-    out.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
-    atomic.write_text(out / "rmse.csv", rmse_csv(result["cells"]) if csv_text is None else csv_text)
-    atomic.write_text(out / "rmse.md", rmse_markdown(result) if md_text is None else md_text)
-    with atomic.replacing(out / "predictions.npz") as tmp:
-        np.savez_compressed(tmp, **predictions)
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
@@ -245,28 +82,13 @@ def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, c
             "table": table, "cell_ids": cell_ids}
 
 
-def pairs_record(table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[int, int]], target: np.ndarray,
-                 pred: np.ndarray) -> dict:
-    """predictions.npz's columns, row for row: cell index, its repeat and teach run, the pair's vertices, target
-    and prediction (float32; the baseline adds its own columns)."""
-    cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
-    return {
-        "cell": cell_ids.astype(np.int32),
-        "repeat": cell_arr[cell_ids, 0].astype(np.int32),
-        "teach": cell_arr[cell_ids, 1].astype(np.int32),
-        "src_run": table["src_run"], "src_pose": table["src_pose"],
-        "tgt_run": table["tgt_run"], "tgt_pose": table["tgt_pose"],
-        "target": np.asarray(target, np.float32), "pred": np.asarray(pred, np.float32),
-    }
-
-
 def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
     """predictions.npz: every evaluated pair in cell order (VO and loc rows interleaved as the grid is)."""
     cell_ids = np.concatenate([p["cell_ids"] for p in parts])
     order = np.argsort(cell_ids, kind="stable")
-    return pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
-                        np.concatenate([p["target"] for p in parts])[order],
-                        np.concatenate([p["pred"] for p in parts])[order])
+    return tables.pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
+                               np.concatenate([p["target"] for p in parts])[order],
+                               np.concatenate([p["pred"] for p in parts])[order])
 
 
 def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
@@ -364,12 +186,12 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         cell = (int(cell[0]), int(cell[1]))
         if cell not in set(cells):
             raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
-    tables = cell_tables(graph, runs)
+    pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
     parts = []
     for kind, (wd, model, params, cfg) in networks.items():
-        table, cell_ids = tables[kind]
+        table, cell_ids = pairs[kind]
         if len(table) == 0:
             continue
         if progress:
@@ -378,7 +200,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)
-    cell_records = build_cells(runs, names, sq_sums, counts, mean_sq)
+    cell_records = tables.network_cells(runs, names, sq_sums, counts, mean_sq)
     unseen = unseen_cells(graph, runs, vo_cfg, loc_cfg)
     for c, flag in zip(cell_records, unseen if unseen is not None else []):
         c["unseen_condition"] = bool(flag)
@@ -395,7 +217,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         **({"pooled_seen": pooled(runs, sq_sums, counts, mean_sq, ~unseen),
             "pooled_unseen": pooled(runs, sq_sums, counts, mean_sq, unseen)}
            if unseen is not None and unseen.any() else {}),
-        "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(cell_records, runs).items()},
+        "column_mean_predictor_rmse": {str(m): v
+                                       for m, v in tables.column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
         "network_runtime": {"runtime": runtime or "jax", "precision": precision if runtime else "f32"},
@@ -411,8 +234,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         out.mkdir(parents=True, exist_ok=True)
         atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
-    write_outputs(out, result, predictions,
-                  md_text=None if baseline is None else rmse_markdown(result) + "\n" + md)
+    md_text = tables.network_markdown(result) + ("" if baseline is None else "\n" + md)
+    tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
     report.write_report(out, result, predictions, cell=cell,
                         vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
                         extra_sections=sections)

@@ -19,6 +19,7 @@ matplotlib.use("Agg")  # files only, never a window: this module is imported by 
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
 from .. import atomic, geometry  # noqa: E402
+from .tables import cell_text, fmt_sig, run_label  # noqa: E402,F401  (report.fmt_sig: the one number format)
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
@@ -162,22 +163,6 @@ def _color(skill: float | None) -> str:
 
 def img_html(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
-
-
-def fmt_sig(v: float | None, digits: int = 2) -> str:
-    """A number with `digits` significant digits, positional (0.0058, 0.15, 12), '-' for missing."""
-    if v is None or not np.isfinite(v):
-        return "-"
-    return np.format_float_positional(float(v), precision=digits, unique=False, fractional=False, trim="-")
-
-
-def cell_text(rmse: dict) -> str:
-    """The paper's cell: 'x 0.013 / y 0.0058 / θ 0.15' (x, y in m; θ in degrees)."""
-    return f"x {fmt_sig(rmse['x_m'])} / y {fmt_sig(rmse['y_m'])} / θ {fmt_sig(rmse['theta_deg'])}"
-
-
-def run_label(run: int, name: str) -> str:
-    return f"{name} (run {run})" if name != f"run {run}" else name
 
 
 def table_html(result: dict) -> str:
