@@ -28,6 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: LOC_WORKDIR/eval)")
     p.add_argument("--cell", type=int, nargs=2, default=None, metavar=("REPEAT", "TEACH"),
                    help="the cell whose y and θ are plotted along the path (default: the median localization cell)")
+    p.add_argument("--examples", type=int, nargs=2, action="append", default=[], metavar=("REPEAT", "TEACH"),
+                   help="also show this cell's worst pairs in report.html (repeatable; default: the three worst cells)")
+    p.add_argument("--recall", type=float, nargs=2, action="append", default=None, metavar=("M", "DEG"),
+                   help="a recall threshold, translation m and heading deg (repeatable; default: the localization "
+                        "workdir's eval.recall_thresholds)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a `python -m deepmel_jax.baseline` output folder to put side by side with the network")
     p.add_argument("--runtime", choices=deploy.RUNTIMES, default=None,
@@ -36,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         res = evaluate(args.vo, args.loc, data_root=args.data, runs=args.runs, out=args.out, cell=args.cell,
-                       baseline=args.baseline, runtime=args.runtime, precision=args.precision)
+                       baseline=args.baseline, runtime=args.runtime, precision=args.precision,
+                       example_cells=[tuple(c) for c in args.examples], recall_thresholds=args.recall)
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

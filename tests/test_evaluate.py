@@ -206,7 +206,7 @@ def evaluated(tmp_path_factory):
     root = _loop_dataset_with_meta(base / "data")
     vo, _ = random_workdir(base / "vo", "vo", 1)  # its mean predictor is recomputed from its training table
     loc, _ = random_workdir(base / "loc", "loc", 2, label_mean={"x_m": 0.1, "y_m": -0.05, "theta_rad": 0.02})
-    result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False)
+    result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False, example_cells=[(3, 3)])
     return result, base / "eval", root, (vo, loc)
 
 
@@ -250,13 +250,39 @@ def test_evaluate_writes_table_report_and_figures(evaluated):
     result, out, _, _ = evaluated
     md = (out / "rmse.md").read_text()
     assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md
-    assert len(re.findall(r" \(VO\)( †)? \|", md)) == 2  # † marks the snow run's cells (no training run has snow)
+    rmse_md = md.split("## Recall")[0]  # † marks the snow run's cells (no training run has snow)
+    assert len(re.findall(r" \(VO\)( †)? \|", rmse_md)) == 2
     for name in ("rmse.csv", "report.html", "rmse_heatmap.png", "error_cdf.png", "vo_trajectories.png",
-                 "cell_path.png"):
+                 "cell_path.png", "recall_by_condition.png"):
         assert (out / name).stat().st_size > 0, name
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 4 and "eval-test" in page  # the config it came from
+    assert page.count("data:image/png;base64,") == 5 and "eval-test" in page  # the config it came from
     assert tuple(result["follow_pair"]) in {(3, 4), (4, 3)}
+
+
+def test_report_shows_each_test_runs_keyframes_and_the_worst_pairs_with_their_images(evaluated):
+    import cv2
+
+    from deepmel_jax.data.posegraph import PoseGraph, image_path
+
+    result, out, root, _ = evaluated
+    page = (out / "report.html").read_text()
+    shown = re.findall(r'<img class="kf" alt="([^"]+)" src="data:image/jpeg;base64,([^"]+)"', page)
+    runs = [a for a, _ in shown if " keyframe " in a and not a.startswith(("live", "taught"))]
+    assert sum(a.startswith("Sun Flare (run 3) keyframe") for a in runs) == 4
+    assert sum(a.startswith("Snow / Sunny (run 4) keyframe") for a in runs) == 4
+    assert "day, snow" in page and "day, green" in page  # the runs' conditions beside them
+    pairs = [a for a, _ in shown if a.startswith(("live", "taught"))]
+    # the two localization cells (the three worst, of two) and the VO cell asked for: 4 pairs each, both images
+    assert len(pairs) == 3 * 4 * 2
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    for alt, b64 in shown:  # each is its keyframe's left image (as a JPEG): nearer it than any other of its run
+        run, pose = (int(v) for v in re.search(r"run (\d+)\)? keyframe (\d+)", alt).groups())
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR).astype(int)
+        dist = {p: np.abs(img - cv2.imread(str(image_path(root, (run, p), "left")), cv2.IMREAD_COLOR)).mean()
+                for p in graph.poses(run)}
+        assert min(dist, key=dist.get) == pose, alt
+    assert "network" in page.split("The worst pairs")[1] and "Recall at pose-error thresholds" in page
 
 
 def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):

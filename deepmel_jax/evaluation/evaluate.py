@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 
 from .. import atomic, geometry
-from . import compare, report, tables, trajectories
+from . import compare, examples, recall, report, tables, trajectories
 from ..deploy import runtime as deploy
 from ..nets import inference, metrics
 from ..data import sampling, workdirs
@@ -155,6 +155,23 @@ def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     return base
 
 
+def baseline_answers(path, predictions: dict) -> np.ndarray:
+    """The baseline's pred [N,3] row for row with the evaluation's predictions (NaN where it has no estimate), from
+    its predictions.npz; a one-line error when it holds other pairs."""
+    f = Path(path) / "predictions.npz"
+    try:
+        with np.load(f) as z:
+            base = {k: z[k] for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose", "pred")}
+    except (OSError, KeyError, ValueError) as e:
+        raise ConfigError(f"{f}: not a baseline predictions.npz ({e}); rerun `python -m deepmel_jax.baseline` "
+                          f"with --out {path}") from None
+    same = all(len(base[k]) == len(predictions[k]) and np.array_equal(base[k], predictions[k])
+               for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose"))
+    if not same:
+        raise ConfigError(f"{f}: the baseline's pairs are not this evaluation's; rerun the baseline on this data")
+    return np.asarray(base["pred"], np.float64)
+
+
 def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str, bytes, str]:
     """(markdown, html, success-vs-condition png, the count line) of the network against the classical baseline,
     cell by cell."""
@@ -167,13 +184,17 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
 
 
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
-             baseline=None, runtime: str | None = None, precision: str = "f32") -> dict:
+             baseline=None, runtime: str | None = None, precision: str = "f32",
+             example_cells: Sequence[tuple[int, int]] = (), recall_thresholds=None) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
     `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
     `runtime` ("openvino" | "onnxruntime") evaluates each workdir's ONNX export (WORKDIR/onnx) at `precision`
     instead of the JAX network: the table of what will be deployed.
+    Recall at `recall_thresholds` ([[m, deg], ...]; default: the localization workdir's eval.recall_thresholds) is
+    reported for the network and the baseline; report.html shows each test run's keyframes and the worst pairs of
+    the three worst cells and of `example_cells`.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
     vo_cfg, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
@@ -186,6 +207,12 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         cell = (int(cell[0]), int(cell[1]))
         if cell not in set(cells):
             raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
+    example_cells = [(int(r), int(m)) for r, m in example_cells]
+    for r, m in example_cells:
+        if (r, m) not in set(cells):
+            raise ConfigError(f"--examples {r} {m}: not a (repeat, teach) pair of the test runs {runs}")
+    thresholds = (recall.check_thresholds(loc_cfg.eval.recall_thresholds, f"{loc_workdir}: eval.recall_thresholds")
+                  if recall_thresholds is None else recall.check_thresholds(recall_thresholds, "--recall"))
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
@@ -226,19 +253,30 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "loc": workdirs.provenance(loc_workdir),
         "follow_pair": list(follow_pair) if follow_pair else None,
     }
-    sections = []
+    sections, md = [], ""
+    # every method's answers row for row with predictions (NaN: no answer); a further stage is one more entry
+    answers = {"network": predictions["pred"]}
     if baseline is not None:
         base = read_baseline(baseline, runs, graph.root)
+        answers["baseline"] = baseline_answers(baseline, predictions)
         md, body, png, beats = baseline_comparison(result, base, graph.meta.get("runs", []))
         result["baseline"] = {"dir": str(Path(baseline).resolve()), "summary": base.get("summary"), "beats": beats}
         out.mkdir(parents=True, exist_ok=True)
         atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
-    md_text = tables.network_markdown(result) + ("" if baseline is None else "\n" + md)
+    conditions = {int(e["run"]): recall.condition_name(e) for e in graph.meta.get("runs", [])
+                  if isinstance(e, dict) and "run" in e} if isinstance(graph.meta, dict) else {}
+    result["recall"] = recall.recall_section(answers, predictions["target"], predictions["cell"], runs, thresholds,
+                                             unseen, conditions)
+    md_text = tables.network_markdown(result) + "\n" + tables.recall_markdown(result) + ("\n" + md if md else "")
     tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
+    shown = recall.worst_cells(result["recall"], cell_records)
+    shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]
+    pictures = {"runs": examples.run_keyframes(graph, runs, conditions),
+                "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown]}
     report.write_report(out, result, predictions, cell=cell,
                         vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
-                        extra_sections=sections)
+                        extra_sections=sections, pictures=pictures)
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}

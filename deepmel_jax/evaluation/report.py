@@ -19,7 +19,7 @@ matplotlib.use("Agg")  # files only, never a window: this module is imported by 
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
 from .. import atomic, geometry  # noqa: E402
-from .tables import cell_text, fmt_sig, run_label  # noqa: E402,F401  (report.fmt_sig: the one number format)
+from .tables import cell_text, fmt_sig, pct, recall_pools, run_label, threshold_label  # noqa: E402,F401
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
@@ -148,6 +148,32 @@ def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str
     return save_png(fig, path)
 
 
+def fig_recall_by_condition(section: dict, path: Path | None = None) -> bytes:
+    """Recall by condition pair (rmse.json's recall.by_condition): one panel per threshold, a bar per method and
+    group (mean over the group's cells; the cell count in the label), seen conditions above unseen ones."""
+    groups = section["by_condition"]
+    methods = list(section["methods"])
+    ths = section["thresholds"]
+    labels = [f"{g['condition_pair']} ({g['cells']} cells){' · unseen' if g['unseen'] else ''}" for g in groups]
+    y = np.arange(len(groups))
+    height = 0.8 / max(1, len(methods))
+    fig, axes = plt.subplots(1, len(ths), figsize=(2.3 * len(ths) + 3.2, 0.32 * len(groups) * len(methods) + 1.6),
+                             sharey=True, squeeze=False, layout="constrained")
+    for ax, th in zip(axes[0], ths):
+        for i, m in enumerate(methods):
+            vals = [100 * g["recall"][m][th["key"]] for g in groups]
+            ax.barh(y + (i - (len(methods) - 1) / 2) * height, vals, height, label=m, color=f"C{i}")
+        ax.set_xlim(0, 100)
+        ax.set_title(threshold_label(th), fontsize=9)
+        ax.set_xlabel("recall (%)")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0, 0].invert_yaxis()  # the first group on top (the axes share y)
+    axes[0, 0].set_yticks(y, labels, fontsize=7)
+    axes[0, -1].legend(fontsize=7, loc="lower right")
+    fig.suptitle("Recall by condition pair of the localization cells (mean over the cells of each pair)", fontsize=10)
+    return save_png(fig, path)
+
+
 # ----------------------------------------------------------------------------------------------- HTML
 
 
@@ -161,8 +187,9 @@ def _color(skill: float | None) -> str:
     return "rgb({:d},{:d},{:d})".format(*(int((2 * v + 255) / 3) for v in (r, g, b)))
 
 
-def img_html(png: bytes, alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+def img_html(png: bytes, alt: str, mime: str = "image/png", cls: str = "") -> str:
+    klass = f' class="{cls}"' if cls else ""
+    return f'<img{klass} alt="{html.escape(alt)}" src="data:{mime};base64,{base64.b64encode(png).decode()}">'
 
 
 def table_html(result: dict) -> str:
@@ -194,6 +221,96 @@ def table_html(result: dict) -> str:
     return "".join(h)
 
 
+def recall_html(result: dict) -> str:
+    """Pooled recall per method (rows) at each threshold (columns)."""
+    sec = result["recall"]
+    h = ['<table class="rmse"><thead><tr><th>method</th><th>pairs</th><th>n</th>']
+    h += [f"<th>{html.escape(threshold_label(th))}</th>" for th in sec["thresholds"]]
+    h.append("</tr></thead><tbody>")
+    for method, which, pool in recall_pools(sec):
+        h.append(f"<tr><th>{html.escape(method)}</th><td>{html.escape(which)}</td><td>{pool['n']}</td>")
+        h += [f"<td>{pct(pool['recall'][th['key']], 1)}</td>" for th in sec["thresholds"]]
+        h.append("</tr>")
+    h.append("</tbody></table>")
+    h.append(f'<p class="note">{html.escape(sec["definition"])}.</p>')
+    return "".join(h)
+
+
+def condition_html(result: dict) -> str:
+    """Recall by condition pair: one row per (group, method), the mean over the group's localization cells."""
+    sec = result["recall"]
+    h = ['<table class="rmse"><thead><tr><th>conditions</th><th>in training</th><th>cells</th><th>pairs</th>'
+         '<th>method</th>']
+    h += [f"<th>{html.escape(threshold_label(th))}</th>" for th in sec["thresholds"]]
+    h.append("</tr></thead><tbody>")
+    for g in sec["by_condition"]:
+        for i, (method, rec) in enumerate(g["recall"].items()):
+            head = "" if i else (f'<th rowspan="{len(g["recall"])}">{html.escape(g["condition_pair"])}</th>'
+                                 f'<td rowspan="{len(g["recall"])}">{"unseen" if g["unseen"] else "seen"}</td>'
+                                 f'<td rowspan="{len(g["recall"])}">{g["cells"]}</td>'
+                                 f'<td rowspan="{len(g["recall"])}">{g["n"]}</td>')
+            h.append(f"<tr>{head}<td>{html.escape(method)}</td>")
+            h += [f"<td>{pct(rec[th['key']])}</td>" for th in sec["thresholds"]]
+            h.append("</tr>")
+    h.append("</tbody></table>")
+    conds = sec.get("run_conditions", {})
+    names = {int(k): v for k, v in result["run_names"].items()}
+    h.append('<p class="note">Conditions (lighting, season) of the test runs: '
+             + "; ".join(html.escape(f"{run_label(int(r), names[int(r)])}: {c}") for r, c in conds.items())
+             + ". Unseen: a run of the cell has a condition (season / weather) that no training run of its network "
+               "has.</p>")
+    return "".join(h)
+
+
+def _jpeg(data: bytes, alt: str) -> str:
+    return img_html(data, alt, "image/jpeg", "kf")
+
+
+def keyframes_html(runs: list[dict]) -> str:
+    """One row of example left images per test run, with its name and condition."""
+    h = ['<table class="kf">']
+    for r in runs:
+        name = run_label(r["run"], r["name"])
+        label = name + (f" — {r['condition']}" if r.get("condition") else "")
+        frames = "".join(f"<figure>{_jpeg(jpg, f'{name} keyframe {p}')}<figcaption>keyframe {p}</figcaption>"
+                         "</figure>" for p, jpg in r["frames"])
+        h.append(f"<tr><th>{html.escape(label)}</th><td>{frames}</td></tr>")
+    h.append("</table>")
+    return "".join(h)
+
+
+def _pose_text(xytheta) -> str:
+    if xytheta is None:
+        return "no answer"
+    return f"x {xytheta[0]:.3f} m, y {xytheta[1]:.3f} m, θ {np.degrees(xytheta[2]):.2f}°"
+
+
+def worst_pairs_html(cells: list[dict], names: dict[int, str]) -> str:
+    """Per cell, its worst pairs: the live and taught images side by side, the label and each method's answer."""
+    h = []
+    for c in cells:
+        t, d = c["ranked_by"]
+        h.append(f"<h3>repeat {html.escape(run_label(c['repeat'], names[c['repeat']]))} against teach "
+                 f"{html.escape(run_label(c['teach'], names[c['teach']]))}</h3>"
+                 f'<p class="note">Its {len(c["pairs"])} worst pairs by the network&#39;s error: the larger of '
+                 f"translation error / {t:g} m and heading error / {d:g}°.</p>"
+                 '<table class="kf"><thead><tr><th>live (repeat)</th><th>taught (teach)</th><th>label</th>'
+                 "<th>answers</th></tr></thead><tbody>")
+        for p in c["pairs"]:
+            answers = "".join(
+                f"<div><b>{html.escape(m)}</b>: {html.escape(_pose_text(a['xytheta']))}"
+                + ("" if a["xytheta"] is None else
+                   f" <small>(off by {a['translation_error_m']:.3f} m, {a['heading_error_deg']:.2f}°)</small>")
+                + "</div>" for m, a in p["answers"].items())
+            (lr, lk), (tr, tk) = p["live"], p["taught"]
+            h.append(f"<tr><td>{_jpeg(p['live_jpeg'], f'live run {lr} keyframe {lk}')}<br><small>run {lr}, "
+                     f"keyframe {lk}</small></td><td>{_jpeg(p['taught_jpeg'], f'taught run {tr} keyframe {tk}')}"
+                     f"<br><small>run {tr}, keyframe {tk}</small></td>"
+                     f"<td>{html.escape(_pose_text(p['label']))}</td><td>{answers}</td></tr>")
+        h.append("</tbody></table>")
+    return "".join(h)
+
+
 PAGE_CSS = """
 body{font-family:system-ui,sans-serif;margin:24px;max-width:1400px;color:#222}
 h1{font-size:1.5em} h2{font-size:1.15em;margin-top:1.6em}
@@ -206,6 +323,11 @@ table.rmse tr.mp td,table.rmse tr.mp th{background:#f4f4f4;font-style:italic}
 img{max-width:100%;border:1px solid #ddd;margin:6px 0}
 pre{background:#f6f6f6;padding:8px;font-size:11px;overflow:auto;max-height:360px}
 .note{color:#555;font-size:0.9em}
+table.kf{border-collapse:collapse;font-size:12px}
+table.kf th,table.kf td{border:1px solid #ddd;padding:3px 6px;vertical-align:top;text-align:left}
+table.kf figure{display:inline-block;margin:0 4px 0 0;text-align:center}
+table.kf figcaption{font-size:10px;color:#666}
+img.kf{width:192px;margin:2px 0;border:1px solid #ccc}
 """
 
 
@@ -295,10 +417,11 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
 
 def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None,
                  vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                 extra_sections: list[tuple[str, str]] = ()) -> Path:
+                 extra_sections: list[tuple[str, str]] = (), pictures: dict | None = None) -> Path:
     """Write the evaluation figures and report.html into `out`; returns the report's path.
 
     `cell` = (repeat, teach) is the one plotted along its path (default: the suggested path-following pair).
+    `pictures`: {"runs": examples.run_keyframes(...), "cells": [examples.cell_examples(...)]}, shown when given.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -317,7 +440,20 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
              f"degrees; colour is the skill, RMSE divided by the RMSE of predicting the training labels' mean "
              f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE pooled over each "
              f"column's localization cells, for scale.</p>")
-    sections = [("", intro), ("RMSE table", table_html(result)), *extra_sections, ("Figures", fig_html),
+    names = {int(k): v for k, v in result["run_names"].items()}
+    recall_sections = []
+    if result.get("recall"):
+        recall_sections.append(("Recall at pose-error thresholds", recall_html(result)))
+        if result["recall"].get("by_condition"):
+            png = fig_recall_by_condition(result["recall"], out / "recall_by_condition.png")
+            recall_sections.append(("Recall by condition pair", condition_html(result)
+                                    + img_html(png, "recall_by_condition.png")))
+    if pictures:
+        recall_sections.append(("Example keyframes of each test run (left images)", keyframes_html(pictures["runs"])))
+        if pictures.get("cells"):
+            recall_sections.append(("The worst pairs of the worst cells", worst_pairs_html(pictures["cells"], names)))
+    sections = [("", intro), ("RMSE table", table_html(result)), *recall_sections, *extra_sections,
+                ("Figures", fig_html),
                 ("Where the networks came from",
                  provenance_html(result.get("vo", {}), "VO network") +
                  provenance_html(result.get("loc", {}), "Localization network"))]

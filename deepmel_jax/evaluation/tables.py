@@ -255,6 +255,54 @@ def baseline_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def threshold_label(th: dict) -> str:
+    """A recall threshold of rmse.json's "recall" section as text: "0.25 m, 2°"."""
+    return f"{th['translation_m']:g} m, {th['heading_deg']:g}°"
+
+
+def pct(v: float | None, digits: int = 0) -> str:
+    return "-" if v is None else f"{100 * v:.{digits}f}%"
+
+
+def recall_pools(section: dict) -> list[tuple[str, str, dict]]:
+    """(method, which pairs, {"n", "recall"}) for each method's pooled recalls: localization (all, seen, unseen
+    conditions), then VO."""
+    rows = []
+    for method, rec in section["methods"].items():
+        for key, kind in (("pooled", "loc"), ("pooled_seen", "loc"), ("pooled_unseen", "loc"), ("pooled", "vo")):
+            pool = rec.get(key, {}).get(kind)
+            if pool:
+                which = POOLS[key]
+                rows.append((method, f"{'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''}",
+                             pool))
+    return rows
+
+
+def recall_markdown(result: dict) -> str:
+    """rmse.md's recall sections: pooled recall per method, recall by condition pair (seen and unseen apart) and
+    each method's recall per cell."""
+    sec = result["recall"]
+    keys = [th["key"] for th in sec["thresholds"]]
+    labels = [threshold_label(th) for th in sec["thresholds"]]
+    lines = ["## Recall at pose-error thresholds", "", sec["definition"] + ".", ""]
+    lines += md_table(["method", "pairs", "n"] + labels,
+                      [[m, which, str(p["n"])] + [pct(p["recall"][k], 1) for k in keys]
+                       for m, which, p in recall_pools(sec)])
+    if sec.get("by_condition"):
+        lines += ["", "## Recall by condition pair", "",
+                  "Localization cells grouped by the conditions (lighting, season) of their two runs; each figure is "
+                  "the mean over the group's cells. Unseen: a run of the cell has a condition (season / weather) "
+                  "that no training run of its network has.", ""]
+        body = [[g["condition_pair"], "unseen" if g["unseen"] else "seen", str(g["cells"]), str(g["n"]), m]
+                + [pct(rec[k]) for k in keys] for g in sec["by_condition"] for m, rec in g["recall"].items()]
+        lines += md_table(["conditions", "in training", "cells", "pairs", "method"] + labels, body)
+    for method, rec in sec["methods"].items():
+        per_cell = {(c["repeat"], c["teach"]): r for c, r in zip(result["cells"], rec["cells"])}
+        lines += ["", f"## Recall per cell, {method}: {' / '.join(labels)}", ""]
+        lines += grid(result, lambda c: " / ".join(pct(per_cell[(c["repeat"], c["teach"])][k]) for k in keys))
+    return "\n".join(lines) + "\n"
+
+
 # ----------------------------------------------------------------------------------------------- CSV
 
 
