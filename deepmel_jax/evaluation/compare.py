@@ -13,6 +13,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..nets.metrics import DOF_KEYS
+from . import recall
 from .report import plt, save_png
 from .tables import cell_text, fmt_sig, md_table, run_label
 
@@ -114,12 +115,12 @@ def side_by_side_html(net_result: dict, base_result: dict, rows: list[dict] | No
 # ----------------------------------------------------------------------------------------------- conditions
 
 
+LIGHTING_STEPS = {"day": 0, "low sun": 1, "night": 2}
+
+
 def _lighting(cond: Mapping) -> int:
-    """0 day, 1 low sun, 2 night (headlights)."""
-    if cond.get("headlights"):
-        return 2
-    tod = float(cond.get("time_of_day", 12.0))
-    return 1 if tod < 9.0 or tod >= 17.0 else 0
+    """0 day, 1 low sun, 2 night (headlights): recall.lighting as a step count."""
+    return LIGHTING_STEPS[recall.lighting(cond)]
 
 
 def condition_change(a: Mapping, b: Mapping) -> int:

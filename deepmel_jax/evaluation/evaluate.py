@@ -264,8 +264,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         out.mkdir(parents=True, exist_ok=True)
         atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
-    conditions = {int(e["run"]): recall.condition_name(e) for e in graph.meta.get("runs", [])
-                  if isinstance(e, dict) and "run" in e} if isinstance(graph.meta, dict) else {}
+    conditions = recall.condition_names(graph.meta)
     result["recall"] = recall.recall_section(answers, predictions["target"], predictions["cell"], runs, thresholds,
                                              unseen, conditions)
     md_text = tables.network_markdown(result) + "\n" + tables.recall_markdown(result) + ("\n" + md if md else "")

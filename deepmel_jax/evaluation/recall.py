@@ -108,6 +108,12 @@ def condition_name(cond: Mapping) -> str:
     return f"{lighting(cond)}, {cond.get('season', '?')}"
 
 
+def condition_names(meta) -> dict[int, str]:
+    """Run id -> condition_name, from dataset.json's "runs" list; {} when the dataset does not describe its runs."""
+    runs = meta.get("runs", []) if isinstance(meta, dict) else []
+    return {int(e["run"]): condition_name(e) for e in runs if isinstance(e, dict) and "run" in e}
+
+
 def condition_pair(a: str, b: str) -> str:
     """The unordered pair of two runs' conditions: "day, green – night, green" (alphabetical)."""
     return " – ".join(sorted((a, b)))

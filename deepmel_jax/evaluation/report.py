@@ -451,7 +451,7 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
     if pictures:
         recall_sections.append(("Example keyframes of each test run (left images)", keyframes_html(pictures["runs"])))
         if pictures.get("cells"):
-            recall_sections.append(("The worst pairs of the worst cells", worst_pairs_html(pictures["cells"], names)))
+            recall_sections.append(("The worst pairs of the three worst localization cells (and of any asked for)", worst_pairs_html(pictures["cells"], names)))
     sections = [("", intro), ("RMSE table", table_html(result)), *recall_sections, *extra_sections,
                 ("Figures", fig_html),
                 ("Where the networks came from",
