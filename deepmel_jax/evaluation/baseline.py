@@ -21,7 +21,7 @@ from .. import geometry
 from ..data import sampling, workdirs
 from ..config import load_config
 from ..errors import ConfigError, DatasetError, read_json
-from . import tables
+from . import recall, tables
 from ..nets.metrics import dof_dict
 from ..data.posegraph import image_path
 from ..data.synth.render import T_S_V as UTIAS_T_S_V  # the published real-rig transform, which the synthetic rig copies
@@ -420,10 +420,11 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
                  workers: int | None = None, progress: bool = True) -> dict:
     """The baseline on every (repeat, teach) cell of the test runs; writes the outputs to `out` when given.
 
-    Returns the rmse.json dict. predictions.npz holds evaluate's keys (pred NaN where no estimate) plus success,
-    matches, inliers and pred_fail_as_mean.
+    Returns the rmse.json dict (with recall at cfg.eval.recall_thresholds, a failure a miss). predictions.npz
+    holds evaluate's keys (pred NaN where no estimate) plus success, matches, inliers and pred_fail_as_mean.
     """
     t0 = time.perf_counter()
+    thresholds = recall.check_thresholds(cfg.eval.recall_thresholds)
     runs = sampling.test_runs(graph, cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
     cells = tables.cell_index(runs)
@@ -477,6 +478,8 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
                     "loc_success_rate": tables.pooled_success(records, "loc"),
                     "pairs": int(len(table)), "wall_time_s": round(wall, 2), "workers": int(workers),
                     "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None},
+        "recall": recall.recall_section({"baseline": parts["pred"]}, target, cell_ids, runs, thresholds,
+                                        conditions=recall.condition_names(graph.meta)),
     }
     predictions = {
         **tables.pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,

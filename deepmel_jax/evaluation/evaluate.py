@@ -267,7 +267,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     conditions = recall.condition_names(graph.meta)
     result["recall"] = recall.recall_section(answers, predictions["target"], predictions["cell"], runs, thresholds,
                                              unseen, conditions)
-    md_text = tables.network_markdown(result) + "\n" + tables.recall_markdown(result) + ("\n" + md if md else "")
+    md_text = tables.network_markdown(result) + ("\n" + md if md else "")
     tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
     shown = recall.worst_cells(result["recall"], cell_records)
     shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]

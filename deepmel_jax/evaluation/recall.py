@@ -121,13 +121,14 @@ def condition_pair(a: str, b: str) -> str:
 
 def by_condition(recalls: Mapping[str, dict], runs: Sequence[int], names: Mapping[int, str],
                  unseen: np.ndarray | None, counts: np.ndarray) -> list[dict]:
-    """Localization cells grouped by condition pair and by seen / unseen: per group, the cell and pair counts and
-    each method's recall as the mean over the group's cells (each cell weighs the same). names: run -> condition."""
-    groups: dict[tuple[bool, str], list[int]] = {}
+    """Localization cells grouped by condition pair and by seen / unseen ("unseen": None when `unseen` is None, a
+    method with no training runs): per group, the cell and pair counts and each method's recall as the mean over
+    the group's cells (each cell weighs the same). names: run -> condition."""
+    groups: dict[tuple[bool | None, str], list[int]] = {}
     for c, (r, m) in enumerate(cell_index(runs)):
         if r == m or counts[c] == 0:
             continue
-        key = (bool(unseen[c]) if unseen is not None else False, condition_pair(names[r], names[m]))
+        key = (bool(unseen[c]) if unseen is not None else None, condition_pair(names[r], names[m]))
         groups.setdefault(key, []).append(c)
     rows = []
     for (is_unseen, pair), cs in sorted(groups.items()):

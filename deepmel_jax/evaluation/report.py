@@ -19,7 +19,8 @@ matplotlib.use("Agg")  # files only, never a window: this module is imported by 
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
 from .. import atomic, geometry  # noqa: E402
-from .tables import cell_text, fmt_sig, pct, recall_pools, run_label, threshold_label  # noqa: E402,F401
+from .tables import (SEEN, UNSEEN_NOTE, cell_text, fmt_sig, pct, recall_pools, run_label,  # noqa: E402,F401
+                     threshold_label)
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
@@ -246,7 +247,7 @@ def condition_html(result: dict) -> str:
     for g in sec["by_condition"]:
         for i, (method, rec) in enumerate(g["recall"].items()):
             head = "" if i else (f'<th rowspan="{len(g["recall"])}">{html.escape(g["condition_pair"])}</th>'
-                                 f'<td rowspan="{len(g["recall"])}">{"unseen" if g["unseen"] else "seen"}</td>'
+                                 f'<td rowspan="{len(g["recall"])}">{SEEN[g["unseen"]]}</td>'
                                  f'<td rowspan="{len(g["recall"])}">{g["cells"]}</td>'
                                  f'<td rowspan="{len(g["recall"])}">{g["n"]}</td>')
             h.append(f"<tr>{head}<td>{html.escape(method)}</td>")
@@ -256,9 +257,8 @@ def condition_html(result: dict) -> str:
     conds = sec.get("run_conditions", {})
     names = {int(k): v for k, v in result["run_names"].items()}
     h.append('<p class="note">Conditions (lighting, season) of the test runs: '
-             + "; ".join(html.escape(f"{run_label(int(r), names[int(r)])}: {c}") for r, c in conds.items())
-             + ". Unseen: a run of the cell has a condition (season / weather) that no training run of its network "
-               "has.</p>")
+             + "; ".join(html.escape(f"{run_label(int(r), names[int(r)])}: {c}") for r, c in conds.items()) + "."
+             + (UNSEEN_NOTE if any(g["unseen"] is not None for g in sec["by_condition"]) else "") + "</p>")
     return "".join(h)
 
 
@@ -451,7 +451,8 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
     if pictures:
         recall_sections.append(("Example keyframes of each test run (left images)", keyframes_html(pictures["runs"])))
         if pictures.get("cells"):
-            recall_sections.append(("The worst pairs of the three worst localization cells (and of any asked for)", worst_pairs_html(pictures["cells"], names)))
+            recall_sections.append(("The worst pairs of the three worst localization cells (and of any asked for)",
+                                    worst_pairs_html(pictures["cells"], names)))
     sections = [("", intro), ("RMSE table", table_html(result)), *recall_sections, *extra_sections,
                 ("Figures", fig_html),
                 ("Where the networks came from",

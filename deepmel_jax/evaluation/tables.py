@@ -204,7 +204,7 @@ def mean_predictor_row(result: dict) -> list[str]:
 
 def network_markdown(result: dict) -> str:
     """evaluate's rmse.md: rows are repeat runs, columns teach runs (as the paper's tables), plus the
-    mean-predictor row, the pooled figures and the VO drift per run."""
+    mean-predictor row, the pooled figures, the VO drift per run and the recall sections (when computed)."""
     lines = [
         "# RMSE per (repeat, teach) pair: x, y in m, θ in degrees",
         "",
@@ -229,12 +229,12 @@ def network_markdown(result: dict) -> str:
                   f"{d['end_heading_error_deg']:.1f}° off" for d in drift]
     lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
               "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
-    return "\n".join(lines)
+    return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
 
 
 def baseline_markdown(result: dict) -> str:
     """baseline's rmse.md: three grids (rows repeat runs, columns teach runs): success rate, RMSE over successes,
-    and RMSE with failures answered by the mean predictor."""
+    and RMSE with failures answered by the mean predictor; then the recall sections (when computed)."""
 
     def pct(c: dict) -> str:
         return "-" if c["success_rate"] is None else f"{100 * c['success_rate']:.0f}% of {c['n']}"
@@ -252,7 +252,7 @@ def baseline_markdown(result: dict) -> str:
     lines += grid(result, lambda c: cell_text(c["rmse_fail_as_mean"]), mean_predictor_row(result))
     lines += ["", f"mean predictor: {result['mean_predictor']['what']}; the last row pools it over each column's "
               f"localization cells.", ""]
-    return "\n".join(lines)
+    return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
 
 
 def threshold_label(th: dict) -> str:
@@ -278,6 +278,11 @@ def recall_pools(section: dict) -> list[tuple[str, str, dict]]:
     return rows
 
 
+SEEN = {False: "seen", True: "unseen", None: "-"}  # a group's "unseen" flag as text (None: no training runs)
+UNSEEN_NOTE = (" Unseen: a run of the cell has a condition (season / weather) that no training run of its network "
+               "has.")
+
+
 def recall_markdown(result: dict) -> str:
     """rmse.md's recall sections: pooled recall per method, recall by condition pair (seen and unseen apart) and
     each method's recall per cell."""
@@ -289,11 +294,11 @@ def recall_markdown(result: dict) -> str:
                       [[m, which, str(p["n"])] + [pct(p["recall"][k], 1) for k in keys]
                        for m, which, p in recall_pools(sec)])
     if sec.get("by_condition"):
+        split = any(g["unseen"] is not None for g in sec["by_condition"])
         lines += ["", "## Recall by condition pair", "",
                   "Localization cells grouped by the conditions (lighting, season) of their two runs; each figure is "
-                  "the mean over the group's cells. Unseen: a run of the cell has a condition (season / weather) "
-                  "that no training run of its network has.", ""]
-        body = [[g["condition_pair"], "unseen" if g["unseen"] else "seen", str(g["cells"]), str(g["n"]), m]
+                  "the mean over the group's cells." + (UNSEEN_NOTE if split else ""), ""]
+        body = [[g["condition_pair"], SEEN[g["unseen"]], str(g["cells"]), str(g["n"]), m]
                 + [pct(rec[k]) for k in keys] for g in sec["by_condition"] for m, rec in g["recall"].items()]
         lines += md_table(["conditions", "in training", "cells", "pairs", "method"] + labels, body)
     for method, rec in sec["methods"].items():
