@@ -142,10 +142,10 @@ class EvalConfig:
     follow_search_window: int = 0  # teach keyframes either side of the current one searched; 0 = the whole run
     follow_search_stride: int = 1  # every n-th teach keyframe of the search
     follow_relocalize_support: int = 1  # other candidates that must agree with the winner
-    # recall thresholds of evaluate, [translation m, heading deg] each: two tight VT&R ones, then the Long-Term
-    # Visual Localization benchmark's three (evaluation/recall.py checks them)
-    recall_thresholds: list[list[float]] = field(
-        default_factory=lambda: [[0.05, 0.5], [0.1, 1.0], [0.25, 2.0], [0.5, 5.0], [5.0, 10.0]])
+    # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
+    # then the Long-Term Visual Localization benchmark's three (evaluation/recall.py checks them)
+    recall_translation_m: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.25, 0.5, 5.0])
+    recall_heading_deg: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0, 5.0, 10.0])
 
 
 @dataclass

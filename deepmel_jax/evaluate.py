@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="also show this cell's worst pairs in report.html (repeatable; default: the three worst cells)")
     p.add_argument("--recall", type=float, nargs=2, action="append", default=None, metavar=("M", "DEG"),
                    help="a recall threshold, translation m and heading deg (repeatable; default: the localization "
-                        "workdir's eval.recall_thresholds)")
+                        "workdir's eval.recall_translation_m and recall_heading_deg)")
     p.add_argument("--baseline", default=None, metavar="DIR",
                    help="a `python -m deepmel_jax.baseline` output folder to put side by side with the network")
     p.add_argument("--runtime", choices=deploy.RUNTIMES, default=None,

@@ -86,11 +86,17 @@ def test_by_condition_is_the_mean_over_the_cells_of_each_pair_seen_and_unseen_ap
 
 
 def test_recall_thresholds_default_and_checks():
-    assert recall.check_thresholds(EvalConfig().recall_thresholds) == THRESHOLDS
-    cfg = load_config("default", ["eval.recall_thresholds=[[0.3, 3]]"])
-    assert recall.check_thresholds(cfg.eval.recall_thresholds) == ((0.3, 3.0),)
-    for bad in ([], [[0.25]], [[0.25, 2.0, 1.0]], [[0.0, 2.0]], [[0.25, -1.0]], [[0.25, 2.0], [0.25, 2.0]]):
-        with pytest.raises(ConfigError, match="eval.recall_thresholds"):
+    assert recall.config_thresholds(EvalConfig()) == THRESHOLDS
+    cfg = load_config("default", ["eval.recall_translation_m=[0.3]", "eval.recall_heading_deg=[3]"])
+    assert recall.config_thresholds(cfg.eval) == ((0.3, 3.0),)
+    with pytest.raises(ConfigError, match="eval.recall_translation_m has 5 thresholds but eval.recall_heading_deg 1"):
+        recall.config_thresholds(load_config("default", ["eval.recall_heading_deg=[3]"]).eval)
+    for t, h in (([], []), ([0.0], [2.0]), ([0.25], [-1.0]), ([0.25, 0.25], [2.0, 2.0])):
+        cfg = load_config("default", [f"eval.recall_translation_m={t}", f"eval.recall_heading_deg={h}"])
+        with pytest.raises(ConfigError, match="eval.recall_translation_m / recall_heading_deg"):
+            recall.config_thresholds(cfg.eval)
+    for bad in ([[0.25]], [[0.25, 2.0, 1.0]], [[0.25, float("nan")]]):  # evaluate --recall M DEG
+        with pytest.raises(ConfigError, match="--recall"):
             recall.check_thresholds(bad)
 
 

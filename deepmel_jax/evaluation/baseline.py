@@ -420,11 +420,11 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
                  workers: int | None = None, progress: bool = True) -> dict:
     """The baseline on every (repeat, teach) cell of the test runs; writes the outputs to `out` when given.
 
-    Returns the rmse.json dict (with recall at cfg.eval.recall_thresholds, a failure a miss). predictions.npz
+    Returns the rmse.json dict (with recall at cfg.eval's recall thresholds, a failure a miss). predictions.npz
     holds evaluate's keys (pred NaN where no estimate) plus success, matches, inliers and pred_fail_as_mean.
     """
     t0 = time.perf_counter()
-    thresholds = recall.check_thresholds(cfg.eval.recall_thresholds)
+    thresholds = recall.config_thresholds(cfg.eval)
     runs = sampling.test_runs(graph, cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
     cells = tables.cell_index(runs)

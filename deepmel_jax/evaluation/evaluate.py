@@ -192,7 +192,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     `baseline`: a classical-baseline output folder, put side by side with the network in rmse.md and report.html.
     `runtime` ("openvino" | "onnxruntime") evaluates each workdir's ONNX export (WORKDIR/onnx) at `precision`
     instead of the JAX network: the table of what will be deployed.
-    Recall at `recall_thresholds` ([[m, deg], ...]; default: the localization workdir's eval.recall_thresholds) is
+    Recall at `recall_thresholds` ([[m, deg], ...]; default: the localization workdir's eval.recall_*) is
     reported for the network and the baseline; report.html shows each test run's keyframes and the worst pairs of
     the three worst cells and of `example_cells`.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
@@ -211,8 +211,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     for r, m in example_cells:
         if (r, m) not in set(cells):
             raise ConfigError(f"--examples {r} {m}: not a (repeat, teach) pair of the test runs {runs}")
-    thresholds = (recall.check_thresholds(loc_cfg.eval.recall_thresholds, f"{loc_workdir}: eval.recall_thresholds")
-                  if recall_thresholds is None else recall.check_thresholds(recall_thresholds, "--recall"))
+    thresholds = (recall.config_thresholds(loc_cfg.eval, f"{loc_workdir}: eval") if recall_thresholds is None
+                  else recall.check_thresholds(recall_thresholds, "--recall"))
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 

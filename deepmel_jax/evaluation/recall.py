@@ -1,5 +1,5 @@
 """Recall at pose-error thresholds: the share of pairs whose planar translation and heading errors are both within
-(t_m, h_deg), per cell, per condition pair and pooled, for each method evaluated (eval.recall_thresholds).
+(t_m, h_deg), per cell, per condition pair and pooled, for each method evaluated (eval.recall_translation_m, eval.recall_heading_deg).
 
 Pure arithmetic on predictions and targets: nothing here runs a method, reads a dataset or draws a figure.
 """
@@ -20,7 +20,7 @@ DEFINITION = ("recall at (t m, h°): the share of a set's pairs whose planar tra
               "a method gave no answer for (the classical baseline's failures) counts as a miss")
 
 
-def check_thresholds(value, where: str = "eval.recall_thresholds") -> tuple[tuple[float, float], ...]:
+def check_thresholds(value, where: str = "--recall") -> tuple[tuple[float, float], ...]:
     """The thresholds as ((t_m, h_deg), ...) in the order given; ConfigError naming `where` unless each is a pair
     of positive finite numbers and none repeats."""
     if not isinstance(value, (list, tuple)) or not value:
@@ -35,6 +35,15 @@ def check_thresholds(value, where: str = "eval.recall_thresholds") -> tuple[tupl
     if len(set(out)) != len(out):
         raise ConfigError(f"{where}: a threshold appears twice in {value!r}")
     return tuple(out)
+
+
+def config_thresholds(eval_cfg, where: str = "eval") -> tuple[tuple[float, float], ...]:
+    """The thresholds of a config's eval section: (recall_translation_m[i], recall_heading_deg[i]), checked."""
+    t, h = list(eval_cfg.recall_translation_m), list(eval_cfg.recall_heading_deg)
+    if len(t) != len(h):
+        raise ConfigError(f"{where}.recall_translation_m has {len(t)} thresholds but {where}.recall_heading_deg "
+                          f"{len(h)}; give one heading per translation")
+    return check_thresholds([list(p) for p in zip(t, h)], f"{where}.recall_translation_m / recall_heading_deg")
 
 
 def threshold_key(t_m: float, h_deg: float) -> str:
