@@ -143,7 +143,7 @@ class EvalConfig:
     follow_search_stride: int = 1  # every n-th teach keyframe of the search
     follow_relocalize_support: int = 1  # other candidates that must agree with the winner
     # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
-    # then the Long-Term Visual Localization benchmark's three (evaluation/recall.py checks them)
+    # then the Long-Term Visual Localization benchmark's three
     recall_translation_m: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.25, 0.5, 5.0])
     recall_heading_deg: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0, 5.0, 10.0])
 
@@ -413,6 +413,8 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "eval.follow_search_window": (lambda v: v >= 0, ">= 0 (0 = the whole teach run)"),
     "eval.follow_search_stride": (lambda v: v >= 1, ">= 1"),
     "eval.follow_relocalize_support": (lambda v: v >= 0, ">= 0"),
+    "eval.recall_translation_m": (lambda v: len(v) >= 1 and min(v) > 0, "one or more distances > 0 (metres)"),
+    "eval.recall_heading_deg": (lambda v: len(v) >= 1 and min(v) > 0, "one or more angles > 0 (degrees)"),
     "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),
     "distributed.process_id": (lambda v: v >= -1, ">= -1 (-1 = from the cluster)"),
     "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
@@ -441,4 +443,9 @@ def validate(cfg: Config) -> Config:
     if cfg.eval.follow_fusion == "variance" and not cfg.model.variance_head:
         raise ConfigError("eval.follow_fusion = \"variance\" needs model.variance_head = true (the networks' "
                           "predicted variances are what it fuses)")
+    pairs = list(zip(cfg.eval.recall_translation_m, cfg.eval.recall_heading_deg))
+    if len(cfg.eval.recall_translation_m) != len(cfg.eval.recall_heading_deg) or len(set(pairs)) != len(pairs):
+        raise ConfigError(f"eval.recall_translation_m and eval.recall_heading_deg: expected one heading per "
+                          f"translation, no pair twice; got {cfg.eval.recall_translation_m} and "
+                          f"{cfg.eval.recall_heading_deg}")
     return cfg

@@ -89,15 +89,16 @@ def test_recall_thresholds_default_and_checks():
     assert recall.config_thresholds(EvalConfig()) == THRESHOLDS
     cfg = load_config("default", ["eval.recall_translation_m=[0.3]", "eval.recall_heading_deg=[3]"])
     assert recall.config_thresholds(cfg.eval) == ((0.3, 3.0),)
-    with pytest.raises(ConfigError, match="eval.recall_translation_m has 5 thresholds but eval.recall_heading_deg 1"):
-        recall.config_thresholds(load_config("default", ["eval.recall_heading_deg=[3]"]).eval)
-    for t, h in (([], []), ([0.0], [2.0]), ([0.25], [-1.0]), ([0.25, 0.25], [2.0, 2.0])):
-        cfg = load_config("default", [f"eval.recall_translation_m={t}", f"eval.recall_heading_deg={h}"])
-        with pytest.raises(ConfigError, match="eval.recall_translation_m / recall_heading_deg"):
-            recall.config_thresholds(cfg.eval)
-    for bad in ([[0.25]], [[0.25, 2.0, 1.0]], [[0.25, float("nan")]]):  # evaluate --recall M DEG
-        with pytest.raises(ConfigError, match="--recall"):
-            recall.check_thresholds(bad)
+    for t, h in (([0.3], [3, 4]), ([0.3, 0.3], [3, 3])):  # unpaired, or a pair twice
+        with pytest.raises(ConfigError, match="eval.recall_translation_m and eval.recall_heading_deg: expected"):
+            load_config("default", [f"eval.recall_translation_m={t}", f"eval.recall_heading_deg={h}"])
+    for over in ("eval.recall_translation_m=[]", "eval.recall_translation_m=[0.1, 0.2, 0.0, 0.5, 5]",
+                 "eval.recall_heading_deg=[0.5, 1, -2, 5, 10]"):
+        with pytest.raises(ConfigError, match=over.split("=")[0] + ": expected"):
+            load_config("default", [over])
+    for bad in ([], [[0.25]], [[0.25, 2.0, 1.0]], [[0.25, float("nan")]], [[0.0, 2.0]], [[0.1, 1], [0.1, 1]]):
+        with pytest.raises(ConfigError, match="--recall"):  # evaluate --recall M DEG
+            recall.check_thresholds(bad, "--recall")
 
 
 def test_worst_pairs_rank_by_the_reference_threshold_and_misses_come_first():

@@ -211,7 +211,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     for r, m in example_cells:
         if (r, m) not in set(cells):
             raise ConfigError(f"--examples {r} {m}: not a (repeat, teach) pair of the test runs {runs}")
-    thresholds = (recall.config_thresholds(loc_cfg.eval, f"{loc_workdir}: eval") if recall_thresholds is None
+    thresholds = (recall.config_thresholds(loc_cfg.eval) if recall_thresholds is None
                   else recall.check_thresholds(recall_thresholds, "--recall"))
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}

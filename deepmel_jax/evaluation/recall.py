@@ -21,8 +21,8 @@ DEFINITION = ("recall at (t m, h°): the share of a set's pairs whose planar tra
 
 
 def check_thresholds(value, where: str = "--recall") -> tuple[tuple[float, float], ...]:
-    """The thresholds as ((t_m, h_deg), ...) in the order given; ConfigError naming `where` unless each is a pair
-    of positive finite numbers and none repeats."""
+    """Thresholds given as [[m, deg], ...] (evaluate --recall) as ((t_m, h_deg), ...) in the order given;
+    ConfigError naming `where` unless each is a pair of positive finite numbers and none repeats."""
     if not isinstance(value, (list, tuple)) or not value:
         raise ConfigError(f"{where}: expected a non-empty list of [metres, degrees] pairs, got {value!r}")
     out = []
@@ -37,13 +37,10 @@ def check_thresholds(value, where: str = "--recall") -> tuple[tuple[float, float
     return tuple(out)
 
 
-def config_thresholds(eval_cfg, where: str = "eval") -> tuple[tuple[float, float], ...]:
-    """The thresholds of a config's eval section: (recall_translation_m[i], recall_heading_deg[i]), checked."""
-    t, h = list(eval_cfg.recall_translation_m), list(eval_cfg.recall_heading_deg)
-    if len(t) != len(h):
-        raise ConfigError(f"{where}.recall_translation_m has {len(t)} thresholds but {where}.recall_heading_deg "
-                          f"{len(h)}; give one heading per translation")
-    return check_thresholds([list(p) for p in zip(t, h)], f"{where}.recall_translation_m / recall_heading_deg")
+def config_thresholds(eval_cfg) -> tuple[tuple[float, float], ...]:
+    """The thresholds of a config's eval section (checked when it loaded): pairs (recall_translation_m[i],
+    recall_heading_deg[i])."""
+    return tuple((float(t), float(h)) for t, h in zip(eval_cfg.recall_translation_m, eval_cfg.recall_heading_deg))
 
 
 def threshold_key(t_m: float, h_deg: float) -> str:
