@@ -283,6 +283,7 @@ def test_report_shows_each_test_runs_keyframes_and_the_worst_pairs_with_their_im
                 for p in graph.poses(run)}
         assert min(dist, key=dist.get) == pose, alt
     assert "network" in page.split("The worst pairs")[1] and "Recall at pose-error thresholds" in page
+    assert "http://" not in page and "https://" not in page  # every image embedded
 
 
 def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):

@@ -183,6 +183,17 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
     return compare.side_by_side_markdown(result, base, rows), body, png, compare.beats_line(rows)
 
 
+def pictures(graph: PoseGraph, result: dict, predictions: dict, answers: dict, example_cells, thresholds,
+             conditions: dict[int, str]) -> dict:
+    """report.html's images: each test run's keyframes, and the worst pairs of the three worst localization cells
+    (by the network's recall) and of the (repeat, teach) cells in `example_cells`."""
+    cells = cell_index(result["runs"])
+    shown = recall.worst_cells(result["recall"], result["cells"])
+    shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]
+    return {"runs": examples.run_keyframes(graph, result["runs"], conditions),
+            "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown]}
+
+
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
              baseline=None, runtime: str | None = None, precision: str = "f32",
              example_cells: Sequence[tuple[int, int]] = (), recall_thresholds=None) -> dict:
@@ -269,13 +280,10 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
                                              unseen, conditions)
     md_text = tables.network_markdown(result) + ("\n" + md if md else "")
     tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
-    shown = recall.worst_cells(result["recall"], cell_records)
-    shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]
-    pictures = {"runs": examples.run_keyframes(graph, runs, conditions),
-                "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown]}
     report.write_report(out, result, predictions, cell=cell,
                         vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
-                        extra_sections=sections, pictures=pictures)
+                        extra_sections=sections,
+                        pictures=pictures(graph, result, predictions, answers, example_cells, thresholds, conditions))
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}

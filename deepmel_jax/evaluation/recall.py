@@ -1,5 +1,6 @@
 """Recall at pose-error thresholds: the share of pairs whose planar translation and heading errors are both within
-(t_m, h_deg), per cell, per condition pair and pooled, for each method evaluated (eval.recall_translation_m, eval.recall_heading_deg).
+(t_m, h_deg), per cell, per condition pair and pooled, for each method evaluated (eval.recall_translation_m and
+eval.recall_heading_deg); the worst cells and pairs the report shows.
 
 Pure arithmetic on predictions and targets: nothing here runs a method, reads a dataset or draws a figure.
 """
