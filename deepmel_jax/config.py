@@ -154,6 +154,11 @@ class EvalConfig:
     follow_alert_along_keyframes: float = 1.0  # teach keyframes between the chosen one and the true one
     follow_integrity_risk: float = 1e-3
 
+    # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
+    # then the Long-Term Visual Localization benchmark's three
+    recall_translation_m: list[float] = field(default_factory=lambda: [0.05, 0.1, 0.25, 0.5, 5.0])
+    recall_heading_deg: list[float] = field(default_factory=lambda: [0.5, 1.0, 2.0, 5.0, 10.0])
+
 
 @dataclass
 class DistributedConfig:
@@ -425,6 +430,9 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "eval.follow_alert_heading_deg": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (deg)"),
     "eval.follow_alert_along_keyframes": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (keyframes)"),
     "eval.follow_integrity_risk": (lambda v: 0 < v < 1, "in (0, 1)"),
+
+    "eval.recall_translation_m": (lambda v: len(v) >= 1 and min(v) > 0, "one or more distances > 0 (metres)"),
+    "eval.recall_heading_deg": (lambda v: len(v) >= 1 and min(v) > 0, "one or more angles > 0 (degrees)"),
     "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),
     "distributed.process_id": (lambda v: v >= -1, ">= -1 (-1 = from the cluster)"),
     "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
@@ -453,4 +461,9 @@ def validate(cfg: Config) -> Config:
     if cfg.eval.follow_fusion == "variance" and not cfg.model.variance_head:
         raise ConfigError("eval.follow_fusion = \"variance\" needs model.variance_head = true (the networks' "
                           "predicted variances are what it fuses)")
+    pairs = list(zip(cfg.eval.recall_translation_m, cfg.eval.recall_heading_deg))
+    if len(cfg.eval.recall_translation_m) != len(cfg.eval.recall_heading_deg) or len(set(pairs)) != len(pairs):
+        raise ConfigError(f"eval.recall_translation_m and eval.recall_heading_deg: expected one heading per "
+                          f"translation, no pair twice; got {cfg.eval.recall_translation_m} and "
+                          f"{cfg.eval.recall_heading_deg}")
     return cfg

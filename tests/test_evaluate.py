@@ -19,7 +19,7 @@ from deepmel_jax.evaluation import evaluate as ev
 from conftest import random_workdir
 from deepmel_jax import geometry
 from deepmel_jax.nets import inference, metrics
-from deepmel_jax.evaluation import report
+from deepmel_jax.evaluation import report, tables
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.data.pipeline import eval_indices, num_eval_batches
 
@@ -73,7 +73,7 @@ def fake_result(runs=(2, 5, 7), seed=0):
     """A result dict and predictions as evaluate() builds them, from random predictions per cell."""
     rng = np.random.default_rng(seed)
     names = {2: "Morning", 5: "Sun Flare", 7: "Snow / Sunny"}
-    cells = ev.cell_index(runs)
+    cells = tables.cell_index(runs)
     parts = {k: [] for k in ("cell", "repeat", "teach", "target", "pred")}
     for c, (r, m) in enumerate(cells):
         n = 12 + c
@@ -91,17 +91,17 @@ def fake_result(runs=(2, 5, 7), seed=0):
     mu = pr["target"].mean(axis=0)
     mean_sq = metrics.segment_sums(metrics.squared_errors(np.broadcast_to(mu, pr["target"].shape), pr["target"]),
                                  pr["cell"], S)
-    cell_records = ev.build_cells(list(runs), names, sq, counts, mean_sq)
+    cell_records = tables.network_cells(list(runs), names, sq, counts, mean_sq)
     result = {"runs": list(runs), "run_names": {str(r): names[r] for r in runs}, "data_root": "/nowhere",
               "cells": cell_records,
-              "column_mean_predictor_rmse": {str(m): v for m, v in ev.column_mean_predictor(cell_records, runs).items()},
+              "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
               "vo": {"workdir": "/tmp/vo"}, "loc": {"workdir": "/tmp/loc"}, "follow_pair": [runs[0], runs[1]]}
     return result, pr
 
 
 def test_rmse_markdown_has_every_row_and_column_with_names():
     result, _ = fake_result()
-    md = ev.rmse_markdown(result)
+    md = tables.network_markdown(result)
     rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
     header, body = rows[0], rows[1:]
     for name in ("Morning (run 2)", "Sun Flare (run 5)", "Snow / Sunny (run 7)"):
@@ -123,7 +123,7 @@ def test_csv_and_json_agree():
     import io
 
     result, _ = fake_result()
-    rows = list(csv.DictReader(io.StringIO(ev.rmse_csv(result["cells"]))))
+    rows = list(csv.DictReader(io.StringIO(tables.cells_csv(result["cells"]))))
     assert len(rows) == 9
     for row, c in zip(rows, result["cells"]):
         assert int(row["repeat"]) == c["repeat"] and row["teach_name"] == c["teach_name"]
@@ -206,7 +206,7 @@ def evaluated(tmp_path_factory):
     root = _loop_dataset_with_meta(base / "data")
     vo, _ = random_workdir(base / "vo", "vo", 1)  # its mean predictor is recomputed from its training table
     loc, _ = random_workdir(base / "loc", "loc", 2, label_mean={"x_m": 0.1, "y_m": -0.05, "theta_rad": 0.02})
-    result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False)
+    result = ev.evaluate(vo, loc, data_root=root, out=base / "eval", progress=False, example_cells=[(3, 3)])
     return result, base / "eval", root, (vo, loc)
 
 
@@ -250,13 +250,40 @@ def test_evaluate_writes_table_report_and_figures(evaluated):
     result, out, _, _ = evaluated
     md = (out / "rmse.md").read_text()
     assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md
-    assert len(re.findall(r" \(VO\)( †)? \|", md)) == 2  # † marks the snow run's cells (no training run has snow)
+    rmse_md = md.split("## Recall")[0]  # † marks the snow run's cells (no training run has snow)
+    assert len(re.findall(r" \(VO\)( †)? \|", rmse_md)) == 2
     for name in ("rmse.csv", "report.html", "rmse_heatmap.png", "error_cdf.png", "vo_trajectories.png",
-                 "cell_path.png"):
+                 "cell_path.png", "recall_by_condition.png"):
         assert (out / name).stat().st_size > 0, name
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 4 and "eval-test" in page  # the config it came from
+    assert page.count("data:image/png;base64,") == 5 and "eval-test" in page  # the config it came from
     assert tuple(result["follow_pair"]) in {(3, 4), (4, 3)}
+
+
+def test_report_shows_each_test_runs_keyframes_and_the_worst_pairs_with_their_images(evaluated):
+    import cv2
+
+    from deepmel_jax.data.posegraph import PoseGraph, image_path
+
+    result, out, root, _ = evaluated
+    page = (out / "report.html").read_text()
+    shown = re.findall(r'<img class="kf" alt="([^"]+)" src="data:image/jpeg;base64,([^"]+)"', page)
+    runs = [a for a, _ in shown if " keyframe " in a and not a.startswith(("live", "taught"))]
+    assert sum(a.startswith("Sun Flare (run 3) keyframe") for a in runs) == 4
+    assert sum(a.startswith("Snow / Sunny (run 4) keyframe") for a in runs) == 4
+    assert "day, snow" in page and "day, green" in page  # the runs' conditions beside them
+    pairs = [a for a, _ in shown if a.startswith(("live", "taught"))]
+    # the two localization cells (the three worst, of two) and the VO cell asked for: 4 pairs each, both images
+    assert len(pairs) == 3 * 4 * 2
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    for alt, b64 in shown:  # each is its keyframe's left image (as a JPEG): nearer it than any other of its run
+        run, pose = (int(v) for v in re.search(r"run (\d+)\)? keyframe (\d+)", alt).groups())
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR).astype(int)
+        dist = {p: np.abs(img - cv2.imread(str(image_path(root, (run, p), "left")), cv2.IMREAD_COLOR)).mean()
+                for p in graph.poses(run)}
+        assert min(dist, key=dist.get) == pose, alt
+    assert "network" in page.split("The worst pairs")[1] and "Recall at pose-error thresholds" in page
+    assert "http://" not in page and "https://" not in page  # every image embedded
 
 
 def test_evaluate_pooled_figures_pool_every_pair_of_a_kind(evaluated):

@@ -7,8 +7,6 @@ rmse.json/.csv/.md and predictions.npz and asks report.py for the figures and HT
 from __future__ import annotations
 
 
-import csv
-import io
 import json
 from pathlib import Path
 from typing import Sequence
@@ -16,70 +14,17 @@ from typing import Sequence
 import numpy as np
 
 from .. import atomic, geometry
-from . import compare, report, trajectories
+from . import compare, examples, recall, report, tables, trajectories
 from ..deploy import runtime as deploy
 from ..nets import inference, metrics
 from ..data import sampling, workdirs
 from ..errors import ConfigError, read_json
-from ..nets.metrics import DOF_KEYS, SKILL_KEYS
 from ..data.pipeline import Pipeline
 from ..data.posegraph import PoseGraph
-from .report import cell_text, run_label
+from .tables import cell_index, pooled
 
 
 # ----------------------------------------------------------------------------------------------- cells and tables
-
-
-def cell_index(runs: Sequence[int]) -> list[tuple[int, int]]:
-    """Row-major (repeat, teach) cells over `runs`; cell c = i * len(runs) + j."""
-    return [(r, m) for r in runs for m in runs]
-
-
-def cell_tables(graph, runs: Sequence[int]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{"vo": (table, cell ids), "loc": (table, cell ids)}: the test pairs of every cell, in cell order."""
-    parts: dict[str, list] = {"vo": [], "loc": []}
-    for c, (r, m) in enumerate(cell_index(runs)):
-        table = sampling.test_pairs(graph, r, m)
-        parts["vo" if r == m else "loc"].append((table, np.full(len(table), c, np.int32)))
-    out = {}
-    for kind, items in parts.items():
-        if items:
-            out[kind] = (np.concatenate([t for t, _ in items]), np.concatenate([i for _, i in items]))
-        else:
-            out[kind] = (np.zeros(0, dtype=sampling.PAIR_DTYPE), np.zeros(0, np.int32))
-    return out
-
-
-def build_cells(runs: Sequence[int], names: dict[int, str], sq_sums: np.ndarray, counts: np.ndarray,
-                mean_sq_sums: np.ndarray) -> list[dict]:
-    """The rmse.json cell records from per-cell squared-error sums of the network and of the mean predictor."""
-    rmse = metrics.rmse_from_sums(sq_sums, counts)
-    mp = metrics.rmse_from_sums(mean_sq_sums, counts)
-    skill = metrics.skill(rmse, mp)
-    cells = []
-    for c, (r, m) in enumerate(cell_index(runs)):
-        cells.append({
-            "repeat": int(r), "teach": int(m), "repeat_name": names[r], "teach_name": names[m],
-            "kind": "vo" if r == m else "loc", "n": int(counts[c]),
-            "rmse": metrics.rmse_dict(rmse[c]), "mean_predictor_rmse": metrics.rmse_dict(mp[c]),
-            "skill": metrics.dof_dict(skill[c], SKILL_KEYS),
-        })
-    return cells
-
-
-def pooled(runs: Sequence[int], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray,
-           select: np.ndarray | None = None) -> dict:
-    """{"vo": ..., "loc": ...}: RMSE, mean-predictor RMSE and skill over all pairs of each kind's cells together
-    (the pooled skill: one figure per DOF for the whole table, n-weighted, not a mean of per-cell skills).
-    `select` (a bool per cell) pools only those cells."""
-    kinds = np.array(["vo" if r == m else "loc" for r, m in cell_index(runs)])
-    keep = np.ones(len(kinds), bool) if select is None else np.asarray(select, bool)
-    out = {}
-    for kind in ("vo", "loc"):
-        sel = (kinds == kind) & keep
-        if counts[sel].sum() > 0:
-            out[kind] = metrics.summarize_sums(sq_sums[sel].sum(0), mean_sq_sums[sel].sum(0), counts[sel].sum())
-    return out
 
 
 def run_conditions(graph: PoseGraph) -> dict[int, str]:
@@ -100,113 +45,6 @@ def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.n
     seen = {kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
             for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))}
     return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
-
-
-def column_mean_predictor(cells: list[dict], runs: Sequence[int]) -> dict[int, dict]:
-    """Per teach run, the mean predictor's RMSE pooled (n-weighted) over that column's localization cells: the
-    table's scale row. A column with no localization cell (a single test run) pools its VO cell instead."""
-    out = {}
-    for m in runs:
-        col = [c for c in cells if c["teach"] == m and c["n"] > 0 and c["mean_predictor_rmse"]["x_m"] is not None]
-        if any(c["kind"] == "loc" for c in col):
-            col = [c for c in col if c["kind"] == "loc"]
-        n = sum(c["n"] for c in col)
-        vals = {}
-        for k in DOF_KEYS:
-            vals[k] = float(np.sqrt(sum(c["n"] * c["mean_predictor_rmse"][k] ** 2 for c in col) / n)) if n else None
-        out[m] = vals
-    return out
-
-
-# ----------------------------------------------------------------------------------------------- writers
-
-
-# rmse.json's pooled figures: the whole table, and (when some cells have a condition no training run has) apart
-POOLS = {"pooled": "", "pooled_seen": "conditions seen in training", "pooled_unseen": "conditions no training run has"}
-
-
-def pooled_line(result: dict, key: str = "pooled", kind: str = "loc") -> str | None:
-    """One line for result[key][kind] (key in POOLS, kind "loc" or "vo"): pairs, RMSE and skill; None if absent."""
-    pool = result.get(key, {}).get(kind)
-    if not pool:
-        return None
-    which = POOLS[key]
-    sk = pool["skill"]
-    return (f"pooled {'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''} ({pool['n']} pairs): "
-            f"{cell_text(pool['rmse'])}; skill (RMSE / mean-predictor RMSE) x {report.fmt_sig(sk['x'])}, "
-            f"y {report.fmt_sig(sk['y'])}, θ {report.fmt_sig(sk['theta'])}")
-
-
-def rmse_markdown(result: dict) -> str:
-    """rmse.md: rows are repeat runs, columns teach runs (as the paper's tables), plus the mean-predictor row."""
-    runs = result["runs"]
-    names = {int(k): v for k, v in result["run_names"].items()}
-    by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
-    head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
-    lines = [
-        "# RMSE per (repeat, teach) pair: x, y in m, θ in degrees",
-        "",
-        "Diagonal (VO): the VO network on the run's adjacent keyframes; elsewhere the localization network.",
-        "",
-        "| " + " | ".join(head) + " |",
-        "|" + "---|" * len(head),
-    ]
-    for r in runs:
-        row = [run_label(r, names[r])]
-        for m in runs:
-            c = by[(r, m)]
-            row.append(cell_text(c["rmse"]) + (" (VO)" if c["kind"] == "vo" else "")
-                       + (" †" if c.get("unseen_condition") else ""))
-        lines.append("| " + " | ".join(row) + " |")
-    mp = result["column_mean_predictor_rmse"]
-    lines.append("| mean predictor | " + " | ".join(cell_text(mp[str(m)]) for m in runs) + " |")
-    if any(c.get("unseen_condition") for c in result["cells"]):
-        lines += ["", "†: a run of the cell has a condition (season / weather) that no training run of its network "
-                  "has."]
-    for key in POOLS:
-        for kind in ("loc", "vo"):
-            line = pooled_line(result, key, kind)
-            if line:
-                lines += ["", line]
-    drift = result.get("vo_drift") or []
-    if drift:
-        lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
-        lines += [f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
-                  f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
-                  f"{d['end_heading_error_deg']:.1f}° off" for d in drift]
-    lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
-              "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
-    return "\n".join(lines)
-
-
-CSV_FIELDS = (["repeat", "teach", "repeat_name", "teach_name", "kind", "n"]
-              + [f"rmse_{k}" for k in DOF_KEYS] + [f"mean_predictor_rmse_{k}" for k in DOF_KEYS]
-              + [f"skill_{k}" for k in SKILL_KEYS])
-
-
-def rmse_csv(cells: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_FIELDS)
-    for c in cells:
-        w.writerow([c["repeat"], c["teach"], c["repeat_name"], c["teach_name"], c["kind"], c["n"]]
-                   + ["" if c["rmse"][k] is None else repr(c["rmse"][k]) for k in DOF_KEYS]
-                   + ["" if c["mean_predictor_rmse"][k] is None else repr(c["mean_predictor_rmse"][k])
-                      for k in DOF_KEYS]
-                   + ["" if c["skill"][k] is None else repr(c["skill"][k]) for k in SKILL_KEYS])
-    return buf.getvalue()
-
-
-def write_outputs(out: Path, result: dict, predictions: dict, csv_text: str | None = None,
-                  md_text: str | None = None) -> None:
-    """rmse.json, rmse.csv, rmse.md and predictions.npz in `out`, each written whole or not at all; csv_text and
-    md_text replace evaluate's own tables (the baseline writes its own; evaluate --baseline adds a section)."""
-    out.mkdir(parents=True, exist_ok=True)
-    atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
-    atomic.write_text(out / "rmse.csv", rmse_csv(result["cells"]) if csv_text is None else csv_text)
-    atomic.write_text(out / "rmse.md", rmse_markdown(result) if md_text is None else md_text)
-    with atomic.replacing(out / "predictions.npz") as tmp:
-        np.savez_compressed(tmp, **predictions)
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
@@ -245,28 +83,13 @@ def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, c
             "table": table, "cell_ids": cell_ids}
 
 
-def pairs_record(table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[int, int]], target: np.ndarray,
-                 pred: np.ndarray) -> dict:
-    """predictions.npz's columns, row for row: cell index, its repeat and teach run, the pair's vertices, target
-    and prediction (float32; the baseline adds its own columns)."""
-    cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
-    return {
-        "cell": cell_ids.astype(np.int32),
-        "repeat": cell_arr[cell_ids, 0].astype(np.int32),
-        "teach": cell_arr[cell_ids, 1].astype(np.int32),
-        "src_run": table["src_run"], "src_pose": table["src_pose"],
-        "tgt_run": table["tgt_run"], "tgt_pose": table["tgt_pose"],
-        "target": np.asarray(target, np.float32), "pred": np.asarray(pred, np.float32),
-    }
-
-
 def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
     """predictions.npz: every evaluated pair in cell order (VO and loc rows interleaved as the grid is)."""
     cell_ids = np.concatenate([p["cell_ids"] for p in parts])
     order = np.argsort(cell_ids, kind="stable")
-    return pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
-                        np.concatenate([p["target"] for p in parts])[order],
-                        np.concatenate([p["pred"] for p in parts])[order])
+    return tables.pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
+                               np.concatenate([p["target"] for p in parts])[order],
+                               np.concatenate([p["pred"] for p in parts])[order])
 
 
 def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
@@ -333,6 +156,23 @@ def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     return base
 
 
+def baseline_answers(path, predictions: dict) -> np.ndarray:
+    """The baseline's pred [N,3] row for row with the evaluation's predictions (NaN where it has no estimate), from
+    its predictions.npz; a one-line error when it holds other pairs."""
+    f = Path(path) / "predictions.npz"
+    try:
+        with np.load(f) as z:
+            base = {k: z[k] for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose", "pred")}
+    except (OSError, KeyError, ValueError) as e:
+        raise ConfigError(f"{f}: not a baseline predictions.npz ({e}); rerun `python -m deepmel_jax.baseline` "
+                          f"with --out {path}") from None
+    same = all(len(base[k]) == len(predictions[k]) and np.array_equal(base[k], predictions[k])
+               for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose"))
+    if not same:
+        raise ConfigError(f"{f}: the baseline's pairs are not this evaluation's; rerun the baseline on this data")
+    return np.asarray(base["pred"], np.float64)
+
+
 def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str, bytes, str]:
     """(markdown, html, success-vs-condition png, the count line) of the network against the classical baseline,
     cell by cell."""
@@ -355,7 +195,7 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
     out = Path(out) if out else Path(loc_workdir) / "eval"
     runs = sampling.test_runs(graph, cfg.data, runs)
     names = {r: graph.run_name(r) for r in runs}
-    table, cell_ids = cell_tables(graph, runs)["loc"]
+    table, cell_ids = tables.cell_tables(graph, runs)["loc"]
     if len(table) == 0:
         raise ConfigError(f"test runs {runs}: no localization pairs (one test run has only its VO cell); give two "
                           "or more test runs (--runs)")
@@ -363,7 +203,7 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
         print(f"[evaluate] loc: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
     model, params, cfg = inference.load(loc_workdir)
     part = run_kind(graph, loc_workdir, model, params, cfg, table, cell_ids, len(cell_index(runs)))
-    cells = build_cells(runs, names, part["sq_sums"], part["counts"], part["mean_sq_sums"])
+    cells = tables.network_cells(runs, names, part["sq_sums"], part["counts"], part["mean_sq_sums"])
     result = {
         "runs": runs, "run_names": {str(r): names[r] for r in runs}, "data_root": str(graph.root),
         "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
@@ -374,12 +214,24 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
     if progress:
-        print(f"[evaluate] {pooled_line(result)}\n[evaluate] wrote {out / 'rmse.json'}", flush=True)
+        print(f"[evaluate] {tables.pooled_line(result)}\n[evaluate] wrote {out / 'rmse.json'}", flush=True)
     return {**result, "out": str(out)}
 
 
+def pictures(graph: PoseGraph, result: dict, predictions: dict, answers: dict, example_cells, thresholds,
+             conditions: dict[int, str]) -> dict:
+    """report.html's images: each test run's keyframes, and the worst pairs of the three worst localization cells
+    (by the network's recall) and of the (repeat, teach) cells in `example_cells`."""
+    cells = cell_index(result["runs"])
+    shown = recall.worst_cells(result["recall"], result["cells"])
+    shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]
+    return {"runs": examples.run_keyframes(graph, result["runs"], conditions),
+            "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown]}
+
+
 def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
-             baseline=None, runtime: str | None = None, precision: str = "auto") -> dict:
+             baseline=None, runtime: str | None = None, precision: str = "auto",
+             example_cells: Sequence[tuple[int, int]] = (), recall_thresholds=None) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
@@ -387,6 +239,9 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     `runtime` ("openvino" | "onnxruntime") evaluates each workdir's ONNX export (WORKDIR/onnx) at `precision`
     instead of the JAX network: the table of what will be deployed ("auto": bf16 only where the CPU runs it natively,
     deploy.auto_precision).
+    Recall at `recall_thresholds` ([[m, deg], ...]; default: the localization workdir's eval.recall_*) is
+    reported for the network and the baseline; report.html shows each test run's keyframes and the worst pairs of
+    the three worst cells and of `example_cells`.
     Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
     """
     if runtime is not None and precision == "auto":
@@ -401,12 +256,18 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         cell = (int(cell[0]), int(cell[1]))
         if cell not in set(cells):
             raise ConfigError(f"--cell {cell[0]} {cell[1]}: not a (repeat, teach) pair of the test runs {runs}")
-    tables = cell_tables(graph, runs)
+    example_cells = [(int(r), int(m)) for r, m in example_cells]
+    for r, m in example_cells:
+        if (r, m) not in set(cells):
+            raise ConfigError(f"--examples {r} {m}: not a (repeat, teach) pair of the test runs {runs}")
+    thresholds = (recall.config_thresholds(loc_cfg.eval) if recall_thresholds is None
+                  else recall.check_thresholds(recall_thresholds, "--recall"))
+    pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
     parts = []
     for kind, (wd, model, params, cfg) in networks.items():
-        table, cell_ids = tables[kind]
+        table, cell_ids = pairs[kind]
         if len(table) == 0:
             continue
         if progress:
@@ -415,7 +276,7 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)
-    cell_records = build_cells(runs, names, sq_sums, counts, mean_sq)
+    cell_records = tables.network_cells(runs, names, sq_sums, counts, mean_sq)
     unseen = unseen_cells(graph, runs, vo_cfg, loc_cfg)
     for c, flag in zip(cell_records, unseen if unseen is not None else []):
         c["unseen_condition"] = bool(flag)
@@ -432,7 +293,8 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         **({"pooled_seen": pooled(runs, sq_sums, counts, mean_sq, ~unseen),
             "pooled_unseen": pooled(runs, sq_sums, counts, mean_sq, unseen)}
            if unseen is not None and unseen.any() else {}),
-        "column_mean_predictor_rmse": {str(m): v for m, v in column_mean_predictor(cell_records, runs).items()},
+        "column_mean_predictor_rmse": {str(m): v
+                                       for m, v in tables.column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
         "network_runtime": {"runtime": runtime or "jax", "precision": precision if runtime else "f32"},
@@ -440,19 +302,26 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "loc": workdirs.provenance(loc_workdir),
         "follow_pair": list(follow_pair) if follow_pair else None,
     }
-    sections = []
+    sections, md = [], ""
+    # every method's answers row for row with predictions (NaN: no answer); a further stage is one more entry
+    answers = {"network": predictions["pred"]}
     if baseline is not None:
         base = read_baseline(baseline, runs, graph.root)
+        answers["baseline"] = baseline_answers(baseline, predictions)
         md, body, png, beats = baseline_comparison(result, base, graph.meta.get("runs", []))
         result["baseline"] = {"dir": str(Path(baseline).resolve()), "summary": base.get("summary"), "beats": beats}
         out.mkdir(parents=True, exist_ok=True)
         atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
-    write_outputs(out, result, predictions,
-                  md_text=None if baseline is None else rmse_markdown(result) + "\n" + md)
+    conditions = recall.condition_names(graph.meta)
+    result["recall"] = recall.recall_section(answers, predictions["target"], predictions["cell"], runs, thresholds,
+                                             unseen, conditions)
+    md_text = tables.network_markdown(result) + ("\n" + md if md else "")
+    tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
     report.write_report(out, result, predictions, cell=cell,
                         vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
-                        extra_sections=sections)
+                        extra_sections=sections,
+                        pictures=pictures(graph, result, predictions, answers, example_cells, thresholds, conditions))
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}
