@@ -180,6 +180,8 @@ def fig_stanford(error: np.ndarray, protection: np.ndarray, tracking: np.ndarray
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(title)
+    return save_png(fig, path)
+
 
 def fig_recall_by_condition(section: dict, path: Path | None = None) -> bytes:
     """Recall by condition pair (rmse.json's recall.by_condition): one panel per threshold, a bar per method and
