@@ -134,8 +134,10 @@ class EvalConfig:
     # follow_recovery): a keyframe is bad when its localization is farther than these from the VO-propagated pose,
     # or from the last accepted localization carried by VO, or than follow_max_teach_distance_m from its teach
     # keyframe; follow_lost_after bad keyframes in a row are lost, fewer are uncertain.
-    follow_gate_m: float = 0.3  # ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)
-    follow_gate_deg: float = 8.0  # ~3x the RMS gap in heading (theta RMSE ~2 deg each side)
+    # The gates sit at ~3x the RMS gap between the two estimates of the default networks, so a working network is
+    # rarely uncertain (docs/experiments.md, 2026-12-14, the gates).
+    follow_gate_m: float = 0.3
+    follow_gate_deg: float = 8.0
     follow_max_teach_distance_m: float = 1.0
     follow_lost_after: int = 3
     # Recovery (off = the paper: every localization is fused at follow_weight_loc, nothing is searched): a bad

@@ -1,8 +1,8 @@
 """`bin/demo`: the paper's pipeline end to end on the embedded synthetic default, printing where results are.
 
 Generate (or reuse) the default data, train the VO network (shorter than the config's steps so the demo stays
-near 10 minutes on 2 cores), train the localization network, evaluate every test (repeat, teach) pair, and run
-one path-following pair. No library logic lives here.
+short on a CPU), train the localization network, evaluate every test (repeat, teach) pair, and run one
+path-following pair. No library logic lives here.
 """
 
 from __future__ import annotations

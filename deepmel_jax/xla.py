@@ -18,14 +18,13 @@ import sys
 from . import atomic
 from .config import cache_root
 
-# oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions. Measured with
-# `python -m deepmel_jax.bench train` on the shared 2-core CPU machine (fresh process per flag set, same minute):
-# 128x96 default net 205 -> 264 samples/s (batch 32), 512x384 paper net 2.3 -> 3.8 samples/s (batch 8); keeping
-# the YNN fusions on is slower than both (193 and 2.1). DEEPMEL_XLA_FLAGS="" opts out.
+# oneDNN custom calls for the convolutions and dense layers instead of XNNPACK/YNN fusions: measured faster than
+# XLA's defaults and than the YNN fusions with `python -m deepmel_jax.bench train` (docs/experiments.md,
+# 2026-12-15, XLA CPU flags). DEEPMEL_XLA_FLAGS="" opts out.
 # What makes it faster is the YNN fusions turned off: on jaxlib 0.10.2 (not built with XLA's oneDNN rewriter) the
-# train step's compiled HLO has no custom call with or without the oneDNN flag (same 14 convolutions and 9 dots,
-# all XLA's own; with default flags, 66 YNN fusions). The flag stays for jaxlibs built with oneDNN, where it
-# routes convolutions and dots to it; it costs nothing here.
+# train step's compiled HLO has no custom call with or without the oneDNN flag (only XLA's own convolutions and
+# dots). The flag stays for jaxlibs built with oneDNN, where it routes convolutions and dots to it; it costs
+# nothing here.
 FAST_CPU_FLAGS = ("--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false "
                   "--xla_cpu_experimental_ynn_fusion_type=invalid")
 

@@ -296,7 +296,7 @@ def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=Non
             four = [cv2.flip(four[k], 1) for k in (1, 0, 3, 2)]
         if luts is not None:
             four = [cv2.LUT(img, luts[b, k]) for k, img in enumerate(four)]
-        # one pass writing all 12 channels in place: ~5x faster than four strided numpy slice copies
+        # one pass writing all 12 channels in place: measured faster than four strided numpy slice copies
         cv2.mixChannels(four, [images[b]], _MIX_12)
 
     if executor is None:

@@ -166,7 +166,7 @@ def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[Na, Nb] float32 distances: L2 for float descriptors (SIFT), Hamming for uint8 ones (ORB).
 
     The dot products go through cv2.gemm, which keeps to cv2.setNumThreads: numpy's OpenBLAS spins a thread per
-    core and, on a shared machine, took 50 ms for a 90 x 90 product that needs 0.1 ms.
+    core, and on a shared machine a small product then waits far longer than it computes.
     """
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), np.float32)

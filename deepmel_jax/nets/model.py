@@ -141,8 +141,8 @@ def _matmul_fwd(x, w):
 def _matmul_bwd(res, g):
     x, w = res
     # dx = g @ w.T, written as (w @ g.T).T with barriers that keep XLA from folding the transposes back: with the
-    # YNN fusions off (deepmel_jax.xla), XLA's CPU dot runs the [B, N] x [K, N]^T form ~20x slower than this
-    # [K, N] x [N, B] one (fc1 at 512x384, batch 8: 600 -> 28 ms single-core). Same products, same sums.
+    # YNN fusions off (deepmel_jax.xla), XLA's CPU dot runs the [B, N] x [K, N]^T form much slower than this
+    # [K, N] x [N, B] one (docs/experiments.md, 2026-12-14, the Dense input gradient). Same products, same sums.
     dx = jax.lax.optimization_barrier(w @ jax.lax.optimization_barrier(g.T)).T
     return dx, x.T @ g
 

@@ -144,8 +144,8 @@ def make_train_step(loss_weights, variance_head: bool = False):
         updates, opt_state = state.tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         # grad_norm rides on the g^2 that Adam computes anyway. The parameter norm is logged at validation
-        # (validate): in the step, it and the update's norm each cost another pass over all parameters (with the
-        # update's norm: 1.61 -> 1.45 s per step at 512x384, batch 8, on 2 CPU cores).
+        # (validate): in the step, it and the update's norm each cost another pass over all parameters (measured,
+        # see docs/experiments.md, 2026-12-15, the parameter norm).
         metrics = {**logged, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 

@@ -7,7 +7,7 @@ Entry points: `generate(preset, out)`, `ensure_dataset(cfg.data)`, `preview(root
 import importlib
 
 # Loaded on first use (PEP 562): training, evaluation and the baseline import this package for a name or two, and
-# the generator's dependencies (scipy's KD-tree, matplotlib for the preview) cost ~0.7 s at every process start.
+# the generator's dependencies (scipy's KD-tree, matplotlib for the preview) would slow every process start.
 _LAZY = {"GENERATOR_VERSION": "dataset", "cache_root": "dataset", "cached_path": "dataset",
          "ensure_dataset": "dataset", "generate": "dataset", "PRESETS": "presets", "Preset": "presets",
          "RunSpec": "presets", "get_preset": "presets", "preview": "preview"}

@@ -130,7 +130,7 @@ def _init_worker(preset: Preset, seed: int) -> None:
 
 
 def png_params(compression: int) -> list[int]:
-    """PNG settings: Huffman-only coding of SUB-filtered rows, about 2x faster than zlib's default on noisy
+    """PNG settings: Huffman-only coding of SUB-filtered rows, measured faster than zlib's default on noisy
     images and no larger."""
     return [cv2.IMWRITE_PNG_COMPRESSION, int(compression), cv2.IMWRITE_PNG_STRATEGY,
             cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]

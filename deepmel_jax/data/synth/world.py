@@ -19,8 +19,8 @@ if TYPE_CHECKING:
 
 
 def _kdtree(points: np.ndarray) -> "cKDTree":
-    """scipy's KD-tree (scipy ships with jax), imported on first use: ~0.2 s that no process outside the generator
-    needs at start-up."""
+    """scipy's KD-tree (scipy ships with jax), imported on first use: start-up time that no process outside the
+    generator needs."""
     from scipy.spatial import cKDTree
 
     return cKDTree(points)

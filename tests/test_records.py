@@ -1,0 +1,110 @@
+"""Measurements live in docs/experiments.md: config headers stay short, code comments carry no timings.
+
+Static checks of the tree (no JAX, no data): each config's opening comment is at most 12 lines, no comment or
+docstring in deepmel_jax/ quotes a timing or a measured figure, and every dated pointer into the log has its entry.
+"""
+
+from __future__ import annotations
+
+import ast
+import io
+import re
+import tokenize
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PKG = ROOT / "deepmel_jax"
+LOG = ROOT / "docs" / "experiments.md"
+MAX_HEADER_LINES = 12
+
+# A number with a unit of time or rate, or a percentage: "205 samples/s", "~0.7 s", "28 ms", "+21 %".
+_UNIT = r"(?:ms|s|sec|seconds?|min|minutes?|samples/s|steps/s|pairs/s|keyframes/s|it/s|%)"
+TIMING = re.compile(
+    r"(?<![\w.])~?\d+(?:\.\d+)?\s*" + _UNIT + r"(?![\w/])"
+    # a measured speed-up: "~20x slower", "5x faster", "1.3x the samples/s"
+    r"|\b\d+(?:\.\d+)?x\s+(?:faster|slower|the\s+(?:samples|step|speed|throughput))"
+    # a quoted result: "RMSE 0.05-0.07 m", "skill x 0.32"
+    r"|\b(?:RMSE|RMS|skill)\b[^.;:]{0,24}?\d\.\d+"
+    # a before -> after figure: "205 -> 264", "1e-4 -> 5e-3" (not a chain of names such as "n-1 -> 0")
+    r"|(?<![\w\]-])\d+(?:\.\d+)?(?:e-?\d+)?\s*->\s*\d"
+)
+
+
+def comments_and_docstrings(path: Path):
+    """(line, text) of every comment and every module, class and function docstring of a Python file."""
+    src = path.read_text(encoding="utf-8")
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT:
+            yield tok.start[0], tok.string
+    for node in ast.walk(ast.parse(src)):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            doc = ast.get_docstring(node, clean=False)
+            if doc:
+                yield node.body[0].lineno, doc
+
+
+def timings(text: str) -> list[str]:
+    return [m.group() for m in TIMING.finditer(text)]
+
+
+@pytest.mark.parametrize("text", [
+    "# 128x96 default net 205 -> 264 samples/s (batch 32)",
+    "# update's norm: 1.61 -> 1.45 s per step at 512x384",
+    "# the generator's dependencies cost ~0.7 s at every process start.",
+    "# fc1 at 512x384, batch 8: 600 -> 28 ms single-core",
+    "# dense_dot_general: +21 % train samples/CPU-s",
+    "# XLA's CPU dot runs the [B, N] x [K, N]^T form ~20x slower than this",
+    "# the demo stays near 10 minutes on 2 cores",
+    "# ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)",
+    "# grows the difference ~50x (1e-4 -> 5e-3 after 40 steps)",
+])
+def test_timing_pattern_catches_measured_figures(text):
+    assert timings(text), text
+
+
+@pytest.mark.parametrize("text", [
+    "# metres",
+    "# the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m",
+    "# images uint8 [B, H, W, 12] -> [B, 3] (m, m, rad)",
+    "# 128x96 is the smallest input whose conv5 map still feeds the 5x5 pyramid level",
+    "# j1 -> n-1 -> 0 -> j2",
+    "# keep 2 steps; timestamps in seconds; PROBE_TIMEOUT_S = 300",
+    "# measured faster, see docs/experiments.md 2026-12-15",
+    "# decoded 512x384 images are 0.6 MB each",
+])
+def test_timing_pattern_spares_units_and_shapes(text):
+    assert not timings(text), timings(text)
+
+
+def test_code_comments_carry_no_timings():
+    found = [f"{path.relative_to(ROOT)}:{line}: {hit!r}"
+             for path in sorted(PKG.rglob("*.py"))
+             for line, text in comments_and_docstrings(path)
+             for hit in timings(text)]
+    assert not found, "measured figures in comments (move them to docs/experiments.md):\n" + "\n".join(found)
+
+
+def header(path: Path) -> list[str]:
+    lines = path.read_text(encoding="utf-8").splitlines()
+    n = next((i for i, line in enumerate(lines) if not line.startswith("#")), len(lines))
+    return lines[:n]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_config_header_is_short(path):
+    head = header(path)
+    assert head, f"{path.name}: no opening comment (what it is for, the command, how long, what it reaches)"
+    assert len(head) <= MAX_HEADER_LINES, (f"{path.name}: header of {len(head)} lines, at most "
+                                           f"{MAX_HEADER_LINES}; measurements belong in docs/experiments.md")
+
+
+def test_dated_pointers_have_a_log_entry():
+    dates = set(re.findall(r"^## (\d{4}-\d{2}-\d{2})\b", LOG.read_text(encoding="utf-8"), re.M))
+    assert dates, "docs/experiments.md has no dated entry"
+    sources = [*sorted((ROOT / "configs").glob("*.toml")), *sorted(PKG.rglob("*.py")), ROOT / "README.md"]
+    missing = [f"{p.relative_to(ROOT)}: {d}" for p in sources
+               for d in re.findall(r"docs/experiments\.md\)?[^\n]{0,3}?(\d{4}-\d{2}-\d{2})", p.read_text("utf-8"))
+               if d not in dates]
+    assert not missing, "pointers into docs/experiments.md without an entry of that date:\n" + "\n".join(missing)
