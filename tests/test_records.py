@@ -1,7 +1,8 @@
 """Measurements live in docs/experiments.md: config headers stay short, code comments carry no timings.
 
 Static checks of the tree (no JAX, no data): each config's opening comment is at most 12 lines, no comment or
-docstring in deepmel_jax/ quotes a timing or a measured figure, and every dated pointer into the log has its entry.
+docstring in deepmel_jax/ (nor comment in bin/) quotes a timing or a measured figure, and every dated pointer
+into the log has its entry.
 """
 
 from __future__ import annotations
@@ -78,11 +79,18 @@ def test_timing_pattern_spares_units_and_shapes(text):
     assert not timings(text), timings(text)
 
 
+def shell_comments(path: Path):
+    """(line, text) of every comment line of a shell script (bin/)."""
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        if line.lstrip().startswith("#"):
+            yield n, line
+
+
 def test_code_comments_carry_no_timings():
-    found = [f"{path.relative_to(ROOT)}:{line}: {hit!r}"
-             for path in sorted(PKG.rglob("*.py"))
-             for line, text in comments_and_docstrings(path)
-             for hit in timings(text)]
+    texts = [(path, comments_and_docstrings(path)) for path in sorted(PKG.rglob("*.py"))]
+    texts += [(path, shell_comments(path)) for path in sorted((ROOT / "bin").iterdir()) if path.is_file()]
+    found = [f"{path.relative_to(ROOT)}:{line}: {hit!r}" for path, lines in texts
+             for line, text in lines for hit in timings(text)]
     assert not found, "measured figures in comments (move them to docs/experiments.md):\n" + "\n".join(found)
 
 
