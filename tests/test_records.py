@@ -28,8 +28,8 @@ TIMING = re.compile(
     r"|\b\d+(?:\.\d+)?x\s+(?:faster|slower|the\s+(?:samples|step|speed|throughput))"
     # a quoted result: "RMSE 0.05-0.07 m", "skill x 0.32"
     r"|\b(?:RMSE|RMS|skill)\b[^.;:]{0,24}?\d\.\d+"
-    # a before -> after figure: "205 -> 264", "1e-4 -> 5e-3" (not a chain of names such as "n-1 -> 0")
-    r"|(?<![\w\]-])\d+(?:\.\d+)?(?:e-?\d+)?\s*->\s*\d"
+    # a before -> after figure: "0.46 -> 0.43", "1e-4 -> 5e-3" (not a chain of vertices such as "1 -> 6 -> 0")
+    r"|(?<![\w.])\d+(?:\.\d+|(?:\.\d+)?e-?\d+)\s*->\s*\d"
 )
 
 
@@ -60,6 +60,7 @@ def timings(text: str) -> list[str]:
     "# the demo stays near 10 minutes on 2 cores",
     "# ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)",
     "# grows the difference ~50x (1e-4 -> 5e-3 after 40 steps)",
+    "# skill 0.46 / 0.45 / 0.40 to 0.43 / 0.42 / 0.37; loss 0.162 -> 0.165",
 ])
 def test_timing_pattern_catches_measured_figures(text):
     assert timings(text), text
@@ -71,6 +72,7 @@ def test_timing_pattern_catches_measured_figures(text):
     "# images uint8 [B, H, W, 12] -> [B, 3] (m, m, rad)",
     "# 128x96 is the smallest input whose conv5 map still feeds the 5x5 pyramid level",
     "# j1 -> n-1 -> 0 -> j2",
+    "# 1 -> 6: forward is 5 steps, the other way (6 -> 7 -> 0 -> 1) is 3 steps",
     "# keep 2 steps; timestamps in seconds; PROBE_TIMEOUT_S = 300",
     "# measured faster, see docs/experiments.md 2026-12-15",
     "# decoded 512x384 images are 0.6 MB each",
