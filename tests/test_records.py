@@ -46,8 +46,12 @@ def comments_and_docstrings(path: Path):
                 yield node.body[0].lineno, doc
 
 
+# A limit is a setting, not a measurement: "in under 10 minutes", "within 5 s", "this call's 10 minutes".
+LIMIT = re.compile(r"(?:under|within|at most|budget|limit|timeout|call's)\W{1,3}(?:of\s+)?~?$")
+
+
 def timings(text: str) -> list[str]:
-    return [m.group() for m in TIMING.finditer(text)]
+    return [m.group() for m in TIMING.finditer(text) if not LIMIT.search(text[max(0, m.start() - 24):m.start()])]
 
 
 @pytest.mark.parametrize("text", [
@@ -76,6 +80,7 @@ def test_timing_pattern_catches_measured_figures(text):
     "# keep 2 steps; timestamps in seconds; PROBE_TIMEOUT_S = 300",
     "# measured faster, see docs/experiments.md 2026-12-15",
     "# decoded 512x384 images are 0.6 MB each",
+    "# the GPU check in one call of under 10 minutes; this call's 10 minutes leave no room",
 ])
 def test_timing_pattern_spares_units_and_shapes(text):
     assert not timings(text), timings(text)
