@@ -1,4 +1,4 @@
-"""The deployment path for real: a tiny trained workdir exported to ONNX (jax2onnx) and run by ONNX Runtime and
+"""The deployment path for real: a tiny trained workdir exported to ONNX (deploy.export) and run by ONNX Runtime and
 OpenVINO matches deepmel_jax.predict (f32 to float tolerance, OpenVINO bf16 within a stated bound); a missing
 optional package gives the one-line `[deploy]` hint."""
 
@@ -23,9 +23,9 @@ BF16_BOUND_FRACTION = 0.03
 
 
 def _needs_deploy_extra():
-    for module in ("jax2onnx", "onnx", "onnxruntime", "openvino"):
-        pytest.importorskip(module, reason=f"{module} missing: the [export] extra is not installed (it pins an older "
-                                           f"orbax, so it lives in an environment of its own: see README)")
+    for module in ("onnx", "onnxruntime", "openvino"):
+        pytest.importorskip(module, reason=f"{module} missing: the [deploy] extra is not installed "
+                                           f"(DEEPMEL_EXTRAS=test,deploy bin/setup)")
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def test_wrong_input_is_one_line_error(exported):
 @pytest.mark.parametrize("module, call, extra", [
     ("openvino", lambda d: deploy.Localizer.open(d, runtime="openvino"), "deploy"),
     ("onnxruntime", lambda d: deploy.Localizer.open(d, runtime="onnxruntime"), "deploy"),
-    ("jax2onnx", lambda d: export.export(d, d / "out"), "export"),
+    ("onnx", lambda d: export.export(d, d / "out"), "deploy"),
 ])
 def test_missing_optional_package_gives_the_extra_hint(tmp_path, monkeypatch, module, call, extra):
     (tmp_path / deploy.META_FILE).write_text(json.dumps({"input": {"shape": [1, 96, 128, 12]}}))

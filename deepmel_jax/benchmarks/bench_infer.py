@@ -114,7 +114,7 @@ def torch_worker(spec: dict) -> dict:
 
 
 def _installed(backend: str) -> bool:
-    need = {"jax": [], "onnxruntime": ["jax2onnx", "onnxruntime"], "openvino": ["jax2onnx", "openvino"],
+    need = {"jax": [], "onnxruntime": ["onnx", "onnxruntime"], "openvino": ["onnx", "openvino"],
             "torch": ["torch"]}[backend]
     return all(importlib.util.find_spec(m) is not None for m in need)
 

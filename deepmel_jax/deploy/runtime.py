@@ -16,7 +16,7 @@ from .. import cpu
 from ..errors import DeepMELError, read_json
 from ..nets.chunks import run_in_chunks
 
-MODEL_FILE = "deepmel.onnx"  # jax2onnx writes the weights beside it as deepmel.onnx.data
+MODEL_FILE = "deepmel.onnx"  # the export writes the weights beside it as deepmel.onnx.data
 META_FILE = "deepmel.json"
 EXTRA_HINT = "pip install 'deepmel-jax[{extra}]'"
 RUNTIMES = ("openvino", "onnxruntime")

@@ -245,7 +245,7 @@ class DeepMEL(nn.Module):
 
         conv1, conv2 = lower_convs("", self.conv1_space_to_depth)
         # Training differentiates the pools; max_pool_fast_grad has the same values. Inference and export keep
-        # nn.max_pool (jax2onnx converts it).
+        # nn.max_pool (deploy.export writes it as ONNX MaxPool).
         pool = max_pool_fast_grad if train else _max_pool
 
         def lower(x, first=conv1, second=conv2):  # conv1, pool, conv2 (LRN after each conv when use_lrn)
