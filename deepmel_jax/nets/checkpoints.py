@@ -56,8 +56,10 @@ def tree_digests(tree: dict) -> dict[str, str]:
 
 def _check_digests(meta: dict, tree: dict, where: str) -> None:
     saved = meta.get(DIGESTS) if isinstance(meta, dict) else None
-    if not saved:
-        return  # written before digests were recorded
+    if not saved:  # written before digests were recorded, or by another writer: usable, but nothing vouches for it
+        warnings.warn(f"checkpoint {where} records no array digests, so its arrays are used unchecked (a flipped bit "
+                      f"would go unnoticed); saving it again records them", CheckpointWarning, stacklevel=4)
+        return
     for key, digest in tree_digests(tree).items():
         if key in saved and saved[key] != digest:
             raise ValueError(f"{where}: the {key!r} arrays read back differ from those saved (checksum mismatch)")
