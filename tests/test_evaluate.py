@@ -14,6 +14,7 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from deepmel_jax.evaluation import evaluate as ev
 from conftest import random_workdir
@@ -354,7 +355,17 @@ def test_readme_evo_commands_give_the_projects_figures(evaluated):
         rmse = float(re.search(r"rmse\s+([0-9.eE+-]+)", text).group(1))
         assert rmse == pytest.approx(d["position_rmse_m"], rel=1e-4)
     text = _evo_cli("rpe", "tum", files["gt_tum"], files["est_tum"], "--delta", "1", "--delta_unit", "f")
-    assert re.search(r"rmse\s+[0-9.]+", text)
+    # RPE over one keyframe, in numpy from the two files: the translation of inv(gt step) @ (est step), RMSE
+    steps = []
+    for name in ("gt_tum", "est_tum"):
+        rows = np.loadtxt(files[name], ndmin=2)
+        T = np.tile(np.eye(4), (len(rows), 1, 1))
+        T[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()  # TUM: qx qy qz qw, scipy's order
+        T[:, :3, 3] = rows[:, 1:4]
+        steps.append(np.linalg.inv(T[:-1]) @ T[1:])
+    err = np.linalg.inv(steps[0]) @ steps[1]
+    rpe = float(np.sqrt(np.mean(np.sum(err[:, :3, 3] ** 2, axis=1))))
+    assert float(re.search(r"rmse\s+([0-9.eE+-]+)", text).group(1)) == pytest.approx(rpe, rel=1e-4)
 
 
 def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):

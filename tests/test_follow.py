@@ -105,7 +105,11 @@ def test_fusion_beats_noisy_localization_with_good_vo(loop_dataset):
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Fixed(0.7))
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"]
     assert s["rmse_fused"]["theta_deg"] < s["rmse_loc"]["theta_deg"]
-    assert 0 <= s["teach_choice_differs_fraction"] <= 1
+    # the teach keyframe each live one really localized to, from the pose graph, against the one follow chose
+    gt = graph.localized_to(1, graph.poses(1)[1:])
+    np.testing.assert_array_equal(path["gt_teach_index"], gt)
+    assert s["teach_choice_differs"] == int((path["chosen_teach_index"] != gt).sum())
+    assert s["teach_choice_differs_fraction"] == pytest.approx(float(np.mean(path["chosen_teach_index"] != gt)))
 
 
 # ----------------------------------------------------------------------------------------------- detection, recovery

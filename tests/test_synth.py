@@ -228,7 +228,7 @@ def test_ensure_dataset_uses_path_or_cache(tiny_synth, tmp_path, monkeypatch):
     assert synth.cached_path(other, 0) != cached
 
 
-def test_conditions_change_appearance_not_geometry(tiny_synth):
+def test_night_is_dark_beyond_the_headlights_and_snow_is_bright(tiny_synth):
     """At the same places: night is dark beyond the headlights but lit near the robot, snow is bright."""
     g = PoseGraph.from_dataset(tiny_synth, check_images=False)
     stats = {}
