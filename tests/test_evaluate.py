@@ -443,3 +443,29 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     assert (tmp_path / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"
     table = (tmp_path / "follow_all.md").read_text()
     assert table.count("\n| ") == 3 and "Pooled: 2 pairs" in table  # header and the two pairs
+
+
+def test_evaluate_s_predictions_are_the_network_s_on_those_images(evaluated):
+    """Sampled rows of every cell, VO and loc: predictions.npz's pred equals predict() of the workdir's network on
+    load_batch of the same pairs (the RMSE checks above only read predictions.npz back)."""
+    from deepmel_jax import load, predict
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.pipeline import ImageCache, load_batch
+    from deepmel_jax.data.posegraph import PoseGraph
+
+    result, out, root, (vo, loc) = evaluated
+    pr = np.load(out / "predictions.npz")
+    graph = PoseGraph.from_dataset(root)
+    nets = {kind: load(w) for kind, w in (("vo", vo), ("loc", loc))}
+    cache = ImageCache(graph, 128, 96, 1 << 26)
+    kinds = set()
+    for c in json.loads((out / "rmse.json").read_text())["cells"]:
+        sel = np.flatnonzero((pr["repeat"] == c["repeat"]) & (pr["teach"] == c["teach"]))
+        table = sampling.test_pairs(graph, c["repeat"], c["teach"])
+        idx = np.random.default_rng(c["repeat"] * 10 + c["teach"]).choice(len(table), min(3, len(table)),
+                                                                           replace=False)
+        model, params, _ = nets[c["kind"]]
+        want = predict(model, params, load_batch(cache, table, idx)["images"])
+        np.testing.assert_allclose(pr["pred"][sel[idx]], want, rtol=1e-5, atol=1e-6)
+        kinds.add(c["kind"])
+    assert kinds == {"vo", "loc"}
