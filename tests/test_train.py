@@ -321,3 +321,34 @@ def test_final_evaluation_progress_passes_every_batch_through_and_counts_valid_r
     bar = Bar()
     assert list(train.counted(iter(batches), 10, 4, bar)) == batches
     assert bar.n == 10  # 4 + 4 + 2 valid rows; the last batch's padding is not counted
+
+
+def test_the_summary_s_validation_figures_recomputed_in_numpy_from_predict(reference, loop_data):
+    """summary.json's val RMSE, val loss, mean predictor and label mean, from deepmel_jax.predict of the best
+    parameters on load_batch of the validation pairs (final_eval_samples=0: all of them), in numpy."""
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.pipeline import ImageCache, load_batch
+    from deepmel_jax.data.posegraph import PoseGraph
+
+    workdir, summary, _ = reference
+    cfg = tiny_cfg()
+    graph = PoseGraph.from_dataset(loop_data)
+    train_table, val_table = sampling.task_tables(graph, cfg)
+    model, params, _ = deepmel_jax.load(workdir)  # the best step's parameters, which the summary describes
+    images = load_batch(ImageCache(graph, cfg.data.image_width, cfg.data.image_height, 1 << 26), val_table,
+                        np.arange(len(val_table)))["images"]
+    labels = sampling.labels(val_table).astype(np.float64)
+    d = deepmel_jax.predict(model, params, images).astype(np.float64) - labels
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    rmse = np.sqrt((d ** 2).mean(axis=0)) * [1, 1, 180 / np.pi]
+    assert summary["val_samples_evaluated"] == len(val_table) == 24
+    np.testing.assert_allclose([summary["val_rmse"][k] for k in ("x_m", "y_m", "theta_deg")], rmse, rtol=1e-4)
+    w = np.asarray(cfg.train.loss_weights, np.float64)
+    assert summary["val_loss"] == pytest.approx(np.mean(0.5 * (d ** 2) @ w), rel=1e-4)
+    mean = sampling.labels(train_table).astype(np.float64).mean(axis=0)
+    np.testing.assert_allclose([summary["train_label_mean"][k] for k in ("x_m", "y_m", "theta_rad")], mean,
+                               rtol=1e-5, atol=1e-9)
+    m = labels - mean
+    m[:, 2] = (m[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose([summary["mean_predictor_val_rmse"][k] for k in ("x_m", "y_m", "theta_deg")],
+                               np.sqrt((m ** 2).mean(axis=0)) * [1, 1, 180 / np.pi], rtol=1e-4)
