@@ -429,6 +429,16 @@ class Renderer:
 
     # -- geometry
 
+    def depth(self, scene: RunScene, T_w_v: np.ndarray, side: str = "left") -> np.ndarray:
+        """True depth (m, along the optical axis) [H,W] float32 of camera `side` at vehicle pose T_w_v; inf on sky."""
+        cam = self.cams[side]
+        T_w_c = T_w_v @ cam.T_v_c
+        R = T_w_c[:3, :3].astype(f32)
+        D = [R[i, 0] * cam.dcam[0] + R[i, 1] * cam.dcam[1] + R[i, 2] for i in range(3)]
+        t = cam.ground_t.copy()
+        self._objects(scene, T_w_c, T_w_c[:3, 3], D, t, np.zeros((11,) + t.shape, f32))
+        return t
+
     def radiance(self, scene: RunScene, T_w_v: np.ndarray, side: str) -> np.ndarray:
         """Linear radiance planes [3,H,W] float32 seen by camera `side` of the rig at vehicle pose T_w_v."""
         cam = self.cams[side]

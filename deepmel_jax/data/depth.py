@@ -1,0 +1,192 @@
+"""Depth of a keyframe from its own stereo pair, as a fixed number of 3D points in its vehicle frame.
+
+OpenCV SGBM with a left-right check, the rig's calibration scaled to the model's image size, one point per grid
+cell (static shapes, a validity mask for cells without depth). No JAX and no networks here.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .. import geometry
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """SGBM and point-selection settings, in pixels of the model's image size."""
+
+    num_disparities: int = 32  # a multiple of 16
+    block_size: int = 5
+    lr_tolerance_px: float = 1.0  # left and right disparities must agree to this
+    grid_rows: int = 16
+    grid_cols: int = 16  # one point per cell: N = grid_rows * grid_cols
+    min_depth_m: float = 0.5
+    max_depth_m: float = 40.0
+    border_px: int = 2  # no point this close to the image edge
+    edge_radius_px: int = 2  # no point where the depth within this radius (or a hole) varies more than
+    edge_rel_depth: float = 0.1  # this fraction
+
+    def __post_init__(self):
+        if self.num_disparities < 16 or self.num_disparities % 16:
+            raise ConfigError(f"refine depth: num_disparities must be a positive multiple of 16, got "
+                              f"{self.num_disparities}")
+        if self.block_size < 1 or self.block_size % 2 == 0:
+            raise ConfigError(f"refine depth: block_size must be odd and >= 1, got {self.block_size}")
+        if self.grid_rows < 1 or self.grid_cols < 1:
+            raise ConfigError(f"refine depth: the point grid must be at least 1x1, got "
+                              f"{self.grid_rows}x{self.grid_cols}")
+
+    @property
+    def num_points(self) -> int:
+        return self.grid_rows * self.grid_cols
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole (f, cu, cv) in px at width x height, stereo baseline in m, T_s_v (left camera <- vehicle)."""
+
+    width: int
+    height: int
+    f: float
+    cu: float
+    cv: float
+    baseline_m: float
+    T_s_v: np.ndarray
+
+
+def scaled_intrinsics(calib, width: int, height: int) -> Intrinsics:
+    """The rig `calib` (fields width, height, f, cu, cv, baseline_m, T_s_v) for images resized to width x height
+    (cv2.resize maps pixel centres: u_new = (u + 0.5) * s - 0.5)."""
+    sx, sy = width / calib.width, height / calib.height
+    if abs(sx - sy) > 1e-6:
+        raise ConfigError(f"refine: images of {width}x{height} do not keep the aspect of the calibration's "
+                          f"{calib.width}x{calib.height}")
+    return Intrinsics(int(width), int(height), calib.f * sx, (calib.cu + 0.5) * sx - 0.5,
+                      (calib.cv + 0.5) * sy - 0.5, float(calib.baseline_m), np.asarray(calib.T_s_v, np.float64))
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def disparity(left: np.ndarray, right: np.ndarray, params: DepthParams) -> np.ndarray:
+    """Left-image disparity (px) float32 [H,W], NaN where SGBM finds none or the right-to-left match disagrees.
+
+    Both images are padded on the left by num_disparities columns, so the leftmost columns get a search range too.
+    """
+    L, R = _gray(left), _gray(right)
+    nd, bs = params.num_disparities, params.block_size
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=bs, P1=8 * bs * bs,
+                                 P2=32 * bs * bs, disp12MaxDiff=-1, uniquenessRatio=5, speckleWindowSize=0,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM)
+
+    def pad(x):
+        return cv2.copyMakeBorder(x, 0, 0, nd, 0, cv2.BORDER_REPLICATE)
+
+    d_l = sgbm.compute(pad(L), pad(R))[:, nd:].astype(np.float32) / 16.0
+    # the right image's disparity: the same matcher on both images mirrored and exchanged
+    d_r = sgbm.compute(pad(R[:, ::-1].copy()), pad(L[:, ::-1].copy()))[:, nd:][:, ::-1].astype(np.float32) / 16.0
+    H, W = L.shape
+    u = np.arange(W, dtype=np.float32)[None, :]
+    ur = np.rint(u - d_l).astype(np.int64)
+    inside = (d_l > 0) & (ur >= 0) & (ur < W)
+    back = np.take_along_axis(d_r, np.clip(ur, 0, W - 1), axis=1)
+    ok = inside & (back > 0) & (np.abs(back - d_l) <= params.lr_tolerance_px)
+    return np.where(ok, d_l, np.nan).astype(np.float32)
+
+
+def depth_map(left: np.ndarray, right: np.ndarray, K: Intrinsics, params: DepthParams) -> np.ndarray:
+    """Depth along the optical axis (m) float32 [H,W] from the stereo pair; NaN where unknown or out of range."""
+    if _gray(left).shape != (K.height, K.width) or _gray(right).shape != (K.height, K.width):
+        raise ConfigError(f"refine depth: images of {_gray(left).shape[::-1]} for intrinsics at "
+                          f"{K.width}x{K.height}")
+    d = disparity(left, right, params)
+    z = K.f * K.baseline_m / np.where(d > 0, d, np.nan)
+    return np.where((z >= params.min_depth_m) & (z <= params.max_depth_m), z, np.nan).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class KeyframePoints:
+    """N points of one keyframe: xyz_v float32 [N,3] in its vehicle frame, uv float32 [N,2] in its left image
+    (px at the model's size), valid bool [N] (False: the grid cell had no depth; its xyz and uv are zero)."""
+
+    xyz_v: np.ndarray
+    uv: np.ndarray
+    valid: np.ndarray
+
+
+def select_points(depth: np.ndarray, left: np.ndarray, K: Intrinsics, params: DepthParams) -> KeyframePoints:
+    """The pixel of largest grey-gradient magnitude with a depth in each cell of a grid_rows x grid_cols grid,
+    back-projected through K and T_s_v into the vehicle frame."""
+    g = cv2.GaussianBlur(_gray(left).astype(np.float32), (0, 0), 1.0)
+    score = np.hypot(cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1))
+    H, W = depth.shape
+    b = params.border_px
+    ok = np.isfinite(depth)
+    # no point on a depth edge, where the matcher's window straddles two surfaces
+    k = np.ones((2 * params.edge_radius_px + 1,) * 2, np.uint8)
+    hi = cv2.dilate(np.where(ok, depth, 0.0).astype(np.float32), k)
+    lo = cv2.erode(np.where(ok, depth, 1e6).astype(np.float32), k)
+    ok &= hi <= lo * (1.0 + params.edge_rel_depth)
+    ok[:b], ok[H - b:], ok[:, :b], ok[:, W - b:] = False, False, False, False
+    score = np.where(ok, score, -1.0)
+    rows = np.linspace(0, H, params.grid_rows + 1).astype(int)
+    cols = np.linspace(0, W, params.grid_cols + 1).astype(int)
+    n = params.num_points
+    uv = np.zeros((n, 2), np.float32)
+    z = np.zeros(n, np.float64)
+    valid = np.zeros(n, bool)
+    for i in range(params.grid_rows):
+        for j in range(params.grid_cols):
+            cell = score[rows[i]:rows[i + 1], cols[j]:cols[j + 1]]
+            if cell.size == 0:
+                continue
+            k = int(np.argmax(cell))
+            r, c = divmod(k, cell.shape[1])
+            if cell[r, c] < 0:
+                continue
+            p = i * params.grid_cols + j
+            v_, u_ = rows[i] + r, cols[j] + c
+            uv[p] = (u_, v_)
+            z[p] = depth[v_, u_]
+            valid[p] = True
+    p_s = np.stack([(uv[:, 0] - K.cu) * z / K.f, (uv[:, 1] - K.cv) * z / K.f, z, np.ones(n)], axis=1)
+    xyz_v = (geometry.invert(K.T_s_v) @ p_s.T).T[:, :3]
+    xyz_v[~valid] = 0.0
+    return KeyframePoints(xyz_v.astype(np.float32), uv, valid)
+
+
+def keyframe_points(left: np.ndarray, right: np.ndarray, K: Intrinsics, params: DepthParams) -> KeyframePoints:
+    """A keyframe's stereo pair (RGB or grey at K's size) -> its N points."""
+    return select_points(depth_map(left, right, K, params), left, K, params)
+
+
+class PointCache:
+    """KeyframePoints per vertex, computed once from an ImageCache's decoded images (thread-safe, unbounded: a
+    keyframe's points are a few kB)."""
+
+    def __init__(self, images, K: Intrinsics, params: DepthParams):
+        self.images = images
+        self.K = K
+        self.params = params
+        self._items: dict[tuple[int, int], KeyframePoints] = {}
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, v) -> KeyframePoints:
+        key = (int(v[0]), int(v[1]))
+        with self._lock:
+            hit = self._items.get(key)
+        if hit is not None:
+            return hit
+        pts = keyframe_points(self.images.get(key, "left"), self.images.get(key, "right"), self.K, self.params)
+        with self._lock:
+            self._items[key] = pts
+        return pts

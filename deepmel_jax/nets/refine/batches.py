@@ -1,0 +1,119 @@
+"""Fixed-shape refinement batches from a pair table (live = source left image, taught = target left image and its
+stereo points), and the refinement of a whole table in padded batches. No training and no files written here.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ...data import depth, sampling
+from ...data.pipeline import ImageCache, eval_indices, num_eval_batches
+from .geometry import Camera
+from .model import Refiner, RefineSettings, reprojection_errors
+
+SUCCESS_PX = 1.0  # a refined pair succeeds when its taught points' median reprojection error is below this
+
+
+def init_poses(labels: np.ndarray, noise: list[float], seed: int, step: int) -> np.ndarray:
+    """labels [B, 3] plus Gaussian noise (x_m, y_m, theta_deg std), drawn from (seed, step): the same every run."""
+    std = np.array([noise[0], noise[1], np.deg2rad(noise[2])])
+    eps = np.random.default_rng([int(seed), int(step), 21]).standard_normal(labels.shape) * std
+    return (labels + eps).astype(np.float32)
+
+
+def pair_errors(cam, batch: dict, xi: np.ndarray) -> np.ndarray:
+    """Median reprojection error (px) of each pair's taught points under xi against the label."""
+    err, m = reprojection_errors(cam, jnp.asarray(batch["points"]), jnp.asarray(batch["valid"]), jnp.asarray(xi),
+                                 jnp.asarray(batch["labels"]))
+    err = np.where(np.asarray(m), np.asarray(err), np.nan)
+    with np.errstate(all="ignore"):
+        return np.nanmedian(err, axis=1)
+
+
+def settings_from(rc) -> RefineSettings:
+    """RefineSettings of a config's [refine] section."""
+    return RefineSettings(features=rc.features, widths=tuple(rc.widths), out_features=tuple(rc.out_features),
+                          iterations=tuple(rc.iterations), gradient_sigmas=tuple(rc.gradient_sigmas))
+
+
+def depth_params(rc) -> depth.DepthParams:
+    return depth.DepthParams(num_disparities=rc.num_disparities, grid_rows=rc.grid_rows, grid_cols=rc.grid_cols)
+
+
+class RefineData:
+    """Decoded images and taught points of one dataset at the model's size (both cached per keyframe)."""
+
+    def __init__(self, graph, calib, cfg, cache_mb: int | None = None):
+        w, h = cfg.data.image_width, cfg.data.image_height
+        self.images = ImageCache(graph, w, h, (cache_mb if cache_mb is not None else cfg.pipeline.cache_mb) << 20)
+        self.K = depth.scaled_intrinsics(calib, w, h)
+        self.cam = Camera.from_intrinsics(self.K)
+        self.points = depth.PointCache(self.images, self.K, depth_params(cfg.refine))
+
+    def batch(self, table: np.ndarray, idx: np.ndarray, init: np.ndarray, mask: np.ndarray | None = None) -> dict:
+        """The rows idx of table with initial poses init [B, 3] (T_tgt_src)."""
+        rows = table[np.asarray(idx)]
+        src, tgt = sampling.vertices(rows)
+        pts = [self.points.get(v) for v in tgt.tolist()]
+        return {"live": np.stack([self.images.get(v, "left") for v in src.tolist()]),
+                "taught": np.stack([self.images.get(v, "left") for v in tgt.tolist()]),
+                "points": np.stack([p.xyz_v for p in pts]), "valid": np.stack([p.valid for p in pts]),
+                "uv": np.stack([p.uv for p in pts]), "labels": sampling.labels(rows),
+                "init": np.asarray(init, np.float32),
+                "mask": np.ones(len(rows), bool) if mask is None else np.asarray(mask, bool)}
+
+
+def make_refine_fn(refiner: Refiner):
+    @jax.jit
+    def refine(params, batch):
+        r = refiner.apply(params, batch)
+        return {"xi": r.xi, "covariance": r.covariance, "cost": r.cost, "num_valid": r.num_valid,
+                "failed": r.failed}
+    return refine
+
+
+def refine_table(refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray,
+                 batch_size: int) -> dict[str, np.ndarray]:
+    """Every row of table refined from init [n, 3]: xi [n, 3], covariance [n, 3, 3], cost [n], num_valid [n],
+    failed [n], and seconds (the refinement's wall time, batches included)."""
+    n = len(table)
+    out: dict[str, list] = {}
+    t0 = time.perf_counter()
+    for i in range(num_eval_batches(n, batch_size)):
+        idx, mask = eval_indices(n, batch_size, i)
+        res = jax.device_get(refine_fn(params, data.batch(table, idx, init[idx], mask)))
+        for k, v in res.items():
+            out.setdefault(k, []).append(np.asarray(v)[mask])
+    result = {k: np.concatenate(v) for k, v in out.items()}
+    result["seconds"] = np.float64(time.perf_counter() - t0)
+    return result
+
+
+def load_params(path: Path | str) -> dict:
+    """Parameters saved by the refinement trainer (params.npz: flattened '/'-joined keys)."""
+    with np.load(path) as z:
+        flat = {k: z[k] for k in z.files}
+    tree: dict = {}
+    for key, v in flat.items():
+        d = tree
+        *parents, leaf = key.split("/")
+        for p in parents:
+            d = d.setdefault(p, {})
+        d[leaf] = jnp.asarray(v)
+    return tree
+
+
+def flatten_params(tree: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten_params(v, key + "/"))
+        else:
+            out[key] = np.asarray(v)
+    return out

@@ -1,0 +1,135 @@
+"""The refinement stage: features (learned U-Net or hand-crafted) + the 3-DOF solver, owning its loss and metrics.
+
+`Refiner.apply(params, batch)` refines a batch of initial poses; `loss(params, batch)` is what training
+differentiates. A batch holds fixed shapes only (pipeline: deepmel_jax.data.depth for the points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ...errors import ConfigError
+from . import features as feats
+from .geometry import Camera, apply_pose, project, sample, se2_invert, to_level
+from .solver import Level, Result, refine_pair
+
+FEATURES = ("learned", "gradient")
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """The stage's options; `features` "learned" (FeatureNet) or "gradient" (unlearned, same solver)."""
+
+    features: str = "learned"
+    widths: tuple[int, ...] = (16, 32, 64)
+    out_features: tuple[int, ...] = (16, 16)
+    iterations: tuple[int, ...] = (8, 6)  # per level, coarse first
+    gradient_sigmas: tuple[float, ...] = (2.0, 1.0)  # the unlearned levels' blur (px)
+    cauchy_c2: float = 0.1  # Cauchy scale on squared feature residuals
+    init_log10_damping: float = -1.0
+    loss_clamp_px: float = 20.0  # a point's reprojection error counts at most this much
+    converged_px: float = 4.0  # a finer level is counted where the coarser one's median error is below this
+
+    def __post_init__(self):
+        if self.features not in FEATURES:
+            raise ConfigError(f"refine.features: expected one of {FEATURES}, got {self.features!r}")
+        n = len(self.out_features) if self.features == "learned" else len(self.gradient_sigmas)
+        if len(self.iterations) != n:
+            raise ConfigError(f"refine.iterations: {len(self.iterations)} entries for {n} levels "
+                              f"({self.features} features)")
+        if any(i < 1 for i in self.iterations):
+            raise ConfigError(f"refine.iterations: each must be >= 1, got {list(self.iterations)}")
+        if self.features == "learned" and len(self.out_features) != 2:
+            raise ConfigError("refine.out_features: the U-Net has two levels (1/4 and full size)")
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.iterations)
+
+
+def reprojection_errors(cam: Camera, points_v, valid, xi, xi_true):
+    """Per point |pi(xi) - pi(xi_true)| in px [..., N] and its mask (valid, in front of and inside the image
+    under the true pose); xi = T_tgt_src."""
+    uv, front, _ = project(cam, apply_pose(se2_invert(xi), points_v))
+    uv_t, front_t, _ = project(cam, apply_pose(se2_invert(xi_true), points_v))
+    d = uv - uv_t
+    err = jnp.sqrt(jnp.sum(d * d, -1) + 1e-12)
+    return err, valid & front_t
+
+
+class Refiner:
+    """Features + solver for one camera. params: {"net": FeatureNet params (learned only),
+    "log10_damping": [L, 3]}."""
+
+    def __init__(self, cam: Camera, settings: RefineSettings, image_hw: tuple[int, int]):
+        self.cam = cam
+        self.settings = settings
+        self.image_hw = tuple(image_hw)
+        self.net = feats.FeatureNet(tuple(settings.widths), tuple(settings.out_features))
+
+    def init(self, rng: jax.Array) -> dict:
+        s = self.settings
+        params = {"log10_damping": jnp.full((s.num_levels, 3), s.init_log10_damping, jnp.float32)}
+        if s.features == "learned":
+            params["net"] = self.net.init(rng, jnp.zeros((1, *self.image_hw, 3), jnp.uint8))["params"]
+        return params
+
+    def levels(self, params: dict, images: jax.Array):
+        if self.settings.features == "learned":
+            return self.net.apply({"params": params["net"]}, images)
+        return feats.gradient_direction(images, self.settings.gradient_sigmas)
+
+    def apply(self, params: dict, batch: dict) -> Result:
+        """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
+        taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis."""
+        B = batch["live"].shape[0]
+        maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
+        sample_points = jax.vmap(lambda m, uv: sample(m, uv)[0])
+        levels = []
+        for fmap, conf, scale in maps:
+            uv_l = to_level(batch["uv"], scale)
+            taught = feats.l2_normalize(sample_points(fmap[B:], uv_l))
+            taught_conf = sample_points(conf[B:, ..., None], uv_l)[..., 0]
+            levels.append(Level(fmap[:B], conf[:B], taught, taught_conf, scale))
+        s = self.settings
+
+        def one(points, valid, xi, *lv):
+            lvls = [Level(*x, scale=m[2]) for x, m in zip(lv, maps)]
+            return refine_pair(self.cam, points, valid, xi, lvls, params["log10_damping"], s.iterations,
+                               s.cauchy_c2)
+
+        lv_arrays = [(L.live, L.live_conf, L.taught, L.taught_conf) for L in levels]
+        return jax.vmap(one)(batch["points"], batch["valid"], batch["init"], *lv_arrays)
+
+    def loss(self, params: dict, batch: dict) -> tuple[jax.Array, dict]:
+        """Mean over pairs and levels of the clamped reprojection error of the taught points under each level's
+        pose against the true one; a level after the first counts only where the one before converged."""
+        res = self.apply(params, batch)
+        s = self.settings
+        mask = batch["mask"].astype(jnp.float32)
+        total, metrics, gate = 0.0, {}, mask
+        for i in range(s.num_levels):
+            err, m = reprojection_errors(self.cam, batch["points"], batch["valid"], res.xi_levels[:, i],
+                                         batch["labels"])
+            mf = m.astype(jnp.float32)
+            per_pair = jnp.sum(jnp.minimum(err, s.loss_clamp_px) * mf, -1) / jnp.maximum(jnp.sum(mf, -1), 1.0)
+            total = total + jnp.sum(per_pair * gate) / jnp.maximum(jnp.sum(gate), 1.0)
+            med = jnp.minimum(_masked_median(err, m), s.loss_clamp_px)  # no point: counted as the clamp
+            metrics[f"reproj_px_l{i}"] = jnp.sum(med * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+            gate = gate * jax.lax.stop_gradient((med < s.converged_px).astype(jnp.float32))
+        metrics["loss"] = total
+        metrics["success"] = jnp.sum(gate * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+        metrics["failed"] = jnp.sum(res.failed * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+        return total, metrics
+
+
+def _masked_median(x: jax.Array, m: jax.Array) -> jax.Array:
+    """Median of x [..., N] over m along the last axis (the upper median; inf where m is all False)."""
+    xs = jnp.sort(jnp.where(m, x, jnp.inf), -1)
+    n = jnp.sum(m, -1)
+    k = jnp.clip(n // 2, 0, x.shape[-1] - 1)
+    return jnp.take_along_axis(xs, k[..., None], -1)[..., 0]

@@ -1,0 +1,132 @@
+"""The differentiable planar 3-DOF solver: Levenberg-Marquardt on the feature residual of taught points projected
+into the live image, Cauchy IRLS weights times both confidences, coarse to fine, a fixed number of iterations.
+
+Pure JAX on one pair (vmap for a batch); it knows nothing of networks, data or losses. No input (no valid point,
+points behind the camera, a singular system) gives NaN forward or backward: such a pair keeps its initial pose
+and is flagged failed.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from .geometry import Camera, apply_pose, project, project_jacobian, sample, se2_compose, se2_invert, to_level
+
+MIN_POINTS = 8  # fewer valid points than this: no step, and the pair fails
+_TINY = 1e-12
+_NO_INFORMATION = 1e-10  # a Hessian of smaller trace (a flat map, zero weights) says nothing
+FAILED_VARIANCE = 1e6  # the covariance diagonal of a failed pair: no information
+
+
+class Level(NamedTuple):
+    """One scale of one pair: the live map and the taught points' features (both L2-normalised per point)."""
+
+    live: jax.Array  # [h, w, C] live features
+    live_conf: jax.Array  # [h, w] in [0, 1]
+    taught: jax.Array  # [N, C] taught features at the points
+    taught_conf: jax.Array  # [N] in [0, 1]
+    scale: float  # the map's size over the full image's (static)
+
+
+class Result(NamedTuple):
+    """The solver's answer for one pair; xi = T_tgt_src (x_m, y_m, theta_rad), as the networks' labels."""
+
+    xi: jax.Array  # [3] the refined pose (the initial one where failed)
+    xi_levels: jax.Array  # [L, 3] the pose after each level
+    covariance: jax.Array  # [3, 3] of xi: the scaled inverse Hessian of the last level
+    cost: jax.Array  # [] the last level's mean robust cost over its valid points
+    num_valid: jax.Array  # [] valid points at the last iteration of the last level
+    failed: jax.Array  # [] bool
+
+
+def cauchy_weight(sq: jax.Array, c2: float) -> jax.Array:
+    """rho'(s) of the Cauchy loss rho(s) = c2 log(1 + s / c2) on squared residuals s."""
+    return 1.0 / (1.0 + sq / c2)
+
+
+def guarded_solve(A: jax.Array, b: jax.Array, ok: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(A^-1 b, ok) for a symmetric 3x3 A, (0, False) where ok is False or A is near singular; finite gradients
+    either way (A is swapped for the identity before the solve, not after)."""
+    scale = jnp.maximum(jnp.trace(A) / 3.0, _TINY)
+    det = jnp.linalg.det(A / scale)
+    ok = ok & jnp.isfinite(det) & (det > 1e-9) & jnp.all(jnp.isfinite(b))
+    A_safe = jnp.where(ok, A / scale, jnp.eye(3, dtype=A.dtype))
+    x = jnp.linalg.solve(A_safe, jnp.where(ok, b, 0.0)) / jnp.where(ok, scale, 1.0)
+    return jnp.where(ok, x, 0.0), ok
+
+
+def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level,
+              cauchy_c2: float):
+    """At pose q = T_src_tgt: (residuals [N, C], Jacobians d r / d delta [N, C, 3] for the left update
+    q <- delta (+) q, weights [N], mask [N]) of the taught points in the live map."""
+    p_src = apply_pose(q_src_tgt, points_v)
+    uv, front, p_cam = project(cam, p_src)
+    uv_l = to_level(uv, level.scale)
+    val, d_val, inside = sample(level.live, uv_l)
+    conf, _, _ = sample(level.live_conf[..., None], uv_l)
+    r = val - level.taught
+    mask = valid & front & inside
+    d_uv = project_jacobian(cam, p_cam, front) * level.scale  # [N, 2, 3]
+    zero, one = jnp.zeros_like(p_src[:, 0]), jnp.ones_like(p_src[:, 0])
+    d_p = jnp.stack([jnp.stack([one, zero, -p_src[:, 1]], -1), jnp.stack([zero, one, p_src[:, 0]], -1),
+                     jnp.stack([zero, zero, zero], -1)], axis=-2)  # d p_src / d delta [N, 3, 3]
+    J = d_val @ (d_uv @ d_p)
+    sq = jnp.sum(r * r, axis=-1)
+    w = jnp.where(mask, level.taught_conf * conf[:, 0] * cauchy_weight(sq, cauchy_c2), 0.0)
+    return r, J, w, mask
+
+
+def lm_step(cam, points_v, valid, q, level: Level, damping: jax.Array, cauchy_c2: float):
+    """One damped Gauss-Newton step: (new q, cost, valid count, Hessian, step ok)."""
+    r, J, w, mask = linearize(cam, points_v, valid, q, level, cauchy_c2)
+    H = jnp.einsum("n,nci,ncj->ij", w, J, J)
+    g = jnp.einsum("n,nci,nc->i", w, J, r)
+    n = jnp.sum(mask)
+    Hd = H + jnp.diag(damping * (jnp.diag(H) + 1e-6)) + 1e-9 * jnp.eye(3, dtype=H.dtype)
+    delta, ok = guarded_solve(Hd, -g, (n >= MIN_POINTS) & (jnp.trace(H) > _NO_INFORMATION))
+    sq = jnp.sum(r * r, axis=-1)
+    cost = jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
+    return se2_compose(delta, q), cost, n, H, ok
+
+
+def refine_pair(cam: Camera, points_v: jax.Array, valid: jax.Array, xi_init: jax.Array, levels: Sequence[Level],
+                log10_damping: jax.Array, iterations: Sequence[int], cauchy_c2: float = 0.1) -> Result:
+    """Refine xi_init = T_tgt_src given the target's points [N, 3] (vehicle frame, mask [N]) and the levels, coarse
+    first. log10_damping [L, 3]: per level and DOF, the LM damping's log10. The pose's gradient is stopped between
+    levels, so each level learns to converge from where the one before left it."""
+    q = se2_invert(xi_init)
+    xi_levels, all_ok = [], jnp.bool_(True)
+    for i, (level, n_iter) in enumerate(zip(levels, iterations)):
+        damping = 10.0 ** log10_damping[i]
+        if i:
+            q = jax.lax.stop_gradient(q)
+
+        def body(carry, _):
+            q, ok = carry
+            q_new, cost, n, H, step_ok = lm_step(cam, points_v, valid, q, level, damping, cauchy_c2)
+            return (q_new, ok & step_ok), None
+
+        (q, ok), _ = jax.lax.scan(body, (q, jnp.bool_(True)), None, length=n_iter)
+        all_ok = all_ok & ok
+        xi_levels.append(se2_invert(q))
+    r, J, w, mask = linearize(cam, points_v, valid, q, levels[-1], cauchy_c2)
+    H = jnp.einsum("n,nci,ncj->ij", w, J, J)
+    n = jnp.sum(mask)
+    sq = jnp.sum(r * r, axis=-1)
+    cost = jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
+    sigma2 = jnp.sum(w * sq) / jnp.maximum(jnp.sum(w) - 3.0, 1.0)
+    H_inv, cov_ok = guarded_solve(H + 1e-9 * jnp.eye(3, dtype=H.dtype), jnp.eye(3, dtype=H.dtype),
+                                  (n >= MIN_POINTS) & (jnp.trace(H) > _NO_INFORMATION))
+    xi = se2_invert(q)
+    # q' = delta (+) q  =>  xi' = xi (+) (-delta) to first order: the covariance of xi is A cov_delta A^T
+    c, s = jnp.cos(xi[2]), jnp.sin(xi[2])
+    A = jnp.array([[-c, s, 0.0], [-s, -c, 0.0], [0.0, 0.0, -1.0]], dtype=H.dtype)
+    cov = A @ (H_inv * sigma2) @ A.T
+    failed = ~(all_ok & cov_ok & jnp.all(jnp.isfinite(xi)))
+    xi_levels = jnp.stack(xi_levels)
+    return Result(xi=jnp.where(failed, xi_init, xi), xi_levels=jnp.where(failed, xi_init[None], xi_levels),
+                  covariance=jnp.where(failed, FAILED_VARIANCE * jnp.eye(3, dtype=H.dtype), cov),
+                  cost=cost, num_valid=n, failed=failed)

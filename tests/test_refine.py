@@ -1,0 +1,268 @@
+"""The refinement stage: stereo depth against the renderer's truth, the camera model, the solver's fixed point,
+convergence, NaN-free degenerate cases, and gradients to the feature network; all at tiny sizes."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from deepmel_jax.data import depth, synth
+from deepmel_jax.nets.refine import geometry as G
+from deepmel_jax.nets.refine import model as M
+from deepmel_jax.nets.refine import solver as S
+from deepmel_jax.data.synth import dataset, render, world
+
+H, W, N = 24, 32, 64
+
+
+@pytest.fixture(scope="module")
+def cam():
+    rig = render.make_rig(W, H)
+    return G.Camera.from_intrinsics(depth.scaled_intrinsics(rig, W, H))
+
+
+def ground_points(cam, n, seed=0):
+    """n points of the ground plane seen in the lower half of the image."""
+    rng = np.random.default_rng(seed)
+    uv = np.stack([rng.uniform(2, W - 3, n), rng.uniform(H * 0.5, H - 3, n)], 1)
+    T_v_s = np.linalg.inv(np.asarray(cam.T_s_v, np.float64))
+    d = np.stack([(uv[:, 0] - float(cam.cu)) / float(cam.f), (uv[:, 1] - float(cam.cv)) / float(cam.f),
+                  np.ones(n)], 1) @ T_v_s[:3, :3].T
+    c = T_v_s[:3, 3]
+    return (c + (-c[2] / d[:, 2])[:, None] * d).astype(np.float32), uv.astype(np.float32)
+
+
+def smooth_field(seed=0, c=4, sigma=4.0):
+    f = cv2.GaussianBlur(np.random.default_rng(seed).standard_normal((H, W, c)).astype(np.float32), (0, 0), sigma)
+    return f / np.linalg.norm(f, axis=-1, keepdims=True)
+
+
+def exact_pair(cam, xi_true, seed=0):
+    """A live map and taught features that agree exactly at the true pose: the minimum is xi_true."""
+    pts, _ = ground_points(cam, N, seed)
+    live = jnp.asarray(smooth_field(seed))
+    uv, front, _ = G.project(cam, G.apply_pose(G.se2_invert(xi_true), jnp.asarray(pts)))
+    val, _, inside = G.sample(live, uv)
+    return jnp.asarray(pts), front & inside, S.Level(live, jnp.ones((H, W)), val, jnp.ones(N), 1.0)
+
+
+def test_stereo_depth_matches_the_rendered_truth():
+    """SGBM points at 128x96 on a rendered tiny-world keyframe: most cells have a point, within 10 % of the true
+    depth at the median (catches a wrong baseline, focal length, disparity sign or left-right check)."""
+    preset = synth.get_preset("tiny")
+    w = world.build_world(preset, 0)
+    _, kfs = dataset.plan(preset, 0)
+    rig = render.make_rig(128, 96)
+    ren = render.Renderer(w, rig)
+    scene = render.make_run_scene(w, 0)
+    T = kfs[0].T_w_v[3]
+    left, right = ren.render_stereo(scene, T, [0, 0, 3])
+    K = depth.scaled_intrinsics(rig, 128, 96)
+    params = depth.DepthParams()
+    pts = depth.keyframe_points(left, right, K, params)
+    assert pts.xyz_v.shape == (params.num_points, 3) and pts.valid.sum() >= 0.5 * params.num_points
+    truth = ren.depth(scene, T, "left")[pts.uv[pts.valid, 1].astype(int), pts.uv[pts.valid, 0].astype(int)]
+    p_s = (K.T_s_v @ np.c_[pts.xyz_v[pts.valid], np.ones(pts.valid.sum())].T).T
+    sky = ~np.isfinite(truth)  # a few cells match the distant hills; the renderer gives them no depth
+    rel = np.abs(p_s[~sky, 2] - truth[~sky]) / truth[~sky]
+    assert sky.mean() < 0.1
+    assert np.median(rel) < 0.1, np.median(rel)
+    assert np.abs(pts.xyz_v[~pts.valid]).max(initial=0) == 0
+
+
+def test_projection_round_trip(cam):
+    uv = jnp.array([[3.0, 20.0], [16.5, 12.25], [30.0, 2.0]])
+    z = jnp.array([2.0, 5.0, 11.0])
+    uv2, front, p_s = G.project(cam, G.backproject(cam, uv, z))
+    np.testing.assert_allclose(uv2, uv, atol=1e-3)
+    np.testing.assert_allclose(p_s[:, 2], z, rtol=1e-5)
+    assert bool(front.all())
+    q = jnp.array([0.3, -0.2, 0.1])
+    p = jax.random.normal(jax.random.PRNGKey(0), (5, 3))
+    np.testing.assert_allclose(G.apply_pose(G.se2_invert(q), G.apply_pose(q, p)), p, atol=1e-5)
+
+
+def test_bilinear_sampling_matches_cv2_remap():
+    img = np.random.default_rng(1).random((H, W, 3)).astype(np.float32)
+    rng = np.random.default_rng(2)
+    uv = np.stack([rng.uniform(0, W - 1, 50), rng.uniform(0, H - 1, 50)], 1).astype(np.float32)
+    ref = cv2.remap(img, uv[:, 0][None], uv[:, 1][None], cv2.INTER_LINEAR)[0]
+    val, _, inside = G.sample(jnp.asarray(img), jnp.asarray(uv))
+    np.testing.assert_allclose(val, ref, atol=2e-3)  # cv2 quantises the weights to 1/32
+    assert bool(inside.all())
+    _, _, out = G.sample(jnp.asarray(img), jnp.array([[-1.0, 3.0], [3.0, H + 0.5]]))
+    assert not bool(out.any())
+
+
+def test_residual_jacobian_matches_finite_differences(cam):
+    with jax.enable_x64(True):
+        c64 = G.Camera(*(jnp.asarray(x, jnp.float64) for x in cam))
+        xi = jnp.array([0.1, 0.05, 0.03], jnp.float64)
+        pts, _ = ground_points(cam, N)
+        live = jnp.asarray(smooth_field(), jnp.float64)
+        lvl = S.Level(live, jnp.ones((H, W), jnp.float64), jnp.zeros((N, 4), jnp.float64), jnp.ones(N), 1.0)
+        q = G.se2_invert(xi)
+        pts = jnp.asarray(pts, jnp.float64)
+        valid = jnp.ones(N, bool)
+        lin = jax.jit(lambda q: S.linearize(c64, pts, valid, q, lvl, 0.1))
+        r0, J, _, mask = lin(q)
+        eps = 1e-6
+        for k in range(3):
+            d = jnp.zeros(3, jnp.float64).at[k].set(eps)
+            rp = lin(G.se2_compose(d, q))[0]
+            rm = lin(G.se2_compose(-d, q))[0]
+            fd = (rp - rm) / (2 * eps)
+            np.testing.assert_allclose(J[mask][..., k], fd[mask], atol=1e-5, rtol=1e-4)
+
+
+def test_one_step_solves_a_linear_problem_exactly(cam):
+    """Undamped, unit weights: the step is the least-squares solution of the linearised residuals r + J delta
+    (numpy's lstsq on the same r and J), and on a live map linear in u, v it removes all but the projection's
+    curvature (a tiny offset is solved to 1e-3 of its error in one step)."""
+    uu, vv = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    live = jnp.asarray(np.stack([0.05 * uu, 0.05 * vv, 0.02 * (uu + vv)], -1))
+    pts = jnp.asarray(ground_points(cam, N)[0])
+    valid = jnp.ones(N, bool)
+    uv, _, _ = G.project(cam, pts)
+    lvl = S.Level(live, jnp.ones((H, W)), G.sample(live, uv)[0], jnp.ones(N), 1.0)
+    xi0 = jnp.array([0.01, -0.01, 0.005])
+    q0 = G.se2_invert(xi0)
+    r, J, w, mask = _linearize(cam, pts, valid, q0, lvl)
+    q1 = _step(cam, pts, valid, q0, lvl)
+    delta = np.linalg.lstsq(np.asarray(J[mask]).reshape(-1, 3), -np.asarray(r[mask]).reshape(-1), rcond=None)[0]
+    np.testing.assert_allclose(G.se2_compose(jnp.asarray(delta, jnp.float32), q0), q1, atol=1e-5)
+    err0, _ = _reproj(cam, pts, valid, xi0, jnp.zeros(3))
+    err1, m = _reproj(cam, pts, valid, G.se2_invert(q1), jnp.zeros(3))
+    assert float(err0.max()) > 0.1 and float(jnp.where(m, err1, 0).max()) < 1e-2 * float(err0.max())
+
+
+_reproj = jax.jit(M.reprojection_errors)
+
+
+@jax.jit
+def _linearize(cam, pts, valid, q, lvl):
+    return S.linearize(cam, pts, valid, q, lvl, 1e9)
+
+
+@jax.jit
+def _step(cam, pts, valid, q, lvl):
+    return S.lm_step(cam, pts, valid, q, lvl, jnp.zeros(3), 1e9)[0]
+
+
+def test_true_pose_is_a_fixed_point(cam):
+    xi_true = jnp.array([0.2, -0.1, 0.04])
+    pts, valid, lvl = exact_pair(cam, xi_true)
+    res = jax.jit(lambda: S.refine_pair(cam, pts, valid, xi_true, [lvl], jnp.full((1, 3), -2.0), [5]))()
+    np.testing.assert_allclose(res.xi, xi_true, atol=1e-5)
+    assert not bool(res.failed) and float(res.cost) < 1e-6
+
+
+@pytest.mark.parametrize("offset", [(0.2, 0.2, 3.0), (-0.2, 0.2, -3.0), (0.2, -0.2, -3.0), (-0.2, -0.2, 3.0)])
+def test_converges_from_3_deg_and_20_cm(cam, offset):
+    """A pair related by a known planar motion converges to < 0.05 px from +-3 deg / +-0.2 m (coarse level: the
+    map blurred more; fine: the map itself)."""
+    xi_true = jnp.array([0.1, 0.05, np.deg2rad(1.0)])
+    pts, valid, fine = exact_pair(cam, xi_true)
+    coarse_map = jnp.asarray(cv2.GaussianBlur(np.asarray(fine.live), (0, 0), 2.0))
+    uv, _, _ = G.project(cam, G.apply_pose(G.se2_invert(xi_true), pts))
+    coarse = S.Level(coarse_map, fine.live_conf, G.sample(coarse_map, uv)[0], fine.taught_conf, 1.0)
+    xi0 = xi_true + jnp.array([offset[0], offset[1], np.deg2rad(offset[2])])
+    res = _refine2(cam, pts, valid, xi0, coarse, fine)
+    err, m = _reproj(cam, pts, valid, res.xi, xi_true)
+    assert float(jnp.where(m, err, 0).max()) < 0.05, (res.xi, xi_true)
+
+
+@jax.jit
+def _refine2(cam, pts, valid, xi0, coarse, fine):
+    return S.refine_pair(cam, pts, valid, xi0, [coarse, fine], jnp.full((2, 3), -2.0), [15, 10])
+
+
+def _degenerate_cases(cam):
+    xi = jnp.array([0.1, 0.0, 0.02])
+    pts, valid, lvl = exact_pair(cam, xi)
+    behind = pts.at[:, 0].set(-3.0)  # every point behind the camera (the camera looks along vehicle +x)
+    return {"all masked": (pts, jnp.zeros(N, bool), lvl), "behind the camera": (behind, valid, lvl),
+            "flat map": (pts, valid, lvl._replace(live=jnp.zeros_like(lvl.live))),
+            "zero confidence": (pts, valid, lvl._replace(taught_conf=jnp.zeros(N)))}, xi
+
+
+def test_degenerate_pairs_fail_without_nan(cam):
+    cases, xi = _degenerate_cases(cam)
+    xi0 = xi + 0.05
+    def f(live, xi0, pts, valid, lvl):
+        r = S.refine_pair(cam, pts, valid, xi0, [lvl._replace(live=live)], jnp.full((1, 3), -2.0), [3])
+        return jnp.sum(r.xi) + r.cost, r
+
+    f = jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))
+    for what, (pts, valid, lvl) in cases.items():
+        (val, r), grads = f(lvl.live, xi0, pts, valid, lvl)
+        assert bool(r.failed), what
+        np.testing.assert_allclose(r.xi, xi0, err_msg=what)
+        for x in (val, *grads, r.covariance, r.cost):
+            assert bool(jnp.all(jnp.isfinite(x))), what
+
+
+def _tiny_batch(cam, dtype):
+    rng = np.random.default_rng(3)
+    B = 2
+    pts, uv = ground_points(cam, N)
+    img = (255 * np.clip(0.5 + smooth_field(4, 3, 1.5) * 0.5, 0, 1)).astype(np.uint8)
+    labels = np.array([[0.05, 0.02, 0.01], [-0.03, 0.04, -0.02]])
+    batch = {"live": np.stack([img] * B), "taught": np.stack([img] * B), "points": np.stack([pts] * B).astype(dtype),
+             "valid": np.ones((B, N), bool), "uv": np.stack([uv] * B).astype(dtype), "labels": labels.astype(dtype),
+             "init": (labels + rng.normal(0, 0.02, (B, 3))).astype(dtype), "mask": np.ones(B, bool)}
+    return jax.tree.map(jnp.asarray, batch)
+
+
+TINY = M.RefineSettings(widths=(4, 4, 4), out_features=(4, 4), iterations=(1, 1))
+
+
+def test_gradient_to_the_feature_net_is_finite_nonzero_and_matches_finite_differences(cam):
+    """In float64, the coarse level's reprojection error (no stop_gradient on its path) against a central
+    difference along the gradient; every leaf of the network's gradient finite, the whole non-zero."""
+    with jax.enable_x64(True):
+        c64 = G.Camera(*(jnp.asarray(x, jnp.float64) for x in cam))
+        ref = M.Refiner(c64, TINY, (H, W))
+        params = jax.tree.map(lambda x: x.astype(jnp.float64), ref.init(jax.random.PRNGKey(0)))
+        batch = _tiny_batch(cam, np.float64)
+
+        def coarse_error(p):
+            res = ref.apply(p, batch)
+            err, m = M.reprojection_errors(c64, batch["points"], batch["valid"], res.xi_levels[:, 0], batch["labels"])
+            return jnp.sum(err * m) / jnp.sum(m)
+
+        f = jax.jit(coarse_error)
+        g = jax.jit(jax.grad(coarse_error))(params)
+        leaves = jax.tree.leaves(g["net"])
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+        norm = jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g)))
+        assert float(norm) > 0
+        d = jax.tree.map(lambda x: x / norm, g)
+        eps = 1e-6
+        fd = (f(jax.tree.map(lambda p, v: p + eps * v, params, d))
+              - f(jax.tree.map(lambda p, v: p - eps * v, params, d))) / (2 * eps)
+        np.testing.assert_allclose(fd, norm, rtol=1e-3)
+
+
+def test_one_batch_overfits(cam):
+    ref = M.Refiner(cam, TINY, (H, W))
+    params = ref.init(jax.random.PRNGKey(0))
+    batch = _tiny_batch(cam, np.float32)
+    opt = optax.adam(3e-3)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(params, state):
+        (l, _), g = jax.value_and_grad(ref.loss, has_aux=True)(params, batch)
+        upd, state = opt.update(g, state)
+        return optax.apply_updates(params, upd), state, l
+
+    first = None
+    for _ in range(40):
+        params, state, l = step(params, state)
+        first = float(l) if first is None else first
+    assert float(l) < 0.3 * first, (first, float(l))
