@@ -160,6 +160,31 @@ class DistributedConfig:
 
 
 @dataclass
+class RefineConfig:
+    """The second stage (nets/refine): feature-metric 3-DOF refinement of the first stage's pose. Off = the paper."""
+
+    enabled: bool = False  # evaluate (and the demo) refine the localization network's poses
+    features: str = "learned"  # "learned" (U-Net) or "gradient" (unlearned: blurred log-grey gradient direction)
+    widths: list[int] = field(default_factory=lambda: [16, 32, 64])
+    out_features: list[int] = field(default_factory=lambda: [16, 16])  # channels at 1/4 and full size
+    iterations: list[int] = field(default_factory=lambda: [8, 6])  # solver iterations per level, coarse first
+    gradient_sigmas: list[float] = field(default_factory=lambda: [2.0, 1.0])  # features="gradient": blur per level
+    grid_rows: int = 16  # taught points: one per cell of this grid (N = rows x cols), from stereo depth
+    grid_cols: int = 16
+    num_disparities: int = 32
+    batch_size: int = 12
+    max_steps: int = 400
+    learning_rate: float = 1e-3
+    # initial poses in training: the true pose plus Gaussian noise of these std (x_m, y_m, theta_deg), about the
+    # first stage's error
+    init_noise: list[float] = field(default_factory=lambda: [0.05, 0.1, 2.0])
+    vo_fraction: float = 0.25  # share of training pairs that are VO pairs (the rest localization pairs)
+    checkpoint_every: int = 100
+    log_every: int = 25
+    val_pairs: int = 192
+
+
+@dataclass
 class Config:
     name: str = "default"
     data: DataConfig = field(default_factory=DataConfig)
@@ -170,6 +195,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

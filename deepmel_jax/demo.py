@@ -19,7 +19,9 @@ import time
 from pathlib import Path
 
 from .evaluation import baseline, evaluate, follow
+from .evaluation import refine as refine_eval
 from .data import synth
+from .training import refine as refine_training
 from .training import train
 from .config import load_config
 from .errors import DeepMELError
@@ -76,11 +78,22 @@ def main(argv: list[str] | None = None) -> int:
                                baseline=out / "baseline")
         results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html",
                         "classical baseline": out / "baseline" / "rmse.md"})
+        if cfg.refine.enabled:
+            print("[demo] 3b: the refinement stage (train, then the test table with and without it)", flush=True)
+            summary = refine_training.train_and_evaluate(cfg, out / "refine", data_root=data_root)
+            print(refine_training.format_summary(summary), flush=True)
+            rv = refine_eval.evaluate_refinement(out / "refine", data_root, args.config, args.set,
+                                                 predictions=out / "eval" / "predictions.npz",
+                                                 baseline=out / "baseline", out=out / "refine_eval")
+            results["refinement table"] = out / "refine_eval" / "refine.md"
+            refined = refine_eval.pooled_lines(rv)
+        else:
+            refined = []
         print("[demo] 4/4 path following", flush=True)
         teach, repeat = ev.get("follow_pair") or (None, None)
         fo = follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,
                            out=out / "follow")
-        figures = headline(ev, fo)
+        figures = headline(ev, fo) + refined
         results["path following"] = out / "follow" / "follow.json"
         results["path-following plots"] = out / "follow" / "follow_path.png"
     except DeepMELError as e:

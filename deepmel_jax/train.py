@@ -12,6 +12,7 @@ import argparse
 import shlex
 import sys
 
+from .training import refine as refine_training
 from .training import train as library
 from .training.control import Interrupted
 from .training.train import train_and_evaluate
@@ -23,8 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.train", description=library.__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
-    p.add_argument("--task", choices=("vo", "loc"), help="label table: VO (adjacent keyframes) or localization "
-                   "(default: the config's train.task)")
+    p.add_argument("--task", choices=("vo", "loc", "refine"), help="label table: VO (adjacent keyframes) or "
+                   "localization (default: the config's train.task); refine: the second stage ([refine] section)")
     p.add_argument("--data", help="dataset root in the UTIAS layout (default: the config's synthetic preset, "
                    "generated once into ~/.cache/deepmel-jax/synth or $DEEPMEL_CACHE)")
     p.add_argument("--workdir", help="output folder (default: runs/<config>-<task>); an existing one is resumed")
@@ -34,6 +35,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:
+        if args.task == "refine":
+            summary = refine_training.train_and_evaluate(load_config(args.config, args.set), args.workdir,
+                                                         data_root=args.data, progress=not args.no_progress)
+            print(refine_training.format_summary(summary))
+            return 0
         overrides = list(args.set) + ([f'train.task="{args.task}"'] if args.task else [])
         cfg = load_config(args.config, overrides)
         train_and_evaluate(cfg, args.workdir, data_root=args.data, init_from=args.init_from,
