@@ -221,9 +221,10 @@ def _tiny_batch(cam, dtype):
 TINY = M.RefineSettings(widths=(4, 4, 4), out_features=(4, 4), iterations=(1, 1))
 
 
-def test_gradient_to_the_feature_net_is_finite_nonzero_and_matches_finite_differences(cam):
-    """In float64, the coarse level's reprojection error (no stop_gradient on its path) against a central
-    difference along the gradient; every leaf of the network's gradient finite, the whole non-zero."""
+def test_feature_net_gradient_matches_finite_differences_and_one_batch_overfits(cam):
+    """In float64, one compiled value-and-gradient of the coarse level's reprojection error (no stop_gradient on
+    its path): every leaf of the network's gradient finite, the whole non-zero and equal to a central difference
+    along it; then Adam on that one batch brings the error below a third of its start."""
     with jax.enable_x64(True):
         c64 = G.Camera(*(jnp.asarray(x, jnp.float64) for x in cam))
         ref = M.Refiner(c64, TINY, (H, W))
@@ -235,34 +236,21 @@ def test_gradient_to_the_feature_net_is_finite_nonzero_and_matches_finite_differ
             err, m = M.reprojection_errors(c64, batch["points"], batch["valid"], res.xi_levels[:, 0], batch["labels"])
             return jnp.sum(err * m) / jnp.sum(m)
 
-        f = jax.jit(coarse_error)
-        g = jax.jit(jax.grad(coarse_error))(params)
+        vg = jax.jit(jax.value_and_grad(coarse_error))
+        first, g = vg(params)
         leaves = jax.tree.leaves(g["net"])
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
         norm = jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree.leaves(g)))
         assert float(norm) > 0
         d = jax.tree.map(lambda x: x / norm, g)
         eps = 1e-6
-        fd = (f(jax.tree.map(lambda p, v: p + eps * v, params, d))
-              - f(jax.tree.map(lambda p, v: p - eps * v, params, d))) / (2 * eps)
+        fd = (vg(jax.tree.map(lambda p, v: p + eps * v, params, d))[0]
+              - vg(jax.tree.map(lambda p, v: p - eps * v, params, d))[0]) / (2 * eps)
         np.testing.assert_allclose(fd, norm, rtol=1e-3)
-
-
-def test_one_batch_overfits(cam):
-    ref = M.Refiner(cam, TINY, (H, W))
-    params = ref.init(jax.random.PRNGKey(0))
-    batch = _tiny_batch(cam, np.float32)
-    opt = optax.adam(3e-3)
-    state = opt.init(params)
-
-    @jax.jit
-    def step(params, state):
-        (l, _), g = jax.value_and_grad(ref.loss, has_aux=True)(params, batch)
-        upd, state = opt.update(g, state)
-        return optax.apply_updates(params, upd), state, l
-
-    first = None
-    for _ in range(40):
-        params, state, l = step(params, state)
-        first = float(l) if first is None else first
-    assert float(l) < 0.3 * first, (first, float(l))
+        opt = optax.adam(3e-3)
+        state = opt.init(params)
+        for _ in range(40):
+            loss, g = vg(params)
+            upd, state = opt.update(g, state)
+            params = optax.apply_updates(params, upd)
+        assert float(loss) < 0.3 * float(first), (float(first), float(loss))
