@@ -389,6 +389,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.lr_schedule": ("constant", "cosine"),
     "eval.follow_fusion": ("fixed", "kalman", "variance"),
     "distributed.cpu_collectives": ("gloo", "mpi"),
+    "refine.features": ("learned", "gradient"),
 }
 
 # key -> (predicate, what it must be)
@@ -440,6 +441,21 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
     "distributed.heartbeat_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
     "distributed.shutdown_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
+    "refine.widths": (lambda v: len(v) == 3 and min(v) >= 1, "3 positive U-Net widths"),
+    "refine.out_features": (lambda v: len(v) == 2 and min(v) >= 1, "2 positive channel counts (1/4, full size)"),
+    "refine.iterations": (lambda v: len(v) >= 1 and min(v) >= 1, "a positive count per level"),
+    "refine.gradient_sigmas": (lambda v: len(v) >= 1 and min(v) > 0, "positive blur sigmas (px)"),
+    "refine.grid_rows": (lambda v: v >= 1, "a positive integer"),
+    "refine.grid_cols": (lambda v: v >= 1, "a positive integer"),
+    "refine.num_disparities": (lambda v: v >= 16 and v % 16 == 0, "a positive multiple of 16"),
+    "refine.batch_size": (lambda v: v >= 1, "a positive integer"),
+    "refine.max_steps": (lambda v: v >= 1, "a positive integer"),
+    "refine.learning_rate": (lambda v: v > 0, "a positive finite number"),
+    "refine.init_noise": (lambda v: len(v) == 3 and min(v) >= 0, "3 stds >= 0 (x_m, y_m, theta_deg)"),
+    "refine.vo_fraction": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+    "refine.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
+    "refine.log_every": (lambda v: v >= 1, "a positive integer"),
+    "refine.val_pairs": (lambda v: v >= 1, "a positive count"),
 }
 
 

@@ -21,7 +21,6 @@ from ..config import Config
 from ..data import sampling, workdirs
 from ..data.posegraph import PoseGraph
 from ..data.workdirs import MetricsLog
-from ..errors import ConfigError
 from ..nets.refine.batches import (SUCCESS_PX, RefineData, flatten_params, init_poses, load_params, make_refine_fn,
                                    pair_errors, refine_table, settings_from)
 from ..evaluation.baseline import load_calibration
@@ -31,8 +30,6 @@ from ..nets.refine.model import Refiner
 def refine_tables(graph: PoseGraph, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     """(train, val) pair tables: localization pairs with a vo_fraction share of VO pairs mixed in (seeded)."""
     rc = cfg.refine
-    if not 0.0 <= rc.vo_fraction <= 1.0:
-        raise ConfigError(f"refine.vo_fraction: expected a fraction in [0, 1], got {rc.vo_fraction}")
     out = []
     for i, split in enumerate(("train", "val")):
         tables = {}
@@ -91,10 +88,7 @@ def save_state(workdir: Path, params, opt_state, step: int) -> None:
 
 def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root=None, progress: bool = True) -> dict:
     """Train the refinement of cfg.refine on the dataset; resume an existing workdir; return the summary dict."""
-    rc = cfg.refine
-    for key in ("max_steps", "batch_size", "checkpoint_every", "log_every"):
-        if getattr(rc, key) < 1:
-            raise ConfigError(f"refine.{key}: expected a positive integer, got {getattr(rc, key)}")
+    rc = cfg.refine  # checked when the config loaded (config.validate)
     workdir = Path(workdir or f"runs/{cfg.name}-refine")
     workdir.mkdir(parents=True, exist_ok=True)
     root = workdirs.data_root(cfg, data_root)
