@@ -178,6 +178,31 @@ class DistributedConfig:
 
 
 @dataclass
+class RefineConfig:
+    """The second stage (nets/refine): feature-metric 3-DOF refinement of the first stage's pose. Off = the paper."""
+
+    enabled: bool = False  # evaluate (and the demo) refine the localization network's poses
+    features: str = "learned"  # "learned" (U-Net) or "gradient" (unlearned: blurred log-grey gradient direction)
+    widths: list[int] = field(default_factory=lambda: [16, 32, 64])
+    out_features: list[int] = field(default_factory=lambda: [16, 16])  # channels at 1/4 and full size
+    iterations: list[int] = field(default_factory=lambda: [8, 6])  # solver iterations per level, coarse first
+    gradient_sigmas: list[float] = field(default_factory=lambda: [2.0, 1.0])  # features="gradient": blur per level
+    grid_rows: int = 16  # taught points: one per cell of this grid (N = rows x cols), from stereo depth
+    grid_cols: int = 16
+    num_disparities: int = 32
+    batch_size: int = 12
+    max_steps: int = 400
+    learning_rate: float = 1e-3
+    # initial poses in training: the true pose plus Gaussian noise of these std (x_m, y_m, theta_deg), about the
+    # first stage's error
+    init_noise: list[float] = field(default_factory=lambda: [0.05, 0.1, 2.0])
+    vo_fraction: float = 0.25  # share of training pairs that are VO pairs (the rest localization pairs)
+    checkpoint_every: int = 100
+    log_every: int = 25
+    val_pairs: int = 192
+
+
+@dataclass
 class Config:
     name: str = "default"
     data: DataConfig = field(default_factory=DataConfig)
@@ -188,6 +213,7 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     distributed: DistributedConfig = field(default_factory=DistributedConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -381,6 +407,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.lr_schedule": ("constant", "cosine"),
     "eval.follow_fusion": ("fixed", "kalman", "variance"),
     "distributed.cpu_collectives": ("gloo", "mpi"),
+    "refine.features": ("learned", "gradient"),
 }
 
 # key -> (predicate, what it must be)
@@ -440,6 +467,21 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "distributed.initialization_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
     "distributed.heartbeat_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
     "distributed.shutdown_timeout_s": (lambda v: v >= 1, "a positive number of seconds"),
+    "refine.widths": (lambda v: len(v) == 3 and min(v) >= 1, "3 positive U-Net widths"),
+    "refine.out_features": (lambda v: len(v) == 2 and min(v) >= 1, "2 positive channel counts (1/4, full size)"),
+    "refine.iterations": (lambda v: len(v) >= 1 and min(v) >= 1, "a positive count per level"),
+    "refine.gradient_sigmas": (lambda v: len(v) >= 1 and min(v) > 0, "positive blur sigmas (px)"),
+    "refine.grid_rows": (lambda v: v >= 1, "a positive integer"),
+    "refine.grid_cols": (lambda v: v >= 1, "a positive integer"),
+    "refine.num_disparities": (lambda v: v >= 16 and v % 16 == 0, "a positive multiple of 16"),
+    "refine.batch_size": (lambda v: v >= 1, "a positive integer"),
+    "refine.max_steps": (lambda v: v >= 1, "a positive integer"),
+    "refine.learning_rate": (lambda v: v > 0, "a positive finite number"),
+    "refine.init_noise": (lambda v: len(v) == 3 and min(v) >= 0, "3 stds >= 0 (x_m, y_m, theta_deg)"),
+    "refine.vo_fraction": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+    "refine.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
+    "refine.log_every": (lambda v: v >= 1, "a positive integer"),
+    "refine.val_pairs": (lambda v: v >= 1, "a positive count"),
 }
 
 
