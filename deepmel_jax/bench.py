@@ -36,8 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     modules = [importlib.import_module(f"deepmel_jax.benchmarks.bench_{name}") for name in names]
     unknown = unknown_arguments([m.parser() for m in modules if hasattr(m, "parser")], argv)
     if unknown:
-        print(f"python -m deepmel_jax.bench {' '.join(names)}: unrecognized arguments: {' '.join(unknown)}",
-              file=sys.stderr)
+        print(
+            f"python -m deepmel_jax.bench {' '.join(names)}: unrecognized arguments: {' '.join(unknown)}",
+            file=sys.stderr,
+        )
         return 2
     plans = [(name, m.plan_lines(list(argv))) for name, m in zip(names, modules) if hasattr(m, "plan_lines")]
     if plans:

@@ -22,7 +22,6 @@ from pathlib import Path
 
 from .errors import ConfigError
 
-
 # The defaults are the paper's setup (Gridseth & Barfoot, ICRA 2020), and configs/paper.toml states the same values
 # (tests/test_config.py holds them equal): a config file, or a Config built in code, changes what departs from it.
 
@@ -277,8 +276,9 @@ def _shipped_configs() -> Traversable:
     try:
         return importlib.resources.files("deepmel_jax.configs")
     except ModuleNotFoundError:
-        raise ConfigError("deepmel_jax.configs is not installed: reinstall the package (bin/setup, or "
-                          "pip install -e . in a checkout)") from None
+        raise ConfigError(
+            "deepmel_jax.configs is not installed: reinstall the package (bin/setup, or pip install -e . in a checkout)"
+        ) from None
 
 
 def config_names() -> list[str]:
@@ -435,8 +435,10 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "train.warmup_steps": (lambda v: v >= 0, ">= 0"),
     "train.grad_clip_norm": (lambda v: v >= 0, ">= 0 (0 = off)"),
     "train.loss_weights": (lambda v: len(v) == 3 and min(v) >= 0, "3 weights >= 0 (x, y, theta)"),
-    "train.vo_loss_weights": (lambda v: len(v) in (0, 3) and min(v, default=0) >= 0,
-                              "3 weights >= 0 (x, y, theta) or [] (= train.loss_weights)"),
+    "train.vo_loss_weights": (
+        lambda v: len(v) in (0, 3) and min(v, default=0) >= 0,
+        "3 weights >= 0 (x, y, theta) or [] (= train.loss_weights)",
+    ),
     "train.max_steps": (lambda v: v >= 1, "a positive integer"),
     "train.max_minutes": (lambda v: 0 <= v < math.inf, ">= 0 minutes (0 = no time budget)"),
     "train.eval_every": (lambda v: v >= 1, "a positive integer"),
@@ -459,7 +461,6 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "eval.follow_alert_heading_deg": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (deg)"),
     "eval.follow_alert_along_keyframes": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (keyframes)"),
     "eval.follow_integrity_risk": (lambda v: 0 < v < 1, "in (0, 1)"),
-
     "eval.recall_translation_m": (lambda v: len(v) >= 1 and min(v) > 0, "one or more distances > 0 (metres)"),
     "eval.recall_heading_deg": (lambda v: len(v) >= 1 and min(v) > 0, "one or more angles > 0 (degrees)"),
     "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),
@@ -503,11 +504,15 @@ def validate(cfg: Config) -> Config:
         if dataclasses.is_dataclass(section := getattr(cfg, f.name)):
             check_section(f.name, section)
     if cfg.eval.follow_fusion == "variance" and not cfg.model.variance_head:
-        raise ConfigError("eval.follow_fusion = \"variance\" needs model.variance_head = true (the networks' "
-                          "predicted variances are what it fuses)")
+        raise ConfigError(
+            'eval.follow_fusion = "variance" needs model.variance_head = true (the networks\' '
+            "predicted variances are what it fuses)"
+        )
     pairs = list(zip(cfg.eval.recall_translation_m, cfg.eval.recall_heading_deg))
     if len(cfg.eval.recall_translation_m) != len(cfg.eval.recall_heading_deg) or len(set(pairs)) != len(pairs):
-        raise ConfigError(f"eval.recall_translation_m and eval.recall_heading_deg: expected one heading per "
-                          f"translation, no pair twice; got {cfg.eval.recall_translation_m} and "
-                          f"{cfg.eval.recall_heading_deg}")
+        raise ConfigError(
+            f"eval.recall_translation_m and eval.recall_heading_deg: expected one heading per "
+            f"translation, no pair twice; got {cfg.eval.recall_translation_m} and "
+            f"{cfg.eval.recall_heading_deg}"
+        )
     return cfg

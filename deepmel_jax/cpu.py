@@ -64,8 +64,10 @@ class CPU:
 
     def describe(self) -> str:
         """One line: "AMD EPYC, 2 cores, AVX2, no native bf16"."""
-        return (f"{self.model}, {self.cores} core{'s' if self.cores != 1 else ''}, {self.vector_isa}, "
-                f"{'native bf16' if self.native_bf16 else 'no native bf16'}")
+        return (
+            f"{self.model}, {self.cores} core{'s' if self.cores != 1 else ''}, {self.vector_isa}, "
+            f"{'native bf16' if self.native_bf16 else 'no native bf16'}"
+        )
 
     def record(self) -> dict:
         """The fields a bench record or a summary.json carries about the machine it was measured on."""

@@ -18,13 +18,13 @@ import sys
 import time
 from pathlib import Path
 
+from .config import load_config
+from .data import synth
+from .errors import DeepMELError
 from .evaluation import baseline, evaluate, follow, tables
 from .evaluation import refine as refine_eval
-from .data import synth
 from .training import refine as refine_training
 from .training import train
-from .config import load_config
-from .errors import DeepMELError
 
 
 def headline(ev: dict, fo: dict) -> list[str]:
@@ -34,12 +34,16 @@ def headline(ev: dict, fo: dict) -> list[str]:
         lines.append(ev["baseline"]["beats"] + " (evaluate's rmse.md and report.html have the table)")
     lines += [line for key in ("pooled", "pooled_unseen") if (line := tables.pooled_line(ev, key, "loc"))]
     for d in ev.get("vo_drift", []):
-        lines.append(f"VO drift, {d['name']} (run {d['run']}): {d['end_error_m']:.2f} m after {d['path_length_m']:.1f} m "
-                     f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°")
+        lines.append(
+            f"VO drift, {d['name']} (run {d['run']}): {d['end_error_m']:.2f} m after {d['path_length_m']:.1f} m "
+            f"({d['end_error_pct']:.1f} %), heading {d['end_heading_error_deg']:.1f}°"
+        )
     f, lo = fo["rmse_fused"], fo["rmse_loc"]
-    lines.append(f"path following, {fo['repeat_name']} on {fo['teach_name']} ({fo['n']} keyframes): fused y "
-                 f"{follow.fmt(f['y_m'], '.3f')} m / θ {follow.fmt(f['theta_deg'], '.2f')}° vs localization alone "
-                 f"y {follow.fmt(lo['y_m'], '.3f')} m / θ {follow.fmt(lo['theta_deg'], '.2f')}°")
+    lines.append(
+        f"path following, {fo['repeat_name']} on {fo['teach_name']} ({fo['n']} keyframes): fused y "
+        f"{follow.fmt(f['y_m'], '.3f')} m / θ {follow.fmt(f['theta_deg'], '.2f')}° vs localization alone "
+        f"y {follow.fmt(lo['y_m'], '.3f')} m / θ {follow.fmt(lo['theta_deg'], '.2f')}°"
+    )
     return lines
 
 
@@ -48,8 +52,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
     p.add_argument("--out", default="runs/demo", help="folder for both workdirs, the evaluation and path following")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
-    p.add_argument("--vo-steps", type=int, default=1000,
-                   help="train.max_steps for the VO network (default 1000, about 3.5 min on 2 cores; 0 = the config's)")
+    p.add_argument(
+        "--vo-steps",
+        type=int,
+        default=1000,
+        help="train.max_steps for the VO network (default 1000, about 3.5 min on 2 cores; 0 = the config's)",
+    )
     args = p.parse_args(argv)
     out = Path(args.out)
     t0 = time.time()
@@ -58,41 +66,59 @@ def main(argv: list[str] | None = None) -> int:
         data_root = synth.ensure_dataset(cfg.data)
         print(f"[demo] data: {data_root}", flush=True)
 
-        vo_over = list(args.set) + ["train.task=\"vo\""]
+        vo_over = list(args.set) + ['train.task="vo"']
         if args.vo_steps:
             vo_over.append(f"train.max_steps={args.vo_steps}")
         vo_cfg = load_config(args.config, vo_over)
         print("[demo] 1/4 training the VO network", flush=True)
         train.train_and_evaluate(vo_cfg, out / "vo", data_root=data_root)
 
-        loc_cfg = load_config(args.config, list(args.set) + ["train.task=\"loc\""])
+        loc_cfg = load_config(args.config, list(args.set) + ['train.task="loc"'])
         print("[demo] 2/4 training the localization network", flush=True)
         train.train_and_evaluate(loc_cfg, out / "loc", data_root=data_root)
 
-        results = {"VO workdir": out / "vo", "localization workdir": out / "loc",
-                   "loss curves": out / "loc" / "loss_curve.png"}
-        print("[demo] 3/4 the classical baseline, then both networks, on every (repeat, teach) pair of the test runs",
-              flush=True)
+        results = {
+            "VO workdir": out / "vo",
+            "localization workdir": out / "loc",
+            "loss curves": out / "loc" / "loss_curve.png",
+        }
+        print(
+            "[demo] 3/4 the classical baseline, then both networks, on every (repeat, teach) pair of the test runs",
+            flush=True,
+        )
         baseline.baseline(data_root=data_root, config=args.config, out=out / "baseline")
-        ev = evaluate.evaluate(out / "vo", out / "loc", data_root=data_root, out=out / "eval",
-                               baseline=out / "baseline")
-        results.update({"RMSE table": out / "eval" / "rmse.md", "report": out / "eval" / "report.html",
-                        "classical baseline": out / "baseline" / "rmse.md"})
+        ev = evaluate.evaluate(
+            out / "vo", out / "loc", data_root=data_root, out=out / "eval", baseline=out / "baseline"
+        )
+        results.update(
+            {
+                "RMSE table": out / "eval" / "rmse.md",
+                "report": out / "eval" / "report.html",
+                "classical baseline": out / "baseline" / "rmse.md",
+            }
+        )
         if cfg.refine.enabled:
             print("[demo] 3b: the refinement stage (train, then the test table with and without it)", flush=True)
             summary = refine_training.train_and_evaluate(cfg, out / "refine", data_root=data_root)
             print(refine_training.format_summary(summary), flush=True)
-            rv = refine_eval.evaluate_refinement(out / "refine", data_root, args.config, args.set,
-                                                 predictions=out / "eval" / "predictions.npz",
-                                                 baseline=out / "baseline", out=out / "refine_eval")
+            rv = refine_eval.evaluate_refinement(
+                out / "refine",
+                data_root,
+                args.config,
+                args.set,
+                predictions=out / "eval" / "predictions.npz",
+                baseline=out / "baseline",
+                out=out / "refine_eval",
+            )
             results["refinement table"] = out / "refine_eval" / "refine.md"
             refined = refine_eval.pooled_lines(rv)
         else:
             refined = []
         print("[demo] 4/4 path following", flush=True)
         teach, repeat = ev.get("follow_pair") or (None, None)
-        fo = follow.follow(out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root,
-                           out=out / "follow")
+        fo = follow.follow(
+            out / "vo", out / "loc", teach_run=teach, repeat_run=repeat, data_root=data_root, out=out / "follow"
+        )
         figures = headline(ev, fo) + refined
         results["path following"] = out / "follow" / "follow.json"
         results["path-following plots"] = out / "follow" / "follow_path.png"

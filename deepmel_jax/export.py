@@ -1,4 +1,4 @@
-"""`python -m deepmel_jax.export`: the command line of `deepmel_jax.deploy.export` (arguments in, one library call)."""
+"""`python -m deepmel_jax.export`: arguments in, one call of `deepmel_jax.deploy.export`."""
 
 from __future__ import annotations
 

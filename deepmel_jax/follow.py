@@ -1,4 +1,4 @@
-"""`python -m deepmel_jax.follow`: the command line of `deepmel_jax.evaluation.follow` (arguments in, one library call)."""
+"""`python -m deepmel_jax.follow`: arguments in, one call of `deepmel_jax.evaluation.follow`."""
 
 from __future__ import annotations
 
@@ -9,32 +9,48 @@ if __name__ == "__main__":
     _xla.configure_cpu_flags()
 
 import argparse
-
 import json
 import sys
 
-from .evaluation import follow as library
-from .evaluation import baseline
-from .evaluation.follow import follow
 from .errors import DeepMELError
+from .evaluation import baseline
+from .evaluation import follow as library
+from .evaluation.follow import follow
+
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.follow", description=library.__doc__)
     p.add_argument("--vo", required=True, metavar="WORKDIR", help="workdir of the trained VO network")
     p.add_argument("--loc", default=None, metavar="WORKDIR", help="workdir of the trained localization network")
-    p.add_argument("--localizer", choices=("network", "baseline"), default="network",
-                   help="localize with the network (--loc) or the classical stereo-feature baseline")
+    p.add_argument(
+        "--localizer",
+        choices=("network", "baseline"),
+        default="network",
+        help="localize with the network (--loc) or the classical stereo-feature baseline",
+    )
     p.add_argument("--features", choices=("sift", "orb"), default="sift", help="the baseline's features")
-    p.add_argument("--calibration", default=None, choices=sorted(baseline.CALIBRATIONS),
-                   help="the baseline's published rig calibration for real data without dataset.json")
+    p.add_argument(
+        "--calibration",
+        default=None,
+        choices=sorted(baseline.CALIBRATIONS),
+        help="the baseline's published rig calibration for real data without dataset.json",
+    )
     p.add_argument("--teach", type=int, default=None, metavar="RUN", help="run used as the teach experience")
     p.add_argument("--repeat", type=int, default=None, metavar="RUN", help="run followed live")
     p.add_argument("--data", default=None, metavar="DIR", help="dataset root (default: the workdirs' config data)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder")
-    p.add_argument("--set", action="append", default=[], metavar="eval.KEY=VALUE",
-                   help="an eval setting over the workdirs' own, e.g. --set eval.follow_recovery=true (repeatable)")
-    p.add_argument("--all", action="store_true",
-                   help="every ordered pair of the test runs (network localizer), one integrity table in --out")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="eval.KEY=VALUE",
+        help="an eval setting over the workdirs' own, e.g. --set eval.follow_recovery=true (repeatable)",
+    )
+    p.add_argument(
+        "--all",
+        action="store_true",
+        help="every ordered pair of the test runs (network localizer), one integrity table in --out",
+    )
     args = p.parse_args(argv)
     if args.all:
         try:
@@ -45,18 +61,45 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res["pooled"], indent=2))
         return 0
     try:
-        res = follow(args.vo, args.loc, args.teach, args.repeat, data_root=args.data, out=args.out,
-                     localizer=args.localizer, features=args.features, calibration=args.calibration,
-                     overrides=args.set)
+        res = follow(
+            args.vo,
+            args.loc,
+            args.teach,
+            args.repeat,
+            data_root=args.data,
+            out=args.out,
+            localizer=args.localizer,
+            features=args.features,
+            calibration=args.calibration,
+            overrides=args.set,
+        )
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(json.dumps({k: res[k] for k in ("teach", "repeat", "n", "localizer", "rmse_loc", "rmse_fused",
-                                          "localization_failures", "teach_choice_differs_fraction",
-                                          "teach_choice_offset_mean", "status_counts", "relocalizations",
-                                          "integrity")},
-                     indent=2))
+    print(
+        json.dumps(
+            {
+                k: res[k]
+                for k in (
+                    "teach",
+                    "repeat",
+                    "n",
+                    "localizer",
+                    "rmse_loc",
+                    "rmse_fused",
+                    "localization_failures",
+                    "teach_choice_differs_fraction",
+                    "teach_choice_offset_mean",
+                    "status_counts",
+                    "relocalizations",
+                    "integrity",
+                )
+            },
+            indent=2,
+        )
+    )
     return 0
+
 
 if __name__ == "__main__":
     sys.exit(main())

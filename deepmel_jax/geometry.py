@@ -52,9 +52,7 @@ def is_se3(T: np.ndarray, tol: float = ROTATION_TOL) -> np.ndarray:
 def se3_to_xytheta(T_b_a: np.ndarray) -> np.ndarray:
     """Planar part of T_b_a: (x, y, theta_rad) with x = T[0,3], y = T[1,3], theta = atan2(T[1,0], T[0,0])."""
     T_b_a = np.asarray(T_b_a)
-    return np.stack(
-        [T_b_a[..., 0, 3], T_b_a[..., 1, 3], np.arctan2(T_b_a[..., 1, 0], T_b_a[..., 0, 0])], axis=-1
-    )
+    return np.stack([T_b_a[..., 0, 3], T_b_a[..., 1, 3], np.arctan2(T_b_a[..., 1, 0], T_b_a[..., 0, 0])], axis=-1)
 
 
 def xytheta_to_se3(xytheta: np.ndarray) -> np.ndarray:
@@ -101,12 +99,21 @@ def rotation_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     """
     R = np.asarray(R, dtype=np.float64)
     m = [[R[..., i, j] for j in range(3)] for i in range(3)]
-    diag = [1 + m[0][0] + m[1][1] + m[2][2], 1 + m[0][0] - m[1][1] - m[2][2],
-            1 - m[0][0] + m[1][1] - m[2][2], 1 - m[0][0] - m[1][1] + m[2][2]]
+    diag = [
+        1 + m[0][0] + m[1][1] + m[2][2],
+        1 + m[0][0] - m[1][1] - m[2][2],
+        1 - m[0][0] + m[1][1] - m[2][2],
+        1 - m[0][0] - m[1][1] + m[2][2],
+    ]
     wx, wy, wz = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
     xy, xz, yz = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
-    Q = np.stack([np.stack(row, axis=-1) for row in (
-        [diag[0], wx, wy, wz], [wx, diag[1], xy, xz], [wy, xy, diag[2], yz], [wz, xz, yz, diag[3]])], axis=-2)
+    Q = np.stack(
+        [
+            np.stack(row, axis=-1)
+            for row in ([diag[0], wx, wy, wz], [wx, diag[1], xy, xz], [wy, xy, diag[2], yz], [wz, xz, yz, diag[3]])
+        ],
+        axis=-2,
+    )
     i = np.argmax(np.stack(diag, axis=-1), axis=-1)[..., None, None]
     q_wxyz = np.take_along_axis(Q, np.broadcast_to(i, i.shape[:-2] + (1, 4)), axis=-2)[..., 0, :]
     q_wxyz /= np.linalg.norm(q_wxyz, axis=-1, keepdims=True)
@@ -119,9 +126,11 @@ def quaternion_xyzw_to_rotation(q_xyzw: np.ndarray) -> np.ndarray:
     q = np.asarray(q_xyzw, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 

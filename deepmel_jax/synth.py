@@ -1,6 +1,7 @@
 """`python -m deepmel_jax.synth --preset NAME --out DIR [--seed N] [--workers N]` or `--preview DIR`.
 
-Parses arguments and calls one library function of `deepmel_jax.data.synth` (generate or preview); prints where the result is.
+Parses arguments and calls one library function of `deepmel_jax.data.synth` (generate or preview); prints where
+the result is.
 """
 
 from __future__ import annotations
@@ -17,12 +18,20 @@ from .errors import DeepMELError
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deepmel_jax.synth", description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", choices=sorted(PRESETS), default="default",
-                    help="; ".join(f"{k}: {p.description}" for k, p in PRESETS.items()))
+    ap.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="default",
+        help="; ".join(f"{k}: {p.description}" for k, p in PRESETS.items()),
+    )
     ap.add_argument("--out", help="dataset folder to create (must not exist, or be a finished/interrupted run)")
     ap.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
-    ap.add_argument("--size", metavar="WxH", help="render the preset's world, runs and pose graph at this image size "
-                    "instead of its own (e.g. 512x384, the paper's)")
+    ap.add_argument(
+        "--size",
+        metavar="WxH",
+        help="render the preset's world, runs and pose graph at this image size "
+        "instead of its own (e.g. 512x384, the paper's)",
+    )
     ap.add_argument("--workers", type=int, default=None, help="render processes (default: one per CPU core)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--preview", metavar="DIR", help="write the contact sheet and path plot of dataset DIR")

@@ -25,8 +25,10 @@ from .config import cache_root
 # train step's compiled HLO has no custom call with or without the oneDNN flag (only XLA's own convolutions and
 # dots). The flag stays for jaxlibs built with oneDNN, where it routes convolutions and dots to it; it costs
 # nothing here.
-FAST_CPU_FLAGS = ("--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false "
-                  "--xla_cpu_experimental_ynn_fusion_type=invalid")
+FAST_CPU_FLAGS = (
+    "--xla_cpu_experimental_onednn_custom_call=true --xla_cpu_use_xnnpack=false "
+    "--xla_cpu_experimental_ynn_fusion_type=invalid"
+)
 
 PROBE_TIMEOUT_S = 300  # importing jax and starting the CPU client on 2 busy cores takes seconds, not minutes
 
@@ -50,8 +52,9 @@ def accelerator_plugins() -> list[str]:
     # CUDA/ROCm inside (container builds): its CPU-only flags must not reach a GPU run either
     for dist in importlib.metadata.distributions():
         name = (dist.metadata["Name"] or "").lower().replace("_", "-")
-        if name.startswith(("jax-cuda", "jax-rocm")) or (name == "jaxlib" and ("cuda" in dist.version
-                                                                               or "rocm" in dist.version)):
+        if name.startswith(("jax-cuda", "jax-rocm")) or (
+            name == "jaxlib" and ("cuda" in dist.version or "rocm" in dist.version)
+        ):
             found.append(f"{name} {dist.version}")
     return sorted(set(found))
 
@@ -69,8 +72,9 @@ def cpu_client_starts(flags: str) -> bool:
     """Whether a fresh process starts JAX's CPU client with XLA_FLAGS=flags (XLA aborts on a flag it does not know
     or a value it cannot parse)."""
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu", TF_CPP_MIN_LOG_LEVEL="3")
-    proc = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True,
-                          timeout=PROBE_TIMEOUT_S)
+    proc = subprocess.run(
+        [sys.executable, "-c", "import jax; jax.devices()"], env=env, capture_output=True, timeout=PROBE_TIMEOUT_S
+    )
     return proc.returncode == 0
 
 
@@ -92,8 +96,11 @@ def accepted_flags(flags: str) -> str:
             accepted = flags
         else:
             accepted = " ".join(f for f in flags.split() if cpu_client_starts(f))
-            print(f"deepmel_jax.xla: this jaxlib rejects {sorted(set(flags.split()) - set(accepted.split()))}; "
-                  f"running without them", file=sys.stderr)
+            print(
+                f"deepmel_jax.xla: this jaxlib rejects {sorted(set(flags.split()) - set(accepted.split()))}; "
+                f"running without them",
+                file=sys.stderr,
+            )
     except subprocess.TimeoutExpired:
         return ""  # no verdict: run with XLA's defaults this time and probe again next time
     known = dict(known) if isinstance(known, dict) else {}

@@ -15,19 +15,22 @@ from pathlib import Path
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _xla_cache = tempfile.mkdtemp(prefix="deepmel-tests-xla-cache-")
     atexit.register(shutil.rmtree, _xla_cache, ignore_errors=True)
-    os.environ.update(JAX_COMPILATION_CACHE_DIR=_xla_cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-                      JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+    os.environ.update(
+        JAX_COMPILATION_CACHE_DIR=_xla_cache,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    )
 
 import cv2  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from deepmel_jax.nets import checkpoints
 from deepmel_jax import geometry  # noqa: E402
 from deepmel_jax.config import Config  # noqa: E402
-from deepmel_jax.nets.model import init_params, model_from_config  # noqa: E402
 from deepmel_jax.data.posegraph import image_path, write_run  # noqa: E402
+from deepmel_jax.nets import checkpoints
+from deepmel_jax.nets.model import init_params, model_from_config  # noqa: E402
 
 
 def leaves(tree):

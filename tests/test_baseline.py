@@ -10,17 +10,16 @@ import cv2
 import numpy as np
 import pytest
 
-from deepmel_jax.evaluation import baseline as bl
 from deepmel_jax import baseline as baseline_cli
-from deepmel_jax.evaluation import compare
 from deepmel_jax import geometry
-from deepmel_jax.data import synth
 from deepmel_jax.config import load_config
-from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.evaluation import tables
-from deepmel_jax.evaluation.tables import cell_tables
+from deepmel_jax.data import synth
 from deepmel_jax.data.posegraph import PoseGraph, image_path, write_run
 from deepmel_jax.data.synth import dataset, render, world
+from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.evaluation import baseline as bl
+from deepmel_jax.evaluation import compare, tables
+from deepmel_jax.evaluation.tables import cell_tables
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +53,11 @@ def test_recovers_a_rendered_pose(tiny_world):
     label = geometry.se3_to_xytheta(geometry.invert(T_w_tgt) @ T_w_src)  # T_tgt_src, the network's label
     assert np.hypot(label[0], label[1]) > 0.15 and abs(label[2]) > np.deg2rad(3)  # a real offset to recover
     images = {}
-    for (width, height), features, tol_m, tol_deg in (((512, 384), "sift", 0.02, 0.3), ((512, 384), "orb", 0.02, 0.3),
-                                                      ((128, 96), "sift", 0.02, 0.5)):
+    for (width, height), features, tol_m, tol_deg in (
+        ((512, 384), "sift", 0.02, 0.3),
+        ((512, 384), "orb", 0.02, 0.3),
+        ((128, 96), "sift", 0.02, 0.5),
+    ):
         rig, calib = _rig_calib(width, height)
         if width not in images:
             images[width] = (_render_gray(w, rig, T_w_src, 1), _render_gray(w, rig, T_w_tgt, 2))
@@ -79,8 +81,12 @@ def test_images_that_share_nothing_give_no_estimate(tiny_world):
     black = bl.stereo_frame(np.zeros((192, 256), np.uint8), np.zeros((192, 256), np.uint8), calib, params)
     assert np.isfinite(scene.xyz[:, 0]).sum() >= 50  # the rendered frame itself is rich in stereo points
     assert len(black.uv) == 0
-    for a, b, what in ((scene, noise, "scene vs noise"), (noise, scene, "noise vs scene"),
-                       (scene, black, "scene vs black"), (black, scene, "black vs scene")):
+    for a, b, what in (
+        (scene, noise, "scene vs noise"),
+        (noise, scene, "noise vs scene"),
+        (scene, black, "scene vs black"),
+        (black, scene, "black vs scene"),
+    ):
         est = bl.estimate_pair(a, b, calib, params)
         assert est.xytheta is None and est.reason != "ok", f"{what}: {est}"
     assert bl.estimate_pair(scene, scene, calib, params).reason == "ok"  # and the same frame does solve
@@ -150,8 +156,16 @@ def tiny_table(tiny_synth, tmp_path_factory):
     """The baseline over runs 0 and 3 of the tiny world (128x96, 4 cells), two worker processes: (result, out)."""
     graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
     out = tmp_path_factory.mktemp("baseline") / "tiny"
-    res = bl.run_baseline(graph, load_config("tiny"), bl.load_calibration(tiny_synth), bl.BaselineParams(),
-                          runs=[0, 3], out=out, workers=2, progress=False)
+    res = bl.run_baseline(
+        graph,
+        load_config("tiny"),
+        bl.load_calibration(tiny_synth),
+        bl.BaselineParams(),
+        runs=[0, 3],
+        out=out,
+        workers=2,
+        progress=False,
+    )
     return res, out
 
 
@@ -183,7 +197,7 @@ def test_the_whole_table_on_the_tiny_world(tiny_synth, tiny_table):
         filled = np.where(ok[rows, None], p["pred"][rows], mean)
         np.testing.assert_allclose(p["pred_fail_as_mean"][rows], filled, atol=1e-6)
         e = geometry.wrap_angle(filled[:, 2] - p["target"][rows, 2])
-        assert cell["rmse_fail_as_mean"]["theta_deg"] == pytest.approx(np.degrees(np.sqrt((e ** 2).mean())), rel=1e-4)
+        assert cell["rmse_fail_as_mean"]["theta_deg"] == pytest.approx(np.degrees(np.sqrt((e**2).mean())), rel=1e-4)
     by = {(c["repeat"], c["teach"]): c for c in res["cells"]}
     vo = by[(0, 0)]
     assert vo["kind"] == "vo" and vo["success_rate"] > 0.6 and vo["rmse"]["x_m"] < 0.05  # same conditions
@@ -199,15 +213,17 @@ def test_the_whole_table_on_the_tiny_world(tiny_synth, tiny_table):
 def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tiny_table, tmp_path):
     """evaluate --baseline DIR: the side-by-side table, the winner count line and the success figure; follow
     --localizer baseline: the classical pipeline steers, and a step without an estimate keeps the VO pose."""
-    from conftest import random_workdir
     from deepmel_jax.evaluation import evaluate, follow
+
+    from conftest import random_workdir
 
     graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
     base_out = tiny_table[1]
     vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
     loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
-    res = evaluate.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False,
-                            baseline=base_out)
+    res = evaluate.evaluate(
+        vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False, baseline=base_out
+    )
     md = (tmp_path / "eval" / "rmse.md").read_text()
     assert md.startswith(tables.network_markdown(res))  # the network's tables, then the comparison section
     assert md.count("# The network against the classical baseline") == 1
@@ -217,12 +233,21 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
     assert "Network against the classical baseline" in page and "success_vs_condition.png" in page
     assert (tmp_path / "eval" / "success_vs_condition.png").read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ConfigError, match="runs"):
-        evaluate.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 1], out=tmp_path / "eval2", progress=False,
-                          baseline=base_out)
+        evaluate.evaluate(
+            vo, loc, data_root=tiny_synth, runs=[0, 1], out=tmp_path / "eval2", progress=False, baseline=base_out
+        )
 
     # the whole command with a random VO network: it drifts, so the baseline often has nothing to match
-    fo = follow.follow(vo, None, teach_run=0, repeat_run=3, data_root=tiny_synth, out=tmp_path / "follow",
-                       progress=True, localizer="baseline")  # prints null figures too
+    fo = follow.follow(
+        vo,
+        None,
+        teach_run=0,
+        repeat_run=3,
+        data_root=tiny_synth,
+        out=tmp_path / "follow",
+        progress=True,
+        localizer="baseline",
+    )  # prints null figures too
     path = np.load(tmp_path / "follow" / "follow.npz")
     failed = ~np.isfinite(path["localized"]).all(axis=1)
     assert fo["localizer"] == "baseline (sift)" and fo["localization_failures"] == int(failed.sum())
@@ -230,8 +255,11 @@ def test_evaluate_and_follow_put_the_baseline_beside_the_network(tiny_synth, tin
 
     # with exact VO steps the baseline localizes most keyframes and the fused path stays on the taught one
     live = graph.poses(3)
-    steps = geometry.se3_to_xytheta(graph.relative_transforms(np.stack([np.full(len(live) - 1, 3), live[:-1]], 1),
-                                                              np.stack([np.full(len(live) - 1, 3), live[1:]], 1)))
+    steps = geometry.se3_to_xytheta(
+        graph.relative_transforms(
+            np.stack([np.full(len(live) - 1, 3), live[:-1]], 1), np.stack([np.full(len(live) - 1, 3), live[1:]], 1)
+        )
+    )
     localize = bl.make_localizer(graph, bl.load_calibration(tiny_synth), 0, 3)
     p = follow.follow_path(graph, 0, 3, steps, localize, follow.Fixed(0.7), window=2)
     ok = np.isfinite(p["localized"]).all(axis=1)
@@ -245,8 +273,15 @@ def _fake(kind_rmse: dict, success=None) -> dict:
     names = {"1": "Day", "2": "Night"}
     cells = []
     for (r, m), rmse in kind_rmse.items():
-        c = {"repeat": r, "teach": m, "repeat_name": names[str(r)], "teach_name": names[str(m)],
-             "kind": "vo" if r == m else "loc", "n": 10, "rmse": dict(zip(("x_m", "y_m", "theta_deg"), rmse))}
+        c = {
+            "repeat": r,
+            "teach": m,
+            "repeat_name": names[str(r)],
+            "teach_name": names[str(m)],
+            "kind": "vo" if r == m else "loc",
+            "n": 10,
+            "rmse": dict(zip(("x_m", "y_m", "theta_deg"), rmse)),
+        }
         if success is not None:
             c["success_rate"] = success[(r, m)]
             c["rmse_fail_as_mean"] = dict(zip(("x_m", "y_m", "theta_deg"), [2 * v for v in rmse]))
@@ -255,12 +290,15 @@ def _fake(kind_rmse: dict, success=None) -> dict:
 
 
 def test_compare_side_by_side_on_fake_results(tmp_path):
-    net = _fake({(1, 1): (0.01, 0.01, 0.1), (1, 2): (0.05, 0.06, 1.0), (2, 1): (0.05, 0.06, 1.0),
-                 (2, 2): (0.01, 0.01, 0.1)})
+    net = _fake(
+        {(1, 1): (0.01, 0.01, 0.1), (1, 2): (0.05, 0.06, 1.0), (2, 1): (0.05, 0.06, 1.0), (2, 2): (0.01, 0.01, 0.1)}
+    )
     # baseline fail-as-mean RMSE = 2x its success RMSE in _fake: (1,2) -> 0.04/0.2/0.4 (baseline wins x and θ),
     # (2,1) -> 0.2/0.2/4 (network wins all three)
-    base = _fake({(1, 1): (0.004, 0.004, 0.04), (1, 2): (0.02, 0.1, 0.2), (2, 1): (0.1, 0.1, 2.0),
-                  (2, 2): (0.02, 0.02, 0.2)}, success={(1, 1): 1.0, (1, 2): 0.9, (2, 1): 0.2, (2, 2): 0.8})
+    base = _fake(
+        {(1, 1): (0.004, 0.004, 0.04), (1, 2): (0.02, 0.1, 0.2), (2, 1): (0.1, 0.1, 2.0), (2, 2): (0.02, 0.02, 0.2)},
+        success={(1, 1): 1.0, (1, 2): 0.9, (2, 1): 0.2, (2, 2): 0.8},
+    )
     md = compare.side_by_side_markdown(net, base)
     assert "network beats baseline in 1 of 2 localization cells" in md
     rows = {(r["repeat"], r["teach"]): r for r in compare.side_by_side(net, base)}

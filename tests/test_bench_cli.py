@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from deepmel_jax import bench
-from deepmel_jax.benchmarks import bench_infer as infer, bench_train as train
+from deepmel_jax.benchmarks import bench_infer as infer
+from deepmel_jax.benchmarks import bench_train as train
 
 
 def test_a_mistyped_option_is_an_error_even_when_subcommands_share_the_command_line(capsys):

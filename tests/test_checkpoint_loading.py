@@ -9,9 +9,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from conftest import assert_trees_equal, random_workdir
 from deepmel_jax import load
 from deepmel_jax.nets.checkpoints import Checkpoints, CheckpointWarning
+
+from conftest import assert_trees_equal, random_workdir
 
 
 def _flip_a_byte_of_the_params(step_dir):
@@ -43,9 +44,13 @@ def test_a_checkpoint_without_digests_loads_with_a_warning(tmp_path):
     workdir, cfg = random_workdir(tmp_path / "run", "loc", 0)
     _, params, _ = load(workdir)
     with Checkpoints(workdir) as ck:  # what a writer that records no digests leaves (meta without "sha256")
-        ck.best.save(3, args=ocp.args.Composite(
-            state=ocp.args.StandardSave({"step": np.asarray(3, np.int32), "params": params}),
-            meta=ocp.args.JsonSave({"config": cfg.to_dict()})))
+        ck.best.save(
+            3,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave({"step": np.asarray(3, np.int32), "params": params}),
+                meta=ocp.args.JsonSave({"config": cfg.to_dict()}),
+            ),
+        )
         ck.best.wait_until_finished()
     with pytest.warns(CheckpointWarning, match=r"best/3 records no array digests, so its arrays are used unchecked"):
         _, got, _ = load(workdir)

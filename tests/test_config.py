@@ -13,8 +13,17 @@ from pathlib import Path
 
 import pytest
 
-from deepmel_jax.config import (CHOICES, RANGES, Config, ModelConfig, config_from_dict, config_names, load_config,
-                                resolve_config_path, validate)
+from deepmel_jax.config import (
+    CHOICES,
+    RANGES,
+    Config,
+    ModelConfig,
+    config_from_dict,
+    config_names,
+    load_config,
+    resolve_config_path,
+    validate,
+)
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.nets.model import DeepMEL, model_from_config
 
@@ -84,8 +93,17 @@ def test_real_data_configs_use_the_published_splits_at_paper_size(name):
 
 def test_set_overrides_apply_in_order():
     name = CONFIGS[0].stem
-    cfg = load_config(name, ["train.max_steps=7", "data.val_runs=[1, 2]", "train.learning_rate=3e-4",
-                             "data.preset=tiny", "train.max_steps=9", "data.check_images=false"])
+    cfg = load_config(
+        name,
+        [
+            "train.max_steps=7",
+            "data.val_runs=[1, 2]",
+            "train.learning_rate=3e-4",
+            "data.preset=tiny",
+            "train.max_steps=9",
+            "data.check_images=false",
+        ],
+    )
     assert cfg.train.max_steps == 9
     assert cfg.data.val_runs == [1, 2]
     assert cfg.train.learning_rate == pytest.approx(3e-4)
@@ -95,17 +113,20 @@ def test_set_overrides_apply_in_order():
     assert cfg.train.learning_rate == 1.0 and isinstance(cfg.train.learning_rate, float)
 
 
-@pytest.mark.parametrize("override, key", [
-    ("train.max_stepz=3", "max_stepz"),
-    ("nosuchsection.x=1", "nosuchsection"),
-    ("train.max_steps=ten", "train.max_steps"),
-    ("train.max_steps=1.5", "train.max_steps"),
-    ("data.check_images=1", "data.check_images"),
-    ("data.train_runs=[1, \"a\"]", "data.train_runs[1]"),
-    ("data.train_runs=3", "data.train_runs"),
-    ("train=3", "train"),
-    ("train.max_steps", "train.max_steps"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("train.max_stepz=3", "max_stepz"),
+        ("nosuchsection.x=1", "nosuchsection"),
+        ("train.max_steps=ten", "train.max_steps"),
+        ("train.max_steps=1.5", "train.max_steps"),
+        ("data.check_images=1", "data.check_images"),
+        ('data.train_runs=[1, "a"]', "data.train_runs[1]"),
+        ("data.train_runs=3", "data.train_runs"),
+        ("train=3", "train"),
+        ("train.max_steps", "train.max_steps"),
+    ],
+)
 def test_bad_override_names_the_key(override, key):
     with pytest.raises(ConfigError) as e:
         load_config(CONFIGS[0].stem, [override])
@@ -114,7 +135,7 @@ def test_bad_override_names_the_key(override, key):
 
 def test_bad_file_names_the_key_or_the_file(tmp_path):
     p = tmp_path / "bad.toml"
-    p.write_text("[train]\nbatch_size = \"big\"\n")
+    p.write_text('[train]\nbatch_size = "big"\n')
     with pytest.raises(ConfigError, match="train.batch_size"):
         load_config(p)
     p.write_text("[data]\nimage_widht = 5\n")
@@ -134,19 +155,25 @@ def write(path: Path, text: str) -> Path:
 
 
 def test_a_config_inherits_from_its_base_key_by_key(tmp_path):
-    write(tmp_path / "mid.toml", """
+    write(
+        tmp_path / "mid.toml",
+        """
         base = "paper"
         name = "mid-name"
         [train]
         max_steps = 7
         [model]
         fc_features = [16, 16]
-        """)
-    leaf = write(tmp_path / "sub" / "leaf.toml", """
+        """,
+    )
+    leaf = write(
+        tmp_path / "sub" / "leaf.toml",
+        """
         base = "../mid.toml"
         [train]
         learning_rate = 3e-4
-        """)
+        """,
+    )
     cfg, paper = load_config(leaf, ["train.batch_size=4"]), load_config("paper")
     assert cfg.name == "leaf"  # a config's name is its own, never its base's
     assert (cfg.train.max_steps, cfg.train.learning_rate, cfg.train.batch_size) == (7, 3e-4, 4)
@@ -156,13 +183,17 @@ def test_a_config_inherits_from_its_base_key_by_key(tmp_path):
     assert load_config(tmp_path / "mid.toml").name == "mid-name"
 
 
-@pytest.mark.parametrize("files, match", [
-    ({"a": "b.toml", "b": "a.toml"}, r"b\.toml: base configs form a cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"),
-    ({"a": "a.toml"}, r"a\.toml: base configs form a cycle"),
-    ({"a": "sub/../b.toml", "b": "./a.toml"}, r"base configs form a cycle"),
-    ({"a": "no-such-base"}, r"a\.toml: base: config no-such-base: no such file \(configs available: .*paper"),
-    ({"a": 3}, r"a\.toml: base: expected a config name or a \.toml path, got 3"),
-], ids=["cycle", "itself", "cycle-spelled-otherwise", "missing", "not-a-name"])
+@pytest.mark.parametrize(
+    "files, match",
+    [
+        ({"a": "b.toml", "b": "a.toml"}, r"b\.toml: base configs form a cycle: .*a\.toml -> .*b\.toml -> .*a\.toml"),
+        ({"a": "a.toml"}, r"a\.toml: base configs form a cycle"),
+        ({"a": "sub/../b.toml", "b": "./a.toml"}, r"base configs form a cycle"),
+        ({"a": "no-such-base"}, r"a\.toml: base: config no-such-base: no such file \(configs available: .*paper"),
+        ({"a": 3}, r"a\.toml: base: expected a config name or a \.toml path, got 3"),
+    ],
+    ids=["cycle", "itself", "cycle-spelled-otherwise", "missing", "not-a-name"],
+)
 def test_a_base_cycle_or_a_missing_base_names_the_file(tmp_path, files, match):
     (tmp_path / "sub").mkdir()
     for name, base in files.items():
@@ -181,25 +212,34 @@ def test_configs_load_by_name_from_a_non_editable_install(tmp_path):
     for name in ("configs", "deepmel_jax"):
         shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
-    subprocess.run(pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        pip + ["wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"), str(src)],
+        check=True,
+        capture_output=True,
+    )
     (wheel,) = (tmp_path / "dist").glob("deepmel_jax-*.whl")
     site = tmp_path / "site"
-    subprocess.run(pip + ["install", "--no-deps", "--no-index", "--target", str(site), str(wheel)], check=True,
-                   capture_output=True)
+    subprocess.run(
+        pip + ["install", "--no-deps", "--no-index", "--target", str(site), str(wheel)], check=True, capture_output=True
+    )
     work = tmp_path / "elsewhere"
     work.mkdir()
-    probe = ("import deepmel_jax, deepmel_jax.config as c; print(deepmel_jax.__file__); "
-             "cfg = c.load_config('paper'); print(cfg.name, cfg.data.image_width, c.load_config('inthedark').name)")
-    proc = subprocess.run([sys.executable, "-S", "-c", probe], cwd=work, env={"PYTHONPATH": str(site)}, text=True,
-                          capture_output=True)
+    probe = (
+        "import deepmel_jax, deepmel_jax.config as c; print(deepmel_jax.__file__); "
+        "cfg = c.load_config('paper'); print(cfg.name, cfg.data.image_width, c.load_config('inthedark').name)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-S", "-c", probe], cwd=work, env={"PYTHONPATH": str(site)}, text=True, capture_output=True
+    )
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout.split("\n")
     assert Path(out[0]).is_relative_to(site), out
     assert out[1] == "paper 512 inthedark"
     installed = {p.relative_to(site) for p in site.glob("deepmel_jax/**/*") if "__pycache__" not in p.parts}
     in_tree = {p.relative_to(REPO) for p in (REPO / "deepmel_jax").glob("**/*.py") if "__pycache__" not in p.parts}
-    in_tree |= {Path("deepmel_jax/configs") / p.name for p in (REPO / "configs").iterdir() if p.suffix in (".toml", ".py")}
+    in_tree |= {
+        Path("deepmel_jax/configs") / p.name for p in (REPO / "configs").iterdir() if p.suffix in (".toml", ".py")
+    }
     assert in_tree <= installed, f"not in the wheel (add the package to pyproject.toml): {sorted(in_tree - installed)}"
 
 
@@ -218,21 +258,24 @@ def test_every_choice_is_checked_when_the_config_loads_naming_the_key_and_the_al
     assert key in msg and all(repr(a) in msg for a in CHOICES[key]) and "'nonsense'" in msg and "\n" not in msg
 
 
-@pytest.mark.parametrize("override, key", [
-    ("model.dropout_rate=1.0", "model.dropout_rate"),
-    ("model.conv_features=[8, 8, 8]", "model.conv_features"),
-    ("model.spp_levels=[5, 0]", "model.spp_levels"),
-    ("train.max_steps=0", "train.max_steps"),
-    ("train.learning_rate=0", "train.learning_rate"),
-    ("train.loss_weights=[1.0, 1.0]", "train.loss_weights"),
-    ("train.vo_loss_weights=[1.0]", "train.vo_loss_weights"),
-    ("train.final_eval_samples=-2", "train.final_eval_samples"),
-    ("sampling.space_fraction=1.5", "sampling.space_fraction"),
-    ("eval.follow_weight_loc=1.2", "eval.follow_weight_loc"),
-    ("eval.follow_gate_m=0", "eval.follow_gate_m"),
-    ("eval.follow_lost_after=0", "eval.follow_lost_after"),
-    ("data.image_width=0", "data.image_width"),
-])
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("model.dropout_rate=1.0", "model.dropout_rate"),
+        ("model.conv_features=[8, 8, 8]", "model.conv_features"),
+        ("model.spp_levels=[5, 0]", "model.spp_levels"),
+        ("train.max_steps=0", "train.max_steps"),
+        ("train.learning_rate=0", "train.learning_rate"),
+        ("train.loss_weights=[1.0, 1.0]", "train.loss_weights"),
+        ("train.vo_loss_weights=[1.0]", "train.vo_loss_weights"),
+        ("train.final_eval_samples=-2", "train.final_eval_samples"),
+        ("sampling.space_fraction=1.5", "sampling.space_fraction"),
+        ("eval.follow_weight_loc=1.2", "eval.follow_weight_loc"),
+        ("eval.follow_gate_m=0", "eval.follow_gate_m"),
+        ("eval.follow_lost_after=0", "eval.follow_lost_after"),
+        ("data.image_width=0", "data.image_width"),
+    ],
+)
 def test_an_out_of_range_value_fails_at_load_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=rf"{key}: expected") as e:
         load_config("tiny", [override])
@@ -253,14 +296,21 @@ def test_a_rule_between_two_keys_is_checked_after_every_override():
     with pytest.raises(ConfigError, match=r'eval.follow_fusion = "variance" needs model.variance_head = true'):
         load_config("default", ["model.variance_head=false"])
     # the two overrides together make a valid config again, in either order
-    for order in (["model.variance_head=false", 'eval.follow_fusion="fixed"'],
-                  ['eval.follow_fusion="fixed"', "model.variance_head=false"]):
+    for order in (
+        ["model.variance_head=false", 'eval.follow_fusion="fixed"'],
+        ['eval.follow_fusion="fixed"', "model.variance_head=false"],
+    ):
         assert load_config("default", order).eval.follow_fusion == "fixed"
 
 
 def test_a_mistyped_choice_stops_train_before_any_work_with_one_line():
-    out = subprocess.run([sys.executable, "-m", "deepmel_jax.train", "--set", "eval.follow_fusion=varience"],
-                         capture_output=True, text=True, timeout=120, cwd=REPO)
+    out = subprocess.run(
+        [sys.executable, "-m", "deepmel_jax.train", "--set", "eval.follow_fusion=varience"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "eval.follow_fusion" in out.stderr and "'variance'" in out.stderr
     assert out.stdout == ""  # nothing started: no data generated, no workdir announced

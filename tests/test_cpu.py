@@ -53,7 +53,10 @@ def test_the_reader_finds_model_cores_and_features():
     # amx_bf16 without the tile unit's flag is not AMX (a hypervisor can hide one of them)
     assert not cpu.parse_cpuinfo(INTEL_SPR.replace("amx_tile", "").replace("avx512_bf16", "")).native_bf16
     assert cpu.parse_cpuinfo(AMD_ZEN4, cores=2).record() == {
-        "cpu_model": "AMD EPYC 9654 96-Core Processor", "cpu_cores": 2, "cpu_native_bf16": True}
+        "cpu_model": "AMD EPYC 9654 96-Core Processor",
+        "cpu_cores": 2,
+        "cpu_native_bf16": True,
+    }
 
 
 def test_an_unreadable_cpuinfo_assumes_no_native_bf16():

@@ -10,11 +10,12 @@ import sys
 import numpy as np
 import pytest
 
-from deepmel_jax.deploy import runtime as deploy, export
 from deepmel_jax import load, predict
 from deepmel_jax.config import load_config
-from deepmel_jax.errors import DeepMELError
 from deepmel_jax.data.posegraph import dataset_fingerprint
+from deepmel_jax.deploy import export
+from deepmel_jax.deploy import runtime as deploy
+from deepmel_jax.errors import DeepMELError
 from deepmel_jax.training.train import train_and_evaluate
 
 # OpenVINO's bf16 rounds activations and weights to 8 mantissa bits (~0.4 % each) through 8 layers; measured
@@ -24,8 +25,10 @@ BF16_BOUND_FRACTION = 0.03
 
 def _needs_deploy_extra():
     for module in ("onnx", "onnxruntime", "openvino"):
-        pytest.importorskip(module, reason=f"{module} missing: the [deploy] extra is not installed "
-                                           f"(DEEPMEL_EXTRAS=test,deploy bin/setup)")
+        pytest.importorskip(
+            module,
+            reason=f"{module} missing: the [deploy] extra is not installed (DEEPMEL_EXTRAS=test,deploy bin/setup)",
+        )
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +36,9 @@ def exported(tiny_synth, tmp_path_factory):
     """(workdir, export dir): the tiny preset trained for 2 steps and exported at batch 4 (so 11 rows pad)."""
     _needs_deploy_extra()
     workdir = tmp_path_factory.mktemp("deploy") / "run"
-    cfg = load_config("tiny", ["train.max_steps=2", "train.eval_every=2", "train.checkpoint_every=2",
-                               "train.max_eval_samples=16"])
+    cfg = load_config(
+        "tiny", ["train.max_steps=2", "train.eval_every=2", "train.checkpoint_every=2", "train.max_eval_samples=16"]
+    )
     train_and_evaluate(cfg, workdir, data_root=tiny_synth, progress=False)
     out = export.export(workdir, workdir.parent / "onnx", batch=4)
     return workdir, out
@@ -44,8 +48,9 @@ def exported(tiny_synth, tmp_path_factory):
 def reference(exported):
     """(images uint8 [11, 96, 128, 12], deepmel_jax.predict's outputs on them)."""
     model, params, cfg = load(exported[0])
-    images = np.random.default_rng(0).integers(0, 256, (11, cfg.data.image_height, cfg.data.image_width, 12),
-                                               dtype=np.uint8)
+    images = np.random.default_rng(0).integers(
+        0, 256, (11, cfg.data.image_height, cfg.data.image_width, 12), dtype=np.uint8
+    )
     return images, predict(model, params, images)
 
 
@@ -62,8 +67,9 @@ def test_f32_runtimes_match_jax_predict(exported, reference, runtime):
 
 def test_evaluate_through_the_runtime_matches_the_jax_table(exported, tiny_synth, tmp_path):
     """evaluate --runtime onnxruntime: the RMSE table of the export equals the JAX network's to float rounding."""
-    from conftest import random_workdir
     from deepmel_jax.evaluation import evaluate
+
+    from conftest import random_workdir
 
     workdir, onnx_dir = exported
     vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
@@ -110,11 +116,14 @@ def test_wrong_input_is_one_line_error(exported):
         deploy.Localizer.open(exported[1], runtime="onnxruntime", precision="bf16")
 
 
-@pytest.mark.parametrize("module, call, extra", [
-    ("openvino", lambda d: deploy.Localizer.open(d, runtime="openvino"), "deploy"),
-    ("onnxruntime", lambda d: deploy.Localizer.open(d, runtime="onnxruntime"), "deploy"),
-    ("onnx", lambda d: export.export(d, d / "out"), "deploy"),
-])
+@pytest.mark.parametrize(
+    "module, call, extra",
+    [
+        ("openvino", lambda d: deploy.Localizer.open(d, runtime="openvino"), "deploy"),
+        ("onnxruntime", lambda d: deploy.Localizer.open(d, runtime="onnxruntime"), "deploy"),
+        ("onnx", lambda d: export.export(d, d / "out"), "deploy"),
+    ],
+)
 def test_missing_optional_package_gives_the_extra_hint(tmp_path, monkeypatch, module, call, extra):
     (tmp_path / deploy.META_FILE).write_text(json.dumps({"input": {"shape": [1, 96, 128, 12]}}))
     (tmp_path / deploy.MODEL_FILE).write_bytes(b"")

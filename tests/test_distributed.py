@@ -15,13 +15,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from conftest import assert_trees_equal, metric_records
-from test_train import cli, loop_data  # noqa: F401  (loop_data: the fixture)
-from deepmel_jax.nets import inference
-from deepmel_jax.data import sampling
 from deepmel_jax.config import load_config
+from deepmel_jax.data import sampling
 from deepmel_jax.data.pipeline import Pipeline, train_indices
 from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.nets import inference
+
+from conftest import assert_trees_equal, metric_records
+from test_train import cli, loop_data  # noqa: F401  (loop_data: the fixture)
 
 # Two steps, a validation and a checkpoint at step 2, and a final evaluation on the whole validation table.
 SHORT = ["train.max_steps=2", "train.eval_every=2", "train.checkpoint_every=2", "train.log_every=1"]
@@ -36,10 +37,15 @@ def free_port() -> int:
 def start_processes(workdir, data, *sets, heartbeat_s=100):
     """Two training processes of one run, process 0 the coordinator on a free localhost port."""
     port = free_port()
-    dist = ["distributed.enabled=true", f'distributed.coordinator_address="localhost:{port}"',
-            "distributed.num_processes=2", 'distributed.cpu_collectives="gloo"',
-            "distributed.initialization_timeout_s=120", f"distributed.heartbeat_timeout_s={heartbeat_s}",
-            "distributed.shutdown_timeout_s=30"]
+    dist = [
+        "distributed.enabled=true",
+        f'distributed.coordinator_address="localhost:{port}"',
+        "distributed.num_processes=2",
+        'distributed.cpu_collectives="gloo"',
+        "distributed.initialization_timeout_s=120",
+        f"distributed.heartbeat_timeout_s={heartbeat_s}",
+        "distributed.shutdown_timeout_s=30",
+    ]
     return [cli(workdir, data, *sets, *dist, f"distributed.process_id={i}") for i in range(2)]
 
 
@@ -55,16 +61,21 @@ def test_two_processes_end_bitwise_equal_to_one_process_with_two_devices(loop_da
     # update grows (test_train.test_two_devices_equal_one compares that within a tolerance).
     flags = os.environ.get("XLA_FLAGS", "")
     multi = start_processes(tmp_path / "two-processes", loop_data, *SHORT)
-    single = cli(tmp_path / "two-devices", loop_data, *SHORT,
-                 env_extra={"XLA_FLAGS": flags + " --xla_force_host_platform_device_count=2"})
+    single = cli(
+        tmp_path / "two-devices",
+        loop_data,
+        *SHORT,
+        env_extra={"XLA_FLAGS": flags + " --xla_force_host_platform_device_count=2"},
+    )
     outs = communicate_all(multi + [single], timeout=600)
     for p, (_, err) in zip(multi + [single], outs):
         assert p.returncode == 0, err[-3000:]
     assert all("2 device(s)" in out for out, _ in (outs[0], outs[2]))
 
     for which in ("latest", "best"):
-        assert_trees_equal(inference.load(tmp_path / "two-processes", which)[1],
-                           inference.load(tmp_path / "two-devices", which)[1])
+        assert_trees_equal(
+            inference.load(tmp_path / "two-processes", which)[1], inference.load(tmp_path / "two-devices", which)[1]
+        )
     got, want = metric_records(tmp_path / "two-processes"), metric_records(tmp_path / "two-devices")
     assert got == want  # losses and validation figures to the bit, no line twice
     assert [(m["kind"], m["step"]) for m in got] == [("train", 1), ("train", 2), ("eval", 2)]
@@ -101,8 +112,17 @@ def test_a_killed_process_stops_the_other_with_an_error_not_a_hang(loop_data, tm
 
 
 def test_each_process_decodes_only_its_rows_and_together_they_make_the_batch(loop_data):
-    cfg = load_config("tiny", ["data.train_runs=[1]", "data.val_runs=[2]", "sampling.loc_train_size=96",
-                               "sampling.loc_val_size=24", "augment.swap=true", "augment.photometric=true"])
+    cfg = load_config(
+        "tiny",
+        [
+            "data.train_runs=[1]",
+            "data.val_runs=[2]",
+            "sampling.loc_train_size=96",
+            "sampling.loc_val_size=24",
+            "augment.swap=true",
+            "augment.photometric=true",
+        ],
+    )
     graph = PoseGraph.from_dataset(loop_data)
     train_table, val_table = sampling.task_tables(graph, cfg)
     bs, step = cfg.train.batch_size, 5

@@ -16,13 +16,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from deepmel_jax.evaluation import evaluate as ev
-from conftest import random_workdir
 from deepmel_jax import geometry
-from deepmel_jax.nets import inference, metrics
-from deepmel_jax.evaluation import report, tables
-from deepmel_jax.errors import ConfigError
 from deepmel_jax.data.pipeline import eval_indices, num_eval_batches
+from deepmel_jax.errors import ConfigError
+from deepmel_jax.evaluation import evaluate as ev
+from deepmel_jax.evaluation import report, tables
+from deepmel_jax.nets import inference, metrics
+
+from conftest import random_workdir
 
 
 def _toy_apply(params, images):
@@ -57,7 +58,7 @@ def test_segment_sum_evaluator_matches_numpy():
     np.testing.assert_array_equal(counts, np.bincount(cells, minlength=S))
     assert counts[S - 1] == 0
     rmse = metrics.rmse_from_sums(sums, counts)
-    assert np.isnan(rmse[S - 1]).all() and np.isfinite(rmse[:S - 1]).all()
+    assert np.isnan(rmse[S - 1]).all() and np.isfinite(rmse[: S - 1]).all()
 
 
 def test_fmt_sig_is_positional_with_two_significant_digits():
@@ -90,13 +91,20 @@ def fake_result(runs=(2, 5, 7), seed=0):
     sq = metrics.segment_sums(metrics.squared_errors(pr["pred"], pr["target"]), pr["cell"], S)
     counts = np.bincount(pr["cell"], minlength=S)
     mu = pr["target"].mean(axis=0)
-    mean_sq = metrics.segment_sums(metrics.squared_errors(np.broadcast_to(mu, pr["target"].shape), pr["target"]),
-                                 pr["cell"], S)
+    mean_sq = metrics.segment_sums(
+        metrics.squared_errors(np.broadcast_to(mu, pr["target"].shape), pr["target"]), pr["cell"], S
+    )
     cell_records = tables.network_cells(list(runs), names, sq, counts, mean_sq)
-    result = {"runs": list(runs), "run_names": {str(r): names[r] for r in runs}, "data_root": "/nowhere",
-              "cells": cell_records,
-              "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
-              "vo": {"workdir": "/tmp/vo"}, "loc": {"workdir": "/tmp/loc"}, "follow_pair": [runs[0], runs[1]]}
+    result = {
+        "runs": list(runs),
+        "run_names": {str(r): names[r] for r in runs},
+        "data_root": "/nowhere",
+        "cells": cell_records,
+        "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
+        "vo": {"workdir": "/tmp/vo"},
+        "loc": {"workdir": "/tmp/loc"},
+        "follow_pair": [runs[0], runs[1]],
+    }
     return result, pr
 
 
@@ -107,8 +115,12 @@ def test_rmse_markdown_has_every_row_and_column_with_names():
     header, body = rows[0], rows[1:]
     for name in ("Morning (run 2)", "Sun Flare (run 5)", "Snow / Sunny (run 7)"):
         assert name in header
-    assert [r.split(" | ")[0][2:] for r in body] == ["Morning (run 2)", "Sun Flare (run 5)",
-                                                     "Snow / Sunny (run 7)", "mean predictor"]
+    assert [r.split(" | ")[0][2:] for r in body] == [
+        "Morning (run 2)",
+        "Sun Flare (run 5)",
+        "Snow / Sunny (run 7)",
+        "mean predictor",
+    ]
     cell_re = re.compile(r"x [0-9.]+ / y [0-9.]+ / θ [0-9.]+")
     for r in body:
         assert len(r.strip("|").split(" | ")) == 4
@@ -129,7 +141,9 @@ def test_csv_and_json_agree():
     for row, c in zip(rows, result["cells"]):
         assert int(row["repeat"]) == c["repeat"] and row["teach_name"] == c["teach_name"]
         assert float(row["rmse_y_m"]) == c["rmse"]["y_m"]
-        assert float(row["skill_theta"]) == pytest.approx(c["rmse"]["theta_deg"] / c["mean_predictor_rmse"]["theta_deg"])
+        assert float(row["skill_theta"]) == pytest.approx(
+            c["rmse"]["theta_deg"] / c["mean_predictor_rmse"]["theta_deg"]
+        )
 
 
 def test_report_figures_are_pngs_and_html_is_self_contained(tmp_path):
@@ -164,9 +178,17 @@ def test_report_renders_in_headless_chromium(tmp_path):
     result, pr = fake_result()
     path = report.write_report(tmp_path, result, pr)
     shot = tmp_path / "shot.png"
-    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,2600", f"--screenshot={shot}",
-           path.as_uri()]
+    cmd = [
+        _chromium(),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--hide-scrollbars",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--window-size=1400,2600",
+        f"--screenshot={shot}",
+        path.as_uri(),
+    ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[:2] == (2600, 1400)
@@ -191,11 +213,13 @@ def _loop_dataset_with_meta(root):
     W, loc = make_loop_world(n_teach=n_teach, n_repeats=4, n_repeat_keyframes=14, seed=3)
     write_world(root, W, loc, n_teach, image_size=(128, 96), seed=3)
     green, snow = {"season": "green", "weather": "sunny"}, {"season": "snow", "weather": "sunny"}
-    runs = [{"run": 0, "name": "Teach", "split": "teach", **green},
-            {"run": 1, "name": "Morning", "split": "train", **green},
-            {"run": 2, "name": "Overcast", "split": "val", "season": "green", "weather": "overcast"},
-            {"run": 3, "name": "Sun Flare", "split": "test", **green},
-            {"run": 4, "name": "Snow / Sunny", "split": "test", **snow}]  # snow: no training run has it
+    runs = [
+        {"run": 0, "name": "Teach", "split": "teach", **green},
+        {"run": 1, "name": "Morning", "split": "train", **green},
+        {"run": 2, "name": "Overcast", "split": "val", "season": "green", "weather": "overcast"},
+        {"run": 3, "name": "Sun Flare", "split": "test", **green},
+        {"run": 4, "name": "Snow / Sunny", "split": "test", **snow},
+    ]  # snow: no training run has it
     (root / "dataset.json").write_text(json.dumps({"runs": runs}))
     return root
 
@@ -212,8 +236,8 @@ def evaluated(tmp_path_factory):
 
 
 def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
-    from deepmel_jax.data import sampling
     from deepmel_jax.config import config_from_dict
+    from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
 
     result, out, root, (vo, _) = evaluated
@@ -222,8 +246,10 @@ def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
     assert saved["runs"] == [3, 4] and len(saved["cells"]) == 4
     graph = PoseGraph.from_dataset(root)
     vo_cfg = config_from_dict(json.loads((vo / "config.json").read_text()))
-    means = {"vo": sampling.labels(sampling.task_tables(graph, vo_cfg)[0]).astype(np.float64).mean(axis=0),
-             "loc": np.array([0.1, -0.05, 0.02])}
+    means = {
+        "vo": sampling.labels(sampling.task_tables(graph, vo_cfg)[0]).astype(np.float64).mean(axis=0),
+        "loc": np.array([0.1, -0.05, 0.02]),
+    }
     for c in saved["cells"]:
         sel = (pr["repeat"] == c["repeat"]) & (pr["teach"] == c["teach"])
         assert sel.sum() == c["n"] > 0
@@ -234,12 +260,12 @@ def test_evaluate_rmse_json_matches_predictions_npz(evaluated):
         np.testing.assert_allclose(pr["target"][sel], sampling.labels(want), atol=1e-6)
         d = pr["pred"][sel].astype(np.float64) - pr["target"][sel]
         d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        rmse = np.sqrt((d ** 2).mean(axis=0))
+        rmse = np.sqrt((d**2).mean(axis=0))
         rmse[2] = np.degrees(rmse[2])
         np.testing.assert_allclose([c["rmse"][k] for k in metrics.DOF_KEYS], rmse, rtol=1e-4, atol=1e-7)
         m = pr["target"][sel].astype(np.float64) - means[c["kind"]]
         m[:, 2] = (m[:, 2] + np.pi) % (2 * np.pi) - np.pi
-        mp = np.sqrt((m ** 2).mean(axis=0))
+        mp = np.sqrt((m**2).mean(axis=0))
         mp[2] = np.degrees(mp[2])
         np.testing.assert_allclose([c["mean_predictor_rmse"][k] for k in metrics.DOF_KEYS], mp, rtol=1e-4)
         assert c["skill"]["y"] == pytest.approx(c["rmse"]["y_m"] / c["mean_predictor_rmse"]["y_m"])
@@ -253,8 +279,15 @@ def test_evaluate_writes_table_report_and_figures(evaluated):
     assert "| Sun Flare (run 3) |" in md and "Snow / Sunny (run 4)" in md
     rmse_md = md.split("## Recall")[0]  # † marks the snow run's cells (no training run has snow)
     assert len(re.findall(r" \(VO\)( †)? \|", rmse_md)) == 2
-    for name in ("rmse.csv", "report.html", "rmse_heatmap.png", "error_cdf.png", "vo_trajectories.png",
-                 "cell_path.png", "recall_by_condition.png"):
+    for name in (
+        "rmse.csv",
+        "report.html",
+        "rmse_heatmap.png",
+        "error_cdf.png",
+        "vo_trajectories.png",
+        "cell_path.png",
+        "recall_by_condition.png",
+    ):
         assert (out / name).stat().st_size > 0, name
     page = (out / "report.html").read_text()
     assert page.count("data:image/png;base64,") == 5 and "eval-test" in page  # the config it came from
@@ -280,8 +313,10 @@ def test_report_shows_each_test_runs_keyframes_and_the_worst_pairs_with_their_im
     for alt, b64 in shown:  # each is its keyframe's left image (as a JPEG): nearer it than any other of its run
         run, pose = (int(v) for v in re.search(r"run (\d+)\)? keyframe (\d+)", alt).groups())
         img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR).astype(int)
-        dist = {p: np.abs(img - cv2.imread(str(image_path(root, (run, p), "left")), cv2.IMREAD_COLOR)).mean()
-                for p in graph.poses(run)}
+        dist = {
+            p: np.abs(img - cv2.imread(str(image_path(root, (run, p), "left")), cv2.IMREAD_COLOR)).mean()
+            for p in graph.poses(run)
+        }
         assert min(dist, key=dist.get) == pose, alt
     assert "network" in page.split("The worst pairs")[1] and "Recall at pose-error thresholds" in page
     assert "http://" not in page and "https://" not in page  # every image embedded
@@ -352,22 +387,33 @@ def test_evaluate_writes_each_runs_vo_path_for_evo(evaluated):
         np.testing.assert_allclose(trajectories.read_kitti(files["est_kitti"]), est, atol=1e-9)
         err = np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
         assert d["end_error_m"] == pytest.approx(err[-1], abs=1e-6)
-        assert d["position_rmse_m"] == pytest.approx(np.sqrt(np.mean(err ** 2)), abs=1e-6)
-        evo_metrics = pytest.importorskip("evo.core.metrics", reason="evo is an optional extra: pip install -e '.[evo]'")
+        assert d["position_rmse_m"] == pytest.approx(np.sqrt(np.mean(err**2)), abs=1e-6)
+        evo_metrics = pytest.importorskip(
+            "evo.core.metrics", reason="evo is an optional extra: pip install -e '.[evo]'"
+        )
         from evo.tools import file_interface
 
         ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
-        ape.process_data((file_interface.read_tum_trajectory_file(files["gt_tum"]),
-                          file_interface.read_tum_trajectory_file(files["est_tum"])))
+        ape.process_data(
+            (
+                file_interface.read_tum_trajectory_file(files["gt_tum"]),
+                file_interface.read_tum_trajectory_file(files["est_tum"]),
+            )
+        )
         assert ape.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(d["position_rmse_m"], rel=1e-6)
         assert ape.error[-1] == pytest.approx(d["end_error_m"], rel=1e-6)
 
 
 def _evo_cli(tool: str, *args: str) -> str:
     """evo's command-line tool `tool` (ape, rpe) as README shows it, run through this interpreter."""
-    code = (f"import sys; from evo.cli.entry_points import {tool}; sys.argv = ['evo_{tool}'] + sys.argv[1:]; {tool}()")
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120,
-                         env=dict(os.environ, MPLBACKEND="Agg"))
+    code = f"import sys; from evo.cli.entry_points import {tool}; sys.argv = ['evo_{tool}'] + sys.argv[1:]; {tool}()"
+    out = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, MPLBACKEND="Agg"),
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     return out.stdout
 
@@ -407,25 +453,50 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     path = np.load(tmp_path / "follow.npz")
     np.testing.assert_allclose(path["fused"], fo.fuse(path["propagated"], path["localized"], 0.7), atol=1e-12)
     assert res["teach_choice_differs_fraction"] == pytest.approx(
-        np.mean(path["chosen_teach_index"] != path["gt_teach_index"]))
+        np.mean(path["chosen_teach_index"] != path["gt_teach_index"])
+    )
     assert (tmp_path / "follow_path.png").stat().st_size > 0 and (tmp_path / "follow_cdf.png").stat().st_size > 0
     # the detection's account: every keyframe has a status, and the settings it ran with (recovery off: the paper)
     assert sum(saved["status_counts"].values()) == saved["n"]
     assert saved["status_counts"]["lost"] == int(np.sum(path["status"] == fo.LOST))
     assert saved["detection"]["recovery"] is False and saved["relocalizations"] == 0
     # eval settings over the workdirs' own, from the command line; only eval.* ones
-    again = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "rec", progress=False,
-                      overrides=["eval.follow_recovery=true", "eval.symmetric=true", "eval.follow_gate_m=1e-6"])
+    again = fo.follow(
+        vo,
+        loc,
+        teach_run=3,
+        repeat_run=4,
+        data_root=root,
+        out=tmp_path / "rec",
+        progress=False,
+        overrides=["eval.follow_recovery=true", "eval.symmetric=true", "eval.follow_gate_m=1e-6"],
+    )
     assert again["detection"]["recovery"] is True and sum(again["status_counts"].values()) == 13
     # a gate no network passes: lost from the third keyframe on, each one searching the teach run (batched)
     assert again["status_counts"]["lost"] == 11 and again["first_lost_keyframe"] == 3
     with pytest.raises(ConfigError, match="eval"):
-        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "x", progress=False,
-                  overrides=["train.max_steps=3"])
+        fo.follow(
+            vo,
+            loc,
+            teach_run=3,
+            repeat_run=4,
+            data_root=root,
+            out=tmp_path / "x",
+            progress=False,
+            overrides=["train.max_steps=3"],
+        )
     # kalman fusion takes its noise from the workdirs' validation RMSE: none yet, so a clear error ...
     with pytest.raises(ConfigError, match="summary.json: no val_rmse"):
-        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k0", progress=False,
-                  overrides=['eval.follow_fusion="kalman"'])
+        fo.follow(
+            vo,
+            loc,
+            teach_run=3,
+            repeat_run=4,
+            data_root=root,
+            out=tmp_path / "k0",
+            progress=False,
+            overrides=['eval.follow_fusion="kalman"'],
+        )
     # ... and with it, one weight per DOF from follow.steady_state_gains, used for every fused keyframe
     rmse = {"vo": {"x_m": 0.03, "y_m": 0.003, "theta_deg": 1.0}, "loc": {"x_m": 0.04, "y_m": 0.06, "theta_deg": 1.7}}
     copies = {}
@@ -433,15 +504,31 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
         copies[name] = shutil.copytree(w, tmp_path / f"wd_{name}")
         summary = json.loads((w / "summary.json").read_text()) if (w / "summary.json").exists() else {}
         (copies[name] / "summary.json").write_text(json.dumps({**summary, "val_rmse": rmse[name]}))
-    kal = fo.follow(copies["vo"], copies["loc"], teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k",
-                    progress=False, overrides=['eval.follow_fusion="kalman"'])
+    kal = fo.follow(
+        copies["vo"],
+        copies["loc"],
+        teach_run=3,
+        repeat_run=4,
+        data_root=root,
+        out=tmp_path / "k",
+        progress=False,
+        overrides=['eval.follow_fusion="kalman"'],
+    )
     kp = np.load(tmp_path / "k" / "follow.npz")
     w = np.array([kal["weight_loc"][k] for k in ("x", "y", "theta")])
     assert np.all((w > 0) & (w < 1)) and w[1] < w[0]  # VO's lateral error is 10x smaller than its forward one
     np.testing.assert_allclose(kp["fused"], fo.fuse(kp["propagated"], kp["localized"], w), atol=1e-12)
     with pytest.raises(ConfigError, match="follow_fusion"):
-        fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path / "k1", progress=False,
-                  overrides=['eval.follow_fusion="best"'])
+        fo.follow(
+            vo,
+            loc,
+            teach_run=3,
+            repeat_run=4,
+            data_root=root,
+            out=tmp_path / "k1",
+            progress=False,
+            overrides=['eval.follow_fusion="best"'],
+        )
     # the fused path and its ground truth as TUM files: the same errors as follow.json, in the teach frame
     from deepmel_jax.evaluation import trajectories
 
@@ -449,8 +536,11 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     _, gt = trajectories.read_tum(saved["trajectories"]["follow_fused_gt_tum"])
     assert len(est) == saved["n"]
     # the position error is frame-independent: |T_0c (fused - target)| = |fused - target| in the chosen frame
-    np.testing.assert_allclose(np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1),
-                               np.hypot(*(path["fused"][:, :2] - path["target"][:, :2]).T), atol=1e-6)
+    np.testing.assert_allclose(
+        np.linalg.norm(est[:, :2, 3] - gt[:, :2, 3], axis=1),
+        np.hypot(*(path["fused"][:, :2] - path["target"][:, :2]).T),
+        atol=1e-6,
+    )
 
 
 def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
@@ -489,8 +579,7 @@ def test_evaluate_s_predictions_are_the_network_s_on_those_images(evaluated):
     for c in json.loads((out / "rmse.json").read_text())["cells"]:
         sel = np.flatnonzero((pr["repeat"] == c["repeat"]) & (pr["teach"] == c["teach"]))
         table = sampling.test_pairs(graph, c["repeat"], c["teach"])
-        idx = np.random.default_rng(c["repeat"] * 10 + c["teach"]).choice(len(table), min(3, len(table)),
-                                                                           replace=False)
+        idx = np.random.default_rng(c["repeat"] * 10 + c["teach"]).choice(len(table), min(3, len(table)), replace=False)
         model, params, _ = nets[c["kind"]]
         want = predict(model, params, load_batch(cache, table, idx)["images"])
         np.testing.assert_allclose(pr["pred"][sel[idx]], want, rtol=1e-5, atol=1e-6)

@@ -6,12 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
-from deepmel_jax.evaluation import follow as fo, integrity
 from deepmel_jax import geometry
 from deepmel_jax.config import EvalConfig
-from deepmel_jax.errors import ConfigError
 from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.errors import ConfigError
+from deepmel_jax.evaluation import follow as fo
+from deepmel_jax.evaluation import integrity
+
+from conftest import make_loop_world, write_world
 
 
 def test_fuse_weights_and_circular_mean():
@@ -69,8 +71,16 @@ def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
     # they claim no error (no variance) and show none (no gap to the fusion, no disagreement with neighbours)
     assert np.abs(path["protection"]).max() < 1e-6
     assert s["integrity"]["availability"] == 1.0 and s["integrity"]["hmi"] == 0
-    rec = fo.follow_path(graph, teach_run, repeat_run, vo, localize, fo.Fixed(0.7), window=3,
-                         gates=EvalConfig(follow_max_teach_distance_m=2.0, follow_recovery=True))
+    rec = fo.follow_path(
+        graph,
+        teach_run,
+        repeat_run,
+        vo,
+        localize,
+        fo.Fixed(0.7),
+        window=3,
+        gates=EvalConfig(follow_max_teach_distance_m=2.0, follow_recovery=True),
+    )
     for key in ("fused", "chosen_teach_index", "status"):
         np.testing.assert_array_equal(rec[key], path[key])
     # the chosen teach keyframe is the one nearest the live keyframe among the window around the last choice
@@ -198,7 +208,7 @@ def test_recovery_relocalizes_after_a_blackout(dense_loop):
     assert back == 27 and rec["relocalize_support"][back] >= 1
     assert np.all(rec["protection"][back] <= [0.3, 3.0, 1.0])
     np.testing.assert_array_equal(_teach_offset(rec)[back:], 0)
-    assert np.all(rec["status"][back + 1:] == fo.TRACKING)
+    assert np.all(rec["status"][back + 1 :] == fo.TRACKING)
     s = fo.summarize(rec, 0, 1, {0: "t", 1: "r"}, 5, fo.Fixed(0.7), N_TEACH, True)
     assert s["relocalizations"] == 1 and s["status_counts"]["lost"] == 22 and s["longest_lost_run"] == 22
     assert np.abs(rec["fused"][back:, :2] - rec["target"][back:, :2]).max() < 0.05  # metres, VO noise 0.01 m/step
@@ -236,11 +246,17 @@ def test_summary_lines_survive_a_path_without_any_localization():
     from deepmel_jax import demo
 
     none = {"x_m": None, "y_m": None, "theta_deg": None}
-    summary = {"repeat_name": "Night", "teach_name": "Morning", "n": 12, "rmse_fused": {"x_m": 1.0, "y_m": 0.25,
-               "theta_deg": 3.5}, "rmse_loc": none}
+    summary = {
+        "repeat_name": "Night",
+        "teach_name": "Morning",
+        "n": 12,
+        "rmse_fused": {"x_m": 1.0, "y_m": 0.25, "theta_deg": 3.5},
+        "rmse_loc": none,
+    }
     line = demo.headline({}, summary)[-1]
-    assert line == ("path following, Night on Morning (12 keyframes): fused y 0.250 m / θ 3.50° vs localization "
-                    "alone y - m / θ -°")
+    assert line == (
+        "path following, Night on Morning (12 keyframes): fused y 0.250 m / θ 3.50° vs localization alone y - m / θ -°"
+    )
     assert fo.fmt(None, ".4f") == "-" and fo.fmt(0.5, ".2f") == "0.50"
 
 
@@ -301,14 +317,16 @@ def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gai
     np.testing.assert_allclose(gains[-1], fo.steady_state_gains(sd_vo, sd_loc, step), rtol=0.05)
     assert np.all(np.diff(gains[:5, 1]) > 0)  # from an exact start, the prior variance grows: more weight each step
     for k in range(len(gains)):  # each keyframe fused with its own gains
-        np.testing.assert_allclose(path["fused"][k], fo.fuse(path["propagated"][k], path["localized"][k], gains[k]),
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            path["fused"][k], fo.fuse(path["propagated"][k], path["localized"][k], gains[k]), atol=1e-12
+        )
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fusion)
     assert s["weight_loc"] == "variance"
     assert s["rmse_fused"]["y_m"] < s["rmse_loc"]["y_m"] and s["rmse_fused"]["y_m"] < s["rmse_propagated"]["y_m"]
 
 
 # ----------------------------------------------------------------------------------------------------- integrity
+
 
 @pytest.mark.parametrize("recovery", [False, True])
 @pytest.mark.parametrize("sequence", ["blank", "shuffled", "swapped"])
@@ -320,16 +338,23 @@ def test_broken_image_sequences_end_lost_without_misleading(dense_loop, sequence
     a quarter of the loop: true answers, of the wrong place. Each ends lost, and no keyframe is `tracking` with an
     error above its alert limit (HMI)."""
     graph, vo, truth, garbage = dense_loop
-    k_of = {"blank": np.arange(N_LIVE), "shuffled": np.random.default_rng(1).permutation(N_LIVE),
-            "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE}[sequence]
+    k_of = {
+        "blank": np.arange(N_LIVE),
+        "shuffled": np.random.default_rng(1).permutation(N_LIVE),
+        "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE,
+    }[sequence]
     k_of[0] = 0
     if sequence == "blank":
         steps = np.zeros_like(vo)
     else:
         steps = vo.copy()
         j = k_of[1:]
-        steps[1:] = [geometry.se2_compose(geometry.se2_invert(np.asarray(truth(a, 0), np.float64)),
-                                          np.asarray(truth(b, 0), np.float64)) for a, b in zip(j[:-1], j[1:])]
+        steps[1:] = [
+            geometry.se2_compose(
+                geometry.se2_invert(np.asarray(truth(a, 0), np.float64)), np.asarray(truth(b, 0), np.float64)
+            )
+            for a, b in zip(j[:-1], j[1:])
+        ]
 
     def localize(k, c):
         if k == 0 or sequence == "blank":
@@ -365,8 +390,13 @@ def test_relocalization_needs_a_protection_level_within_the_alert_limits(dense_l
 def test_integrity_summary_counts_hmi_only_while_tracking():
     """HMI: an error above its alert limit on a `tracking` keyframe; availability: the share tracking."""
     fused = np.array([[0, 0.1, 0], [0, 0.5, 0], [0, 0.5, 0], [0, 0, np.radians(5.0)], [0, 0, 0]], np.float64)
-    path = {"fused": fused, "target": np.zeros((5, 3)), "chosen_teach_index": np.array([0, 1, 2, 3, 9]),
-            "gt_teach_index": np.array([0, 1, 2, 3, 6]), "status": np.array([0, 0, 2, 0, 0], np.int8)}
+    path = {
+        "fused": fused,
+        "target": np.zeros((5, 3)),
+        "chosen_teach_index": np.array([0, 1, 2, 3, 9]),
+        "gt_teach_index": np.array([0, 1, 2, 3, 6]),
+        "status": np.array([0, 0, 2, 0, 0], np.int8),
+    }
     s = integrity.summary(path, integrity.Limits(0.3, 3.0, 1.0, 1e-3), num_teach=10, loop=True)
     # keyframe 1: 0.5 m lateral while tracking; 3: 5 deg; 4: 3 keyframes off (wrapped: |9 - 6| = 3); 2 is lost
     assert s["hmi"] == 3 and s["hmi_rate"] == pytest.approx(0.6) and s["availability"] == pytest.approx(0.8)
@@ -376,9 +406,15 @@ def test_integrity_summary_counts_hmi_only_while_tracking():
     assert integrity.Limits(0.3, 3.0, 1.0, 1e-3).kappa == pytest.approx(3.588, abs=1e-3)
 
 
-@pytest.mark.parametrize("key,value", [("follow_alert_lateral_m", 0.0), ("follow_alert_heading_deg", -1.0),
-                                       ("follow_alert_along_keyframes", float("inf")),
-                                       ("follow_integrity_risk", 1.0)])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("follow_alert_lateral_m", 0.0),
+        ("follow_alert_heading_deg", -1.0),
+        ("follow_alert_along_keyframes", float("inf")),
+        ("follow_integrity_risk", 1.0),
+    ],
+)
 def test_alert_limits_are_checked(key, value):
     with pytest.raises(ConfigError, match=key):
         fo.check_settings(EvalConfig(**{key: value}))
@@ -402,8 +438,13 @@ def test_a_repeat_under_a_condition_absent_from_training_gives_no_hmi(tmp_path):
     tiny = get_preset("tiny")
     dark = RunSpec("Night, no headlights", 23.0, "bare", "overcast", split="test", day_of_year=340)
     runs = tuple(r for r in tiny.runs if r.split != "test") + (dark,)  # teach, train, val (the calibration), dark
-    root = synth.generate(replace(tiny, name="tiny-dark", runs=runs, path_length_m=5.0), tmp_path / "data", seed=0,
-                          workers=1, progress=False)
+    root = synth.generate(
+        replace(tiny, name="tiny-dark", runs=runs, path_length_m=5.0),
+        tmp_path / "data",
+        seed=0,
+        workers=1,
+        progress=False,
+    )
     cfg = Config()
     cfg.train.task, cfg.sampling.loc_val_size, cfg.pipeline.workers, cfg.eval.batch_size = "loc", 32, 1, 8
     cfg.model.conv_features, cfg.model.fc_features, cfg.model.variance_head = [8, 8, 8, 8, 8], [16, 16], True
@@ -412,8 +453,9 @@ def test_a_repeat_under_a_condition_absent_from_training_gives_no_hmi(tmp_path):
     graph = PoseGraph.from_dataset(root)
     dark_run = len(runs) - 1
     with Pipeline(graph, cfg) as pipe:
-        steps, q = fo.vo_steps_and_variance(model, params, pipe, sampling.vo_pairs(graph, [dark_run]), None, False,
-                                            True)
+        steps, q = fo.vo_steps_and_variance(
+            model, params, pipe, sampling.vo_pairs(graph, [dark_run]), None, False, True
+        )
         localize = fo.network_localizer(graph, model, params, pipe, 0, dark_run, variance=True)
         localize, sigma = fo.with_sigma(localize, graph, cfg, (model, params, cfg), pipe, None)
         path = fo.follow_path(graph, 0, dark_run, steps, localize, fo.Variance(q, localize.variance), 2, cfg.eval)
@@ -435,8 +477,17 @@ def test_model_based_bound_tracks_the_fused_variance(loop_dataset):
     sd_vo, sd_loc = np.array([0.01, 0.002, 0.004]), np.array([0.05, 0.05, 0.02])
     q = np.tile(sd_vo**2, (len(vo), 1))
     localizer = fo.Localizer(perfect_loc, variance=lambda k, c: sd_loc**2)
-    path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2,
-                          EvalConfig(follow_max_teach_distance_m=2.0), vo_variance=q)
+    path = fo.follow_path(
+        graph,
+        0,
+        1,
+        vo,
+        localizer,
+        fo.Variance(q, localizer.variance),
+        2,
+        EvalConfig(follow_max_teach_distance_m=2.0),
+        vo_variance=q,
+    )
     kappa = integrity.Limits.of(EvalConfig()).kappa
     # perfect answers: no disagreement, so the bound is kappa times the filter's own sigma, below the status's
     post_var_y = (path["protection_filter"][:, 0] / kappa) ** 2

@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
 from deepmel_jax.config import EvalConfig
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.evaluation import follow as fo
+
+from conftest import make_loop_world, write_world
 
 
 def test_teach_choice_differs_counts_the_keyframes_chosen_off_the_ground_truth(tmp_path):
@@ -22,8 +23,9 @@ def test_teach_choice_differs_counts_the_keyframes_chosen_off_the_ground_truth(t
     a = np.stack([np.ones(len(live) - 1, int), live[:-1]], 1)
     b = np.stack([np.ones(len(live) - 1, int), live[1:]], 1)
     vo = geometry.se3_to_xytheta(graph.relative_transforms(a, b)) * [1.6, 1.0, 1.0]  # 60 % too far each step
-    path = fo.follow_path(graph, 0, 1, vo, lambda k, c: None, window=3, weight_loc=0.7,
-                          gates=EvalConfig(follow_max_teach_distance_m=10.0))
+    path = fo.follow_path(
+        graph, 0, 1, vo, lambda k, c: None, window=3, weight_loc=0.7, gates=EvalConfig(follow_max_teach_distance_m=10.0)
+    )
     gt = graph.localized_to(1, live[1:])
     np.testing.assert_array_equal(path["gt_teach_index"], gt)
     differs = path["chosen_teach_index"] != gt

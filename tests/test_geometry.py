@@ -49,7 +49,9 @@ def test_invert_is_an_inverse_both_sides(rng):
 def test_compose_is_associative_and_inverts_in_reverse_order(rng):
     A, B, C = random_se3(rng, 32), random_se3(rng, 32), random_se3(rng, 32)
     assert np.allclose(geometry.compose(geometry.compose(A, B), C), geometry.compose(A, geometry.compose(B, C)))
-    assert np.allclose(geometry.invert(geometry.compose(A, B)), geometry.compose(geometry.invert(B), geometry.invert(A)))
+    assert np.allclose(
+        geometry.invert(geometry.compose(A, B)), geometry.compose(geometry.invert(B), geometry.invert(A))
+    )
 
 
 def test_compose_maps_points_in_the_T_b_a_convention(rng):

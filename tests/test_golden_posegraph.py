@@ -37,8 +37,9 @@ REPEAT_SPATIAL = f"""\
 #   by -phi: x = cos(phi) dx + sin(phi) dy = (-S)(-1) + C (0.3), y = -sin(phi) dx + cos(phi) dy = -C (-1) + (-S)(0.3);
 #   heading 0 - phi.
 R10_X, R10_Y, R10_TH = S + 0.3 * C, C - 0.3 * S, -(np.pi / 2 + 0.1)
-REPEAT_TEMPORAL = (f"1,0,1,1,{np.cos(R10_TH)},{-np.sin(R10_TH)},0,{R10_X},{np.sin(R10_TH)},{np.cos(R10_TH)},0,"
-                   f"{R10_Y},0,0,1,0\n")
+REPEAT_TEMPORAL = (
+    f"1,0,1,1,{np.cos(R10_TH)},{-np.sin(R10_TH)},0,{R10_X},{np.sin(R10_TH)},{np.cos(R10_TH)},0,{R10_Y},0,0,1,0\n"
+)
 
 EXPECTED = {  # (a, b): xytheta of T_b_a (a's pose in b's frame), from the world positions above
     ((0, 0), (0, 1)): (-1.0, 0.0, 0.0),
@@ -57,8 +58,10 @@ EXPECTED = {  # (a, b): xytheta of T_b_a (a's pose in b's frame), from the world
 @pytest.fixture(scope="module")
 def graph(tmp_path_factory):
     root = tmp_path_factory.mktemp("golden")
-    for run, files in ((0, {"transforms_temporal.txt": TEACH_TEMPORAL}),
-                       (1, {"transforms_spatial.txt": REPEAT_SPATIAL, "transforms_temporal.txt": REPEAT_TEMPORAL})):
+    for run, files in (
+        (0, {"transforms_temporal.txt": TEACH_TEMPORAL}),
+        (1, {"transforms_spatial.txt": REPEAT_SPATIAL, "transforms_temporal.txt": REPEAT_TEMPORAL}),
+    ):
         d = root / f"run_{run:06d}"
         d.mkdir()
         for name, text in files.items():
@@ -80,7 +83,15 @@ def test_relative_transform_equals_the_one_worked_out_by_hand(graph, a, b):
 
 def test_the_repeat_s_own_temporal_row_agrees_with_the_chain_through_the_teach_run(graph):
     """run 1's transforms_temporal row (typed from the world positions) is what the teach chain gives too."""
-    np.testing.assert_allclose(graph.relative_transform((1, 0), (1, 1)),
-                               np.array([[np.cos(R10_TH), -np.sin(R10_TH), 0, R10_X],
-                                         [np.sin(R10_TH), np.cos(R10_TH), 0, R10_Y], [0, 0, 1, 0], [0, 0, 0, 1]]),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        graph.relative_transform((1, 0), (1, 1)),
+        np.array(
+            [
+                [np.cos(R10_TH), -np.sin(R10_TH), 0, R10_X],
+                [np.sin(R10_TH), np.cos(R10_TH), 0, R10_Y],
+                [0, 0, 1, 0],
+                [0, 0, 0, 1],
+            ]
+        ),
+        atol=1e-12,
+    )

@@ -45,8 +45,7 @@ def test_exactly_antisymmetric_network_is_unchanged():
     assert np.abs(plain).max() > 0.01  # not a trivial all-zero answer
     # the made-up network really is antisymmetric: its swapped prediction is the inverse
     np.testing.assert_allclose(geometry.se2_invert(np.asarray(f(None, inference.swap_pairs(x)))), plain, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(jax.jit(inference.symmetrized(_antisymmetric))(None, x)), plain,
-                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.jit(inference.symmetrized(_antisymmetric))(None, x)), plain, atol=1e-5)
 
 
 def test_symmetric_prediction_equals_the_manual_formula():
@@ -62,9 +61,13 @@ def test_symmetric_prediction_equals_the_manual_formula():
     both = inference.predict(model, params, np.concatenate([x, np.concatenate([x[..., 6:], x[..., :6]], -1)]))
     ab, inv = both[:3], geometry.se2_invert(both[3:].astype(np.float64))
     assert np.abs(inv - ab).max() > 1e-4  # the symmetry has something to average
-    want = np.concatenate([0.5 * (ab[:, :2] + inv[:, :2]),
-                           np.arctan2(np.sin(ab[:, 2]) + np.sin(inv[:, 2]),
-                                      np.cos(ab[:, 2]) + np.cos(inv[:, 2]))[:, None]], axis=1)
+    want = np.concatenate(
+        [
+            0.5 * (ab[:, :2] + inv[:, :2]),
+            np.arctan2(np.sin(ab[:, 2]) + np.sin(inv[:, 2]), np.cos(ab[:, 2]) + np.cos(inv[:, 2]))[:, None],
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(inference.predict(model, params, x, symmetric=True), want, atol=1e-5)
 
 

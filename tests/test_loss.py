@@ -36,7 +36,7 @@ def test_squared_error_sums_wrap_theta():
     target = np.array([[0.5, 0.0, -np.pi + 0.1], [1.0, -1.0, 0.3]], np.float32)
     one_cell = np.zeros(2, np.int32)
     got, counts = segment_squared_error_sums(pred, target, None, one_cell, 1)
-    np.testing.assert_allclose(np.asarray(got)[0], [0.25 + 1.0, 4.0 + 1.0, 0.2 ** 2 + 0.3 ** 2], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(got)[0], [0.25 + 1.0, 4.0 + 1.0, 0.2**2 + 0.3**2], rtol=1e-4)
     assert np.asarray(counts).tolist() == [2]
     got_masked, _ = segment_squared_error_sums(pred, target, np.array([False, True]), one_cell, 1)
     np.testing.assert_allclose(np.asarray(got_masked)[0], [1.0, 1.0, 0.09], rtol=1e-5)

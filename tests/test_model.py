@@ -7,7 +7,19 @@ import pytest
 
 from deepmel_jax.config import ModelConfig
 from deepmel_jax.errors import ConfigError
-from deepmel_jax.nets.model import (DeepMEL, SpaceToDepthConv, adaptive_bin_edges, count_params, dense_dot_general, init_params, local_correlation, max_pool_fast_grad, model_from_config, num_spp_features, spatial_pyramid_pool)
+from deepmel_jax.nets.model import (
+    DeepMEL,
+    SpaceToDepthConv,
+    adaptive_bin_edges,
+    count_params,
+    dense_dot_general,
+    init_params,
+    local_correlation,
+    max_pool_fast_grad,
+    model_from_config,
+    num_spp_features,
+    spatial_pyramid_pool,
+)
 
 TINY = dict(conv_features=(4, 6, 8, 8, 5), fc_features=(16, 12))
 
@@ -57,8 +69,9 @@ def test_uint8_and_normalised_float_inputs_agree():
     params = init_params(model, jax.random.key(0), 96, 128)
     x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
     apply = jax.jit(model.apply)
-    np.testing.assert_allclose(apply(params, x), apply(params, x.astype(jnp.float32) / 255.0 - 0.5),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        apply(params, x), apply(params, x.astype(jnp.float32) / 255.0 - 0.5), rtol=1e-5, atol=1e-6
+    )
 
 
 def brute_force_spp(x, levels):
@@ -126,8 +139,9 @@ def test_local_correlation_matches_a_loop():
 
 def test_correlation_fusion_runs_one_set_of_lower_convs_on_each_stereo_pair():
     conv, d = (4, 6, 8, 8, 5), 3
-    m = model_from_config(ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="correlation",
-                                      corr_max_disp=d))
+    m = model_from_config(
+        ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="correlation", corr_max_disp=d)
+    )
     params = init_params(m, jax.random.key(0), 96, 128)
     p = params["params"]
     assert p["conv1"]["kernel"].shape == (11, 11, 6, 4)  # one stereo pair's 6 channels, shared by both pairs
@@ -142,8 +156,7 @@ def test_correlation_fusion_runs_one_set_of_lower_convs_on_each_stereo_pair():
     swapped = jnp.concatenate([x[..., 6:], x[..., :6]], axis=-1)
     assert not np.allclose(np.asarray(jax.jit(m.apply)(params, swapped)), np.asarray(y))
     # hybrid: the early-fusion conv1-2 (12 channels) beside the pairs' own, all four maps into conv3
-    h = model_from_config(ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="hybrid",
-                                      corr_max_disp=d))
+    h = model_from_config(ModelConfig(conv_features=list(conv), fc_features=[16, 12], fusion="hybrid", corr_max_disp=d))
     hp = jax.eval_shape(lambda k: init_params(h, k, 96, 128), jax.random.key(0))["params"]
     assert hp["conv1"]["kernel"].shape == (11, 11, 12, 4) and hp["pair_conv1"]["kernel"].shape == (11, 11, 6, 4)
     assert hp["conv3"]["kernel"].shape == (3, 3, (2 * d + 1) ** 2 + 3 * 6, 8)
@@ -161,7 +174,6 @@ def test_bfloat16_compute_keeps_float32_params_and_output():
     np.testing.assert_allclose(y16, y32, rtol=0.1, atol=0.02)  # same network, bfloat16 rounding only
 
 
-
 def test_space_to_depth_conv1_equals_the_plain_conv_with_the_same_params():
     import flax.linen as nn
 
@@ -171,8 +183,11 @@ def test_space_to_depth_conv1_equals_the_plain_conv_with_the_same_params():
         plain = nn.Conv(16, (11, 11), strides=(4, 4), padding=((2, 2), (2, 2)))
         params = plain.init(jax.random.key(0), x)
         s2d = SpaceToDepthConv(16, 11, 4, 2)
-        assert jax.tree_util.tree_all(jax.tree_util.tree_map(  # same pytree and initial values as nn.Conv's
-            lambda a, b: a.shape == b.shape and bool((a == b).all()), params, s2d.init(jax.random.key(0), x)))
+        assert jax.tree_util.tree_all(
+            jax.tree_util.tree_map(  # same pytree and initial values as nn.Conv's
+                lambda a, b: a.shape == b.shape and bool((a == b).all()), params, s2d.init(jax.random.key(0), x)
+            )
+        )
         ref = np.asarray(jax.jit(plain.apply)(params, x))
         np.testing.assert_allclose(np.asarray(jax.jit(s2d.apply)(params, x)), ref, rtol=1e-4, atol=1e-5)
 

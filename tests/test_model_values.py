@@ -30,8 +30,11 @@ def test_each_layer_s_map_size_at_the_paper_and_default_sizes(hw):
     model = DeepMEL()  # the paper's widths; shapes only, nothing runs
     h, w = hw
     params = jax.eval_shape(lambda k: init_params(model, k, h, w), jax.random.key(0))
-    _, inter = jax.eval_shape(lambda p, x: model.apply(p, x, capture_intermediates=True, mutable=["intermediates"]),
-                              params, jax.ShapeDtypeStruct((2, h, w, 12), jnp.uint8))
+    _, inter = jax.eval_shape(
+        lambda p, x: model.apply(p, x, capture_intermediates=True, mutable=["intermediates"]),
+        params,
+        jax.ShapeDtypeStruct((2, h, w, 12), jnp.uint8),
+    )
     widths = dict(zip(("conv1", "conv2", "conv3", "conv4", "conv5"), model.conv_features))
     for name, size in MAP_SIZES[hw].items():
         assert inter["intermediates"][name]["__call__"][0].shape == (2, *size, widths[name]), name
@@ -50,8 +53,9 @@ def tiny():
 
 
 def test_outputs_equal_the_pytorch_twin_s(tiny):
-    torch = pytest.importorskip("torch", reason="the [bench] extra is not installed (DEEPMEL_EXTRAS=test,bench "
-                                                "bin/setup)")
+    torch = pytest.importorskip(
+        "torch", reason="the [bench] extra is not installed (DEEPMEL_EXTRAS=test,bench bin/setup)"
+    )
     from deepmel_jax.benchmarks.torch_deepmel import from_flax
 
     model, params, images, ref = tiny

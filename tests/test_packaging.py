@@ -50,8 +50,9 @@ def test_constraints_meet_the_lower_bounds():
     for req in project_requirements():
         name = canonicalize_name(req.name)
         assert name in pinned, f"{req.name} is required by pyproject.toml but not pinned in constraints.txt"
-        assert req.specifier.contains(pinned[name], prereleases=True), f"constraints.txt's {name}=={pinned[name]} " \
-            f"does not meet pyproject.toml's {req}"
+        assert req.specifier.contains(pinned[name], prereleases=True), (
+            f"constraints.txt's {name}=={pinned[name]} does not meet pyproject.toml's {req}"
+        )
 
 
 def test_every_needed_package_is_pinned_and_installed_at_its_pin():
@@ -66,8 +67,10 @@ def test_every_needed_package_is_pinned_and_installed_at_its_pin():
         seen.add(name)
         assert name in pinned, f"{name} (needed by {via}) is not pinned in constraints.txt"
         installed = metadata.version(req.name)
-        assert installed == pinned[name], (f"{name}: installed {installed}, constraints.txt pins {pinned[name]}: "
-                                           f"run bin/setup, or regenerate constraints.txt as its header says")
+        assert installed == pinned[name], (
+            f"{name}: installed {installed}, constraints.txt pins {pinned[name]}: "
+            f"run bin/setup, or regenerate constraints.txt as its header says"
+        )
         for text in metadata.requires(req.name) or []:
             sub = Requirement(text)
             if sub.marker is None or any(sub.marker.evaluate({"extra": e}) for e in req.extras | {""}):

@@ -11,11 +11,19 @@ import pytest
 
 from deepmel_jax import geometry
 from deepmel_jax.config import AugmentConfig, Config
-from deepmel_jax.errors import ConfigError, DatasetError
-from deepmel_jax.data.pipeline import (ImageCache, Pipeline, eval_indices, load_batch, num_eval_batches, steps_per_epoch, train_indices)
+from deepmel_jax.data.pipeline import (
+    ImageCache,
+    Pipeline,
+    eval_indices,
+    load_batch,
+    num_eval_batches,
+    steps_per_epoch,
+    train_indices,
+)
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.sampling import compound_pairs
 from deepmel_jax.data.sampling import labels as table_labels
+from deepmel_jax.errors import ConfigError, DatasetError
 
 W, H = 128, 96
 
@@ -230,8 +238,10 @@ def test_resize_to_the_model_resolution_uses_inter_area(data, size):
     cache = ImageCache(graph, w, h, 2**24)
     got = cache.get((1, 3), "left")
     np.testing.assert_array_equal(got, rgb(graph, (1, 3), "left", size=(w, h)))
-    nearest = cv2.cvtColor(cv2.resize(cv2.imread(str(graph.image_path((1, 3), "left"))), (w, h),
-                                     interpolation=cv2.INTER_NEAREST), cv2.COLOR_BGR2RGB)
+    nearest = cv2.cvtColor(
+        cv2.resize(cv2.imread(str(graph.image_path((1, 3), "left"))), (w, h), interpolation=cv2.INTER_NEAREST),
+        cv2.COLOR_BGR2RGB,
+    )
     assert not np.array_equal(got, nearest)  # the comparison above can tell the interpolations apart
     with Pipeline(graph, make_cfg(width=w, height=h)) as pipe:
         assert pipe.train_batch(table, 0)["images"].shape == (8, h, w, 12)
@@ -256,8 +266,12 @@ def plain_and_augmented(data, **augment):
     graph, table = data
     cache = ImageCache(graph, W, H, 2**24)
     idx = np.arange(len(table))
-    return cache, idx, load_batch(cache, table, idx), load_batch(cache, table, idx, augment=AugmentConfig(**augment),
-                                                                 seed=1, step=4)
+    return (
+        cache,
+        idx,
+        load_batch(cache, table, idx),
+        load_batch(cache, table, idx, augment=AugmentConfig(**augment), seed=1, step=4),
+    )
 
 
 def test_swap_inverts_the_label_exactly_and_swaps_the_image_halves(data):
@@ -266,13 +280,13 @@ def test_swap_inverts_the_label_exactly_and_swaps_the_image_halves(data):
     flipped = np.any(swapped["labels"] != plain["labels"], axis=1)
     assert 0 < flipped.sum() < len(idx)  # some swapped, some not
     label64 = np.stack([table["x_m"], table["y_m"], table["theta_rad"]], axis=-1)
-    np.testing.assert_array_equal(swapped["labels"][flipped],
-                                  geometry.se2_invert(label64[flipped]).astype(np.float32))
+    np.testing.assert_array_equal(swapped["labels"][flipped], geometry.se2_invert(label64[flipped]).astype(np.float32))
     np.testing.assert_array_equal(swapped["labels"][~flipped], plain["labels"][~flipped])
     # the inverse is the label of T_src_tgt from the graph (the loop world is planar)
     rows = table[flipped]
-    T_src_tgt = graph.relative_transforms(np.stack([rows["tgt_run"], rows["tgt_pose"]], 1),
-                                          np.stack([rows["src_run"], rows["src_pose"]], 1))
+    T_src_tgt = graph.relative_transforms(
+        np.stack([rows["tgt_run"], rows["tgt_pose"]], 1), np.stack([rows["src_run"], rows["src_pose"]], 1)
+    )
     np.testing.assert_allclose(swapped["labels"][flipped], geometry.se3_to_xytheta(T_src_tgt), atol=1e-5)
     np.testing.assert_array_equal(swapped["images"][flipped][..., :6], plain["images"][flipped][..., 6:])
     np.testing.assert_array_equal(swapped["images"][flipped][..., 6:], plain["images"][flipped][..., :6])
@@ -299,8 +313,9 @@ def test_photometric_jitter_is_deterministic_per_seed_and_step(data):
     np.testing.assert_array_equal(load_batch(cache, table, idx)["images"], plain["images"])
     # zero strength is the identity, so the jitter is nothing but the configured distortion
     none = AugmentConfig(photometric=True, brightness=0.0, contrast=0.0, color=0.0)
-    np.testing.assert_array_equal(load_batch(cache, table, idx, augment=none, seed=2, step=5)["images"],
-                                  plain["images"])
+    np.testing.assert_array_equal(
+        load_batch(cache, table, idx, augment=none, seed=2, step=5)["images"], plain["images"]
+    )
     # turning photometric on does not change which samples swap
     s1 = load_batch(cache, table, idx, augment=AugmentConfig(swap=True), seed=2, step=5)
     s2 = load_batch(cache, table, idx, augment=AugmentConfig(swap=True, photometric=True), seed=2, step=5)
@@ -316,8 +331,10 @@ def test_mirror_flips_and_exchanges_each_pair_and_negates_y_and_theta(data):
     np.testing.assert_array_equal(mir["labels"][~m], plain["labels"][~m])
     # slot by slot: new source left = old source right flipped left-right, and so on
     for new_slot, old_slot in enumerate((1, 0, 3, 2)):
-        np.testing.assert_array_equal(mir["images"][m][..., 3 * new_slot:3 * new_slot + 3],
-                                      plain["images"][m][:, :, ::-1, 3 * old_slot:3 * old_slot + 3])
+        np.testing.assert_array_equal(
+            mir["images"][m][..., 3 * new_slot : 3 * new_slot + 3],
+            plain["images"][m][:, :, ::-1, 3 * old_slot : 3 * old_slot + 3],
+        )
     np.testing.assert_array_equal(mir["images"][~m], plain["images"][~m])
     # with the swap: the mirror of the inverse (they commute), and turning the mirror on changes no swap
     both = load_batch(cache, table, idx, augment=AugmentConfig(swap=True, mirror=True), seed=1, step=4)
@@ -359,8 +376,9 @@ def test_mirror_is_the_mirrored_world_for_the_synthetic_rig():
         assert np.abs(v[seen] - v_m[seen]).max() < 0.15
     # and the label: the relative pose of two reflected vehicle poses is (x, -y, -theta)
     a, b = rng.uniform(-3, 3, (2, 50, 3))
-    T = geometry.invert(reflect @ geometry.xytheta_to_se3(b) @ reflect) @ (reflect @ geometry.xytheta_to_se3(a)
-                                                                          @ reflect)
+    T = geometry.invert(reflect @ geometry.xytheta_to_se3(b) @ reflect) @ (
+        reflect @ geometry.xytheta_to_se3(a) @ reflect
+    )
     want = geometry.se3_to_xytheta(geometry.invert(geometry.xytheta_to_se3(b)) @ geometry.xytheta_to_se3(a))
     np.testing.assert_allclose(geometry.se3_to_xytheta(T), want * [1, -1, -1], atol=1e-9)
 

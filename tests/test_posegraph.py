@@ -9,11 +9,11 @@ import warnings
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
-from deepmel_jax.errors import DatasetError
 from deepmel_jax.data.posegraph import PoseGraph, dataset_fingerprint, image_path, run_dir, write_run, write_transforms
+from deepmel_jax.errors import DatasetError
 
+from conftest import make_loop_world, write_world
 
 # ------------------------------------------------------------------ an independent reference
 
@@ -95,6 +95,7 @@ def set_field(col, value):
         f = line.split(",")
         f[col] = value
         return ",".join(f)
+
     return fn
 
 
@@ -139,8 +140,12 @@ def test_relative_transform_matches_world_poses_for_every_pair(loop_dataset):
 def test_closed_loop_both_ways_across_the_seam(loop_dataset):
     root, W, loc, n_teach = loop_dataset
     g = PoseGraph.from_dataset(root, check_images=False)
-    seam_pairs = [((0, 1), (0, n_teach - 2)), ((0, n_teach - 2), (0, 1)), ((0, 0), (0, n_teach - 1)),
-                  ((0, n_teach - 1), (0, 0))]
+    seam_pairs = [
+        ((0, 1), (0, n_teach - 2)),
+        ((0, n_teach - 2), (0, 1)),
+        ((0, 0), (0, n_teach - 1)),
+        ((0, n_teach - 1), (0, 0)),
+    ]
     # repeat vertices localized near either side of the seam
     near_end = [v for v in W if v[0] == 1 and loc[v] >= n_teach - 2]
     near_start = [v for v in W if v[0] == 2 and loc[v] <= 2]
@@ -149,8 +154,9 @@ def test_closed_loop_both_ways_across_the_seam(loop_dataset):
     for a, b in seam_pairs:
         assert np.allclose(g.relative_transform(a, b), world_T(W, a, b), atol=1e-9), (a, b)
     assert g.chain_distance(1, n_teach - 2) == 3
-    assert np.array_equal(g.chain_distance(np.array([0, 0, 3]), np.array([n_teach - 1, n_teach // 2, 5])),
-                          [1, n_teach // 2, 2])
+    assert np.array_equal(
+        g.chain_distance(np.array([0, 0, 3]), np.array([n_teach - 1, n_teach // 2, 5])), [1, n_teach // 2, 2]
+    )
 
 
 def drift_dataset(tmp_path, n_teach=8):
@@ -179,10 +185,8 @@ def test_drifting_loop_uses_the_shorter_way_around(tmp_path):
     # 2 -> 4: the short way does not touch the seam
     assert np.allclose(g.relative_transform((0, 2), (0, 4)), T_next(3) @ T_next(2), atol=1e-9)
     # a tie (4 steps either way) takes the forward walk, as the public tools do
-    assert np.allclose(g.relative_transform((0, 6), (0, 2)), T_next(1) @ T_next(0) @ T_next(7) @ T_next(6),
-                       atol=1e-9)
-    assert np.allclose(g.relative_transform((0, 2), (0, 6)), T_next(5) @ T_next(4) @ T_next(3) @ T_next(2),
-                       atol=1e-9)
+    assert np.allclose(g.relative_transform((0, 6), (0, 2)), T_next(1) @ T_next(0) @ T_next(7) @ T_next(6), atol=1e-9)
+    assert np.allclose(g.relative_transform((0, 2), (0, 6)), T_next(5) @ T_next(4) @ T_next(3) @ T_next(2), atol=1e-9)
 
 
 def test_drifting_loop_matches_the_step_by_step_walk_for_every_pair(tmp_path):
@@ -270,8 +274,10 @@ def test_write_then_read_round_trips_including_16_value_matrices(tmp_path):
     rng = np.random.default_rng(0)
     root = tmp_path / "rt"
     n = 5
-    temporal = [geometry.xytheta_to_se3([rng.uniform(0.5, 1), rng.uniform(-0.1, 0.1), rng.uniform(-0.2, 0.2)])
-                for _ in range(n - 1)]
+    temporal = [
+        geometry.xytheta_to_se3([rng.uniform(0.5, 1), rng.uniform(-0.1, 0.1), rng.uniform(-0.2, 0.2)])
+        for _ in range(n - 1)
+    ]
     spatial = [(int(j), geometry.xytheta_to_se3(rng.uniform(-0.3, 0.3, 3))) for j in [0, 1, 1, 3, 4]]
     write_run(root, 0, temporal)
     write_run(root, 1, None, spatial=spatial)
@@ -284,16 +290,20 @@ def test_write_then_read_round_trips_including_16_value_matrices(tmp_path):
     root16 = tmp_path / "rt16"
     rows0 = [(0, k, 0, k + 1, T) for k, T in enumerate(temporal)]
     rows1 = [(1, k, 0, j, T) for k, (j, T) in enumerate(spatial)]
-    for path, rows in ((run_dir(root16, 0) / "transforms_temporal.txt", rows0),
-                       (run_dir(root16, 1) / "transforms_spatial.txt", rows1)):
+    for path, rows in (
+        (run_dir(root16, 0) / "transforms_temporal.txt", rows0),
+        (run_dir(root16, 1) / "transforms_spatial.txt", rows1),
+    ):
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(f"{a},{b},{c},{d}," + ",".join(repr(float(x)) for x in T.reshape(-1)) + "\n"
-                                for a, b, c, d, T in rows))
+        path.write_text(
+            "".join(
+                f"{a},{b},{c},{d}," + ",".join(repr(float(x)) for x in T.reshape(-1)) + "\n" for a, b, c, d, T in rows
+            )
+        )
     g16 = PoseGraph.from_dataset(root16, check_images=False)
     pairs_a = [(0, 0), (1, 2), (1, 4), (0, 3)]
     pairs_b = [(1, 3), (0, 4), (1, 0), (1, 1)]
-    assert np.allclose(g16.relative_transforms(pairs_a, pairs_b), g.relative_transforms(pairs_a, pairs_b),
-                       atol=1e-12)
+    assert np.allclose(g16.relative_transforms(pairs_a, pairs_b), g.relative_transforms(pairs_a, pairs_b), atol=1e-12)
 
 
 def test_blank_lines_and_crlf_are_tolerated_with_true_line_numbers(tmp_path):
@@ -338,8 +348,11 @@ MALFORMED = {
     "nan": (spatial_file, set_field(7, "nan"), "NaN or inf"),
     "inf": (teach_file, set_field(11, "inf"), "NaN or inf"),
     "non-orthonormal": (spatial_file, set_field(4, "1.5"), "orthonormal"),
-    "reflection": (teach_file, lambda ln: ",".join(ln.split(",")[:4] + [str(-float(x)) for x in ln.split(",")[4:7]]
-                                                   + ln.split(",")[7:]), "det +1"),
+    "reflection": (
+        teach_file,
+        lambda ln: ",".join(ln.split(",")[:4] + [str(-float(x)) for x in ln.split(",")[4:7]] + ln.split(",")[7:]),
+        "det +1",
+    ),
     "fractional id": (spatial_file, set_field(1, "2.5"), "integers"),
     "duplicate vertex": (spatial_file, set_field(1, "0"), "duplicate vertex"),
     "duplicate teach vertex": (teach_file, set_field(1, "0"), "duplicate vertex"),

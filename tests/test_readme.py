@@ -30,7 +30,7 @@ def module_commands() -> list[tuple[str, list[str]]]:
     for words in shell_commands():
         if "-m" in words and words[words.index("-m") + 1].startswith("deepmel_jax."):
             i = words.index("-m")
-            out.append((words[i + 1], words[i + 2:]))
+            out.append((words[i + 1], words[i + 2 :]))
     return out
 
 
@@ -62,8 +62,9 @@ def test_every_module_readme_names_answers_help():
     """`python -m MODULE --help` of each, as runpy runs it, in one interpreter (JAX imported once, not per module)."""
     env = dict(os.environ, XLA_FLAGS="")  # the flags are the trainer's business, not --help's: no probe
     modules = sorted({m for m, _ in module_commands()})
-    proc = subprocess.run([sys.executable, "-c", HELP_ALL, *modules], env=env, capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", HELP_ALL, *modules], env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == [w for m in modules for w in (m, "0", "True")], proc.stdout + proc.stderr[-2000:]
 

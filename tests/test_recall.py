@@ -55,8 +55,11 @@ def test_recall_per_cell_and_pooled_matches_a_brute_force_count():
             k, n = _brute_force(pred, target, np.flatnonzero(cell_ids == c), t_m, h_deg)
             assert res["cells"][c][key] == k / n
             seen_any.add(k / n)
-        for pool, select in (("pooled", np.ones(len(kinds), bool)), ("pooled_seen", ~unseen),
-                             ("pooled_unseen", unseen)):
+        for pool, select in (
+            ("pooled", np.ones(len(kinds), bool)),
+            ("pooled_seen", ~unseen),
+            ("pooled_unseen", unseen),
+        ):
             for kind in ("vo", "loc"):
                 rows = np.flatnonzero(np.isin(cell_ids, np.flatnonzero((kinds == kind) & select)))
                 k, n = _brute_force(pred, target, rows, t_m, h_deg)
@@ -69,11 +72,15 @@ def test_by_condition_is_the_mean_over_the_cells_of_each_pair_seen_and_unseen_ap
     pred, target, cell_ids = _hand_made(1)
     conditions = {3: "day, green", 5: "night, green", 8: "day, snow"}
     unseen = np.array([r == 8 or m == 8 for r, m in tables.cell_index(RUNS)])
-    sec = recall.recall_section({"network": pred, "baseline": pred[::-1]}, target, cell_ids, RUNS, THRESHOLDS,
-                                unseen, conditions)
+    sec = recall.recall_section(
+        {"network": pred, "baseline": pred[::-1]}, target, cell_ids, RUNS, THRESHOLDS, unseen, conditions
+    )
     groups = {(g["condition_pair"], g["unseen"]): g for g in sec["by_condition"]}
-    assert set(groups) == {("day, green – night, green", False), ("day, green – day, snow", True),
-                           ("day, snow – night, green", True)}
+    assert set(groups) == {
+        ("day, green – night, green", False),
+        ("day, green – day, snow", True),
+        ("day, snow – night, green", True),
+    }
     g = groups[("day, green – night, green", False)]
     cells = [tables.cell_index(RUNS).index(rm) for rm in ((3, 5), (5, 3))]
     assert g["cells"] == 2 and g["n"] == int(sum((cell_ids == c).sum() for c in cells))
@@ -92,8 +99,11 @@ def test_recall_thresholds_default_and_checks():
     for t, h in (([0.3], [3, 4]), ([0.3, 0.3], [3, 3])):  # unpaired, or a pair twice
         with pytest.raises(ConfigError, match="eval.recall_translation_m and eval.recall_heading_deg: expected"):
             load_config("default", [f"eval.recall_translation_m={t}", f"eval.recall_heading_deg={h}"])
-    for over in ("eval.recall_translation_m=[]", "eval.recall_translation_m=[0.1, 0.2, 0.0, 0.5, 5]",
-                 "eval.recall_heading_deg=[0.5, 1, -2, 5, 10]"):
+    for over in (
+        "eval.recall_translation_m=[]",
+        "eval.recall_translation_m=[0.1, 0.2, 0.0, 0.5, 5]",
+        "eval.recall_heading_deg=[0.5, 1, -2, 5, 10]",
+    ):
         with pytest.raises(ConfigError, match=over.split("=")[0] + ": expected"):
             load_config("default", [over])
     for bad in ([], [[0.25]], [[0.25, 2.0, 1.0]], [[0.25, float("nan")]], [[0.0, 2.0]], [[0.1, 1], [0.1, 1]]):

@@ -51,37 +51,43 @@ LIMIT = re.compile(r"(?:under|within|at most|budget|limit|timeout|call's)\W{1,3}
 
 
 def timings(text: str) -> list[str]:
-    return [m.group() for m in TIMING.finditer(text) if not LIMIT.search(text[max(0, m.start() - 24):m.start()])]
+    return [m.group() for m in TIMING.finditer(text) if not LIMIT.search(text[max(0, m.start() - 24) : m.start()])]
 
 
-@pytest.mark.parametrize("text", [
-    "# 128x96 default net 205 -> 264 samples/s (batch 32)",
-    "# update's norm: 1.61 -> 1.45 s per step at 512x384",
-    "# the generator's dependencies cost ~0.7 s at every process start.",
-    "# fc1 at 512x384, batch 8: 600 -> 28 ms single-core",
-    "# dense_dot_general: +21 % train samples/CPU-s",
-    "# XLA's CPU dot runs the [B, N] x [K, N]^T form ~20x slower than this",
-    "# the demo stays near 10 minutes on 2 cores",
-    "# ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)",
-    "# grows the difference ~50x (1e-4 -> 5e-3 after 40 steps)",
-    "# skill 0.46 / 0.45 / 0.40 to 0.43 / 0.42 / 0.37; loss 0.162 -> 0.165",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "# 128x96 default net 205 -> 264 samples/s (batch 32)",
+        "# update's norm: 1.61 -> 1.45 s per step at 512x384",
+        "# the generator's dependencies cost ~0.7 s at every process start.",
+        "# fc1 at 512x384, batch 8: 600 -> 28 ms single-core",
+        "# dense_dot_general: +21 % train samples/CPU-s",
+        "# XLA's CPU dot runs the [B, N] x [K, N]^T form ~20x slower than this",
+        "# the demo stays near 10 minutes on 2 cores",
+        "# ~3x the RMS gap with the default networks (x, y RMSE 0.05-0.07 m each side)",
+        "# grows the difference ~50x (1e-4 -> 5e-3 after 40 steps)",
+        "# skill 0.46 / 0.45 / 0.40 to 0.43 / 0.42 / 0.37; loss 0.162 -> 0.165",
+    ],
+)
 def test_timing_pattern_catches_measured_figures(text):
     assert timings(text), text
 
 
-@pytest.mark.parametrize("text", [
-    "# metres",
-    "# the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m",
-    "# images uint8 [B, H, W, 12] -> [B, 3] (m, m, rad)",
-    "# 128x96 is the smallest input whose conv5 map still feeds the 5x5 pyramid level",
-    "# j1 -> n-1 -> 0 -> j2",
-    "# 1 -> 6: forward is 5 steps, the other way (6 -> 7 -> 0 -> 1) is 3 steps",
-    "# keep 2 steps; timestamps in seconds; PROBE_TIMEOUT_S = 300",
-    "# measured faster, see docs/experiments.md 2026-12-15",
-    "# decoded 512x384 images are 0.6 MB each",
-    "# the GPU check in one call of under 10 minutes; this call's 10 minutes leave no room",
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "# metres",
+        "# the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m",
+        "# images uint8 [B, H, W, 12] -> [B, 3] (m, m, rad)",
+        "# 128x96 is the smallest input whose conv5 map still feeds the 5x5 pyramid level",
+        "# j1 -> n-1 -> 0 -> j2",
+        "# 1 -> 6: forward is 5 steps, the other way (6 -> 7 -> 0 -> 1) is 3 steps",
+        "# keep 2 steps; timestamps in seconds; PROBE_TIMEOUT_S = 300",
+        "# measured faster, see docs/experiments.md 2026-12-15",
+        "# decoded 512x384 images are 0.6 MB each",
+        "# the GPU check in one call of under 10 minutes; this call's 10 minutes leave no room",
+    ],
+)
 def test_timing_pattern_spares_units_and_shapes(text):
     assert not timings(text), timings(text)
 
@@ -96,8 +102,12 @@ def shell_comments(path: Path):
 def test_code_comments_carry_no_timings():
     texts = [(path, comments_and_docstrings(path)) for path in sorted(PKG.rglob("*.py"))]
     texts += [(path, shell_comments(path)) for path in sorted((ROOT / "bin").iterdir()) if path.is_file()]
-    found = [f"{path.relative_to(ROOT)}:{line}: {hit!r}" for path, lines in texts
-             for line, text in lines for hit in timings(text)]
+    found = [
+        f"{path.relative_to(ROOT)}:{line}: {hit!r}"
+        for path, lines in texts
+        for line, text in lines
+        for hit in timings(text)
+    ]
     assert not found, "measured figures in comments (move them to docs/experiments.md):\n" + "\n".join(found)
 
 
@@ -111,15 +121,20 @@ def header(path: Path) -> list[str]:
 def test_config_header_is_short(path):
     head = header(path)
     assert head, f"{path.name}: no opening comment (what it is for, the command, how long, what it reaches)"
-    assert len(head) <= MAX_HEADER_LINES, (f"{path.name}: header of {len(head)} lines, at most "
-                                           f"{MAX_HEADER_LINES}; measurements belong in docs/experiments.md")
+    assert len(head) <= MAX_HEADER_LINES, (
+        f"{path.name}: header of {len(head)} lines, at most "
+        f"{MAX_HEADER_LINES}; measurements belong in docs/experiments.md"
+    )
 
 
 def test_dated_pointers_have_a_log_entry():
     dates = set(re.findall(r"^## (\d{4}-\d{2}-\d{2})\b", LOG.read_text(encoding="utf-8"), re.M))
     assert dates, "docs/experiments.md has no dated entry"
     sources = [*sorted((ROOT / "configs").glob("*.toml")), *sorted(PKG.rglob("*.py")), ROOT / "README.md"]
-    missing = [f"{p.relative_to(ROOT)}: {d}" for p in sources
-               for d in re.findall(r"docs/experiments\.md\)?[^\n]{0,3}?(\d{4}-\d{2}-\d{2})", p.read_text("utf-8"))
-               if d not in dates]
+    missing = [
+        f"{p.relative_to(ROOT)}: {d}"
+        for p in sources
+        for d in re.findall(r"docs/experiments\.md\)?[^\n]{0,3}?(\d{4}-\d{2}-\d{2})", p.read_text("utf-8"))
+        if d not in dates
+    ]
     assert not missing, "pointers into docs/experiments.md without an entry of that date:\n" + "\n".join(missing)

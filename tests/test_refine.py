@@ -11,10 +11,10 @@ import optax
 import pytest
 
 from deepmel_jax.data import depth, synth
+from deepmel_jax.data.synth import dataset, render, world
 from deepmel_jax.nets.refine import geometry as G
 from deepmel_jax.nets.refine import model as M
 from deepmel_jax.nets.refine import solver as S
-from deepmel_jax.data.synth import dataset, render, world
 
 H, W, N = 24, 32, 64
 
@@ -30,8 +30,10 @@ def ground_points(cam, n, seed=0):
     rng = np.random.default_rng(seed)
     uv = np.stack([rng.uniform(2, W - 3, n), rng.uniform(H * 0.5, H - 3, n)], 1)
     T_v_s = np.linalg.inv(np.asarray(cam.T_s_v, np.float64))
-    d = np.stack([(uv[:, 0] - float(cam.cu)) / float(cam.f), (uv[:, 1] - float(cam.cv)) / float(cam.f),
-                  np.ones(n)], 1) @ T_v_s[:3, :3].T
+    d = (
+        np.stack([(uv[:, 0] - float(cam.cu)) / float(cam.f), (uv[:, 1] - float(cam.cv)) / float(cam.f), np.ones(n)], 1)
+        @ T_v_s[:3, :3].T
+    )
     c = T_v_s[:3, 3]
     return (c + (-c[2] / d[:, 2])[:, None] * d).astype(np.float32), uv.astype(np.float32)
 
@@ -185,14 +187,18 @@ def _degenerate_cases(cam):
     xi = jnp.array([0.1, 0.0, 0.02])
     pts, valid, lvl = exact_pair(cam, xi)
     behind = pts.at[:, 0].set(-3.0)  # every point behind the camera (the camera looks along vehicle +x)
-    return {"all masked": (pts, jnp.zeros(N, bool), lvl), "behind the camera": (behind, valid, lvl),
-            "flat map": (pts, valid, lvl._replace(live=jnp.zeros_like(lvl.live))),
-            "zero confidence": (pts, valid, lvl._replace(taught_conf=jnp.zeros(N)))}, xi
+    return {
+        "all masked": (pts, jnp.zeros(N, bool), lvl),
+        "behind the camera": (behind, valid, lvl),
+        "flat map": (pts, valid, lvl._replace(live=jnp.zeros_like(lvl.live))),
+        "zero confidence": (pts, valid, lvl._replace(taught_conf=jnp.zeros(N))),
+    }, xi
 
 
 def test_degenerate_pairs_fail_without_nan(cam):
     cases, xi = _degenerate_cases(cam)
     xi0 = xi + 0.05
+
     def f(live, xi0, pts, valid, lvl):
         r = S.refine_pair(cam, pts, valid, xi0, [lvl._replace(live=live)], jnp.full((1, 3), -2.0), [3])
         return jnp.sum(r.xi) + r.cost, r
@@ -212,9 +218,16 @@ def _tiny_batch(cam, dtype):
     pts, uv = ground_points(cam, N)
     img = (255 * np.clip(0.5 + smooth_field(4, 3, 1.5) * 0.5, 0, 1)).astype(np.uint8)
     labels = np.array([[0.05, 0.02, 0.01], [-0.03, 0.04, -0.02]])
-    batch = {"live": np.stack([img] * B), "taught": np.stack([img] * B), "points": np.stack([pts] * B).astype(dtype),
-             "valid": np.ones((B, N), bool), "uv": np.stack([uv] * B).astype(dtype), "labels": labels.astype(dtype),
-             "init": (labels + rng.normal(0, 0.02, (B, 3))).astype(dtype), "mask": np.ones(B, bool)}
+    batch = {
+        "live": np.stack([img] * B),
+        "taught": np.stack([img] * B),
+        "points": np.stack([pts] * B).astype(dtype),
+        "valid": np.ones((B, N), bool),
+        "uv": np.stack([uv] * B).astype(dtype),
+        "labels": labels.astype(dtype),
+        "init": (labels + rng.normal(0, 0.02, (B, 3))).astype(dtype),
+        "mask": np.ones(B, bool),
+    }
     return jax.tree.map(jnp.asarray, batch)
 
 
@@ -244,8 +257,10 @@ def test_feature_net_gradient_matches_finite_differences_and_one_batch_overfits(
         assert float(norm) > 0
         d = jax.tree.map(lambda x: x / norm, g)
         eps = 1e-6
-        fd = (vg(jax.tree.map(lambda p, v: p + eps * v, params, d))[0]
-              - vg(jax.tree.map(lambda p, v: p - eps * v, params, d))[0]) / (2 * eps)
+        fd = (
+            vg(jax.tree.map(lambda p, v: p + eps * v, params, d))[0]
+            - vg(jax.tree.map(lambda p, v: p - eps * v, params, d))[0]
+        ) / (2 * eps)
         np.testing.assert_allclose(fd, norm, rtol=1e-3)
         opt = optax.adam(3e-3)
         state = opt.init(params)

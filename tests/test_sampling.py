@@ -7,12 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
-from deepmel_jax.data import sampling
 from deepmel_jax.config import Config
-from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.data import sampling
 from deepmel_jax.data.posegraph import PoseGraph, write_run
+from deepmel_jax.errors import ConfigError, DatasetError
+
+from conftest import make_loop_world, write_world
 
 N_TEACH = 16
 
@@ -89,8 +90,9 @@ def test_loc_pairs_in_time(world):
     assert np.array_equal(j_src, j_tgt)
     # the teach run takes part as an experience localized to itself
     teach_rows = t[t["tgt_run"] == 0]
-    assert len(teach_rows) and np.array_equal(teach_rows["tgt_pose"], teach_of(g, teach_rows["src_run"],
-                                                                               teach_rows["src_pose"]))
+    assert len(teach_rows) and np.array_equal(
+        teach_rows["tgt_pose"], teach_of(g, teach_rows["src_run"], teach_rows["src_pose"])
+    )
     assert_labels_match_world(W, t)
 
 
@@ -117,8 +119,9 @@ def test_loc_pairs_partly_in_space(world):
         return g.chain_distance(j_src, j_tgt) > 0
 
     every = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k)
-    np.testing.assert_array_equal(sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=1.0),
-                                  every)  # 1 is space_k alone, to the bit
+    np.testing.assert_array_equal(
+        sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=1.0), every
+    )  # 1 is space_k alone, to the bit
     half = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=0.5)
     none = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k, space_fraction=0.0)
     assert_labels_match_world(W, half)

@@ -72,7 +72,7 @@ def test_package_imports_form_no_cycle():
         stack.append(m)
         for t in graph.get(m, []):
             if state.get(t) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(t):] + [t]))
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(t) :] + [t]))
             if t not in state:
                 visit(t)
         stack.pop()
@@ -87,24 +87,49 @@ def test_package_imports_form_no_cycle():
 def test_package_modules_import_each_other_at_module_level():
     # deepmel_jax.benchmarks is left out: a benchmark worker imports JAX only after it has set the XLA flags of
     # the flag set it measures, in a subprocess of its own.
-    local = [(m, t, line) for m, edges in package_imports().items() for t, top, line in edges
-             if not top and t != m and (m, t) not in ALLOWED_LOCAL and not m.startswith("deepmel_jax.benchmarks")]
+    local = [
+        (m, t, line)
+        for m, edges in package_imports().items()
+        for t, top, line in edges
+        if not top and t != m and (m, t) not in ALLOWED_LOCAL and not m.startswith("deepmel_jax.benchmarks")
+    ]
     assert local == [], f"function-local imports of package modules (move them to the top): {local}"
 
 
 # The layers, lowest first: a module imports only from its own layer or a lower one. The tree is the map: every
 # subpackage is one layer, and the top level holds the foundation and the command-line modules.
 LAYERS = [
-    ("foundation", {"deepmel_jax.errors", "deepmel_jax.atomic", "deepmel_jax.config", "deepmel_jax.geometry",
-                    "deepmel_jax.xla", "deepmel_jax.cpu", "deepmel_jax.configs"}),
+    (
+        "foundation",
+        {
+            "deepmel_jax.errors",
+            "deepmel_jax.atomic",
+            "deepmel_jax.config",
+            "deepmel_jax.geometry",
+            "deepmel_jax.xla",
+            "deepmel_jax.cpu",
+            "deepmel_jax.configs",
+        },
+    ),
     ("data", {"deepmel_jax.data"}),
     ("nets", {"deepmel_jax.nets"}),
     ("deploy", {"deepmel_jax.deploy"}),
     ("evaluation", {"deepmel_jax.evaluation"}),
     ("training", {"deepmel_jax.training"}),
-    ("command line", {"deepmel_jax", "deepmel_jax.train", "deepmel_jax.evaluate", "deepmel_jax.follow",
-                      "deepmel_jax.baseline", "deepmel_jax.synth", "deepmel_jax.export", "deepmel_jax.bench",
-                      "deepmel_jax.demo"}),
+    (
+        "command line",
+        {
+            "deepmel_jax",
+            "deepmel_jax.train",
+            "deepmel_jax.evaluate",
+            "deepmel_jax.follow",
+            "deepmel_jax.baseline",
+            "deepmel_jax.synth",
+            "deepmel_jax.export",
+            "deepmel_jax.bench",
+            "deepmel_jax.demo",
+        },
+    ),
 ]
 
 

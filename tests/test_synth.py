@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from deepmel_jax import geometry
-from deepmel_jax.data import synth
 from deepmel_jax.config import DataConfig
-from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.data import synth
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.synth import dataset, render, world
+from deepmel_jax.errors import ConfigError, DatasetError
 
 
 def _files(root):
@@ -132,8 +132,9 @@ def test_labels_agree_with_pnp_on_rendered_images(tiny_synth):
         obj = np.array([pts[m.queryIdx] for m in ms])
         img = np.array([kb[m.trainIdx].pt for m in ms])
         assert len(ms) >= 12, f"{a}->{b}: only {len(ms)} matches"
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, reprojectionError=1.5, iterationsCount=300,
-                                                 flags=cv2.SOLVEPNP_EPNP)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, K, None, reprojectionError=1.5, iterationsCount=300, flags=cv2.SOLVEPNP_EPNP
+        )
         ok, rvec, tvec = cv2.solvePnP(obj[inl[:, 0]], img[inl[:, 0]], K, None, rvec, tvec, useExtrinsicGuess=True)
         T_cb_ca = geometry.make_se3(cv2.Rodrigues(rvec)[0], tvec.ravel())
         est = geometry.se3_to_xytheta(geometry.invert(render.T_S_V) @ T_cb_ca @ render.T_S_V)
@@ -240,7 +241,7 @@ def test_night_is_dark_beyond_the_headlights_and_snow_is_bright(tiny_synth):
             img = cv2.imread(str(g.image_path((r, k), "left")))
             h = img.shape[0]
             top.append(img[: int(0.4 * h)].mean())
-            bottom.append(img[int(0.75 * h):].mean())
+            bottom.append(img[int(0.75 * h) :].mean())
             whole.append(img.mean())
         stats[m["name"]] = (np.mean(top), np.mean(bottom), np.mean(whole))
     assert stats["Night"][0] < 0.5 * stats["Teach"][0]
@@ -320,9 +321,10 @@ def test_generator_output_matches_its_version():
     """The cache key is GENERATOR_VERSION, not the source: a change to what the generator writes must bump it."""
     digest = _golden_digest()
     assert (synth.GENERATOR_VERSION, digest) == (GOLDEN_VERSION, GOLDEN_DIGEST), (
-        "the synthetic generator's output changed: bump GENERATOR_VERSION in deepmel_jax/data/synth/dataset.py (so caches "
-        "of the old output are not reused), then set this test's GOLDEN_VERSION to it and GOLDEN_DIGEST to "
-        f"{digest!r}")
+        "the synthetic generator's output changed: bump GENERATOR_VERSION in deepmel_jax/data/synth/dataset.py (so "
+        "caches of the old output are not reused), then set this test's GOLDEN_VERSION to it and GOLDEN_DIGEST to "
+        f"{digest!r}"
+    )
 
 
 def test_cache_key_is_the_preset_and_the_version(monkeypatch):

@@ -15,21 +15,31 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_trees_equal, leaves, make_loop_world, metrics, write_world
 import deepmel_jax
-from deepmel_jax.nets import inference
-from deepmel_jax.training import train
 from deepmel_jax import xla
 from deepmel_jax.config import Config, load_config, validate
-from deepmel_jax.errors import ConfigError
-from deepmel_jax.nets.loss import pose_loss
 from deepmel_jax.data.posegraph import dataset_fingerprint
+from deepmel_jax.errors import ConfigError
+from deepmel_jax.nets import inference
+from deepmel_jax.nets.loss import pose_loss
+from deepmel_jax.training import train
+
+from conftest import assert_trees_equal, leaves, make_loop_world, metrics, write_world
 
 REPO = Path(__file__).resolve().parent.parent
 # The loop dataset has no dataset.json: splits come from the config. 40 steps, a checkpoint every 10.
-OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=40", "train.eval_every=20",
-             "train.checkpoint_every=10", "train.log_every=5", "sampling.loc_train_size=96",
-             "sampling.loc_val_size=24", "train.max_eval_samples=16", "train.final_eval_samples=0"]
+OVERRIDES = [
+    "data.train_runs=[1]",
+    "data.val_runs=[2]",
+    "train.max_steps=40",
+    "train.eval_every=20",
+    "train.checkpoint_every=10",
+    "train.log_every=5",
+    "sampling.loc_train_size=96",
+    "sampling.loc_val_size=24",
+    "train.max_eval_samples=16",
+    "train.final_eval_samples=0",
+]
 
 
 def tiny_cfg(*extra):
@@ -40,10 +50,19 @@ def cli(workdir, data, *sets, env_extra=None, **popen):
     """The training CLI in a subprocess with this process's XLA flags, so its numerics match in-process runs."""
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", ""))
     env.update(env_extra or {})
-    args = [sys.executable, "-m", "deepmel_jax.train", "--config", "tiny", "--data", str(data), "--workdir",
-            str(workdir), "--no-progress"] + [a for s in OVERRIDES + list(sets) for a in ("--set", s)]
-    return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            **popen)
+    args = [
+        sys.executable,
+        "-m",
+        "deepmel_jax.train",
+        "--config",
+        "tiny",
+        "--data",
+        str(data),
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+    ] + [a for s in OVERRIDES + list(sets) for a in ("--set", s)]
+    return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +86,11 @@ def tiny_state_and_batch(lr=1e-3, b=8):
     model = train.create_model(cfg)
     state = train.create_train_state(cfg, model)
     rng = np.random.default_rng(0)
-    batch = {"images": rng.integers(0, 256, (b, 96, 128, 12), dtype=np.uint8),
-             "labels": rng.normal(size=(b, 3)).astype(np.float32), "mask": np.ones(b, bool)}
+    batch = {
+        "images": rng.integers(0, 256, (b, 96, 128, 12), dtype=np.uint8),
+        "labels": rng.normal(size=(b, 3)).astype(np.float32),
+        "mask": np.ones(b, bool),
+    }
     return cfg, state, batch
 
 
@@ -125,12 +147,14 @@ def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_erro
     model = train.create_model(vcfg)
     pose, log_var = jax.jit(lambda p, x: model.apply(p, x, with_variance=True))(vstate.params, batch["images"])
     np.testing.assert_allclose(inference.predict(model, vstate.params, batch["images"]), pose, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(inference.predict_variance(model, vstate.params, batch["images"]), np.exp(log_var),
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        inference.predict_variance(model, vstate.params, batch["images"]), np.exp(log_var), rtol=1e-5
+    )
     # one forward pass for both, symmetric too: the pose as predict gives it, the variance of the (a, b) order
     sym_pose, sym_var = inference.predict_with_variance(model, vstate.params, batch["images"], symmetric=True)
-    np.testing.assert_allclose(sym_pose, inference.predict(model, vstate.params, batch["images"], symmetric=True),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        sym_pose, inference.predict(model, vstate.params, batch["images"], symmetric=True), rtol=1e-5, atol=1e-6
+    )
     np.testing.assert_allclose(sym_var, np.exp(log_var), rtol=1e-5)
     with pytest.raises(ValueError, match="variance head"):
         inference.predict_variance(train.create_model(cfg), state.params, batch["images"])
@@ -263,8 +287,13 @@ def test_init_from_starts_at_the_other_runs_best_params(reference, loop_data, tm
     for a, b in zip(leaves(inference.load(tmp_path / "ft", which="latest")[1]), leaves(src)):
         np.testing.assert_allclose(a, b, atol=1e-6)
     with pytest.raises(ConfigError, match="init-from"):
-        train.train_and_evaluate(tiny_cfg("model.fc_features=[16]"), tmp_path / "ft2", data_root=loop_data,
-                                 init_from=reference[0], progress=False)
+        train.train_and_evaluate(
+            tiny_cfg("model.fc_features=[16]"),
+            tmp_path / "ft2",
+            data_root=loop_data,
+            init_from=reference[0],
+            progress=False,
+        )
 
 
 def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop_data, tmp_path):
@@ -272,9 +301,17 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
     # evaluation after the first improves on it.
     workdir = tmp_path / "early"
     summary = train.train_and_evaluate(
-        tiny_cfg("train.learning_rate=1e-30", "train.max_steps=100", "train.eval_every=10", "train.patience=2",
-                 "train.final_eval_samples=-1"),
-        workdir, data_root=loop_data, progress=False)
+        tiny_cfg(
+            "train.learning_rate=1e-30",
+            "train.max_steps=100",
+            "train.eval_every=10",
+            "train.patience=2",
+            "train.final_eval_samples=-1",
+        ),
+        workdir,
+        data_root=loop_data,
+        progress=False,
+    )
     assert summary["stopped_early"] is True
     assert summary["steps"] == 30  # evals at 10 (best), 20 and 30 (no improvement: patience 2 reached)
     evals = [m for m in metrics(workdir) if m["kind"] == "eval"]
@@ -285,13 +322,18 @@ def test_early_stopping_stops_after_patience_evaluations_and_keeps_the_best(loop
     assert summary["val_samples_evaluated"] == 16 and summary["val_loss"] == evals[0]["val_loss"]
 
 
-def test_max_minutes_ends_the_run_validated_and_checkpointed_at_the_first_step_past_it(loop_data, tmp_path,
-                                                                                     monkeypatch):
+def test_max_minutes_ends_the_run_validated_and_checkpointed_at_the_first_step_past_it(
+    loop_data, tmp_path, monkeypatch
+):
     clock = iter(range(0, 6000, 60))  # one minute per reading: t0, then one reading after every step
     monkeypatch.setattr(train, "_clock", lambda: next(clock))
     workdir = tmp_path / "budget"
-    summary = train.train_and_evaluate(tiny_cfg("train.max_steps=100", "train.eval_every=50", "train.max_minutes=2.5"),
-                                       workdir, data_root=loop_data, progress=False)
+    summary = train.train_and_evaluate(
+        tiny_cfg("train.max_steps=100", "train.eval_every=50", "train.max_minutes=2.5"),
+        workdir,
+        data_root=loop_data,
+        progress=False,
+    )
     assert summary["steps"] == 3 and summary["time_budget_reached"] is True and summary["stopped_early"] is False
     lines = metrics(workdir)
     assert [(m["kind"], m["step"]) for m in lines if m["kind"] in ("eval", "train")] == [("train", 3), ("eval", 3)]
@@ -302,8 +344,10 @@ def test_max_minutes_ends_the_run_validated_and_checkpointed_at_the_first_step_p
 
 
 def test_load_imports_neither_the_trainer_nor_optax(reference):
-    code = ("import sys, deepmel_jax; m, p, c = deepmel_jax.load(sys.argv[1]); "
-            "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.training'))))")
+    code = (
+        "import sys, deepmel_jax; m, p, c = deepmel_jax.load(sys.argv[1]); "
+        "print(sorted(k for k in sys.modules if k == 'optax' or k.startswith(('optax.', 'deepmel_jax.training'))))"
+    )
     out = subprocess.run([sys.executable, "-c", code, str(reference[0])], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "[]"
@@ -335,20 +379,25 @@ def test_the_summary_s_validation_figures_recomputed_in_numpy_from_predict(refer
     graph = PoseGraph.from_dataset(loop_data)
     train_table, val_table = sampling.task_tables(graph, cfg)
     model, params, _ = deepmel_jax.load(workdir)  # the best step's parameters, which the summary describes
-    images = load_batch(ImageCache(graph, cfg.data.image_width, cfg.data.image_height, 1 << 26), val_table,
-                        np.arange(len(val_table)))["images"]
+    images = load_batch(
+        ImageCache(graph, cfg.data.image_width, cfg.data.image_height, 1 << 26), val_table, np.arange(len(val_table))
+    )["images"]
     labels = sampling.labels(val_table).astype(np.float64)
     d = deepmel_jax.predict(model, params, images).astype(np.float64) - labels
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    rmse = np.sqrt((d ** 2).mean(axis=0)) * [1, 1, 180 / np.pi]
+    rmse = np.sqrt((d**2).mean(axis=0)) * [1, 1, 180 / np.pi]
     assert summary["val_samples_evaluated"] == len(val_table) == 24
     np.testing.assert_allclose([summary["val_rmse"][k] for k in ("x_m", "y_m", "theta_deg")], rmse, rtol=1e-4)
     w = np.asarray(cfg.train.loss_weights, np.float64)
-    assert summary["val_loss"] == pytest.approx(np.mean(0.5 * (d ** 2) @ w), rel=1e-4)
+    assert summary["val_loss"] == pytest.approx(np.mean(0.5 * (d**2) @ w), rel=1e-4)
     mean = sampling.labels(train_table).astype(np.float64).mean(axis=0)
-    np.testing.assert_allclose([summary["train_label_mean"][k] for k in ("x_m", "y_m", "theta_rad")], mean,
-                               rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(
+        [summary["train_label_mean"][k] for k in ("x_m", "y_m", "theta_rad")], mean, rtol=1e-5, atol=1e-9
+    )
     m = labels - mean
     m[:, 2] = (m[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    np.testing.assert_allclose([summary["mean_predictor_val_rmse"][k] for k in ("x_m", "y_m", "theta_deg")],
-                               np.sqrt((m ** 2).mean(axis=0)) * [1, 1, 180 / np.pi], rtol=1e-4)
+    np.testing.assert_allclose(
+        [summary["mean_predictor_val_rmse"][k] for k in ("x_m", "y_m", "theta_deg")],
+        np.sqrt((m**2).mean(axis=0)) * [1, 1, 180 / np.pi],
+        rtol=1e-4,
+    )

@@ -20,9 +20,11 @@ def test_the_step_s_logged_loss_and_update_use_the_given_weights():
     state = create_train_state(cfg, model)
     rng = np.random.default_rng(0)
     b = 4
-    batch = {"images": rng.integers(0, 256, (b, cfg.data.image_height, cfg.data.image_width, 12), dtype=np.uint8),
-             "labels": rng.normal(0, [0.1, 0.2, 0.05], (b, 3)).astype(np.float32),
-             "mask": np.array([True, True, False, True])}  # the padded row must not count
+    batch = {
+        "images": rng.integers(0, 256, (b, cfg.data.image_height, cfg.data.image_width, 12), dtype=np.uint8),
+        "labels": rng.normal(0, [0.1, 0.2, 0.05], (b, 3)).astype(np.float32),
+        "mask": np.array([True, True, False, True]),
+    }  # the padded row must not count
     pred = np.asarray(jax.jit(model.apply)(state.params, batch["images"]), np.float64)
     d = pred - batch["labels"]
     want = np.mean((0.5 * (d * d) @ np.array(W))[batch["mask"]])
@@ -37,6 +39,9 @@ def test_the_step_s_logged_loss_and_update_use_the_given_weights():
 
     tx = state.tx  # Adam's first step from a fresh state, as the step's
     updates = jax.jit(lambda p: tx.update(jax.grad(loss)(p), tx.init(p), p)[0])(params0)
-    for got, ref, p0 in zip(jax.tree_util.tree_leaves(new_state.params), jax.tree_util.tree_leaves(updates),
-                            jax.tree_util.tree_leaves(params0)):
+    for got, ref, p0 in zip(
+        jax.tree_util.tree_leaves(new_state.params),
+        jax.tree_util.tree_leaves(updates),
+        jax.tree_util.tree_leaves(params0),
+    ):
         np.testing.assert_allclose(np.asarray(got) - np.asarray(p0), np.asarray(ref), rtol=1e-3, atol=1e-7)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from deepmel_jax import geometry
-from deepmel_jax.evaluation import trajectories
 from deepmel_jax.errors import TrajectoryError
+from deepmel_jax.evaluation import trajectories
 from deepmel_jax.geometry import integrate_steps
 
 T0_NS = 1_577_836_800_000_000_000  # the synthetic world's epoch; float64 seconds cannot hold its nanoseconds
@@ -73,8 +73,11 @@ def test_pair_writes_four_files_that_read_back_as_the_planar_poses(tmp_path):
     t_ns, est, gt = loop_pair(n=20)
     paths = trajectories.write_trajectory_pair(tmp_path / "trajectories", "run_3_vo", t_ns, est, gt)
     assert {k: p.name for k, p in paths.items()} == {
-        "est_tum": "run_3_vo_est.tum", "gt_tum": "run_3_vo_gt.tum",
-        "est_kitti": "run_3_vo_est.kitti", "gt_kitti": "run_3_vo_gt.kitti"}
+        "est_tum": "run_3_vo_est.tum",
+        "gt_tum": "run_3_vo_gt.tum",
+        "est_kitti": "run_3_vo_est.kitti",
+        "gt_kitti": "run_3_vo_gt.kitti",
+    }
     for who, xyt in (("est", est), ("gt", gt)):
         t_back, T = trajectories.read_tum(paths[f"{who}_tum"])
         assert np.array_equal(t_back, t_ns)
@@ -147,10 +150,12 @@ def test_evo_ape_on_the_written_files_equals_our_figures(tmp_path):
     ref = file_interface.read_tum_trajectory_file(str(paths["gt_tum"]))
     traj = file_interface.read_tum_trajectory_file(str(paths["est_tum"]))
     assert np.allclose(ref.timestamps, t_ns / 1e9, rtol=0, atol=1e-6)
-    kitti = (file_interface.read_kitti_poses_file(str(paths["gt_kitti"])),
-             file_interface.read_kitti_poses_file(str(paths["est_kitti"])))
+    kitti = (
+        file_interface.read_kitti_poses_file(str(paths["gt_kitti"])),
+        file_interface.read_kitti_poses_file(str(paths["est_kitti"])),
+    )
     # evo's poses are ours (a swapped quaternion order or a transposed rotation changes neither APE below)
-    for (evo_ref, evo_est) in ((ref, traj), kitti):
+    for evo_ref, evo_est in ((ref, traj), kitti):
         assert np.allclose(np.stack(evo_ref.poses_se3), geometry.xytheta_to_se3(gt), atol=1e-12)
         assert np.allclose(np.stack(evo_est.poses_se3), geometry.xytheta_to_se3(est), atol=1e-12)
     for data in ((ref, traj), kitti):  # no alignment: both paths start at the first keyframe

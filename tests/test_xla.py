@@ -48,8 +48,11 @@ def test_a_flag_this_jaxlib_rejects_is_left_out(clean_env, monkeypatch):
     monkeypatch.setattr(xla, "cpu_client_starts", fake_probe)
     assert xla.configure_cpu_flags("--xla_cpu_use_xnnpack=false --xla_no_such_flag=1") == "--xla_cpu_use_xnnpack=false"
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_xnnpack=false"
-    assert probed == ["--xla_cpu_use_xnnpack=false --xla_no_such_flag=1", "--xla_cpu_use_xnnpack=false",
-                      "--xla_no_such_flag=1"]
+    assert probed == [
+        "--xla_cpu_use_xnnpack=false --xla_no_such_flag=1",
+        "--xla_cpu_use_xnnpack=false",
+        "--xla_no_such_flag=1",
+    ]
 
 
 @pytest.mark.parametrize("platforms", ["cuda", "gpu", "tpu", "cuda,cpu", "rocm"])
@@ -81,8 +84,10 @@ def test_plugins_are_found_without_importing_jax(tmp_path, monkeypatch):
     assert "xla_fakegpu" in xla.accelerator_plugins()
 
 
-@pytest.mark.parametrize("name, version", [("jax-cuda12-pjrt", "0.10.2"), ("jax_cuda13_plugin", "0.10.2"),
-                                           ("jaxlib", "0.10.2+cuda12.cudnn9")])
+@pytest.mark.parametrize(
+    "name, version",
+    [("jax-cuda12-pjrt", "0.10.2"), ("jax_cuda13_plugin", "0.10.2"), ("jaxlib", "0.10.2+cuda12.cudnn9")],
+)
 def test_a_gpu_build_without_a_plugin_entry_point_counts_too(clean_env, monkeypatch, name, version):
     class Dist:
         metadata = {"Name": name}

@@ -21,8 +21,10 @@ def _sizes(paper_batch: int = 64):
     except ConfigError:
         cfg = Config()
         label = "default (configs/default.toml missing: schema defaults)"
-    return [(label, cfg.model, cfg.data.image_width, cfg.data.image_height, cfg.eval.batch_size),
-            ("paper widths", ModelConfig(), 512, 384, paper_batch)]
+    return [
+        (label, cfg.model, cfg.data.image_width, cfg.data.image_height, cfg.eval.batch_size),
+        ("paper widths", ModelConfig(), 512, 384, paper_batch),
+    ]
 
 
 def measure(model_cfg, width: int, height: int, batch: int, num_cells: int, seconds: float, min_iters: int) -> dict:
@@ -52,8 +54,13 @@ def measure(model_cfg, width: int, height: int, batch: int, num_cells: int, seco
         jax.block_until_ready(evaluator(params, batch_arrays))
         iters += 1
     dt = time.perf_counter() - t0
-    return {"params": count_params(params), "compile_s": compile_s, "iters": iters,
-            "samples_per_s": iters * batch / dt, "ms_per_batch": 1000 * dt / iters}
+    return {
+        "params": count_params(params),
+        "compile_s": compile_s,
+        "iters": iters,
+        "samples_per_s": iters * batch / dt,
+        "ms_per_batch": 1000 * dt / iters,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,14 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     flags = configure_cpu_flags()
     import jax
 
-    print(f"[bench eval] backend {jax.default_backend()}, {jax.device_count()} device(s), "
-          f"{jax.devices()[0].device_kind}; XLA_FLAGS={flags!r}")
+    print(
+        f"[bench eval] backend {jax.default_backend()}, {jax.device_count()} device(s), "
+        f"{jax.devices()[0].device_kind}; XLA_FLAGS={flags!r}"
+    )
     for i, (label, mcfg, w, h, b) in enumerate(_sizes(args.paper_batch)):
         if args.only and args.only != ("default", "paper")[i]:
             continue
         r = measure(mcfg, w, h, b, args.cells, args.seconds, args.min_iters)
-        print(f"[bench eval] {label}: {w}x{h}, conv {list(mcfg.conv_features)}, fc {list(mcfg.fc_features)}, "
-              f"{r['params']:,} params, batch {b}: {r['samples_per_s']:.1f} samples/s "
-              f"({r['ms_per_batch']:.1f} ms/batch over {r['iters']} batches; compile {r['compile_s']:.1f} s)",
-              flush=True)
+        print(
+            f"[bench eval] {label}: {w}x{h}, conv {list(mcfg.conv_features)}, fc {list(mcfg.fc_features)}, "
+            f"{r['params']:,} params, batch {b}: {r['samples_per_s']:.1f} samples/s "
+            f"({r['ms_per_batch']:.1f} ms/batch over {r['iters']} batches; compile {r['compile_s']:.1f} s)",
+            flush=True,
+        )
     return 0

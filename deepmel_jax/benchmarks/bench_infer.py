@@ -21,8 +21,13 @@ import numpy as np
 from . import harness
 
 # (backend, dtype the row is in, the torch dtype it is compared with)
-ROWS = [("jax", "float32"), ("onnxruntime", "float32"), ("openvino", "float32"),
-        ("jax", "bfloat16"), ("openvino", "bfloat16")]
+ROWS = [
+    ("jax", "float32"),
+    ("onnxruntime", "float32"),
+    ("openvino", "float32"),
+    ("jax", "bfloat16"),
+    ("openvino", "bfloat16"),
+]
 
 
 def _model(spec: dict, dtype: str = "float32"):
@@ -63,10 +68,15 @@ def jax_worker(spec: dict) -> dict:
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     np.save(spec["pred_path"], np.asarray(fn(params, x)))  # also the warm-up
     iters, dt, cpu = harness.timed(lambda: jax.block_until_ready(fn(params, x)), spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
-            "compile_s": compile_s, "iters": iters,
-            "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"], "peak_mem_mb": harness.peak_rss_mb(),
-            **harness.jax_device_fields()}
+    return {
+        "samples_per_s": spec["batch"] * iters / dt,
+        "samples_per_cpu_s": spec["batch"] * iters / cpu,
+        "compile_s": compile_s,
+        "iters": iters,
+        "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"],
+        "peak_mem_mb": harness.peak_rss_mb(),
+        **harness.jax_device_fields(),
+    }
 
 
 def deploy_worker(spec: dict) -> dict:
@@ -75,15 +85,21 @@ def deploy_worker(spec: dict) -> dict:
     from ..deploy.runtime import Localizer
 
     t0 = time.perf_counter()
-    loc = Localizer.open(spec["onnx_dir"], runtime=spec["backend"], precision="bf16" if spec["dtype"] == "bfloat16"
-                         else "f32")
+    loc = Localizer.open(
+        spec["onnx_dir"], runtime=spec["backend"], precision="bf16" if spec["dtype"] == "bfloat16" else "f32"
+    )
     x = _images(spec, loc.height, loc.width)
     np.save(spec["pred_path"], loc.predict(x))  # also the warm-up
     compile_s = time.perf_counter() - t0
     iters, dt, cpu = harness.timed(lambda: loc.predict(x), spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
-            "compile_s": compile_s, "iters": iters,
-            "peak_mem_mb": harness.peak_rss_mb(), "device": "cpu"}  # Localizer runs the CPU runtimes
+    return {
+        "samples_per_s": spec["batch"] * iters / dt,
+        "samples_per_cpu_s": spec["batch"] * iters / cpu,
+        "compile_s": compile_s,
+        "iters": iters,
+        "peak_mem_mb": harness.peak_rss_mb(),
+        "device": "cpu",
+    }  # Localizer runs the CPU runtimes
 
 
 def torch_worker(spec: dict) -> dict:
@@ -108,14 +124,21 @@ def torch_worker(spec: dict) -> dict:
     np.save(spec["pred_path"], run())  # warm-up: oneDNN primitive creation
     compile_s = time.perf_counter() - t0
     iters, dt, cpu = harness.timed(run, spec["min_iters"], spec["min_seconds"])
-    return {"samples_per_s": spec["batch"] * iters / dt, "samples_per_cpu_s": spec["batch"] * iters / cpu,
-            "compile_s": compile_s, "iters": iters,
-            "peak_mem_mb": harness.peak_rss_mb(), "device": dev, "peak_device_mem_mb": peak_device_mb(dev)}
+    return {
+        "samples_per_s": spec["batch"] * iters / dt,
+        "samples_per_cpu_s": spec["batch"] * iters / cpu,
+        "compile_s": compile_s,
+        "iters": iters,
+        "peak_mem_mb": harness.peak_rss_mb(),
+        "device": dev,
+        "peak_device_mem_mb": peak_device_mb(dev),
+    }
 
 
 def _installed(backend: str) -> bool:
-    need = {"jax": [], "onnxruntime": ["onnx", "onnxruntime"], "openvino": ["onnx", "openvino"],
-            "torch": ["torch"]}[backend]
+    need = {"jax": [], "onnxruntime": ["onnx", "onnxruntime"], "openvino": ["onnx", "openvino"], "torch": ["torch"]}[
+        backend
+    ]
     return all(importlib.util.find_spec(m) is not None for m in need)
 
 
@@ -136,24 +159,33 @@ def plan(args) -> list[dict]:
             export = _installed("onnxruntime") or _installed("openvino")
             for backend, dtype in ROWS:
                 where_cpu = on_cpu or backend not in ("jax", "torch")
-                if dtype not in args.dtypes.split(",") or not _installed(backend) or \
-                        not harness.keep_row(args, dtype, where_cpu):
+                if (
+                    dtype not in args.dtypes.split(",")
+                    or not _installed(backend)
+                    or not harness.keep_row(args, dtype, where_cpu)
+                ):
                     continue
                 start = ("jax-paper" if size == "paper" else "jax") if backend == "jax" else "runtime"
-                est = harness.estimate_s(fwd * batch, dtype, where_cpu, start,
-                                         args.min_iters, args.min_seconds)
+                est = harness.estimate_s(fwd * batch, dtype, where_cpu, start, args.min_iters, args.min_seconds)
                 twin = args.vs_torch and _installed("torch") and dtype not in torch_dtypes
                 if twin:  # the torch twin right after our first row of this dtype: alternating, same minute
                     torch_dtypes.add(dtype)
-                    est += harness.estimate_s(fwd * batch, dtype, on_cpu, "torch",
-                                              args.min_iters, args.min_seconds)
-                rows.append({"backend": backend, "dtype": dtype, "torch": twin, "estimate_s": est,
-                             "label": f"{backend}{'+torch' if twin else ''} {size} b{batch} {dtype}"})
+                    est += harness.estimate_s(fwd * batch, dtype, on_cpu, "torch", args.min_iters, args.min_seconds)
+                rows.append(
+                    {
+                        "backend": backend,
+                        "dtype": dtype,
+                        "torch": twin,
+                        "estimate_s": est,
+                        "label": f"{backend}{'+torch' if twin else ''} {size} b{batch} {dtype}",
+                    }
+                )
             if rows:
                 if export:
                     rows[0]["estimate_s"] += harness.ASSUMED_START_S["runtime"]
-                groups.append({"size": size, "config": config, "cfg": cfg, "batch": batch, "export": export,
-                               "rows": rows})
+                groups.append(
+                    {"size": size, "config": config, "cfg": cfg, "batch": batch, "export": export, "rows": rows}
+                )
     return groups
 
 
@@ -165,26 +197,43 @@ def plan_lines(argv: list[str]) -> list[tuple[str, float]]:
 
 
 def _row_record(cfg, batch: int, backend: str, dtype: str, r: dict) -> dict:
-    return {"task": "infer", "backend": backend, "height": cfg.data.image_height,
-            "width": cfg.data.image_width, "batch": batch, "dtype": dtype,
-            "samples_per_s": r.get("samples_per_s"), "samples_per_cpu_s": r.get("samples_per_cpu_s"),
-            "compile_s": r.get("compile_s"),
-            "peak_mem_mb": r.get("peak_mem_mb"), "max_abs_diff": None, "load_avg": r.get("load_avg"),
-            "error": r.get("error"), "flops_per_sample": r.get("flops_per_sample"),
-            "device": r.get("device"), "device_kind": r.get("device_kind"),
-            "peak_device_mem_mb": r.get("peak_device_mem_mb"),
-            "bf16_native": harness.bf16_native(r.get("device", "cpu") == "cpu") if dtype == "bfloat16" else None}
+    return {
+        "task": "infer",
+        "backend": backend,
+        "height": cfg.data.image_height,
+        "width": cfg.data.image_width,
+        "batch": batch,
+        "dtype": dtype,
+        "samples_per_s": r.get("samples_per_s"),
+        "samples_per_cpu_s": r.get("samples_per_cpu_s"),
+        "compile_s": r.get("compile_s"),
+        "peak_mem_mb": r.get("peak_mem_mb"),
+        "max_abs_diff": None,
+        "load_avg": r.get("load_avg"),
+        "error": r.get("error"),
+        "flops_per_sample": r.get("flops_per_sample"),
+        "device": r.get("device"),
+        "device_kind": r.get("device_kind"),
+        "peak_device_mem_mb": r.get("peak_device_mem_mb"),
+        "bf16_native": harness.bf16_native(r.get("device", "cpu") == "cpu") if dtype == "bfloat16" else None,
+    }
 
 
 def figures(args, tmp: Path, groups: list[dict]) -> list[dict]:
     records = []
     for g in groups:
         size, config, cfg, batch = g["size"], g["config"], g["cfg"], g["batch"]
-        base = {"config": config, "batch": batch, "min_iters": args.min_iters, "min_seconds": args.min_seconds,
-                "onnx_dir": str(tmp / f"{size}-b{batch}")}
+        base = {
+            "config": config,
+            "batch": batch,
+            "min_iters": args.min_iters,
+            "min_seconds": args.min_seconds,
+            "onnx_dir": str(tmp / f"{size}-b{batch}"),
+        }
         if g["export"] and not harness.skip_for_budget(args, g["rows"][0]["estimate_s"]):
-            e = harness.run_worker("infer", dict(base, backend="export", dtype="float32"),
-                                   timeout_s=harness.worker_timeout_s(args))
+            e = harness.run_worker(
+                "infer", dict(base, backend="export", dtype="float32"), timeout_s=harness.worker_timeout_s(args)
+            )
             if e.get("error"):
                 print(f"  export {size} batch {batch} FAILED: {e['error']}")
         ref_path = tmp / f"{size}-b{batch}-jax-float32.npy"
@@ -194,23 +243,41 @@ def figures(args, tmp: Path, groups: list[dict]) -> list[dict]:
             backend, dtype = row["backend"], row["dtype"]
             pred = tmp / f"{size}-b{batch}-{backend}-{dtype}.npy"
             skipped = harness.skip_for_budget(args, row["estimate_s"])
-            r = {"error": skipped} if skipped else harness.run_worker(
-                "infer", dict(base, backend=backend, dtype=dtype, pred_path=str(pred)),
-                timeout_s=harness.worker_timeout_s(args))
+            r = (
+                {"error": skipped}
+                if skipped
+                else harness.run_worker(
+                    "infer",
+                    dict(base, backend=backend, dtype=dtype, pred_path=str(pred)),
+                    timeout_s=harness.worker_timeout_s(args),
+                )
+            )
             rec = _row_record(cfg, batch, backend, dtype, r)
             if row["torch"]:
                 tpred = tmp / f"{size}-b{batch}-torch-{dtype}.npy"
-                t = {"error": skipped} if skipped else harness.run_worker(
-                    "infer", dict(base, backend="torch", dtype=dtype, pred_path=str(tpred)),
-                    timeout_s=harness.worker_timeout_s(args))
+                t = (
+                    {"error": skipped}
+                    if skipped
+                    else harness.run_worker(
+                        "infer",
+                        dict(base, backend="torch", dtype=dtype, pred_path=str(tpred)),
+                        timeout_s=harness.worker_timeout_s(args),
+                    )
+                )
                 torch_rate[dtype] = t
                 if ref_path.is_file() and tpred.is_file() and not t.get("error"):
                     t["max_abs_diff"] = float(np.abs(np.load(tpred) - np.load(ref_path)).max())
             if ref_path.is_file() and pred.is_file() and not r.get("error"):
                 rec["max_abs_diff"] = float(np.abs(np.load(pred) - np.load(ref_path)).max())
             group.append(rec)
-        flops = next((r["flops_per_sample"] for r in group[::-1] if r.get("flops_per_sample")
-                      and r["backend"] == "jax" and r["dtype"] == "float32"), None)
+        flops = next(
+            (
+                r["flops_per_sample"]
+                for r in group[::-1]
+                if r.get("flops_per_sample") and r["backend"] == "jax" and r["dtype"] == "float32"
+            ),
+            None,
+        )
         for rec in group:
             t = torch_rate.get(rec["dtype"], {})
             if t:
@@ -223,10 +290,13 @@ def figures(args, tmp: Path, groups: list[dict]) -> list[dict]:
         records += group
         harness.print_table(group, args.vs_torch, header=False)
         for dtype, t in torch_rate.items():
-            print(f"  {'torch':>11s}  {cfg.data.image_width}x{cfg.data.image_height} batch {batch} {dtype}: "
-                  f"{t.get('samples_per_s') or 0:.2f} samples/s, peak {t.get('peak_mem_mb') or 0:.0f} MB, "
-                  f"max|diff| to jax fp32 {t.get('max_abs_diff') or 0:.2e}, load {t.get('load_avg')}"
-                  + (f" FAILED: {t['error']}" if t.get("error") else ""), flush=True)
+            print(
+                f"  {'torch':>11s}  {cfg.data.image_width}x{cfg.data.image_height} batch {batch} {dtype}: "
+                f"{t.get('samples_per_s') or 0:.2f} samples/s, peak {t.get('peak_mem_mb') or 0:.0f} MB, "
+                f"max|diff| to jax fp32 {t.get('max_abs_diff') or 0:.2e}, load {t.get('load_avg')}"
+                + (f" FAILED: {t['error']}" if t.get("error") else ""),
+                flush=True,
+            )
     return records
 
 
@@ -251,10 +321,12 @@ def main(argv: list[str]) -> int:
     harness.begin("infer")
     print(harness.banner("infer"), flush=True)
     groups = plan(args)
-    print("infer: samples/s of one fixed-batch call on in-memory uint8 images; compile_s = XLA compile (jax) or "
-          "model compile + first call (runtimes, torch); max|diff| = largest |prediction - jax float32| on the "
-          f"same batch; GFLOP/s = XLA's fp32 count of the network at the row's rate; {os.cpu_count()} CPU(s)",
-          flush=True)
+    print(
+        "infer: samples/s of one fixed-batch call on in-memory uint8 images; compile_s = XLA compile (jax) or "
+        "model compile + first call (runtimes, torch); max|diff| = largest |prediction - jax float32| on the "
+        f"same batch; GFLOP/s = XLA's fp32 count of the network at the row's rate; {os.cpu_count()} CPU(s)",
+        flush=True,
+    )
     harness.print_table([], args.vs_torch, header=True)
     with tempfile.TemporaryDirectory(prefix="deepmel-bench-infer-") as tmp:
         records = figures(args, Path(tmp), groups)

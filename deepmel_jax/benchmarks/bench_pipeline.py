@@ -53,8 +53,12 @@ def write_dataset(root: Path, num_pairs: int, width: int, height: int, distinct:
     rng = np.random.default_rng(seed)
     step = geometry.xytheta_to_se3([1.0, 0.0, 0.02])
     write_run(root, 0, [geometry.invert(step)] * (num_pairs - 1))
-    offsets = geometry.xytheta_to_se3(np.stack([rng.uniform(-0.5, 0.5, num_pairs), rng.uniform(-0.5, 0.5, num_pairs),
-                                                rng.uniform(-0.1, 0.1, num_pairs)], axis=-1))
+    offsets = geometry.xytheta_to_se3(
+        np.stack(
+            [rng.uniform(-0.5, 0.5, num_pairs), rng.uniform(-0.5, 0.5, num_pairs), rng.uniform(-0.1, 0.1, num_pairs)],
+            axis=-1,
+        )
+    )
     write_run(root, 1, None, spatial=[(i, offsets[i]) for i in range(num_pairs)])
     blobs = [cv2.imencode(".png", texture(rng, width, height))[1].tobytes() for _ in range(distinct)]
     for run in (0, 1):
@@ -97,8 +101,14 @@ def measure(width: int, height: int, batches: int, batch_size: int, workers: int
             _epoch_rate(pipe, table, 0)
             warm_aug = _epoch_rate(pipe, table, batches)
     assert decoded == 4 * num_pairs, "the first pass must decode every image exactly once"
-    return {"cold": cold, "warm": warm, "warm_aug": warm_aug, "samples": num_pairs, "png_kb": png_bytes / 1024,
-            "png_ratio": png_bytes / (width * height * 3)}
+    return {
+        "cold": cold,
+        "warm": warm,
+        "warm_aug": warm_aug,
+        "samples": num_pairs,
+        "png_kb": png_bytes / 1024,
+        "png_ratio": png_bytes / (width * height * 3),
+    }
 
 
 def _one_process(root: str, table: np.ndarray, cfg: Config, p: int, n: int, barrier, results) -> None:
@@ -111,8 +121,9 @@ def _one_process(root: str, table: np.ndarray, cfg: Config, p: int, n: int, barr
         results.put((p, samples, time.perf_counter() - t0, pipe.cache.misses))
 
 
-def measure_processes(width: int, height: int, batches: int, batch_size: int, workers: int, prefetch: int,
-                      processes: int) -> dict:
+def measure_processes(
+    width: int, height: int, batches: int, batch_size: int, workers: int, prefetch: int, processes: int
+) -> dict:
     """Cold-cache samples/s with `processes` processes sharing the global batches: per process (its own rows) and
     aggregate (global batch samples over the slowest process's time)."""
     cfg = Config()
@@ -125,29 +136,38 @@ def measure_processes(width: int, height: int, batches: int, batch_size: int, wo
     with tempfile.TemporaryDirectory(prefix="deepmel-bench-pipeline-") as d:
         _, table, _ = write_dataset(Path(d), num_pairs, width, height)
         barrier, results = ctx.Barrier(processes), ctx.Queue()
-        procs = [ctx.Process(target=_one_process, args=(d, table, cfg, p, processes, barrier, results))
-                 for p in range(processes)]
+        procs = [
+            ctx.Process(target=_one_process, args=(d, table, cfg, p, processes, barrier, results))
+            for p in range(processes)
+        ]
         for proc in procs:
             proc.start()
         got = sorted(results.get(timeout=600) for _ in procs)
         for proc in procs:
             proc.join()
     assert sum(g[3] for g in got) == 4 * num_pairs, "together the processes must decode every image exactly once"
-    return {"per_process": [g[1] / g[2] for g in got], "aggregate": sum(g[1] for g in got) / max(g[2] for g in got),
-            "decoded": [g[3] for g in got]}
+    return {
+        "per_process": [g[1] / g[2] for g in got],
+        "aggregate": sum(g[1] for g in got) / max(g[2] for g in got),
+        "decoded": [g[3] for g in got],
+    }
 
 
 def main_processes(sizes, batches, args) -> int:
-    print(f"pipeline, {args.processes} processes: batch {args.batch_size} (global), {args.workers} decode threads "
-          f"and prefetch {args.prefetch} per process, cold cache, {os.cpu_count()} cores; "
-          f"load average before {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(
+        f"pipeline, {args.processes} processes: batch {args.batch_size} (global), {args.workers} decode threads "
+        f"and prefetch {args.prefetch} per process, cold cache, {os.cpu_count()} cores; "
+        f"load average before {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+    )
     for (w, h), nb in zip(sizes, batches):
         for n in range(1, args.processes + 1):
             r = measure_processes(w, h, nb, args.batch_size, args.workers, args.prefetch, n)
-            print(f"  {w}x{h}, {n} process(es): per process {', '.join(f'{x:.1f}' for x in r['per_process'])} "
-                  f"samples/s (its own rows; images decoded {', '.join(map(str, r['decoded']))}) | aggregate "
-                  f"{r['aggregate']:.1f} samples/s of global batches   [load average "
-                  f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}]")
+            print(
+                f"  {w}x{h}, {n} process(es): per process {', '.join(f'{x:.1f}' for x in r['per_process'])} "
+                f"samples/s (its own rows; images decoded {', '.join(map(str, r['decoded']))}) | aggregate "
+                f"{r['aggregate']:.1f} samples/s of global batches   [load average "
+                f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}]"
+            )
     return 0
 
 
@@ -158,8 +178,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=2, help="decode threads (pipeline.workers)")
     ap.add_argument("--prefetch", type=int, default=4)
-    ap.add_argument("--processes", type=int, default=0,
-                    help="measure 1..N processes, each decoding only its rows of the same global batches")
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=0,
+        help="measure 1..N processes, each decoding only its rows of the same global batches",
+    )
     args = ap.parse_args(argv)
     sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     batches = [int(b) for b in args.batches.split(",")]
@@ -167,14 +191,18 @@ def main(argv: list[str]) -> int:
     if args.processes > 0:
         return main_processes(sizes, batches, args)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    print(f"pipeline: batch {args.batch_size}, {args.workers} decode threads, prefetch {args.prefetch}, "
-          f"{cores} cores visible, cv2 {cv2.__version__} ({cv2.getNumThreads()} cv2 threads); "
-          f"PNGs freshly written, so reads come from the OS page cache")
+    print(
+        f"pipeline: batch {args.batch_size}, {args.workers} decode threads, prefetch {args.prefetch}, "
+        f"{cores} cores visible, cv2 {cv2.__version__} ({cv2.getNumThreads()} cv2 threads); "
+        f"PNGs freshly written, so reads come from the OS page cache"
+    )
     target = {(128, 96): 200.0, (512, 384): 40.0}
     for (w, h), nb in zip(sizes, batches):
         r = measure(w, h, nb, args.batch_size, args.workers, args.prefetch)
         goal = f" (target >= {target[(w, h)]:.0f})" if (w, h) in target else ""
-        print(f"  {w}x{h}: cold {r['cold']:7.1f} samples/s{goal} | warm {r['warm']:7.1f} | warm + swap/photometric "
-              f"{r['warm_aug']:7.1f}   [{r['samples']} samples, 4 PNGs each, {r['png_kb']:.0f} KiB/PNG = "
-              f"{r['png_ratio']:.2f} of raw]")
+        print(
+            f"  {w}x{h}: cold {r['cold']:7.1f} samples/s{goal} | warm {r['warm']:7.1f} | warm + swap/photometric "
+            f"{r['warm_aug']:7.1f}   [{r['samples']} samples, 4 PNGs each, {r['png_kb']:.0f} KiB/PNG = "
+            f"{r['png_ratio']:.2f} of raw]"
+        )
     return 0

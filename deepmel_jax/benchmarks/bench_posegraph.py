@@ -43,8 +43,14 @@ def _write_timestamps(path: Path, poses: np.ndarray) -> None:
     np.savetxt(path, np.stack([poses, t_ns], axis=1).astype(np.int64), fmt="%d", delimiter=",")
 
 
-def write_paper_graph(root: Path, n_teach: int = 1000, n_repeats: int = 140, n_per_repeat: int = 1000,
-                      repeat_temporal: bool = False, seed: int = 0) -> int:
+def write_paper_graph(
+    root: Path,
+    n_teach: int = 1000,
+    n_repeats: int = 140,
+    n_per_repeat: int = 1000,
+    repeat_temporal: bool = False,
+    seed: int = 0,
+) -> int:
     """Write a teach loop of n_teach keyframes and n_repeats repeats of ~n_per_repeat keyframes; returns #vertices.
 
     Real UTIAS repeat runs carry only spatial edges, so repeat temporal files are off by default.
@@ -69,8 +75,7 @@ def write_paper_graph(root: Path, n_teach: int = 1000, n_repeats: int = 140, n_p
         _write_rows(d / "transforms_spatial.txt", r, poses, 0, j, S)
         if repeat_temporal:
             Wr = W[j] @ S
-            _write_rows(d / "transforms_temporal.txt", r, poses[:-1], r, poses[1:],
-                        geometry.invert(Wr[1:]) @ Wr[:-1])
+            _write_rows(d / "transforms_temporal.txt", r, poses[:-1], r, poses[1:], geometry.invert(Wr[1:]) @ Wr[:-1])
         _write_timestamps(d / "timestamps_images.txt", poses)
         total += m
     return total
@@ -102,9 +107,11 @@ def main(argv: list[str]) -> int:
         t0 = time.perf_counter()
         n_vertices = write_paper_graph(root, args.teach, args.repeats, args.per_repeat, args.repeat_temporal)
         t_write = time.perf_counter() - t0
-        print(f"generated {n_vertices} vertices (teach loop {args.teach}, {args.repeats} repeats of ~"
-              f"{args.per_repeat}{', with repeat temporal files' if args.repeat_temporal else ''}) "
-              f"in {t_write:.1f} s")
+        print(
+            f"generated {n_vertices} vertices (teach loop {args.teach}, {args.repeats} repeats of ~"
+            f"{args.per_repeat}{', with repeat temporal files' if args.repeat_temporal else ''}) "
+            f"in {t_write:.1f} s"
+        )
 
         t0 = time.perf_counter()
         graph = PoseGraph.from_dataset(root, check_images=False)
@@ -129,10 +136,16 @@ def main(argv: list[str]) -> int:
         assert np.allclose(T_vec[i], graph.relative_transform(a_list[i], b_list[i]), atol=1e-9)
 
     ok = lambda t, target: "OK" if t <= target else "OVER TARGET"  # noqa: E731
-    print(f"PoseGraph.from_dataset(check_images=False): {t_load:.2f} s   (target <= {LOAD_TARGET_S:.0f} s) "
-          f"{ok(t_load, LOAD_TARGET_S)}")
-    print(f"{args.calls} scalar relative_transform calls:  {t_scalar:.2f} s   (target <= {SCALAR_TARGET_S:.0f} s) "
-          f"{ok(t_scalar, SCALAR_TARGET_S)}  [{1e6 * t_scalar / args.calls:.1f} us/call]")
-    print(f"vectorised relative_transforms, {args.calls} pairs: {t_vec:.3f} s "
-          f"[{args.calls / max(t_vec, 1e-9) / 1e6:.2f} M pairs/s]")
+    print(
+        f"PoseGraph.from_dataset(check_images=False): {t_load:.2f} s   (target <= {LOAD_TARGET_S:.0f} s) "
+        f"{ok(t_load, LOAD_TARGET_S)}"
+    )
+    print(
+        f"{args.calls} scalar relative_transform calls:  {t_scalar:.2f} s   (target <= {SCALAR_TARGET_S:.0f} s) "
+        f"{ok(t_scalar, SCALAR_TARGET_S)}  [{1e6 * t_scalar / args.calls:.1f} us/call]"
+    )
+    print(
+        f"vectorised relative_transforms, {args.calls} pairs: {t_vec:.3f} s "
+        f"[{args.calls / max(t_vec, 1e-9) / 1e6:.2f} M pairs/s]"
+    )
     return 0

@@ -33,10 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     base = get_preset(args.preset)
     names = [n.strip() for n in args.runs.split(",")]
     runs = tuple(r for r in base.runs if r.name in names) or base.runs[:4]
-    preset = replace(base, name=f"bench-{base.name}", width=args.width, height=args.height,
-                     path_length_m=args.path_m, runs=runs)
+    preset = replace(
+        base, name=f"bench-{base.name}", width=args.width, height=args.height, path_length_m=args.path_m, runs=runs
+    )
     tmp = Path(tempfile.mkdtemp(prefix="deepmel-bench-synth-"))
     try:
+
         def cpu_s():  # this process and its finished children (the pool's workers): robust on a shared machine
             own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
             return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
@@ -61,20 +63,31 @@ def main(argv: list[str] | None = None) -> int:
             for k in range(0, len(kfs[r].s), 8):
                 left, right = ren.render_stereo(scene, kfs[r].T_w_v[k], [0, r, k])
                 for side, img in (("l", left), ("r", right)):
-                    cv2.imwrite(str(tmp / f"{side}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                                dataset.png_params(preset.png_compression))
+                    cv2.imwrite(
+                        str(tmp / f"{side}.png"),
+                        cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
+                        dataset.png_params(preset.png_compression),
+                    )
                 n1 += 1
             t_render += time.perf_counter() - t1
             c_render += time.process_time() - c1
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    print(f"synth bench: {preset.width}x{preset.height}, world of preset '{base.name}' with a {args.path_m:g} m loop, "
-          f"runs {', '.join(r.name for r in runs)}; {os.cpu_count()} CPU cores, {args.workers} workers")
-    print(f"  generate end to end : {n_kf} stereo keyframes in {wall:.1f} s = {n_kf / wall:.1f} keyframes/s "
-          f"(worker start-up and world build included), {disk / 2**20:.1f} MiB")
-    print(f"  CPU time            : {cpu / n_kf * 1000:.0f} ms per stereo keyframe over all processes, i.e. "
-          f"{2 * n_kf / cpu:.1f} keyframes/s on 2 cores of its own")
-    print(f"  one process, steady : {n1 / t_render:.1f} keyframes/s wall, {n1 / c_render:.1f} per CPU-second "
-          f"({1000 * c_render / n1:.0f} ms CPU per stereo keyframe incl. 2 PNG writes)")
+    print(
+        f"synth bench: {preset.width}x{preset.height}, world of preset '{base.name}' with a {args.path_m:g} m loop, "
+        f"runs {', '.join(r.name for r in runs)}; {os.cpu_count()} CPU cores, {args.workers} workers"
+    )
+    print(
+        f"  generate end to end : {n_kf} stereo keyframes in {wall:.1f} s = {n_kf / wall:.1f} keyframes/s "
+        f"(worker start-up and world build included), {disk / 2**20:.1f} MiB"
+    )
+    print(
+        f"  CPU time            : {cpu / n_kf * 1000:.0f} ms per stereo keyframe over all processes, i.e. "
+        f"{2 * n_kf / cpu:.1f} keyframes/s on 2 cores of its own"
+    )
+    print(
+        f"  one process, steady : {n1 / t_render:.1f} keyframes/s wall, {n1 / c_render:.1f} per CPU-second "
+        f"({1000 * c_render / n1:.0f} ms CPU per stereo keyframe incl. 2 PNG writes)"
+    )
     print(f"  machine load average during the run: {os.getloadavg()[0]:.1f} (other jobs share the cores)")
     return 0

@@ -36,8 +36,19 @@ ASSUMED_EMULATED_BF16_SLOWDOWN = 20.0
 ASSUMED_START_S = {"jax": 15.0, "jax-paper": 25.0, "torch": 8.0, "runtime": 15.0}
 # on an accelerator: the device's start (CUDA context, autotuning) and compile dominate a figure
 ASSUMED_ACCEL_START_S = {"jax": 40.0, "jax-paper": 45.0, "torch": 20.0}
-RECORD_FIELDS = ("task", "backend", "height", "width", "batch", "dtype", "samples_per_s", "compile_s", "peak_mem_mb",
-                 "max_abs_diff", "cpu_model")
+RECORD_FIELDS = (
+    "task",
+    "backend",
+    "height",
+    "width",
+    "batch",
+    "dtype",
+    "samples_per_s",
+    "compile_s",
+    "peak_mem_mb",
+    "max_abs_diff",
+    "cpu_model",
+)
 START = time.monotonic()  # the bench process's start: --budget-minutes counts from here, across its subcommands
 
 
@@ -50,8 +61,10 @@ def fp32_peak_gflops() -> tuple[float, str]:
     units = 2  # two 512-bit FMA ports per core (Xeon Gold/Platinum, Sapphire Rapids); a 1-FMA SKU has half
     ghz = (machine.mhz or 2000.0) / 1000.0
     peak = cores * units * lanes * 2 * ghz
-    return peak, (f"{cores} cores x {units} FMA units x {lanes} fp32 lanes x 2 flops x {ghz:.2f} GHz "
-                  f"(/proc/cpuinfo clock, no turbo) = {peak:.0f} GFLOP/s")
+    return peak, (
+        f"{cores} cores x {units} FMA units x {lanes} fp32 lanes x 2 flops x {ghz:.2f} GHz "
+        f"(/proc/cpuinfo clock, no turbo) = {peak:.0f} GFLOP/s"
+    )
 
 
 def peak_rss_mb() -> float:
@@ -118,8 +131,10 @@ def write_records(path: str | Path, task: str, records: list[dict]) -> None:
 
 def banner(task: str) -> str:
     peak, assumption = fp32_peak_gflops()
-    return (f"[bench {task}] {cpu.this_cpu().describe()}, python {platform.python_version()}; fp32 peak "
-            f"{assumption}; load average {loadavg()} (1/5/15 min) at start; figures are taken on a shared machine")
+    return (
+        f"[bench {task}] {cpu.this_cpu().describe()}, python {platform.python_version()}; fp32 peak "
+        f"{assumption}; load average {loadavg()} (1/5/15 min) at start; figures are taken on a shared machine"
+    )
 
 
 def fmt(v, spec: str = "") -> str:
@@ -129,23 +144,42 @@ def fmt(v, spec: str = "") -> str:
 
 
 def print_table(records: list[dict], vs_torch: bool, header: bool = True) -> None:
-    cols = [("backend", 13, ""), ("size", 8, ""), ("batch", 5, ""), ("dtype", 8, ""), ("samples/s", 9, ".2f"),
-            ("per_cpu_s", 9, ".2f"),
-            ("compile_s", 9, ".1f"), ("peak_MB", 7, ".0f"), ("GFLOP/s", 7, ".1f"), ("%peak", 5, ".1f"),
-            ("max|diff|", 9, ".2e")]
+    cols = [
+        ("backend", 13, ""),
+        ("size", 8, ""),
+        ("batch", 5, ""),
+        ("dtype", 8, ""),
+        ("samples/s", 9, ".2f"),
+        ("per_cpu_s", 9, ".2f"),
+        ("compile_s", 9, ".1f"),
+        ("peak_MB", 7, ".0f"),
+        ("GFLOP/s", 7, ".1f"),
+        ("%peak", 5, ".1f"),
+        ("max|diff|", 9, ".2e"),
+    ]
     if vs_torch:
         cols += [("torch/s", 8, ".2f"), ("ratio", 5, ".2f"), ("cpu_ratio", 9, ".2f")]
     cols += [("load", 9, "")]
     if header:
         print("  ".join(f"{c:>{w}s}" for c, w, _ in cols), flush=True)
     for r in records:
-        vals = {"backend": r["backend"], "size": f"{r['width']}x{r['height']}", "batch": r["batch"],
-                "dtype": r["dtype"], "samples/s": r.get("samples_per_s"), "per_cpu_s": r.get("samples_per_cpu_s"),
-                "compile_s": r.get("compile_s"),
-                "peak_MB": r.get("peak_mem_mb"), "GFLOP/s": r.get("gflops_per_s"), "%peak": r.get("peak_fraction_pct"),
-                "max|diff|": r.get("max_abs_diff"), "torch/s": r.get("torch_samples_per_s"), "ratio": r.get("ratio"),
-                "cpu_ratio": r.get("cpu_ratio"),
-                "load": r.get("load_avg")}
+        vals = {
+            "backend": r["backend"],
+            "size": f"{r['width']}x{r['height']}",
+            "batch": r["batch"],
+            "dtype": r["dtype"],
+            "samples/s": r.get("samples_per_s"),
+            "per_cpu_s": r.get("samples_per_cpu_s"),
+            "compile_s": r.get("compile_s"),
+            "peak_MB": r.get("peak_mem_mb"),
+            "GFLOP/s": r.get("gflops_per_s"),
+            "%peak": r.get("peak_fraction_pct"),
+            "max|diff|": r.get("max_abs_diff"),
+            "torch/s": r.get("torch_samples_per_s"),
+            "ratio": r.get("ratio"),
+            "cpu_ratio": r.get("cpu_ratio"),
+            "load": r.get("load_avg"),
+        }
         if r.get("error"):
             print(f"{r['backend']:>13s}  {vals['size']:>8s}  {r['batch']:>5}  {r['dtype']:>8s}  FAILED: {r['error']}")
             continue
@@ -153,19 +187,36 @@ def print_table(records: list[dict], vs_torch: bool, header: bool = True) -> Non
 
 
 def add_common_arguments(p) -> None:
-    p.add_argument("--sizes", help="comma list of: paper (512x384, AlexNet widths), default (configs/default.toml: "
-                   f"128x96, reduced widths); default {DEFAULTS['sizes']}")
+    p.add_argument(
+        "--sizes",
+        help="comma list of: paper (512x384, AlexNet widths), default (configs/default.toml: "
+        f"128x96, reduced widths); default {DEFAULTS['sizes']}",
+    )
     p.add_argument("--batches", help=f"comma list of batch sizes; default {DEFAULTS['batches']}")
-    p.add_argument("--dtypes", help="comma list of float32, bfloat16; default both, bfloat16 only where it is native "
-                   "(a GPU, or a CPU with AMX / AVX-512-bf16); given, bfloat16 runs anyway and is marked emulated")
-    p.add_argument("--quick", action="store_true", help=f"a short check: sizes {QUICK['sizes']}, batch "
-                   f"{QUICK['batches']}, 1 timed second per figure, a {QUICK_BUDGET_MIN:.0f}-minute budget")
+    p.add_argument(
+        "--dtypes",
+        help="comma list of float32, bfloat16; default both, bfloat16 only where it is native "
+        "(a GPU, or a CPU with AMX / AVX-512-bf16); given, bfloat16 runs anyway and is marked emulated",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a short check: sizes {QUICK['sizes']}, batch "
+        f"{QUICK['batches']}, 1 timed second per figure, a {QUICK_BUDGET_MIN:.0f}-minute budget",
+    )
     p.add_argument("--plan", action="store_true", help="print the plan and its estimated time, run nothing")
-    p.add_argument("--budget-minutes", type=float, help="start no figure that would end after this many minutes "
-                   f"of the bench run (0: no limit); default {DEFAULT_BUDGET_MIN:.0f} without --sizes/--batches/"
-                   "--dtypes, else no limit")
-    p.add_argument("--vs-torch", action="store_true", help="also time the PyTorch twin (the [bench] extra), "
-                   "alternating with ours, and report ours/torch")
+    p.add_argument(
+        "--budget-minutes",
+        type=float,
+        help="start no figure that would end after this many minutes "
+        f"of the bench run (0: no limit); default {DEFAULT_BUDGET_MIN:.0f} without --sizes/--batches/"
+        "--dtypes, else no limit",
+    )
+    p.add_argument(
+        "--vs-torch",
+        action="store_true",
+        help="also time the PyTorch twin (the [bench] extra), alternating with ours, and report ours/torch",
+    )
     p.add_argument("--json", metavar="PATH", help="write one record per figure to PATH (other tasks' kept)")
     p.add_argument("--min-seconds", type=float, default=3.0, help="timed seconds per figure at least")
     p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
@@ -198,10 +249,12 @@ def keep_row(args, dtype: str, on_cpu: bool) -> bool:
     once per process, the first time a bf16 figure is left out or runs emulated."""
     if dtype != "bfloat16" or bf16_native(on_cpu):
         return True
-    line = (f"bfloat16 rows run emulated (marked bf16_native=false): {cpu.this_cpu().describe()} (no AMX, no "
-            "AVX-512-bf16)" if args.dtypes_given else
-            f"bfloat16 rows left out: {cpu.this_cpu().describe()} (no AMX, no AVX-512-bf16), where bf16 is emulated "
-            "and slower than float32; --dtypes float32,bfloat16 times them anyway")
+    line = (
+        f"bfloat16 rows run emulated (marked bf16_native=false): {cpu.this_cpu().describe()} (no AMX, no AVX-512-bf16)"
+        if args.dtypes_given
+        else f"bfloat16 rows left out: {cpu.this_cpu().describe()} (no AMX, no AVX-512-bf16), where bf16 is emulated "
+        "and slower than float32; --dtypes float32,bfloat16 times them anyway"
+    )
     if line not in _said_bf16:
         _said_bf16.add(line)
         print(line, flush=True)
@@ -241,8 +294,10 @@ def skip_for_budget(args, estimate_s: float) -> str | None:
     left = time_left_s(args)
     if left is None or left >= estimate_s:
         return None
-    return (f"skipped: ~{estimate_s:.0f} s estimated, {max(left, 0):.0f} s left of this subcommand's share of the "
-            f"{args.budget_minutes:g}-minute budget (--budget-minutes 0: no limit)")
+    return (
+        f"skipped: ~{estimate_s:.0f} s estimated, {max(left, 0):.0f} s left of this subcommand's share of the "
+        f"{args.budget_minutes:g}-minute budget (--budget-minutes 0: no limit)"
+    )
 
 
 def worker_timeout_s(args, default: float = 1800.0) -> float:
@@ -272,8 +327,9 @@ def forward_flops_per_sample(cfg) -> float:
     return float(flops)
 
 
-def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start: str, min_steps: int,
-               min_seconds: float) -> float:
+def estimate_s(
+    flops_per_step: float, dtype: str, on_cpu: bool, start: str, min_steps: int, min_seconds: float
+) -> float:
     """A figure's forecast wall time: start-up and compile, one warm-up step, then the timed steps (at least
     `min_steps` and `min_seconds`), at ASSUMED_PEAK_FRACTION of the fp32 peak; on an accelerator, its start-up and
     the timed seconds. `start`: the kind of figure, a key of ASSUMED_START_S."""
@@ -290,16 +346,21 @@ def estimate_s(flops_per_step: float, dtype: str, on_cpu: bool, start: str, min_
 def print_plan(task: str, plan: list[tuple[str, float]]) -> float:
     """One line: the figures a subcommand will run and their estimated total; returns the total seconds."""
     total = sum(e for _, e in plan)
-    print(f"[bench {task}] plan: {len(plan)} figure(s), ~{total / 60:.1f} min estimated "
-          f"({', '.join(n for n, _ in plan)})", flush=True)
+    print(
+        f"[bench {task}] plan: {len(plan)} figure(s), ~{total / 60:.1f} min estimated "
+        f"({', '.join(n for n, _ in plan)})",
+        flush=True,
+    )
     return total
 
 
 def estimate_note(args) -> str:
-    return (f"estimates assume {ASSUMED_PEAK_FRACTION:.0%} of the fp32 peak and a start-up and compile per figure; "
-            + (f"budget {args.budget_minutes:g} min, shared between the subcommands in proportion to their "
-               "estimates: a figure that would end after its subcommand's share is skipped"
-               if args.budget_minutes else "no budget"))
+    return f"estimates assume {ASSUMED_PEAK_FRACTION:.0%} of the fp32 peak and a start-up and compile per figure; " + (
+        f"budget {args.budget_minutes:g} min, shared between the subcommands in proportion to their "
+        "estimates: a figure that would end after its subcommand's share is skipped"
+        if args.budget_minutes
+        else "no budget"
+    )
 
 
 def add_flops(r: dict, flops_per_sample: float | None) -> None:

@@ -15,16 +15,29 @@ class TorchDeepMEL(nn.Module):
     """uint8 [B, H, W, 12] -> float32 [B, 3]: normalise, AlexNet conv1-5, SPP (PyTorch's adaptive bins, features
     ordered level by level as [n, n, C] like the JAX model), FC, FC, pose head in float32."""
 
-    def __init__(self, conv_features=(96, 256, 384, 384, 256), fc_features=(4096, 4096), spp_levels=(5, 3, 2, 1),
-                 dropout_rate: float = 0.5):
+    def __init__(
+        self,
+        conv_features=(96, 256, 384, 384, 256),
+        fc_features=(4096, 4096),
+        spp_levels=(5, 3, 2, 1),
+        dropout_rate: float = 0.5,
+    ):
         super().__init__()
         c1, c2, c3, c4, c5 = conv_features
         self.features = nn.Sequential(
-            nn.Conv2d(12, c1, 11, stride=4, padding=2), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2),
-            nn.Conv2d(c1, c2, 5, padding=2), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2),
-            nn.Conv2d(c2, c3, 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(c3, c4, 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(c4, c5, 3, padding=1), nn.ReLU(inplace=True))
+            nn.Conv2d(12, c1, 11, stride=4, padding=2),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2),
+            nn.Conv2d(c1, c2, 5, padding=2),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2),
+            nn.Conv2d(c2, c3, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c3, c4, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c4, c5, 3, padding=1),
+            nn.ReLU(inplace=True),
+        )
         self.pools = nn.ModuleList(nn.AdaptiveMaxPool2d(n) for n in spp_levels)
         layers, width = [], c5 * sum(n * n for n in spp_levels)
         for f in fc_features:
@@ -43,8 +56,9 @@ class TorchDeepMEL(nn.Module):
 
 def from_flax(model, params) -> TorchDeepMEL:
     """A TorchDeepMEL of `model`'s widths holding the Flax `params` ({"params": ...}), channels_last."""
-    net = TorchDeepMEL(tuple(model.conv_features), tuple(model.fc_features), tuple(model.spp_levels),
-                       model.dropout_rate)
+    net = TorchDeepMEL(
+        tuple(model.conv_features), tuple(model.fc_features), tuple(model.spp_levels), model.dropout_rate
+    )
     p = params["params"]
     convs = [m for m in net.features if isinstance(m, nn.Conv2d)]
     linears = [m for m in net.fc if isinstance(m, nn.Linear)] + [net.pose]
@@ -61,7 +75,7 @@ def from_flax(model, params) -> TorchDeepMEL:
 
 
 def device() -> str:
-    """"cuda" where PyTorch sees a GPU (the twin then runs there, cuDNN autotuned), else "cpu"."""
+    """ "cuda" where PyTorch sees a GPU (the twin then runs there, cuDNN autotuned), else "cpu"."""
     if torch.cuda.is_available():
         torch.backends.cudnn.benchmark = True
         return "cuda"
@@ -72,8 +86,7 @@ def peak_device_mb(dev: str) -> float | None:
     return torch.cuda.max_memory_allocated() / 2**20 if dev == "cuda" else None
 
 
-def make_train_step(net: TorchDeepMEL, loss_weights, learning_rate: float = 1e-3, bf16: bool = False,
-                    dev: str = "cpu"):
+def make_train_step(net: TorchDeepMEL, loss_weights, learning_rate: float = 1e-3, bf16: bool = False, dev: str = "cpu"):
     """`(images uint8 [B,H,W,12], labels [B,3]) -> loss`: one Adam step on pose_loss's weighted 0.5 d^T W d, on the
     device `dev` that net, images and labels are on."""
     opt = torch.optim.Adam(net.parameters(), lr=learning_rate)

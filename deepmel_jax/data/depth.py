@@ -33,13 +33,15 @@ class DepthParams:
 
     def __post_init__(self):
         if self.num_disparities < 16 or self.num_disparities % 16:
-            raise ConfigError(f"refine depth: num_disparities must be a positive multiple of 16, got "
-                              f"{self.num_disparities}")
+            raise ConfigError(
+                f"refine depth: num_disparities must be a positive multiple of 16, got {self.num_disparities}"
+            )
         if self.block_size < 1 or self.block_size % 2 == 0:
             raise ConfigError(f"refine depth: block_size must be odd and >= 1, got {self.block_size}")
         if self.grid_rows < 1 or self.grid_cols < 1:
-            raise ConfigError(f"refine depth: the point grid must be at least 1x1, got "
-                              f"{self.grid_rows}x{self.grid_cols}")
+            raise ConfigError(
+                f"refine depth: the point grid must be at least 1x1, got {self.grid_rows}x{self.grid_cols}"
+            )
 
     @property
     def num_points(self) -> int:
@@ -64,10 +66,19 @@ def scaled_intrinsics(calib, width: int, height: int) -> Intrinsics:
     (cv2.resize maps pixel centres: u_new = (u + 0.5) * s - 0.5)."""
     sx, sy = width / calib.width, height / calib.height
     if abs(sx - sy) > 1e-6:
-        raise ConfigError(f"refine: images of {width}x{height} do not keep the aspect of the calibration's "
-                          f"{calib.width}x{calib.height}")
-    return Intrinsics(int(width), int(height), calib.f * sx, (calib.cu + 0.5) * sx - 0.5,
-                      (calib.cv + 0.5) * sy - 0.5, float(calib.baseline_m), np.asarray(calib.T_s_v, np.float64))
+        raise ConfigError(
+            f"refine: images of {width}x{height} do not keep the aspect of the calibration's "
+            f"{calib.width}x{calib.height}"
+        )
+    return Intrinsics(
+        int(width),
+        int(height),
+        calib.f * sx,
+        (calib.cu + 0.5) * sx - 0.5,
+        (calib.cv + 0.5) * sy - 0.5,
+        float(calib.baseline_m),
+        np.asarray(calib.T_s_v, np.float64),
+    )
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
@@ -81,9 +92,17 @@ def disparity(left: np.ndarray, right: np.ndarray, params: DepthParams) -> np.nd
     """
     L, R = _gray(left), _gray(right)
     nd, bs = params.num_disparities, params.block_size
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=bs, P1=8 * bs * bs,
-                                 P2=32 * bs * bs, disp12MaxDiff=-1, uniquenessRatio=5, speckleWindowSize=0,
-                                 mode=cv2.STEREO_SGBM_MODE_SGBM)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=nd,
+        blockSize=bs,
+        P1=8 * bs * bs,
+        P2=32 * bs * bs,
+        disp12MaxDiff=-1,
+        uniquenessRatio=5,
+        speckleWindowSize=0,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
 
     def pad(x):
         return cv2.copyMakeBorder(x, 0, 0, nd, 0, cv2.BORDER_REPLICATE)
@@ -103,8 +122,7 @@ def disparity(left: np.ndarray, right: np.ndarray, params: DepthParams) -> np.nd
 def depth_map(left: np.ndarray, right: np.ndarray, K: Intrinsics, params: DepthParams) -> np.ndarray:
     """Depth along the optical axis (m) float32 [H,W] from the stereo pair; NaN where unknown or out of range."""
     if _gray(left).shape != (K.height, K.width) or _gray(right).shape != (K.height, K.width):
-        raise ConfigError(f"refine depth: images of {_gray(left).shape[::-1]} for intrinsics at "
-                          f"{K.width}x{K.height}")
+        raise ConfigError(f"refine depth: images of {_gray(left).shape[::-1]} for intrinsics at {K.width}x{K.height}")
     d = disparity(left, right, params)
     z = K.f * K.baseline_m / np.where(d > 0, d, np.nan)
     return np.where((z >= params.min_depth_m) & (z <= params.max_depth_m), z, np.nan).astype(np.float32)
@@ -133,7 +151,7 @@ def select_points(depth: np.ndarray, left: np.ndarray, K: Intrinsics, params: De
     hi = cv2.dilate(np.where(ok, depth, 0.0).astype(np.float32), k)
     lo = cv2.erode(np.where(ok, depth, 1e6).astype(np.float32), k)
     ok &= hi <= lo * (1.0 + params.edge_rel_depth)
-    ok[:b], ok[H - b:], ok[:, :b], ok[:, W - b:] = False, False, False, False
+    ok[:b], ok[H - b :], ok[:, :b], ok[:, W - b :] = False, False, False, False
     score = np.where(ok, score, -1.0)
     rows = np.linspace(0, H, params.grid_rows + 1).astype(int)
     cols = np.linspace(0, W, params.grid_cols + 1).astype(int)
@@ -143,7 +161,7 @@ def select_points(depth: np.ndarray, left: np.ndarray, K: Intrinsics, params: De
     valid = np.zeros(n, bool)
     for i in range(params.grid_rows):
         for j in range(params.grid_cols):
-            cell = score[rows[i]:rows[i + 1], cols[j]:cols[j + 1]]
+            cell = score[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
             if cell.size == 0:
                 continue
             k = int(np.argmax(cell))

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 
 from .. import geometry
-from . import sampling
 from ..errors import ConfigError, DatasetError
+from . import sampling
 
 SIDES = ("left", "right")
 _MIX_12 = [i for c in range(12) for i in (c, c)]  # cv2.mixChannels pairs: input channel c -> output channel c
@@ -47,15 +47,17 @@ def train_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
     """Table rows of training batch `step`: int64 [batch_size], a fresh permutation of range(n) every epoch."""
     spe = steps_per_epoch(n, batch_size)
     if spe == 0:
-        raise ConfigError(f"the training table has {n} pairs, fewer than one batch of {batch_size}; "
-                          f"lower train.batch_size or sample more pairs")
+        raise ConfigError(
+            f"the training table has {n} pairs, fewer than one batch of {batch_size}; "
+            f"lower train.batch_size or sample more pairs"
+        )
     if seed < 0:
         raise ConfigError(f"train.seed must be >= 0, got {seed}")
     if step < 0:
         raise ValueError(f"step must be >= 0, got {step}")
     epoch, i = divmod(int(step), spe)
     perm = _epoch_permutation(int(n), int(seed), epoch)
-    return perm[i * batch_size:(i + 1) * batch_size].astype(np.int64)
+    return perm[i * batch_size : (i + 1) * batch_size].astype(np.int64)
 
 
 def num_eval_batches(n: int, batch_size: int) -> int:
@@ -143,8 +145,10 @@ class ImageCache:
         except cv2.error:
             img = None
         if img is None:
-            raise DatasetError(f"{path}: not a readable PNG ({where}, {data.size} bytes); the file is corrupt "
-                               f"or truncated: restore it or regenerate the dataset")
+            raise DatasetError(
+                f"{path}: not a readable PNG ({where}, {data.size} bytes); the file is corrupt "
+                f"or truncated: restore it or regenerate the dataset"
+            )
         if img.shape[0] != self.height or img.shape[1] != self.width:
             # INTER_AREA: the antialiased choice for downsizing camera images (the paper's input is 512x384)
             img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_AREA)
@@ -248,9 +252,18 @@ def _draw_augmentations(augment, seed: int, step: int, batch: int, first: int = 
 # source and target, a slightly different camera, not a wrong label. On real data, check the calibration first.
 
 
-def load_batch(cache: ImageCache, table: np.ndarray, idx, mask=None, augment=None, seed: int = 0, step: int = 0,
-               executor: Executor | None = None, first: int = 0,
-               bad_images: list | None = None) -> dict[str, np.ndarray]:
+def load_batch(
+    cache: ImageCache,
+    table: np.ndarray,
+    idx,
+    mask=None,
+    augment=None,
+    seed: int = 0,
+    step: int = 0,
+    executor: Executor | None = None,
+    first: int = 0,
+    bad_images: list | None = None,
+) -> dict[str, np.ndarray]:
     """{"images": uint8 [B,H,W,12], "labels": float32 [B,3], "mask": bool [B]} for table rows `idx`.
 
     Channels are [source left, source right, target left, target right], RGB each. `augment` (an
@@ -365,8 +378,17 @@ class Pipeline:
         rows = self.local_rows(self.batch_size)
         idx = train_indices(len(table), self.batch_size, self.seed, step)[rows]
         bad = [] if self.skip_bad_images else None
-        return load_batch(self.cache, table, idx, augment=self.augment, seed=self.seed, step=step,
-                          executor=self._decode_pool, first=rows.start, bad_images=bad), bad
+        return load_batch(
+            self.cache,
+            table,
+            idx,
+            augment=self.augment,
+            seed=self.seed,
+            step=step,
+            executor=self._decode_pool,
+            first=rows.start,
+            bad_images=bad,
+        ), bad
 
     def _count_bad(self, bad: list[BadImage] | None) -> None:
         for b in bad or ():
@@ -383,8 +405,9 @@ class Pipeline:
         steps = iter(range(start_step, end)) if end is not None else itertools.count(start_step)
         return self._prefetched(((s, (self._train_batch, table, s)) for s in steps))
 
-    def eval_batches(self, table: np.ndarray, max_samples: int = 0,
-                     batch_size: int | None = None) -> Iterator[dict[str, np.ndarray]]:
+    def eval_batches(
+        self, table: np.ndarray, max_samples: int = 0, batch_size: int | None = None
+    ) -> Iterator[dict[str, np.ndarray]]:
         """Padded, masked, unaugmented batches covering the table once, in order, prefetched; each also holds
         "index", int64 [B]: the table row of each of its rows (padding: row 0), as this process loads only its own.
 
@@ -436,4 +459,3 @@ class Pipeline:
 
     def __exit__(self, *exc) -> None:
         self.close()
-

@@ -80,8 +80,7 @@ def write_run(
             rows.append((run, k, run, nxt, T))
         write_transforms(d / "transforms_temporal.txt", rows)
     if spatial is not None:
-        write_transforms(d / "transforms_spatial.txt",
-                         [(run, k, TEACH_RUN, j, T) for k, (j, T) in enumerate(spatial)])
+        write_transforms(d / "transforms_spatial.txt", [(run, k, TEACH_RUN, j, T) for k, (j, T) in enumerate(spatial)])
     if t_ns is None:
         t_ns = [int(k * 1e9) for k in range(n)]
     write_timestamps(d / "timestamps_images.txt", range(n), t_ns)
@@ -100,7 +99,7 @@ def _read_text(path: Path) -> str:
 
 
 def dataset_fingerprint(root: str | Path) -> str:
-    """"sha256:<hex>" over the dataset's pose graph as stored: dataset.json (when there is one) and the text files
+    """ "sha256:<hex>" over the dataset's pose graph as stored: dataset.json (when there is one) and the text files
     of every run folder (transforms, timestamps), each by its path relative to root. Images are not read, so a
     re-encoded image set keeps its fingerprint; any changed edge, pose id or timestamp changes it."""
     root = Path(root)
@@ -133,8 +132,10 @@ def _parse_transform_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarra
     bad = np.flatnonzero((counts != 16) & (counts != 20))
     if bad.size:
         i = bad[0]
-        raise DatasetError(f"{path}:{lineno[i]}: expected 16 or 20 comma-separated values "
-                           f"(4 ids + 12 or 16 matrix entries), found {counts[i]}")
+        raise DatasetError(
+            f"{path}:{lineno[i]}: expected 16 or 20 comma-separated values "
+            f"(4 ids + 12 or 16 matrix entries), found {counts[i]}"
+        )
     if np.any(counts != counts[0]):
         i = int(np.flatnonzero(counts != counts[0])[0])
         raise DatasetError(f"{path}:{lineno[i]}: {counts[i]} values where earlier rows have {counts[0]}")
@@ -183,13 +184,17 @@ def _check_rows(path: Path, vals: np.ndarray, lineno: np.ndarray) -> tuple[np.nd
     badid = np.any((ids != ids_f) | (ids < 0) | (ids > MAX_ID), axis=1)
     if badid.any():
         i = int(np.flatnonzero(badid)[0])
-        raise DatasetError(f"{path}:{lineno[i]}: run and pose ids must be integers from 0 to {MAX_ID}, found "
-                           f"{', '.join(f'{x:g}' for x in ids_f[i])}")
+        raise DatasetError(
+            f"{path}:{lineno[i]}: run and pose ids must be integers from 0 to {MAX_ID}, found "
+            f"{', '.join(f'{x:g}' for x in ids_f[i])}"
+        )
     far = np.abs(vals[:, [7, 11, 15]]).max(axis=1) > MAX_TRANSLATION_M
     if far.any():
         i = int(np.flatnonzero(far)[0])
-        raise DatasetError(f"{path}:{lineno[i]}: translation {np.abs(vals[i, [7, 11, 15]]).max():.3g} m is beyond "
-                           f"{MAX_TRANSLATION_M:g} m (T03, T13, T23 are metres between nearby keyframes)")
+        raise DatasetError(
+            f"{path}:{lineno[i]}: translation {np.abs(vals[i, [7, 11, 15]]).max():.3g} m is beyond "
+            f"{MAX_TRANSLATION_M:g} m (T03, T13, T23 are metres between nearby keyframes)"
+        )
     T = np.zeros((len(vals), 4, 4))
     T[:, :3, :] = vals[:, 4:16].reshape(-1, 3, 4)
     T[:, 3, 3] = 1.0
@@ -214,8 +219,10 @@ def _check_duplicates(path: Path, ids: np.ndarray, lineno: np.ndarray) -> None:
     dup = np.flatnonzero(np.diff(key[order]) == 0)
     if dup.size:
         i = order[dup[0] + 1]
-        raise DatasetError(f"{path}:{lineno[i]}: duplicate vertex ({ids[i, 0]}, {ids[i, 1]}): "
-                           f"it already has an edge on line {lineno[order[dup[0]]]}")
+        raise DatasetError(
+            f"{path}:{lineno[i]}: duplicate vertex ({ids[i, 0]}, {ids[i, 1]}): "
+            f"it already has an edge on line {lineno[order[dup[0]]]}"
+        )
 
 
 def _parse_timestamps(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -234,12 +241,15 @@ def _parse_timestamps(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise DatasetError(f"{path}:{k}: expected 2 comma-separated values (pose_id, t_ns), found {len(fields)}")
         for c, f in enumerate(fields):
             if not (f.isascii() and f.isdigit()):
-                raise DatasetError(f"{path}:{k}: column {c + 1} must be a non-negative integer "
-                                   f"({'pose id' if c == 0 else 'time in ns'}), found {f!r}")
+                raise DatasetError(
+                    f"{path}:{k}: column {c + 1} must be a non-negative integer "
+                    f"({'pose id' if c == 0 else 'time in ns'}), found {f!r}"
+                )
         pose, t = int(fields[0]), int(fields[1])
         if pose > MAX_ID or t >= 2**63:
-            raise DatasetError(f"{path}:{k}: {'pose id' if pose > MAX_ID else 'time'} {fields[pose <= MAX_ID]} "
-                               f"is out of range")
+            raise DatasetError(
+                f"{path}:{k}: {'pose id' if pose > MAX_ID else 'time'} {fields[pose <= MAX_ID]} is out of range"
+            )
         poses.append(pose)
         times.append(t)
         lines.append(k)
@@ -251,14 +261,18 @@ def _parse_timestamps(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     dup = np.flatnonzero(np.diff(poses_a) == 0)
     if dup.size:
         i = dup[0] + 1
-        raise DatasetError(f"{path}:{lines_a[i]}: pose {poses_a[i]} has a second timestamp (first on line "
-                           f"{lines_a[i - 1]}); keep one row per keyframe")
+        raise DatasetError(
+            f"{path}:{lines_a[i]}: pose {poses_a[i]} has a second timestamp (first on line "
+            f"{lines_a[i - 1]}); keep one row per keyframe"
+        )
     back = np.flatnonzero(np.diff(times_a) <= 0)
     if back.size:
         i = back[0] + 1
-        raise DatasetError(f"{path}:{lines_a[i]}: time {times_a[i]} ns of pose {poses_a[i]} is not after "
-                           f"{times_a[i - 1]} ns of pose {poses_a[i - 1]} (line {lines_a[i - 1]}); timestamps "
-                           f"must increase with the pose id")
+        raise DatasetError(
+            f"{path}:{lines_a[i]}: time {times_a[i]} ns of pose {poses_a[i]} is not after "
+            f"{times_a[i - 1]} ns of pose {poses_a[i - 1]} (line {lines_a[i - 1]}); timestamps "
+            f"must increase with the pose id"
+        )
     return poses_a, times_a, lines_a
 
 
@@ -277,12 +291,16 @@ def _run_timestamps(d: Path, run: int, poses: np.ndarray, dropped: np.ndarray | 
         extra &= ~np.isin(tp, dropped)
     if extra.any():
         i = int(np.flatnonzero(extra)[0])
-        raise DatasetError(f"{path}:{tl[i]}: pose {tp[i]} is not a vertex of run {run} ({int(extra.sum())} such "
-                           f"row(s)); the run's transform files have poses {poses[0]}..{poses[-1]} ({len(poses)})")
+        raise DatasetError(
+            f"{path}:{tl[i]}: pose {tp[i]} is not a vertex of run {run} ({int(extra.sum())} such "
+            f"row(s)); the run's transform files have poses {poses[0]}..{poses[-1]} ({len(poses)})"
+        )
     missing = ~np.isin(poses, tp)
     if missing.any():
-        raise DatasetError(f"{path}: vertex ({run}, {int(poses[np.flatnonzero(missing)[0]])}) has no timestamp "
-                           f"({int(missing.sum())} of {len(poses)} vertices have none); one row per keyframe")
+        raise DatasetError(
+            f"{path}: vertex ({run}, {int(poses[np.flatnonzero(missing)[0]])}) has no timestamp "
+            f"({int(missing.sum())} of {len(poses)} vertices have none); one row per keyframe"
+        )
     return tt[np.searchsorted(tp, poses)]
 
 
@@ -292,10 +310,10 @@ def _check_meta(path: Path, meta) -> dict:
         raise DatasetError(f"{path}: expected a JSON object at the top level, found {type(meta).__name__}")
     runs = meta.get("runs", [])
     if not isinstance(runs, list):
-        raise DatasetError(f"{path}: \"runs\" must be a list of per-run objects, found {type(runs).__name__}")
+        raise DatasetError(f'{path}: "runs" must be a list of per-run objects, found {type(runs).__name__}')
     for i, r in enumerate(runs):
         if not isinstance(r, dict) or not isinstance(r.get("run"), int) or isinstance(r.get("run"), bool):
-            raise DatasetError(f"{path}: \"runs\"[{i}] must be an object with an integer \"run\", found {r!r:.80}")
+            raise DatasetError(f'{path}: "runs"[{i}] must be an object with an integer "run", found {r!r:.80}')
     return meta
 
 
@@ -335,8 +353,15 @@ class RunData:
 class PoseGraph:
     """The spatio-temporal pose graph of one dataset root. Build with `PoseGraph.from_dataset(root)`."""
 
-    def __init__(self, root: Path, runs: dict[int, RunData], teach_T_next: np.ndarray, closed_loop: bool,
-                 meta: dict | None = None, image_size: tuple[int, int] | None = None):
+    def __init__(
+        self,
+        root: Path,
+        runs: dict[int, RunData],
+        teach_T_next: np.ndarray,
+        closed_loop: bool,
+        meta: dict | None = None,
+        image_size: tuple[int, int] | None = None,
+    ):
         self.root = Path(root)
         self._runs = runs
         self.meta = meta or {}
@@ -364,9 +389,15 @@ class PoseGraph:
         self._v_teach = np.concatenate([runs[r].teach_pose for r in order])
         self._v_S = np.concatenate([runs[r].T_teach_this for r in order])  # T_{(0,j),v}
         self._v_S_inv = geometry.invert(self._v_S)  # T_{v,(0,j)}
-        self._index = dict(zip(zip(np.repeat(order, [len(runs[r].poses) for r in order]).tolist(),
-                                   np.concatenate([runs[r].poses for r in order]).tolist()),
-                               range(len(self._keys))))
+        self._index = dict(
+            zip(
+                zip(
+                    np.repeat(order, [len(runs[r].poses) for r in order]).tolist(),
+                    np.concatenate([runs[r].poses for r in order]).tolist(),
+                ),
+                range(len(self._keys)),
+            )
+        )
         self._v_teach_list = self._v_teach.tolist()
 
     # ------------------------------------------------------------------ queries
@@ -455,8 +486,10 @@ class PoseGraph:
         missing = (self._keys[i] != keys) | (v[:, 0] < 0) | (v[:, 1] < 0) | (v[:, 1] >= 1 << 32)
         if missing.any():
             r, k = v[np.flatnonzero(missing)[0]]
-            raise DatasetError(f"{self.root}: vertex ({int(r)}, {int(k)}) is not in the graph "
-                               f"({int(missing.sum())} of {len(v)} queried vertices are missing)")
+            raise DatasetError(
+                f"{self.root}: vertex ({int(r)}, {int(k)}) is not in the graph "
+                f"({int(missing.sum())} of {len(v)} queried vertices are missing)"
+            )
         return i
 
     def relative_transform(self, a: Vertex, b: Vertex) -> np.ndarray:
@@ -495,8 +528,10 @@ class PoseGraph:
         validated when the graph was read; DatasetError when the run has no timestamps_images.txt."""
         d = self.run(run)
         if d.t_ns is None:
-            raise DatasetError(f"{run_dir(self.root, run) / 'timestamps_images.txt'}: missing (each keyframe's "
-                               f"image timestamp, `pose_id,t_ns` per row)")
+            raise DatasetError(
+                f"{run_dir(self.root, run) / 'timestamps_images.txt'}: missing (each keyframe's "
+                f"image timestamp, `pose_id,t_ns` per row)"
+            )
         if poses is None:
             return d.t_ns
         try:
@@ -534,32 +569,40 @@ class PoseGraph:
         _check_duplicates(tpath, ids, lineno)
         if np.any(ids[:, 0] != TEACH_RUN) or np.any(ids[:, 2] != TEACH_RUN):
             i = int(np.flatnonzero((ids[:, 0] != TEACH_RUN) | (ids[:, 2] != TEACH_RUN))[0])
-            raise DatasetError(f"{tpath}:{lineno[i]}: teach edges must join run 0 to run 0, found "
-                               f"({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]})")
+            raise DatasetError(
+                f"{tpath}:{lineno[i]}: teach edges must join run 0 to run 0, found "
+                f"({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]})"
+            )
         order = np.argsort(ids[:, 1])
         ids, T, lineno = ids[order], T[order], lineno[order]
         src, dst = ids[:, 1], ids[:, 3]
         n_rows = len(src)
         if np.any(src != np.arange(n_rows)):
             i = int(np.flatnonzero(src != np.arange(n_rows))[0])
-            raise DatasetError(f"{tpath}:{lineno[i]}: teach pose ids must run 0,1,2,... without gaps; "
-                               f"expected {i}, found {src[i]}")
+            raise DatasetError(
+                f"{tpath}:{lineno[i]}: teach pose ids must run 0,1,2,... without gaps; expected {i}, found {src[i]}"
+            )
         closed = bool(dst[-1] == 0)
         expect = np.arange(1, n_rows + 1)
         if closed:
             expect[-1] = 0
         if np.any(dst != expect):
             i = int(np.flatnonzero(dst != expect)[0])
-            raise DatasetError(f"{tpath}:{lineno[i]}: teach edge from pose {src[i]} must lead to pose {expect[i]}, "
-                               f"found {dst[i]}")
+            raise DatasetError(
+                f"{tpath}:{lineno[i]}: teach edge from pose {src[i]} must lead to pose {expect[i]}, found {dst[i]}"
+            )
         n_teach = n_rows if closed else n_rows + 1
         teach_poses = np.arange(n_teach, dtype=np.int64)
         teach_T = np.concatenate([T, np.eye(4)[None]]) if not closed else T
         runs: dict[int, RunData] = {
-            TEACH_RUN: RunData(TEACH_RUN, teach_poses, teach_poses.copy(),
-                               np.broadcast_to(np.eye(4), (n_teach, 4, 4)).copy(),
-                               (src.copy(), dst.copy(), T.copy()),
-                               _run_timestamps(teach_dir, TEACH_RUN, teach_poses, None))
+            TEACH_RUN: RunData(
+                TEACH_RUN,
+                teach_poses,
+                teach_poses.copy(),
+                np.broadcast_to(np.eye(4), (n_teach, 4, 4)).copy(),
+                (src.copy(), dst.copy(), T.copy()),
+                _run_timestamps(teach_dir, TEACH_RUN, teach_poses, None),
+            )
         }
 
         # repeat runs
@@ -571,8 +614,9 @@ class PoseGraph:
                 continue
             r = int(digits)
             if d.name != run_dir(root, r).name:  # e.g. run_0 or run_0000001: not a run folder of the layout
-                warnings.warn(f"{d}: ignored; run folders are named run_ and 6 digits ({run_dir(root, r).name})",
-                              stacklevel=2)
+                warnings.warn(
+                    f"{d}: ignored; run folders are named run_ and 6 digits ({run_dir(root, r).name})", stacklevel=2
+                )
                 continue
             spath = d / "transforms_spatial.txt"
             if not spath.is_file():
@@ -586,9 +630,11 @@ class PoseGraph:
             dropped = None
             if dangling.any():
                 i = int(np.flatnonzero(dangling)[0])
-                msg = (f"{spath}:{lineno[i]}: {int(dangling.sum())} spatial edge(s) point to teach vertices that do "
-                       f"not exist; first: ({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]}) "
-                       f"(the teach run has poses 0..{n_teach - 1})")
+                msg = (
+                    f"{spath}:{lineno[i]}: {int(dangling.sum())} spatial edge(s) point to teach vertices that do "
+                    f"not exist; first: ({ids[i, 0]},{ids[i, 1]}) -> ({ids[i, 2]},{ids[i, 3]}) "
+                    f"(the teach run has poses 0..{n_teach - 1})"
+                )
                 if not drop_dangling:
                     raise DatasetError(msg + "; pass drop_dangling=True to drop them")
                 warnings.warn(msg + "; dropped them (drop_dangling=True)", stacklevel=2)
@@ -609,19 +655,25 @@ class PoseGraph:
                     # edges touching a vertex dropped above go with it, like the vertex itself
                     touch = np.isin(tids[:, 1], dropped) | np.isin(tids[:, 3], dropped)
                     if touch.any():
-                        warnings.warn(f"{tpath_r}: dropped {int(touch.sum())} temporal edge(s) that touch the "
-                                      f"dropped vertices", stacklevel=2)
+                        warnings.warn(
+                            f"{tpath_r}: dropped {int(touch.sum())} temporal edge(s) that touch the dropped vertices",
+                            stacklevel=2,
+                        )
                         tids, tT, tline = tids[~touch], tT[~touch], tline[~touch]
-                bad = np.flatnonzero((tids[:, 0] != r) | (tids[:, 2] != r) | ~np.isin(tids[:, 1], known)
-                                     | ~np.isin(tids[:, 3], known))
+                bad = np.flatnonzero(
+                    (tids[:, 0] != r) | (tids[:, 2] != r) | ~np.isin(tids[:, 1], known) | ~np.isin(tids[:, 3], known)
+                )
                 if bad.size:
                     i = int(bad[0])
-                    raise DatasetError(f"{tpath_r}:{tline[i]}: temporal edge ({tids[i, 0]},{tids[i, 1]}) -> "
-                                       f"({tids[i, 2]},{tids[i, 3]}) joins vertices that are not run {r}'s keyframes")
+                    raise DatasetError(
+                        f"{tpath_r}:{tline[i]}: temporal edge ({tids[i, 0]},{tids[i, 1]}) -> "
+                        f"({tids[i, 2]},{tids[i, 3]}) joins vertices that are not run {r}'s keyframes"
+                    )
                 o = np.argsort(tids[:, 1])
                 temporal = (tids[o, 1], tids[o, 3], tT[o])
-            runs[r] = RunData(r, ids[:, 1].copy(), ids[:, 3].copy(), T, temporal,
-                              _run_timestamps(d, r, ids[:, 1], dropped))
+            runs[r] = RunData(
+                r, ids[:, 1].copy(), ids[:, 3].copy(), T, temporal, _run_timestamps(d, r, ids[:, 1], dropped)
+            )
 
         image_size = _check_images(root, runs) if check_images else None
         return cls(root, runs, teach_T, closed, meta=meta, image_size=image_size)
@@ -646,6 +698,8 @@ def _check_images(root: Path, runs: dict[int, RunData]) -> tuple[int, int]:
                 if size is None:
                     size, first = s, path
                 elif s != size:
-                    raise DatasetError(f"{path}: image is {s[0]}x{s[1]} but {first} is {size[0]}x{size[1]}; "
-                                       f"all images of a dataset must have one size")
+                    raise DatasetError(
+                        f"{path}: image is {s[0]}x{s[1]} but {first} is {size[0]}x{size[1]}; "
+                        f"all images of a dataset must have one size"
+                    )
     return size

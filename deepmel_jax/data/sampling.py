@@ -14,8 +14,17 @@ from .. import geometry
 from ..errors import ConfigError, DatasetError
 from .posegraph import TEACH_RUN, PoseGraph
 
-PAIR_DTYPE = np.dtype([("src_run", "<i4"), ("src_pose", "<i4"), ("tgt_run", "<i4"), ("tgt_pose", "<i4"),
-                       ("x_m", "<f8"), ("y_m", "<f8"), ("theta_rad", "<f8")])
+PAIR_DTYPE = np.dtype(
+    [
+        ("src_run", "<i4"),
+        ("src_pose", "<i4"),
+        ("tgt_run", "<i4"),
+        ("tgt_pose", "<i4"),
+        ("x_m", "<f8"),
+        ("y_m", "<f8"),
+        ("theta_rad", "<f8"),
+    ]
+)
 SPLITS = ("train", "val", "test")
 _MAX_ROUNDS = 200  # rejection-sampling rounds before loc_pairs gives up on a graph with too few overlaps
 
@@ -75,8 +84,7 @@ def vo_pairs(graph: PoseGraph, runs: Sequence[int]) -> np.ndarray:
         src, dst, T = graph.temporal_edges(r)
         if r == TEACH_RUN and graph.closed_loop and len(src):
             src, dst, T = src[:-1], dst[:-1], T[:-1]
-        parts.append(pair_table(np.stack([np.full_like(src, r), src], 1),
-                                np.stack([np.full_like(dst, r), dst], 1), T))
+        parts.append(pair_table(np.stack([np.full_like(src, r), src], 1), np.stack([np.full_like(dst, r), dst], 1), T))
     return np.concatenate(parts) if parts else np.empty(0, dtype=PAIR_DTYPE)
 
 
@@ -116,8 +124,9 @@ class _Pool:
         return self.order[pos], valid
 
 
-def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k: int = 0,
-              space_fraction: float = 1.0) -> np.ndarray:
+def loc_pairs(
+    graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k: int = 0, space_fraction: float = 1.0
+) -> np.ndarray:
     """n localization pairs sampled in time (the paper) or, with space_k > 0, in space.
 
     Time: pick a vertex of `runs` uniformly at random, take the teach vertex j it localized to, then pick
@@ -136,8 +145,10 @@ def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k:
         raise ConfigError(f"sampling.space_fraction: expected a fraction in [0, 1], got {space_fraction!r}")
     runs = _run_list(graph, runs, "loc_pairs runs")
     if len(runs) < 2:
-        raise ConfigError(f"loc_pairs needs at least two runs (experiences) to pair, got {runs}; check the run "
-                          f"splits (data.train_runs / data.val_runs) and data.include_teach_in_train")
+        raise ConfigError(
+            f"loc_pairs needs at least two runs (experiences) to pair, got {runs}; check the run "
+            f"splits (data.train_runs / data.val_runs) and data.include_teach_in_train"
+        )
     if n == 0:
         return np.empty(0, dtype=PAIR_DTYPE)
     pool = _Pool(graph, runs)
@@ -166,9 +177,11 @@ def loc_pairs(graph: PoseGraph, runs: Sequence[int], n: int, seed: int, space_k:
         if have == n:
             break
     else:
-        raise DatasetError(f"{graph.root}: only {have} of {n} localization pairs found after {_MAX_ROUNDS} rounds: "
-                           f"too few teach vertices are shared by two of the runs {runs}"
-                           + (f" within +-{space_k} keyframes" if space_k else ""))
+        raise DatasetError(
+            f"{graph.root}: only {have} of {n} localization pairs found after {_MAX_ROUNDS} rounds: "
+            f"too few teach vertices are shared by two of the runs {runs}"
+            + (f" within +-{space_k} keyframes" if space_k else "")
+        )
     s = np.concatenate(src_idx)
     t = np.concatenate(tgt_idx)
     src = np.stack([pool.run[s], pool.pose[s]], axis=1)
@@ -192,7 +205,7 @@ def matched_poses(graph: PoseGraph, repeat_run: int, teach_run: int) -> np.ndarr
     rows_all, cols_all = [], []
     chunk = max(1, 4_000_000 // max(1, len(j_m)))  # bounds the [rows, len(m)] distance matrix
     for lo in range(0, len(j_r), chunk):
-        D = graph.chain_distance(j_r[lo:lo + chunk, None], j_m[None, :])
+        D = graph.chain_distance(j_r[lo : lo + chunk, None], j_m[None, :])
         rows, cols = np.nonzero(D == D.min(axis=1, keepdims=True))
         rows_all.append(rows + lo)
         cols_all.append(cols)
@@ -249,15 +262,19 @@ def split_runs(graph: PoseGraph, data_cfg) -> dict[str, list[int]]:
     for split in SPLITS:
         key = f"data.{split}_runs"
         listed = list(getattr(data_cfg, f"{split}_runs"))
-        source, runs = (key, listed) if listed else (f"{meta_path} (\"split\": \"{split}\")", from_meta[split])
+        source, runs = (key, listed) if listed else (f'{meta_path} ("split": "{split}")', from_meta[split])
         for r in runs:
             if r == TEACH_RUN:
-                raise ConfigError(f"{source}: run 0 is the teach run, not a split member; "
-                                  f"use data.include_teach_in_train to train on it")
+                raise ConfigError(
+                    f"{source}: run 0 is the teach run, not a split member; "
+                    f"use data.include_teach_in_train to train on it"
+                )
             if r not in present:
                 err = ConfigError if listed else DatasetError
-                raise err(f"{source}: run {r} is not in the dataset at {graph.root} (runs present: "
-                          f"{_ranges(sorted(present))}); download it or remove it from {key}")
+                raise err(
+                    f"{source}: run {r} is not in the dataset at {graph.root} (runs present: "
+                    f"{_ranges(sorted(present))}); download it or remove it from {key}"
+                )
         out[split] = sorted(set(runs))
     if not out["train"] and not from_meta["train"] and (data_cfg.val_runs or data_cfg.test_runs):
         held_out = set(out["val"]) | set(out["test"])
@@ -265,8 +282,9 @@ def split_runs(graph: PoseGraph, data_cfg) -> dict[str, list[int]]:
     for a, b in ((0, 1), (0, 2), (1, 2)):
         both = sorted(set(out[SPLITS[a]]) & set(out[SPLITS[b]]))
         if both:
-            raise ConfigError(f"data.{SPLITS[a]}_runs and data.{SPLITS[b]}_runs share run(s) {both}; "
-                              f"a run belongs to one split")
+            raise ConfigError(
+                f"data.{SPLITS[a]}_runs and data.{SPLITS[b]}_runs share run(s) {both}; a run belongs to one split"
+            )
     return out
 
 
@@ -274,8 +292,9 @@ def test_runs(graph: PoseGraph, data_cfg, runs: Sequence[int] | None = None) -> 
     """The runs evaluated: `runs` if given, else the config's (or dataset.json's) test split; each must exist."""
     out = [int(r) for r in runs] if runs else [int(r) for r in split_runs(graph, data_cfg)["test"]]
     if not out:
-        raise ConfigError("no test runs: set data.test_runs in the config, give the dataset.json runs a "
-                          "'test' split, or pass --runs")
+        raise ConfigError(
+            "no test runs: set data.test_runs in the config, give the dataset.json runs a 'test' split, or pass --runs"
+        )
     for r in out:
         graph.run(r)  # a DatasetError naming the run if it is not in the dataset
     return out
@@ -284,9 +303,11 @@ def test_runs(graph: PoseGraph, data_cfg, runs: Sequence[int] | None = None) -> 
 def require_split(graph: PoseGraph, splits: dict[str, list[int]], split: str) -> list[int]:
     """splits[split], or a ConfigError saying how to give that split runs when it is empty."""
     if not splits.get(split):
-        raise ConfigError(f"data.{split}_runs: no {split} runs (the config list is empty and "
-                          f"{graph.root / 'dataset.json'} gives none); set data.{split}_runs = [...] to repeat "
-                          f"run ids of the dataset")
+        raise ConfigError(
+            f"data.{split}_runs: no {split} runs (the config list is empty and "
+            f"{graph.root / 'dataset.json'} gives none); set data.{split}_runs = [...] to repeat "
+            f"run ids of the dataset"
+        )
     return splits[split]
 
 
@@ -314,8 +335,10 @@ def train_label_mean(graph: PoseGraph, cfg, where: str = "") -> np.ndarray:
     answer. `where` prefixes the error for an empty training table (e.g. the workdir)."""
     table = task_tables(graph, cfg)[0]
     if len(table) == 0:
-        raise ConfigError(f"{where + ': ' if where else ''}the {cfg.train.task} training table is empty; the mean "
-                          "predictor needs training runs")
+        raise ConfigError(
+            f"{where + ': ' if where else ''}the {cfg.train.task} training table is empty; the mean "
+            "predictor needs training runs"
+        )
     return labels(table).astype(np.float64).mean(axis=0)
 
 
@@ -328,7 +351,7 @@ def task_tables(graph: PoseGraph, cfg) -> tuple[np.ndarray, np.ndarray]:
     """
     task = cfg.train.task
     if task not in ("vo", "loc"):
-        raise ConfigError(f"train.task: expected \"vo\" or \"loc\", got {task!r}")
+        raise ConfigError(f'train.task: expected "vo" or "loc", got {task!r}')
     splits = split_runs(graph, cfg.data)
     train_runs = training_runs(graph, cfg.data, splits)
     val_runs = require_split(graph, splits, "val")

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import atomic
-from . import sampling, synth
 from ..config import Config, config_from_dict
 from ..errors import ConfigError, read_json
+from . import sampling, synth
 from .posegraph import PoseGraph
 
 CONFIG_FILE = "config.json"
@@ -38,8 +38,9 @@ def data_root(cfg: Config, root: str | Path | None = None) -> Path:
 
 def load_graph(cfg: Config, root: str | Path | None = None) -> PoseGraph:
     """The pose graph of `root` (else the config's dataset), read as the config's data section asks."""
-    return PoseGraph.from_dataset(data_root(cfg, root), check_images=cfg.data.check_images,
-                                  drop_dangling=cfg.data.drop_dangling)
+    return PoseGraph.from_dataset(
+        data_root(cfg, root), check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling
+    )
 
 
 def data_image_size(graph: PoseGraph) -> tuple[int, int, str] | None:
@@ -62,24 +63,33 @@ def check_image_size(cfg: Config, graph: PoseGraph, what: str) -> None:
     w, h, source = size
     W, H = cfg.data.image_width, cfg.data.image_height
     if abs(W * h - H * w) > 0.01 * H * w:
-        raise ConfigError(f"{what} takes {W}x{H} images (data.image_width/height) but {source} says the images are "
-                          f"{w}x{h}: resizing would stretch them (width/height {W / H:.3f} vs {w / h:.3f}); use data "
-                          f"of the network's aspect ratio, or a network trained with data.image_width/height in "
-                          f"the ratio {w}:{h}")
+        raise ConfigError(
+            f"{what} takes {W}x{H} images (data.image_width/height) but {source} says the images are "
+            f"{w}x{h}: resizing would stretch them (width/height {W / H:.3f} vs {w / h:.3f}); use data "
+            f"of the network's aspect ratio, or a network trained with data.image_width/height in "
+            f"the ratio {w}:{h}"
+        )
 
 
 def read_config(workdir: Path | str) -> Config:
     """The Config a workdir was trained with, with a one-line error when it is not a training workdir."""
     workdir = Path(workdir)
-    return config_from_dict(read_json(workdir / CONFIG_FILE, f"{workdir}: not a training workdir (no {CONFIG_FILE}); "
-                                      f"train one with `python -m deepmel_jax.train --workdir {workdir}`"))
+    return config_from_dict(
+        read_json(
+            workdir / CONFIG_FILE,
+            f"{workdir}: not a training workdir (no {CONFIG_FILE}); "
+            f"train one with `python -m deepmel_jax.train --workdir {workdir}`",
+        )
+    )
 
 
 def check_task(cfg: Config, workdir: Path | str, task: str, flag: str) -> None:
     """A workdir given as --vo must hold a VO network and one given as --loc a localization network."""
     if cfg.train.task != task:
-        raise ConfigError(f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
-                          f"pass the {task} workdir to {flag}")
+        raise ConfigError(
+            f"{flag} {workdir}: holds a {cfg.train.task!r} network (train.task), not a {task!r} one; "
+            f"pass the {task} workdir to {flag}"
+        )
 
 
 def read_network_pair(vo_workdir, loc_workdir, data_root=None) -> tuple[Config, Config | None, PoseGraph]:
@@ -138,8 +148,11 @@ def provenance(workdir: Path | str) -> dict:
     ck = workdir / "checkpoints"
     if ck.is_dir():
         # orbax step folders: checkpoints/best/<step>, checkpoints/latest/<step>; load() reads best
-        info["checkpoint_steps"] = {sub.name: sorted(int(p.name) for p in sub.iterdir() if p.name.isdigit())
-                                    for sub in sorted(ck.iterdir()) if sub.is_dir()}
+        info["checkpoint_steps"] = {
+            sub.name: sorted(int(p.name) for p in sub.iterdir() if p.name.isdigit())
+            for sub in sorted(ck.iterdir())
+            if sub.is_dir()
+        }
     return info
 
 

@@ -48,15 +48,23 @@ class _Graph:
     def conv(self, name: str, x: str, stride: int, pad: int) -> str:
         p = self.params[name]
         kernel = np.asarray(p["kernel"], np.float32)  # Flax HWIO -> ONNX OIHW
-        y = self.op("Conv", x, self.const(kernel.transpose(3, 2, 0, 1)), self.const(np.asarray(p["bias"], np.float32)),
-                    kernel_shape=list(kernel.shape[:2]), strides=[stride, stride], pads=[pad] * 4)
+        y = self.op(
+            "Conv",
+            x,
+            self.const(kernel.transpose(3, 2, 0, 1)),
+            self.const(np.asarray(p["bias"], np.float32)),
+            kernel_shape=list(kernel.shape[:2]),
+            strides=[stride, stride],
+            pads=[pad] * 4,
+        )
         self.taps.append((name, y))
         return y
 
     def dense(self, name: str, x: str) -> str:
         p = self.params[name]
-        y = self.op("Gemm", x, self.const(np.asarray(p["kernel"], np.float32)),
-                    self.const(np.asarray(p["bias"], np.float32)))
+        y = self.op(
+            "Gemm", x, self.const(np.asarray(p["kernel"], np.float32)), self.const(np.asarray(p["bias"], np.float32))
+        )
         self.taps.append((name, y))
         return y
 
@@ -103,8 +111,16 @@ def onnx_graph(model: DeepMEL, params, batch: int, height: int, width: int, taps
         src, tgt = (lower(half, prefix) for half in halves)
         d = model.corr_max_disp
         padded = g.op("Pad", tgt, g.const(np.array([0, 0, d, d, 0, 0, d, d], np.int64)))
-        corr = [g.op("ReduceMean", g.op("Mul", src, g.slice(g.slice(padded, dy, dy + h, 2), dx, dx + w, 3)),
-                     axes=[1], keepdims=1) for dy in range(2 * d + 1) for dx in range(2 * d + 1)]
+        corr = [
+            g.op(
+                "ReduceMean",
+                g.op("Mul", src, g.slice(g.slice(padded, dy, dy + h, 2), dx, dx + w, 3)),
+                axes=[1],
+                keepdims=1,
+            )
+            for dy in range(2 * d + 1)
+            for dx in range(2 * d + 1)
+        ]
         parts = corr + [src, tgt] + ([lower(x)] if model.fusion == "hybrid" else [])
         x = g.op("Concat", *parts, axis=1)
     x = pool(x)
@@ -113,23 +129,36 @@ def onnx_graph(model: DeepMEL, params, batch: int, height: int, width: int, taps
         x = g.op("Relu", g.conv(name, x, 1, 1))
     levels = tuple(model.spp_levels)
     if h < max(levels) or w < max(levels):
-        raise DeepMELError(f"export at {width}x{height}: feature map {h}x{w} is smaller than the pyramid's finest "
-                           f"level {max(levels)}; use a larger input image")
+        raise DeepMELError(
+            f"export at {width}x{height}: feature map {h}x{w} is smaller than the pyramid's finest "
+            f"level {max(levels)}; use a larger input image"
+        )
     feats = []
     for n in levels:
-        rows = g.op("Concat", *(g.op("ReduceMax", g.slice(x, r0, r1, 2), axes=[2], keepdims=1)
-                                for r0, r1 in adaptive_bin_edges(h, n)), axis=2)  # [B, C, n, W]
-        grid = g.op("Concat", *(g.op("ReduceMax", g.slice(rows, c0, c1, 3), axes=[3], keepdims=1)
-                                for c0, c1 in adaptive_bin_edges(w, n)), axis=3)  # [B, C, n, n]
-        feats.append(g.op("Reshape", g.op("Transpose", grid, perm=[0, 2, 3, 1]),
-                          g.const(np.array([batch, -1], np.int64))))
+        rows = g.op(
+            "Concat",
+            *(g.op("ReduceMax", g.slice(x, r0, r1, 2), axes=[2], keepdims=1) for r0, r1 in adaptive_bin_edges(h, n)),
+            axis=2,
+        )  # [B, C, n, W]
+        grid = g.op(
+            "Concat",
+            *(g.op("ReduceMax", g.slice(rows, c0, c1, 3), axes=[3], keepdims=1) for c0, c1 in adaptive_bin_edges(w, n)),
+            axis=3,
+        )  # [B, C, n, n]
+        feats.append(
+            g.op("Reshape", g.op("Transpose", grid, perm=[0, 2, 3, 1]), g.const(np.array([batch, -1], np.int64)))
+        )
     x = g.op("Concat", *feats, axis=1)
     for i in range(len(model.fc_features)):
         x = g.op("Relu", g.dense(f"fc{i + 1}", x))
     g.nodes.append(helper.make_node("Identity", [g.dense("pose", x)], ["pose"]))
-    graph = helper.make_graph(g.nodes, "deepmel", [helper.make_tensor_value_info("images", TensorProto.UINT8,
-                                                                               [batch, height, width, 12])],
-                              [helper.make_tensor_value_info("pose", TensorProto.FLOAT, [batch, 3])], g.inits)
+    graph = helper.make_graph(
+        g.nodes,
+        "deepmel",
+        [helper.make_tensor_value_info("images", TensorProto.UINT8, [batch, height, width, 12])],
+        [helper.make_tensor_value_info("pose", TensorProto.FLOAT, [batch, 3])],
+        g.inits,
+    )
     proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="deepmel_jax")
     proto.ir_version = 8  # what opset 17 needs; ONNX Runtime and OpenVINO read it
     onnx.checker.check_model(proto)
@@ -155,15 +184,33 @@ def export_model(model, params, out: str | Path, batch: int, height: int, width:
     shape = (int(batch), int(height), int(width), 12)
     for stale in (out / MODEL_FILE, out / f"{MODEL_FILE}.data"):  # save_model appends to an existing .data file
         stale.unlink(missing_ok=True)
-    onnx.save_model(proto, str(out / MODEL_FILE), save_as_external_data=True, all_tensors_to_one_file=True,
-                    location=f"{MODEL_FILE}.data", size_threshold=1024)
+    onnx.save_model(
+        proto,
+        str(out / MODEL_FILE),
+        save_as_external_data=True,
+        all_tensors_to_one_file=True,
+        location=f"{MODEL_FILE}.data",
+        size_threshold=1024,
+    )
     meta = {
         "format": "deepmel-onnx/1",
         "model_file": MODEL_FILE,
-        "input": {"name": "images", "shape": list(shape), "dtype": "uint8", "layout": "NHWC", "channels": CHANNELS,
-                  "range": [0, 255], "note": "RGB, resized to height x width; the network normalises to [-0.5, 0.5]"},
-        "output": {"name": "pose", "shape": [int(batch), 3], "dtype": "float32", "fields": ["x_m", "y_m", "theta_rad"],
-                   "frame": "T_tgt_src: the source keyframe's planar pose in the target keyframe's frame"},
+        "input": {
+            "name": "images",
+            "shape": list(shape),
+            "dtype": "uint8",
+            "layout": "NHWC",
+            "channels": CHANNELS,
+            "range": [0, 255],
+            "note": "RGB, resized to height x width; the network normalises to [-0.5, 0.5]",
+        },
+        "output": {
+            "name": "pose",
+            "shape": [int(batch), 3],
+            "dtype": "float32",
+            "fields": ["x_m", "y_m", "theta_rad"],
+            "frame": "T_tgt_src: the source keyframe's planar pose in the target keyframe's frame",
+        },
         **extra,
         "exported_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "jax_version": jax.__version__,
@@ -172,16 +219,26 @@ def export_model(model, params, out: str | Path, batch: int, height: int, width:
     return out
 
 
-def export(workdir: str | Path, out: str | Path, batch: int = 8, height: int | None = None,
-           width: int | None = None) -> Path:
+def export(
+    workdir: str | Path, out: str | Path, batch: int = 8, height: int | None = None, width: int | None = None
+) -> Path:
     """Export the workdir's best parameters (what deepmel_jax.load restores) at `batch` x `height` x `width`
     (default: the training size) into folder `out`; return `out`."""
     require("onnx", "python -m deepmel_jax.export", "deploy")
     workdir = Path(workdir)
     model, params, cfg, step = load_checkpoint(workdir)
-    return export_model(model, params, out, batch, height or cfg.data.image_height, width or cfg.data.image_width,
-                        {"config": cfg.to_dict(), "checkpoint_step": step,
-                         # posegraph.dataset_fingerprint, as training wrote it; None for older workdirs
-                         "data_fingerprint": workdirs.read_summary(workdir).get("data_fingerprint"),
-                         "workdir": str(workdir.resolve())})
-
+    return export_model(
+        model,
+        params,
+        out,
+        batch,
+        height or cfg.data.image_height,
+        width or cfg.data.image_width,
+        {
+            "config": cfg.to_dict(),
+            "checkpoint_step": step,
+            # posegraph.dataset_fingerprint, as training wrote it; None for older workdirs
+            "data_fingerprint": workdirs.read_summary(workdir).get("data_fingerprint"),
+            "workdir": str(workdir.resolve()),
+        },
+    )

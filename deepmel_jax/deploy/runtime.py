@@ -35,16 +35,19 @@ def require(module: str, what: str, extra: str = "deploy"):
     try:
         return importlib.import_module(module)
     except ImportError:
-        raise DeepMELError(f"{what} needs the optional package '{module}', which is not installed: "
-                           f"{EXTRA_HINT.format(extra=extra)}") from None
+        raise DeepMELError(
+            f"{what} needs the optional package '{module}', which is not installed: {EXTRA_HINT.format(extra=extra)}"
+        ) from None
 
 
 def read_meta(path: str | Path) -> dict:
     """The JSON that `python -m deepmel_jax.export` writes beside the ONNX file."""
     meta_path = Path(path) / META_FILE
     if not meta_path.is_file() or not (Path(path) / MODEL_FILE).is_file():
-        raise DeepMELError(f"{path}: not an exported DeepMEL model (no {META_FILE} and {MODEL_FILE}); export one "
-                           f"with `python -m deepmel_jax.export --workdir RUN --out {path}`")
+        raise DeepMELError(
+            f"{path}: not an exported DeepMEL model (no {META_FILE} and {MODEL_FILE}); export one "
+            f"with `python -m deepmel_jax.export --workdir RUN --out {path}`"
+        )
     return read_json(meta_path, f"{meta_path}: missing", DeepMELError)
 
 
@@ -62,8 +65,10 @@ def _openvino_runner(model_path: Path, precision: str, threads: int | None) -> C
 def _onnxruntime_runner(model_path: Path, precision: str, threads: int | None) -> Callable[[np.ndarray], np.ndarray]:
     ort = require("onnxruntime", "runtime='onnxruntime'")
     if precision != "f32":
-        raise DeepMELError(f"precision={precision!r}: ONNX Runtime's CPU provider runs this model in float32 only; "
-                           "use precision='f32', or runtime='openvino' for bf16")
+        raise DeepMELError(
+            f"precision={precision!r}: ONNX Runtime's CPU provider runs this model in float32 only; "
+            "use precision='f32', or runtime='openvino' for bf16"
+        )
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = int(threads)
@@ -91,8 +96,9 @@ class Localizer:
         self.batch_size, self.height, self.width, self.channels = (int(n) for n in meta["input"]["shape"])
 
     @classmethod
-    def open(cls, path: str | Path, runtime: str = "openvino", precision: str = "auto",
-             threads: int | None = None) -> "Localizer":
+    def open(
+        cls, path: str | Path, runtime: str = "openvino", precision: str = "auto", threads: int | None = None
+    ) -> "Localizer":
         """Compile the export in folder `path` for `runtime` ("openvino"|"onnxruntime") at `precision`
         ("f32"|"bf16": OpenVINO's INFERENCE_PRECISION_HINT, bf16 on AMX/AVX-512-bf16 where the CPU has it, emulated
         and slow where not; "auto": bf16 only where it is native, see auto_precision). `.precision` is the one
@@ -110,16 +116,21 @@ class Localizer:
         images = np.asarray(images)
         expected = (self.height, self.width, self.channels)
         if images.ndim != 4 or images.shape[1:] != expected:
-            raise DeepMELError(f"Localizer.predict: expected images [B, {self.height}, {self.width}, "
-                               f"{self.channels}] (the export's size), got shape {images.shape}; resize the "
-                               f"images or export at this size with --height/--width")
+            raise DeepMELError(
+                f"Localizer.predict: expected images [B, {self.height}, {self.width}, "
+                f"{self.channels}] (the export's size), got shape {images.shape}; resize the "
+                f"images or export at this size with --height/--width"
+            )
         if images.dtype != np.uint8:
-            raise DeepMELError(f"Localizer.predict: expected uint8 images (0-255, normalised inside the network), "
-                               f"got {images.dtype}")
+            raise DeepMELError(
+                f"Localizer.predict: expected uint8 images (0-255, normalised inside the network), got {images.dtype}"
+            )
         return run_in_chunks(lambda x: self._run(np.ascontiguousarray(x)), images, self.batch_size)
 
     __call__ = predict
 
     def __repr__(self) -> str:
-        return (f"Localizer({self.runtime}, {self.precision}, batch {self.batch_size}, "
-                f"{self.width}x{self.height}, step {self.meta.get('checkpoint_step')})")
+        return (
+            f"Localizer({self.runtime}, {self.precision}, batch {self.batch_size}, "
+            f"{self.width}x{self.height}, step {self.meta.get('checkpoint_step')})"
+        )

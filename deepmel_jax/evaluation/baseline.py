@@ -18,13 +18,13 @@ import cv2
 import numpy as np
 
 from .. import geometry
-from ..data import sampling, workdirs
 from ..config import load_config
-from ..errors import ConfigError, DatasetError, read_json
-from . import recall, tables
-from ..nets.metrics import dof_dict
+from ..data import sampling, workdirs
 from ..data.posegraph import image_path
 from ..data.synth.render import T_S_V as UTIAS_T_S_V  # the published real-rig transform, which the synthetic rig copies
+from ..errors import ConfigError, DatasetError, read_json
+from ..nets.metrics import dof_dict
+from . import recall, tables
 
 FEATURES = ("sift", "orb")
 
@@ -51,16 +51,40 @@ class Calibration:
         return np.array([[self.f, 0.0, self.cu], [0.0, self.f, self.cv], [0.0, 0.0, 1.0]])
 
     def as_json(self) -> dict:
-        return {"width": self.width, "height": self.height, "f": self.f, "cu": self.cu, "cv": self.cv,
-                "baseline_m": self.baseline_m, "T_s_v": np.asarray(self.T_s_v).tolist(), "source": self.source}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "f": self.f,
+            "cu": self.cu,
+            "cv": self.cv,
+            "baseline_m": self.baseline_m,
+            "T_s_v": np.asarray(self.T_s_v).tolist(),
+            "source": self.source,
+        }
 
 
 # The stereo intrinsics published with the UTIAS 2020 VT&R datasets (in no file of theirs), 512x384 images.
 CALIBRATIONS = {
-    "multiseason": Calibration(512, 384, 388.425, 253.502, 196.822, 0.239946, UTIAS_T_S_V,
-                               "published UTIAS Multi Season calibration (--calibration multiseason)"),
-    "inthedark": Calibration(512, 384, 387.777, 257.446, 197.718, 0.239965, UTIAS_T_S_V,
-                             "published UTIAS In The Dark calibration (--calibration inthedark)"),
+    "multiseason": Calibration(
+        512,
+        384,
+        388.425,
+        253.502,
+        196.822,
+        0.239946,
+        UTIAS_T_S_V,
+        "published UTIAS Multi Season calibration (--calibration multiseason)",
+    ),
+    "inthedark": Calibration(
+        512,
+        384,
+        387.777,
+        257.446,
+        197.718,
+        0.239965,
+        UTIAS_T_S_V,
+        "published UTIAS In The Dark calibration (--calibration inthedark)",
+    ),
 }
 
 
@@ -73,8 +97,10 @@ def calibration_from_meta(meta: dict, where: str) -> Calibration:
     if "T_s_v" not in meta:
         missing.append("T_s_v")
     if missing:
-        raise DatasetError(f"{where}: no stereo calibration ({', '.join(missing)} missing); add them, or pass "
-                           f"--calibration NAME for a published rig ({', '.join(CALIBRATIONS)})")
+        raise DatasetError(
+            f"{where}: no stereo calibration ({', '.join(missing)} missing); add them, or pass "
+            f"--calibration NAME for a published rig ({', '.join(CALIBRATIONS)})"
+        )
     try:
         vals = {k: float(cam[k]) for k in ("width", "height", "f", "cu", "cv", "baseline_m")}
         T = np.asarray(meta["T_s_v"], np.float64)
@@ -84,8 +110,9 @@ def calibration_from_meta(meta: dict, where: str) -> Calibration:
         raise DatasetError(f"{where}: T_s_v is not a 4x4 rigid transform")
     if not all(np.isfinite(v) and v > 0 for v in vals.values()):
         raise DatasetError(f"{where}: camera width, height, f, cu, cv and baseline_m must be positive numbers")
-    return Calibration(int(vals["width"]), int(vals["height"]), vals["f"], vals["cu"], vals["cv"],
-                       vals["baseline_m"], T, where)
+    return Calibration(
+        int(vals["width"]), int(vals["height"]), vals["f"], vals["cu"], vals["cv"], vals["baseline_m"], T, where
+    )
 
 
 def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
@@ -96,8 +123,11 @@ def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
             raise ConfigError(f"--calibration {name!r}: unknown; choose one of {', '.join(CALIBRATIONS)}")
         return CALIBRATIONS[name]
     path = Path(root) / "dataset.json"
-    meta = read_json(path, f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
-                                    f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)")
+    meta = read_json(
+        path,
+        f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
+        f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)",
+    )
     return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
 
 
@@ -157,8 +187,9 @@ def _detect(detector, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     kps, desc = detector.detectAndCompute(gray, None)
     uv = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
     if desc is None:
-        desc = np.zeros((0, detector.descriptorSize()), np.float32 if detector.descriptorType() == cv2.CV_32F
-                        else np.uint8)
+        desc = np.zeros(
+            (0, detector.descriptorSize()), np.float32 if detector.descriptorType() == cv2.CV_32F else np.uint8
+        )
     return uv, desc
 
 
@@ -179,8 +210,9 @@ def descriptor_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(d2, 0.0))
 
 
-def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float,
-                      allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def match_descriptors(
+    a: np.ndarray, b: np.ndarray, ratio: float, allowed: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(ia, ib) of mutual nearest neighbours that pass the ratio test, among `allowed` [Na, Nb] pairs if given."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -201,16 +233,20 @@ def match_descriptors(a: np.ndarray, b: np.ndarray, ratio: float,
     return rows[keep], best[keep]
 
 
-def stereo_frame(left_gray: np.ndarray, right_gray: np.ndarray, calib: Calibration, params: BaselineParams,
-                 detector=None) -> StereoFrame:
+def stereo_frame(
+    left_gray: np.ndarray, right_gray: np.ndarray, calib: Calibration, params: BaselineParams, detector=None
+) -> StereoFrame:
     """Detect in both images, match along rows within the rig's disparity range, triangulate in the left camera."""
     detector = detector or make_detector(params, calib.width)
     uv_l, d_l = _detect(detector, left_gray)
     uv_r, d_r = _detect(detector, right_gray)
     fb = calib.f * calib.baseline_m
     disp = uv_l[:, None, 0] - uv_r[None, :, 0]
-    allowed = ((np.abs(uv_l[:, None, 1] - uv_r[None, :, 1]) <= params.stereo_row_tol_px)
-               & (disp >= fb / params.max_depth_m) & (disp <= fb / params.min_depth_m))
+    allowed = (
+        (np.abs(uv_l[:, None, 1] - uv_r[None, :, 1]) <= params.stereo_row_tol_px)
+        & (disp >= fb / params.max_depth_m)
+        & (disp <= fb / params.min_depth_m)
+    )
     il, ir = match_descriptors(d_l, d_r, params.stereo_ratio, allowed)
     xyz = np.full((len(uv_l), 3), np.nan)
     z = fb / (uv_l[il, 0] - uv_r[ir, 0])
@@ -224,8 +260,10 @@ def read_gray(path: Path, calib: Calibration) -> np.ndarray:
     if img is None:
         raise DatasetError(f"{path}: missing or not a readable image; restore it or regenerate the dataset")
     if img.shape != (calib.height, calib.width):
-        raise DatasetError(f"{path}: {img.shape[1]}x{img.shape[0]} image, but the calibration ({calib.source}) is "
-                           f"for {calib.width}x{calib.height}; use the calibration of these images")
+        raise DatasetError(
+            f"{path}: {img.shape[1]}x{img.shape[0]} image, but the calibration ({calib.source}) is "
+            f"for {calib.width}x{calib.height}; use the calibration of these images"
+        )
     return img
 
 
@@ -288,8 +326,15 @@ def estimate_pair(src: StereoFrame, tgt: StereoFrame, calib: Calibration, params
     cv2.setRNGSeed(params.seed)
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            obj, img, K, None, iterationsCount=params.ransac_iterations, reprojectionError=params.ransac_reproj_px,
-            confidence=params.ransac_confidence, flags=cv2.SOLVEPNP_AP3P)
+            obj,
+            img,
+            K,
+            None,
+            iterationsCount=params.ransac_iterations,
+            reprojectionError=params.ransac_reproj_px,
+            confidence=params.ransac_confidence,
+            flags=cv2.SOLVEPNP_AP3P,
+        )
     except cv2.error:
         return PairEstimate(None, n, 0, "degenerate")
     if not ok or inl is None or len(inl) < params.min_inliers:
@@ -314,8 +359,9 @@ def estimate_pair(src: StereoFrame, tgt: StereoFrame, calib: Calibration, params
     return PairEstimate(geometry.se3_to_xytheta(T_vt_vs), n, len(inl), "ok")
 
 
-def make_localizer(graph, calib: Calibration, teach_run: int, repeat_run: int,
-                   params: BaselineParams | None = None) -> Callable[[int, int], np.ndarray | None]:
+def make_localizer(
+    graph, calib: Calibration, teach_run: int, repeat_run: int, params: BaselineParams | None = None
+) -> Callable[[int, int], np.ndarray | None]:
     """A `localize(k, c)` for follow.follow_path: T_{(teach, c), (live, k)} as float64 [3] (x_m, y_m, theta_rad)
     for live index k into graph.poses(repeat_run) and teach index c into graph.poses(teach_run).
 
@@ -339,8 +385,12 @@ def localize_table(frames: FrameCache, table: np.ndarray) -> dict[str, np.ndarra
     """Baseline estimates for every row of a PAIR_DTYPE table: pred [N,3] (NaN where none), success [N],
     matches [N], inliers [N]."""
     n = len(table)
-    out = {"pred": np.full((n, 3), np.nan), "success": np.zeros(n, bool), "matches": np.zeros(n, np.int32),
-           "inliers": np.zeros(n, np.int32)}
+    out = {
+        "pred": np.full((n, 3), np.nan),
+        "success": np.zeros(n, bool),
+        "matches": np.zeros(n, np.int32),
+        "inliers": np.zeros(n, np.int32),
+    }
     src, tgt = sampling.vertices(table)
     for i in range(n):
         est = estimate_pair(frames.get(src[i]), frames.get(tgt[i]), frames.calib, frames.params)
@@ -367,9 +417,15 @@ def _cell_task(task: tuple[int, np.ndarray]) -> tuple[int, dict]:
     return c, localize_table(_WORKER["frames"], table)
 
 
-def localize_cells(root: Path | str, calib: Calibration, params: BaselineParams, tasks: list[tuple[int, np.ndarray]],
-                   workers: int = 1, budget_bytes: int = 512 << 20,
-                   progress: Callable[[int, dict], None] | None = None) -> dict[int, dict]:
+def localize_cells(
+    root: Path | str,
+    calib: Calibration,
+    params: BaselineParams,
+    tasks: list[tuple[int, np.ndarray]],
+    workers: int = 1,
+    budget_bytes: int = 512 << 20,
+    progress: Callable[[int, dict], None] | None = None,
+) -> dict[int, dict]:
     """{cell: localize_table output} for (cell, table) tasks, over `workers` spawned processes (1: this one)."""
     results: dict[int, dict] = {}
     if workers <= 1 or len(tasks) <= 1:
@@ -383,8 +439,9 @@ def localize_cells(root: Path | str, calib: Calibration, params: BaselineParams,
     saved = {k: os.environ.get(k) for k in _ONE_THREAD}
     os.environ.update(_ONE_THREAD)  # spawned workers read it when they import numpy: one BLAS thread each
     try:
-        pool = ctx.Pool(min(workers, len(tasks)), initializer=_init_worker,
-                        initargs=(str(root), calib, params, budget_bytes))
+        pool = ctx.Pool(
+            min(workers, len(tasks)), initializer=_init_worker, initargs=(str(root), calib, params, budget_bytes)
+        )
     finally:
         for k, v in saved.items():
             if v is None:
@@ -402,22 +459,34 @@ def localize_cells(root: Path | str, calib: Calibration, params: BaselineParams,
 # ----------------------------------------------------------------------------------------------- the table
 
 
-MEAN_PREDICTOR = ("the training-label mean of the data's train split, per task as evaluate uses it: for VO cells the "
-                  "VO pairs of the train runs, for localization cells the localization pairs the config samples "
-                  "from them (sampling.task_tables)")
+MEAN_PREDICTOR = (
+    "the training-label mean of the data's train split, per task as evaluate uses it: for VO cells the "
+    "VO pairs of the train runs, for localization cells the localization pairs the config samples "
+    "from them (sampling.task_tables)"
+)
 
 
 def train_label_means(graph, cfg) -> dict[str, np.ndarray]:
     """{"vo", "loc"}: mean (x_m, y_m, theta_rad) of each task's training labels under `cfg` (see MEAN_PREDICTOR)."""
-    return {task: sampling.train_label_mean(graph, replace(cfg, train=replace(cfg.train, task=task)))
-            for task in ("vo", "loc")}
+    return {
+        task: sampling.train_label_mean(graph, replace(cfg, train=replace(cfg.train, task=task)))
+        for task in ("vo", "loc")
+    }
 
 
 # ----------------------------------------------------------------------------------------------- the whole job
 
 
-def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=None, out=None,
-                 workers: int | None = None, progress: bool = True) -> dict:
+def run_baseline(
+    graph,
+    cfg,
+    calib: Calibration,
+    params: BaselineParams,
+    runs=None,
+    out=None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
     """The baseline on every (repeat, teach) cell of the test runs; writes the outputs to `out` when given.
 
     Returns the rmse.json dict (with recall at cfg.eval's recall thresholds, a failure a miss). predictions.npz
@@ -442,15 +511,20 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
         done[0] += 1
         r, m = cells[c]
         if progress:
-            print(f"[baseline] {done[0]}/{len(tasks)} cell repeat {r} / teach {m}: "
-                  f"{int(res['success'].sum())}/{len(res['success'])} estimated "
-                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(
+                f"[baseline] {done[0]}/{len(tasks)} cell repeat {r} / teach {m}: "
+                f"{int(res['success'].sum())}/{len(res['success'])} estimated "
+                f"({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
 
     res = localize_cells(graph.root, calib, params, tasks, workers, progress=report)
     table = np.concatenate([t for _, t in tasks]) if tasks else np.zeros(0, sampling.PAIR_DTYPE)
     cell_ids = np.concatenate([np.full(len(t), c, np.int32) for c, t in tasks]) if tasks else np.zeros(0, np.int32)
-    parts = {k: np.concatenate([res[c][k] for c, _ in tasks]) if tasks else np.zeros(0)
-             for k in ("pred", "success", "matches", "inliers")}
+    parts = {
+        k: np.concatenate([res[c][k] for c, _ in tasks]) if tasks else np.zeros(0)
+        for k in ("pred", "success", "matches", "inliers")
+    }
     target = sampling.labels(table).astype(np.float64)
     cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
     is_vo = cell_arr[cell_ids, 0] == cell_arr[cell_ids, 1]
@@ -460,40 +534,67 @@ def run_baseline(graph, cfg, calib: Calibration, params: BaselineParams, runs=No
     wall = time.perf_counter() - t0
     result = {
         "method": f"classical VT&R baseline: {params.features.upper()} features, stereo matching along rows, "
-                  f"keyframe matching (ratio test, mutual check), PnP + RANSAC + LM refinement, T_s_v to vehicle",
+        f"keyframe matching (ratio test, mutual check), PnP + RANSAC + LM refinement, T_s_v to vehicle",
         "runs": runs,
         "run_names": {str(r): names[r] for r in runs},
         "data_root": str(graph.root),
         "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
         "failure": "no estimate: too few matches or inliers, or a degenerate solve; never replaced by zero or by "
-                   "the previous pose. 'rmse' is over the successes only; 'rmse_fail_as_mean' answers each "
-                   "failure with the mean predictor",
-        "mean_predictor": {"what": MEAN_PREDICTOR, **{k: dof_dict(v, ("x_m", "y_m", "theta_rad"))
-                                                      for k, v in means.items()}},
+        "the previous pose. 'rmse' is over the successes only; 'rmse_fail_as_mean' answers each "
+        "failure with the mean predictor",
+        "mean_predictor": {
+            "what": MEAN_PREDICTOR,
+            **{k: dof_dict(v, ("x_m", "y_m", "theta_rad")) for k, v in means.items()},
+        },
         "params": asdict(params),
         "calibration": calib.as_json(),
         "cells": records,
         "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(records, runs).items()},
-        "summary": {"vo_success_rate": tables.pooled_success(records, "vo"),
-                    "loc_success_rate": tables.pooled_success(records, "loc"),
-                    "pairs": int(len(table)), "wall_time_s": round(wall, 2), "workers": int(workers),
-                    "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None},
-        "recall": recall.recall_section({"baseline": parts["pred"]}, target, cell_ids, runs, thresholds,
-                                        conditions=recall.condition_names(graph.meta)),
+        "summary": {
+            "vo_success_rate": tables.pooled_success(records, "vo"),
+            "loc_success_rate": tables.pooled_success(records, "loc"),
+            "pairs": int(len(table)),
+            "wall_time_s": round(wall, 2),
+            "workers": int(workers),
+            "pairs_per_s": round(len(table) / wall, 2) if wall > 0 else None,
+        },
+        "recall": recall.recall_section(
+            {"baseline": parts["pred"]},
+            target,
+            cell_ids,
+            runs,
+            thresholds,
+            conditions=recall.condition_names(graph.meta),
+        ),
     }
     predictions = {
-        **tables.pairs_record(table, cell_ids, cells, target, parts["pred"]), "success": success,
+        **tables.pairs_record(table, cell_ids, cells, target, parts["pred"]),
+        "success": success,
         "pred_fail_as_mean": np.where(success[:, None], np.nan_to_num(parts["pred"]), mean_pred).astype(np.float32),
-        "matches": parts["matches"].astype(np.int32), "inliers": parts["inliers"].astype(np.int32),
+        "matches": parts["matches"].astype(np.int32),
+        "inliers": parts["inliers"].astype(np.int32),
     }
     if out is not None:
-        tables.write_outputs(Path(out), result, predictions, tables.cells_csv(records, tables.BASELINE_COLUMNS),
-                             tables.baseline_markdown(result))
+        tables.write_outputs(
+            Path(out),
+            result,
+            predictions,
+            tables.cells_csv(records, tables.BASELINE_COLUMNS),
+            tables.baseline_markdown(result),
+        )
     return result
 
 
-def baseline(data_root=None, config: str = "default", runs=None, features: str = "sift", calibration=None,
-             out=None, workers: int | None = None, progress: bool = True) -> dict:
+def baseline(
+    data_root=None,
+    config: str = "default",
+    runs=None,
+    features: str = "sift",
+    calibration=None,
+    out=None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict:
     """Load the config and the data, then run_baseline; returns the rmse.json dict plus "out"."""
     cfg = load_config(config)
     graph = workdirs.load_graph(cfg, data_root)
@@ -501,6 +602,7 @@ def baseline(data_root=None, config: str = "default", runs=None, features: str =
     if workers is not None and workers < 1:
         raise ConfigError(f"--workers: expected a positive number of processes, got {workers}")
     out = Path(out) if out else Path("runs") / f"baseline-{features}"
-    result = run_baseline(graph, cfg, calib, BaselineParams(features=features), runs=runs, out=out,
-                          workers=workers, progress=progress)
+    result = run_baseline(
+        graph, cfg, calib, BaselineParams(features=features), runs=runs, out=out, workers=workers, progress=progress
+    )
     return {**result, "out": str(out)}

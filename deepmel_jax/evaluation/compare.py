@@ -17,11 +17,15 @@ from . import recall
 from .report import plt, save_png
 from .tables import cell_text, fmt_sig, md_table, run_label
 
-WIN_RULE = ("the lower RMSE in at least 2 of x, y, θ, the baseline's with each failure answered by the mean "
-            "predictor, so that both cover every pair of the cell")
-CONDITION_CHANGE = ("condition change between a repeat and a teach run = lighting steps (day / low sun / night: "
-                    "0, 1 or 2) + 1 if the season differs + 1 if the weather differs, from dataset.json's "
-                    "time_of_day, headlights, season and weather; low sun is before 9:00 or from 17:00")
+WIN_RULE = (
+    "the lower RMSE in at least 2 of x, y, θ, the baseline's with each failure answered by the mean "
+    "predictor, so that both cover every pair of the cell"
+)
+CONDITION_CHANGE = (
+    "condition change between a repeat and a teach run = lighting steps (day / low sun / night: "
+    "0, 1 or 2) + 1 if the season differs + 1 if the weather differs, from dataset.json's "
+    "time_of_day, headlights, season and weather; low sun is before 9:00 or from 17:00"
+)
 
 
 def _cells(result: dict) -> dict[tuple[int, int], dict]:
@@ -29,7 +33,7 @@ def _cells(result: dict) -> dict[tuple[int, int], dict]:
 
 
 def winner(net_rmse: dict, base_rmse: dict) -> str | None:
-    """"network", "baseline" (see WIN_RULE), or None when a DOF is missing on either side."""
+    """ "network", "baseline" (see WIN_RULE), or None when a DOF is missing on either side."""
     a = [net_rmse.get(k) for k in DOF_KEYS]
     b = [base_rmse.get(k) for k in DOF_KEYS]
     if any(v is None for v in a + b):
@@ -43,14 +47,21 @@ def side_by_side(net_result: dict, base_result: dict) -> list[dict]:
     rows = []
     for key, c in _cells(net_result).items():
         b = base.get(key)
-        rows.append({
-            "repeat": key[0], "teach": key[1], "repeat_name": c["repeat_name"], "teach_name": c["teach_name"],
-            "kind": c["kind"], "n": c["n"], "network_rmse": c["rmse"],
-            "baseline_rmse": b["rmse"] if b else None,
-            "baseline_rmse_fail_as_mean": b["rmse_fail_as_mean"] if b else None,
-            "baseline_success_rate": b["success_rate"] if b else None,
-            "winner": winner(c["rmse"], b["rmse_fail_as_mean"]) if b else None,
-        })
+        rows.append(
+            {
+                "repeat": key[0],
+                "teach": key[1],
+                "repeat_name": c["repeat_name"],
+                "teach_name": c["teach_name"],
+                "kind": c["kind"],
+                "n": c["n"],
+                "network_rmse": c["rmse"],
+                "baseline_rmse": b["rmse"] if b else None,
+                "baseline_rmse_fail_as_mean": b["rmse_fail_as_mean"] if b else None,
+                "baseline_success_rate": b["success_rate"] if b else None,
+                "winner": winner(c["rmse"], b["rmse_fail_as_mean"]) if b else None,
+            }
+        )
     return rows
 
 
@@ -70,16 +81,37 @@ def side_by_side_markdown(net_result: dict, base_result: dict, rows: list[dict] 
     `rows`: side_by_side(net_result, base_result), when already at hand."""
     rows = side_by_side(net_result, base_result) if rows is None else rows
     names = {int(k): v for k, v in net_result["run_names"].items()}
-    head = ["repeat", "teach", "kind", "n", "network", "baseline (successes)", "baseline success",
-            "baseline (failures as mean)", "winner"]
-    body = [[run_label(r["repeat"], names.get(r["repeat"], r["repeat_name"])),
-             run_label(r["teach"], names.get(r["teach"], r["teach_name"])), r["kind"].upper(), str(r["n"]),
-             cell_text(r["network_rmse"]),
-             cell_text(r["baseline_rmse"]) if r["baseline_rmse"] else "-", _pct(r["baseline_success_rate"]),
-             cell_text(r["baseline_rmse_fail_as_mean"]) if r["baseline_rmse_fail_as_mean"] else "-",
-             r["winner"] or "-"] for r in rows]
-    lines = ["# The network against the classical baseline: x, y in m, θ in degrees", "",
-             f"Winner: {WIN_RULE}.", ""] + md_table(head, body)
+    head = [
+        "repeat",
+        "teach",
+        "kind",
+        "n",
+        "network",
+        "baseline (successes)",
+        "baseline success",
+        "baseline (failures as mean)",
+        "winner",
+    ]
+    body = [
+        [
+            run_label(r["repeat"], names.get(r["repeat"], r["repeat_name"])),
+            run_label(r["teach"], names.get(r["teach"], r["teach_name"])),
+            r["kind"].upper(),
+            str(r["n"]),
+            cell_text(r["network_rmse"]),
+            cell_text(r["baseline_rmse"]) if r["baseline_rmse"] else "-",
+            _pct(r["baseline_success_rate"]),
+            cell_text(r["baseline_rmse_fail_as_mean"]) if r["baseline_rmse_fail_as_mean"] else "-",
+            r["winner"] or "-",
+        ]
+        for r in rows
+    ]
+    lines = [
+        "# The network against the classical baseline: x, y in m, θ in degrees",
+        "",
+        f"Winner: {WIN_RULE}.",
+        "",
+    ] + md_table(head, body)
     lines += ["", beats_line(rows) + ".", ""]
     return "\n".join(lines)
 
@@ -87,8 +119,10 @@ def side_by_side_markdown(net_result: dict, base_result: dict, rows: list[dict] 
 def _dof_html(rmse: dict | None) -> str:
     if not rmse:
         return "-"
-    return "<br>".join(f"{sym} {fmt_sig(rmse[k])}{unit}" for k, sym, unit in
-                       (("x_m", "x", "m"), ("y_m", "y", "m"), ("theta_deg", "θ", "°")))
+    return "<br>".join(
+        f"{sym} {fmt_sig(rmse[k])}{unit}"
+        for k, sym, unit in (("x_m", "x", "m"), ("y_m", "y", "m"), ("theta_deg", "θ", "°"))
+    )
 
 
 def side_by_side_html(net_result: dict, base_result: dict, rows: list[dict] | None = None) -> str:
@@ -96,17 +130,21 @@ def side_by_side_html(net_result: dict, base_result: dict, rows: list[dict] | No
     `rows`: side_by_side(net_result, base_result), when already at hand."""
     rows = side_by_side(net_result, base_result) if rows is None else rows
     names = {int(k): v for k, v in net_result["run_names"].items()}
-    h = ['<table class="rmse"><thead><tr><th>repeat</th><th>teach</th><th>kind</th><th>n</th><th>network</th>'
-         '<th>baseline (successes)</th><th>baseline success</th><th>baseline (failures as mean)</th>'
-         '<th>winner</th></tr></thead><tbody>']
+    h = [
+        '<table class="rmse"><thead><tr><th>repeat</th><th>teach</th><th>kind</th><th>n</th><th>network</th>'
+        "<th>baseline (successes)</th><th>baseline success</th><th>baseline (failures as mean)</th>"
+        "<th>winner</th></tr></thead><tbody>"
+    ]
     for r in rows:
         win = r["winner"] or "-"
         style = {"network": "#d8f0d8", "baseline": "#f6dcd0"}.get(win, "#eeeeee")
-        h.append(f'<tr class="{r["kind"]}"><th>{html.escape(run_label(r["repeat"], names[r["repeat"]]))}</th>'
-                 f'<th>{html.escape(run_label(r["teach"], names[r["teach"]]))}</th><td>{r["kind"].upper()}</td>'
-                 f'<td>{r["n"]}</td><td>{_dof_html(r["network_rmse"])}</td><td>{_dof_html(r["baseline_rmse"])}</td>'
-                 f'<td>{_pct(r["baseline_success_rate"])}</td><td>{_dof_html(r["baseline_rmse_fail_as_mean"])}</td>'
-                 f'<td style="background:{style}">{win}</td></tr>')
+        h.append(
+            f'<tr class="{r["kind"]}"><th>{html.escape(run_label(r["repeat"], names[r["repeat"]]))}</th>'
+            f"<th>{html.escape(run_label(r['teach'], names[r['teach']]))}</th><td>{r['kind'].upper()}</td>"
+            f"<td>{r['n']}</td><td>{_dof_html(r['network_rmse'])}</td><td>{_dof_html(r['baseline_rmse'])}</td>"
+            f"<td>{_pct(r['baseline_success_rate'])}</td><td>{_dof_html(r['baseline_rmse_fail_as_mean'])}</td>"
+            f'<td style="background:{style}">{win}</td></tr>'
+        )
     h.append("</tbody></table>")
     h.append(f'<p class="note">Winner: {html.escape(WIN_RULE)}. {html.escape(beats_line(rows))}.</p>')
     return "".join(h)
@@ -125,8 +163,11 @@ def _lighting(cond: Mapping) -> int:
 
 def condition_change(a: Mapping, b: Mapping) -> int:
     """The condition change between two runs' dataset.json entries (see CONDITION_CHANGE): 0 (same) to 4."""
-    return (abs(_lighting(a) - _lighting(b)) + int(a.get("season") != b.get("season"))
-            + int(a.get("weather") != b.get("weather")))
+    return (
+        abs(_lighting(a) - _lighting(b))
+        + int(a.get("season") != b.get("season"))
+        + int(a.get("weather") != b.get("weather"))
+    )
 
 
 def _by_run(run_conditions) -> dict[int, Mapping]:
@@ -135,8 +176,9 @@ def _by_run(run_conditions) -> dict[int, Mapping]:
     return {int(e["run"]): e for e in run_conditions}
 
 
-def fig_success_vs_condition(base_result: dict, run_conditions: Sequence[Mapping] | Mapping[int, Mapping],
-                             path: Path | str | None = None) -> bytes:
+def fig_success_vs_condition(
+    base_result: dict, run_conditions: Sequence[Mapping] | Mapping[int, Mapping], path: Path | str | None = None
+) -> bytes:
     """The baseline's success rate per localization cell against the condition change of its two runs (PNG bytes;
     also written to `path`); colour: the season differs, triangles: one run is at night. run_conditions:
     dataset.json's "runs" list, or a dict run id -> that entry."""

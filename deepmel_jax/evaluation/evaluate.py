@@ -6,7 +6,6 @@ rmse.json/.csv/.md and predictions.npz and asks report.py for the figures and HT
 
 from __future__ import annotations
 
-
 import json
 from pathlib import Path
 from typing import Sequence
@@ -14,15 +13,14 @@ from typing import Sequence
 import numpy as np
 
 from .. import atomic, geometry
-from . import compare, examples, recall, report, tables, trajectories
-from ..deploy import runtime as deploy
-from ..nets import inference, metrics
 from ..data import sampling, workdirs
-from ..errors import ConfigError, read_json
 from ..data.pipeline import Pipeline
 from ..data.posegraph import PoseGraph
+from ..deploy import runtime as deploy
+from ..errors import ConfigError, read_json
+from ..nets import inference, metrics
+from . import compare, examples, recall, report, tables, trajectories
 from .tables import cell_index, pooled
-
 
 # ----------------------------------------------------------------------------------------------- cells and tables
 
@@ -31,8 +29,11 @@ def run_conditions(graph: PoseGraph) -> dict[int, str]:
     """Run id -> its condition, "season / weather", from dataset.json's runs list (the synthetic world writes
     both); {} when the dataset does not describe its runs' conditions."""
     runs = graph.meta.get("runs", []) if isinstance(graph.meta, dict) else []
-    return {int(r["run"]): f"{r.get('season', '?')} / {r.get('weather', '?')}" for r in runs
-            if isinstance(r, dict) and "run" in r and ("season" in r or "weather" in r)}
+    return {
+        int(r["run"]): f"{r.get('season', '?')} / {r.get('weather', '?')}"
+        for r in runs
+        if isinstance(r, dict) and "run" in r and ("season" in r or "weather" in r)
+    }
 
 
 def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.ndarray | None:
@@ -42,8 +43,10 @@ def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.n
     cond = run_conditions(graph)
     if not cond or any(r not in cond for r in runs):
         return None
-    seen = {kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
-            for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))}
+    seen = {
+        kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
+        for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))
+    }
     return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
 
 
@@ -53,43 +56,65 @@ def unseen_cells(graph: PoseGraph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.n
 EXPORT_DIR = "onnx"  # where `python -m deepmel_jax.export --workdir W --out W/onnx` puts a workdir's export
 
 
-def network_evaluator(workdir, model, num_cells: int, runtime: str | None, precision: str,
-                      symmetric: bool = False):
+def network_evaluator(workdir, model, num_cells: int, runtime: str | None, precision: str, symmetric: bool = False):
     """The jitted JAX evaluator of `model` (test-time symmetric if asked), or (runtime given) its ONNX export in
     WORKDIR/onnx run by that runtime: the evaluation of what will be deployed."""
     if runtime is None:
         return inference.model_evaluator(model, num_cells, symmetric)
     if symmetric:
-        raise ConfigError(f"--runtime {runtime}: eval.symmetric is set in {workdir}'s config, but the exported "
-                          "graph runs one order only; evaluate it with JAX, or without eval.symmetric")
+        raise ConfigError(
+            f"--runtime {runtime}: eval.symmetric is set in {workdir}'s config, but the exported "
+            "graph runs one order only; evaluate it with JAX, or without eval.symmetric"
+        )
     export_dir = Path(workdir) / EXPORT_DIR
     if not (export_dir / deploy.META_FILE).is_file():
-        raise ConfigError(f"--runtime {runtime}: {workdir} has no export in {export_dir}; write it with "
-                          f"`python -m deepmel_jax.export --workdir {workdir} --out {export_dir}`")
-    return inference.host_evaluator(deploy.Localizer.open(export_dir, runtime=runtime, precision=precision),
-                                    num_cells)
+        raise ConfigError(
+            f"--runtime {runtime}: {workdir} has no export in {export_dir}; write it with "
+            f"`python -m deepmel_jax.export --workdir {workdir} --out {export_dir}`"
+        )
+    return inference.host_evaluator(deploy.Localizer.open(export_dir, runtime=runtime, precision=precision), num_cells)
 
 
-def run_kind(graph: PoseGraph, workdir, model, params, cfg, table: np.ndarray, cell_ids: np.ndarray,
-             num_cells: int, runtime: str | None = None, precision: str = "f32") -> dict:
+def run_kind(
+    graph: PoseGraph,
+    workdir,
+    model,
+    params,
+    cfg,
+    table: np.ndarray,
+    cell_ids: np.ndarray,
+    num_cells: int,
+    runtime: str | None = None,
+    precision: str = "f32",
+) -> dict:
     """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
     evaluator = network_evaluator(workdir, model, num_cells, runtime, precision, cfg.eval.symmetric)
     with Pipeline(graph, cfg) as pipe:
         res = inference.run_table(evaluator, params, pipe.eval_batches(table), cell_ids, num_cells)
     target = sampling.labels(table)
     mu = workdirs.train_label_mean(workdir, graph, cfg)
-    return {"sq_sums": res.sq_sums, "counts": res.counts, "pred": res.pred, "target": target,
-            "mean_sq_sums": metrics.mean_predictor_sums(mu, target, cell_ids, num_cells),
-            "table": table, "cell_ids": cell_ids}
+    return {
+        "sq_sums": res.sq_sums,
+        "counts": res.counts,
+        "pred": res.pred,
+        "target": target,
+        "mean_sq_sums": metrics.mean_predictor_sums(mu, target, cell_ids, num_cells),
+        "table": table,
+        "cell_ids": cell_ids,
+    }
 
 
 def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
     """predictions.npz: every evaluated pair in cell order (VO and loc rows interleaved as the grid is)."""
     cell_ids = np.concatenate([p["cell_ids"] for p in parts])
     order = np.argsort(cell_ids, kind="stable")
-    return tables.pairs_record(np.concatenate([p["table"] for p in parts])[order], cell_ids[order], cells,
-                               np.concatenate([p["target"] for p in parts])[order],
-                               np.concatenate([p["pred"] for p in parts])[order])
+    return tables.pairs_record(
+        np.concatenate([p["table"] for p in parts])[order],
+        cell_ids[order],
+        cells,
+        np.concatenate([p["target"] for p in parts])[order],
+        np.concatenate([p["pred"] for p in parts])[order],
+    )
 
 
 def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
@@ -108,8 +133,12 @@ def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[i
         if src[0] > dst[0]:  # pairs stored as T_{k,k+1}: integrate the inverse steps T_{k+1,k}
             tgt, est = geometry.se2_invert(tgt), geometry.se2_invert(est)
         poses = np.append(np.minimum(src, dst), max(src[-1], dst[-1]))
-        out[int(r)] = {"poses": poses, "t_ns": graph.timestamps_ns(r, poses),
-                       "gt": geometry.integrate_steps(tgt), "est": geometry.integrate_steps(est)}
+        out[int(r)] = {
+            "poses": poses,
+            "t_ns": graph.timestamps_ns(r, poses),
+            "gt": geometry.integrate_steps(tgt),
+            "est": geometry.integrate_steps(est),
+        }
     return out
 
 
@@ -120,17 +149,32 @@ def vo_drift(paths: dict[int, dict], names: dict[int, str]) -> list[dict]:
         length = float(np.sum(np.hypot(*np.diff(p["gt"][:, :2], axis=0).T)))
         end = p["est"][-1] - p["gt"][-1]
         end_m = float(np.hypot(end[0], end[1]))
-        rows.append({"run": r, "name": names[r], "steps": len(p["gt"]) - 1, "path_length_m": length,
-                     "end_error_m": end_m, "end_error_pct": 100.0 * end_m / length if length > 0 else None,
-                     "end_heading_error_deg": float(np.degrees(abs(geometry.wrap_angle(end[2])))),
-                     "position_rmse_m": float(np.sqrt(np.mean(np.sum((p["est"][:, :2] - p["gt"][:, :2]) ** 2, 1))))})
+        rows.append(
+            {
+                "run": r,
+                "name": names[r],
+                "steps": len(p["gt"]) - 1,
+                "path_length_m": length,
+                "end_error_m": end_m,
+                "end_error_pct": 100.0 * end_m / length if length > 0 else None,
+                "end_heading_error_deg": float(np.degrees(abs(geometry.wrap_angle(end[2])))),
+                "position_rmse_m": float(np.sqrt(np.mean(np.sum((p["est"][:, :2] - p["gt"][:, :2]) ** 2, 1)))),
+            }
+        )
     return rows
 
 
 def write_vo_trajectories(out: Path, paths: dict[int, dict]) -> dict[int, dict]:
     """out/trajectories/run_<r>_vo_{est,gt}.{tum,kitti}: each run's integrated VO path and its ground truth."""
-    return {r: {k: str(v) for k, v in trajectories.write_trajectory_pair(
-        out / "trajectories", f"run_{r}_vo", p["t_ns"], p["est"], p["gt"]).items()} for r, p in paths.items()}
+    return {
+        r: {
+            k: str(v)
+            for k, v in trajectories.write_trajectory_pair(
+                out / "trajectories", f"run_{r}_vo", p["t_ns"], p["est"], p["gt"]
+            ).items()
+        }
+        for r, p in paths.items()
+    }
 
 
 def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
@@ -146,11 +190,16 @@ def suggested_follow_pair(cell_records: list[dict]) -> tuple[int, int] | None:
 def read_baseline(path, runs: Sequence[int], data_root: Path) -> dict:
     """A baseline output's rmse.json (python -m deepmel_jax.baseline --out DIR), checked to hold the same cells."""
     f = Path(path) / "rmse.json"
-    base = read_json(f, f"--baseline {path}: no rmse.json there; write one with "
-                                 f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`")
+    base = read_json(
+        f,
+        f"--baseline {path}: no rmse.json there; write one with "
+        f"`python -m deepmel_jax.baseline --data {data_root} --out {path}`",
+    )
     if [int(r) for r in base.get("runs", [])] != list(runs):
-        raise ConfigError(f"{f}: the baseline was run on runs {base.get('runs')}, this evaluation on {list(runs)}; "
-                          f"rerun the baseline with --runs {' '.join(map(str, runs))}")
+        raise ConfigError(
+            f"{f}: the baseline was run on runs {base.get('runs')}, this evaluation on {list(runs)}; "
+            f"rerun the baseline with --runs {' '.join(map(str, runs))}"
+        )
     if Path(base.get("data_root", "")).resolve() != Path(data_root).resolve():
         raise ConfigError(f"{f}: the baseline was run on {base.get('data_root')}, this evaluation on {data_root}")
     return base
@@ -164,10 +213,13 @@ def baseline_answers(path, predictions: dict) -> np.ndarray:
         with np.load(f) as z:
             base = {k: z[k] for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose", "pred")}
     except (OSError, KeyError, ValueError) as e:
-        raise ConfigError(f"{f}: not a baseline predictions.npz ({e}); rerun `python -m deepmel_jax.baseline` "
-                          f"with --out {path}") from None
-    same = all(len(base[k]) == len(predictions[k]) and np.array_equal(base[k], predictions[k])
-               for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose"))
+        raise ConfigError(
+            f"{f}: not a baseline predictions.npz ({e}); rerun `python -m deepmel_jax.baseline` with --out {path}"
+        ) from None
+    same = all(
+        len(base[k]) == len(predictions[k]) and np.array_equal(base[k], predictions[k])
+        for k in ("cell", "src_run", "src_pose", "tgt_run", "tgt_pose")
+    )
     if not same:
         raise ConfigError(f"{f}: the baseline's pairs are not this evaluation's; rerun the baseline on this data")
     return np.asarray(base["pred"], np.float64)
@@ -178,9 +230,11 @@ def baseline_comparison(result: dict, base: dict, conditions) -> tuple[str, str,
     cell by cell."""
     rows = compare.side_by_side(result, base)
     png = compare.fig_success_vs_condition(base, conditions)
-    body = (compare.side_by_side_html(result, base, rows) + "<p class=\"note\">The baseline's success rate (pairs "
-            f"with an estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
-            + report.img_html(png, "success_vs_condition.png"))
+    body = (
+        compare.side_by_side_html(result, base, rows) + '<p class="note">The baseline\'s success rate (pairs '
+        f"with an estimate) against the change of condition between the two runs: {compare.CONDITION_CHANGE}.</p>"
+        + report.img_html(png, "success_vs_condition.png")
+    )
     return compare.side_by_side_markdown(result, base, rows), body, png, compare.beats_line(rows)
 
 
@@ -197,19 +251,24 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
     names = {r: graph.run_name(r) for r in runs}
     table, cell_ids = tables.cell_tables(graph, runs)["loc"]
     if len(table) == 0:
-        raise ConfigError(f"test runs {runs}: no localization pairs (one test run has only its VO cell); give two "
-                          "or more test runs (--runs)")
+        raise ConfigError(
+            f"test runs {runs}: no localization pairs (one test run has only its VO cell); give two "
+            "or more test runs (--runs)"
+        )
     if progress:
         print(f"[evaluate] loc: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
     model, params, cfg = inference.load(loc_workdir)
     part = run_kind(graph, loc_workdir, model, params, cfg, table, cell_ids, len(cell_index(runs)))
     cells = tables.network_cells(runs, names, part["sq_sums"], part["counts"], part["mean_sq_sums"])
     result = {
-        "runs": runs, "run_names": {str(r): names[r] for r in runs}, "data_root": str(graph.root),
+        "runs": runs,
+        "run_names": {str(r): names[r] for r in runs},
+        "data_root": str(graph.root),
         "units": {"rmse": "x_m, y_m in metres; theta_deg in degrees", "skill": "rmse / mean_predictor_rmse"},
         "cells": [c for c in cells if c["kind"] == "loc"],
         "pooled": pooled(runs, part["sq_sums"], part["counts"], part["mean_sq_sums"]),
-        "network_runtime": {"runtime": "jax", "precision": "f32"}, "loc": workdirs.provenance(loc_workdir),
+        "network_runtime": {"runtime": "jax", "precision": "f32"},
+        "loc": workdirs.provenance(loc_workdir),
     }
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
@@ -218,20 +277,40 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
     return {**result, "out": str(out)}
 
 
-def pictures(graph: PoseGraph, result: dict, predictions: dict, answers: dict, example_cells, thresholds,
-             conditions: dict[int, str]) -> dict:
+def pictures(
+    graph: PoseGraph,
+    result: dict,
+    predictions: dict,
+    answers: dict,
+    example_cells,
+    thresholds,
+    conditions: dict[int, str],
+) -> dict:
     """report.html's images: each test run's keyframes, and the worst pairs of the three worst localization cells
     (by the network's recall) and of the (repeat, teach) cells in `example_cells`."""
     cells = cell_index(result["runs"])
     shown = recall.worst_cells(result["recall"], result["cells"])
     shown += [c for c in (cells.index(rm) for rm in example_cells) if c not in shown]
-    return {"runs": examples.run_keyframes(graph, result["runs"], conditions),
-            "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown]}
+    return {
+        "runs": examples.run_keyframes(graph, result["runs"], conditions),
+        "cells": [examples.cell_examples(graph, predictions, answers, c, cells[c], thresholds) for c in shown],
+    }
 
 
-def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=None, progress: bool = True,
-             baseline=None, runtime: str | None = None, precision: str = "auto",
-             example_cells: Sequence[tuple[int, int]] = (), recall_thresholds=None) -> dict:
+def evaluate(
+    vo_workdir,
+    loc_workdir,
+    data_root=None,
+    runs=None,
+    out=None,
+    cell=None,
+    progress: bool = True,
+    baseline=None,
+    runtime: str | None = None,
+    precision: str = "auto",
+    example_cells: Sequence[tuple[int, int]] = (),
+    recall_thresholds=None,
+) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
     `cell` = (repeat, teach) picks the cell plotted along its path (default: the median localization cell).
@@ -260,8 +339,11 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
     for r, m in example_cells:
         if (r, m) not in set(cells):
             raise ConfigError(f"--examples {r} {m}: not a (repeat, teach) pair of the test runs {runs}")
-    thresholds = (recall.config_thresholds(loc_cfg.eval) if recall_thresholds is None
-                  else recall.check_thresholds(recall_thresholds, "--recall"))
+    thresholds = (
+        recall.config_thresholds(loc_cfg.eval)
+        if recall_thresholds is None
+        else recall.check_thresholds(recall_thresholds, "--recall")
+    )
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
 
@@ -290,11 +372,15 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         "cells": cell_records,
         "pooled": pooled(runs, sq_sums, counts, mean_sq),
         # cells with a condition no training run has, pooled apart from the rest (absent when there are none)
-        **({"pooled_seen": pooled(runs, sq_sums, counts, mean_sq, ~unseen),
-            "pooled_unseen": pooled(runs, sq_sums, counts, mean_sq, unseen)}
-           if unseen is not None and unseen.any() else {}),
-        "column_mean_predictor_rmse": {str(m): v
-                                       for m, v in tables.column_mean_predictor(cell_records, runs).items()},
+        **(
+            {
+                "pooled_seen": pooled(runs, sq_sums, counts, mean_sq, ~unseen),
+                "pooled_unseen": pooled(runs, sq_sums, counts, mean_sq, unseen),
+            }
+            if unseen is not None and unseen.any()
+            else {}
+        ),
+        "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
         "network_runtime": {"runtime": runtime or "jax", "precision": precision if runtime else "f32"},
@@ -314,14 +400,20 @@ def evaluate(vo_workdir, loc_workdir, data_root=None, runs=None, out=None, cell=
         atomic.write_bytes(out / "success_vs_condition.png", png)
         sections.append(("Network against the classical baseline", body))
     conditions = recall.condition_names(graph.meta)
-    result["recall"] = recall.recall_section(answers, predictions["target"], predictions["cell"], runs, thresholds,
-                                             unseen, conditions)
+    result["recall"] = recall.recall_section(
+        answers, predictions["target"], predictions["cell"], runs, thresholds, unseen, conditions
+    )
     md_text = tables.network_markdown(result) + ("\n" + md if md else "")
     tables.write_outputs(out, result, predictions, tables.cells_csv(result["cells"]), md_text)
-    report.write_report(out, result, predictions, cell=cell,
-                        vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
-                        extra_sections=sections,
-                        pictures=pictures(graph, result, predictions, answers, example_cells, thresholds, conditions))
+    report.write_report(
+        out,
+        result,
+        predictions,
+        cell=cell,
+        vo_trajectories={names[r]: (p["gt"], p["est"]) for r, p in paths.items()},
+        extra_sections=sections,
+        pictures=pictures(graph, result, predictions, answers, example_cells, thresholds, conditions),
+    )
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     return {**result, "out": str(out), "follow_pair": follow_pair}

@@ -34,20 +34,34 @@ def thumbnail(graph: PoseGraph, vertex, side: str = "left", width_px: int = THUM
     return buf.tobytes()
 
 
-def run_keyframes(graph: PoseGraph, runs: Sequence[int], conditions: Mapping[int, str] | None = None,
-                  per_run: int = 4) -> list[dict]:
+def run_keyframes(
+    graph: PoseGraph, runs: Sequence[int], conditions: Mapping[int, str] | None = None, per_run: int = 4
+) -> list[dict]:
     """Per run: {"run", "name", "condition", "frames": [(pose, jpeg)]}, `per_run` keyframes spread along it."""
     out = []
     for r in runs:
         poses = graph.poses(r)
         at = np.unique(np.linspace(0, len(poses) - 1, per_run + 2)[1:-1].round().astype(int)) if len(poses) else []
-        out.append({"run": int(r), "name": graph.run_name(r), "condition": (conditions or {}).get(int(r)),
-                    "frames": [(int(poses[i]), thumbnail(graph, (r, poses[i]))) for i in at]})
+        out.append(
+            {
+                "run": int(r),
+                "name": graph.run_name(r),
+                "condition": (conditions or {}).get(int(r)),
+                "frames": [(int(poses[i]), thumbnail(graph, (r, poses[i]))) for i in at],
+            }
+        )
     return out
 
 
-def cell_examples(graph: PoseGraph, predictions: dict, answers: Mapping[str, np.ndarray], cell: int,
-                  runs: tuple[int, int], thresholds, k: int = 4) -> dict:
+def cell_examples(
+    graph: PoseGraph,
+    predictions: dict,
+    answers: Mapping[str, np.ndarray],
+    cell: int,
+    runs: tuple[int, int],
+    thresholds,
+    k: int = 4,
+) -> dict:
     """The k worst pairs of one cell by the network's error (recall.worst_pairs): per pair the live (repeat) and
     taught (teach) left images, the label and each method's answer, each with its errors."""
     rows = np.flatnonzero(predictions["cell"] == cell)
@@ -59,10 +73,26 @@ def cell_examples(graph: PoseGraph, predictions: dict, answers: Mapping[str, np.
         taught = (int(predictions["tgt_run"][i]), int(predictions["tgt_pose"][i]))
         ans = {}
         for name, pred in answers.items():
-            t, h = recall.pose_errors(pred[i:i + 1], target[i:i + 1])
-            ans[name] = {"xytheta": None if not np.all(np.isfinite(pred[i])) else [float(v) for v in pred[i]],
-                         "translation_error_m": float(t[0]), "heading_error_deg": float(h[0])}
-        pairs.append({"live": live, "taught": taught, "label": [float(v) for v in target[i]], "answers": ans,
-                      "live_jpeg": thumbnail(graph, live), "taught_jpeg": thumbnail(graph, taught)})
-    return {"cell": int(cell), "repeat": int(runs[0]), "teach": int(runs[1]), "pairs": pairs,
-            "ranked_by": recall.reference_threshold(thresholds)}
+            t, h = recall.pose_errors(pred[i : i + 1], target[i : i + 1])
+            ans[name] = {
+                "xytheta": None if not np.all(np.isfinite(pred[i])) else [float(v) for v in pred[i]],
+                "translation_error_m": float(t[0]),
+                "heading_error_deg": float(h[0]),
+            }
+        pairs.append(
+            {
+                "live": live,
+                "taught": taught,
+                "label": [float(v) for v in target[i]],
+                "answers": ans,
+                "live_jpeg": thumbnail(graph, live),
+                "taught_jpeg": thumbnail(graph, taught),
+            }
+        )
+    return {
+        "cell": int(cell),
+        "repeat": int(runs[0]),
+        "teach": int(runs[1]),
+        "pairs": pairs,
+        "ranked_by": recall.reference_threshold(thresholds),
+    }

@@ -8,27 +8,28 @@ broken ones; `follow` loads the two workdirs, runs it and writes follow.json and
 
 from __future__ import annotations
 
-
 import contextlib
-import json
-from pathlib import Path
 import dataclasses
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from .. import atomic, geometry
+from ..config import EvalConfig, apply_overrides
+from ..data import sampling, workdirs
+from ..data.pipeline import Pipeline, load_batch
+from ..errors import ConfigError
+from ..nets import inference, metrics
 from . import baseline, integrity, report, trajectories
 from .integrity import LOST, STATUS_NAMES, TRACKING, UNCERTAIN  # noqa: F401  (follow's status codes)
-from ..nets import inference, metrics
-from ..data import sampling, workdirs
-from ..config import EvalConfig, apply_overrides
-from ..errors import ConfigError
-from ..data.pipeline import Pipeline, load_batch
 
-INITIAL_ESTIMATE = ("ground truth: the graph's relative pose from the first live keyframe to the teach keyframe "
-                    "localized to the same teach vertex (the paper starts from a known first localization)")
+INITIAL_ESTIMATE = (
+    "ground truth: the graph's relative pose from the first live keyframe to the teach keyframe "
+    "localized to the same teach vertex (the paper starts from a known first localization)"
+)
 
 
 def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarray:
@@ -55,8 +56,9 @@ def steady_state_gains(vo_rmse: np.ndarray, loc_rmse: np.ndarray, step_m: float)
     q = np.asarray(vo_rmse, np.float64) ** 2
     r = np.asarray(loc_rmse, np.float64) ** 2
     if q.shape != (3,) or r.shape != (3,) or not (np.all(q > 0) and np.all(r > 0) and np.isfinite(q + r).all()):
-        raise ConfigError(f"kalman fusion needs positive, finite VO and localization RMSEs per DOF; got {vo_rmse} "
-                          f"and {loc_rmse}")
+        raise ConfigError(
+            f"kalman fusion needs positive, finite VO and localization RMSEs per DOF; got {vo_rmse} and {loc_rmse}"
+        )
 
     def prior(q, r):
         return (q + np.sqrt(q * q + 4.0 * q * r)) / 2.0
@@ -77,6 +79,7 @@ def val_rmse(workdir, why: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------------- fusion
+
 
 class Fusion:
     """How a localization is weighed against the VO-propagated pose, one rule per subclass (as pixloc's optimizers).
@@ -141,8 +144,10 @@ class Kalman(Fusion):
 
     def record(self) -> dict:
         w = self.gains
-        return {"weight_loc": dict(zip(("x", "y", "theta"), w.tolist())),
-                "weight_propagated": dict(zip(("x", "y", "theta"), (1.0 - w).round(12).tolist()))}
+        return {
+            "weight_loc": dict(zip(("x", "y", "theta"), w.tolist())),
+            "weight_propagated": dict(zip(("x", "y", "theta"), (1.0 - w).round(12).tolist())),
+        }
 
 
 class Variance(Fusion):
@@ -179,8 +184,14 @@ class Variance(Fusion):
         return {"gain": self.gain}
 
 
-def make_fusion(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndarray,
-                q: np.ndarray | None = None, r: Callable[[int, int], np.ndarray] | None = None) -> Fusion:
+def make_fusion(
+    cfg_eval: EvalConfig,
+    vo_workdir,
+    loc_workdir,
+    vo_steps: np.ndarray,
+    q: np.ndarray | None = None,
+    r: Callable[[int, int], np.ndarray] | None = None,
+) -> Fusion:
     """The config's fusion rule: Fixed(eval.follow_weight_loc), Kalman from both workdirs' validation RMSE and the
     live run's median VO step, or Variance(q, r) from the networks' predicted variances."""
     if cfg_eval.follow_fusion == "fixed":
@@ -188,9 +199,11 @@ def make_fusion(cfg_eval: EvalConfig, vo_workdir, loc_workdir, vo_steps: np.ndar
     if cfg_eval.follow_fusion == "variance":
         return Variance(q, r)
     if loc_workdir is None:
-        raise ConfigError("eval.follow_fusion = \"kalman\" needs the localization network's validation RMSE; the "
-                          "classical localizer has none (use eval.follow_fusion = \"fixed\")")
-    why = "training has not finished; eval.follow_fusion = \"kalman\" takes its noise from it"
+        raise ConfigError(
+            'eval.follow_fusion = "kalman" needs the localization network\'s validation RMSE; the '
+            'classical localizer has none (use eval.follow_fusion = "fixed")'
+        )
+    why = 'training has not finished; eval.follow_fusion = "kalman" takes its noise from it'
     step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
     return Kalman.from_rmse(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step)
 
@@ -229,8 +242,10 @@ def ground_truth_teach(graph, repeat_run: int, teach_run: int) -> np.ndarray:
 def pose_gap(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(translation m, |heading| deg) between planar poses a and b [..., 3] expressed in the same frame."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return (np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]),
-            np.degrees(np.abs(geometry.wrap_angle(a[..., 2] - b[..., 2]))))
+    return (
+        np.hypot(a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]),
+        np.degrees(np.abs(geometry.wrap_angle(a[..., 2] - b[..., 2]))),
+    )
 
 
 def teach_in_first_frame(graph, teach_run: int) -> np.ndarray:
@@ -250,9 +265,20 @@ def search_candidates(c: int, n: int, search_window: int, stride: int, loop: boo
     return np.unique(idx % n) if loop else np.unique(idx[(idx >= 0) & (idx < n)])
 
 
-def relocalize(T_0_teach: np.ndarray, cands: np.ndarray, loc: np.ndarray, loc_before: np.ndarray,
-               prior_0: np.ndarray, tol_m: float, tol_deg: float, max_dist_m: float, neighbours: int,
-               min_support: int, num_teach: int, loop: bool) -> tuple[int, int] | None:
+def relocalize(
+    T_0_teach: np.ndarray,
+    cands: np.ndarray,
+    loc: np.ndarray,
+    loc_before: np.ndarray,
+    prior_0: np.ndarray,
+    tol_m: float,
+    tol_deg: float,
+    max_dist_m: float,
+    neighbours: int,
+    min_support: int,
+    num_teach: int,
+    loop: bool,
+) -> tuple[int, int] | None:
     """The most self-consistent candidate of a wide search, or None: (row into cands, its support).
 
     loc [m, 3]: the localization network's T_{s, k} against each candidate teach keyframe s at this live keyframe;
@@ -289,6 +315,7 @@ def pose_or_nan(z) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------- the following loop
+
 
 @dataclass(frozen=True)
 class Localizer:
@@ -337,8 +364,11 @@ class Route:
             gaps = np.concatenate([[np.hypot(*(T_0_teach[0, :2] - T_0_teach[-1, :2]))], spacing])
             each = (gaps + np.roll(gaps, -1)) / 2.0
         else:
-            each = np.concatenate([spacing[:1], (spacing[:-1] + spacing[1:]) / 2.0, spacing[-1:]]) if len(spacing) \
+            each = (
+                np.concatenate([spacing[:1], (spacing[:-1] + spacing[1:]) / 2.0, spacing[-1:]])
+                if len(spacing)
                 else np.zeros(len(T_0_teach))
+            )
         return cls(*teach_window(graph, teach_run, window), T_0_teach, graph.closed_loop, tol_m, each)
 
     @property
@@ -397,16 +427,21 @@ def choose_teach(route: Route, track: Track, step_back: np.ndarray) -> tuple[np.
     return cands[o], float(dist[o])
 
 
-def gate(loc: np.ndarray, propagated: np.ndarray, carried: np.ndarray, teach_distance_m: float,
-         g: EvalConfig) -> tuple[bool, tuple[float, ...]]:
+def gate(
+    loc: np.ndarray, propagated: np.ndarray, carried: np.ndarray, teach_distance_m: float, g: EvalConfig
+) -> tuple[bool, tuple[float, ...]]:
     """(good, SIGNALS): a localization is good when it exists, is within eval.follow_gate_m / follow_gate_deg of
     the propagated pose and of the carried one, and it and the teach keyframe are within
     follow_max_teach_distance_m of the live keyframe."""
     inn_m, inn_deg = pose_gap(loc, propagated)
     con_m, con_deg = pose_gap(loc, carried)
     far = max(teach_distance_m, float(np.hypot(loc[0], loc[1])))
-    good = bool(np.isfinite(loc).all() and max(inn_m, con_m) <= g.follow_gate_m
-                and max(inn_deg, con_deg) <= g.follow_gate_deg and far <= g.follow_max_teach_distance_m)
+    good = bool(
+        np.isfinite(loc).all()
+        and max(inn_m, con_m) <= g.follow_gate_m
+        and max(inn_deg, con_deg) <= g.follow_gate_deg
+        and far <= g.follow_max_teach_distance_m
+    )
     return good, (inn_m, inn_deg, con_m, con_deg, teach_distance_m)
 
 
@@ -415,8 +450,9 @@ def status_after(bad_run: int, g: EvalConfig) -> int:
     return TRACKING if bad_run == 0 else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
 
 
-def protect(route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray, fused: np.ndarray,
-            limits: integrity.Limits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def protect(
+    route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray, fused: np.ndarray, limits: integrity.Limits
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(protection level [3], sigma [3], spread [3]) of live keyframe k's fused estimate against teach keyframe c:
     the bound (lateral m, heading deg, along-track keyframes; integrity.protection_level) from the localization's
     predicted sigma (x m, y m, theta rad), the gap between the fused estimate and the localization, and the
@@ -431,8 +467,14 @@ def protect(route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray,
     return pl, sigma, spread
 
 
-def filter_protection(route: Route, track: Track, vo_var: np.ndarray | None, localizer: Localizer,
-                      spread: np.ndarray, limits: integrity.Limits) -> np.ndarray:
+def filter_protection(
+    route: Route,
+    track: Track,
+    vo_var: np.ndarray | None,
+    localizer: Localizer,
+    spread: np.ndarray,
+    limits: integrity.Limits,
+) -> np.ndarray:
     """The model-based bound of the current estimate (integrity.filter_bound), infinite without both networks'
     variances."""
     if vo_var is None or localizer.variance is None:
@@ -440,9 +482,18 @@ def filter_protection(route: Route, track: Track, vo_var: np.ndarray | None, loc
     return integrity.filter_bound(np.sqrt(track.var), spread, limits.kappa, float(route.spacing_m[track.c]))
 
 
-def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back: np.ndarray, searched: dict,
-           localizer: Localizer, window: int, g: EvalConfig,
-           limits: integrity.Limits) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray] | None:
+def search(
+    route: Route,
+    track: Track,
+    k: int,
+    propagated: np.ndarray,
+    step_back: np.ndarray,
+    searched: dict,
+    localizer: Localizer,
+    window: int,
+    g: EvalConfig,
+    limits: integrity.Limits,
+) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray] | None:
     """A lost keyframe's relocalization: localize against the search candidates (recorded in track.last_search for
     the next keyframe), and `relocalize` among them with the previous keyframe's answers (`searched`) carried by VO.
     The winner is accepted only when its own protection level is within the alert limits (a wrong restart is worse
@@ -451,12 +502,24 @@ def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back
     tries = search_candidates(track.c, route.size, g.follow_search_window, g.follow_search_stride, route.loop)
     found_loc = localizer.search(k, tries)
     track.last_search = dict(zip(tries.tolist(), found_loc))
-    before = np.stack([geometry.se2_compose(searched[s], step_back) if s in searched else np.full(3, np.nan)
-                       for s in tries.tolist()])
+    before = np.stack(
+        [geometry.se2_compose(searched[s], step_back) if s in searched else np.full(3, np.nan) for s in tries.tolist()]
+    )
     prior_0 = geometry.se2_compose(route.T_0_teach[track.c], propagated)
-    found = relocalize(route.T_0_teach, tries, found_loc, before, prior_0, route.tol_m, g.follow_gate_deg,
-                       g.follow_max_teach_distance_m, max(window, g.follow_search_stride),
-                       g.follow_relocalize_support, route.size, route.loop)
+    found = relocalize(
+        route.T_0_teach,
+        tries,
+        found_loc,
+        before,
+        prior_0,
+        route.tol_m,
+        g.follow_gate_deg,
+        g.follow_max_teach_distance_m,
+        max(window, g.follow_search_stride),
+        g.follow_relocalize_support,
+        route.size,
+        route.loop,
+    )
     if found is None:
         return None
     row, support = found
@@ -468,8 +531,18 @@ def search(route: Route, track: Track, k: int, propagated: np.ndarray, step_back
     return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, evidence
 
 
-def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, vo_var: np.ndarray | None,
-                localizer: Localizer, fusion: Fusion, window: int, g: EvalConfig, limits: integrity.Limits) -> Step:
+def follow_step(
+    route: Route,
+    track: Track,
+    k: int,
+    vo_step: np.ndarray,
+    vo_var: np.ndarray | None,
+    localizer: Localizer,
+    fusion: Fusion,
+    window: int,
+    g: EvalConfig,
+    limits: integrity.Limits,
+) -> Step:
     """Live keyframe k: propagate, choose the teach keyframe, localize, gate, fuse, bound the error (protect), and
     relocalize when lost (eval.follow_recovery). A keyframe is good when the gates pass and its protection level is
     within the alert limits. With recovery a localization that fails the gates is not fused; without it (the paper)
@@ -491,14 +564,23 @@ def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, vo_var:
     if good:
         track.carried = loc
     searched, track.last_search = track.last_search, {}
-    step = Step(p, loc, track.est, track.c, st, signals, *evidence, filter_protection(route, track, vo_var, localizer,
-                evidence[2], limits), good)
+    step = Step(
+        p,
+        loc,
+        track.est,
+        track.c,
+        st,
+        signals,
+        *evidence,
+        filter_protection(route, track, vo_var, localizer, evidence[2], limits),
+        good,
+    )
     if g.follow_recovery and st == LOST:
         found = search(route, track, k, p, step_back, searched, localizer, window, g, limits)
         if found is not None:
             track.c, loc, p, step.support, (step.protection, step.sigma_loc, step.neighbour_spread) = found
             track.est = track.carried = loc
-            track.var = step.sigma_loc ** 2
+            track.var = step.sigma_loc**2
             step.protection_filter = filter_protection(route, track, vo_var, localizer, step.neighbour_spread, limits)
             track.bad_run = 0
             fusion.restart(k, track.c)
@@ -506,9 +588,17 @@ def follow_step(route: Route, track: Track, k: int, vo_step: np.ndarray, vo_var:
     return step
 
 
-def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
-                localizer: Localizer | Callable[[int, int], np.ndarray], fusion: Fusion, window: int,
-                gates: EvalConfig | None = None, vo_variance: np.ndarray | None = None) -> dict:
+def follow_path(
+    graph,
+    teach_run: int,
+    repeat_run: int,
+    vo_steps: np.ndarray,
+    localizer: Localizer | Callable[[int, int], np.ndarray],
+    fusion: Fusion,
+    window: int,
+    gates: EvalConfig | None = None,
+    vo_variance: np.ndarray | None = None,
+) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
     vo_steps [n-1, 3]: the VO network's T_{k, k-1} (x_m, y_m, theta_rad) for consecutive live keyframes.
@@ -539,30 +629,59 @@ def follow_path(graph, teach_run: int, repeat_run: int, vo_steps: np.ndarray,
     track = Track(c, est, est)
     limits = integrity.Limits.of(g)
     vo_var = None if vo_variance is None else np.asarray(vo_variance, np.float64).reshape(n - 1, 3)
-    steps = [follow_step(route, track, k, vo_steps[k - 1], None if vo_var is None else vo_var[k - 1], localizer,
-                         fusion, window, g, limits) for k in range(1, n)]
+    steps = [
+        follow_step(
+            route,
+            track,
+            k,
+            vo_steps[k - 1],
+            None if vo_var is None else vo_var[k - 1],
+            localizer,
+            fusion,
+            window,
+            g,
+            limits,
+        )
+        for k in range(1, n)
+    ]
     chosen = np.array([s.c for s in steps], np.int64)
-    return {"live_pose": live[1:], "chosen_teach_index": chosen, "chosen_teach_pose": teach[chosen],
-            "gt_teach_index": gt_c[1:], "gt_teach_pose": teach[gt_c[1:]],
-            **{key: np.array([getattr(s, key) for s in steps]).reshape(n - 1, 3)
-               for key in ("propagated", "localized", "fused")},
-            "target": relative_poses(graph, (repeat_run, live[1:]), (teach_run, teach[chosen])),
-            "status": np.array([s.status for s in steps], np.int8),
-            "relocalized": np.array([s.relocalized for s in steps], bool),
-            "relocalize_support": np.array([s.support for s in steps], np.int64),
-            **{key: np.array([getattr(s, key) for s in steps], np.float64).reshape(n - 1, 3)
-               for key in ("protection", "sigma_loc", "neighbour_spread")},
-            **({"protection_filter": np.array([s.protection_filter for s in steps], np.float64).reshape(n - 1, 3),
-                "gate_ok": np.array([s.gate_ok for s in steps], bool)} if vo_var is not None else {}),
-            **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
-            **fusion.arrays()}
+    return {
+        "live_pose": live[1:],
+        "chosen_teach_index": chosen,
+        "chosen_teach_pose": teach[chosen],
+        "gt_teach_index": gt_c[1:],
+        "gt_teach_pose": teach[gt_c[1:]],
+        **{
+            key: np.array([getattr(s, key) for s in steps]).reshape(n - 1, 3)
+            for key in ("propagated", "localized", "fused")
+        },
+        "target": relative_poses(graph, (repeat_run, live[1:]), (teach_run, teach[chosen])),
+        "status": np.array([s.status for s in steps], np.int8),
+        "relocalized": np.array([s.relocalized for s in steps], bool),
+        "relocalize_support": np.array([s.support for s in steps], np.int64),
+        **{
+            key: np.array([getattr(s, key) for s in steps], np.float64).reshape(n - 1, 3)
+            for key in ("protection", "sigma_loc", "neighbour_spread")
+        },
+        **(
+            {
+                "protection_filter": np.array([s.protection_filter for s in steps], np.float64).reshape(n - 1, 3),
+                "gate_ok": np.array([s.gate_ok for s in steps], bool),
+            }
+            if vo_var is not None
+            else {}
+        ),
+        **{key: np.array([s.signals[i] for s in steps], np.float64) for i, key in enumerate(SIGNALS)},
+        **fusion.arrays(),
+    }
 
 
 def relative_poses(graph, a: tuple[int, np.ndarray], b: tuple[int, np.ndarray]) -> np.ndarray:
     """[m, 3] T_{b_i, a_i} planar, for a = (run, poses [m]) and b = (run, poses [m])."""
     (ra, pa), (rb, pb) = a, b
-    return geometry.se3_to_xytheta(graph.relative_transforms(np.stack([np.full(len(pa), ra), pa], 1),
-                                                             np.stack([np.full(len(pb), rb), pb], 1)))
+    return geometry.se3_to_xytheta(
+        graph.relative_transforms(np.stack([np.full(len(pa), ra), pa], 1), np.stack([np.full(len(pb), rb), pb], 1))
+    )
 
 
 def status_summary(path: dict) -> dict:
@@ -583,9 +702,17 @@ def status_summary(path: dict) -> dict:
     }
 
 
-def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: int, fusion: Fusion,
-              num_teach_keyframes: int | None = None, loop: bool = False,
-              limits: integrity.Limits | None = None) -> dict:
+def summarize(
+    path: dict,
+    teach_run: int,
+    repeat_run: int,
+    names: dict,
+    window: int,
+    fusion: Fusion,
+    num_teach_keyframes: int | None = None,
+    loop: bool = False,
+    limits: integrity.Limits | None = None,
+) -> dict:
     """follow.json's figures of a followed path (fusion: the rule it was fused by, for its weights; limits: the
     alert limits its "integrity" is judged against, default EvalConfig's)."""
     differs = path["chosen_teach_index"] != path["gt_teach_index"]
@@ -594,11 +721,14 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
     if loop and num_teach_keyframes:
         off = np.minimum(off, num_teach_keyframes - off)
     return {
-        "teach": int(teach_run), "repeat": int(repeat_run),
-        "teach_name": names[teach_run], "repeat_name": names[repeat_run],
+        "teach": int(teach_run),
+        "repeat": int(repeat_run),
+        "teach_name": names[teach_run],
+        "repeat_name": names[repeat_run],
         "n": int(len(path["target"])),
         "initial_estimate": INITIAL_ESTIMATE,
-        "window": int(window), **fusion.record(),
+        "window": int(window),
+        **fusion.record(),
         "rmse_loc": metrics.error_rmse(path["localized"][has_loc], path["target"][has_loc]),
         "localization_failures": int((~has_loc).sum()),
         "rmse_fused": metrics.error_rmse(path["fused"], path["target"]),
@@ -610,8 +740,15 @@ def summarize(path: dict, teach_run: int, repeat_run: int, names: dict, window: 
         "teach_choice_offset_max": int(off.max()) if len(off) else 0,
         "units": "x_m, y_m in metres; theta_deg in degrees; against the ground truth to the chosen teach keyframe",
         **(status_summary(path) if "status" in path else {}),
-        **({"integrity": integrity.summary(path, limits or integrity.Limits.of(EvalConfig()),
-                                           num_teach_keyframes or 0, loop)} if "protection" in path else {}),
+        **(
+            {
+                "integrity": integrity.summary(
+                    path, limits or integrity.Limits.of(EvalConfig()), num_teach_keyframes or 0, loop
+                )
+            }
+            if "protection" in path
+            else {}
+        ),
     }
 
 
@@ -619,24 +756,37 @@ def check_settings(gates: EvalConfig) -> None:
     """ConfigError naming the eval.follow_* setting (window, fusion, detection, alert limits) that cannot work."""
     integrity.check_limits(gates)
     if gates.follow_window < 0 or not 0.0 <= gates.follow_weight_loc <= 1.0:
-        raise ConfigError(f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
-                          f"got {gates.follow_window} and {gates.follow_weight_loc}")
+        raise ConfigError(
+            f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
+            f"got {gates.follow_window} and {gates.follow_weight_loc}"
+        )
     if gates.follow_fusion not in ("fixed", "kalman", "variance"):
-        raise ConfigError(f"eval.follow_fusion: expected \"fixed\", \"kalman\" or \"variance\", got "
-                          f"{gates.follow_fusion!r}")
+        raise ConfigError(f'eval.follow_fusion: expected "fixed", "kalman" or "variance", got {gates.follow_fusion!r}')
     for key in ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m"):
         if not getattr(gates, key) > 0:
             raise ConfigError(f"eval.{key} must be > 0, got {getattr(gates, key)}")
-    for key, low in (("follow_lost_after", 1), ("follow_search_stride", 1), ("follow_search_window", 0),
-                     ("follow_relocalize_support", 0)):
+    for key, low in (
+        ("follow_lost_after", 1),
+        ("follow_search_stride", 1),
+        ("follow_search_window", 0),
+        ("follow_relocalize_support", 0),
+    ):
         if getattr(gates, key) < low:
             raise ConfigError(f"eval.{key} must be >= {low}, got {getattr(gates, key)}")
 
 
 def detection_settings(gates: EvalConfig) -> dict:
     """The eval.follow_* settings of the detection and recovery, as follow.json records them."""
-    keys = ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m", "follow_lost_after", "follow_recovery",
-            "follow_search_window", "follow_search_stride", "follow_relocalize_support")
+    keys = (
+        "follow_gate_m",
+        "follow_gate_deg",
+        "follow_max_teach_distance_m",
+        "follow_lost_after",
+        "follow_recovery",
+        "follow_search_window",
+        "follow_search_stride",
+        "follow_relocalize_support",
+    )
     return {k.removeprefix("follow_"): getattr(gates, k) for k in keys}
 
 
@@ -656,31 +806,44 @@ def write_trajectories(out: Path, graph, teach_run: int, repeat_run: int, path: 
         ok = np.isfinite(traj[key]).all(axis=1)  # localization alone: only the keyframes it gave an estimate for
         if not ok.any():
             continue
-        written = trajectories.write_trajectory_pair(out / "trajectories", stem, t_ns[ok], traj[key][ok],
-                                                     traj["target"][ok])
+        written = trajectories.write_trajectory_pair(
+            out / "trajectories", stem, t_ns[ok], traj[key][ok], traj["target"][ok]
+        )
         files.update({f"{stem}_{k}": str(v) for k, v in written.items()})
     return files
 
 
 def write_figures(out: Path, path: dict, summary: dict, num_teach: int = 0, loop: bool = False) -> dict[str, bytes]:
-    title = (f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
-             f"{summary['teach_name']} (run {summary['teach']})")
-    figs = {"follow_path.png": report.fig_along_path(
-        {"localization alone": path["localized"], "fused": path["fused"]}, path["target"], title,
-        out / "follow_path.png", marks={"lost": np.asarray(path["status"]) == LOST,
-                                        "relocalized": np.asarray(path["relocalized"], bool)})}
+    title = (
+        f"Path following: live {summary['repeat_name']} (run {summary['repeat']}) on teach "
+        f"{summary['teach_name']} (run {summary['teach']})"
+    )
+    figs = {
+        "follow_path.png": report.fig_along_path(
+            {"localization alone": path["localized"], "fused": path["fused"]},
+            path["target"],
+            title,
+            out / "follow_path.png",
+            marks={"lost": np.asarray(path["status"]) == LOST, "relocalized": np.asarray(path["relocalized"], bool)},
+        )
+    }
     groups = {}
     for label, key in (("localization alone", "localized"), ("fused", "fused")):
         d = path[key] - path["target"]
         groups[label] = (d[:, 1], np.degrees(geometry.wrap_angle(d[:, 2])))
-    figs["follow_cdf.png"] = report.fig_error_cdf(groups, out / "follow_cdf.png",
-                                                  title="Path following: cumulative distribution of errors")
+    figs["follow_cdf.png"] = report.fig_error_cdf(
+        groups, out / "follow_cdf.png", title="Path following: cumulative distribution of errors"
+    )
     if "protection" in path:
         it = summary["integrity"]
         figs["follow_stanford.png"] = report.fig_stanford(
-            integrity.errors(path, num_teach, loop), path["protection"], np.asarray(path["status"]) == TRACKING,
-            (it["alert_lateral_m"], it["alert_heading_deg"], it["alert_along_keyframes"]), out / "follow_stanford.png",
-            title=f"{title}: error against protection level ({it['hmi']} HMI, availability {it['availability']:.1%})")
+            integrity.errors(path, num_teach, loop),
+            path["protection"],
+            np.asarray(path["status"]) == TRACKING,
+            (it["alert_lateral_m"], it["alert_heading_deg"], it["alert_along_keyframes"]),
+            out / "follow_stanford.png",
+            title=f"{title}: error against protection level ({it['hmi']} HMI, availability {it['availability']:.1%})",
+        )
     return figs
 
 
@@ -692,8 +855,16 @@ def default_pair(graph, cfg) -> tuple[int, int]:
     return runs[0], runs[1]
 
 
-def network_localizer(graph, model, params, pipe: Pipeline, teach_run: int, repeat_run: int,
-                      symmetric: bool = False, variance: bool = False) -> Localizer:
+def network_localizer(
+    graph,
+    model,
+    params,
+    pipe: Pipeline,
+    teach_run: int,
+    repeat_run: int,
+    symmetric: bool = False,
+    variance: bool = False,
+) -> Localizer:
     """The Localizer of the localization network: one fixed-shape call per step (the teach keyframe chosen at that
     step decides the pair), and one batch for a relocalization search or the neighbours.
     variance: its `variance(k, c)` -> [3] is the variance head's error variance of that localization; `one(k, c)`
@@ -744,8 +915,9 @@ def variance_scale(model, params, pipe: Pipeline, table: np.ndarray, symmetric: 
     return np.sqrt(ratio_sq / count)
 
 
-def with_sigma(localize: Localizer, graph, loc_cfg, loc, pipe: Pipeline, loc_workdir,
-               scale: np.ndarray | None = None) -> tuple[Localizer, dict]:
+def with_sigma(
+    localize: Localizer, graph, loc_cfg, loc, pipe: Pipeline, loc_workdir, scale: np.ndarray | None = None
+) -> tuple[Localizer, dict]:
     """The network's Localizer with the sigma its protection level claims, and follow.json's account of it: the
     variance head's, times its calibration on the validation table (variance_scale over train.max_eval_samples
     rows; `scale` given: that one); without a head, the validation RMSE (summary.json) for every localization;
@@ -756,20 +928,29 @@ def with_sigma(localize: Localizer, graph, loc_cfg, loc, pipe: Pipeline, loc_wor
             val = sampling.task_tables(graph, loc_cfg)[1]
             scale = variance_scale(model, params, pipe, val, loc_cfg.eval.symmetric, loc_cfg.train.max_eval_samples)
         scale = np.asarray(scale, np.float64)
-        return (dataclasses.replace(localize, variance_scale=scale),
-                {"sigma_source": "the variance head, times its RMS error / sigma on the validation table",
-                 "variance_scale": dict(zip(("x", "y", "theta"), scale.tolist()))})
+        return (
+            dataclasses.replace(localize, variance_scale=scale),
+            {
+                "sigma_source": "the variance head, times its RMS error / sigma on the validation table",
+                "variance_scale": dict(zip(("x", "y", "theta"), scale.tolist())),
+            },
+        )
     v = workdirs.read_summary(loc_workdir).get("val_rmse")
     if not v:
-        return (dataclasses.replace(localize, variance=lambda k, c: np.full(3, np.inf)),
-                {"sigma_source": "none: no variance head and no validation RMSE (never tracking)"})
+        return (
+            dataclasses.replace(localize, variance=lambda k, c: np.full(3, np.inf)),
+            {"sigma_source": "none: no variance head and no validation RMSE (never tracking)"},
+        )
     var = np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])]) ** 2
-    return (dataclasses.replace(localize, variance=lambda k, c: var),
-            {"sigma_source": "the validation RMSE (summary.json), for every localization"})
+    return (
+        dataclasses.replace(localize, variance=lambda k, c: var),
+        {"sigma_source": "the validation RMSE (summary.json), for every localization"},
+    )
 
 
-def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool,
-                          with_variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
+def vo_steps_and_variance(
+    model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool, with_variance: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Every VO step of the live run [n-1, 3] and, with_variance, each step's error variance [n-1, 3]: the VO
     network's variance head (from the same forward pass), or without one its validation RMSE squared (summary.json)
     for every step; None without with_variance."""
@@ -777,8 +958,9 @@ def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, v
         steps = inference.predict_table(model, params, pipe, vo_table, symmetric)
         if not with_variance:
             return steps, None
-        rmse = val_rmse(vo_workdir, "and the VO network has no variance head; eval.follow_fusion = \"variance\" "
-                                    "needs one of them")
+        rmse = val_rmse(
+            vo_workdir, 'and the VO network has no variance head; eval.follow_fusion = "variance" needs one of them'
+        )
         return steps, np.tile(rmse**2, (len(vo_table), 1))
     steps, var = (np.empty((len(vo_table), 3), np.float32) for _ in range(2))
     for batch in pipe.eval_batches(vo_table):
@@ -788,9 +970,20 @@ def vo_steps_and_variance(model, params, pipe: Pipeline, vo_table: np.ndarray, v
     return steps, var
 
 
-def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_root=None, out=None,
-           progress: bool = True, localizer: str = "network", features: str = "sift", calibration=None,
-           overrides: Sequence[str] = (), variance_scales: dict | None = None) -> dict:
+def follow(
+    vo_workdir,
+    loc_workdir=None,
+    teach_run=None,
+    repeat_run=None,
+    data_root=None,
+    out=None,
+    progress: bool = True,
+    localizer: str = "network",
+    features: str = "sift",
+    calibration=None,
+    overrides: Sequence[str] = (),
+    variance_scales: dict | None = None,
+) -> dict:
     """Run path following of `repeat_run` along `teach_run` with the VO network and a localizer; write `out`.
 
     localizer: "network" (the localization network of `loc_workdir`) or "baseline" (the classical stereo-feature
@@ -807,8 +1000,9 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     for text in overrides:
         if not text.startswith("eval."):
             raise ConfigError(f"--set {text!r}: follow takes eval.* settings only (the networks are trained)")
-    vo_cfg, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir if localizer == "network" else None,
-                                                        data_root)
+    vo_cfg, loc_cfg, graph = workdirs.read_network_pair(
+        vo_workdir, loc_workdir if localizer == "network" else None, data_root
+    )
     cfg = loc_cfg or vo_cfg  # the follow window, weights and gates, and the data
     apply_overrides(vo_cfg, overrides)
     if loc_cfg is not None:
@@ -830,18 +1024,33 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     by_variance = cfg.eval.follow_fusion == "variance"
     if by_variance and (loc is None or not loc[0].variance_head):
         where = loc_workdir if loc is not None else "the classical localizer has none"
-        raise ConfigError(f"eval.follow_fusion = \"variance\" needs a localization network trained with "
-                          f"model.variance_head = true ({where})")
+        raise ConfigError(
+            f'eval.follow_fusion = "variance" needs a localization network trained with '
+            f"model.variance_head = true ({where})"
+        )
 
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     scales = dict(variance_scales or {})
     with Pipeline(graph, vo_cfg) as pipe:
-        vo_steps, q = vo_steps_and_variance(vo_model, vo_params, pipe, vo_table, vo_workdir, vo_cfg.eval.symmetric,
-                                            by_variance or vo_model.variance_head)
+        vo_steps, q = vo_steps_and_variance(
+            vo_model,
+            vo_params,
+            pipe,
+            vo_table,
+            vo_workdir,
+            vo_cfg.eval.symmetric,
+            by_variance or vo_model.variance_head,
+        )
         if vo_model.variance_head and "vo" not in scales:
-            scales["vo"] = variance_scale(vo_model, vo_params, pipe, sampling.task_tables(graph, vo_cfg)[1],
-                                          vo_cfg.eval.symmetric, vo_cfg.train.max_eval_samples)
+            scales["vo"] = variance_scale(
+                vo_model,
+                vo_params,
+                pipe,
+                sampling.task_tables(graph, vo_cfg)[1],
+                vo_cfg.eval.symmetric,
+                vo_cfg.train.max_eval_samples,
+            )
     # the model-based bound's VO noise: the head's variances, calibrated on the VO validation table
     vo_var = q * np.asarray(scales["vo"], np.float64) ** 2 if vo_model.variance_head else None
     live = graph.poses(repeat_run)
@@ -850,24 +1059,44 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
-            localize = network_localizer(graph, loc[0], loc[1], pipe, teach_run, repeat_run, loc_cfg.eval.symmetric,
-                                         loc[0].variance_head)
+            localize = network_localizer(
+                graph, loc[0], loc[1], pipe, teach_run, repeat_run, loc_cfg.eval.symmetric, loc[0].variance_head
+            )
             localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, scales.get("loc"))
         else:
-            localize = Localizer(baseline.make_localizer(graph, calib, teach_run, repeat_run,
-                                                         baseline.BaselineParams(features=features)),
-                                 variance=lambda k, c: np.full(3, np.inf))
+            localize = Localizer(
+                baseline.make_localizer(
+                    graph, calib, teach_run, repeat_run, baseline.BaselineParams(features=features)
+                ),
+                variance=lambda k, c: np.full(3, np.inf),
+            )
             sigma = {"sigma_source": "none: the classical localizer claims no error bound (never tracking)"}
-        fusion = make_fusion(cfg.eval, vo_workdir, loc_workdir if loc is not None else None, vo_steps,
-                             q if by_variance else None, localize.variance)
-        path = follow_path(graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window,
-                           cfg.eval, vo_var)
+        fusion = make_fusion(
+            cfg.eval,
+            vo_workdir,
+            loc_workdir if loc is not None else None,
+            vo_steps,
+            q if by_variance else None,
+            localize.variance,
+        )
+        path = follow_path(
+            graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window, cfg.eval, vo_var
+        )
     if "vo" in scales:
         sigma["vo_variance_scale"] = dict(zip(("x", "y", "theta"), np.asarray(scales["vo"]).tolist()))
 
     names = {teach_run: graph.run_name(teach_run), repeat_run: graph.run_name(repeat_run)}
-    summary = summarize(path, teach_run, repeat_run, names, cfg.eval.follow_window, fusion,
-                        len(graph.poses(teach_run)), graph.closed_loop, integrity.Limits.of(cfg.eval))
+    summary = summarize(
+        path,
+        teach_run,
+        repeat_run,
+        names,
+        cfg.eval.follow_window,
+        fusion,
+        len(graph.poses(teach_run)),
+        graph.closed_loop,
+        integrity.Limits.of(cfg.eval),
+    )
     summary["integrity"].update(sigma)
     summary["detection"] = detection_settings(cfg.eval)
     summary["localizer"] = "network" if loc is not None else f"baseline ({features})"
@@ -881,22 +1110,31 @@ def follow(vo_workdir, loc_workdir=None, teach_run=None, repeat_run=None, data_r
     write_figures(out, path, summary, len(graph.poses(teach_run)), graph.closed_loop)
     if progress:
         f, lo = summary["rmse_fused"], summary["rmse_loc"]
-        print(f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {fmt(f['y_m'], '.4f')} m vs "
-              f"loc {fmt(lo['y_m'], '.4f')} m; θ fused {fmt(f['theta_deg'], '.3f')}° vs loc "
-              f"{fmt(lo['theta_deg'], '.3f')}°; "
-              f"{summary['localization_failures']} without a localization; wrote {out / 'follow.json'}", flush=True)
+        print(
+            f"[follow] {summary['n']} keyframes ({summary['localizer']}); y RMSE fused {fmt(f['y_m'], '.4f')} m vs "
+            f"loc {fmt(lo['y_m'], '.4f')} m; θ fused {fmt(f['theta_deg'], '.3f')}° vs loc "
+            f"{fmt(lo['theta_deg'], '.3f')}°; "
+            f"{summary['localization_failures']} without a localization; wrote {out / 'follow.json'}",
+            flush=True,
+        )
         sc, it = summary["status_counts"], summary["integrity"]
-        print(f"[follow] status: {sc['tracking']} tracking, {sc['uncertain']} uncertain, {sc['lost']} lost; "
-              f"{summary['relocalizations']} relocalization(s) (eval.follow_recovery={cfg.eval.follow_recovery})",
-              flush=True)
-        print(f"[follow] integrity: availability {it['availability']:.1%}, {it['hmi']} HMI ({it['hmi_rate']:.2%}) "
-              f"at alert limits {it['alert_lateral_m']} m / {it['alert_heading_deg']}° / "
-              f"{it['alert_along_keyframes']} keyframe(s)", flush=True)
+        print(
+            f"[follow] status: {sc['tracking']} tracking, {sc['uncertain']} uncertain, {sc['lost']} lost; "
+            f"{summary['relocalizations']} relocalization(s) (eval.follow_recovery={cfg.eval.follow_recovery})",
+            flush=True,
+        )
+        print(
+            f"[follow] integrity: availability {it['availability']:.1%}, {it['hmi']} HMI ({it['hmi_rate']:.2%}) "
+            f"at alert limits {it['alert_lateral_m']} m / {it['alert_heading_deg']}° / "
+            f"{it['alert_along_keyframes']} keyframe(s)",
+            flush=True,
+        )
     return {**summary, "out": str(out)}
 
 
-def follow_all(vo_workdir, loc_workdir, data_root=None, out=None, progress: bool = True,
-               overrides: Sequence[str] = ()) -> dict:
+def follow_all(
+    vo_workdir, loc_workdir, data_root=None, out=None, progress: bool = True, overrides: Sequence[str] = ()
+) -> dict:
     """Follow every ordered (teach, repeat) pair of the config's test runs with both networks (each pair's own
     folder under `out`, default LOC/follow_all) and write one table of their integrity: follow_all.json and
     follow_all.md. Returns the follow_all.json dict plus "out"."""
@@ -912,8 +1150,17 @@ def follow_all(vo_workdir, loc_workdir, data_root=None, out=None, progress: bool
         for repeat in runs:
             if teach == repeat:
                 continue
-            res = follow(vo_workdir, loc_workdir, teach, repeat, data_root=graph.root, out=out / f"{repeat}_on_{teach}",
-                         progress=False, overrides=overrides, variance_scales=scales)
+            res = follow(
+                vo_workdir,
+                loc_workdir,
+                teach,
+                repeat,
+                data_root=graph.root,
+                out=out / f"{repeat}_on_{teach}",
+                progress=False,
+                overrides=overrides,
+                variance_scales=scales,
+            )
             it = res["integrity"]
             for key, name in (("loc", "variance_scale"), ("vo", "vo_variance_scale")):  # computed once
                 if name in it:
@@ -921,61 +1168,101 @@ def follow_all(vo_workdir, loc_workdir, data_root=None, out=None, progress: bool
             rows.append(pair_row(res))
             if progress:
                 r = rows[-1]
-                print(f"[follow --all] {r['repeat_name']} on {r['teach_name']}: availability "
-                      f"{r['availability']:.1%}, {r['hmi']} HMI of {r['n']}", flush=True)
+                print(
+                    f"[follow --all] {r['repeat_name']} on {r['teach_name']}: availability "
+                    f"{r['availability']:.1%}, {r['hmi']} HMI of {r['n']}",
+                    flush=True,
+                )
     n = sum(r["n"] for r in rows)
     hmi = sum(r["hmi"] for r in rows)
-    pooled = {"pairs": len(rows), "n": n, "hmi": hmi, "hmi_rate": hmi / n if n else 0.0,
-              "availability": sum(r["tracking"] for r in rows) / n if n else 0.0,
-              "availability_min": min(r["availability"] for r in rows)}
-    result = {"vo": str(Path(vo_workdir).resolve()), "loc": str(Path(loc_workdir).resolve()),
-              "data_root": str(graph.root), "overrides": list(overrides), "test_runs": [int(r) for r in runs],
-              "limits": {k: v for k, v in rows[0].items() if k.startswith(("alert_", "integrity_", "kappa"))},
-              "pooled": pooled, "pairs": rows}
+    pooled = {
+        "pairs": len(rows),
+        "n": n,
+        "hmi": hmi,
+        "hmi_rate": hmi / n if n else 0.0,
+        "availability": sum(r["tracking"] for r in rows) / n if n else 0.0,
+        "availability_min": min(r["availability"] for r in rows),
+    }
+    result = {
+        "vo": str(Path(vo_workdir).resolve()),
+        "loc": str(Path(loc_workdir).resolve()),
+        "data_root": str(graph.root),
+        "overrides": list(overrides),
+        "test_runs": [int(r) for r in runs],
+        "limits": {k: v for k, v in rows[0].items() if k.startswith(("alert_", "integrity_", "kappa"))},
+        "pooled": pooled,
+        "pairs": rows,
+    }
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "follow_all.json", json.dumps(result, indent=2) + "\n")
     atomic.write_text(out / "follow_all.md", all_pairs_markdown(result))
     if progress:
-        print(f"[follow --all] {len(rows)} pairs, {n} keyframes: {hmi} HMI ({pooled['hmi_rate']:.3%}), availability "
-              f"{pooled['availability']:.1%} (lowest pair {pooled['availability_min']:.1%}); wrote "
-              f"{out / 'follow_all.md'}", flush=True)
+        print(
+            f"[follow --all] {len(rows)} pairs, {n} keyframes: {hmi} HMI ({pooled['hmi_rate']:.3%}), availability "
+            f"{pooled['availability']:.1%} (lowest pair {pooled['availability_min']:.1%}); wrote "
+            f"{out / 'follow_all.md'}",
+            flush=True,
+        )
     return {**result, "out": str(out)}
 
 
 def pair_row(res: dict) -> dict:
     """One row of follow --all's table from a follow.json dict."""
     it = res["integrity"]
-    return {"teach": res["teach"], "repeat": res["repeat"], "teach_name": res["teach_name"],
-            "repeat_name": res["repeat_name"], "n": it["n"], "tracking": res["status_counts"]["tracking"],
-            "availability": it["availability"], "hmi": it["hmi"], "hmi_rate": it["hmi_rate"],
-            "hmi_per_component": it["hmi_per_component"], "lost": res["status_counts"]["lost"],
-            "relocalizations": res["relocalizations"], "rmse_fused": res["rmse_fused"],
-            "tracking_error_max": {k: v["max"] for k, v in it["per_status"]["tracking"].items() if k != "n"},
-            **{k: it[k] for k in ("alert_lateral_m", "alert_heading_deg", "alert_along_keyframes", "integrity_risk",
-                                  "kappa")}}
+    return {
+        "teach": res["teach"],
+        "repeat": res["repeat"],
+        "teach_name": res["teach_name"],
+        "repeat_name": res["repeat_name"],
+        "n": it["n"],
+        "tracking": res["status_counts"]["tracking"],
+        "availability": it["availability"],
+        "hmi": it["hmi"],
+        "hmi_rate": it["hmi_rate"],
+        "hmi_per_component": it["hmi_per_component"],
+        "lost": res["status_counts"]["lost"],
+        "relocalizations": res["relocalizations"],
+        "rmse_fused": res["rmse_fused"],
+        "tracking_error_max": {k: v["max"] for k, v in it["per_status"]["tracking"].items() if k != "n"},
+        **{
+            k: it[k]
+            for k in ("alert_lateral_m", "alert_heading_deg", "alert_along_keyframes", "integrity_risk", "kappa")
+        },
+    }
 
 
 def all_pairs_markdown(result: dict) -> str:
     """follow_all.md: one row per ordered pair and the pooled figures."""
     p = result["pooled"]
     lim = result["limits"]
-    lines = [f"# Path-following integrity, every ordered pair of test runs {result['test_runs']}", "",
-             f"Alert limits {lim['alert_lateral_m']} m lateral, {lim['alert_heading_deg']}° heading, "
-             f"{lim['alert_along_keyframes']} teach keyframe(s) along track; kappa {lim['kappa']:.3f} "
-             f"(integrity risk {lim['integrity_risk']}). HMI: an error above its alert limit while `tracking`.", "",
-             "| repeat on teach | keyframes | availability | HMI (lat / head / along) | lost | reloc. | "
-             "fused y RMSE (m) | fused θ RMSE (°) | max tracking error (m / ° / kf) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# Path-following integrity, every ordered pair of test runs {result['test_runs']}",
+        "",
+        f"Alert limits {lim['alert_lateral_m']} m lateral, {lim['alert_heading_deg']}° heading, "
+        f"{lim['alert_along_keyframes']} teach keyframe(s) along track; kappa {lim['kappa']:.3f} "
+        f"(integrity risk {lim['integrity_risk']}). HMI: an error above its alert limit while `tracking`.",
+        "",
+        "| repeat on teach | keyframes | availability | HMI (lat / head / along) | lost | reloc. | "
+        "fused y RMSE (m) | fused θ RMSE (°) | max tracking error (m / ° / kf) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in result["pairs"]:
         c, f, m = r["hmi_per_component"], r["rmse_fused"], r["tracking_error_max"]
-        worst = " / ".join(fmt(m[k], s) for k, s in (("lateral_m", ".3f"), ("heading_deg", ".2f"),
-                                                    ("along_keyframes", ".0f")))
-        lines.append(f"| {r['repeat_name']} ({r['repeat']}) on {r['teach_name']} ({r['teach']}) | {r['n']} | "
-                     f"{r['availability']:.1%} | {r['hmi']} ({c['lateral_m']} / {c['heading_deg']} / "
-                     f"{c['along_keyframes']}) | {r['lost']} | {r['relocalizations']} | {fmt(f['y_m'], '.3f')} | "
-                     f"{fmt(f['theta_deg'], '.2f')} | {worst} |")
-    lines += ["", f"Pooled: {p['pairs']} pairs, {p['n']} keyframes, {p['hmi']} HMI ({p['hmi_rate']:.3%}), "
-                  f"availability {p['availability']:.1%} (lowest pair {p['availability_min']:.1%}).", ""]
+        worst = " / ".join(
+            fmt(m[k], s) for k, s in (("lateral_m", ".3f"), ("heading_deg", ".2f"), ("along_keyframes", ".0f"))
+        )
+        lines.append(
+            f"| {r['repeat_name']} ({r['repeat']}) on {r['teach_name']} ({r['teach']}) | {r['n']} | "
+            f"{r['availability']:.1%} | {r['hmi']} ({c['lateral_m']} / {c['heading_deg']} / "
+            f"{c['along_keyframes']}) | {r['lost']} | {r['relocalizations']} | {fmt(f['y_m'], '.3f')} | "
+            f"{fmt(f['theta_deg'], '.2f')} | {worst} |"
+        )
+    lines += [
+        "",
+        f"Pooled: {p['pairs']} pairs, {p['n']} keyframes, {p['hmi']} HMI ({p['hmi_rate']:.3%}), "
+        f"availability {p['availability']:.1%} (lowest pair {p['availability_min']:.1%}).",
+        "",
+    ]
     return "\n".join(lines)
 
 

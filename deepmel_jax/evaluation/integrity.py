@@ -36,8 +36,12 @@ class Limits:
 
     @classmethod
     def of(cls, g: EvalConfig) -> "Limits":
-        return cls(g.follow_alert_lateral_m, g.follow_alert_heading_deg, g.follow_alert_along_keyframes,
-                   g.follow_integrity_risk)
+        return cls(
+            g.follow_alert_lateral_m,
+            g.follow_alert_heading_deg,
+            g.follow_alert_along_keyframes,
+            g.follow_integrity_risk,
+        )
 
     @property
     def kappa(self) -> float:
@@ -51,9 +55,13 @@ class Limits:
         return np.array([self.lateral_m, self.heading_deg, self.along_keyframes], np.float64)
 
     def record(self) -> dict:
-        return {"alert_lateral_m": self.lateral_m, "alert_heading_deg": self.heading_deg,
-                "alert_along_keyframes": self.along_keyframes, "integrity_risk": self.risk,
-                "kappa": round(self.kappa, 6)}
+        return {
+            "alert_lateral_m": self.lateral_m,
+            "alert_heading_deg": self.heading_deg,
+            "alert_along_keyframes": self.along_keyframes,
+            "integrity_risk": self.risk,
+            "kappa": round(self.kappa, 6),
+        }
 
 
 def check_limits(g: EvalConfig) -> None:
@@ -76,8 +84,9 @@ def neighbour_spread(loc: np.ndarray, placed: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.inf).max(axis=0)
 
 
-def protection_level(loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float,
-                     spacing_m: float) -> np.ndarray:
+def protection_level(
+    loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float, spacing_m: float
+) -> np.ndarray:
     """[3] the bound (lateral m, heading deg, along-track teach keyframes) a keyframe claims on its fused error.
 
     The fused estimate f and the localization z (both T_{c,k}) satisfy f = z - (z - f), so |e_f| <= |e_z| + |z - f|
@@ -135,8 +144,14 @@ def distribution(e: np.ndarray) -> dict:
     """median, 95th percentile and max of each error column; nulls for no keyframe."""
     if len(e) == 0:
         return {name: {"median": None, "p95": None, "max": None} for name in DOF}
-    return {name: {"median": float(np.median(e[:, i])), "p95": float(np.percentile(e[:, i], 95)),
-                   "max": float(e[:, i].max())} for i, name in enumerate(DOF)}
+    return {
+        name: {
+            "median": float(np.median(e[:, i])),
+            "p95": float(np.percentile(e[:, i], 95)),
+            "max": float(e[:, i].max()),
+        }
+        for i, name in enumerate(DOF)
+    }
 
 
 def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
@@ -152,11 +167,15 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
     side = {}
     if "protection_filter" in path:  # the model-based bound, judged the same way (it set no status)
         ok = np.asarray(path["gate_ok"], bool) & np.all(np.asarray(path["protection_filter"]) <= limits.as_array(), 1)
-        side = {"filter_bound": {"availability": float(ok.mean()) if n else 0.0,
-                                 "hmi": int((over.any(axis=1) & ok).sum()),
-                                 "hmi_rate": float((over.any(axis=1) & ok).mean()) if n else 0.0,
-                                 "note": "kappa x the fused estimate's sigma + the neighbours' disagreement; "
-                                         "recorded beside the status, which does not use it"}}
+        side = {
+            "filter_bound": {
+                "availability": float(ok.mean()) if n else 0.0,
+                "hmi": int((over.any(axis=1) & ok).sum()),
+                "hmi_rate": float((over.any(axis=1) & ok).mean()) if n else 0.0,
+                "note": "kappa x the fused estimate's sigma + the neighbours' disagreement; "
+                "recorded beside the status, which does not use it",
+            }
+        }
     return {
         **limits.record(),
         "n": int(n),
@@ -165,9 +184,10 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
         "hmi_rate": float(hmi.mean()) if n else 0.0,
         "hmi_per_component": {name: int((over[:, i] & tracking).sum()) for i, name in enumerate(DOF)},
         "flagged_over_limit": int((over.any(axis=1) & ~tracking).sum()),
-        "per_status": {name: {"n": int((st == i).sum()), **distribution(e[st == i])}
-                       for i, name in enumerate(STATUS_NAMES)},
+        "per_status": {
+            name: {"n": int((st == i).sum()), **distribution(e[st == i])} for i, name in enumerate(STATUS_NAMES)
+        },
         "units": "lateral_m: |y error| m; heading_deg: |theta error| deg; along_keyframes: chosen teach keyframe's "
-                 "offset from the true one",
+        "offset from the true one",
         **side,
     }

@@ -16,9 +16,11 @@ from .. import geometry
 from ..errors import ConfigError
 from .tables import cell_index, cell_kinds
 
-DEFINITION = ("recall at (t m, h°): the share of a set's pairs whose planar translation error "
-              "sqrt(dx² + dy²) is at most t metres and whose heading error |wrap(dθ)| is at most h degrees; a pair "
-              "a method gave no answer for (the classical baseline's failures) counts as a miss")
+DEFINITION = (
+    "recall at (t m, h°): the share of a set's pairs whose planar translation error "
+    "sqrt(dx² + dy²) is at most t metres and whose heading error |wrap(dθ)| is at most h degrees; a pair "
+    "a method gave no answer for (the classical baseline's failures) counts as a miss"
+)
 
 
 def check_thresholds(value, where: str = "--recall") -> tuple[tuple[float, float], ...]:
@@ -28,8 +30,13 @@ def check_thresholds(value, where: str = "--recall") -> tuple[tuple[float, float
         raise ConfigError(f"{where}: expected a non-empty list of [metres, degrees] pairs, got {value!r}")
     out = []
     for i, pair in enumerate(value):
-        ok = isinstance(pair, (list, tuple)) and len(pair) == 2 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 for v in pair)
+        ok = (
+            isinstance(pair, (list, tuple))
+            and len(pair) == 2
+            and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 for v in pair
+            )
+        )
         if not ok:
             raise ConfigError(f"{where}[{i}]: expected [metres, degrees], two positive numbers, got {pair!r}")
         out.append((float(pair[0]), float(pair[1])))
@@ -74,8 +81,14 @@ def shares(k: np.ndarray, n, thresholds) -> dict:
     return {threshold_key(*th): (float(k[j] / n) if n else None) for j, th in enumerate(thresholds)}
 
 
-def method_recall(pred: np.ndarray, target: np.ndarray, cell_ids: np.ndarray, runs: Sequence[int],
-                  thresholds, unseen: np.ndarray | None = None) -> dict:
+def method_recall(
+    pred: np.ndarray,
+    target: np.ndarray,
+    cell_ids: np.ndarray,
+    runs: Sequence[int],
+    thresholds,
+    unseen: np.ndarray | None = None,
+) -> dict:
     """One method's recall: {"cells": [{threshold key: share}] in cell_index order, "pooled": {"vo", "loc"}
     each {"n", "recall"}, and "pooled_seen" / "pooled_unseen" likewise when some cells are unseen}."""
     S = len(cell_index(runs))
@@ -103,7 +116,7 @@ def method_recall(pred: np.ndarray, target: np.ndarray, cell_ids: np.ndarray, ru
 
 
 def lighting(cond: Mapping) -> str:
-    """"night" (headlights), "low sun" (before 9:00 or from 17:00) or "day", from a dataset.json run entry."""
+    """ "night" (headlights), "low sun" (before 9:00 or from 17:00) or "day", from a dataset.json run entry."""
     if cond.get("headlights"):
         return "night"
     tod = float(cond.get("time_of_day", 12.0))
@@ -126,8 +139,13 @@ def condition_pair(a: str, b: str) -> str:
     return " – ".join(sorted((a, b)))
 
 
-def by_condition(recalls: Mapping[str, dict], runs: Sequence[int], names: Mapping[int, str],
-                 unseen: np.ndarray | None, counts: np.ndarray) -> list[dict]:
+def by_condition(
+    recalls: Mapping[str, dict],
+    runs: Sequence[int],
+    names: Mapping[int, str],
+    unseen: np.ndarray | None,
+    counts: np.ndarray,
+) -> list[dict]:
     """Localization cells grouped by condition pair and by seen / unseen ("unseen": None when `unseen` is None, a
     method with no training runs): per group, the cell and pair counts and each method's recall as the mean over
     the group's cells (each cell weighs the same). names: run -> condition."""
@@ -139,8 +157,13 @@ def by_condition(recalls: Mapping[str, dict], runs: Sequence[int], names: Mappin
         groups.setdefault(key, []).append(c)
     rows = []
     for (is_unseen, pair), cs in sorted(groups.items()):
-        row = {"condition_pair": pair, "unseen": is_unseen, "cells": len(cs), "n": int(sum(counts[c] for c in cs)),
-               "recall": {}}
+        row = {
+            "condition_pair": pair,
+            "unseen": is_unseen,
+            "cells": len(cs),
+            "n": int(sum(counts[c] for c in cs)),
+            "recall": {},
+        }
         for method, rec in recalls.items():
             vals = [rec["cells"][c] for c in cs]
             row["recall"][method] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
@@ -151,16 +174,25 @@ def by_condition(recalls: Mapping[str, dict], runs: Sequence[int], names: Mappin
 # ----------------------------------------------------------------------------------------------- rmse.json's section
 
 
-def recall_section(answers: Mapping[str, np.ndarray], target: np.ndarray, cell_ids: np.ndarray, runs: Sequence[int],
-                   thresholds, unseen: np.ndarray | None = None, conditions: Mapping[int, str] | None = None) -> dict:
+def recall_section(
+    answers: Mapping[str, np.ndarray],
+    target: np.ndarray,
+    cell_ids: np.ndarray,
+    runs: Sequence[int],
+    thresholds,
+    unseen: np.ndarray | None = None,
+    conditions: Mapping[int, str] | None = None,
+) -> dict:
     """rmse.json's "recall": each method's recall (answers: method -> pred [N,3] row for row with target, NaN where
     it has no answer; a further stage is one more entry), and the localization cells by condition pair when
     `conditions` (run -> condition_name) covers every run."""
     counts = np.bincount(np.asarray(cell_ids, np.int64), minlength=len(cell_index(runs)))
     methods = {name: method_recall(pred, target, cell_ids, runs, thresholds, unseen) for name, pred in answers.items()}
-    out = {"definition": DEFINITION,
-           "thresholds": [{"key": threshold_key(t, h), "translation_m": t, "heading_deg": h} for t, h in thresholds],
-           "methods": methods}
+    out = {
+        "definition": DEFINITION,
+        "thresholds": [{"key": threshold_key(t, h), "translation_m": t, "heading_deg": h} for t, h in thresholds],
+        "methods": methods,
+    }
     if conditions and all(r in conditions for r in runs):
         out["run_conditions"] = {str(r): conditions[r] for r in runs}
         out["by_condition"] = by_condition(methods, runs, conditions, unseen, counts)

@@ -19,12 +19,20 @@ from ..config import RefineConfig, load_config
 from ..data import sampling
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError, DeepMELError
-from ..nets.refine.batches import (SUCCESS_PX, RefineData, init_poses, load_params, make_refine_fn, pair_errors,
-                                   refine_table, settings_from)
-from ..nets.refine.geometry import apply_pose, project, se2_invert
 from ..nets import metrics
+from ..nets.refine.batches import (
+    SUCCESS_PX,
+    RefineData,
+    init_poses,
+    load_params,
+    make_refine_fn,
+    pair_errors,
+    refine_table,
+    settings_from,
+)
+from ..nets.refine.geometry import apply_pose, project, se2_invert
 from ..nets.refine.model import Refiner
-from . import evaluate
+from . import tables
 from .baseline import load_calibration
 
 BASINS_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0)  # the basin: theta offsets of the initial pose (with x, y scaled)
@@ -36,7 +44,7 @@ def _rmse(err: np.ndarray) -> dict:
         return {k: None for k in metrics.DOF_KEYS}
     e = np.asarray(err, np.float64).copy()
     e[:, 2] = np.rad2deg(geometry.wrap_angle(e[:, 2]))
-    return dict(zip(metrics.DOF_KEYS, np.sqrt(np.mean(e ** 2, 0)).tolist()))
+    return dict(zip(metrics.DOF_KEYS, np.sqrt(np.mean(e**2, 0)).tolist()))
 
 
 def _median_abs(err: np.ndarray) -> dict:
@@ -56,16 +64,22 @@ def _initial(graph, cfg, table, pred_path, kind_seed, noise=None):
     plus Gaussian noise of std `noise` (x_m, y_m, theta_deg; default refine.init_noise)."""
     if pred_path is None:
         noise = list(noise or cfg.refine.init_noise)
-        return (init_poses(sampling.labels(table), noise, cfg.train.seed + 7, kind_seed),
-                f"truth + Gaussian noise of std x {noise[0]:g} m, y {noise[1]:g} m, θ {noise[2]:g}°")
+        return (
+            init_poses(sampling.labels(table), noise, cfg.train.seed + 7, kind_seed),
+            f"truth + Gaussian noise of std x {noise[0]:g} m, y {noise[1]:g} m, θ {noise[2]:g}°",
+        )
     with np.load(pred_path) as z:
-        keys = {(int(a), int(b), int(c), int(d)): i for i, (a, b, c, d) in
-                enumerate(zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"]))}
+        keys = {
+            (int(a), int(b), int(c), int(d)): i
+            for i, (a, b, c, d) in enumerate(zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"]))
+        }
         pred = z["pred"]
     idx = [keys.get((int(r["src_run"]), int(r["src_pose"]), int(r["tgt_run"]), int(r["tgt_pose"]))) for r in table]
     if any(i is None for i in idx):
-        raise ConfigError(f"{pred_path}: {sum(i is None for i in idx)} test pairs have no prediction; evaluate the "
-                          "same data and runs first")
+        raise ConfigError(
+            f"{pred_path}: {sum(i is None for i in idx)} test pairs have no prediction; evaluate the "
+            "same data and runs first"
+        )
     return pred[np.asarray(idx)].astype(np.float32), f"network ({pred_path})"
 
 
@@ -75,8 +89,10 @@ def _baseline(path, table) -> np.ndarray | None:
         return None
     with np.load(Path(path) / "predictions.npz") as z:
         ok = z["success"] if "success" in z.files else np.all(np.isfinite(z["pred"]), 1)
-        keys = {(int(a), int(b), int(c), int(d)): (p, bool(o)) for a, b, c, d, p, o in
-                zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"], z["pred"], ok)}
+        keys = {
+            (int(a), int(b), int(c), int(d)): (p, bool(o))
+            for a, b, c, d, p, o in zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"], z["pred"], ok)
+        }
     out = np.full((len(table), 3), np.nan)
     for i, r in enumerate(table):
         hit = keys.get((int(r["src_run"]), int(r["src_pose"]), int(r["tgt_run"]), int(r["tgt_pose"])))
@@ -85,9 +101,19 @@ def _baseline(path, table) -> np.ndarray | None:
     return out
 
 
-def evaluate_refinement(refine_workdir, data_root, config: str = "default", overrides=(), predictions=None,
-                        baseline=None, out=None, max_pairs: int = 0, basin_pairs: int = 0,
-                        init_noise=None, vo_init_noise=None) -> dict:
+def evaluate_refinement(
+    refine_workdir,
+    data_root,
+    config: str = "default",
+    overrides=(),
+    predictions=None,
+    baseline=None,
+    out=None,
+    max_pairs: int = 0,
+    basin_pairs: int = 0,
+    init_noise=None,
+    vo_init_noise=None,
+) -> dict:
     """The table with and without refinement (see the module docstring); `max_pairs` > 0 keeps an evenly spaced
     subset of each kind's pairs; `basin_pairs` > 0 also measures success against the initial error on that many
     localization pairs."""
@@ -103,21 +129,29 @@ def evaluate_refinement(refine_workdir, data_root, config: str = "default", over
     params = load_params(wd / "params.npz")
     refine_fn = make_refine_fn(refiner)
     runs = sampling.test_runs(graph, cfg.data)
-    cells = evaluate.cell_index(runs)
+    cells = tables.cell_index(runs)
     names = {r: graph.run_name(r) for r in runs}
     # the mean predictor of each kind: the mean of that network's training labels (as evaluate's)
-    means = {k: sampling.labels(sampling.task_tables(graph, _task(cfg, k))[0]).astype(np.float64).mean(0)
-             for k in ("vo", "loc")}
+    means = {
+        k: sampling.labels(sampling.task_tables(graph, _task(cfg, k))[0]).astype(np.float64).mean(0)
+        for k in ("vo", "loc")
+    }
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
-    for kind, (table, cell_ids) in evaluate.cell_tables(graph, runs).items():
+    for kind, (table, cell_ids) in tables.cell_tables(graph, runs).items():
         if len(table) == 0:
             continue
         if max_pairs:
             keep = np.linspace(0, len(table) - 1, min(max_pairs, len(table))).astype(int)
             table, cell_ids = table[keep], cell_ids[keep]
-        init, source = _initial(graph, cfg, table, predictions, 0 if kind == "loc" else 1,
-                                init_noise if kind == "loc" else (vo_init_noise or init_noise))
+        init, source = _initial(
+            graph,
+            cfg,
+            table,
+            predictions,
+            0 if kind == "loc" else 1,
+            init_noise if kind == "loc" else (vo_init_noise or init_noise),
+        )
         res = refine_table(refine_fn, params, data, table, init, cfg.refine.batch_size)
         target = sampling.labels(table).astype(np.float64)
         base = _baseline(baseline, table)
@@ -125,38 +159,49 @@ def evaluate_refinement(refine_workdir, data_root, config: str = "default", over
         for c in sorted(set(cell_ids.tolist())) + [None]:
             sel = np.ones(len(table), bool) if c is None else cell_ids == c
             mp = _rmse(means[kind][None] - target[sel])
-            row = {"cell": "pooled" if c is None else f"{names[cells[c][0]]} on {names[cells[c][1]]}",
-                   "n": int(sel.sum()), "first_stage": _rmse(init[sel] - target[sel]),
-                   "refined": _rmse(res["xi"][sel] - target[sel]), "mean_predictor": mp,
-                   "refine_failed": int(res["failed"][sel].sum()),
-                   "median_abs_first_stage": _median_abs(init[sel] - target[sel]),
-                   "median_abs_refined": _median_abs(res["xi"][sel] - target[sel])}
+            row = {
+                "cell": "pooled" if c is None else f"{names[cells[c][0]]} on {names[cells[c][1]]}",
+                "n": int(sel.sum()),
+                "first_stage": _rmse(init[sel] - target[sel]),
+                "refined": _rmse(res["xi"][sel] - target[sel]),
+                "mean_predictor": mp,
+                "refine_failed": int(res["failed"][sel].sum()),
+                "median_abs_first_stage": _median_abs(init[sel] - target[sel]),
+                "median_abs_refined": _median_abs(res["xi"][sel] - target[sel]),
+            }
             row["skill_first_stage"] = _skill(row["first_stage"], mp)
             row["skill_refined"] = _skill(row["refined"], mp)
             if base is not None:
                 both = sel & np.isfinite(base).all(1)
                 row["baseline_coverage"] = float(both.sum() / max(sel.sum(), 1))
                 row["refine_coverage"] = float((sel & ~res["failed"]).sum() / max(sel.sum(), 1))
-                row["on_baseline_pairs"] = {"n": int(both.sum()), "baseline": _rmse(base[both] - target[both]),
-                                            "refined": _rmse(res["xi"][both] - target[both]),
-                                            "first_stage": _rmse(init[both] - target[both])}
+                row["on_baseline_pairs"] = {
+                    "n": int(both.sum()),
+                    "baseline": _rmse(base[both] - target[both]),
+                    "refined": _rmse(res["xi"][both] - target[both]),
+                    "first_stage": _rmse(init[both] - target[both]),
+                }
             rows.append(row)
         result["kinds"][kind] = {"init": source, "seconds": float(res["seconds"]), "pairs": len(table), "rows": rows}
         md += _markdown(kind, source, rows, float(res["seconds"]))
     if basin_pairs:
-        result["basin"] = basin(refine_fn, params, data, evaluate.cell_tables(graph, runs)["loc"][0], basin_pairs,
-                                cfg)
-        md += ["## Basin (localization pairs, initial error = truth offset by +-a in theta and +-a/10 m per deg "
-               "in x and y, random signs)", "", "| theta offset (deg) | x, y offset (m) | success (< 1 px) |",
-               "|---|---|---|"]
+        result["basin"] = basin(refine_fn, params, data, tables.cell_tables(graph, runs)["loc"][0], basin_pairs, cfg)
+        md += [
+            "## Basin (localization pairs, initial error = truth offset by +-a in theta and +-a/10 m per deg "
+            "in x and y, random signs)",
+            "",
+            "| theta offset (deg) | x, y offset (m) | success (< 1 px) |",
+            "|---|---|---|",
+        ]
         md += [f"| {b['theta_deg']:g} | {b['xy_m']:g} | {100 * b['success']:.1f} % |" for b in result["basin"]]
     if out:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        loc_table = evaluate.cell_tables(graph, runs)["loc"][0]
+        loc_table = tables.cell_tables(graph, runs)["loc"][0]
         pick = loc_table[np.linspace(0, len(loc_table) - 1, 3).astype(int)]
-        result["alignment_figure"] = alignment_figure(refine_fn, params, data, pick,
-                                                      _initial(graph, cfg, pick, None, 5)[0], out / "alignment.png")
+        result["alignment_figure"] = alignment_figure(
+            refine_fn, params, data, pick, _initial(graph, cfg, pick, None, 5)[0], out / "alignment.png"
+        )
         atomic.write_text(out / "refine.json", json.dumps(result, indent=2))
         atomic.write_text(out / "refine.md", "\n".join(md) + "\n")
     return result
@@ -178,32 +223,47 @@ def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -
         init = (lab + off).astype(np.float32)
         res = refine_table(refine_fn, params, data, table, init, cfg.refine.batch_size)
         med = pair_errors(data.cam, data.batch(table, np.arange(len(table)), res["xi"]), res["xi"])
-        out.append({"theta_deg": deg, "xy_m": deg / 100, "success": float(np.mean(np.nan_to_num(med, nan=1e9)
-                                                                                   < SUCCESS_PX)), "n": len(table)})
+        out.append(
+            {
+                "theta_deg": deg,
+                "xy_m": deg / 100,
+                "success": float(np.mean(np.nan_to_num(med, nan=1e9) < SUCCESS_PX)),
+                "n": len(table),
+            }
+        )
     return out
 
 
-def alignment_figure(refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray, path: Path,
-                     scale: int = 4) -> dict:
+def alignment_figure(
+    refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray, path: Path, scale: int = 4
+) -> dict:
     """A PNG per pair side by side (live left image, enlarged): the taught points projected under the initial pose
     (red), the refined one (green) and the true one (white dots); returns the pairs' median errors (px)."""
     res = refine_table(refine_fn, params, data, table, init, len(table))
     batch = data.batch(table, np.arange(len(table)), init)
     tiles, errs = [], []
     for i in range(len(table)):
-        img = cv2.resize(cv2.cvtColor(batch["live"][i], cv2.COLOR_RGB2BGR), None, fx=scale, fy=scale,
-                         interpolation=cv2.INTER_NEAREST)
+        img = cv2.resize(
+            cv2.cvtColor(batch["live"][i], cv2.COLOR_RGB2BGR), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST
+        )
         pts = batch["points"][i][batch["valid"][i]]
-        for xi, colour, r in ((init[i], (0, 0, 255), 3), (res["xi"][i], (0, 255, 0), 3),
-                              (batch["labels"][i], (255, 255, 255), 1)):
+        for xi, colour, r in (
+            (init[i], (0, 0, 255), 3),
+            (res["xi"][i], (0, 255, 0), 3),
+            (batch["labels"][i], (255, 255, 255), 1),
+        ):
             uv = np.asarray(project(data.cam, apply_pose(se2_invert(np.asarray(xi, np.float32)), pts))[0])
             for u, v in uv:
                 if np.isfinite(u) and np.isfinite(v):
                     cv2.circle(img, (int(round((u + 0.5) * scale)), int(round((v + 0.5) * scale))), r, colour, -1)
         tiles.append(img)
-        one = {k: v[i:i + 1] for k, v in batch.items()}
-        errs.append({"init_px": float(pair_errors(data.cam, one, init[i:i + 1])[0]),
-                     "refined_px": float(pair_errors(data.cam, one, res["xi"][i:i + 1])[0])})
+        one = {k: v[i : i + 1] for k, v in batch.items()}
+        errs.append(
+            {
+                "init_px": float(pair_errors(data.cam, one, init[i : i + 1])[0]),
+                "refined_px": float(pair_errors(data.cam, one, res["xi"][i : i + 1])[0]),
+            }
+        )
     cv2.imwrite(str(path), np.concatenate(tiles, axis=1))
     return {"pairs": errs}
 
@@ -214,9 +274,11 @@ def pooled_lines(result: dict) -> list[str]:
     for kind, k in result["kinds"].items():
         r = k["rows"][-1]
         s0, s1 = r["skill_first_stage"], r["skill_refined"]
-        out.append(f"pooled {kind} skill ({r['n']} pairs): first stage x {_f(s0['x_m'])}, y {_f(s0['y_m'])}, "
-                   f"θ {_f(s0['theta_deg'])} -> refined x {_f(s1['x_m'])}, y {_f(s1['y_m'])}, "
-                   f"θ {_f(s1['theta_deg'])}")
+        out.append(
+            f"pooled {kind} skill ({r['n']} pairs): first stage x {_f(s0['x_m'])}, y {_f(s0['y_m'])}, "
+            f"θ {_f(s0['theta_deg'])} -> refined x {_f(s1['x_m'])}, y {_f(s1['y_m'])}, "
+            f"θ {_f(s1['theta_deg'])}"
+        )
     return out
 
 
@@ -226,25 +288,34 @@ def _f(v, fmt=".3f"):
 
 def _markdown(kind, source, rows, seconds) -> list[str]:
     has_base = "on_baseline_pairs" in rows[0]
-    lines = [f"## {kind} ({rows[-1]['n']} pairs; initial poses: {source}; refinement {seconds:.0f} s)", "",
-             "| cell | n | first stage RMSE x / y / θ° | refined RMSE x / y / θ° | skill first | skill refined "
-             "| refine failed |" + (" baseline coverage | on baseline's pairs: baseline / refined |" if has_base
-                                   else ""),
-             "|---|---|---|---|---|---|---|" + ("---|---|" if has_base else "")]
+    lines = [
+        f"## {kind} ({rows[-1]['n']} pairs; initial poses: {source}; refinement {seconds:.0f} s)",
+        "",
+        "| cell | n | first stage RMSE x / y / θ° | refined RMSE x / y / θ° | skill first | skill refined "
+        "| refine failed |" + (" baseline coverage | on baseline's pairs: baseline / refined |" if has_base else ""),
+        "|---|---|---|---|---|---|---|" + ("---|---|" if has_base else ""),
+    ]
     for r in rows:
+
         def tri(d):
             return f"{_f(d['x_m'])} / {_f(d['y_m'])} / {_f(d['theta_deg'], '.2f')}"
 
-        line = (f"| {r['cell']} | {r['n']} | {tri(r['first_stage'])} | {tri(r['refined'])} | "
-                f"{tri(r['skill_first_stage'])} | {tri(r['skill_refined'])} | {r['refine_failed']} |")
+        line = (
+            f"| {r['cell']} | {r['n']} | {tri(r['first_stage'])} | {tri(r['refined'])} | "
+            f"{tri(r['skill_first_stage'])} | {tri(r['skill_refined'])} | {r['refine_failed']} |"
+        )
         if has_base:
             b = r["on_baseline_pairs"]
-            line += (f" {100 * r['baseline_coverage']:.0f} % | {tri(b['baseline'])} vs {tri(b['refined'])} "
-                     f"(n {b['n']}) |")
+            line += (
+                f" {100 * r['baseline_coverage']:.0f} % | {tri(b['baseline'])} vs {tri(b['refined'])} (n {b['n']}) |"
+            )
         lines.append(line)
     p = rows[-1]
-    lines += ["", f"Pooled median absolute error x / y / θ°: first stage {_tri(p['median_abs_first_stage'])}, "
-                  f"refined {_tri(p['median_abs_refined'])}."]
+    lines += [
+        "",
+        f"Pooled median absolute error x / y / θ°: first stage {_tri(p['median_abs_first_stage'])}, "
+        f"refined {_tri(p['median_abs_refined'])}.",
+    ]
     return lines + [""]
 
 
@@ -256,23 +327,44 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m deepmel_jax.evaluation.refine", description=__doc__)
     p.add_argument("--refine", required=True, help="the refinement's workdir (train --task refine)")
     p.add_argument("--data", required=True, help="dataset root")
-    p.add_argument("--predictions", help="an evaluate output's predictions.npz: the first stage's poses "
-                   "(default: the truth plus refine.init_noise)")
+    p.add_argument(
+        "--predictions",
+        help="an evaluate output's predictions.npz: the first stage's poses "
+        "(default: the truth plus refine.init_noise)",
+    )
     p.add_argument("--baseline", help="a classical-baseline output folder (its predictions.npz)")
     p.add_argument("--out", required=True)
     p.add_argument("--max-pairs", type=int, default=0, help="an evenly spaced subset of each kind's pairs")
     p.add_argument("--basin-pairs", type=int, default=0)
-    p.add_argument("--init-noise", type=float, nargs=3, metavar=("X_M", "Y_M", "THETA_DEG"),
-                   help="without --predictions: the std of the noise added to the truth (default: refine.init_noise)")
-    p.add_argument("--vo-init-noise", type=float, nargs=3, metavar=("X_M", "Y_M", "THETA_DEG"),
-                   help="the same for the VO pairs (default: --init-noise)")
+    p.add_argument(
+        "--init-noise",
+        type=float,
+        nargs=3,
+        metavar=("X_M", "Y_M", "THETA_DEG"),
+        help="without --predictions: the std of the noise added to the truth (default: refine.init_noise)",
+    )
+    p.add_argument(
+        "--vo-init-noise",
+        type=float,
+        nargs=3,
+        metavar=("X_M", "Y_M", "THETA_DEG"),
+        help="the same for the VO pairs (default: --init-noise)",
+    )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
     try:
-        evaluate_refinement(args.refine, args.data, overrides=args.set, predictions=args.predictions,
-                            baseline=args.baseline, out=args.out, max_pairs=args.max_pairs,
-                            basin_pairs=args.basin_pairs, init_noise=args.init_noise,
-                            vo_init_noise=args.vo_init_noise)
+        evaluate_refinement(
+            args.refine,
+            args.data,
+            overrides=args.set,
+            predictions=args.predictions,
+            baseline=args.baseline,
+            out=args.out,
+            max_pairs=args.max_pairs,
+            basin_pairs=args.basin_pairs,
+            init_noise=args.init_noise,
+            vo_init_noise=args.vo_init_noise,
+        )
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

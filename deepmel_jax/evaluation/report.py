@@ -19,8 +19,7 @@ matplotlib.use("Agg")  # files only, never a window: this module is imported by 
 import matplotlib.pyplot as plt  # noqa: E402  (after the backend choice)
 
 from .. import atomic, geometry  # noqa: E402
-from .tables import (SEEN, UNSEEN_NOTE, cell_text, fmt_sig, pct, recall_pools, run_label,  # noqa: E402,F401
-                     threshold_label)
+from .tables import SEEN, UNSEEN_NOTE, cell_text, fmt_sig, pct, recall_pools, run_label, threshold_label  # noqa: E402,F401
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
 
@@ -72,8 +71,11 @@ def fig_heatmap(rmse: np.ndarray, labels: Sequence[str], path: Path | None = Non
     return save_png(fig, path)
 
 
-def fig_error_cdf(groups: dict[str, tuple[np.ndarray, np.ndarray]], path: Path | None = None,
-                  title: str = "Cumulative distribution of absolute errors") -> bytes:
+def fig_error_cdf(
+    groups: dict[str, tuple[np.ndarray, np.ndarray]],
+    path: Path | None = None,
+    title: str = "Cumulative distribution of absolute errors",
+) -> bytes:
     """CDFs of |y| (m) and |θ| (deg) errors; groups: label -> (abs y errors m, abs theta errors deg)."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for label, (ey, et) in groups.items():
@@ -117,8 +119,14 @@ def fig_trajectories(trajs: dict[str, tuple[np.ndarray, np.ndarray]], path: Path
     return save_png(fig, path)
 
 
-def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str, path: Path | None = None,
-                   xlabel: str = "live keyframe", marks: dict[str, np.ndarray] | None = None) -> bytes:
+def fig_along_path(
+    series: dict[str, np.ndarray],
+    target: np.ndarray,
+    title: str,
+    path: Path | None = None,
+    xlabel: str = "live keyframe",
+    marks: dict[str, np.ndarray] | None = None,
+) -> bytes:
     """y (m) and θ (deg) along a path: target [n,3] (x m, y m, theta rad) against each estimate in `series`.
 
     marks: {label: bool [n]} keyframes to shade (the first label, e.g. "lost") or to draw a line at (the others).
@@ -149,9 +157,15 @@ def fig_along_path(series: dict[str, np.ndarray], target: np.ndarray, title: str
     return save_png(fig, path)
 
 
-def fig_stanford(error: np.ndarray, protection: np.ndarray, tracking: np.ndarray, limits: Sequence[float],
-                 path: Path | None = None, title: str = "Stanford diagram",
-                 labels: Sequence[str] = ("lateral (m)", "heading (deg)", "along track (teach keyframes)")) -> bytes:
+def fig_stanford(
+    error: np.ndarray,
+    protection: np.ndarray,
+    tracking: np.ndarray,
+    limits: Sequence[float],
+    path: Path | None = None,
+    title: str = "Stanford diagram",
+    labels: Sequence[str] = ("lateral (m)", "heading (deg)", "along track (teach keyframes)"),
+) -> bytes:
     """Error against the protection level claimed, one panel per component: error [n, k], protection [n, k]
     (inf: no bound), tracking bool [n], limits [k] (the alert limits). Points right of the limit with a protection
     level within it while tracking are hazardously misleading (HMI, counted in the legend); points below the
@@ -162,14 +176,26 @@ def fig_stanford(error: np.ndarray, protection: np.ndarray, tracking: np.ndarray
     for i, (ax, al, label) in enumerate(zip(axes[0], limits, labels)):
         e, pl = error[:, i], protection[:, i]
         finite = pl[np.isfinite(pl)]
-        top = max(3.0 * al, float(np.percentile(finite, 99)) * 1.05 if len(finite) else 0.0,
-                  float(e.max()) * 1.05 if len(e) else 0.0)
+        top = max(
+            3.0 * al,
+            float(np.percentile(finite, 99)) * 1.05 if len(finite) else 0.0,
+            float(e.max()) * 1.05 if len(e) else 0.0,
+        )
         pl_drawn = np.where(np.isfinite(pl), np.minimum(pl, top), top)
         hmi = tracking & (e > al)
-        for flags, color, name in ((~tracking, "tab:gray", "not tracking"), (tracking & ~hmi, "tab:blue", "tracking"),
-                                   (hmi, "tab:red", "HMI")):
-            ax.scatter(np.minimum(e[flags], top), pl_drawn[flags], s=8, color=color, alpha=0.6,
-                       label=f"{name} ({int(flags.sum())})")
+        for flags, color, name in (
+            (~tracking, "tab:gray", "not tracking"),
+            (tracking & ~hmi, "tab:blue", "tracking"),
+            (hmi, "tab:red", "HMI"),
+        ):
+            ax.scatter(
+                np.minimum(e[flags], top),
+                pl_drawn[flags],
+                s=8,
+                color=color,
+                alpha=0.6,
+                label=f"{name} ({int(flags.sum())})",
+            )
         ax.plot([0, top], [0, top], "k-", lw=0.8)
         ax.axvline(al, color="tab:red", ls="--", lw=0.8)
         ax.axhline(al, color="tab:red", ls="--", lw=0.8)
@@ -192,8 +218,14 @@ def fig_recall_by_condition(section: dict, path: Path | None = None) -> bytes:
     labels = [f"{g['condition_pair']} ({g['cells']} cells){' · unseen' if g['unseen'] else ''}" for g in groups]
     y = np.arange(len(groups))
     height = 0.8 / max(1, len(methods))
-    fig, axes = plt.subplots(1, len(ths), figsize=(2.3 * len(ths) + 3.2, 0.32 * len(groups) * len(methods) + 1.6),
-                             sharey=True, squeeze=False, layout="constrained")
+    fig, axes = plt.subplots(
+        1,
+        len(ths),
+        figsize=(2.3 * len(ths) + 3.2, 0.32 * len(groups) * len(methods) + 1.6),
+        sharey=True,
+        squeeze=False,
+        layout="constrained",
+    )
     for ax, th in zip(axes[0], ths):
         for i, m in enumerate(methods):
             vals = [100 * g["recall"][m][th["key"]] for g in groups]
@@ -240,9 +272,15 @@ def table_html(result: dict) -> str:
         for m in runs:
             c = by[(r, m)]
             parts = []
-            for key, sk, sym, unit in (("x_m", "x", "x", "m"), ("y_m", "y", "y", "m"), ("theta_deg", "theta", "θ", "°")):
-                parts.append(f'<div style="background:{_color(c["skill"][sk])}" '
-                             f'title="skill {fmt_sig(c["skill"][sk])}">{sym} {fmt_sig(c["rmse"][key])}{unit}</div>')
+            for key, sk, sym, unit in (
+                ("x_m", "x", "x", "m"),
+                ("y_m", "y", "y", "m"),
+                ("theta_deg", "theta", "θ", "°"),
+            ):
+                parts.append(
+                    f'<div style="background:{_color(c["skill"][sk])}" '
+                    f'title="skill {fmt_sig(c["skill"][sk])}">{sym} {fmt_sig(c["rmse"][key])}{unit}</div>'
+                )
             kind = "VO" if c["kind"] == "vo" else "loc"
             h.append(f'<td class="{c["kind"]}">{"".join(parts)}<small>{kind}, n={c["n"]}</small></td>')
         h.append("</tr>")
@@ -250,8 +288,10 @@ def table_html(result: dict) -> str:
     h.append('<tr class="mp"><th>mean predictor</th>')
     for m in runs:
         v = mp[str(m)]
-        h.append(f"<td><div>x {fmt_sig(v['x_m'])}m</div><div>y {fmt_sig(v['y_m'])}m</div>"
-                 f"<div>θ {fmt_sig(v['theta_deg'])}°</div></td>")
+        h.append(
+            f"<td><div>x {fmt_sig(v['x_m'])}m</div><div>y {fmt_sig(v['y_m'])}m</div>"
+            f"<div>θ {fmt_sig(v['theta_deg'])}°</div></td>"
+        )
     h.append("</tr></tbody></table>")
     return "".join(h)
 
@@ -274,25 +314,37 @@ def recall_html(result: dict) -> str:
 def condition_html(result: dict) -> str:
     """Recall by condition pair: one row per (group, method), the mean over the group's localization cells."""
     sec = result["recall"]
-    h = ['<table class="rmse"><thead><tr><th>conditions</th><th>in training</th><th>cells</th><th>pairs</th>'
-         '<th>method</th>']
+    h = [
+        '<table class="rmse"><thead><tr><th>conditions</th><th>in training</th><th>cells</th><th>pairs</th>'
+        "<th>method</th>"
+    ]
     h += [f"<th>{html.escape(threshold_label(th))}</th>" for th in sec["thresholds"]]
     h.append("</tr></thead><tbody>")
     for g in sec["by_condition"]:
         for i, (method, rec) in enumerate(g["recall"].items()):
-            head = "" if i else (f'<th rowspan="{len(g["recall"])}">{html.escape(g["condition_pair"])}</th>'
-                                 f'<td rowspan="{len(g["recall"])}">{SEEN[g["unseen"]]}</td>'
-                                 f'<td rowspan="{len(g["recall"])}">{g["cells"]}</td>'
-                                 f'<td rowspan="{len(g["recall"])}">{g["n"]}</td>')
+            head = (
+                ""
+                if i
+                else (
+                    f'<th rowspan="{len(g["recall"])}">{html.escape(g["condition_pair"])}</th>'
+                    f'<td rowspan="{len(g["recall"])}">{SEEN[g["unseen"]]}</td>'
+                    f'<td rowspan="{len(g["recall"])}">{g["cells"]}</td>'
+                    f'<td rowspan="{len(g["recall"])}">{g["n"]}</td>'
+                )
+            )
             h.append(f"<tr>{head}<td>{html.escape(method)}</td>")
             h += [f"<td>{pct(rec[th['key']])}</td>" for th in sec["thresholds"]]
             h.append("</tr>")
     h.append("</tbody></table>")
     conds = sec.get("run_conditions", {})
     names = {int(k): v for k, v in result["run_names"].items()}
-    h.append('<p class="note">Conditions (lighting, season) of the test runs: '
-             + "; ".join(html.escape(f"{run_label(int(r), names[int(r)])}: {c}") for r, c in conds.items()) + "."
-             + (UNSEEN_NOTE if any(g["unseen"] is not None for g in sec["by_condition"]) else "") + "</p>")
+    h.append(
+        '<p class="note">Conditions (lighting, season) of the test runs: '
+        + "; ".join(html.escape(f"{run_label(int(r), names[int(r)])}: {c}") for r, c in conds.items())
+        + "."
+        + (UNSEEN_NOTE if any(g["unseen"] is not None for g in sec["by_condition"]) else "")
+        + "</p>"
+    )
     return "".join(h)
 
 
@@ -306,8 +358,10 @@ def keyframes_html(runs: list[dict]) -> str:
     for r in runs:
         name = run_label(r["run"], r["name"])
         label = name + (f" — {r['condition']}" if r.get("condition") else "")
-        frames = "".join(f"<figure>{_jpeg(jpg, f'{name} keyframe {p}')}<figcaption>keyframe {p}</figcaption>"
-                         "</figure>" for p, jpg in r["frames"])
+        frames = "".join(
+            f"<figure>{_jpeg(jpg, f'{name} keyframe {p}')}<figcaption>keyframe {p}</figcaption></figure>"
+            for p, jpg in r["frames"]
+        )
         h.append(f"<tr><th>{html.escape(label)}</th><td>{frames}</td></tr>")
     h.append("</table>")
     return "".join(h)
@@ -324,23 +378,32 @@ def worst_pairs_html(cells: list[dict], names: dict[int, str]) -> str:
     h = []
     for c in cells:
         t, d = c["ranked_by"]
-        h.append(f"<h3>repeat {html.escape(run_label(c['repeat'], names[c['repeat']]))} against teach "
-                 f"{html.escape(run_label(c['teach'], names[c['teach']]))}</h3>"
-                 f'<p class="note">Its {len(c["pairs"])} worst pairs by the network&#39;s error: the larger of '
-                 f"translation error / {t:g} m and heading error / {d:g}°.</p>"
-                 '<table class="kf"><thead><tr><th>live (repeat)</th><th>taught (teach)</th><th>label</th>'
-                 "<th>answers</th></tr></thead><tbody>")
+        h.append(
+            f"<h3>repeat {html.escape(run_label(c['repeat'], names[c['repeat']]))} against teach "
+            f"{html.escape(run_label(c['teach'], names[c['teach']]))}</h3>"
+            f'<p class="note">Its {len(c["pairs"])} worst pairs by the network&#39;s error: the larger of '
+            f"translation error / {t:g} m and heading error / {d:g}°.</p>"
+            '<table class="kf"><thead><tr><th>live (repeat)</th><th>taught (teach)</th><th>label</th>'
+            "<th>answers</th></tr></thead><tbody>"
+        )
         for p in c["pairs"]:
             answers = "".join(
                 f"<div><b>{html.escape(m)}</b>: {html.escape(_pose_text(a['xytheta']))}"
-                + ("" if a["xytheta"] is None else
-                   f" <small>(off by {a['translation_error_m']:.3f} m, {a['heading_error_deg']:.2f}°)</small>")
-                + "</div>" for m, a in p["answers"].items())
+                + (
+                    ""
+                    if a["xytheta"] is None
+                    else f" <small>(off by {a['translation_error_m']:.3f} m, {a['heading_error_deg']:.2f}°)</small>"
+                )
+                + "</div>"
+                for m, a in p["answers"].items()
+            )
             (lr, lk), (tr, tk) = p["live"], p["taught"]
-            h.append(f"<tr><td>{_jpeg(p['live_jpeg'], f'live run {lr} keyframe {lk}')}<br><small>run {lr}, "
-                     f"keyframe {lk}</small></td><td>{_jpeg(p['taught_jpeg'], f'taught run {tr} keyframe {tk}')}"
-                     f"<br><small>run {tr}, keyframe {tk}</small></td>"
-                     f"<td>{html.escape(_pose_text(p['label']))}</td><td>{answers}</td></tr>")
+            h.append(
+                f"<tr><td>{_jpeg(p['live_jpeg'], f'live run {lr} keyframe {lk}')}<br><small>run {lr}, "
+                f"keyframe {lk}</small></td><td>{_jpeg(p['taught_jpeg'], f'taught run {tr} keyframe {tk}')}"
+                f"<br><small>run {tr}, keyframe {tk}</small></td>"
+                f"<td>{html.escape(_pose_text(p['label']))}</td><td>{answers}</td></tr>"
+            )
         h.append("</tbody></table>")
     return "".join(h)
 
@@ -368,16 +431,23 @@ img.kf{width:192px;margin:2px 0;border:1px solid #ccc}
 def html_page(title: str, sections: list[tuple[str, str]]) -> str:
     """One self-contained page: (heading, html body) sections, no external resources."""
     body = "".join(f"<h2>{html.escape(h)}</h2>{b}" if h else b for h, b in sections)
-    return (f"<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>{html.escape(title)}</title>"
-            f"<style>{PAGE_CSS}</style></head><body><h1>{html.escape(title)}</h1>{body}</body></html>\n")
+    return (
+        f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
+        f"<style>{PAGE_CSS}</style></head><body><h1>{html.escape(title)}</h1>{body}</body></html>\n"
+    )
 
 
 def provenance_html(info: dict, label: str) -> str:
     cfg = info.get("config")
-    facts = {k: info[k] for k in ("workdir", "checkpoints", "best_step", "steps", "val_rmse", "skill",
-                                  "checkpoint_steps") if k in info}
-    return (f"<h3>{html.escape(label)}</h3><pre>{html.escape(json.dumps(facts, indent=2))}</pre>"
-            f"<details><summary>config</summary><pre>{html.escape(json.dumps(cfg, indent=2))}</pre></details>")
+    facts = {
+        k: info[k]
+        for k in ("workdir", "checkpoints", "best_step", "steps", "val_rmse", "skill", "checkpoint_steps")
+        if k in info
+    }
+    return (
+        f"<h3>{html.escape(label)}</h3><pre>{html.escape(json.dumps(facts, indent=2))}</pre>"
+        f"<details><summary>config</summary><pre>{html.escape(json.dumps(cfg, indent=2))}</pre></details>"
+    )
 
 
 def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
@@ -404,8 +474,13 @@ def plot_loss_curve(records: list[dict], path: Path, title: str) -> None:
 # ----------------------------------------------------------------------------------------------- evaluation report
 
 
-def evaluation_figures(result: dict, predictions: dict, out: Path | None = None, cell: tuple[int, int] | None = None,
-                       vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> dict[str, bytes]:
+def evaluation_figures(
+    result: dict,
+    predictions: dict,
+    out: Path | None = None,
+    cell: tuple[int, int] | None = None,
+    vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> dict[str, bytes]:
     """The evaluation's PNGs (written to `out` too when given): heatmap, CDFs, VO trajectories, one cell's path.
 
     vo_trajectories: {run name: (ground truth [n,3], VO estimate [n,3])} integrated paths, plotted when given.
@@ -443,15 +518,24 @@ def evaluation_figures(result: dict, predictions: dict, out: Path | None = None,
     if sel.any():
         kind = "VO" if r == m else "localization"
         figs["cell_path.png"] = fig_along_path(
-            {"prediction": predictions["pred"][sel]}, predictions["target"][sel],
-            f"{kind}: repeat {names[r]} (run {r}) against teach {names[m]} (run {m})", path("cell_path.png"),
-            xlabel="repeat keyframe (in order along the run)")
+            {"prediction": predictions["pred"][sel]},
+            predictions["target"][sel],
+            f"{kind}: repeat {names[r]} (run {r}) against teach {names[m]} (run {m})",
+            path("cell_path.png"),
+            xlabel="repeat keyframe (in order along the run)",
+        )
     return figs
 
 
-def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[int, int] | None = None,
-                 vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                 extra_sections: list[tuple[str, str]] = (), pictures: dict | None = None) -> Path:
+def write_report(
+    out: Path | str,
+    result: dict,
+    predictions: dict,
+    cell: tuple[int, int] | None = None,
+    vo_trajectories: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    extra_sections: list[tuple[str, str]] = (),
+    pictures: dict | None = None,
+) -> Path:
     """Write the evaluation figures and report.html into `out`; returns the report's path.
 
     `cell` = (repeat, teach) is the one plotted along its path (default: the suggested path-following pair).
@@ -464,34 +548,48 @@ def write_report(out: Path | str, result: dict, predictions: dict, cell: tuple[i
         "rmse_heatmap.png": "RMSE per DOF over the table (rows: repeat runs, columns: teach runs; diagonal: VO).",
         "error_cdf.png": "Cumulative distributions of |y| and |θ| errors per repeat run (localization) and for VO.",
         "vo_trajectories.png": "Each test run's VO steps integrated from its first keyframe against the ground "
-                               "truth (as the paper's Figs. 5-6).",
+        "truth (as the paper's Figs. 5-6).",
         "cell_path.png": "One cell, y and θ along the path: the target against the network's prediction.",
     }
-    fig_html = "".join(f"<p class=\"note\">{html.escape(captions[k])}</p>{img_html(v, k)}" for k, v in figs.items())
+    fig_html = "".join(f'<p class="note">{html.escape(captions[k])}</p>{img_html(v, k)}' for k, v in figs.items())
     n_total = sum(c["n"] for c in result["cells"])
-    intro = (f"<p class=\"note\">Data: {html.escape(str(result.get('data_root', '')))}; "
-             f"{len(result['runs'])} test runs, {n_total} pairs. Cells give the RMSE of x and y in metres and θ in "
-             f"degrees; colour is the skill, RMSE divided by the RMSE of predicting the training labels' mean "
-             f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE pooled over each "
-             f"column's localization cells, for scale.</p>")
+    intro = (
+        f'<p class="note">Data: {html.escape(str(result.get("data_root", "")))}; '
+        f"{len(result['runs'])} test runs, {n_total} pairs. Cells give the RMSE of x and y in metres and θ in "
+        f"degrees; colour is the skill, RMSE divided by the RMSE of predicting the training labels' mean "
+        f"(green 0, yellow 0.5, red 1 or more). The last row is that mean predictor's RMSE pooled over each "
+        f"column's localization cells, for scale.</p>"
+    )
     names = {int(k): v for k, v in result["run_names"].items()}
     recall_sections = []
     if result.get("recall"):
         recall_sections.append(("Recall at pose-error thresholds", recall_html(result)))
         if result["recall"].get("by_condition"):
             png = fig_recall_by_condition(result["recall"], out / "recall_by_condition.png")
-            recall_sections.append(("Recall by condition pair", condition_html(result)
-                                    + img_html(png, "recall_by_condition.png")))
+            recall_sections.append(
+                ("Recall by condition pair", condition_html(result) + img_html(png, "recall_by_condition.png"))
+            )
     if pictures:
         recall_sections.append(("Example keyframes of each test run (left images)", keyframes_html(pictures["runs"])))
         if pictures.get("cells"):
-            recall_sections.append(("The worst pairs of the three worst localization cells (and of any asked for)",
-                                    worst_pairs_html(pictures["cells"], names)))
-    sections = [("", intro), ("RMSE table", table_html(result)), *recall_sections, *extra_sections,
-                ("Figures", fig_html),
-                ("Where the networks came from",
-                 provenance_html(result.get("vo", {}), "VO network") +
-                 provenance_html(result.get("loc", {}), "Localization network"))]
+            recall_sections.append(
+                (
+                    "The worst pairs of the three worst localization cells (and of any asked for)",
+                    worst_pairs_html(pictures["cells"], names),
+                )
+            )
+    sections = [
+        ("", intro),
+        ("RMSE table", table_html(result)),
+        *recall_sections,
+        *extra_sections,
+        ("Figures", fig_html),
+        (
+            "Where the networks came from",
+            provenance_html(result.get("vo", {}), "VO network")
+            + provenance_html(result.get("loc", {}), "Localization network"),
+        ),
+    ]
     page = html_page("DeepMEL evaluation", sections)
     path = out / "report.html"
     atomic.write_text(path, page)

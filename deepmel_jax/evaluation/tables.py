@@ -19,7 +19,6 @@ from ..data import sampling
 from ..nets import metrics
 from ..nets.metrics import DOF_KEYS, SKILL_KEYS
 
-
 # ----------------------------------------------------------------------------------------------- text of a cell
 
 
@@ -72,30 +71,54 @@ def dof_rows(values: np.ndarray, keys: Sequence[str] = DOF_KEYS) -> list[dict]:
     return [metrics.dof_dict(v, keys) for v in values]
 
 
-def cell_records(runs: Sequence[int], names: Mapping[int, str], counts: np.ndarray,
-                 columns: Mapping[str, Sequence]) -> list[dict]:
+def cell_records(
+    runs: Sequence[int], names: Mapping[int, str], counts: np.ndarray, columns: Mapping[str, Sequence]
+) -> list[dict]:
     """rmse.json's cell records: each cell's runs, kind and pair count, then each column's value for the cell
     (columns: name -> one value per cell, in cell_index order; the records keep the columns' order)."""
     cells = []
     for c, (r, m) in enumerate(cell_index(runs)):
-        cells.append({"repeat": int(r), "teach": int(m), "repeat_name": names[r], "teach_name": names[m],
-                      "kind": "vo" if r == m else "loc", "n": int(counts[c]),
-                      **{k: v[c] for k, v in columns.items()}})
+        cells.append(
+            {
+                "repeat": int(r),
+                "teach": int(m),
+                "repeat_name": names[r],
+                "teach_name": names[m],
+                "kind": "vo" if r == m else "loc",
+                "n": int(counts[c]),
+                **{k: v[c] for k, v in columns.items()},
+            }
+        )
     return cells
 
 
-def network_cells(runs: Sequence[int], names: Mapping[int, str], sq_sums: np.ndarray, counts: np.ndarray,
-                  mean_sq_sums: np.ndarray) -> list[dict]:
+def network_cells(
+    runs: Sequence[int], names: Mapping[int, str], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray
+) -> list[dict]:
     """The network's cell records from per-cell squared-error sums of the network and of the mean predictor."""
     rmse = metrics.rmse_from_sums(sq_sums, counts)
     mp = metrics.rmse_from_sums(mean_sq_sums, counts)
-    return cell_records(runs, names, counts, {
-        "rmse": [metrics.rmse_dict(v) for v in rmse], "mean_predictor_rmse": [metrics.rmse_dict(v) for v in mp],
-        "skill": dof_rows(metrics.skill(rmse, mp), SKILL_KEYS)})
+    return cell_records(
+        runs,
+        names,
+        counts,
+        {
+            "rmse": [metrics.rmse_dict(v) for v in rmse],
+            "mean_predictor_rmse": [metrics.rmse_dict(v) for v in mp],
+            "skill": dof_rows(metrics.skill(rmse, mp), SKILL_KEYS),
+        },
+    )
 
 
-def baseline_cells(runs: Sequence[int], names: Mapping[int, str], target: np.ndarray, pred: np.ndarray,
-                   success: np.ndarray, mean_pred: np.ndarray, cell_ids: np.ndarray) -> list[dict]:
+def baseline_cells(
+    runs: Sequence[int],
+    names: Mapping[int, str],
+    target: np.ndarray,
+    pred: np.ndarray,
+    success: np.ndarray,
+    mean_pred: np.ndarray,
+    cell_ids: np.ndarray,
+) -> list[dict]:
     """The baseline's cell records: RMSE over successes, RMSE with failures answered by the mean predictor, and the
     mean predictor's own RMSE, all in x_m, y_m, theta_deg. mean_pred [N,3] is the mean predictor's answer per row."""
     S = len(cell_index(runs))
@@ -112,11 +135,20 @@ def baseline_cells(runs: Sequence[int], names: Mapping[int, str], target: np.nda
     rmse, fam, mp = rmse_of(pred[ok], ok, n_ok), rmse_of(filled, every, n), rmse_of(mean_pred, every, n)
     with np.errstate(invalid="ignore", divide="ignore"):
         skill, skill_fam = rmse / mp, fam / mp
-    return cell_records(runs, names, n, {
-        "n_success": [int(v) for v in n_ok],
-        "success_rate": [float(n_ok[c] / n[c]) if n[c] else None for c in range(S)],
-        "rmse": dof_rows(rmse), "rmse_fail_as_mean": dof_rows(fam), "mean_predictor_rmse": dof_rows(mp),
-        "skill": dof_rows(skill, SKILL_KEYS), "skill_fail_as_mean": dof_rows(skill_fam, SKILL_KEYS)})
+    return cell_records(
+        runs,
+        names,
+        n,
+        {
+            "n_success": [int(v) for v in n_ok],
+            "success_rate": [float(n_ok[c] / n[c]) if n[c] else None for c in range(S)],
+            "rmse": dof_rows(rmse),
+            "rmse_fail_as_mean": dof_rows(fam),
+            "mean_predictor_rmse": dof_rows(mp),
+            "skill": dof_rows(skill, SKILL_KEYS),
+            "skill_fail_as_mean": dof_rows(skill_fam, SKILL_KEYS),
+        },
+    )
 
 
 # ----------------------------------------------------------------------------------------------- pooled figures
@@ -126,8 +158,13 @@ def baseline_cells(runs: Sequence[int], names: Mapping[int, str], target: np.nda
 POOLS = {"pooled": "", "pooled_seen": "conditions seen in training", "pooled_unseen": "conditions no training run has"}
 
 
-def pooled(runs: Sequence[int], sq_sums: np.ndarray, counts: np.ndarray, mean_sq_sums: np.ndarray,
-           select: np.ndarray | None = None) -> dict:
+def pooled(
+    runs: Sequence[int],
+    sq_sums: np.ndarray,
+    counts: np.ndarray,
+    mean_sq_sums: np.ndarray,
+    select: np.ndarray | None = None,
+) -> dict:
     """{"vo": ..., "loc": ...}: RMSE, mean-predictor RMSE and skill over all pairs of each kind's cells together
     (the pooled skill: one figure per DOF for the whole table, n-weighted, not a mean of per-cell skills).
     `select` (a bool per cell) pools only those cells."""
@@ -170,9 +207,11 @@ def pooled_line(result: dict, key: str = "pooled", kind: str = "loc") -> str | N
         return None
     which = POOLS[key]
     sk = pool["skill"]
-    return (f"pooled {'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''} ({pool['n']} pairs): "
-            f"{cell_text(pool['rmse'])}; skill (RMSE / mean-predictor RMSE) x {fmt_sig(sk['x'])}, "
-            f"y {fmt_sig(sk['y'])}, θ {fmt_sig(sk['theta'])}")
+    return (
+        f"pooled {'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''} ({pool['n']} pairs): "
+        f"{cell_text(pool['rmse'])}; skill (RMSE / mean-predictor RMSE) x {fmt_sig(sk['x'])}, "
+        f"y {fmt_sig(sk['y'])}, θ {fmt_sig(sk['theta'])}"
+    )
 
 
 # ----------------------------------------------------------------------------------------------- markdown
@@ -183,16 +222,22 @@ def md_table(head: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
-def grid(result: dict, text: Callable[[dict], str], last: Sequence[str] | None = None,
-         mark: Callable[[dict], str] = lambda c: "") -> list[str]:
+def grid(
+    result: dict,
+    text: Callable[[dict], str],
+    last: Sequence[str] | None = None,
+    mark: Callable[[dict], str] = lambda c: "",
+) -> list[str]:
     """The paper's grid as markdown lines: rows repeat runs, columns teach runs; each cell's text(cell), " (VO)" on
     the diagonal, then mark(cell); `last`: a final row (its label first)."""
     runs = result["runs"]
     names = {int(k): v for k, v in result["run_names"].items()}
     by = {(c["repeat"], c["teach"]): c for c in result["cells"]}
     head = ["repeat \\ teach"] + [run_label(m, names[m]) for m in runs]
-    rows = [[run_label(r, names[r])] + [text(by[(r, m)]) + (" (VO)" if r == m else "") + mark(by[(r, m)])
-                                    for m in runs] for r in runs]
+    rows = [
+        [run_label(r, names[r])] + [text(by[(r, m)]) + (" (VO)" if r == m else "") + mark(by[(r, m)]) for m in runs]
+        for r in runs
+    ]
     return md_table(head, rows + ([list(last)] if last else []))
 
 
@@ -211,11 +256,17 @@ def network_markdown(result: dict) -> str:
         "Diagonal (VO): the VO network on the run's adjacent keyframes; elsewhere the localization network.",
         "",
     ]
-    lines += grid(result, lambda c: cell_text(c["rmse"]), mean_predictor_row(result),
-                  mark=lambda c: " †" if c.get("unseen_condition") else "")
+    lines += grid(
+        result,
+        lambda c: cell_text(c["rmse"]),
+        mean_predictor_row(result),
+        mark=lambda c: " †" if c.get("unseen_condition") else "",
+    )
     if any(c.get("unseen_condition") for c in result["cells"]):
-        lines += ["", "†: a run of the cell has a condition (season / weather) that no training run of its network "
-                  "has."]
+        lines += [
+            "",
+            "†: a run of the cell has a condition (season / weather) that no training run of its network has.",
+        ]
     for key in POOLS:
         for kind in ("loc", "vo"):
             line = pooled_line(result, key, kind)
@@ -224,11 +275,18 @@ def network_markdown(result: dict) -> str:
     drift = result.get("vo_drift") or []
     if drift:
         lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
-        lines += [f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
-                  f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
-                  f"{d['end_heading_error_deg']:.1f}° off" for d in drift]
-    lines += ["", "mean predictor: predicting the localization network's training-label mean, pooled over each "
-              "column's localization cells (for scale; rmse.json has it per cell, VO cells included).", ""]
+        lines += [
+            f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
+            f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
+            f"{d['end_heading_error_deg']:.1f}° off"
+            for d in drift
+        ]
+    lines += [
+        "",
+        "mean predictor: predicting the localization network's training-label mean, pooled over each "
+        "column's localization cells (for scale; rmse.json has it per cell, VO cells included).",
+        "",
+    ]
     return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
 
 
@@ -240,18 +298,27 @@ def baseline_markdown(result: dict) -> str:
         return "-" if c["success_rate"] is None else f"{100 * c['success_rate']:.0f}% of {c['n']}"
 
     s = result["summary"]
-    lines = [f"# Classical baseline ({result['params']['features'].upper()} stereo features, PnP + RANSAC): "
-             f"x, y in m, θ in degrees", "",
-             f"Diagonal (VO): each run's adjacent keyframes; elsewhere localization against the other run's keyframe. "
-             f"Success: a pose estimate with >= {result['params']['min_inliers']} inliers; otherwise no estimate. "
-             f"Pooled success: VO {fmt_sig(100 * (s['vo_success_rate'] or 0))}%, localization "
-             f"{fmt_sig(100 * (s['loc_success_rate'] or 0))}%.", "",
-             "## Success rate", ""] + grid(result, pct)
+    lines = [
+        f"# Classical baseline ({result['params']['features'].upper()} stereo features, PnP + RANSAC): "
+        f"x, y in m, θ in degrees",
+        "",
+        f"Diagonal (VO): each run's adjacent keyframes; elsewhere localization against the other run's keyframe. "
+        f"Success: a pose estimate with >= {result['params']['min_inliers']} inliers; otherwise no estimate. "
+        f"Pooled success: VO {fmt_sig(100 * (s['vo_success_rate'] or 0))}%, localization "
+        f"{fmt_sig(100 * (s['loc_success_rate'] or 0))}%.",
+        "",
+        "## Success rate",
+        "",
+    ] + grid(result, pct)
     lines += ["", "## RMSE over the successful pairs", ""] + grid(result, lambda c: cell_text(c["rmse"]))
     lines += ["", "## RMSE with each failure answered by the mean predictor", ""]
     lines += grid(result, lambda c: cell_text(c["rmse_fail_as_mean"]), mean_predictor_row(result))
-    lines += ["", f"mean predictor: {result['mean_predictor']['what']}; the last row pools it over each column's "
-              f"localization cells.", ""]
+    lines += [
+        "",
+        f"mean predictor: {result['mean_predictor']['what']}; the last row pools it over each column's "
+        f"localization cells.",
+        "",
+    ]
     return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
 
 
@@ -273,14 +340,14 @@ def recall_pools(section: dict) -> list[tuple[str, str, dict]]:
             pool = rec.get(key, {}).get(kind)
             if pool:
                 which = POOLS[key]
-                rows.append((method, f"{'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''}",
-                             pool))
+                rows.append(
+                    (method, f"{'localization' if kind == 'loc' else 'VO'}{', ' + which if which else ''}", pool)
+                )
     return rows
 
 
 SEEN = {False: "seen", True: "unseen", None: "-"}  # a group's "unseen" flag as text (None: no training runs)
-UNSEEN_NOTE = (" Unseen: a run of the cell has a condition (season / weather) that no training run of its network "
-               "has.")
+UNSEEN_NOTE = " Unseen: a run of the cell has a condition (season / weather) that no training run of its network has."
 
 
 def recall_markdown(result: dict) -> str:
@@ -290,16 +357,25 @@ def recall_markdown(result: dict) -> str:
     keys = [th["key"] for th in sec["thresholds"]]
     labels = [threshold_label(th) for th in sec["thresholds"]]
     lines = ["## Recall at pose-error thresholds", "", sec["definition"] + ".", ""]
-    lines += md_table(["method", "pairs", "n"] + labels,
-                      [[m, which, str(p["n"])] + [pct(p["recall"][k], 1) for k in keys]
-                       for m, which, p in recall_pools(sec)])
+    lines += md_table(
+        ["method", "pairs", "n"] + labels,
+        [[m, which, str(p["n"])] + [pct(p["recall"][k], 1) for k in keys] for m, which, p in recall_pools(sec)],
+    )
     if sec.get("by_condition"):
         split = any(g["unseen"] is not None for g in sec["by_condition"])
-        lines += ["", "## Recall by condition pair", "",
-                  "Localization cells grouped by the conditions (lighting, season) of their two runs; each figure is "
-                  "the mean over the group's cells." + (UNSEEN_NOTE if split else ""), ""]
-        body = [[g["condition_pair"], SEEN[g["unseen"]], str(g["cells"]), str(g["n"]), m]
-                + [pct(rec[k]) for k in keys] for g in sec["by_condition"] for m, rec in g["recall"].items()]
+        lines += [
+            "",
+            "## Recall by condition pair",
+            "",
+            "Localization cells grouped by the conditions (lighting, season) of their two runs; each figure is "
+            "the mean over the group's cells." + (UNSEEN_NOTE if split else ""),
+            "",
+        ]
+        body = [
+            [g["condition_pair"], SEEN[g["unseen"]], str(g["cells"]), str(g["n"]), m] + [pct(rec[k]) for k in keys]
+            for g in sec["by_condition"]
+            for m, rec in g["recall"].items()
+        ]
         lines += md_table(["conditions", "in training", "cells", "pairs", "method"] + labels, body)
     for method, rec in sec["methods"].items():
         per_cell = {(c["repeat"], c["teach"]): r for c, r in zip(result["cells"], rec["cells"])}
@@ -314,9 +390,16 @@ def recall_markdown(result: dict) -> str:
 HEAD_FIELDS = ("repeat", "teach", "repeat_name", "teach_name", "kind", "n")
 # (a cell's own fields, then (group, keys): the group's dict flattened to group_key columns)
 NETWORK_COLUMNS = (HEAD_FIELDS, (("rmse", DOF_KEYS), ("mean_predictor_rmse", DOF_KEYS), ("skill", SKILL_KEYS)))
-BASELINE_COLUMNS = (HEAD_FIELDS + ("n_success", "success_rate"),
-                    (("rmse", DOF_KEYS), ("rmse_fail_as_mean", DOF_KEYS), ("mean_predictor_rmse", DOF_KEYS),
-                     ("skill", SKILL_KEYS), ("skill_fail_as_mean", SKILL_KEYS)))
+BASELINE_COLUMNS = (
+    HEAD_FIELDS + ("n_success", "success_rate"),
+    (
+        ("rmse", DOF_KEYS),
+        ("rmse_fail_as_mean", DOF_KEYS),
+        ("mean_predictor_rmse", DOF_KEYS),
+        ("skill", SKILL_KEYS),
+        ("skill_fail_as_mean", SKILL_KEYS),
+    ),
+)
 
 
 def csv_fields(columns=NETWORK_COLUMNS) -> list[str]:
@@ -343,8 +426,9 @@ def cells_csv(cells: list[dict], columns=NETWORK_COLUMNS) -> str:
 # ----------------------------------------------------------------------------------------------- files
 
 
-def pairs_record(table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[int, int]], target: np.ndarray,
-                 pred: np.ndarray) -> dict:
+def pairs_record(
+    table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[int, int]], target: np.ndarray, pred: np.ndarray
+) -> dict:
     """predictions.npz's columns, row for row: cell index, its repeat and teach run, the pair's vertices, target
     and prediction (float32; the baseline adds its own columns)."""
     cell_arr = np.asarray(cells, np.int64).reshape(-1, 2)
@@ -352,9 +436,12 @@ def pairs_record(table: np.ndarray, cell_ids: np.ndarray, cells: Sequence[tuple[
         "cell": cell_ids.astype(np.int32),
         "repeat": cell_arr[cell_ids, 0].astype(np.int32),
         "teach": cell_arr[cell_ids, 1].astype(np.int32),
-        "src_run": table["src_run"], "src_pose": table["src_pose"],
-        "tgt_run": table["tgt_run"], "tgt_pose": table["tgt_pose"],
-        "target": np.asarray(target, np.float32), "pred": np.asarray(pred, np.float32),
+        "src_run": table["src_run"],
+        "src_pose": table["src_pose"],
+        "tgt_run": table["tgt_run"],
+        "tgt_pose": table["tgt_pose"],
+        "target": np.asarray(target, np.float32),
+        "pred": np.asarray(pred, np.float32),
     }
 
 

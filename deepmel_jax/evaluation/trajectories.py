@@ -35,14 +35,17 @@ def as_se3(poses: np.ndarray, what: str = "poses") -> np.ndarray:
     elif poses.ndim == 3 and poses.shape[1:] == (4, 4):
         T = poses
     else:
-        raise TrajectoryError(f"{what}: expected planar poses [N,3] (x_m, y_m, theta_rad) or SE(3) poses "
-                              f"[N,4,4], got shape {poses.shape}")
+        raise TrajectoryError(
+            f"{what}: expected planar poses [N,3] (x_m, y_m, theta_rad) or SE(3) poses [N,4,4], got shape {poses.shape}"
+        )
     if len(T) == 0:
         raise TrajectoryError(f"{what}: no poses to write")
     bad = ~geometry.is_se3(T, ROTATION_TOL)
     if bad.any():
-        raise TrajectoryError(f"{what}: pose {int(np.flatnonzero(bad)[0])} is not a finite rigid transform "
-                              f"(rotation orthonormal with det +1, bottom row 0 0 0 1)")
+        raise TrajectoryError(
+            f"{what}: pose {int(np.flatnonzero(bad)[0])} is not a finite rigid transform "
+            f"(rotation orthonormal with det +1, bottom row 0 0 0 1)"
+        )
     return T
 
 
@@ -53,8 +56,9 @@ def _check_timestamps_ns(timestamps_ns, n: int) -> np.ndarray:
         raise TrajectoryError(f"timestamps_ns: expected {n} timestamps (one per pose), got shape {t.shape}")
     if t.dtype.kind not in "iu":
         if t.dtype.kind != "f" or not np.all(np.isfinite(t)) or np.any(t != np.round(t)):
-            raise TrajectoryError("timestamps_ns: expected integer nanoseconds (as timestamps_images.txt holds), "
-                                  f"got dtype {t.dtype}")
+            raise TrajectoryError(
+                f"timestamps_ns: expected integer nanoseconds (as timestamps_images.txt holds), got dtype {t.dtype}"
+            )
     t = t.astype(np.int64)
     back = np.flatnonzero(np.diff(t) <= 0)
     if back.size:
@@ -121,8 +125,9 @@ def trajectory_paths(out_dir: Path | str, stem: str) -> dict[str, Path]:
     return {f"{who}_{fmt}": out_dir / f"{stem}_{who}.{fmt}" for fmt in ("tum", "kitti") for who in ("est", "gt")}
 
 
-def write_trajectory_pair(out_dir: Path | str, stem: str, timestamps_ns, est_xytheta: np.ndarray,
-                          gt_xytheta: np.ndarray) -> dict[str, Path]:
+def write_trajectory_pair(
+    out_dir: Path | str, stem: str, timestamps_ns, est_xytheta: np.ndarray, gt_xytheta: np.ndarray
+) -> dict[str, Path]:
     """Write one run's estimated path and its ground truth as TUM and KITTI files; returns trajectory_paths.
 
     est_xytheta, gt_xytheta: [N,3] poses (x_m, y_m, theta_rad) of the same N keyframes in one frame (e.g. the

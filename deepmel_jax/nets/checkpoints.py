@@ -57,8 +57,12 @@ def tree_digests(tree: dict) -> dict[str, str]:
 def _check_digests(meta: dict, tree: dict, where: str) -> None:
     saved = meta.get(DIGESTS) if isinstance(meta, dict) else None
     if not saved:  # written before digests were recorded, or by another writer: usable, but nothing vouches for it
-        warnings.warn(f"checkpoint {where} records no array digests, so its arrays are used unchecked (a flipped bit "
-                      f"would go unnoticed); saving it again records them", CheckpointWarning, stacklevel=4)
+        warnings.warn(
+            f"checkpoint {where} records no array digests, so its arrays are used unchecked (a flipped bit "
+            f"would go unnoticed); saving it again records them",
+            CheckpointWarning,
+            stacklevel=4,
+        )
         return
     for key, digest in tree_digests(tree).items():
         if key in saved and saved[key] != digest:
@@ -122,22 +126,28 @@ class Checkpoints:
         self.root = (Path(workdir) / "checkpoints").resolve()
         self.read_only = read_only
         # A training run holds the workdir's lock, so orbax tmp folders it finds are a killed save's: clean them.
-        opts = dict(max_to_keep=None if read_only else KEEP, save_interval_steps=0 if read_only else 1,
-                    enable_async_checkpointing=False, read_only=read_only, create=not read_only,
-                    cleanup_tmp_directories=not read_only)
+        opts = dict(
+            max_to_keep=None if read_only else KEEP,
+            save_interval_steps=0 if read_only else 1,
+            enable_async_checkpointing=False,
+            read_only=read_only,
+            create=not read_only,
+            cleanup_tmp_directories=not read_only,
+        )
         with _orbax_quiet():  # read-only managers warn that they are read-only
             self.latest = ocp.CheckpointManager(self.root / "latest", options=ocp.CheckpointManagerOptions(**opts))
             self.best = ocp.CheckpointManager(self.root / "best", options=ocp.CheckpointManagerOptions(**opts))
 
     def save(self, manager, step: int, state_tree, meta: dict) -> None:
-        """Write `step`; a failed write (a full disk) is a CheckpointError and leaves the previous steps as they were."""
+        """Write `step`; a failed write (a full disk) is a CheckpointError and leaves the previous steps intact."""
         if step in manager.all_steps():
             return  # a rerun after a kill recomputes the same step; what is on disk is already it
         meta = {**meta, DIGESTS: tree_digests(state_tree)}
         try:
             with _orbax_quiet():
-                manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state_tree),
-                                                           meta=ocp.args.JsonSave(meta)))
+                manager.save(
+                    step, args=ocp.args.Composite(state=ocp.args.StandardSave(state_tree), meta=ocp.args.JsonSave(meta))
+                )
                 manager.wait_until_finished()
         except (OSError, ValueError) as e:
             _silence_orbax_for_good()
@@ -148,7 +158,8 @@ class Checkpoints:
             raise CheckpointError(
                 f"{manager.directory}: could not save step {step} ({_reason(e)}); "
                 f"{f'step {kept} is intact and a rerun resumes from it' if kept is not None else 'no earlier step'}: "
-                f"free space (or fix the folder) and rerun the same command") from None
+                f"free space (or fix the folder) and rerun the same command"
+            ) from None
 
     def newest_readable(self, manager, read: Callable[[int], T], set_aside: bool = False) -> tuple[int, T] | None:
         """(step, read(step)) for the newest step of `manager` that reads back whole, or None when it has none.
@@ -167,8 +178,9 @@ class Checkpoints:
                 with _orbax_quiet():
                     gc.collect()  # the failed read's futures report themselves when collected: now, quietly
                 skipped.append(step)
-                warnings.warn(f"checkpoint {where} does not read back ({_reason(e)}); skipped it", CheckpointWarning,
-                              stacklevel=3)
+                warnings.warn(
+                    f"checkpoint {where} does not read back ({_reason(e)}); skipped it", CheckpointWarning, stacklevel=3
+                )
                 continue
             if skipped:
                 moved = ""
@@ -180,12 +192,17 @@ class Checkpoints:
                         shutil.move(str(where.parent / str(s)), dest)
                     manager.reload()
                     moved = f" (moved to {self.root / 'unreadable'})"
-                warnings.warn(f"using checkpoint {where} instead of the unreadable step(s) {skipped}{moved}",
-                              CheckpointWarning, stacklevel=3)
+                warnings.warn(
+                    f"using checkpoint {where} instead of the unreadable step(s) {skipped}{moved}",
+                    CheckpointWarning,
+                    stacklevel=3,
+                )
             return step, out
         if skipped:
-            raise CheckpointError(f"{manager.directory}: no checkpoint reads back (step(s) {skipped} are truncated or "
-                                  f"corrupted); restore the folder from a backup or train again in a new workdir")
+            raise CheckpointError(
+                f"{manager.directory}: no checkpoint reads back (step(s) {skipped} are truncated or "
+                f"corrupted); restore the folder from a backup or train again in a new workdir"
+            )
         return None
 
     def restore(self, manager, target_tree=None, set_aside: bool = False):
@@ -208,9 +225,13 @@ class Checkpoints:
         restore_args = jax.tree_util.tree_map(lambda _: ocp.ArrayRestoreArgs(sharding=device), abstract)
 
         def read(s: int):
-            out = manager.restore(s, args=ocp.args.Composite(
-                state=ocp.args.PyTreeRestore(item=abstract, restore_args=restore_args, partial_restore=True),
-                meta=ocp.args.JsonRestore()))
+            out = manager.restore(
+                s,
+                args=ocp.args.Composite(
+                    state=ocp.args.PyTreeRestore(item=abstract, restore_args=restore_args, partial_restore=True),
+                    meta=ocp.args.JsonRestore(),
+                ),
+            )
             _check_digests(out["meta"], out["state"], f"{manager.directory}/{s}")
             return out["state"]["params"]
 

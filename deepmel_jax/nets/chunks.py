@@ -16,12 +16,12 @@ def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarra
     n = images.shape[0]
     out = np.empty((0, 3), np.float32)  # allocated [n, D] once the first chunk shows D
     for i in range(0, n, chunk):
-        part = images[i:i + chunk]
+        part = images[i : i + chunk]
         k = len(part)
         if k < chunk:
             part = np.concatenate([part, np.repeat(part[:1], chunk - k, axis=0)])
         y = np.asarray(forward(part))[:k]
         if i == 0:
             out = np.empty((n,) + y.shape[1:], np.float32)
-        out[i:i + k] = y
+        out[i : i + k] = y
     return out

@@ -16,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-from . import chunks, loss, metrics
-from ..data import workdirs
-from .checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from ..config import Config
+from ..data import workdirs
 from ..errors import ConfigError
+from . import chunks, loss, metrics
+from .checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from .model import DeepMEL, init_params, model_from_config
 
 
@@ -41,21 +41,20 @@ def load_checkpoint(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, 
     workdir = Path(workdir)
     cfg = workdirs.read_config(workdir)
     model = model_from_config(cfg.model)
-    shapes = jax.eval_shape(lambda: init_params(model, jax.random.key(0), cfg.data.image_height,
-                                                cfg.data.image_width))
+    shapes = jax.eval_shape(lambda: init_params(model, jax.random.key(0), cfg.data.image_height, cfg.data.image_width))
     with Checkpoints(workdir, read_only=True) as ckpt:  # read-only: safe beside a run still training it
         found = None
         if which == "best":
             try:
                 found = ckpt.restore_params(ckpt.best, shapes)  # None: no validation ran yet
             except CheckpointError as e:
-                warnings.warn(f"{e}; using the latest parameters instead of the best", CheckpointWarning,
-                              stacklevel=2)
+                warnings.warn(f"{e}; using the latest parameters instead of the best", CheckpointWarning, stacklevel=2)
         if found is None:
             found = ckpt.restore_params(ckpt.latest, shapes)
     if found is None:
-        raise ConfigError(f"{workdir}: holds no checkpoint yet; train it with "
-                          f"`python -m deepmel_jax.train --workdir {workdir}`")
+        raise ConfigError(
+            f"{workdir}: holds no checkpoint yet; train it with `python -m deepmel_jax.train --workdir {workdir}`"
+        )
     return model, found[1], cfg, found[0]
 
 
@@ -128,14 +127,16 @@ def predict(model: DeepMEL, params, images, batch_size: int = 64, symmetric: boo
     return _run(_jit_apply_symmetric if symmetric else _jit_apply, model, params, images, batch_size, "predict")
 
 
-def predict_with_variance(model: DeepMEL, params, images, batch_size: int = 64,
-                          symmetric: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def predict_with_variance(
+    model: DeepMEL, params, images, batch_size: int = 64, symmetric: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """(predict's [B, 3], the variance head's error variance per DOF [B, 3]: x m^2, y m^2, theta rad^2) from one
     forward pass; the variance is the (a, b) order's also when symmetric. A ValueError for a network trained
     without model.variance_head."""
     if not getattr(model, "variance_head", False):
-        raise ValueError("predict_variance: this network has no variance head (train it with "
-                         "--set model.variance_head=true)")
+        raise ValueError(
+            "predict_variance: this network has no variance head (train it with --set model.variance_head=true)"
+        )
     fn = _jit_with_variance_symmetric if symmetric else _jit_with_variance
     both = _run(fn, model, params, images, batch_size, "predict_with_variance")
     return (both, both.copy()) if len(both) == 0 else (both[:, :3], both[:, 3:])
@@ -174,14 +175,18 @@ def host_evaluator(predict_fn: Callable[[np.ndarray], np.ndarray], num_cells: in
         mask = np.asarray(batch["mask"], bool)
         cell = np.asarray(batch["cell"], np.int64)
         se = metrics.squared_errors(pred, batch["labels"]) * mask[:, None]
-        return {"sq_sums": metrics.segment_sums(se, cell, num_cells), "pred": pred,
-                "counts": np.bincount(cell, weights=mask.astype(np.float64), minlength=num_cells)}
+        return {
+            "sq_sums": metrics.segment_sums(se, cell, num_cells),
+            "pred": pred,
+            "counts": np.bincount(cell, weights=mask.astype(np.float64), minlength=num_cells),
+        }
 
     return evaluate_batch
 
 
 def model_evaluator(model: DeepMEL, num_cells: int, symmetric: bool = False) -> Callable:
     """make_evaluator for a DeepMEL module in inference mode (no dropout); `symmetric`: see `symmetrized`."""
+
     def apply_fn(params, images):
         return model.apply(params, images, train=False)
 
@@ -197,8 +202,14 @@ class TableResult:
     pred: np.ndarray
 
 
-def run_table(evaluator: Callable, params, batches: Iterable[dict], cell_ids: np.ndarray, num_cells: int,
-              put: Callable[[dict], dict] | None = None) -> TableResult:
+def run_table(
+    evaluator: Callable,
+    params,
+    batches: Iterable[dict],
+    cell_ids: np.ndarray,
+    num_cells: int,
+    put: Callable[[dict], dict] | None = None,
+) -> TableResult:
     """Feed a table's padded batches (as Pipeline.eval_batches gives them: each with its rows' table "index")
     through `evaluator`.
 
@@ -211,8 +222,12 @@ def run_table(evaluator: Callable, params, batches: Iterable[dict], cell_ids: np
     sq_sums = counts = None
     preds, masks = [], []
     for batch in batches:
-        host = {"images": batch["images"], "labels": batch["labels"], "mask": batch["mask"],
-                "cell": cell_ids[batch["index"]]}
+        host = {
+            "images": batch["images"],
+            "labels": batch["labels"],
+            "mask": batch["mask"],
+            "cell": cell_ids[batch["index"]],
+        }
         placed = put(host) if put is not None else host
         out = evaluator(params, placed)
         sq_sums = out["sq_sums"] if sq_sums is None else sq_sums + out["sq_sums"]
@@ -240,5 +255,6 @@ def predict_table(model: DeepMEL, params, pipeline, table: np.ndarray, symmetric
     """[N,3] predictions for every row of a label table (one cell; the sums are not needed)."""
     if len(table) == 0:
         return np.zeros((0, 3), np.float32)
-    return run_table(model_evaluator(model, 1, symmetric), params, pipeline.eval_batches(table),
-                     np.zeros(len(table), np.int32), 1).pred
+    return run_table(
+        model_evaluator(model, 1, symmetric), params, pipeline.eval_batches(table), np.zeros(len(table), np.int32), 1
+    ).pred

@@ -10,7 +10,6 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-
 DEFAULT_WEIGHTS = (1.0, 1.0, 10.0)  # the paper's W = diag(1, 1, 10): theta in radians is ~10x smaller than x, y in m
 
 
@@ -23,8 +22,9 @@ def _mask_or_ones(mask, n: int) -> jax.Array:
     return jnp.ones((n,), jnp.float32) if mask is None else jnp.asarray(mask).astype(jnp.float32)
 
 
-def pose_loss(pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEFAULT_WEIGHTS,
-              mask: jax.Array | None = None) -> jax.Array:
+def pose_loss(
+    pred: jax.Array, target: jax.Array, weights: Sequence[float] = DEFAULT_WEIGHTS, mask: jax.Array | None = None
+) -> jax.Array:
     """Mean over the batch (over mask=True rows when a mask is given) of 0.5 (xi - xi_hat)^T diag(W) (xi - xi_hat).
 
     pred, target: [B, 3] = (x_m, y_m, theta_rad). The difference is taken as is (the paper's loss; labels are
@@ -52,8 +52,9 @@ def squared_errors(pred: jax.Array, target: jax.Array) -> jax.Array:
     return d * d
 
 
-def segment_squared_error_sums(pred: jax.Array, target: jax.Array, mask: jax.Array | None,
-                               segment_ids: jax.Array, num_segments: int) -> tuple[jax.Array, jax.Array]:
+def segment_squared_error_sums(
+    pred: jax.Array, target: jax.Array, mask: jax.Array | None, segment_ids: jax.Array, num_segments: int
+) -> tuple[jax.Array, jax.Array]:
     """Per-segment ([S, 3] squared-error sums, [S] counts) of valid rows; segment_ids int [B] in [0, S).
 
     The evaluators accumulate these over batches for every (repeat run, teach run) cell, then RMSE = sqrt(sum/count).

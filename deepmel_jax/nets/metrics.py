@@ -66,8 +66,9 @@ def error_rmse(est: np.ndarray, target: np.ndarray) -> dict:
     return rmse_dict(rmse_from_sums(sq.sum(axis=0), np.float64(len(sq))))
 
 
-def mean_predictor_sums(label_mean: np.ndarray, target: np.ndarray, cell_ids: np.ndarray | None = None,
-                        num_cells: int = 1) -> np.ndarray:
+def mean_predictor_sums(
+    label_mean: np.ndarray, target: np.ndarray, cell_ids: np.ndarray | None = None, num_cells: int = 1
+) -> np.ndarray:
     """[S,3] squared-error sums of the constant predictor `label_mean` (x_m, y_m, theta_rad) on `target` [N,3]."""
     target = np.asarray(target, np.float64).reshape(-1, 3)
     se = squared_errors(np.broadcast_to(np.asarray(label_mean, np.float64), target.shape), target)
@@ -79,11 +80,16 @@ def summarize_sums(sq_sums: np.ndarray, mean_sq_sums: np.ndarray, count: float) 
     """The figures of one pooled set of rows: {"rmse", "mean_predictor_rmse", "skill", "n"} (reported units)."""
     rmse = rmse_from_sums(np.asarray(sq_sums)[None], np.asarray([count]))[0]
     base = rmse_from_sums(np.asarray(mean_sq_sums)[None], np.asarray([count]))[0]
-    return {"rmse": rmse_dict(rmse), "mean_predictor_rmse": rmse_dict(base),
-            "skill": dof_dict(skill(rmse, base), SKILL_KEYS), "n": int(count)}
+    return {
+        "rmse": rmse_dict(rmse),
+        "mean_predictor_rmse": rmse_dict(base),
+        "skill": dof_dict(skill(rmse, base), SKILL_KEYS),
+        "n": int(count),
+    }
 
 
 def weighted_loss(sq_sums: np.ndarray, count: float, loss_weights: Sequence[float]) -> float:
     """Mean of 0.5 e^T diag(W) e over `count` rows from per-DOF squared-error sums (the pose loss, on the host)."""
-    return float(0.5 * np.dot(np.asarray(loss_weights, np.float64), np.asarray(sq_sums, np.float64))
-                 / max(float(count), 1.0))
+    return float(
+        0.5 * np.dot(np.asarray(loss_weights, np.float64), np.asarray(sq_sums, np.float64)) / max(float(count), 1.0)
+    )

@@ -29,8 +29,10 @@ def spatial_pyramid_pool(x: jax.Array, levels: Sequence[int] = (5, 3, 2, 1)) -> 
     """
     b, h, w, c = x.shape
     if h < max(levels) or w < max(levels):
-        raise ValueError(f"spatial_pyramid_pool: feature map {h}x{w} is smaller than the finest level {max(levels)}; "
-                         "use a larger input image")
+        raise ValueError(
+            f"spatial_pyramid_pool: feature map {h}x{w} is smaller than the finest level {max(levels)}; "
+            "use a larger input image"
+        )
     out = []
     for n in levels:
         # Separable: max over each row band, then over each column band of the banded rows (2n slices, not n*n).
@@ -40,14 +42,16 @@ def spatial_pyramid_pool(x: jax.Array, levels: Sequence[int] = (5, 3, 2, 1)) -> 
     return jnp.concatenate(out, axis=-1)
 
 
-def local_response_norm(x: jax.Array, size: int = 5, alpha: float = 1e-4, beta: float = 0.75,
-                        k: float = 2.0) -> jax.Array:
+def local_response_norm(
+    x: jax.Array, size: int = 5, alpha: float = 1e-4, beta: float = 0.75, k: float = 2.0
+) -> jax.Array:
     """AlexNet's cross-channel LRN (as torch.nn.LocalResponseNorm): x / (k + alpha/size * sum_window x^2)^beta."""
     dtype, x = x.dtype, x.astype(jnp.float32)  # the window sum and the power in float32 whatever the compute dtype
     sq = jnp.square(x)
     pad = [(0, 0)] * (x.ndim - 1) + [(size // 2, (size - 1) // 2)]
-    window = jax.lax.reduce_window(jnp.pad(sq, pad), 0.0, jax.lax.add, (1,) * (x.ndim - 1) + (size,),
-                                   (1,) * x.ndim, "VALID")
+    window = jax.lax.reduce_window(
+        jnp.pad(sq, pad), 0.0, jax.lax.add, (1,) * (x.ndim - 1) + (size,), (1,) * x.ndim, "VALID"
+    )
     return (x / jnp.power(k + (alpha / size) * window, beta)).astype(dtype)
 
 
@@ -57,8 +61,10 @@ def local_correlation(a: jax.Array, b: jax.Array, max_disp: int) -> jax.Array:
     d = max_disp
     h, w = a.shape[1], a.shape[2]
     bp = jnp.pad(b, ((0, 0), (d, d), (d, d), (0, 0)))
-    return jnp.stack([jnp.mean(a * bp[:, dy:dy + h, dx:dx + w], axis=-1)
-                      for dy in range(2 * d + 1) for dx in range(2 * d + 1)], axis=-1)
+    return jnp.stack(
+        [jnp.mean(a * bp[:, dy : dy + h, dx : dx + w], axis=-1) for dy in range(2 * d + 1) for dx in range(2 * d + 1)],
+        axis=-1,
+    )
 
 
 def _max_pool(x: jax.Array, window: int, stride: int) -> jax.Array:
@@ -96,8 +102,12 @@ def _max_pool_bwd(window, stride, res, g):
     part = {}
     for di in range(window):
         for dj in range(window):
-            xs = jax.lax.slice(x, (0, di, dj, 0), (b, di + stride * (oh - 1) + 1, dj + stride * (ow - 1) + 1, c),
-                               (1, stride, stride, 1))
+            xs = jax.lax.slice(
+                x,
+                (0, di, dj, 0),
+                (b, di + stride * (oh - 1) + 1, dj + stride * (ow - 1) + 1, c),
+                (1, stride, stride, 1),
+            )
             hit = (xs == y) & ~taken
             taken = taken | hit
             part[di, dj] = jnp.where(hit, g, zero)
@@ -154,8 +164,9 @@ def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element
     """lax.dot_general for nn.Dense's [..., K] x [K, N] with a CPU-fast gradient (_matmul_bwd); same values."""
     (lc, rc), (lb, rb) = dimension_numbers
     if tuple(lc) != (x.ndim - 1,) or tuple(rc) != (0,) or lb or rb or x.ndim != 2 or preferred_element_type:
-        return jax.lax.dot_general(x, w, dimension_numbers, precision=precision,
-                                   preferred_element_type=preferred_element_type)
+        return jax.lax.dot_general(
+            x, w, dimension_numbers, precision=precision, preferred_element_type=preferred_element_type
+        )
     return _matmul(x, w)
 
 
@@ -185,16 +196,16 @@ class SpaceToDepthConv(nn.Module):
         # Zero-pad the input so that (oh - 1 + kb) blocks of s rows cover it (the original padding p included).
         hb, wb = oh - 1 + kb, ow - 1 + kb
         x = jnp.pad(x.astype(dt), ((0, 0), (p, max(0, hb * s - h - p)), (p, max(0, wb * s - w - p)), (0, 0)))
-        x = x[:, :hb * s, :wb * s]
+        x = x[:, : hb * s, : wb * s]
         x = x.reshape(b, hb, s, wb, s, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, s * s * c)
         kp = jnp.pad(kernel, ((0, kb * s - k), (0, kb * s - k), (0, 0), (0, 0)))
         kp = kp.reshape(kb, s, kb, s, c, self.features).transpose(0, 2, 1, 3, 4, 5).reshape(kb, kb, s * s * c, -1)
-        y = jax.lax.conv_general_dilated(x, kp.astype(dt), (1, 1), "VALID",
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        y = jax.lax.conv_general_dilated(x, kp.astype(dt), (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
         return y + bias.astype(dt)
 
 
 _SCHEMA = ModelConfig()  # the [model] section's defaults: the paper's network
+
 
 class DeepMEL(nn.Module):
     """AlexNet conv1-5 (+ optional LRN) -> SPP -> FC, FC (ReLU, dropout) -> Dense(3) = (x_m, y_m, theta_rad).
@@ -235,6 +246,7 @@ class DeepMEL(nn.Module):
         x = normalize_images(x).astype(dt)
         c1, c2, c3, c4, c5 = self.conv_features
         Conv = functools.partial(nn.Conv, dtype=dt)
+
         # torchvision AlexNet's geometry: conv1 11x11/4 pad 2, conv2 5x5 pad 2, conv3-5 3x3 pad 1, pools 3x3/2.
         def lower_convs(prefix: str, space_to_depth: bool = False):  # conv1 and conv2 under one name prefix
             if space_to_depth:

@@ -20,10 +20,8 @@ from ..errors import DeepMELError
 LOCK_FILE = "train.lock"
 
 
-
 class WorkdirInUse(DeepMELError):
     """Another training process holds the workdir's lock."""
-
 
 
 class Interrupted(DeepMELError):
@@ -32,7 +30,6 @@ class Interrupted(DeepMELError):
     def __init__(self, message: str, signum: int, step: int):
         super().__init__(message)
         self.signum, self.step = signum, step
-
 
 
 class Throughput:
@@ -64,7 +61,6 @@ class Throughput:
         return self.batch_size * self.steps / self.seconds if self.seconds > 0 else None
 
 
-
 @contextlib.contextmanager
 def workdir_lock(workdir: Path, process_index: int = 0):
     """Hold workdir/train.lock (an exclusive fcntl.flock) for a run's life; a second run on the workdir is refused.
@@ -80,8 +76,10 @@ def workdir_lock(workdir: Path, process_index: int = 0):
         f.seek(0)
         holder = f.read().strip() or "another process"
         f.close()
-        raise WorkdirInUse(f"{workdir}: a training run is already using it ({holder}, holding {path}); wait for it "
-                           "to finish or stop it, or pick another --workdir") from None
+        raise WorkdirInUse(
+            f"{workdir}: a training run is already using it ({holder}, holding {path}); wait for it "
+            "to finish or stop it, or pick another --workdir"
+        ) from None
     try:
         f.truncate(0)
         f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
@@ -91,13 +89,11 @@ def workdir_lock(workdir: Path, process_index: int = 0):
         f.close()  # releases the lock; the file stays (removing it would race a run that just opened it)
 
 
-
 @dataclass
 class StopRequest:
     """Set by SIGINT/SIGTERM while stop_signals() is active; the loop reads it after every step."""
 
     signum: int | None = None
-
 
 
 @contextlib.contextmanager
@@ -123,4 +119,3 @@ def stop_signals():
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-

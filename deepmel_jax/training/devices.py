@@ -8,7 +8,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from .. import xla
 from ..config import Config
@@ -25,8 +26,10 @@ def make_mesh() -> Mesh:
 
 def local_rows(mesh: Mesh, batch_size: int) -> slice:
     """The rows of a global batch of `batch_size` that this process's devices hold: the only ones it loads."""
-    spans = sorted(idx[0].indices(batch_size)[:2] for idx in NamedSharding(mesh, P("data"))
-                   .addressable_devices_indices_map((batch_size,)).values())
+    spans = sorted(
+        idx[0].indices(batch_size)[:2]
+        for idx in NamedSharding(mesh, P("data")).addressable_devices_indices_map((batch_size,)).values()
+    )
     if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
         raise ConfigError(f"this process's devices hold rows {spans} of a batch of {batch_size}, not one run")
     return slice(spans[0][0], spans[-1][1])
@@ -47,7 +50,7 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
     def put(v):
         def shard(idx):  # idx: a device's rows of the global batch; v holds rows.start onwards
             start, stop, _ = idx[0].indices(size)
-            return v[start - rows.start:stop - rows.start]
+            return v[start - rows.start : stop - rows.start]
 
         return jax.make_array_from_callback((size,) + v.shape[1:], sharding, shard)
 
@@ -65,8 +68,10 @@ def maybe_initialize_distributed(cfg: Config) -> None:
     if not d.enabled or jax.distributed.is_initialized():
         return
     if xla.backend_started():
-        raise ConfigError("distributed.enabled: a JAX backend already started in this process; train in a fresh "
-                          "process (python -m deepmel_jax.train) so jax.distributed.initialize comes first")
+        raise ConfigError(
+            "distributed.enabled: a JAX backend already started in this process; train in a fresh "
+            "process (python -m deepmel_jax.train) so jax.distributed.initialize comes first"
+        )
     # read when the CPU backend starts, so it must be set before: the collectives of a multi-process CPU run
     jax.config.update("jax_cpu_collectives_implementation", d.cpu_collectives)
     kwargs = {}
@@ -77,13 +82,18 @@ def maybe_initialize_distributed(cfg: Config) -> None:
     if d.process_id >= 0:
         kwargs["process_id"] = d.process_id
     try:
-        jax.distributed.initialize(**kwargs, initialization_timeout=d.initialization_timeout_s,
-                                   heartbeat_timeout_seconds=d.heartbeat_timeout_s,
-                                   shutdown_timeout_seconds=d.shutdown_timeout_s)
+        jax.distributed.initialize(
+            **kwargs,
+            initialization_timeout=d.initialization_timeout_s,
+            heartbeat_timeout_seconds=d.heartbeat_timeout_s,
+            shutdown_timeout_seconds=d.shutdown_timeout_s,
+        )
     except (RuntimeError, ValueError) as e:
-        raise ConfigError(f"distributed: jax.distributed.initialize failed ({e}); check "
-                          "distributed.coordinator_address, num_processes and process_id (or the cluster's "
-                          "environment)") from None
+        raise ConfigError(
+            f"distributed: jax.distributed.initialize failed ({e}); check "
+            "distributed.coordinator_address, num_processes and process_id (or the cluster's "
+            "environment)"
+        ) from None
 
 
 def sync_processes(name: str) -> None:

@@ -21,9 +21,18 @@ from ..config import Config
 from ..data import sampling, workdirs
 from ..data.posegraph import PoseGraph
 from ..data.workdirs import MetricsLog
-from ..nets.refine.batches import (SUCCESS_PX, RefineData, flatten_params, init_poses, load_params, make_refine_fn,
-                                   pair_errors, refine_table, settings_from)
 from ..evaluation.baseline import load_calibration
+from ..nets.refine.batches import (
+    SUCCESS_PX,
+    RefineData,
+    flatten_params,
+    init_poses,
+    load_params,
+    make_refine_fn,
+    pair_errors,
+    refine_table,
+    settings_from,
+)
 from ..nets.refine.model import Refiner
 
 
@@ -54,6 +63,7 @@ def make_train_step(refiner: Refiner, opt):
         upd, opt_state = opt.update(g, opt_state, params)
         gnorm = optax.global_norm(g)
         return optax.apply_updates(params, upd), opt_state, {**metrics, "grad_norm": gnorm}
+
     return jax.jit(step, donate_argnums=(0, 1))
 
 
@@ -68,12 +78,15 @@ def validate(refine_fn, params, data: RefineData, table: np.ndarray, cfg: Config
     lab = sampling.labels(table)
     err = res["xi"] - lab
     err[:, 2] = np.rad2deg((err[:, 2] + np.pi) % (2 * np.pi) - np.pi)
-    return {"val_success": float(np.mean(np.nan_to_num(med, nan=1e9) < SUCCESS_PX)),
-            "val_median_px": float(np.nanmedian(med)), "val_init_median_px": float(np.nanmedian(med0)),
-            "val_failed": float(np.mean(res["failed"])),
-            "val_rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))),
-            "val_rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))),
-            "val_rmse_theta_deg": float(np.sqrt(np.mean(err[:, 2] ** 2)))}
+    return {
+        "val_success": float(np.mean(np.nan_to_num(med, nan=1e9) < SUCCESS_PX)),
+        "val_median_px": float(np.nanmedian(med)),
+        "val_init_median_px": float(np.nanmedian(med0)),
+        "val_failed": float(np.mean(res["failed"])),
+        "val_rmse_x_m": float(np.sqrt(np.mean(err[:, 0] ** 2))),
+        "val_rmse_y_m": float(np.sqrt(np.mean(err[:, 1] ** 2))),
+        "val_rmse_theta_deg": float(np.sqrt(np.mean(err[:, 2] ** 2))),
+    }
 
 
 def save_state(workdir: Path, params, opt_state, step: int) -> None:
@@ -97,7 +110,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     data = RefineData(graph, load_calibration(root), cfg)
     refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
     train_table, val_table = refine_tables(graph, cfg)
-    val_table = val_table[:rc.val_pairs]
+    val_table = val_table[: rc.val_pairs]
     params = refiner.init(jax.random.PRNGKey(cfg.train.seed))
     opt = optax.adam(optax.cosine_decay_schedule(rc.learning_rate, rc.max_steps))
     opt_state = opt.init(params)
@@ -132,16 +145,28 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     if not learned:
         save_state(workdir, params, opt_state, 0)
     ev = validate(make_refine_fn(refiner), params, data, val_table, cfg)
-    summary = {"config": cfg.name, "task": "refine", "features": rc.features, "workdir": str(workdir.resolve()),
-               "data": str(root), "steps": rc.max_steps if learned else 0, "resumed_from": start,
-               "train_pairs": len(train_table), "val_pairs": len(val_table), "train_seconds": train_s, **ev}
+    summary = {
+        "config": cfg.name,
+        "task": "refine",
+        "features": rc.features,
+        "workdir": str(workdir.resolve()),
+        "data": str(root),
+        "steps": rc.max_steps if learned else 0,
+        "resumed_from": start,
+        "train_pairs": len(train_table),
+        "val_pairs": len(val_table),
+        "train_seconds": train_s,
+        **ev,
+    }
     atomic.write_text(workdir / "summary.json", json.dumps(summary, indent=2))
     log.write({"step": summary["steps"], **ev})
     return summary
 
 
 def format_summary(s: dict) -> str:
-    return (f"[train] done: refine ({s['features']}), {s['steps']} steps in {s['train_seconds']:.0f} s; validation "
-            f"({s['val_pairs']} pairs, noisy starts): success {100 * s['val_success']:.1f} % (< {SUCCESS_PX:g} px), "
-            f"median {s['val_median_px']:.2f} px (from {s['val_init_median_px']:.2f}), RMSE x "
-            f"{s['val_rmse_x_m']:.3f} m, y {s['val_rmse_y_m']:.3f} m, θ {s['val_rmse_theta_deg']:.2f}°")
+    return (
+        f"[train] done: refine ({s['features']}), {s['steps']} steps in {s['train_seconds']:.0f} s; validation "
+        f"({s['val_pairs']} pairs, noisy starts): success {100 * s['val_success']:.1f} % (< {SUCCESS_PX:g} px), "
+        f"median {s['val_median_px']:.2f} px (from {s['val_init_median_px']:.2f}), RMSE x "
+        f"{s['val_rmse_x_m']:.3f} m, y {s['val_rmse_y_m']:.3f} m, θ {s['val_rmse_theta_deg']:.2f}°"
+    )

@@ -1,12 +1,12 @@
 """Training a DeepMEL network (VO or localization): jitted Adam steps, validation, early stopping, orbax checkpoints.
 
 `train_and_evaluate(cfg, workdir)` owns the loop and the workdir; the CLI (`python -m deepmel_jax.train`) only parses
-arguments; devices.py holds the mesh and multi-process plumbing, control.py the lock, signals and throughput. Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A
-run holds its workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at the current step.
+arguments; devices.py holds the mesh and multi-process plumbing, control.py the lock, signals and throughput.
+Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A run holds its
+workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at the current step.
 """
 
 from __future__ import annotations
-
 
 import contextlib
 import json
@@ -26,18 +26,18 @@ from jax.sharding import Mesh
 from tqdm import tqdm
 
 from .. import atomic, cpu
-from ..nets import inference, metrics
-from ..evaluation import report
-from ..data import sampling, workdirs
-from ..nets.checkpoints import Checkpoints
 from ..config import Config
 from ..config import validate as validate_config
-from ..errors import ConfigError, DeepMELError
-from ..nets.loss import gaussian_nll, pose_loss, squared_errors
-from ..nets.model import DeepMEL, count_params, init_params, model_from_config
+from ..data import sampling, workdirs
 from ..data.pipeline import Pipeline, eval_indices, eval_subset, train_indices
 from ..data.posegraph import PoseGraph, dataset_fingerprint
 from ..data.workdirs import MetricsLog, default_workdir
+from ..errors import ConfigError, DeepMELError
+from ..evaluation import report
+from ..nets import inference, metrics
+from ..nets.checkpoints import Checkpoints
+from ..nets.loss import gaussian_nll, pose_loss, squared_errors
+from ..nets.model import DeepMEL, count_params, init_params, model_from_config
 from .control import Interrupted, StopRequest, Throughput, stop_signals, workdir_lock
 from .devices import local_rows, make_mesh_for, replicate, shard_batch, sync_processes
 
@@ -75,12 +75,15 @@ def make_schedule(cfg: Config) -> optax.Schedule:
     """Learning rate per step: constant (the paper) or warm-up + cosine decay to 0 at train.max_steps."""
     t = cfg.train
     if t.lr_schedule == "cosine":
-        return optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, t.warmup_steps,
-                                                  max(t.max_steps, t.warmup_steps + 1))
+        return optax.warmup_cosine_decay_schedule(
+            0.0, t.learning_rate, t.warmup_steps, max(t.max_steps, t.warmup_steps + 1)
+        )
     if t.warmup_steps == 0:
         return optax.constant_schedule(t.learning_rate)
-    return optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps),
-                                 optax.constant_schedule(t.learning_rate)], [t.warmup_steps])
+    return optax.join_schedules(
+        [optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps), optax.constant_schedule(t.learning_rate)],
+        [t.warmup_steps],
+    )
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
@@ -105,8 +108,14 @@ def create_train_state(cfg: Config, model: DeepMEL, params=None, label_variance=
             head["bias"] = jnp.log(jnp.maximum(jnp.asarray(label_variance, jnp.float32), 1e-12))
             params = {**params, "params": {**params["params"], "log_var": head}}
     tx = make_optimizer(cfg)
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
-                      rng=jax.random.key_data(key), apply_fn=model.apply, tx=tx)
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        opt_state=tx.init(params),
+        rng=jax.random.key_data(key),
+        apply_fn=model.apply,
+        tx=tx,
+    )
 
 
 # --------------------------------------------------------------------------------------------------- steps
@@ -131,8 +140,9 @@ def make_train_step(loss_weights, variance_head: bool = False):
         dropout_key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
         def loss_fn(params):  # (the loss differentiated, the step's logged losses)
-            out = state.apply_fn(params, batch["images"], train=True, with_variance=variance_head,
-                                 rngs={"dropout": dropout_key})
+            out = state.apply_fn(
+                params, batch["images"], train=True, with_variance=variance_head, rngs={"dropout": dropout_key}
+            )
             pred, log_var = out if variance_head else (out, None)
             pose = pose_loss(pred, batch["labels"], weights, batch["mask"])
             if not variance_head:
@@ -160,9 +170,18 @@ def _state_tree(state: TrainState) -> dict:
 
 
 # Fields that may change between a run and its resumption: they do not change what is computed.
-_RESUMABLE_DIFFS = {"train.max_steps", "train.max_minutes", "train.patience", "train.log_every",
-                    "train.checkpoint_every", "train.final_eval_samples", "data.path", "data.cache_dir",
-                    "data.check_images", "name"}
+_RESUMABLE_DIFFS = {
+    "train.max_steps",
+    "train.max_minutes",
+    "train.patience",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.final_eval_samples",
+    "data.path",
+    "data.cache_dir",
+    "data.check_images",
+    "name",
+}
 _RESUMABLE_SECTIONS = ("pipeline.", "eval.", "distributed.")
 
 
@@ -183,29 +202,39 @@ def check_resumable(saved: dict, cfg: Config, workdir: Path) -> None:
     free = set(_RESUMABLE_DIFFS)
     if cfg.train.lr_schedule != "constant":
         free.discard("train.max_steps")  # the cosine decay is laid out over max_steps
-    diffs = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k)
-                   and k not in free and not k.startswith(_RESUMABLE_SECTIONS))
+    diffs = sorted(
+        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in free and not k.startswith(_RESUMABLE_SECTIONS)
+    )
     if diffs:
         shown = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diffs[:3])
-        raise ConfigError(f"{workdir}: was trained with a different config ({shown}{', ...' if len(diffs) > 3 else ''}); "
-                          "rerun with the same config to resume, or pick a new --workdir")
+        raise ConfigError(
+            f"{workdir}: was trained with a different config ({shown}{', ...' if len(diffs) > 3 else ''}); "
+            "rerun with the same config to resume, or pick a new --workdir"
+        )
 
 
 # --------------------------------------------------------------------------------------------------- validation
 
 
-def evaluate_params(evaluator, params, batches: Iterable[dict], table: np.ndarray, label_mean: np.ndarray,
-                    loss_weights, mesh: Mesh) -> dict:
+def evaluate_params(
+    evaluator, params, batches: Iterable[dict], table: np.ndarray, label_mean: np.ndarray, loss_weights, mesh: Mesh
+) -> dict:
     """Val loss, RMSE (x m, y m, theta deg), mean-predictor RMSE and skill of `params` over every row of `table`
     (`batches`: its padded eval batches)."""
     if len(table) == 0:
         raise ConfigError("validation table is empty: check data.val_runs / the dataset's val split")
-    res = inference.run_table(evaluator, params, batches, np.zeros(len(table), np.int32), 1,
-                              put=lambda b: shard_batch(b, mesh))
+    res = inference.run_table(
+        evaluator, params, batches, np.zeros(len(table), np.int32), 1, put=lambda b: shard_batch(b, mesh)
+    )
     mean_sq = metrics.mean_predictor_sums(label_mean, sampling.labels(table))
     fig = metrics.summarize_sums(res.sq_sums[0], mean_sq[0], res.counts[0])
-    return {"val_loss": metrics.weighted_loss(res.sq_sums[0], res.counts[0], loss_weights), "count": fig["n"],
-            "val_rmse": fig["rmse"], "mean_rmse": fig["mean_predictor_rmse"], "skill": fig["skill"]}
+    return {
+        "val_loss": metrics.weighted_loss(res.sq_sums[0], res.counts[0], loss_weights),
+        "count": fig["n"],
+        "val_rmse": fig["rmse"],
+        "mean_rmse": fig["mean_predictor_rmse"],
+        "skill": fig["skill"],
+    }
 
 
 @dataclass
@@ -239,12 +268,18 @@ def check_batch_labels(run: "Run", step: int, labels: np.ndarray) -> None:
     bad = ~np.all(np.isfinite(labels), axis=1)
     if bad.any():
         rows = run.train_rows(step)[bad]
-        run.log.write({"kind": "bad_labels", "step": step, "vertices": [
-            [int(r[k]) for k in ("src_run", "src_pose", "tgt_run", "tgt_pose")] for r in rows]})
+        run.log.write(
+            {
+                "kind": "bad_labels",
+                "step": step,
+                "vertices": [[int(r[k]) for k in ("src_run", "src_pose", "tgt_run", "tgt_pose")] for r in rows],
+            }
+        )
         raise TrainingDiverged(
             f"training stopped at step {step} ({run.workdir}): non-finite label(s) for (src run, pose) -> "
             f"(tgt run, pose) {batch_vertices(rows)}; the last good checkpoint is step {run.last_checkpoint()}; "
-            "fix those vertices' transforms in the dataset")
+            "fix those vertices' transforms in the dataset"
+        )
 
 
 # --------------------------------------------------------------------------------------------------- the run
@@ -282,8 +317,10 @@ class Run:
         return self.es.stopped_early or self.start_step >= self.cfg.train.max_steps
 
     def meta(self) -> dict:
-        es = {k: getattr(self.es, k) for k in ("best_val_loss", "best_step", "evals_since_best", "stopped_early",
-                                               "best_eval")}
+        es = {
+            k: getattr(self.es, k)
+            for k in ("best_val_loss", "best_step", "evals_since_best", "stopped_early", "best_eval")
+        }
         return {"early_stopping": es, "log_window": self.window, "config": self.cfg.to_dict()}
 
     def train_rows(self, step: int) -> np.ndarray:
@@ -307,8 +344,10 @@ def initial_state(cfg: Config, model: DeepMEL, init_from, label_variance=None) -
     if init_from is not None:
         _, init, src_cfg = inference.load(init_from)
         if src_cfg.model != cfg.model:
-            raise ConfigError(f"--init-from {init_from}: its [model] section differs from this config's; "
-                              "initialise only from a network of the same architecture")
+            raise ConfigError(
+                f"--init-from {init_from}: its [model] section differs from this config's; "
+                "initialise only from a network of the same architecture"
+            )
     return create_train_state(cfg, model, init, label_variance)
 
 
@@ -316,16 +355,21 @@ def resume(state: TrainState, ckpt: Checkpoints, es: EarlyStopping) -> tuple[Tra
     """The newest readable latest checkpoint's state, early-stopping record and log window if the workdir has one,
     else (`state`, []). Unreadable newer steps are set aside (with a warning) and best steps past it dropped: the
     resumed run computes those steps again."""
-    resumed = ckpt.restore(ckpt.latest, jax.tree_util.tree_map(np.asarray, jax.device_get(_state_tree(state))),
-                           set_aside=True)
+    resumed = ckpt.restore(
+        ckpt.latest, jax.tree_util.tree_map(np.asarray, jax.device_get(_state_tree(state))), set_aside=True
+    )
     if resumed is None:
         return state, []
     tree, meta = resumed
     for k, v in meta["early_stopping"].items():
         setattr(es, k, v)
     ckpt.discard_after(ckpt.best, int(tree["step"]))
-    return state.replace(step=jnp.asarray(tree["step"], jnp.int32), params=tree["params"],
-                         opt_state=tree["opt_state"], rng=jnp.asarray(tree["rng"])), meta.get("log_window", [])
+    return state.replace(
+        step=jnp.asarray(tree["step"], jnp.int32),
+        params=tree["params"],
+        opt_state=tree["opt_state"],
+        rng=jnp.asarray(tree["rng"]),
+    ), meta.get("log_window", [])
 
 
 def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> Run:
@@ -339,8 +383,10 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
         try:
             saved = json.loads(cfg_path.read_text())
         except ValueError as e:
-            raise ConfigError(f"{cfg_path}: not valid JSON ({e}); the checkpoints' meta holds the same config: "
-                              "restore the file, or delete it to resume under this run's config") from None
+            raise ConfigError(
+                f"{cfg_path}: not valid JSON ({e}); the checkpoints' meta holds the same config: "
+                "restore the file, or delete it to resume under this run's config"
+            ) from None
         check_resumable(saved, cfg, workdir)
 
     if not primary:
@@ -352,8 +398,10 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     workdirs.check_image_size(cfg, graph, "the config")
     train_table, val_table = sampling.task_tables(graph, cfg)
     if len(train_table) < cfg.train.batch_size:
-        raise ConfigError(f"training table has {len(train_table)} pairs, fewer than train.batch_size="
-                          f"{cfg.train.batch_size}; lower the batch size or add training runs")
+        raise ConfigError(
+            f"training table has {len(train_table)} pairs, fewer than train.batch_size="
+            f"{cfg.train.batch_size}; lower the batch size or add training runs"
+        )
     if len(val_table) == 0:
         raise ConfigError("validation table is empty: check data.val_runs / the dataset's val split")
     model = create_model(cfg)
@@ -370,13 +418,28 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
         ckpt.close()
         raise
     start_step = int(state.step)
-    return Run(cfg=cfg, workdir=workdir, root=root, graph=graph, train_table=train_table, val_table=val_table,
-               label_mean=train_labels.mean(axis=0), mesh=mesh, model=model,
-               state=replicate(state, mesh), start_step=start_step, ckpt=ckpt,
-               pipe=Pipeline(graph, cfg, lambda batch_size: local_rows(mesh, batch_size)),
-               log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary), es=es, primary=primary,
-               t_start=t_start, throughput=Throughput(cfg.train.batch_size),
-               evaluator=inference.model_evaluator(model, 1, cfg.eval.symmetric), window=window)
+    return Run(
+        cfg=cfg,
+        workdir=workdir,
+        root=root,
+        graph=graph,
+        train_table=train_table,
+        val_table=val_table,
+        label_mean=train_labels.mean(axis=0),
+        mesh=mesh,
+        model=model,
+        state=replicate(state, mesh),
+        start_step=start_step,
+        ckpt=ckpt,
+        pipe=Pipeline(graph, cfg, lambda batch_size: local_rows(mesh, batch_size)),
+        log=MetricsLog(workdir / workdirs.METRICS_FILE, start_step, primary),
+        es=es,
+        primary=primary,
+        t_start=t_start,
+        throughput=Throughput(cfg.train.batch_size),
+        evaluator=inference.model_evaluator(model, 1, cfg.eval.symmetric),
+        window=window,
+    )
 
 
 def say(run: Run, text: str) -> None:
@@ -391,14 +454,28 @@ def validate(run: Run, step: int) -> dict:
     """Evaluate on the (bounded) validation table, keep the best parameters, log the evaluation."""
     t = run.cfg.train
     table = eval_subset(run.val_table, t.max_eval_samples)
-    ev = evaluate_params(run.evaluator, run.state.params, run.pipe.eval_batches(table), table, run.label_mean,
-                         task_loss_weights(run.cfg), run.mesh)
+    ev = evaluate_params(
+        run.evaluator,
+        run.state.params,
+        run.pipe.eval_batches(table),
+        table,
+        run.label_mean,
+        task_loss_weights(run.cfg),
+        run.mesh,
+    )
     improved = run.es.update(ev, step, t.patience)
     if improved:
         run.ckpt.save(run.ckpt.best, step, _state_tree(run.state), run.meta())
-    run.log.write({"kind": "eval", "step": step, **{k: ev[k] for k in ("val_loss", "val_rmse", "skill")},
-                   "param_norm": float(_param_norm(run.state.params)), "best": improved,
-                   "time_s": round(time.time() - run.t_start, 3)})
+    run.log.write(
+        {
+            "kind": "eval",
+            "step": step,
+            **{k: ev[k] for k in ("val_loss", "val_rmse", "skill")},
+            "param_norm": float(_param_norm(run.state.params)),
+            "best": improved,
+            "time_s": round(time.time() - run.t_start, 3),
+        }
+    )
     return ev
 
 
@@ -413,15 +490,24 @@ def flush_metrics(run: Run, pending: list[tuple[int, dict]], step_now: int, sche
             raise TrainingDiverged(
                 f"training diverged: {bad[0]} is {float(m[bad[0]])} at step {s} ({run.workdir}), batch (src run, "
                 f"pose) -> (tgt run, pose) {batch_vertices(run.train_rows(s))}; the last good checkpoint is step "
-                f"{run.last_checkpoint()}; lower train.learning_rate (now {t.learning_rate}) or check the labels")
+                f"{run.last_checkpoint()}; lower train.learning_rate (now {t.learning_rate}) or check the labels"
+            )
         run.window.append({k: float(v) for k, v in m.items()})
         run.last_loss = run.window[-1]["loss"]
     pending.clear()
     if run.window and (step_now % t.log_every == 0 or step_now == t.max_steps or last):
         rec = {k: float(np.mean([w[k] for w in run.window])) for k in run.window[0]}
         rate = run.throughput.samples_per_s
-        run.log.write({"kind": "train", "step": step_now, **rec, "lr": float(schedule(step_now - 1)),
-                       "samples_per_s": round(rate or 0.0, 2), "time_s": round(time.time() - run.t_start, 3)})
+        run.log.write(
+            {
+                "kind": "train",
+                "step": step_now,
+                **rec,
+                "lr": float(schedule(step_now - 1)),
+                "samples_per_s": round(rate or 0.0, 2),
+                "time_s": round(time.time() - run.t_start, 3),
+            }
+        )
         run.window = []
 
 
@@ -431,12 +517,18 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
     current step and raise Interrupted."""
     t = run.cfg.train
     t0 = _clock()
-    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head),
-                         donate_argnums=(0,))
+    train_step = jax.jit(make_train_step(task_loss_weights(run.cfg), run.cfg.model.variance_head), donate_argnums=(0,))
     schedule = make_schedule(run.cfg)
     pending: list[tuple[int, dict]] = []  # device metrics not yet fetched (fetching every step would stall a GPU)
-    with tqdm(total=t.max_steps, initial=run.start_step, desc=f"train {t.task}", unit="step",
-              disable=not (progress and run.primary), dynamic_ncols=True, mininterval=1.0) as bar:
+    with tqdm(
+        total=t.max_steps,
+        initial=run.start_step,
+        desc=f"train {t.task}",
+        unit="step",
+        disable=not (progress and run.primary),
+        dynamic_ncols=True,
+        mininterval=1.0,
+    ) as bar:
         for step_idx, batch in run.pipe.train_batches(run.train_table, run.start_step, t.max_steps - run.start_step):
             check_batch_labels(run, step_idx, batch["labels"])
             run.state, step_metrics = train_step(run.state, shard_batch(batch, run.mesh))
@@ -449,14 +541,18 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
                 jax.block_until_ready(step_metrics["loss"])
                 run.throughput.mark(len(pending))
                 flush_metrics(run, pending, step, schedule, last=run.out_of_time)
-                bar.set_postfix(loss=f"{run.last_loss:.4g}", samples_s=f"{run.throughput.samples_per_s or 0:.0f}",
-                                refresh=False)
+                bar.set_postfix(
+                    loss=f"{run.last_loss:.4g}", samples_s=f"{run.throughput.samples_per_s or 0:.0f}", refresh=False
+                )
             bar.update(1)
             if is_eval:
                 with run.throughput.paused():
                     ev = validate(run, step)
-                bar.set_postfix(val_loss=f"{ev['val_loss']:.4g}",
-                                skill="/".join(f"{ev['skill'][d]:.2f}" for d in DOFS), refresh=False)
+                bar.set_postfix(
+                    val_loss=f"{ev['val_loss']:.4g}",
+                    skill="/".join(f"{ev['skill'][d]:.2f}" for d in DOFS),
+                    refresh=False,
+                )
             stopping = stop is not None and stop.signum is not None
             if stopping:
                 flush_metrics(run, pending, step, schedule)  # a NaN is reported, not saved; the window is kept
@@ -464,16 +560,26 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
                 with run.throughput.paused():
                     run.ckpt.save(run.ckpt.latest, step, _state_tree(run.state), run.meta())
             if run.es.stopped_early:
-                say(run, f"[train] early stop at step {step}: no validation improvement in {t.patience} "
-                         f"evaluations (best step {run.es.best_step})")
+                say(
+                    run,
+                    f"[train] early stop at step {step}: no validation improvement in {t.patience} "
+                    f"evaluations (best step {run.es.best_step})",
+                )
                 break
             if run.out_of_time:
-                say(run, f"[train] train.max_minutes={t.max_minutes:g} reached at step {step}: validated and "
-                         f"checkpointed; rerun the same command to train another {t.max_minutes:g} min")
+                say(
+                    run,
+                    f"[train] train.max_minutes={t.max_minutes:g} reached at step {step}: validated and "
+                    f"checkpointed; rerun the same command to train another {t.max_minutes:g} min",
+                )
                 break
             if stopping:
-                raise Interrupted(f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
-                                  f"saved in {run.workdir / 'checkpoints' / 'latest'}", stop.signum, step)
+                raise Interrupted(
+                    f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
+                    f"saved in {run.workdir / 'checkpoints' / 'latest'}",
+                    stop.signum,
+                    step,
+                )
 
 
 def counted(batches: Iterable[dict], n: int, batch_size: int, bar) -> Iterator[dict]:
@@ -493,36 +599,68 @@ def final_evaluation(run: Run, progress: bool) -> dict | None:
     table = eval_subset(run.val_table, n_final)
     if best is None or len(table) == best["count"]:
         return best
-    say(run, f"[train] final evaluation of the best parameters (step {run.es.best_step}) on {len(table):,} "
-             f"validation pairs (train.final_eval_samples={t.final_eval_samples})")
-    best_tree, _ = run.ckpt.restore(run.ckpt.best, jax.tree_util.tree_map(
-        np.asarray, jax.device_get(_state_tree(run.state))))
-    with tqdm(total=len(table), desc="final eval", unit="pair", disable=not (progress and run.primary),
-              dynamic_ncols=True, mininterval=1.0) as bar:
+    say(
+        run,
+        f"[train] final evaluation of the best parameters (step {run.es.best_step}) on {len(table):,} "
+        f"validation pairs (train.final_eval_samples={t.final_eval_samples})",
+    )
+    best_tree, _ = run.ckpt.restore(
+        run.ckpt.best, jax.tree_util.tree_map(np.asarray, jax.device_get(_state_tree(run.state)))
+    )
+    with tqdm(
+        total=len(table),
+        desc="final eval",
+        unit="pair",
+        disable=not (progress and run.primary),
+        dynamic_ncols=True,
+        mininterval=1.0,
+    ) as bar:
         batches = counted(run.pipe.eval_batches(table), len(table), run.cfg.eval.batch_size, bar)
-        return evaluate_params(run.evaluator, replicate(best_tree["params"], run.mesh), batches, table,
-                               run.label_mean, task_loss_weights(run.cfg), run.mesh)
+        return evaluate_params(
+            run.evaluator,
+            replicate(best_tree["params"], run.mesh),
+            batches,
+            table,
+            run.label_mean,
+            task_loss_weights(run.cfg),
+            run.mesh,
+        )
 
 
 def make_summary(run: Run, final: dict | None) -> dict:
     best, cfg = final or {}, run.cfg
     rate = run.throughput.samples_per_s
     return {
-        "config": cfg.name, "task": cfg.train.task, "workdir": str(run.workdir.resolve()), "data": str(run.root),
+        "config": cfg.name,
+        "task": cfg.train.task,
+        "workdir": str(run.workdir.resolve()),
+        "data": str(run.root),
         "data_fingerprint": dataset_fingerprint(run.root),
-        "steps": int(run.state.step), "resumed_from_step": run.start_step, "best_step": run.es.best_step,
-        "stopped_early": run.es.stopped_early, "time_budget_reached": run.out_of_time,
-        "val_loss": best.get("val_loss"), "val_rmse": best.get("val_rmse"), "skill": best.get("skill"),
-        "mean_predictor_val_rmse": best.get("mean_rmse"), "val_samples_evaluated": best.get("count"),
+        "steps": int(run.state.step),
+        "resumed_from_step": run.start_step,
+        "best_step": run.es.best_step,
+        "stopped_early": run.es.stopped_early,
+        "time_budget_reached": run.out_of_time,
+        "val_loss": best.get("val_loss"),
+        "val_rmse": best.get("val_rmse"),
+        "skill": best.get("skill"),
+        "mean_predictor_val_rmse": best.get("mean_rmse"),
+        "val_samples_evaluated": best.get("count"),
         "best_val_loss_selection": run.es.best_val_loss,
         "train_label_mean": workdirs.label_dict(run.label_mean),
-        "train_pairs": len(run.train_table), "val_pairs": len(run.val_table),
-        "num_params": count_params(run.state.params), "devices": int(run.mesh.devices.size),
-        "batch_size": cfg.train.batch_size, "samples_per_s": round(rate, 2) if rate else None,
-        "wall_s": round(time.time() - run.t_start, 2), "backend": jax.default_backend(),
-        "device_kind": jax.devices()[0].device_kind, **cpu.this_cpu().record(),
+        "train_pairs": len(run.train_table),
+        "val_pairs": len(run.val_table),
+        "num_params": count_params(run.state.params),
+        "devices": int(run.mesh.devices.size),
+        "batch_size": cfg.train.batch_size,
+        "samples_per_s": round(rate, 2) if rate else None,
+        "wall_s": round(time.time() - run.t_start, 2),
+        "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
+        **cpu.this_cpu().record(),
         # data.skip_bad_images: the unreadable images met and the samples dropped for them (this session)
-        "bad_images": [b.to_json() for b in run.pipe.bad_images], "skipped_samples": run.pipe.skipped_samples,
+        "bad_images": [b.to_json() for b in run.pipe.bad_images],
+        "skipped_samples": run.pipe.skipped_samples,
     }
 
 
@@ -538,8 +676,13 @@ def write_summary(run: Run, summary: dict) -> None:
     print(format_summary(summary), flush=True)
 
 
-def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root: str | Path | None = None,
-                       init_from: str | Path | None = None, progress: bool = True) -> dict:
+def train_and_evaluate(
+    cfg: Config,
+    workdir: str | Path | None = None,
+    data_root: str | Path | None = None,
+    init_from: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
     """Train `cfg.train.task` ("vo"|"loc") on the dataset, validating and checkpointing; return the summary dict.
 
     Rerunning on a workdir resumes from its latest checkpoint (or only rewrites the summary when training is over).
@@ -548,12 +691,17 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     validate_config(cfg)  # a Config built in code has not been through load_config's check
     mesh = make_mesh_for(cfg)
     workdir = Path(workdir) if workdir is not None else default_workdir(cfg)
-    with workdir_lock(workdir, jax.process_index()), \
-            contextlib.closing(setup_run(cfg, mesh, workdir, data_root, init_from)) as run:
+    with (
+        workdir_lock(workdir, jax.process_index()),
+        contextlib.closing(setup_run(cfg, mesh, workdir, data_root, init_from)) as run,
+    ):
         where = f"resuming at step {run.start_step}" if run.start_step else "fresh"
-        say(run, f"[train] {cfg.name} {cfg.train.task}: {len(run.train_table)} train / {len(run.val_table)} val "
-                 f"pairs, {count_params(run.state.params):,} params, {run.mesh.devices.size} device(s), data "
-                 f"{run.root}, workdir {run.workdir} ({where})")
+        say(
+            run,
+            f"[train] {cfg.name} {cfg.train.task}: {len(run.train_table)} train / {len(run.val_table)} val "
+            f"pairs, {count_params(run.state.params):,} params, {run.mesh.devices.size} device(s), data "
+            f"{run.root}, workdir {run.workdir} ({where})",
+        )
         if not run.done:
             with stop_signals() as stop:
                 train_loop(run, progress, stop)
@@ -563,13 +711,17 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
 
 
 def format_summary(s: dict) -> str:
-    lines = [f"[train] done: {s['config']} {s['task']}, {s['steps']} steps (best {s['best_step']}"
-             f"{', stopped early' if s['stopped_early'] else ''}), {s['wall_s']:.0f} s wall, "
-             f"{s['samples_per_s'] or 0:.0f} samples/s"]
+    lines = [
+        f"[train] done: {s['config']} {s['task']}, {s['steps']} steps (best {s['best_step']}"
+        f"{', stopped early' if s['stopped_early'] else ''}), {s['wall_s']:.0f} s wall, "
+        f"{s['samples_per_s'] or 0:.0f} samples/s"
+    ]
     if s.get("val_rmse"):
         r, k = s["val_rmse"], s["skill"]
-        lines.append(f"[train] val RMSE x {r['x_m']:.3f} m, y {r['y_m']:.3f} m, theta {r['theta_deg']:.2f} deg; "
-                     f"skill (RMSE / mean-predictor RMSE) x {k['x']:.2f}, y {k['y']:.2f}, theta {k['theta']:.2f} "
-                     f"({s['val_samples_evaluated']} val pairs)")
+        lines.append(
+            f"[train] val RMSE x {r['x_m']:.3f} m, y {r['y_m']:.3f} m, theta {r['theta_deg']:.2f} deg; "
+            f"skill (RMSE / mean-predictor RMSE) x {k['x']:.2f}, y {k['y']:.2f}, theta {k['theta']:.2f} "
+            f"({s['val_samples_evaluated']} val pairs)"
+        )
     lines.append(f"[train] workdir {s['workdir']} (summary.json, metrics.jsonl, loss_curve.png, checkpoints/)")
     return "\n".join(lines)

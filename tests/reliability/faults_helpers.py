@@ -14,15 +14,25 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import assert_trees_equal, make_loop_world, metric_records, write_world
 from deepmel_jax.nets import inference
+
+from conftest import assert_trees_equal, make_loop_world, metric_records, write_world
 
 REPO = Path(__file__).resolve().parents[2]
 # 12 steps of batch 8, a checkpoint every 3, validation every 6, a log line every 3 (the loop dataset has no
 # dataset.json: its splits come from the config).
-OVERRIDES = ["data.train_runs=[1]", "data.val_runs=[2]", "train.max_steps=12", "train.eval_every=6",
-             "train.checkpoint_every=3", "train.log_every=3", "sampling.loc_train_size=96",
-             "sampling.loc_val_size=24", "train.max_eval_samples=16", "train.final_eval_samples=0"]
+OVERRIDES = [
+    "data.train_runs=[1]",
+    "data.val_runs=[2]",
+    "train.max_steps=12",
+    "train.eval_every=6",
+    "train.checkpoint_every=3",
+    "train.log_every=3",
+    "sampling.loc_train_size=96",
+    "sampling.loc_val_size=24",
+    "train.max_eval_samples=16",
+    "train.final_eval_samples=0",
+]
 # Runs the training CLI with one fault injected from outside the library (FAULT, FAULT_STEP): a signal sent to
 # itself while batch FAULT_STEP is made, a non-finite or huge label in that batch, a save of latest step FAULT_STEP
 # that pauses just before orbax renames it into place (FAULT_MARK is written then), or one that finds the disk full.
@@ -80,7 +90,8 @@ def make_loop_data(root: Path) -> Path:
 
 def train_args(workdir, data, *sets) -> list[str]:
     return ["--config", "tiny", "--data", str(data), "--workdir", str(workdir), "--no-progress"] + [
-        a for s in OVERRIDES + list(sets) for a in ("--set", s)]
+        a for s in OVERRIDES + list(sets) for a in ("--set", s)
+    ]
 
 
 def env_for(**extra) -> dict:
@@ -124,8 +135,10 @@ def wait_for(condition, proc: subprocess.Popen, timeout: float = 240, what: str 
 def trained_past(workdir: Path, step: int) -> bool:
     """Whether metrics.jsonl has a line past `step` (read while a run appends to it)."""
     try:
-        return any(json.loads(line).get("step", 0) > step
-                   for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines())
+        return any(
+            json.loads(line).get("step", 0) > step
+            for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()
+        )
     except (OSError, ValueError):
         return False
 
@@ -139,5 +152,9 @@ def assert_same_run(workdir: Path, reference: Path) -> None:
     assert_trees_equal(final_params(workdir), final_params(reference))
     assert metric_records(workdir) == metric_records(reference)
     s, r = (json.loads((Path(w) / "summary.json").read_text()) for w in (workdir, reference))
-    assert (s["steps"], s["best_step"], s["val_rmse"], s["skill"]) == (r["steps"], r["best_step"], r["val_rmse"],
-                                                                       r["skill"])
+    assert (s["steps"], s["best_step"], s["val_rmse"], s["skill"]) == (
+        r["steps"],
+        r["best_step"],
+        r["val_rmse"],
+        r["skill"],
+    )

@@ -23,8 +23,9 @@ from hypothesis import strategies as st
 FUZZ_CASES: collections.Counter = collections.Counter()
 
 # 5 s per case: a reader takes milliseconds on these files, so only a pathological input gets near it.
-settings.register_profile("ci", derandomize=True, database=None, deadline=5000,
-                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile(
+    "ci", derandomize=True, database=None, deadline=5000, suppress_health_check=[HealthCheck.too_slow]
+)
 settings.load_profile("ci")
 
 
@@ -52,10 +53,39 @@ def fuzz_settings(n: int, soak: bool) -> settings:
     """n cases, derandomized, for CI; SOAK_FACTOR * n random ones for the soak variant."""
     return settings(max_examples=n * SOAK_FACTOR if soak else n, derandomize=not soak)
 
+
 # values that replace one field: other types, non-finite and huge numbers, negative, fractional, empty
-ODD_VALUES = ["nan", "NaN", "inf", "-inf", "1e308", "-1e308", "1e309", "-1", "-0", "1.5", "0.5", "2147483648",
-              "4294967296", "9223372036854775807", "1e19", "", " ", "abc", "0x10", "1_0", "true", "None", "1e-320",
-              "\"1\"", "[1]", "{}", "1,2", "\x00", "\u00e9"]
+ODD_VALUES = [
+    "nan",
+    "NaN",
+    "inf",
+    "-inf",
+    "1e308",
+    "-1e308",
+    "1e309",
+    "-1",
+    "-0",
+    "1.5",
+    "0.5",
+    "2147483648",
+    "4294967296",
+    "9223372036854775807",
+    "1e19",
+    "",
+    " ",
+    "abc",
+    "0x10",
+    "1_0",
+    "true",
+    "None",
+    "1e-320",
+    '"1"',
+    "[1]",
+    "{}",
+    "1,2",
+    "\x00",
+    "\u00e9",
+]
 SEPARATORS = [";", "\t", " ", ", ", "|", ",,"]
 
 
@@ -133,8 +163,21 @@ def _apply_text(text: str, op: str, data) -> str:
     return "\n".join(rows)
 
 
-TEXT_OPS = ["drop_field", "extra_field", "odd_value", "negate", "swap_fields", "separator", "duplicate_row",
-            "delete_row", "swap_rows", "blank_line", "bom", "crlf", "text_insert"]
+TEXT_OPS = [
+    "drop_field",
+    "extra_field",
+    "odd_value",
+    "negate",
+    "swap_fields",
+    "separator",
+    "duplicate_row",
+    "delete_row",
+    "swap_rows",
+    "blank_line",
+    "bom",
+    "crlf",
+    "text_insert",
+]
 BYTE_OPS = ["truncate", "flip", "insert_bytes", "delete_bytes"]
 
 
@@ -146,12 +189,12 @@ def _apply_bytes(raw: bytes, op: str, data) -> bytes:
         return raw[:pos]
     if op == "flip":
         bit = data.draw(st.integers(0, 7), label="bit")
-        return raw[:pos] + bytes([raw[pos] ^ (1 << bit)]) + raw[pos + 1:]
+        return raw[:pos] + bytes([raw[pos] ^ (1 << bit)]) + raw[pos + 1 :]
     if op == "insert_bytes":
         return raw[:pos] + data.draw(st.binary(min_size=1, max_size=8), label="bytes") + raw[pos:]
     if op == "delete_bytes":
         k = data.draw(st.integers(1, 16), label="count")
-        return raw[:pos] + raw[pos + k:]
+        return raw[:pos] + raw[pos + k :]
     raise ValueError(op)
 
 

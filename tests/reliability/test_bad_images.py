@@ -13,13 +13,14 @@ import threading
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
-from deepmel_jax.training import train
 from deepmel_jax.config import Config, load_config
-from deepmel_jax.errors import DatasetError
 from deepmel_jax.data.pipeline import Pipeline, train_indices
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.sampling import compound_pairs, vertices
+from deepmel_jax.errors import DatasetError
+from deepmel_jax.training import train
+
+from conftest import make_loop_world, write_world
 from reliability_helpers import no_hang
 
 W, H = 32, 24
@@ -216,8 +217,9 @@ def test_training_stops_on_truncated_images_naming_the_vertex_and_file(tiny_synt
     shutil.copytree(tiny_synth, root)
     for p in (root / "run_000001" / "images" / "left").glob("*.png"):  # run 1 is the tiny preset's train run
         p.write_bytes(p.read_bytes()[:200])
-    cfg = load_config("tiny", [f"data.path={root}", "sampling.loc_train_size=64", "sampling.loc_val_size=16",
-                               "train.max_steps=2"])
+    cfg = load_config(
+        "tiny", [f"data.path={root}", "sampling.loc_train_size=64", "sampling.loc_val_size=16", "train.max_steps=2"]
+    )
     with no_hang(CONSUMER_TIMEOUT_S), pytest.raises(DatasetError) as e:
         train.train_and_evaluate(cfg, tmp_path / "work")
     msg = str(e.value)
@@ -225,9 +227,19 @@ def test_training_stops_on_truncated_images_naming_the_vertex_and_file(tiny_synt
     assert "\n" not in msg
     # data.skip_bad_images: the run finishes and its summary counts what it dropped and names the files
     with no_hang(CONSUMER_TIMEOUT_S):
-        summary = train.train_and_evaluate(load_config("tiny", [f"data.path={root}", "sampling.loc_train_size=64",
-                                                                "sampling.loc_val_size=16", "train.max_steps=2",
-                                                                "data.skip_bad_images=true"]),
-                                           tmp_path / "skip", progress=False)
+        summary = train.train_and_evaluate(
+            load_config(
+                "tiny",
+                [
+                    f"data.path={root}",
+                    "sampling.loc_train_size=64",
+                    "sampling.loc_val_size=16",
+                    "train.max_steps=2",
+                    "data.skip_bad_images=true",
+                ],
+            ),
+            tmp_path / "skip",
+            progress=False,
+        )
     assert summary["skipped_samples"] > 0 and summary["bad_images"]
     assert all("run_000001/images/left/" in b["path"] for b in summary["bad_images"])

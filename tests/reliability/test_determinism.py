@@ -30,8 +30,15 @@ from deepmel_jax.training import train
 from deepmel_jax.config import load_config
 train.train_and_evaluate(load_config("tiny", json.loads(sys.argv[2])), sys.argv[1])
 """
-COMMON = ["train.max_steps=4", "train.eval_every=2", "train.checkpoint_every=2", "train.log_every=1",
-          "sampling.loc_train_size=64", "sampling.loc_val_size=16", "train.seed=7"]
+COMMON = [
+    "train.max_steps=4",
+    "train.eval_every=2",
+    "train.checkpoint_every=2",
+    "train.log_every=1",
+    "sampling.loc_train_size=64",
+    "sampling.loc_val_size=16",
+    "train.seed=7",
+]
 WAIT_S = 900  # two compilations and a few steps take well under a minute on 2 idle cores
 
 
@@ -50,9 +57,16 @@ def test_same_seed_gives_bit_identical_metrics_and_parameters(tiny_synth, tmp_pa
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     variants = [["pipeline.workers=1", "pipeline.prefetch=0"], ["pipeline.workers=2", "pipeline.prefetch=4"]]
     workdirs = [tmp_path / f"run{i}" for i in range(2)]
-    procs = [subprocess.Popen([sys.executable, "-c", RUN, str(w), json.dumps([f"data.path={tiny_synth}"] + COMMON + v)],
-                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for w, v in zip(workdirs, variants)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", RUN, str(w), json.dumps([f"data.path={tiny_synth}"] + COMMON + v)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for w, v in zip(workdirs, variants)
+    ]
     for p in procs:  # both at once: the two compilations share the cores
         out, err = p.communicate(timeout=WAIT_S)
         assert p.returncode == 0, err[-3000:]

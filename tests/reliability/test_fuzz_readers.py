@@ -20,15 +20,23 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from conftest import make_loop_world, write_world
 from deepmel_jax import geometry
-from deepmel_jax.data import sampling
 from deepmel_jax.config import Config, DataConfig, load_config
-from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.data import sampling
 from deepmel_jax.data.pipeline import ImageCache
 from deepmel_jax.data.posegraph import PoseGraph, image_path, run_dir
-from reliability_helpers import (FUZZ_CASES, fuzz_settings, mutate_binary_file, mutate_text_file, no_hang, one_line,
-                                 report_fuzz_cases)  # noqa: F401 (an autouse fixture)
+from deepmel_jax.errors import ConfigError, DatasetError
+
+from conftest import make_loop_world, write_world
+from reliability_helpers import (
+    FUZZ_CASES,
+    fuzz_settings,
+    mutate_binary_file,
+    mutate_text_file,
+    no_hang,
+    one_line,
+    report_fuzz_cases,  # noqa: F401 (an autouse fixture)
+)
 
 N_TEACH = 12
 
@@ -39,10 +47,15 @@ def loop_root(tmp_path_factory):
     W, loc = make_loop_world(n_teach=N_TEACH, n_repeats=2, n_repeat_keyframes=10)
     root = tmp_path_factory.mktemp("fuzz") / "loop"
     write_world(root, W, loc, N_TEACH, image_size=(32, 24))
-    meta = {"generator": "test", "camera": {"width": 32, "height": 24, "f": 24.0, "cu": 16.0, "cv": 12.0,
-                                            "baseline_m": 0.24},
-            "runs": [{"run": 0, "name": "Teach", "split": "teach"}, {"run": 1, "name": "Night", "split": "train"},
-                     {"run": 2, "name": "Snow", "split": "val", "time_of_day": 22.5, "headlights": True}]}
+    meta = {
+        "generator": "test",
+        "camera": {"width": 32, "height": 24, "f": 24.0, "cu": 16.0, "cv": 12.0, "baseline_m": 0.24},
+        "runs": [
+            {"run": 0, "name": "Teach", "split": "teach"},
+            {"run": 1, "name": "Night", "split": "train"},
+            {"run": 2, "name": "Snow", "split": "val", "time_of_day": 22.5, "headlights": True},
+        ],
+    }
     (root / "dataset.json").write_text(json.dumps(meta, indent=1) + "\n")
     return root
 
@@ -125,7 +138,8 @@ test_posegraph_files_fuzzed_soak = _posegraph_property(700, soak=True)
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers(-3, 2**40) | st.floats() | st.text(max_size=6),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
-    max_leaves=6)
+    max_leaves=6,
+)
 
 
 def _json_structure_property(n: int, soak: bool = False):
@@ -288,14 +302,47 @@ def _known_keys() -> list[str]:
 
 
 KEYS = _known_keys()
-VALUES = ["1", "0", "-1", "1.5", "nan", "inf", "-inf", "1e308", "1e309", "true", "false", '"x"', "x", "",
-          "[1, 2]", "[1, \"a\"]", "[]", "[[1]]", "{a = 1}", "9223372036854775808", "1_000", "0x10", "1e3",
-          "2024-01-01", "'''a'''", "\"unterminated", "1\nname = \"other\"", "[1,", "=", "==1"]
+VALUES = [
+    "1",
+    "0",
+    "-1",
+    "1.5",
+    "nan",
+    "inf",
+    "-inf",
+    "1e308",
+    "1e309",
+    "true",
+    "false",
+    '"x"',
+    "x",
+    "",
+    "[1, 2]",
+    '[1, "a"]',
+    "[]",
+    "[[1]]",
+    "{a = 1}",
+    "9223372036854775808",
+    "1_000",
+    "0x10",
+    "1e3",
+    "2024-01-01",
+    "'''a'''",
+    '"unterminated',
+    '1\nname = "other"',
+    "[1,",
+    "=",
+    "==1",
+]
 
 
 def _override_property(n: int, soak: bool = False):
-    key = st.one_of(st.sampled_from(KEYS), st.sampled_from(KEYS).map(lambda k: k.upper()),
-                    st.text(max_size=12), st.sampled_from(["data", "data.", ".data", "data..path", "a.b.c", ""]))
+    key = st.one_of(
+        st.sampled_from(KEYS),
+        st.sampled_from(KEYS).map(lambda k: k.upper()),
+        st.text(max_size=12),
+        st.sampled_from(["data", "data.", ".data", "data..path", "a.b.c", ""]),
+    )
     value = st.one_of(st.sampled_from(VALUES), st.text(max_size=12))
 
     @fuzz_settings(n, soak)

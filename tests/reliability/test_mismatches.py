@@ -11,28 +11,36 @@ from pathlib import Path
 
 import pytest
 
-from conftest import make_loop_world, write_world
-from deepmel_jax.evaluation import evaluate, follow
-from deepmel_jax.training import train
 from deepmel_jax import follow as follow_cli
 from deepmel_jax.config import Config, load_config
 from deepmel_jax.errors import ConfigError, DatasetError
+from deepmel_jax.evaluation import evaluate, follow
+from deepmel_jax.training import train
 
-RUNNERS = {"evaluate": lambda vo, loc, data, **kw: evaluate.evaluate(vo, loc, data_root=data, progress=False, **kw),
-           "follow": lambda vo, loc, data, **kw: follow.follow(vo, loc, data_root=data, progress=False,
-                                                               teach_run=kw.get("teach", 1),
-                                                               repeat_run=kw.get("repeat", 2))}
+from conftest import make_loop_world, write_world
+
+RUNNERS = {
+    "evaluate": lambda vo, loc, data, **kw: evaluate.evaluate(vo, loc, data_root=data, progress=False, **kw),
+    "follow": lambda vo, loc, data, **kw: follow.follow(
+        vo, loc, data_root=data, progress=False, teach_run=kw.get("teach", 1), repeat_run=kw.get("repeat", 2)
+    ),
+}
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    """The loop dataset (128x96 PNGs) with a dataset.json that names its camera and makes runs 1 and 2 the test split."""
+    """The loop dataset (128x96 PNGs) with a dataset.json naming its camera and making runs 1 and 2 the test split."""
     root = tmp_path_factory.mktemp("mismatch") / "loop"
     W, loc = make_loop_world(n_teach=16, n_repeats=2, n_repeat_keyframes=14)
     write_world(root, W, loc, 16)
-    (root / "dataset.json").write_text(json.dumps({
-        "camera": {"width": 128, "height": 96},
-        "runs": [{"run": 0, "split": "teach"}, {"run": 1, "split": "test"}, {"run": 2, "split": "test"}]}))
+    (root / "dataset.json").write_text(
+        json.dumps(
+            {
+                "camera": {"width": 128, "height": 96},
+                "runs": [{"run": 0, "split": "teach"}, {"run": 1, "split": "test"}, {"run": 2, "split": "test"}],
+            }
+        )
+    )
     return root
 
 
@@ -62,9 +70,12 @@ def test_a_vo_network_given_as_loc_is_refused_before_loading(command, data, tmp_
 def test_images_of_another_aspect_ratio_are_refused_the_same_ratio_resized(command, data, tmp_path):
     vo = workdir(tmp_path / "vo", "vo")
     square = workdir(tmp_path / "square", "loc", 128, 128)
-    with pytest.raises(ConfigError, match=r"--loc .*/square takes 128x128 images \(data.image_width/height\) but "
-                                          r".*dataset.json \(camera\) says the images are 128x96: resizing would "
-                                          r"stretch them"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--loc .*/square takes 128x128 images \(data.image_width/height\) but "
+        r".*dataset.json \(camera\) says the images are 128x96: resizing would "
+        r"stretch them",
+    ):
         RUNNERS[command](vo, square, data)
     # 4x the size, the same ratio: resized as in training (the paper config on the 128x96 default preset). Past
     # the checks, what stops it is the empty workdir.
@@ -85,8 +96,7 @@ def test_runs_missing_from_the_data_are_refused_before_loading(data, tmp_path):
 
 
 def test_training_refuses_images_of_another_aspect_ratio_before_any_step(data, tmp_path):
-    cfg = load_config("tiny", ["data.image_height=128", "data.train_runs=[1]",
-                               "data.val_runs=[2]"])
+    cfg = load_config("tiny", ["data.image_height=128", "data.train_runs=[1]", "data.val_runs=[2]"])
     with pytest.raises(ConfigError, match=r"the config takes 128x128 images .* says the images are 128x96"):
         train.train_and_evaluate(cfg, tmp_path / "wd", data_root=data, progress=False)
     assert not (tmp_path / "wd" / "checkpoints").exists()

@@ -11,9 +11,10 @@ import warnings
 import numpy as np
 import pytest
 
-from conftest import make_loop_world, write_world
-from deepmel_jax.errors import ConfigError, DatasetError, read_json
 from deepmel_jax.data.posegraph import PoseGraph, run_dir
+from deepmel_jax.errors import ConfigError, DatasetError, read_json
+
+from conftest import make_loop_world, write_world
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +51,28 @@ TS = "timestamps_images.txt"
 
 CASES = {
     # name: (run, file, edit of the rows, (1-based line or None), words the message must hold)
-    "translation 1e308": (0, "transforms_temporal.txt", lambda r: r[:3] + [_set(r[3], 7, "1e308")] + r[4:], 4,
-                          "translation"),
-    "pose id beyond 2^31": (1, "transforms_spatial.txt", lambda r: r[:2] + [_set(r[2], 1, str(2**32 + 2))] + r[3:],
-                            3, "ids must be integers"),
+    "translation 1e308": (
+        0,
+        "transforms_temporal.txt",
+        lambda r: r[:3] + [_set(r[3], 7, "1e308")] + r[4:],
+        4,
+        "translation",
+    ),
+    "pose id beyond 2^31": (
+        1,
+        "transforms_spatial.txt",
+        lambda r: r[:2] + [_set(r[2], 1, str(2**32 + 2))] + r[3:],
+        3,
+        "ids must be integers",
+    ),
     "negative pose id": (1, "transforms_spatial.txt", lambda r: [_set(r[0], 1, "-1")] + r[1:], 1, "ids"),
-    "rotation 1e308": (2, "transforms_temporal.txt", lambda r: [_set(_set(r[0], 4, "1e308"), 9, "1e308")] + r[1:],
-                       1, "rotation is not orthonormal"),
+    "rotation 1e308": (
+        2,
+        "transforms_temporal.txt",
+        lambda r: [_set(_set(r[0], 4, "1e308"), 9, "1e308")] + r[1:],
+        1,
+        "rotation is not orthonormal",
+    ),
     "blank line only": (0, "transforms_temporal.txt", lambda r: [""], None, "empty file"),
     "fractional id": (1, "transforms_spatial.txt", lambda r: [_set(r[0], 3, "2.5")] + r[1:], 1, "ids"),
     "ts float time": (1, TS, lambda r: [_set(r[0], 1, "1.5e9")] + r[1:], 1, "integer"),
@@ -120,8 +136,9 @@ def test_non_canonical_run_folder_is_ignored_not_read_as_a_run(root):
     assert g.runs == [0, 1, 2] and g.num_teach == 10
 
 
-@pytest.mark.parametrize("doc", [[1, 2], None, "text", {"runs": 5}, {"runs": [3]}, {"runs": [{"run": "1"}]},
-                                 {"runs": [{"name": "x"}]}])
+@pytest.mark.parametrize(
+    "doc", [[1, 2], None, "text", {"runs": 5}, {"runs": [3]}, {"runs": [{"run": "1"}]}, {"runs": [{"name": "x"}]}]
+)
 def test_dataset_json_of_the_wrong_shape(root, doc):
     (root / "dataset.json").write_text(json.dumps(doc))
     with pytest.raises(DatasetError, match="dataset.json"):

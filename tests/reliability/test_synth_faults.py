@@ -6,8 +6,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import signal
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -17,8 +17,8 @@ from pathlib import Path
 import cv2
 import pytest
 
-from deepmel_jax.data import synth
 from deepmel_jax.config import DataConfig
+from deepmel_jax.data import synth
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.synth import dataset
 
@@ -40,13 +40,17 @@ print(json.dumps({"path": str(out), "rendered": len(calls)}))
 
 
 def start_generator(cache: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", GENERATOR, str(cache)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", GENERATOR, str(cache)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def assert_one_complete_dataset(out: Path, reference: Path) -> None:

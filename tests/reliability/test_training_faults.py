@@ -24,13 +24,13 @@ try:
     import faults_helpers as fh
 except ImportError:  # tests/reliability became a package
     from . import faults_helpers as fh
-from deepmel_jax.nets import inference
-from deepmel_jax.data import sampling
-from deepmel_jax.training import control, train
-from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
 from deepmel_jax.config import load_config
+from deepmel_jax.data import sampling
 from deepmel_jax.data.pipeline import train_indices
 from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.nets import inference
+from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
+from deepmel_jax.training import control, train
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +62,14 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
     proc = fh.start(args, "pause_in_save", FAULT_STEP=6, FAULT_MARK=mark)
     assert fh.wait_for(mark.exists, proc, what="the save of step 6"), proc.communicate()[1][-2000:]
     # While it runs, a second run on its workdir is refused at once and leaves it alone.
-    busy = subprocess.run([sys.executable, "-m", "deepmel_jax.train", *args], cwd=fh.REPO, env=fh.env_for(),
-                          capture_output=True, text=True, timeout=120)
+    busy = subprocess.run(
+        [sys.executable, "-m", "deepmel_jax.train", *args],
+        cwd=fh.REPO,
+        env=fh.env_for(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert busy.returncode == 2
     assert "already using it" in error_line(busy.stderr) and f"pid {proc.pid}" in busy.stderr
     proc.send_signal(signal.SIGKILL)
@@ -148,8 +154,10 @@ def test_a_flipped_byte_is_caught_by_the_checksum_not_restored_silently(tmp_path
         ck.save(ck.latest, 1, tree, {})
         ck.save(ck.latest, 2, {**tree, "params": {"w": tree["params"]["w"] + 1}}, {})
     # the largest data file of step 2 holds w: one byte of it flipped reads back without any error from orbax
-    data = max((p for p in (tmp_path / "checkpoints" / "latest" / "2" / "state").rglob("*") if p.is_file()),
-               key=lambda p: p.stat().st_size)
+    data = max(
+        (p for p in (tmp_path / "checkpoints" / "latest" / "2" / "state").rglob("*") if p.is_file()),
+        key=lambda p: p.stat().st_size,
+    )
     raw = bytearray(data.read_bytes())
     raw[len(raw) // 2] ^= 0x01
     data.write_bytes(bytes(raw))
@@ -183,10 +191,19 @@ def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_hold
     with control.workdir_lock(workdir):
         with pytest.raises(control.WorkdirInUse, match=r"already using it \(pid \d+ on .*train.lock"):
             train.train_and_evaluate(cfg, workdir, data_root=loop_data, progress=False)
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
-                               "from deepmel_jax.training.control import workdir_lock\n"
-                               "with workdir_lock(Path(sys.argv[1])): print('held', flush=True); time.sleep(300)",
-                               str(workdir)], cwd=fh.REPO, stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from pathlib import Path; "
+            "from deepmel_jax.training.control import workdir_lock\n"
+            "with workdir_lock(Path(sys.argv[1])): print('held', flush=True); time.sleep(300)",
+            str(workdir),
+        ],
+        cwd=fh.REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == "held"
     with pytest.raises(control.WorkdirInUse, match=f"pid {holder.pid} "):
         with control.workdir_lock(workdir):
@@ -200,8 +217,10 @@ def test_a_second_run_is_refused_while_the_lock_is_held_and_never_after_its_hold
 def test_after_a_failed_save_the_exit_adds_nothing_to_the_one_line():
     # A failed save leaves orbax's write coroutines unawaited; at exit Python would report each (seen in CI, now
     # and then, under the full-disk line below). The same situation, made certain: one unawaited coroutine at exit.
-    code = ("import sys\nfrom deepmel_jax.nets import checkpoints\nasync def write_fragment(): pass\n"
-            "left = write_fragment()\nif sys.argv[1] == 'failed': checkpoints._silence_orbax_for_good()\n")
+    code = (
+        "import sys\nfrom deepmel_jax.nets import checkpoints\nasync def write_fragment(): pass\n"
+        "left = write_fragment()\nif sys.argv[1] == 'failed': checkpoints._silence_orbax_for_good()\n"
+    )
     run = lambda arg: subprocess.run([sys.executable, "-c", code, arg], capture_output=True, text=True)  # noqa: E731
     assert "was never awaited" in run("ok").stderr  # the check can fail: Python does report it otherwise
     assert run("failed").stderr == ""
@@ -229,8 +248,11 @@ def test_full_disk_in_process_names_the_folder_and_keeps_the_step_before(tmp_pat
             raise OSError(errno.ENOSPC, "No space left on device", str(directory))
 
         monkeypatch.setattr(jch.JsonCheckpointHandler, "_save_fn", full)
-        with pytest.raises(CheckpointError, match=r"latest: could not save step 2 \(No space left on device\); "
-                                                  r"step 1 is intact"):
+        with pytest.raises(
+            CheckpointError,
+            match=r"latest: could not save step 2 \(No space left on device\); "
+            r"step 1 is intact",
+        ):
             ck.save(ck.latest, 2, tree, {})
         monkeypatch.undo()
         assert ck.latest.all_steps() == [1]
@@ -256,8 +278,10 @@ def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, lo
     assert rc == 2
     rows = _batch_rows(loop_data, 7)
     if fault == "nan_label":  # caught before the step runs: the row whose label is NaN
-        assert "training stopped at step 7" in line and f"non-finite label(s) for (src run, pose) -> (tgt run, " \
-               f"pose) {_vertex(rows[2])};" in line
+        assert (
+            "training stopped at step 7" in line
+            and f"non-finite label(s) for (src run, pose) -> (tgt run, pose) {_vertex(rows[2])};" in line
+        )
         assert fh.metric_records(workdir)[-1]["kind"] == "bad_labels"
     else:  # a finite label of 1e38 overflows the loss: the batch's vertices, first four
         assert "training diverged: loss is inf at step 7" in line

@@ -8,9 +8,18 @@ import importlib
 
 # Loaded on first use (PEP 562): training, evaluation and the baseline import this package for a name or two, and
 # the generator's dependencies (scipy's KD-tree, matplotlib for the preview) would slow every process start.
-_LAZY = {"GENERATOR_VERSION": "dataset", "cache_root": "dataset", "cached_path": "dataset",
-         "ensure_dataset": "dataset", "generate": "dataset", "PRESETS": "presets", "Preset": "presets",
-         "RunSpec": "presets", "get_preset": "presets", "preview": "preview"}
+_LAZY = {
+    "GENERATOR_VERSION": "dataset",
+    "cache_root": "dataset",
+    "cached_path": "dataset",
+    "ensure_dataset": "dataset",
+    "generate": "dataset",
+    "PRESETS": "presets",
+    "Preset": "presets",
+    "RunSpec": "presets",
+    "get_preset": "presets",
+    "preview": "preview",
+}
 
 __all__ = sorted(_LAZY)
 

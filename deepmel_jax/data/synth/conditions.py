@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .presets import RunSpec
-from .world import CAR, CROWN, BUSH, Prims, World
+from .world import BUSH, CAR, CROWN, Prims, World
 
 
 @dataclass
@@ -66,19 +66,35 @@ def make_look(spec: RunSpec, run: int, seed: int) -> Look:
     if spec.weather == "snowing":
         amb_rgb = amb_rgb * 0.8
     zen = np.array([0.18, 0.35, 0.85]) * day + np.array([0.0005, 0.0008, 0.002])
-    hor = (np.array([0.75, 0.85, 1.0]) * (1 - low) + np.array([1.0, 0.6, 0.35]) * low) * day + \
-        np.array([0.002, 0.0018, 0.0015])
+    hor = (np.array([0.75, 0.85, 1.0]) * (1 - low) + np.array([1.0, 0.6, 0.35]) * low) * day + np.array(
+        [0.002, 0.0018, 0.0015]
+    )
     if overcast:
         zen = hor = np.array([0.75, 0.77, 0.8]) * max(day, 0.002)
     snow = {"snow": 0.97, "some snow": 0.6}.get(spec.season, 0.0)
-    grass = {"green": [0.09, 0.2, 0.05], "spring": [0.12, 0.22, 0.06], "autumn": [0.16, 0.15, 0.06],
-             "bare": [0.14, 0.12, 0.07], "some snow": [0.13, 0.12, 0.07], "snow": [0.13, 0.12, 0.07]}[spec.season]
-    crown = {"green": [0.06, 0.2, 0.05], "spring": [0.2, 0.35, 0.1], "autumn": [0.45, 0.2, 0.04],
-             "bare": [0.16, 0.12, 0.09], "some snow": [0.16, 0.12, 0.09], "snow": [0.16, 0.12, 0.09]}[spec.season]
+    grass = {
+        "green": [0.09, 0.2, 0.05],
+        "spring": [0.12, 0.22, 0.06],
+        "autumn": [0.16, 0.15, 0.06],
+        "bare": [0.14, 0.12, 0.07],
+        "some snow": [0.13, 0.12, 0.07],
+        "snow": [0.13, 0.12, 0.07],
+    }[spec.season]
+    crown = {
+        "green": [0.06, 0.2, 0.05],
+        "spring": [0.2, 0.35, 0.1],
+        "autumn": [0.45, 0.2, 0.04],
+        "bare": [0.16, 0.12, 0.09],
+        "some snow": [0.16, 0.12, 0.09],
+        "snow": [0.16, 0.12, 0.09],
+    }[spec.season]
     holes = {"green": 0.05, "spring": 0.3, "autumn": 0.2}.get(spec.season, 0.7)
     # foliage grows between runs: leaf-out in spring, full in summer
-    growth = float(np.clip((spec.day_of_year - 100) / 60.0, 0.55, 1.0)) if spec.season in ("spring", "green") \
+    growth = (
+        float(np.clip((spec.day_of_year - 100) / 60.0, 0.55, 1.0))
+        if spec.season in ("spring", "green")
         else (0.95 if spec.season == "autumn" else 0.85)
+    )
     hill = np.array([0.75, 0.78, 0.82]) if snow > 0.5 else np.array(grass) * 0.9 + 0.03
     # exposure: auto-exposure towards a mid-grey scene, limited at night (hence dark and noisy images)
     scene = 0.2 * (amb + sun_irr * 0.55)
@@ -86,17 +102,31 @@ def make_look(spec: RunSpec, run: int, seed: int) -> Look:
     night = day < 0.25
     wb = np.exp(rng.normal(0.0, 0.05, 3)) * (np.array([1.0, 0.97, 0.93]) if night else 1.0)
     return Look(
-        sun_dir=sun_dir, sun_rgb=sun_col * sun_irr, amb_rgb=amb_rgb, sky_zenith=zen, sky_horizon=hor,
-        sun_glow=0.0 if overcast else 2.5 * day, flare=(2.5 if spec.sun_azimuth_deg is not None else 0.6) *
-        (0.0 if overcast or el < 0 else 1.0),
-        exposure=exposure, wb=wb, noise_std=float(0.005 + 0.02 * (1 - day) + rng.uniform(0, 0.004)),
-        headlights=4.0 if spec.headlights else 0.0, lamps=2.0 if day < 0.6 else 0.0,
+        sun_dir=sun_dir,
+        sun_rgb=sun_col * sun_irr,
+        amb_rgb=amb_rgb,
+        sky_zenith=zen,
+        sky_horizon=hor,
+        sun_glow=0.0 if overcast else 2.5 * day,
+        flare=(2.5 if spec.sun_azimuth_deg is not None else 0.6) * (0.0 if overcast or el < 0 else 1.0),
+        exposure=exposure,
+        wb=wb,
+        noise_std=float(0.005 + 0.02 * (1 - day) + rng.uniform(0, 0.004)),
+        headlights=4.0 if spec.headlights else 0.0,
+        lamps=2.0 if day < 0.6 else 0.0,
         lamp_rgb=np.array([1.0, 0.7, 0.4]) if rng.random() < 0.5 else np.array([0.9, 0.95, 1.0]),
         window_lit_p=float(np.clip(0.65 - 0.5 * day, 0.0, 0.65)) if day < 0.9 else 0.0,
-        window_rgb=np.array([1.0, 0.78, 0.5]) * 0.09, snow_cover=snow, grass_rgb=np.array(grass),
-        crown_rgb=np.array(crown), crown_holes=holes, crown_scale=growth, hill_rgb=hill,
+        window_rgb=np.array([1.0, 0.78, 0.5]) * 0.09,
+        snow_cover=snow,
+        grass_rgb=np.array(grass),
+        crown_rgb=np.array(crown),
+        crown_holes=holes,
+        crown_scale=growth,
+        hill_rgb=hill,
         fog_m=45.0 if spec.weather == "snowing" else 160.0 if overcast else 500.0,
-        snowing=spec.weather == "snowing", gamma_contrast=0.9 if overcast else 1.05)
+        snowing=spec.weather == "snowing",
+        gamma_contrast=0.9 if overcast else 1.05,
+    )
 
 
 def run_objects(world: World, run: int) -> tuple[Prims, Prims, Prims]:

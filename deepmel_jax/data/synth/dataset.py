@@ -94,9 +94,12 @@ def _is_complete(out: Path, preset: Preset, seed: int) -> bool:
         meta = json.loads((out / "dataset.json").read_text())
     except (OSError, ValueError):
         return False
-    return (meta.get("preset") == preset.name and meta.get("seed") == seed
-            and meta.get("generator_version") == GENERATOR_VERSION
-            and meta.get("preset_fingerprint") == fingerprint(preset))
+    return (
+        meta.get("preset") == preset.name
+        and meta.get("seed") == seed
+        and meta.get("generator_version") == GENERATOR_VERSION
+        and meta.get("preset_fingerprint") == fingerprint(preset)
+    )
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -132,8 +135,14 @@ def _init_worker(preset: Preset, seed: int) -> None:
 def png_params(compression: int) -> list[int]:
     """PNG settings: Huffman-only coding of SUB-filtered rows, measured faster than zlib's default on noisy
     images and no larger."""
-    return [cv2.IMWRITE_PNG_COMPRESSION, int(compression), cv2.IMWRITE_PNG_STRATEGY,
-            cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    return [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        int(compression),
+        cv2.IMWRITE_PNG_STRATEGY,
+        cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
+        cv2.IMWRITE_PNG_FILTER,
+        cv2.IMWRITE_PNG_FILTER_SUB,
+    ]
 
 
 def _render_task(task) -> int:
@@ -159,8 +168,9 @@ def _render_task(task) -> int:
 # ----------------------------------------------------------------------------------------------- entry point
 
 
-def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int | None = None,
-             progress: bool = True) -> Path:
+def generate(
+    preset: str | Preset, out: str | Path, seed: int = 0, workers: int | None = None, progress: bool = True
+) -> Path:
     """Render `preset` with `seed` into `out` (UTIAS layout + dataset.json) and return `out`.
 
     Reuses a finished dataset at `out`; resumes an interrupted one. `workers` processes render in parallel
@@ -181,13 +191,16 @@ def generate(preset: str | Preset, out: str | Path, seed: int = 0, workers: int 
         if _is_complete(out, preset, seed):
             return out
         if out.exists():
-            raise DatasetError(f"{out}: exists but is not a finished '{preset.name}' seed {seed} dataset of synth "
-                               f"version {GENERATOR_VERSION}; remove it or choose another --out")
+            raise DatasetError(
+                f"{out}: exists but is not a finished '{preset.name}' seed {seed} dataset of synth "
+                f"version {GENERATOR_VERSION}; remove it or choose another --out"
+            )
         try:
             _generate_locked(preset, out, seed, workers, progress)
         except OSError as e:  # a full disk, a read-only folder: the partial folder stays for a rerun
-            raise DatasetError(f"{out}: cannot write the dataset ({e.__class__.__name__}: {e}); "
-                               f"fix it and rerun to finish") from None
+            raise DatasetError(
+                f"{out}: cannot write the dataset ({e.__class__.__name__}: {e}); fix it and rerun to finish"
+            ) from None
     return out
 
 
@@ -244,8 +257,12 @@ def _without_main_module():
 
 def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, progress: bool) -> None:
     tmp = out.parent / f".{out.name}.partial"
-    state = {"preset": preset.name, "seed": seed, "generator_version": GENERATOR_VERSION,
-             "preset_fingerprint": fingerprint(preset)}
+    state = {
+        "preset": preset.name,
+        "seed": seed,
+        "generator_version": GENERATOR_VERSION,
+        "preset_fingerprint": fingerprint(preset),
+    }
     if _is_complete(tmp, preset, seed):  # dataset.json is written last: killed while tidying up or renaming
         _finish(tmp, out)
         return
@@ -267,7 +284,7 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
             (tmp / f"run_{r:06d}" / "images" / side).mkdir(parents=True, exist_ok=True)
         for k0 in range(0, len(kf.s), preset.chunk):
             if f"{r:06d}_{k0:06d}" not in done:
-                tasks.append((str(tmp), r, k0, kf.T_w_v[k0:k0 + preset.chunk], seed, preset.png_compression))
+                tasks.append((str(tmp), r, k0, kf.T_w_v[k0 : k0 + preset.chunk], seed, preset.png_compression))
     total = sum(len(t[3]) for t in tasks)
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
     from tqdm import tqdm
@@ -315,13 +332,18 @@ def ensure_dataset(data_cfg) -> Path:
     if data_cfg.path:
         p = Path(data_cfg.path).expanduser()
         if not p.is_dir():
-            raise DatasetError(f"{p}: data.path does not exist (point --data / data.path at a dataset root, or "
-                               f"leave it empty to generate the synthetic preset {data_cfg.preset!r})")
+            raise DatasetError(
+                f"{p}: data.path does not exist (point --data / data.path at a dataset root, or "
+                f"leave it empty to generate the synthetic preset {data_cfg.preset!r})"
+            )
         return p
     preset = _resolve(data_cfg.preset)
     out = cached_path(preset.name, data_cfg.synth_seed, data_cfg)
     if _is_complete(out, preset, data_cfg.synth_seed):
         return out
-    print(f"synth: generating the '{preset.name}' preset (seed {data_cfg.synth_seed}) into {out} "
-          f"(first use; reused afterwards)", flush=True)
+    print(
+        f"synth: generating the '{preset.name}' preset (seed {data_cfg.synth_seed}) into {out} "
+        f"(first use; reused afterwards)",
+        flush=True,
+    )
     return generate(preset, out, seed=data_cfg.synth_seed)

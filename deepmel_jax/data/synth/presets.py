@@ -30,9 +30,16 @@ class RunSpec:
     sun_azimuth_deg: float | None = None  # None: from the time of day; set to aim a low sun along the path
 
     def as_json(self, run: int) -> dict:
-        return {"run": run, "name": self.name, "time_of_day": round(float(self.time_of_day), 3),
-                "season": self.season, "weather": self.weather, "headlights": bool(self.headlights),
-                "split": self.split, "day_of_year": int(self.day_of_year)}
+        return {
+            "run": run,
+            "name": self.name,
+            "time_of_day": round(float(self.time_of_day), 3),
+            "season": self.season,
+            "weather": self.weather,
+            "headlights": bool(self.headlights),
+            "split": self.split,
+            "day_of_year": int(self.day_of_year),
+        }
 
 
 @dataclass(frozen=True)
@@ -135,8 +142,17 @@ def _multi_season_runs(n_repeats: int = 138) -> tuple[RunSpec, ...]:
     rng = np.random.default_rng(1234)  # fixed: the schedule is part of the preset, not of the seed
     for i in range(1, n_repeats + 1):
         day = int(15 + 135 * i / n_repeats)
-        season = "snow" if day < 60 else "some snow" if day < 85 else "bare" if day < 110 else \
-            "spring" if day < 135 else "green"
+        season = (
+            "snow"
+            if day < 60
+            else "some snow"
+            if day < 85
+            else "bare"
+            if day < 110
+            else "spring"
+            if day < 135
+            else "green"
+        )
         weather = ["sunny", "overcast", "snowing" if day < 85 else "overcast"][int(rng.integers(3))]
         tod = float(rng.uniform(9.0, 17.0))
         split = "test" if i in _MS_TEST else "val" if i in _MS_VAL else "train"
@@ -157,30 +173,70 @@ def _tod_name(tod: float) -> str:
 
 PRESETS: dict[str, Preset] = {
     "tiny": Preset(
-        name="tiny", description="tests: 4 runs of ~30 keyframes at 128x96, generates in seconds",
-        width=128, height=96, path_length_m=8.0, path_aspect=1.4, runs=_tiny_runs(), keyframe_angle_deg=12.0,
-        margin_m=14.0, texel_m=0.04, view_dist_m=40.0, chunk=64),
+        name="tiny",
+        description="tests: 4 runs of ~30 keyframes at 128x96, generates in seconds",
+        width=128,
+        height=96,
+        path_length_m=8.0,
+        path_aspect=1.4,
+        runs=_tiny_runs(),
+        keyframe_angle_deg=12.0,
+        margin_m=14.0,
+        texel_m=0.04,
+        view_dist_m=40.0,
+        chunk=64,
+    ),
     "default": Preset(
-        name="default", description="the embedded default: teach + 25 repeats over a day-night cycle and two "
-                                    "seasons, 128x96, ~36 m loop",
-        width=128, height=96, path_length_m=36.0, path_aspect=2.0, runs=_default_runs(), margin_m=18.0,
-        texel_m=0.03),
+        name="default",
+        description="the embedded default: teach + 25 repeats over a day-night cycle and two "
+        "seasons, 128x96, ~36 m loop",
+        width=128,
+        height=96,
+        path_length_m=36.0,
+        path_aspect=2.0,
+        runs=_default_runs(),
+        margin_m=18.0,
+        texel_m=0.03,
+    ),
     "in-the-dark": Preset(
-        name="in-the-dark", description="paper-scale analogue of UTIAS In The Dark: 45 repeats over 24 hours, "
-                                        "~250 m path, 512x384",
-        width=512, height=384, path_length_m=250.0, path_aspect=2.5, runs=_in_the_dark_runs(),
-        road_half_width_m=2.2, margin_m=30.0, texel_m=0.03, view_dist_m=80.0, chunk=32),
+        name="in-the-dark",
+        description="paper-scale analogue of UTIAS In The Dark: 45 repeats over 24 hours, ~250 m path, 512x384",
+        width=512,
+        height=384,
+        path_length_m=250.0,
+        path_aspect=2.5,
+        runs=_in_the_dark_runs(),
+        road_half_width_m=2.2,
+        margin_m=30.0,
+        texel_m=0.03,
+        view_dist_m=80.0,
+        chunk=32,
+    ),
     "multi-season": Preset(
-        name="multi-season", description="paper-scale analogue of UTIAS Multi Season: 138 repeats from winter "
-                                         "to spring, ~160 m path, 512x384",
-        width=512, height=384, path_length_m=160.0, path_aspect=1.8, runs=_multi_season_runs(),
-        margin_m=30.0, texel_m=0.03, view_dist_m=80.0, chunk=32),
+        name="multi-season",
+        description="paper-scale analogue of UTIAS Multi Season: 138 repeats from winter "
+        "to spring, ~160 m path, 512x384",
+        width=512,
+        height=384,
+        path_length_m=160.0,
+        path_aspect=1.8,
+        runs=_multi_season_runs(),
+        margin_m=30.0,
+        texel_m=0.03,
+        view_dist_m=80.0,
+        chunk=32,
+    ),
 }
 
 # The same world, runs and pose graph as "default" (the renderer's size changes nothing else), at twice the side:
 # more pixels per degree for configs/long.toml, 4x the per-step cost of the default's 128x96.
-PRESETS["default-256"] = replace(PRESETS["default"], name="default-256", width=256, height=192,
-                                 description="the default world, runs and pose graph rendered at 256x192")
+PRESETS["default-256"] = replace(
+    PRESETS["default"],
+    name="default-256",
+    width=256,
+    height=192,
+    description="the default world, runs and pose graph rendered at 256x192",
+)
 
 
 def get_preset(name: str, **overrides) -> Preset:

@@ -38,18 +38,37 @@ def contact_sheet(graph: PoseGraph, n_places: int = 4, width: int = 256) -> np.n
         h = cells[0].shape[0]
         label = np.full((h, label_w, 3), 255, np.uint8)
         meta = next((m for m in graph.meta.get("runs", []) if m.get("run") == r), {})
-        lines = [f"{r}: {graph.run_name(r)}", f"split: {meta.get('split', '?')}",
-                 f"{meta.get('season', '')} / {meta.get('weather', '')}",
-                 f"{meta.get('time_of_day', 0):.1f} h" + ("  headlights" if meta.get("headlights") else "")]
+        lines = [
+            f"{r}: {graph.run_name(r)}",
+            f"split: {meta.get('split', '?')}",
+            f"{meta.get('season', '')} / {meta.get('weather', '')}",
+            f"{meta.get('time_of_day', 0):.1f} h" + ("  headlights" if meta.get("headlights") else ""),
+        ]
         for i, text in enumerate(lines):
-            cv2.putText(label, text, (8, 24 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5 if i else 0.55, (20, 20, 20),
-                        1 if i else 2, cv2.LINE_AA)
+            cv2.putText(
+                label,
+                text,
+                (8, 24 + 22 * i),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.5 if i else 0.55,
+                (20, 20, 20),
+                1 if i else 2,
+                cv2.LINE_AA,
+            )
         row = np.concatenate([label] + sum([[c, np.full((h, 4, 3), 255, np.uint8)] for c in cells], []), axis=1)
         rows.append(np.concatenate([row, np.full((4, row.shape[1], 3), 255, np.uint8)], axis=0))
     head = np.full((30, rows[0].shape[1], 3), 255, np.uint8)
     for i, p in enumerate(places):
-        cv2.putText(head, f"place {i + 1} (teach keyframe {p})", (label_w + i * (width + 4) + 6, 21),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1, cv2.LINE_AA)
+        cv2.putText(
+            head,
+            f"place {i + 1} (teach keyframe {p})",
+            (label_w + i * (width + 4) + 6, 21),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (20, 20, 20),
+            1,
+            cv2.LINE_AA,
+        )
     return np.concatenate([head] + rows, axis=0)
 
 

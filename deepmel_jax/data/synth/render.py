@@ -16,10 +16,14 @@ from .conditions import Look, make_look, run_objects
 from .world import BUILDING, BUSH, CAR, CROWN, FENCE, LAMP, POLE, SHED, Prims, World, hash01
 
 # Left-camera-from-vehicle transform of the real rig (DATA_FORMAT.md): 1.5 m up, pitched down ~19 degrees.
-T_S_V = np.array([[0.000796327, -1.0, 0.0, 0.119873],
-                  [-0.330472, -0.000263164, -0.943816, 1.49473],
-                  [0.943815, 0.000751586, -0.330472, 0.354804],
-                  [0.0, 0.0, 0.0, 1.0]])
+T_S_V = np.array(
+    [
+        [0.000796327, -1.0, 0.0, 0.119873],
+        [-0.330472, -0.000263164, -0.943816, 1.49473],
+        [0.943815, 0.000751586, -0.330472, 0.354804],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
 F_512_PX = 388.0
 BASELINE_M = 0.24
 NEAR_M = 0.05
@@ -49,8 +53,14 @@ class Rig:
         return T
 
     def as_json(self) -> dict:
-        return {"width": self.width, "height": self.height, "f": self.f, "cu": self.cu, "cv": self.cv,
-                "baseline_m": self.baseline_m}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "f": self.f,
+            "cu": self.cu,
+            "cv": self.cv,
+            "baseline_m": self.baseline_m,
+        }
 
 
 def make_rig(width: int, height: int) -> Rig:
@@ -70,7 +80,7 @@ class _Camera:
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         dcam = np.stack([(u - rig.cu) / rig.f, (v - rig.cv) / rig.f, np.ones_like(u)])  # z = 1: t is the depth
         self.dcam = dcam.astype(f32)
-        self.dnorm = np.sqrt((dcam ** 2).sum(0)).astype(f32)
+        self.dnorm = np.sqrt((dcam**2).sum(0)).astype(f32)
         self.dunit = (dcam / self.dnorm).astype(f32)
         self.T_c_v = rig.T_cam_v(side)
         self.T_v_c = geometry.invert(self.T_c_v)
@@ -82,7 +92,7 @@ class _Camera:
         self.gx = np.where(down, c[0] + tt * dv[0], 1e7).astype(f32)
         self.gy = np.where(down, c[1] + tt * dv[1], 1e7).astype(f32)
         self.ground_t = t.astype(f32)
-        norm = np.sqrt((dv ** 2).sum(0))
+        norm = np.sqrt((dv**2).sum(0))
         sin_graze = np.where(down, -dv[2] / norm, 1.0)
         fp = tt * norm / rig.f / np.sqrt(np.maximum(sin_graze, 1e-4))
         col = W // 2
@@ -137,18 +147,37 @@ def make_run_scene(world: World, run: int) -> RunScene:
     corners = []
     g = boxes.geom
     r = np.hypot(g[:, 3], g[:, 4])
-    corners.append(_corners_from_aabb(np.stack([g[:, 0] - r, g[:, 1] - r, 0 * r], 1),
-                                      np.stack([g[:, 0] + r, g[:, 1] + r, 2 * g[:, 5]], 1)))
+    corners.append(
+        _corners_from_aabb(
+            np.stack([g[:, 0] - r, g[:, 1] - r, 0 * r], 1), np.stack([g[:, 0] + r, g[:, 1] + r, 2 * g[:, 5]], 1)
+        )
+    )
     g = cyls.geom
-    corners.append(_corners_from_aabb(np.stack([g[:, 0] - g[:, 2], g[:, 1] - g[:, 2], g[:, 3]], 1),
-                                      np.stack([g[:, 0] + g[:, 2], g[:, 1] + g[:, 2], g[:, 4]], 1)))
+    corners.append(
+        _corners_from_aabb(
+            np.stack([g[:, 0] - g[:, 2], g[:, 1] - g[:, 2], g[:, 3]], 1),
+            np.stack([g[:, 0] + g[:, 2], g[:, 1] + g[:, 2], g[:, 4]], 1),
+        )
+    )
     g = ells.geom
-    corners.append(_corners_from_aabb(np.stack([g[:, 0] - g[:, 3], g[:, 1] - g[:, 3], g[:, 2] - g[:, 4]], 1),
-                                      np.stack([g[:, 0] + g[:, 3], g[:, 1] + g[:, 3], g[:, 2] + g[:, 4]], 1)))
+    corners.append(
+        _corners_from_aabb(
+            np.stack([g[:, 0] - g[:, 3], g[:, 1] - g[:, 3], g[:, 2] - g[:, 4]], 1),
+            np.stack([g[:, 0] + g[:, 3], g[:, 1] + g[:, 3], g[:, 2] + g[:, 4]], 1),
+        )
+    )
     shadow, scale = _shadow_raster(world, look, boxes, cyls, ells)
     ground = _run_ground(world, look, shadow, scale)
-    return RunScene(run=run, look=look, boxes=boxes, cylinders=cyls, ellipsoids=ells, corners=corners,
-                    ground=ground, aux_objects=0.0 if look.headlights > 0 else 1.0)
+    return RunScene(
+        run=run,
+        look=look,
+        boxes=boxes,
+        cylinders=cyls,
+        ellipsoids=ells,
+        corners=corners,
+        ground=ground,
+        aux_objects=0.0 if look.headlights > 0 else 1.0,
+    )
 
 
 GRASS_REF = np.array([0.09, 0.2, 0.05], f32)  # the grass colour the world's ground raster was painted with
@@ -209,8 +238,15 @@ def _shadow_raster(world: World, look: Look, boxes: Prims, cyls: Prims, ells: Pr
         cv2.fillConvexPoly(shade, hull, 255, lineType=cv2.LINE_AA, shift=4)
     for cx, cy, r, z0, z1 in cyls.geom:
         a, b = px([[cx, cy]])[0], px(np.array([[cx, cy]]) + push * z1)[0]
-        cv2.line(shade, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 255,
-                 thickness=max(1, int(round(2 * r / res))), lineType=cv2.LINE_AA, shift=4)
+        cv2.line(
+            shade,
+            (int(a[0]), int(a[1])),
+            (int(b[0]), int(b[1])),
+            255,
+            thickness=max(1, int(round(2 * r / res))),
+            lineType=cv2.LINE_AA,
+            shift=4,
+        )
     sun_az = float(np.degrees(np.arctan2(push[1], push[0])))
     horiz = float(np.hypot(*look.sun_dir[:2]))
     for (cx, cy, cz, rxy, rz), kind in zip(ells.geom, ells.kind):
@@ -410,15 +446,17 @@ class Renderer:
         H, W = rig.height, rig.width
         # a fixed field of sensor noise; each image reads it at a random offset (cheaper than fresh draws)
         self._noise = np.random.default_rng(12345).standard_normal((3, H + 64, W + 64), dtype=f32)
-        r2 = ((self.cams["left"].xx - W / 2) ** 2 + (self.cams["left"].yy - H / 2) ** 2) / \
-            ((W / 2) ** 2 + (H / 2) ** 2)
+        r2 = ((self.cams["left"].xx - W / 2) ** 2 + (self.cams["left"].yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
         self._vignette = (1 - 0.3 * r2).astype(f32)
         # the distant hills' elevation (rad) as a table over azimuth
         az = np.linspace(-np.pi, np.pi, 8192, endpoint=False)[:, None]
         k = np.arange(1, 9)[None]
         sl = world.skyline
-        self._skyline = np.deg2rad(1.2 + 2.2 * (sl[0][None] * np.sin(k * az + sl[1][None])).sum(1)
-                                   + 0.6 * (sl[2][None] * np.sin(3 * k * az + sl[3][None])).sum(1) / 8).astype(f32)
+        self._skyline = np.deg2rad(
+            1.2
+            + 2.2 * (sl[0][None] * np.sin(k * az + sl[1][None])).sum(1)
+            + 0.6 * (sl[2][None] * np.sin(3 * k * az + sl[3][None])).sum(1) / 8
+        ).astype(f32)
 
     def render_stereo(self, scene: RunScene, T_w_v: np.ndarray, frame_seed) -> tuple[np.ndarray, np.ndarray]:
         """(left, right) RGB uint8 images of the rig at vehicle pose T_w_v; sensor noise drawn from frame_seed."""
@@ -466,8 +504,9 @@ class Renderer:
             sc = f32(1.0 / (gr.texel_m * (1 << lev)))
             mx = (c * gx - s * gy + (px - f32(gr.x0))) * sc - f32(0.5)
             my = (s * gx + c * gy + (py - f32(gr.y0))) * sc - f32(0.5)
-            tex = cv2.remap(scene.ground[lev], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=self._far)
+            tex = cv2.remap(
+                scene.ground[lev], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=self._far
+            )
             planes = np.moveaxis(tex, -1, 0).astype(f32) * f32(1 / 255.0)
             gb[3:6, r0:r1] = planes[:3]
             gb[10, r0:r1] = planes[3]
@@ -477,8 +516,7 @@ class Renderer:
         view = self.world.preset.view_dist_m
         look = scene.look
         aux = f32(scene.aux_objects)
-        for ptype, (prims, corners) in enumerate(zip((scene.boxes, scene.cylinders, scene.ellipsoids),
-                                                     scene.corners)):
+        for ptype, (prims, corners) in enumerate(zip((scene.boxes, scene.cylinders, scene.ellipsoids), scene.corners)):
             if not len(prims):
                 continue
             rects = _project_rects(corners, T_c_w, self.rig, O, view)
@@ -487,14 +525,15 @@ class Renderer:
                 Ds = [d[v0:v1, u0:u1] for d in D]
                 tz = t[v0:v1, u0:u1]
                 if ptype == 0:
-                    res = _shade_box(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], prims.extra[i],
-                                     look, O, *Ds, tz)
+                    res = _shade_box(
+                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], prims.extra[i], look, O, *Ds, tz
+                    )
                 elif ptype == 1:
-                    res = _shade_cylinder(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds,
-                                          tz)
+                    res = _shade_cylinder(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds, tz)
                 else:
-                    res = _shade_ellipsoid(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O,
-                                           *Ds, tz)
+                    res = _shade_ellipsoid(
+                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds, tz
+                    )
                 if res is None:
                     continue
                 m, th, normal, alb, emis, snowf = res
@@ -543,14 +582,14 @@ class Renderer:
         if look.lamps > 0 and len(self.world.lamps):
             d2l = ((self.world.lamps[:, :2] - T_w_v[:2, 3]) ** 2).sum(1)
             for k in np.argsort(d2l)[:4]:
-                if d2l[k] > 40.0 ** 2:
+                if d2l[k] > 40.0**2:
                     break
                 L = self.world.lamps[k].astype(f32)
                 vx, vy, vz = L[0] - P[0], L[1] - P[1], L[2] - P[2]
                 d2 = vx * vx + vy * vy + vz * vz
                 inv = 1.0 / (np.sqrt(d2) + f32(1e-3))
                 # a pool of light under the lamp: inverse square, fading out by 14 m
-                reach = np.clip(1 - d2 * f32(1 / 14.0 ** 2), 0, 1)
+                reach = np.clip(1 - d2 * f32(1 / 14.0**2), 0, 1)
                 El = look.lamps * np.clip((nx * vx + ny * vy + nz * vz) * inv, 0, 1) * reach * reach / (d2 + f32(1.0))
                 E = E + El * look.lamp_rgb.astype(f32)[:, None, None]
         rad = alb * E + gb[6:9]
@@ -571,16 +610,16 @@ class Renderer:
         """Sky colour [n,3] for unit directions ds (3 arrays): gradient, sun glow and disk, distant hills."""
         el = np.arcsin(np.clip(ds[2], -1, 1))
         az = np.arctan2(ds[1], ds[0])
-        hills = self._skyline[((az + np.pi) * (len(self._skyline) / (2 * np.pi))).astype(np.int64)
-                              % len(self._skyline)]
+        hills = self._skyline[((az + np.pi) * (len(self._skyline) / (2 * np.pi))).astype(np.int64) % len(self._skyline)]
         horizon = look.sky_horizon.astype(f32)
         w = (np.clip(el / 0.5, 0, 1) ** 0.6)[:, None]
         col = horizon * (1 - w) + look.sky_zenith.astype(f32) * w
         sun = look.sun_dir.astype(f32)
         if look.sun_glow > 0 and sun[2] > -0.1:
             cs = ds[0] * sun[0] + ds[1] * sun[1] + ds[2] * sun[2]
-            col = col + (look.sun_glow * np.exp((cs - 1) / 0.015) + 40.0 * (cs > 0.99996))[:, None] * \
-                (look.sun_rgb / max(look.sun_rgb.max(), 1e-3)).astype(f32)
+            col = col + (look.sun_glow * np.exp((cs - 1) / 0.015) + 40.0 * (cs > 0.99996))[:, None] * (
+                look.sun_rgb / max(look.sun_rgb.max(), 1e-3)
+            ).astype(f32)
         hill_col = look.hill_rgb.astype(f32) * (look.amb_rgb + 0.4 * look.sun_rgb).astype(f32) * 0.8
         hill_col = hill_col * 0.5 + horizon * 0.5
         return np.where((el < hills)[:, None], hill_col, col).astype(f32)
@@ -607,8 +646,12 @@ class Renderer:
         out = glare * np.array([1.0, 0.9, 0.75], f32)[:, None, None]
         if occl > 0.5 and -W < us < 2 * W and -H < vs < 2 * H:
             cu, cv = rig.cu, rig.cv
-            for frac, rad, col in ((0.5, 0.05, (0.3, 0.6, 1.0)), (-0.3, 0.09, (1.0, 0.5, 0.2)),
-                                   (-0.8, 0.04, (0.4, 1.0, 0.5)), (-1.3, 0.13, (0.6, 0.4, 1.0))):
+            for frac, rad, col in (
+                (0.5, 0.05, (0.3, 0.6, 1.0)),
+                (-0.3, 0.09, (1.0, 0.5, 0.2)),
+                (-0.8, 0.04, (0.4, 1.0, 0.5)),
+                (-1.3, 0.13, (0.6, 0.4, 1.0)),
+            ):
                 gx = cu + frac * (us - cu)
                 gy = cv + frac * (vs - cv)
                 r = np.sqrt((cam.xx - gx) ** 2 + (cam.yy - gy) ** 2) * f32(1 / (rad * W))
@@ -623,7 +666,7 @@ class Renderer:
         x = rad * ((look.exposure * look.gamma_contrast) * look.wb).astype(f32)[:, None, None] * self._vignette
         y = np.sqrt(np.maximum(x - f32(0.008), 0) / (1 + x))  # a black level: what the sensor cannot see
         oy, ox = rng.integers(0, 64, 2)
-        y += self._noise[:, oy:oy + H, ox:ox + W] * f32(look.noise_std)
+        y += self._noise[:, oy : oy + H, ox : ox + W] * f32(look.noise_std)
         planes = [np.clip(y[k] * 255 + 0.5, 0, 255).astype(np.uint8) for k in range(3)]
         img = cv2.merge(planes)
         if look.snowing:

@@ -25,6 +25,7 @@ def _kdtree(points: np.ndarray) -> "cKDTree":
 
     return cKDTree(points)
 
+
 PATH_DS_M = 0.02  # arc-length spacing of the sampled loop
 
 # primitive kinds
@@ -38,8 +39,9 @@ CROWN, BUSH, LAMP = 0, 1, 2  # ellipsoids
 
 def hash01(seed: int, *ints) -> np.ndarray:
     """A float32 in [0, 1) per element from integer lattice coordinates: deterministic, platform independent."""
-    h = np.full(np.broadcast(*ints).shape if ints else (), (seed * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF,
-                dtype=np.uint32)
+    h = np.full(
+        np.broadcast(*ints).shape if ints else (), (seed * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF, dtype=np.uint32
+    )
     for k, a in enumerate(ints):
         a = np.asarray(a).astype(np.int64).astype(np.uint32)
         h = h ^ (a * np.uint32((0x85EBCA6B + 0x3C6EF372 * k) & 0xFFFFFFFF))
@@ -147,7 +149,7 @@ def make_path(length_m: float, aspect: float, rng: np.random.Generator) -> LoopP
     xy = _resample_closed(xy, PATH_DS_M)
     d = (np.roll(xy, -1, axis=0) - np.roll(xy, 1, axis=0)) / 2
     heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    dh = (np.roll(heading, -1) - np.roll(heading, 1))
+    dh = np.roll(heading, -1) - np.roll(heading, 1)
     dh = (dh + np.pi) % (2 * np.pi) - np.pi
     kappa = dh / (2 * PATH_DS_M)
     length = float(len(xy) * PATH_DS_M)
@@ -255,16 +257,25 @@ class Prims:
 
     @staticmethod
     def empty(ncols: int) -> "Prims":
-        return Prims(np.zeros((0, ncols)), np.zeros(0, np.int64), np.zeros((0, 3), np.float32),
-                     np.zeros(0, np.int64), np.zeros((0, 4), np.float32))
+        return Prims(
+            np.zeros((0, ncols)),
+            np.zeros(0, np.int64),
+            np.zeros((0, 3), np.float32),
+            np.zeros(0, np.int64),
+            np.zeros((0, 4), np.float32),
+        )
 
     @staticmethod
     def from_rows(rows: list, ncols: int) -> "Prims":
         if not rows:
             return Prims.empty(ncols)
-        return Prims(np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows], np.int64),
-                     np.array([r[2] for r in rows], np.float32), np.array([r[3] for r in rows], np.int64),
-                     np.array([r[4] for r in rows], np.float32))
+        return Prims(
+            np.array([r[0] for r in rows], dtype=np.float64),
+            np.array([r[1] for r in rows], np.int64),
+            np.array([r[2] for r in rows], np.float32),
+            np.array([r[3] for r in rows], np.int64),
+            np.array([r[4] for r in rows], np.float32),
+        )
 
     def __len__(self) -> int:
         return len(self.kind)
@@ -360,10 +371,31 @@ def _box_corners(cx, cy, yaw, hx, hy) -> np.ndarray:
     return np.stack([cx + c * loc[:, 0] - s * loc[:, 1], cy + s * loc[:, 0] + c * loc[:, 1]], axis=1)
 
 
-_WALLS = np.array([[0.55, 0.42, 0.32], [0.42, 0.22, 0.16], [0.62, 0.6, 0.55], [0.35, 0.36, 0.4], [0.6, 0.52, 0.36],
-                   [0.25, 0.27, 0.3], [0.7, 0.68, 0.62], [0.45, 0.3, 0.22]], np.float32)
-_CARS = np.array([[0.5, 0.04, 0.03], [0.05, 0.1, 0.35], [0.6, 0.6, 0.62], [0.04, 0.04, 0.05], [0.75, 0.75, 0.72],
-                  [0.08, 0.25, 0.1], [0.6, 0.45, 0.1]], np.float32)
+_WALLS = np.array(
+    [
+        [0.55, 0.42, 0.32],
+        [0.42, 0.22, 0.16],
+        [0.62, 0.6, 0.55],
+        [0.35, 0.36, 0.4],
+        [0.6, 0.52, 0.36],
+        [0.25, 0.27, 0.3],
+        [0.7, 0.68, 0.62],
+        [0.45, 0.3, 0.22],
+    ],
+    np.float32,
+)
+_CARS = np.array(
+    [
+        [0.5, 0.04, 0.03],
+        [0.05, 0.1, 0.35],
+        [0.6, 0.6, 0.62],
+        [0.04, 0.04, 0.05],
+        [0.75, 0.75, 0.72],
+        [0.08, 0.25, 0.1],
+        [0.6, 0.45, 0.1],
+    ],
+    np.float32,
+)
 
 
 def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
@@ -381,8 +413,15 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
         corners = _box_corners(centre[0], centre[1], yaw, length / 2, depth / 2)
         if not occ.try_take(corners, clear):
             return False
-        boxes.append(([centre[0], centre[1], yaw, length / 2, depth / 2, height / 2], kind, color,
-                      int(rng.integers(1 << 30)), extra))
+        boxes.append(
+            (
+                [centre[0], centre[1], yaw, length / 2, depth / 2, height / 2],
+                kind,
+                color,
+                int(rng.integers(1 << 30)),
+                extra,
+            )
+        )
         return True
 
     # lamps first (they sit at fixed spacing on the left sidewalk's outer edge)
@@ -393,8 +432,9 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
         pos = P[0] + side * (kerb + (1.9 if side > 0 else 2.7)) * N[0]
         if occ.try_take(_box_corners(pos[0], pos[1], 0.0, 0.2, 0.2), clear_m=kerb + 0.3):
             top = 4.2
-            cyls.append(([pos[0], pos[1], 0.08, 0.0, top], POLE, [0.3, 0.31, 0.33], int(rng.integers(1 << 30)),
-                         [0, 0, 0, 0]))
+            cyls.append(
+                ([pos[0], pos[1], 0.08, 0.0, top], POLE, [0.3, 0.31, 0.33], int(rng.integers(1 << 30)), [0, 0, 0, 0])
+            )
             ells.append(([pos[0], pos[1], top + 0.1, 0.28, 0.14], LAMP, [0.5, 0.5, 0.5], 0, [0, 0, 0, 0]))
             lamps.append([pos[0], pos[1], top])
         s += rng.uniform(11.0, 16.0) / dens
@@ -404,8 +444,18 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
     while s < L - 3:
         if rng.random() < 0.65:
             length, width = rng.uniform(3.9, 4.6), rng.uniform(1.7, 1.9)
-            place_box(s, -1.0, kerb + 0.25, length, width, rng.uniform(1.4, 1.6), CAR,
-                      _CARS[rng.integers(len(_CARS))], [0, 0, 0, 0], clear=kerb + 0.2)
+            place_box(
+                s,
+                -1.0,
+                kerb + 0.25,
+                length,
+                width,
+                rng.uniform(1.4, 1.6),
+                CAR,
+                _CARS[rng.integers(len(_CARS))],
+                [0, 0, 0, 0],
+                clear=kerb + 0.2,
+            )
         s += rng.uniform(5.0, 11.0) / dens
 
     # trees and bushes between the road and the buildings (two passes fill the gaps)
@@ -420,16 +470,37 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
                 if occ.try_take(_box_corners(pos[0], pos[1], 0.0, 0.3, 0.3), clear_m=kerb + r_crown * 0.6):
                     trunk_h = rng.uniform(1.8, 3.0)
                     rz = r_crown * rng.uniform(0.8, 1.1)
-                    cyls.append(([pos[0], pos[1], rng.uniform(0.1, 0.22), 0.0, trunk_h + rz], TRUNK,
-                                 [0.14, 0.09, 0.06], int(rng.integers(1 << 30)), [0, 0, 0, 0]))
-                    ells.append(([pos[0], pos[1], trunk_h + rz * 0.8, r_crown, rz], CROWN,
-                                 [0.07, 0.2, 0.05], int(rng.integers(1 << 30)), [rng.uniform(0.8, 1.2), 0, 0, 0]))
+                    cyls.append(
+                        (
+                            [pos[0], pos[1], rng.uniform(0.1, 0.22), 0.0, trunk_h + rz],
+                            TRUNK,
+                            [0.14, 0.09, 0.06],
+                            int(rng.integers(1 << 30)),
+                            [0, 0, 0, 0],
+                        )
+                    )
+                    ells.append(
+                        (
+                            [pos[0], pos[1], trunk_h + rz * 0.8, r_crown, rz],
+                            CROWN,
+                            [0.07, 0.2, 0.05],
+                            int(rng.integers(1 << 30)),
+                            [rng.uniform(0.8, 1.2), 0, 0, 0],
+                        )
+                    )
             else:
                 r = rng.uniform(0.45, 0.9)
                 pos = P[0] + side * (kerb + (2.6 if side < 0 else 1.8) + rng.uniform(0.2, 1.5) + r) * N[0]
                 if occ.try_take(_box_corners(pos[0], pos[1], 0.0, r, r), clear_m=kerb + 0.4):
-                    ells.append(([pos[0], pos[1], r * 0.55, r, r * 0.75], BUSH, [0.06, 0.16, 0.05],
-                                 int(rng.integers(1 << 30)), [rng.uniform(0.8, 1.2), 0, 0, 0]))
+                    ells.append(
+                        (
+                            [pos[0], pos[1], r * 0.55, r, r * 0.75],
+                            BUSH,
+                            [0.06, 0.16, 0.05],
+                            int(rng.integers(1 << 30)),
+                            [rng.uniform(0.8, 1.2), 0, 0, 0],
+                        )
+                    )
             s += rng.uniform(1.5, 3.5) / dens
 
     # buildings: a near row and a far row on both sides; where one does not fit, try shorter and further out
@@ -446,11 +517,20 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
                 setback = kerb + (2.6 if side < 0 else 1.8) + rng.uniform(lo, hi)
                 placed = False
                 for attempt in range(4):
-                    placed = place_box(s + length / 2, side, setback + 1.5 * attempt, length * 0.75 ** attempt,
-                                       depth, height, kind, color, extra)
+                    placed = place_box(
+                        s + length / 2,
+                        side,
+                        setback + 1.5 * attempt,
+                        length * 0.75**attempt,
+                        depth,
+                        height,
+                        kind,
+                        color,
+                        extra,
+                    )
                     if placed:
                         break
-                s += (length * 0.75 ** attempt if placed else 2.0) + rng.uniform(1.0, 6.0) / dens
+                s += (length * 0.75**attempt if placed else 2.0) + rng.uniform(1.0, 6.0) / dens
 
     # fences and hedges in stretches, made of short straight segments that follow the curve
     for side in (1.0, -1.0):
@@ -462,13 +542,26 @@ def build_objects(path: LoopPath, preset: Preset, rng: np.random.Generator):
             seg = 2.0
             for a in np.arange(s, min(s + stretch, L - 1), seg):
                 depth = 0.8 if hedge else 0.06
-                place_box(a + seg / 2, side, setback, seg - 0.02, depth, 1.0 if hedge else 1.1,
-                          HEDGE if hedge else FENCE,
-                          [0.04, 0.12, 0.04] if hedge else [0.28, 0.2, 0.12], [0.14, 0, 0, 0], clear=kerb + 0.8)
+                place_box(
+                    a + seg / 2,
+                    side,
+                    setback,
+                    seg - 0.02,
+                    depth,
+                    1.0 if hedge else 1.1,
+                    HEDGE if hedge else FENCE,
+                    [0.04, 0.12, 0.04] if hedge else [0.28, 0.2, 0.12],
+                    [0.14, 0, 0, 0],
+                    clear=kerb + 0.8,
+                )
             s += stretch + rng.uniform(8.0, 25.0) / dens
 
-    return (Prims.from_rows(boxes, 6), Prims.from_rows(cyls, 5), Prims.from_rows(ells, 5),
-            np.array(lamps, np.float64).reshape(-1, 3))
+    return (
+        Prims.from_rows(boxes, 6),
+        Prims.from_rows(cyls, 5),
+        Prims.from_rows(ells, 5),
+        np.array(lamps, np.float64).reshape(-1, 3),
+    )
 
 
 # ----------------------------------------------------------------------------------------------- ground
@@ -543,8 +636,9 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
     cs, cd = _path_coords(path, CX, CY, tree)
     ang = 2 * np.pi * cs / path.length
     # the low-frequency noise octaves are smooth too: evaluate them on the coarse grid as well
-    fields = np.stack([cd, np.cos(ang), np.sin(ang), value_noise(CX, CY, 3.0, nseed),
-                       value_noise(CX, CY, 0.7, nseed + 1)], axis=-1).astype(np.float32)
+    fields = np.stack(
+        [cd, np.cos(ang), np.sin(ang), value_noise(CX, CY, 3.0, nseed), value_noise(CX, CY, 0.7, nseed + 1)], axis=-1
+    ).astype(np.float32)
     band = 256
     xs = (lo[0] + (np.arange(W) + 0.5) * texel).astype(np.float32)
     for r0 in range(0, H, band):
@@ -552,13 +646,14 @@ def build_ground(path: LoopPath, preset: Preset, rng: np.random.Generator, level
         ys = (lo[1] + (np.arange(r0, r1) + 0.5) * texel).astype(np.float32)
         X, Y = np.meshgrid(xs, ys)
         # bilinear lookup into the coarse fields
-        mx = ((X - np.float32(lo[0])) * np.float32(1 / coarse) + np.float32(0.5))
-        my = ((Y - np.float32(lo[1])) * np.float32(1 / coarse) + np.float32(0.5))
+        mx = (X - np.float32(lo[0])) * np.float32(1 / coarse) + np.float32(0.5)
+        my = (Y - np.float32(lo[1])) * np.float32(1 / coarse) + np.float32(0.5)
         f = cv2.remap(fields, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         d = f[..., 0]
         s = (np.arctan2(f[..., 2], f[..., 1]) % (2 * np.pi)) * np.float32(path.length / (2 * np.pi))
-        a, p = _ground_band(X, Y, s, d, f[..., 3], f[..., 4], rw, kerb, texel, nseed, grid, joint, bar, zebra,
-                            patch, periph)
+        a, p = _ground_band(
+            X, Y, s, d, f[..., 3], f[..., 4], rw, kerb, texel, nseed, grid, joint, bar, zebra, patch, periph
+        )
         albedo[r0:r1] = a
         props[r0:r1] = p
     alb_levels, prop_levels = [albedo], [props]
@@ -612,8 +707,9 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     # kerb stones 1 m long, sidewalk tiles 0.5 m, gravel and grass with soil patches
     kerb_c = 0.42 + 0.08 * (n2 - 0.5) - 0.25 * (np.mod(s, 1.0) < 0.03)
     tile = (np.mod(s, 0.5) < 0.02) | (np.mod(d - kerb, 0.5) < 0.02)
-    walk_c = (0.3 + 0.12 * (hash01(nseed + 4, np.floor(s / 0.5), np.floor((d - kerb) / 0.5)) - 0.5)) * \
-        np.where(tile, 0.45, 1.0)
+    walk_c = (0.3 + 0.12 * (hash01(nseed + 4, np.floor(s / 0.5), np.floor((d - kerb) / 0.5)) - 0.5)) * np.where(
+        tile, 0.45, 1.0
+    )
     grav_c = 0.2 + 0.16 * (n3 - 0.5) + 0.05 * (n2 - 0.5)
     soil = np.clip((n_big - 0.62) * 6, 0, 1) * grass
     veg = grass - soil
@@ -625,12 +721,20 @@ def _ground_band(X, Y, s, d, n_big, n1, rw, kerb, texel, nseed, grid, joint, bar
     rgb += (gravel * grav_c)[..., None] * np.array([1.05, 0.95, 0.8], f32)
     rgb += (veg * lum)[..., None] * np.array([0.09, 0.2, 0.05], f32)
     rgb += (soil * (0.7 + 0.6 * n2))[..., None] * np.array([0.2, 0.14, 0.08], f32)
-    rgb = rgb * (1 - mark[..., None]) + (mark * road)[..., None] * np.array([0.8, 0.8, 0.78], f32) + \
-        (mark * (1 - road))[..., None] * rgb
+    rgb = (
+        rgb * (1 - mark[..., None])
+        + (mark * road)[..., None] * np.array([0.8, 0.8, 0.78], f32)
+        + (mark * (1 - road))[..., None] * rgb
+    )
     # snow threshold: snow lies where the season's cover exceeds it; wheel tracks on the road stay clear
     tracks = _aa_band(ad - 0.65, 0.22, 0.1) * road
-    snowf = road * (0.88 + 0.12 * n1) + kerb_m * 0.45 + walk * (0.45 + 0.25 * n1) + gravel * (0.3 + 0.3 * n2) + \
-        grass * (0.12 + 0.35 * n1)
+    snowf = (
+        road * (0.88 + 0.12 * n1)
+        + kerb_m * 0.45
+        + walk * (0.45 + 0.25 * n1)
+        + gravel * (0.3 + 0.3 * n2)
+        + grass * (0.12 + 0.35 * n1)
+    )
     snowf = np.where(ad > rw - 0.4, np.minimum(snowf, 0.55 + 0.2 * n2), snowf) * (1 - tracks) + tracks * 1.2
     albedo = np.clip(rgb * 255 + 0.5, 0, 255).astype(np.uint8)
     props = np.stack([veg * 255, np.clip(snowf / 1.2, 0, 1) * 255, mark * road * 255], axis=-1)
@@ -647,10 +751,25 @@ def build_world(preset: Preset, seed: int) -> World:
     boxes, cyls, ells, lamps = build_objects(path, preset, np.random.default_rng([seed, 11]))
     ground = build_ground(path, preset, np.random.default_rng([seed, 13]))
     srng = np.random.default_rng([seed, 17])
-    skyline = np.stack([srng.uniform(0.2, 1.0, 8) / np.arange(1, 9) ** 0.7, srng.uniform(0, 2 * np.pi, 8),
-                        srng.uniform(0.3, 1.0, 8), srng.uniform(0, 2 * np.pi, 8)])
-    return World(preset=preset, seed=seed, path=path, boxes=boxes, cylinders=cyls, ellipsoids=ells,
-                 lamps=lamps, ground=ground, skyline=skyline)
+    skyline = np.stack(
+        [
+            srng.uniform(0.2, 1.0, 8) / np.arange(1, 9) ** 0.7,
+            srng.uniform(0, 2 * np.pi, 8),
+            srng.uniform(0.3, 1.0, 8),
+            srng.uniform(0, 2 * np.pi, 8),
+        ]
+    )
+    return World(
+        preset=preset,
+        seed=seed,
+        path=path,
+        boxes=boxes,
+        cylinders=cyls,
+        ellipsoids=ells,
+        lamps=lamps,
+        ground=ground,
+        skyline=skyline,
+    )
 
 
 def all_keyframes(world: World) -> list[Keyframes]:

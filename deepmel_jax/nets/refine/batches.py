@@ -28,8 +28,9 @@ def init_poses(labels: np.ndarray, noise: list[float], seed: int, step: int) -> 
 
 def pair_errors(cam, batch: dict, xi: np.ndarray) -> np.ndarray:
     """Median reprojection error (px) of each pair's taught points under xi against the label."""
-    err, m = reprojection_errors(cam, jnp.asarray(batch["points"]), jnp.asarray(batch["valid"]), jnp.asarray(xi),
-                                 jnp.asarray(batch["labels"]))
+    err, m = reprojection_errors(
+        cam, jnp.asarray(batch["points"]), jnp.asarray(batch["valid"]), jnp.asarray(xi), jnp.asarray(batch["labels"])
+    )
     err = np.where(np.asarray(m), np.asarray(err), np.nan)
     with np.errstate(all="ignore"):
         return np.nanmedian(err, axis=1)
@@ -37,8 +38,13 @@ def pair_errors(cam, batch: dict, xi: np.ndarray) -> np.ndarray:
 
 def settings_from(rc) -> RefineSettings:
     """RefineSettings of a config's [refine] section."""
-    return RefineSettings(features=rc.features, widths=tuple(rc.widths), out_features=tuple(rc.out_features),
-                          iterations=tuple(rc.iterations), gradient_sigmas=tuple(rc.gradient_sigmas))
+    return RefineSettings(
+        features=rc.features,
+        widths=tuple(rc.widths),
+        out_features=tuple(rc.out_features),
+        iterations=tuple(rc.iterations),
+        gradient_sigmas=tuple(rc.gradient_sigmas),
+    )
 
 
 def depth_params(rc) -> depth.DepthParams:
@@ -60,25 +66,30 @@ class RefineData:
         rows = table[np.asarray(idx)]
         src, tgt = sampling.vertices(rows)
         pts = [self.points.get(v) for v in tgt.tolist()]
-        return {"live": np.stack([self.images.get(v, "left") for v in src.tolist()]),
-                "taught": np.stack([self.images.get(v, "left") for v in tgt.tolist()]),
-                "points": np.stack([p.xyz_v for p in pts]), "valid": np.stack([p.valid for p in pts]),
-                "uv": np.stack([p.uv for p in pts]), "labels": sampling.labels(rows),
-                "init": np.asarray(init, np.float32),
-                "mask": np.ones(len(rows), bool) if mask is None else np.asarray(mask, bool)}
+        return {
+            "live": np.stack([self.images.get(v, "left") for v in src.tolist()]),
+            "taught": np.stack([self.images.get(v, "left") for v in tgt.tolist()]),
+            "points": np.stack([p.xyz_v for p in pts]),
+            "valid": np.stack([p.valid for p in pts]),
+            "uv": np.stack([p.uv for p in pts]),
+            "labels": sampling.labels(rows),
+            "init": np.asarray(init, np.float32),
+            "mask": np.ones(len(rows), bool) if mask is None else np.asarray(mask, bool),
+        }
 
 
 def make_refine_fn(refiner: Refiner):
     @jax.jit
     def refine(params, batch):
         r = refiner.apply(params, batch)
-        return {"xi": r.xi, "covariance": r.covariance, "cost": r.cost, "num_valid": r.num_valid,
-                "failed": r.failed}
+        return {"xi": r.xi, "covariance": r.covariance, "cost": r.cost, "num_valid": r.num_valid, "failed": r.failed}
+
     return refine
 
 
-def refine_table(refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray,
-                 batch_size: int) -> dict[str, np.ndarray]:
+def refine_table(
+    refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray, batch_size: int
+) -> dict[str, np.ndarray]:
     """Every row of table refined from init [n, 3]: xi [n, 3], covariance [n, 3, 3], cost [n], num_valid [n],
     failed [n], and seconds (the refinement's wall time, batches included)."""
     n = len(table)

@@ -63,8 +63,8 @@ def _blur(x: jax.Array, sigma: float) -> jax.Array:
     r = (len(k) - 1) // 2
     x = jnp.pad(x, ((0, 0), (r, r), (r, r)), mode="edge")
     H, W = x.shape[1] - 2 * r, x.shape[2] - 2 * r
-    x = sum(k[i] * x[:, i:i + H, :] for i in range(len(k)))
-    return sum(k[i] * x[:, :, i:i + W] for i in range(len(k)))
+    x = sum(k[i] * x[:, i : i + H, :] for i in range(len(k)))
+    return sum(k[i] * x[:, :, i : i + W] for i in range(len(k)))
 
 
 def gradient_direction(images: jax.Array, sigmas: Sequence[float] = (2.0, 1.0), min_gradient: float = 0.02):
@@ -79,5 +79,5 @@ def gradient_direction(images: jax.Array, sigmas: Sequence[float] = (2.0, 1.0), 
         gy = 0.5 * (b[:, 2:, 1:-1] - b[:, :-2, 1:-1])
         grad = jnp.stack([gx, gy], -1)
         mag2 = jnp.sum(grad * grad, -1)
-        levels.append((l2_normalize(grad), mag2 / (mag2 + min_gradient ** 2), 1.0))
+        levels.append((l2_normalize(grad), mag2 / (mag2 + min_gradient**2), 1.0))
     return levels

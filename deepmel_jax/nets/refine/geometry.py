@@ -25,8 +25,9 @@ class Camera(NamedTuple):
 
     @classmethod
     def from_intrinsics(cls, K, dtype=jnp.float32) -> "Camera":
-        return cls(jnp.asarray(K.f, dtype), jnp.asarray(K.cu, dtype), jnp.asarray(K.cv, dtype),
-                   jnp.asarray(K.T_s_v, dtype))
+        return cls(
+            jnp.asarray(K.f, dtype), jnp.asarray(K.cu, dtype), jnp.asarray(K.cv, dtype), jnp.asarray(K.T_s_v, dtype)
+        )
 
 
 def se2_compose(q_c_b: jax.Array, q_b_a: jax.Array) -> jax.Array:
@@ -68,8 +69,9 @@ def project_jacobian(cam: Camera, p_s: jax.Array, front: jax.Array) -> jax.Array
     z = jnp.where(front, p_s[..., 2], 1.0)
     fx = cam.f / z
     zero = jnp.zeros_like(z)
-    d_uv_d_ps = jnp.stack([jnp.stack([fx, zero, -fx * p_s[..., 0] / z], -1),
-                           jnp.stack([zero, fx, -fx * p_s[..., 1] / z], -1)], axis=-2)
+    d_uv_d_ps = jnp.stack(
+        [jnp.stack([fx, zero, -fx * p_s[..., 0] / z], -1), jnp.stack([zero, fx, -fx * p_s[..., 1] / z], -1)], axis=-2
+    )
     d_uv_d_ps = jnp.where(front[..., None, None], d_uv_d_ps, 0.0)
     return d_uv_d_ps @ cam.T_s_v[:3, :3]
 

@@ -6,11 +6,10 @@ differentiates. A batch holds fixed shapes only (pipeline: deepmel_jax.data.dept
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ...errors import ConfigError
 from . import features as feats
@@ -39,8 +38,9 @@ class RefineSettings:
             raise ConfigError(f"refine.features: expected one of {FEATURES}, got {self.features!r}")
         n = len(self.out_features) if self.features == "learned" else len(self.gradient_sigmas)
         if len(self.iterations) != n:
-            raise ConfigError(f"refine.iterations: {len(self.iterations)} entries for {n} levels "
-                              f"({self.features} features)")
+            raise ConfigError(
+                f"refine.iterations: {len(self.iterations)} entries for {n} levels ({self.features} features)"
+            )
         if any(i < 1 for i in self.iterations):
             raise ConfigError(f"refine.iterations: each must be >= 1, got {list(self.iterations)}")
         if self.features == "learned" and len(self.out_features) != 2:
@@ -99,8 +99,7 @@ class Refiner:
 
         def one(points, valid, xi, *lv):
             lvls = [Level(*x, scale=m[2]) for x, m in zip(lv, maps)]
-            return refine_pair(self.cam, points, valid, xi, lvls, params["log10_damping"], s.iterations,
-                               s.cauchy_c2)
+            return refine_pair(self.cam, points, valid, xi, lvls, params["log10_damping"], s.iterations, s.cauchy_c2)
 
         lv_arrays = [(L.live, L.live_conf, L.taught, L.taught_conf) for L in levels]
         return jax.vmap(one)(batch["points"], batch["valid"], batch["init"], *lv_arrays)
@@ -113,8 +112,9 @@ class Refiner:
         mask = batch["mask"].astype(jnp.float32)
         total, metrics, gate = 0.0, {}, mask
         for i in range(s.num_levels):
-            err, m = reprojection_errors(self.cam, batch["points"], batch["valid"], res.xi_levels[:, i],
-                                         batch["labels"])
+            err, m = reprojection_errors(
+                self.cam, batch["points"], batch["valid"], res.xi_levels[:, i], batch["labels"]
+            )
             mf = m.astype(jnp.float32)
             per_pair = jnp.sum(jnp.minimum(err, s.loss_clamp_px) * mf, -1) / jnp.maximum(jnp.sum(mf, -1), 1.0)
             total = total + jnp.sum(per_pair * gate) / jnp.maximum(jnp.sum(gate), 1.0)

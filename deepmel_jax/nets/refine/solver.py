@@ -58,8 +58,7 @@ def guarded_solve(A: jax.Array, b: jax.Array, ok: jax.Array) -> tuple[jax.Array,
     return jnp.where(ok, x, 0.0), ok
 
 
-def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level,
-              cauchy_c2: float):
+def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level, cauchy_c2: float):
     """At pose q = T_src_tgt: (residuals [N, C], Jacobians d r / d delta [N, C, 3] for the left update
     q <- delta (+) q, weights [N], mask [N]) of the taught points in the live map."""
     p_src = apply_pose(q_src_tgt, points_v)
@@ -71,8 +70,14 @@ def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax
     mask = valid & front & inside
     d_uv = project_jacobian(cam, p_cam, front) * level.scale  # [N, 2, 3]
     zero, one = jnp.zeros_like(p_src[:, 0]), jnp.ones_like(p_src[:, 0])
-    d_p = jnp.stack([jnp.stack([one, zero, -p_src[:, 1]], -1), jnp.stack([zero, one, p_src[:, 0]], -1),
-                     jnp.stack([zero, zero, zero], -1)], axis=-2)  # d p_src / d delta [N, 3, 3]
+    d_p = jnp.stack(
+        [
+            jnp.stack([one, zero, -p_src[:, 1]], -1),
+            jnp.stack([zero, one, p_src[:, 0]], -1),
+            jnp.stack([zero, zero, zero], -1),
+        ],
+        axis=-2,
+    )  # d p_src / d delta [N, 3, 3]
     J = d_val @ (d_uv @ d_p)
     sq = jnp.sum(r * r, axis=-1)
     w = jnp.where(mask, level.taught_conf * conf[:, 0] * cauchy_weight(sq, cauchy_c2), 0.0)
@@ -92,8 +97,16 @@ def lm_step(cam, points_v, valid, q, level: Level, damping: jax.Array, cauchy_c2
     return se2_compose(delta, q), cost, n, H, ok
 
 
-def refine_pair(cam: Camera, points_v: jax.Array, valid: jax.Array, xi_init: jax.Array, levels: Sequence[Level],
-                log10_damping: jax.Array, iterations: Sequence[int], cauchy_c2: float = 0.1) -> Result:
+def refine_pair(
+    cam: Camera,
+    points_v: jax.Array,
+    valid: jax.Array,
+    xi_init: jax.Array,
+    levels: Sequence[Level],
+    log10_damping: jax.Array,
+    iterations: Sequence[int],
+    cauchy_c2: float = 0.1,
+) -> Result:
     """Refine xi_init = T_tgt_src given the target's points [N, 3] (vehicle frame, mask [N]) and the levels, coarse
     first. log10_damping [L, 3]: per level and DOF, the LM damping's log10. The pose's gradient is stopped between
     levels, so each level learns to converge from where the one before left it."""
@@ -118,8 +131,11 @@ def refine_pair(cam: Camera, points_v: jax.Array, valid: jax.Array, xi_init: jax
     sq = jnp.sum(r * r, axis=-1)
     cost = jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
     sigma2 = jnp.sum(w * sq) / jnp.maximum(jnp.sum(w) - 3.0, 1.0)
-    H_inv, cov_ok = guarded_solve(H + 1e-9 * jnp.eye(3, dtype=H.dtype), jnp.eye(3, dtype=H.dtype),
-                                  (n >= MIN_POINTS) & (jnp.trace(H) > _NO_INFORMATION))
+    H_inv, cov_ok = guarded_solve(
+        H + 1e-9 * jnp.eye(3, dtype=H.dtype),
+        jnp.eye(3, dtype=H.dtype),
+        (n >= MIN_POINTS) & (jnp.trace(H) > _NO_INFORMATION),
+    )
     xi = se2_invert(q)
     # q' = delta (+) q  =>  xi' = xi (+) (-delta) to first order: the covariance of xi is A cov_delta A^T
     c, s = jnp.cos(xi[2]), jnp.sin(xi[2])
@@ -127,6 +143,11 @@ def refine_pair(cam: Camera, points_v: jax.Array, valid: jax.Array, xi_init: jax
     cov = A @ (H_inv * sigma2) @ A.T
     failed = ~(all_ok & cov_ok & jnp.all(jnp.isfinite(xi)))
     xi_levels = jnp.stack(xi_levels)
-    return Result(xi=jnp.where(failed, xi_init, xi), xi_levels=jnp.where(failed, xi_init[None], xi_levels),
-                  covariance=jnp.where(failed, FAILED_VARIANCE * jnp.eye(3, dtype=H.dtype), cov),
-                  cost=cost, num_valid=n, failed=failed)
+    return Result(
+        xi=jnp.where(failed, xi_init, xi),
+        xi_levels=jnp.where(failed, xi_init[None], xi_levels),
+        covariance=jnp.where(failed, FAILED_VARIANCE * jnp.eye(3, dtype=H.dtype), cov),
+        cost=cost,
+        num_valid=n,
+        failed=failed,
+    )
