@@ -127,6 +127,7 @@ LAYERS = [
             "deepmel_jax.synth",
             "deepmel_jax.export",
             "deepmel_jax.bench",
+            "deepmel_jax.refine",
             "deepmel_jax.demo",
         },
     ),
@@ -164,7 +165,7 @@ def test_library_layers_run_one_way():
 
 def test_command_line_modules_only_parse_and_call():
     """Each `python -m deepmel_jax.X` module is argparse plus one library call: no library code defined there."""
-    for name in ("train", "evaluate", "follow", "baseline", "synth", "export"):
+    for name in ("train", "evaluate", "follow", "baseline", "synth", "export", "refine"):
         tree = ast.parse((PKG / f"{name}.py").read_text())
         defs = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
         assert defs == ["main"], f"deepmel_jax/{name}.py defines {defs}: library code belongs in a subpackage"
