@@ -21,6 +21,13 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     )
 
+# The suite's programs each run once or a few times, so XLA's compile time is most of its time, and LLVM's
+# optimisation passes are most of that: the tests compile with them off. What the tests check (values within
+# tolerances, bit-identity between runs of one build, subprocesses included, which inherit the flag) holds at
+# either level; the last bits of a float can differ between levels, which no test compares. A user's XLA_FLAGS
+# are kept as they are.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
+
 import cv2  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

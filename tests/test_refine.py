@@ -264,8 +264,13 @@ def test_feature_net_gradient_matches_finite_differences_and_one_batch_overfits(
         np.testing.assert_allclose(fd, norm, rtol=1e-3)
         opt = optax.adam(3e-3)
         state = opt.init(params)
+
+        @jax.jit
+        def adam(params, state, g):
+            upd, state = opt.update(g, state)
+            return optax.apply_updates(params, upd), state
+
         for _ in range(40):
             loss, g = vg(params)
-            upd, state = opt.update(g, state)
-            params = optax.apply_updates(params, upd)
+            params, state = adam(params, state, g)
         assert float(loss) < 0.3 * float(first), (float(first), float(loss))
