@@ -46,29 +46,46 @@ def _render_gray(w, rig, T_w_v, seed, run: int = 0):
 
 
 def test_recovers_a_rendered_pose(tiny_world):
-    """512x384: within 2 cm and 0.3 deg (SIFT and ORB reach ~0.1 cm and 0.01 deg on this pair). At the default
-    data's 128x96, SIFT gives 0.2 cm (x), 0.4 cm (y), 0.14 deg on the same pair from 27 inliers; 8 of 9 such pairs
-    of run 1 solve (ORB at 128x96: errors up to 5 cm and 1.2 deg on them, so it is not held to 2 cm there)."""
+    """At the default data's 128x96, SIFT within 2 cm and 0.5 deg on a pair with a real offset (it gives 0.2 cm (x),
+    0.4 cm (y), 0.14 deg there from 27 inliers; ORB at 128x96 errs up to 5 cm and 1.2 deg, so it is not held to it)."""
     w, T_w_src, T_w_tgt = tiny_world
     label = geometry.se3_to_xytheta(geometry.invert(T_w_tgt) @ T_w_src)  # T_tgt_src, the network's label
     assert np.hypot(label[0], label[1]) > 0.15 and abs(label[2]) > np.deg2rad(3)  # a real offset to recover
-    images = {}
-    for (width, height), features, tol_m, tol_deg in (
-        ((512, 384), "sift", 0.02, 0.3),
-        ((512, 384), "orb", 0.02, 0.3),
-        ((128, 96), "sift", 0.02, 0.5),
-    ):
-        rig, calib = _rig_calib(width, height)
-        if width not in images:
-            images[width] = (_render_gray(w, rig, T_w_src, 1), _render_gray(w, rig, T_w_tgt, 2))
-        params = bl.BaselineParams(features=features)
-        src, tgt = (bl.stereo_frame(*lr, calib, params) for lr in images[width])
-        est = bl.estimate_pair(src, tgt, calib, params)
-        what = f"{features} at {width}x{height}"
-        assert est.reason == "ok", f"{what}: {est}"
-        err = est.xytheta - label
-        assert np.abs(err[:2]).max() < tol_m, f"{what}: {est.xytheta} vs label {label}"
-        assert abs(np.degrees(geometry.wrap_angle(err[2]))) < tol_deg, f"{what}: {est.xytheta} vs {label}"
+    rig, calib = _rig_calib(128, 96)
+    params = bl.BaselineParams(features="sift")
+    src, tgt = (
+        bl.stereo_frame(*lr, calib, params)
+        for lr in (_render_gray(w, rig, T, s) for T, s in ((T_w_src, 1), (T_w_tgt, 2)))
+    )
+    est = bl.estimate_pair(src, tgt, calib, params)
+    assert est.reason == "ok", est
+    err = est.xytheta - label
+    assert np.abs(err[:2]).max() < 0.02, f"{est.xytheta} vs label {label}"
+    assert abs(np.degrees(geometry.wrap_angle(err[2]))) < 0.5, f"{est.xytheta} vs {label}"
+
+
+def test_same_condition_pairs_at_512x384_within_half_a_centimetre_and_a_tenth_of_a_degree():
+    """Five repeat keyframes of run 1 against the teach keyframes they localize to, both in run 0's daylight, at the
+    paper's 512x384: SIFT and ORB each within 0.5 cm and 0.1 deg of the label (they reach 0.03-0.3 cm and
+    0.004-0.04 deg): catches a stereo baseline or focal length off by a few percent, which 2 cm / 0.3 deg did not."""
+    preset = synth.get_preset("tiny")
+    w = world.build_world(preset, 0)
+    _, kfs = dataset.plan(preset, 0)
+    j, _ = world.localize(kfs[0], kfs[1])
+    rig, calib = _rig_calib(512, 384)
+    for i in (6, 10, 14, 18, 22):
+        T_w_src, T_w_tgt = kfs[1].T_w_v[i], kfs[0].T_w_v[j[i]]
+        label = geometry.se3_to_xytheta(geometry.invert(T_w_tgt) @ T_w_src)
+        images = (_render_gray(w, rig, T_w_src, 1), _render_gray(w, rig, T_w_tgt, 2))
+        for features in ("sift", "orb"):
+            params = bl.BaselineParams(features=features)
+            src, tgt = (bl.stereo_frame(*lr, calib, params) for lr in images)
+            est = bl.estimate_pair(src, tgt, calib, params)
+            what = f"run 1 keyframe {i}, {features}"
+            assert est.reason == "ok", f"{what}: {est}"
+            err = est.xytheta - label
+            assert np.abs(err[:2]).max() < 0.005, f"{what}: {est.xytheta} vs label {label}"
+            assert abs(np.degrees(geometry.wrap_angle(err[2]))) < 0.1, f"{what}: {est.xytheta} vs {label}"
 
 
 def test_images_that_share_nothing_give_no_estimate(tiny_world):

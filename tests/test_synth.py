@@ -76,26 +76,30 @@ def test_spatial_edges_go_to_the_nearest_teach_keyframe(tiny_synth):
     assert np.median(step) == pytest.approx(0.25, abs=0.06)
 
 
-def test_ground_disparity_matches_the_rig(tiny_synth):
-    """SGBM disparity of the road in front equals f * baseline / depth (analytic ground depth), every condition."""
+def test_ground_disparity_matches_the_rig_within_3_percent(tiny_synth):
+    """The road's disparity, tracked to sub-pixel precision from the left image into the right, equals
+    f * baseline / depth (analytic ground depth from dataset.json) within 3 % at the median, every condition:
+    catches a right camera placed off the stated baseline or a focal length off by a few percent."""
     meta = json.loads((tiny_synth / "dataset.json").read_text())
     cam = meta["camera"]
     W, H = cam["width"], cam["height"]
-    U, V = np.meshgrid(np.arange(int(W * 0.3), int(W * 0.7)), np.arange(int(H * 0.7), H - 4))
-    expected = cam["f"] * cam["baseline_m"] / _ground_depth(meta, U, V)
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=32, blockSize=5, P1=200, P2=800, uniquenessRatio=5)
+    road = np.zeros((H, W), np.uint8)
+    road[int(H * 0.62) : H - 3, int(W * 0.2) : int(W * 0.8)] = 255
     g = PoseGraph.from_dataset(tiny_synth, check_images=False)
     for r in g.runs:
         k = int(g.poses(r)[len(g.poses(r)) // 2])
-        left = cv2.imread(str(g.image_path((r, k), "left")), cv2.IMREAD_GRAYSCALE)
-        right = cv2.imread(str(g.image_path((r, k), "right")), cv2.IMREAD_GRAYSCALE)
-        disp = sgbm.compute(left, right).astype(np.float32)[V, U] / 16.0
-        # stereo needs texture: judge the pixels with some (fresh snow is blank, as it is for a real camera)
-        grad = np.hypot(cv2.Sobel(left, cv2.CV_32F, 1, 0), cv2.Sobel(left, cv2.CV_32F, 0, 1))[V, U]
-        ok = (disp > 0) & (grad > 40)
-        assert ok.sum() > 100, f"run {r}: SGBM found too few disparities on texture"
-        ratio = np.median(disp[ok] / expected[ok])
-        assert abs(ratio - 1) < 0.10, f"run {r}: measured/analytic disparity {ratio:.3f}"
+        left, right = (cv2.imread(str(g.image_path((r, k), s)), cv2.IMREAD_GRAYSCALE) for s in ("left", "right"))
+        pts = cv2.goodFeaturesToTrack(left, 300, 0.005, 3, mask=road)
+        assert pts is not None and len(pts) > 30, f"run {r}: too few corners on the road"
+        stop = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+        found, status, _ = cv2.calcOpticalFlowPyrLK(left, right, pts, None, winSize=(9, 9), maxLevel=2, criteria=stop)
+        ok = status.ravel() == 1
+        uv = pts.reshape(-1, 2)[ok]
+        disparity = uv[:, 0] - found.reshape(-1, 2)[ok, 0]
+        expected = cam["f"] * cam["baseline_m"] / _ground_depth(meta, uv[:, 0], uv[:, 1])
+        assert ok.sum() > 30, f"run {r}: too few road corners tracked into the right image"
+        ratio = float(np.median(disparity / expected))
+        assert abs(ratio - 1) < 0.03, f"run {r}: measured/analytic disparity {ratio:.4f}"
 
 
 def _stereo_points(left, right, rig, sift):

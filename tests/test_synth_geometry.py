@@ -1,6 +1,7 @@
 """The synthetic world's geometry held to what it must be exactly: the written pose graph is the poses the renderer
 drew (to 1e-9, every run), and the stereo pairs are rectified (features found in the left image lie on the same row
-of the right one, shifted right-to-left by a positive disparity)."""
+of the right one, shifted right-to-left by a positive disparity), and a run's condition changes how the world looks,
+not where it is."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import numpy as np
 
 from deepmel_jax import geometry
 from deepmel_jax.data.posegraph import PoseGraph
+from deepmel_jax.data.synth import render
 from deepmel_jax.data.synth.dataset import plan
 from deepmel_jax.data.synth.presets import get_preset
+from deepmel_jax.data.synth.world import build_world
 
 
 def test_the_written_pose_graph_is_the_rendered_poses(tiny_synth):
@@ -39,3 +42,27 @@ def test_stereo_rows_align_and_disparity_is_positive(tiny_synth):
         assert np.median(d[:, 0]) < -1.0, f"run {r}: the right image's features should lie left of the left's"
         # the tracker's own noise is a few tenths of a pixel per feature; a row offset moves the median by itself
         assert abs(np.median(d[:, 1])) < 0.1, f"run {r}: median vertical disparity {np.median(d[:, 1]):.3f} px"
+
+
+def test_conditions_change_appearance_and_leave_the_geometry():
+    """Every run of the tiny world rendered at two teach poses: its image is far from the teach run's (the lighting,
+    season, snow, weather), while its depth, the ray cast the image is shaded from, is the teach run's to the bit on
+    at least 85 % of the pixels: everything but the run's own changes (parked cars moved, foliage grown) stays where
+    it was. Catches a condition that moves the ground, a building or the camera."""
+    preset = get_preset("tiny")
+    w = build_world(preset, 0)
+    _, kfs = plan(preset, seed=0)
+    ren = render.Renderer(w, render.make_rig(256, 192))
+    teach = render.make_run_scene(w, 0)
+    for i in (5, 20):
+        T = kfs[0].T_w_v[i]
+        depth0 = ren.depth(teach, T)
+        grey0 = cv2.cvtColor(ren.render_stereo(teach, T, 0)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+        for r in range(1, len(preset.runs)):
+            scene = render.make_run_scene(w, r)
+            depth = ren.depth(scene, T)
+            grey = cv2.cvtColor(ren.render_stereo(scene, T, 0)[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+            name = f"run {r} ({preset.runs[r].name}) at teach keyframe {i}"
+            assert np.abs(grey - grey0).mean() > 20, f"{name}: looks like the teach run"
+            same = (depth == depth0) | (np.isinf(depth) & np.isinf(depth0))
+            assert same.mean() > 0.85, f"{name}: depth differs on {1 - same.mean():.0%} of the pixels"
