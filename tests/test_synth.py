@@ -143,8 +143,10 @@ def test_labels_agree_with_pnp_on_rendered_images(tiny_synth):
         T_cb_ca = geometry.make_se3(cv2.Rodrigues(rvec)[0], tvec.ravel())
         est = geometry.se3_to_xytheta(geometry.invert(render.T_S_V) @ T_cb_ca @ render.T_S_V)
         label = geometry.se3_to_xytheta(g.relative_transform(a, b))
-        assert np.abs(est[:2] - label[:2]).max() < 0.04, f"{a}->{b}: PnP {est} vs label {label}"
-        assert abs(est[2] - label[2]) < np.deg2rad(0.5), f"{a}->{b}: PnP {est} vs label {label}"
+        # PnP reaches 0.05-0.25 cm and 0.005-0.05 deg on these pairs: 1 cm / 0.2 deg leaves it room, not a label
+        # off by a centimetre (4 cm / 0.5 deg did)
+        assert np.abs(est[:2] - label[:2]).max() < 0.01, f"{a}->{b}: PnP {est} vs label {label}"
+        assert abs(est[2] - label[2]) < np.deg2rad(0.2), f"{a}->{b}: PnP {est} vs label {label}"
 
 
 def test_same_seed_is_identical_and_parallel_equals_serial(tiny_synth, tmp_path):
