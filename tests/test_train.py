@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import deepmel_jax
-from deepmel_jax import xla
+from deepmel_jax import cpu, xla
 from deepmel_jax.config import Config, load_config, validate
 from deepmel_jax.data.posegraph import dataset_fingerprint
 from deepmel_jax.errors import ConfigError
@@ -120,7 +120,6 @@ def test_one_train_step_lowers_the_loss_on_a_fixed_batch():
     assert int(state.step) == 1
     assert after < before
     assert set(m) == {"loss", "grad_norm"}  # the parameter norm is logged at validation, off the step
-    assert float(m["grad_norm"]) > 0
 
 
 def test_the_variance_head_leaves_the_pose_network_untouched_and_learns_the_error_variance():
@@ -253,7 +252,8 @@ def test_nan_loss_stops_naming_the_step_and_keeps_the_last_good_checkpoint(loop_
     with pytest.raises(train.TrainingDiverged, match="at step 12") as e:
         train.train_and_evaluate(tiny_cfg(), workdir, data_root=loop_data, progress=False)
     assert "last good checkpoint is step 10" in str(e.value)
-    _, params, _ = inference.load(workdir, which="latest")
+    _, params, _, step = inference.load_checkpoint(workdir, "latest")
+    assert step == 10  # nothing saved after the poisoned batch: the checkpoint the message names is the last
     assert all(np.all(np.isfinite(x)) for x in leaves(params))
     # caught in the batch, before the step: the record names the one poisoned row's (src run, pose, tgt run, pose)
     last = metrics(workdir)[-1]
@@ -337,8 +337,12 @@ def test_max_minutes_ends_the_run_validated_and_checkpointed_at_the_first_step_p
     assert summary["steps"] == 3 and summary["time_budget_reached"] is True and summary["stopped_early"] is False
     lines = metrics(workdir)
     assert [(m["kind"], m["step"]) for m in lines if m["kind"] in ("eval", "train")] == [("train", 3), ("eval", 3)]
-    assert inference.load(workdir, which="latest")[1] is not None and summary["best_step"] == 3
-    assert summary["cpu_model"] and summary["cpu_cores"] >= 1  # the machine the figures were measured on
+    _, latest, _, latest_step = inference.load_checkpoint(workdir, "latest")
+    _, best, _, best_step = inference.load_checkpoint(workdir, "best")
+    assert latest_step == best_step == summary["best_step"] == 3
+    assert_trees_equal(latest, best)
+    # the machine the figures were measured on
+    assert summary["cpu_model"] == cpu.this_cpu().model and summary["cpu_cores"] == len(os.sched_getaffinity(0))
     with pytest.raises(ConfigError, match="train.max_minutes"):
         tiny_cfg("train.max_minutes=-1")
 

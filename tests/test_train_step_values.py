@@ -1,6 +1,7 @@
 """The train step's numbers recomputed outside it: its logged loss is 0.5 (xi - xi_hat)^T W (xi - xi_hat) in numpy
 over the unmasked rows for the W it is given (not the default), and its update is Adam on the gradient of that
-loss written out independently; dropout off, so the forward pass is model.apply's."""
+loss written out independently, and its logged grad_norm that gradient's global norm; dropout off, so the forward
+pass is model.apply's."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from deepmel_jax.training.train import create_model, create_train_state, make_tr
 W = (2.0, 5.0, 0.5)  # neither the paper's (1, 1, 10) nor the default recipe's
 
 
-def test_the_step_s_logged_loss_and_update_use_the_given_weights():
+def test_the_step_s_logged_loss_grad_norm_and_update_use_the_given_weights():
     cfg = load_config("tiny", ["model.dropout_rate=0.0", f"train.loss_weights={list(W)}"])
     model = create_model(cfg)
     state = create_train_state(cfg, model)
@@ -38,7 +39,15 @@ def test_the_step_s_logged_loss_and_update_use_the_given_weights():
         return jnp.sum(jnp.where(batch["mask"], per_row, 0.0)) / batch["mask"].sum()
 
     tx = state.tx  # Adam's first step from a fresh state, as the step's
-    updates = jax.jit(lambda p: tx.update(jax.grad(loss)(p), tx.init(p), p)[0])(params0)
+
+    @jax.jit
+    def grads_and_updates(p):
+        g = jax.grad(loss)(p)
+        return g, tx.update(g, tx.init(p), p)[0]
+
+    grads, updates = grads_and_updates(params0)
+    norm = np.sqrt(sum(np.sum(np.square(np.asarray(g, np.float64))) for g in jax.tree_util.tree_leaves(grads)))
+    np.testing.assert_allclose(float(logged["grad_norm"]), norm, rtol=1e-4)  # of the gradient, not the update
     for got, ref, p0 in zip(
         jax.tree_util.tree_leaves(new_state.params),
         jax.tree_util.tree_leaves(updates),
