@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from deepmel_jax import bench
 from deepmel_jax.benchmarks import bench_infer as infer
 from deepmel_jax.benchmarks import bench_train as train
@@ -87,4 +89,5 @@ def test_a_figure_that_would_end_after_the_budget_is_skipped_and_every_record_na
     rec = {k: None for k in harness.RECORD_FIELDS if k != "cpu_model"}
     harness.write_records(tmp_path / "b.json", "train", [dict(rec, task="train", backend="jax")])
     (written,) = json.loads((tmp_path / "b.json").read_text())
-    assert written["cpu_model"] == harness.cpu.this_cpu().model and written["cpu_cores"] >= 1
+    assert written["cpu_model"] == harness.cpu.this_cpu().model
+    assert written["cpu_cores"] == len(os.sched_getaffinity(0))  # the cores this process may use, not the host's

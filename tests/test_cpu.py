@@ -4,6 +4,7 @@ deployed Localizer's precision="auto" (bf16 only where native) and the records t
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -62,7 +63,15 @@ def test_the_reader_finds_model_cores_and_features():
 def test_an_unreadable_cpuinfo_assumes_no_native_bf16():
     c = cpu.parse_cpuinfo("")
     assert c.model == "unknown CPU" and c.cores == 1 and not c.native_bf16 and c.mhz is None
-    assert cpu.this_cpu().cores >= 1 and cpu.this_cpu().model  # this machine, whatever it is
+
+
+def test_this_cpu_counts_the_cores_this_process_may_use_and_names_the_model():
+    """This machine: the logical CPUs of the process's affinity mask (a container's share, not the host's), and the
+    model /proc/cpuinfo names."""
+    assert cpu.this_cpu().cores == len(os.sched_getaffinity(0))
+    names = [ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")]
+    if names:  # x86; other CPUs name the model elsewhere
+        assert cpu.this_cpu().model == names[0]
 
 
 def _fake_export(tmp_path):
