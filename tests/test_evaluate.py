@@ -58,7 +58,8 @@ def test_segment_sum_evaluator_matches_numpy():
     np.testing.assert_array_equal(counts, np.bincount(cells, minlength=S))
     assert counts[S - 1] == 0
     rmse = metrics.rmse_from_sums(sums, counts)
-    assert np.isnan(rmse[S - 1]).all() and np.isfinite(rmse[: S - 1]).all()
+    assert np.isnan(rmse[S - 1]).all()
+    np.testing.assert_allclose(rmse[: S - 1], np.sqrt(want[: S - 1] / counts[: S - 1, None]), rtol=1e-4)
 
 
 def test_fmt_sig_is_positional_with_two_significant_digits():
@@ -448,9 +449,14 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     res = fo.follow(vo, loc, teach_run=3, repeat_run=4, data_root=root, out=tmp_path, progress=False)
     saved = json.loads((tmp_path / "follow.json").read_text())
     assert saved["n"] == 13 and saved["window"] == 2 and saved["weight_loc"] == pytest.approx(0.7)
-    for key in ("rmse_loc", "rmse_fused"):
-        assert all(np.isfinite(saved[key][k]) and saved[key][k] > 0 for k in metrics.DOF_KEYS)
     path = np.load(tmp_path / "follow.npz")
+    # follow.json's RMSEs, in numpy from follow.npz's paths (every keyframe of a random network is answered)
+    assert np.isfinite(path["localized"]).all()
+    for key, est in (("rmse_loc", "localized"), ("rmse_fused", "fused")):
+        d = path[est] - path["target"]
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        want = np.sqrt((d**2).mean(axis=0)) * [1, 1, 180 / np.pi]
+        np.testing.assert_allclose([saved[key][k] for k in metrics.DOF_KEYS], want, rtol=1e-9, err_msg=key)
     np.testing.assert_allclose(path["fused"], fo.fuse(path["propagated"], path["localized"], 0.7), atol=1e-12)
     assert res["teach_choice_differs_fraction"] == pytest.approx(
         np.mean(path["chosen_teach_index"] != path["gt_teach_index"])

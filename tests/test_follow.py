@@ -33,8 +33,10 @@ def test_fuse_weights_and_circular_mean():
     want = np.arctan2(0.3 * np.sin(a[2]) + 0.7 * np.sin(b[2]), 0.3 * np.cos(a[2]) + 0.7 * np.cos(b[2]))
     assert fo.fuse(a, b, 0.7)[2] == pytest.approx(want)
     assert np.degrees(want) == pytest.approx(-176.0, abs=0.1)
-    # batched
-    assert fo.fuse(np.stack([p, q]), np.stack([q, p]), 0.7).shape == (2, 3)
+    # batched: row by row what the single poses give
+    np.testing.assert_array_equal(
+        fo.fuse(np.stack([p, a]), np.stack([q, b]), 0.7), [fo.fuse(p, q, 0.7), fo.fuse(a, b, 0.7)]
+    )
 
 
 def _perfect(graph, teach_run, repeat_run):
@@ -51,7 +53,9 @@ def _perfect(graph, teach_run, repeat_run):
 
 
 @pytest.mark.parametrize("teach_run,repeat_run", [(0, 1), (1, 2), (2, 1)])
-def test_perfect_networks_give_zero_error(loop_dataset, teach_run, repeat_run):
+def test_perfect_networks_give_zero_error_track_throughout_and_choose_the_nearest_teach_keyframe(
+    loop_dataset, teach_run, repeat_run
+):
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
     vo, localize = _perfect(graph, teach_run, repeat_run)
@@ -214,7 +218,7 @@ def test_recovery_relocalizes_after_a_blackout(dense_loop):
     assert np.abs(rec["fused"][back:, :2] - rec["target"][back:, :2]).max() < 0.05  # metres, VO noise 0.01 m/step
 
 
-def test_relocalize_rule():
+def test_relocalize_picks_the_steady_supported_keyframe_nearest_the_prior_or_none():
     """The search's choice, on hand-made answers along a straight teach run (keyframes 1 m apart)."""
     T_0 = np.stack([np.arange(10.0), np.zeros(10), np.zeros(10)], 1)
     cands = np.arange(10)
@@ -415,7 +419,7 @@ def test_integrity_summary_counts_hmi_only_while_tracking():
         ("follow_integrity_risk", 1.0),
     ],
 )
-def test_alert_limits_are_checked(key, value):
+def test_alert_limits_out_of_range_are_config_errors_naming_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         fo.check_settings(EvalConfig(**{key: value}))
 
