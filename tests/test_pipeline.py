@@ -346,8 +346,11 @@ def test_mirror_flips_and_exchanges_each_pair_and_negates_y_and_theta(data):
     jit_mir = load_batch(cache, table, idx, augment=AugmentConfig(photometric=True, mirror=True), seed=1, step=4)
     np.testing.assert_array_equal(jit_mir["images"][~m], jit["images"][~m])
     with Pipeline(graph, make_cfg(mirror=True)) as pipe:  # the mirror alone turns augmentation on
-        assert pipe.augment is not None
-        np.testing.assert_array_equal(pipe.train_batch(table, 3)["labels"], pipe.train_batch(table, 3)["labels"])
+        got = pipe.train_batch(table, 3)
+    step3 = train_indices(len(table), 8, 3, 3)  # make_cfg's seed 3
+    want = load_batch(cache, table, step3, augment=AugmentConfig(mirror=True), seed=3, step=3)
+    np.testing.assert_array_equal(got["labels"], want["labels"])
+    assert not np.array_equal(got["labels"], table_labels(table[step3]))  # some of the batch is mirrored
 
 
 def test_mirror_is_the_mirrored_world_for_the_synthetic_rig():

@@ -200,7 +200,7 @@ def test_drifting_loop_matches_the_step_by_step_walk_for_every_pair(tmp_path):
     assert np.abs(got - want).max() < 1e-9
 
 
-def test_open_teach_chain(tmp_path):
+def test_open_teach_chain_has_no_closing_edge_and_matches_the_world_poses(tmp_path):
     n_teach = 7
     W, loc = make_loop_world(n_teach=n_teach, n_repeats=1, n_repeat_keyframes=6, seed=1)
     # keep the world, but write the teach run as an open chain (no closing edge)
@@ -394,7 +394,7 @@ def test_mixed_12_and_16_value_rows_are_rejected(tmp_path):
 
 
 @pytest.mark.parametrize("which", ["teach", "spatial"])
-def test_empty_file(tmp_path, which):
+def test_empty_transforms_file_is_one_line_saying_empty(tmp_path, which):
     root, W, loc = small_world(tmp_path)
     p = teach_file(root) if which == "teach" else spatial_file(root, 2)
     p.write_text("\n  \n")
@@ -423,7 +423,7 @@ def test_dangling_spatial_edges_are_counted_or_dropped(tmp_path):
     assert list(zip(src.tolist(), dst.tolist())) == [(2, 3), (5, 6)]
 
 
-def test_dangling_spatial_edge_to_another_run(tmp_path):
+def test_spatial_edge_to_a_repeat_run_is_a_dangling_edge_error(tmp_path):
     root, W, loc = small_world(tmp_path, repeat_temporal=False)
     p = spatial_file(root, 2)
     edit_line(p, 1, set_field(2, "1"))
@@ -432,7 +432,7 @@ def test_dangling_spatial_edge_to_another_run(tmp_path):
     assert "1 spatial edge(s)" in assert_one_line(e, p, 1)
 
 
-def test_missing_teach_run_and_missing_root(tmp_path):
+def test_missing_teach_run_or_root_is_one_line_naming_it(tmp_path):
     root, W, loc = small_world(tmp_path)
     for f in run_dir(root, 0).iterdir():
         f.unlink()
@@ -445,7 +445,7 @@ def test_missing_teach_run_and_missing_root(tmp_path):
     assert_one_line(e, tmp_path / "nowhere")
 
 
-def test_missing_spatial_file(tmp_path):
+def test_missing_spatial_file_is_one_line_naming_it(tmp_path):
     root, W, loc = small_world(tmp_path)
     spatial_file(root, 2).unlink()
     with pytest.raises(DatasetError) as e:
@@ -453,7 +453,7 @@ def test_missing_spatial_file(tmp_path):
     assert "missing" in assert_one_line(e, spatial_file(root, 2))
 
 
-def test_teach_chain_with_a_gap(tmp_path):
+def test_teach_chain_with_a_gap_is_one_line_naming_file_and_line(tmp_path):
     root, W, loc = small_world(tmp_path)
     p = teach_file(root)
     edit_line(p, 4, set_field(3, "5"))
@@ -462,7 +462,7 @@ def test_teach_chain_with_a_gap(tmp_path):
     assert_one_line(e, p, 4)
 
 
-def test_repeat_temporal_edge_to_unknown_vertex(tmp_path):
+def test_repeat_temporal_edge_to_an_unknown_vertex_is_one_line_naming_file_and_line(tmp_path):
     root, W, loc = small_world(tmp_path)
     p = run_dir(root, 2) / "transforms_temporal.txt"
     edit_line(p, 2, set_field(3, "70"))
@@ -471,7 +471,7 @@ def test_repeat_temporal_edge_to_unknown_vertex(tmp_path):
     assert_one_line(e, p, 2)
 
 
-def test_missing_image(tmp_path):
+def test_missing_image_names_file_and_vertex_unless_images_are_not_checked(tmp_path):
     root, W, loc = small_world(tmp_path, images=True)
     missing = image_path(root, (2, 3), "right")
     missing.unlink()
@@ -482,7 +482,7 @@ def test_missing_image(tmp_path):
     assert g.image_size is None
 
 
-def test_images_of_inconsistent_size(tmp_path):
+def test_image_of_another_size_names_file_and_size_unless_images_are_not_checked(tmp_path):
     import cv2
 
     root, W, loc = small_world(tmp_path, images=True)
@@ -494,7 +494,7 @@ def test_images_of_inconsistent_size(tmp_path):
     assert PoseGraph.from_dataset(root, check_images=False).num_vertices() == len(W)
 
 
-def test_not_a_png(tmp_path):
+def test_image_that_is_not_a_png_is_one_line_naming_it(tmp_path):
     root, W, loc = small_world(tmp_path, images=True)
     bad = image_path(root, (0, 1), "left")
     bad.write_bytes(b"not an image at all, just text")
@@ -503,7 +503,7 @@ def test_not_a_png(tmp_path):
     assert_one_line(e, bad)
 
 
-def test_bad_dataset_json(tmp_path):
+def test_dataset_json_that_is_not_json_is_one_line_naming_it(tmp_path):
     root, W, loc = small_world(tmp_path)
     (root / "dataset.json").write_text("{not json")
     with pytest.raises(DatasetError) as e:
@@ -511,7 +511,7 @@ def test_bad_dataset_json(tmp_path):
     assert_one_line(e, root / "dataset.json")
 
 
-def test_unreadable_bytes(tmp_path):
+def test_transforms_file_of_undecodable_bytes_is_one_line_naming_it(tmp_path):
     root, W, loc = small_world(tmp_path)
     p = spatial_file(root)
     p.write_bytes(b"\xff\xfe\x00garbage\n")
@@ -527,10 +527,14 @@ def test_no_warnings_on_a_clean_dataset(tmp_path):
         PoseGraph.from_dataset(root)
 
 
-def test_write_transforms_creates_folders(tmp_path):
+def test_write_transforms_creates_folders_and_writes_ids_then_the_top_three_rows(tmp_path):
     p = tmp_path / "a" / "b" / "t.txt"
-    write_transforms(p, [(0, 0, 0, 1, np.eye(4))])
-    assert p.read_text().count(",") == 15
+    T = geometry.make_se3(geometry.rot_z(0.3), [1.0, 2.0, 3.0])
+    write_transforms(p, [(1, 4, 0, 2, T)])
+    (row,) = p.read_text().splitlines()
+    v = [float(x) for x in row.split(",")]
+    assert v[:4] == [1, 4, 0, 2]  # this run, this pose, next run, next pose
+    np.testing.assert_allclose(np.reshape(v[4:], (3, 4)), T[:3], rtol=0, atol=1e-12)  # row-major, 12 values
 
 
 def test_dataset_fingerprint_follows_the_graph_files_not_the_images(loop_dataset):

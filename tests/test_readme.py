@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from deepmel_jax.config import config_names, load_config
+from deepmel_jax.errors import ConfigError
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 
@@ -71,7 +72,7 @@ def test_every_module_readme_names_answers_help():
 
 def test_every_config_and_override_readme_passes_loads():
     names = config_names()
-    checked = 0
+    checked, overrides = 0, 0
     for module, args in module_commands():
         for name in option_values(args, "--config"):
             assert name in names, f"README runs {module} --config {name}, which is not a shipped config ({names})"
@@ -79,13 +80,17 @@ def test_every_config_and_override_readme_passes_loads():
         for name in option_values(args, "--config") or ["default"]:
             load_config(name, sets)  # raises ConfigError naming a bad key or value
             checked += 1
-    assert checked >= len(module_commands())
+            overrides += len(sets)
+    assert checked and overrides  # README's commands were found, --set ones among them: the loop checked something
 
 
-@pytest.mark.parametrize("text, found", [("--config nosuch", "nosuch"), ("--set train.nosuch=1", "nosuch")])
-def test_a_wrong_config_in_readme_would_be_caught(text, found, monkeypatch, tmp_path):
+@pytest.mark.parametrize(
+    "text, error, found",
+    [("--config nosuch", AssertionError, "not a shipped config"), ("--set train.nosuch=1", ConfigError, "nosuch")],
+)
+def test_a_wrong_config_in_readme_would_be_caught(text, error, found, monkeypatch, tmp_path):
     bad = tmp_path / "README.md"
     bad.write_text(f"```bash\npython -m deepmel_jax.train {text}\n```\n")
     monkeypatch.setattr(sys.modules[__name__], "README", bad)
-    with pytest.raises(Exception, match=found):
+    with pytest.raises(error, match=found):
         test_every_config_and_override_readme_passes_loads()

@@ -79,7 +79,7 @@ def test_loc_pairs_are_deterministic_per_seed(world):
     assert not np.array_equal(a, c)
 
 
-def test_loc_pairs_in_time(world):
+def test_loc_pairs_in_time_join_runs_localized_to_the_same_teach_vertex(world):
     g, W, loc = world
     t = sampling.loc_pairs(g, [0, 1, 3], 800, seed=0)
     assert (t["src_run"] != t["tgt_run"]).all()
@@ -96,7 +96,7 @@ def test_loc_pairs_in_time(world):
     assert_labels_match_world(W, t)
 
 
-def test_loc_pairs_in_space(world):
+def test_loc_pairs_in_space_stay_within_space_k_teach_vertices_and_wrap_the_seam(world):
     g, W, loc = world
     k = 2
     t = sampling.loc_pairs(g, [1, 2, 3], 1500, seed=1, space_k=k)
@@ -110,7 +110,7 @@ def test_loc_pairs_in_space(world):
     assert (np.abs(j_src - j_tgt) > k).any()  # some pairs wrap around the loop's seam
 
 
-def test_loc_pairs_partly_in_space(world):
+def test_loc_pairs_space_fraction_offers_the_move_to_that_share_of_draws(world):
     g, W, loc = world
     k = 2
 
@@ -133,13 +133,13 @@ def test_loc_pairs_partly_in_space(world):
             sampling.loc_pairs(g, [1, 2], 10, seed=0, space_k=1, space_fraction=bad)
 
 
-def test_loc_pairs_errors(world, tmp_path):
+def test_loc_pairs_refuse_bad_runs_sizes_and_repeats_with_no_common_teach_vertex(world, tmp_path):
     g, W, loc = world
     with pytest.raises(ConfigError, match="at least two runs"):
         sampling.loc_pairs(g, [1], 10, seed=0)
     with pytest.raises(ConfigError, match="space_k"):
         sampling.loc_pairs(g, [1, 2], 10, seed=0, space_k=-1)
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError, match="number of pairs must be a non-negative integer, got -5"):
         sampling.loc_pairs(g, [1, 2], -5, seed=0)
     with pytest.raises(DatasetError, match="run 9"):
         sampling.loc_pairs(g, [1, 9], 10, seed=0)
@@ -258,7 +258,7 @@ def test_split_runs_errors(world):
         sampling.split_runs(g2, Config().data)
 
 
-def test_task_tables(world):
+def test_task_tables_draw_train_and_val_pairs_from_their_splits_per_task(world):
     g, W, loc = world
     g = with_meta(g, {0: "teach", 1: "train", 2: "train", 3: "val", 4: "test"})
     cfg = Config()
