@@ -31,18 +31,14 @@ CONFIGS = [Path(str(resolve_config_path(name))) for name in config_names()]
 REPO = Path(__file__).resolve().parent.parent
 
 
-def test_there_are_configs():
+def test_the_shipped_configs_include_default_tiny_paper_multiseason_and_inthedark():
     assert {p.stem for p in CONFIGS} >= {"default", "tiny", "paper", "multiseason", "inthedark"}
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=[p.stem for p in CONFIGS])
-def test_each_config_loads_and_round_trips(path):
-    cfg = load_config(path.stem)
+def test_each_config_loads_round_trips_and_opens_with_its_command_time_and_result(path):
+    cfg = load_config(path.stem)  # its values pass the range and choice rules (tested below) or this raises
     assert cfg.name == path.stem
-    assert isinstance(cfg, Config)
-    assert cfg.train.task in ("vo", "loc")
-    assert cfg.data.image_width > 0 and cfg.data.image_height > 0
-    assert cfg.train.batch_size > 0 and cfg.train.learning_rate > 0
     assert config_from_dict(cfg.to_dict()) == cfg
     assert load_config(path) == cfg  # by path as well as by name
     first = path.read_text().lstrip().splitlines()[0]

@@ -29,7 +29,7 @@ def rng():
     return np.random.default_rng(1234)
 
 
-def test_random_se3_are_valid(rng):
+def test_the_tests_random_se3_are_rigid_transforms(rng):
     T = random_se3(rng, 64)
     assert geometry.is_se3(T).all()
     assert np.allclose(geometry.rotation_error(T[:, :3, :3]), 0, atol=1e-12)
@@ -81,7 +81,7 @@ def test_se3_to_xytheta_reads_the_documented_entries(rng):
     assert np.allclose(xi[:, 2], np.arctan2(T[:, 1, 0], T[:, 0, 0]))
 
 
-def test_wrap_angle_range():
+def test_wrap_angle_lands_in_minus_pi_to_pi_on_the_same_point_of_the_circle():
     th = np.linspace(-20, 20, 1001)
     w = geometry.wrap_angle(th)
     assert (w >= -np.pi).all() and (w < np.pi).all()
@@ -129,7 +129,7 @@ def test_is_se3_rejects_bad_bottom_row_and_nonfinite(rng):
     assert not geometry.is_se3(nan).any()
 
 
-def test_rot_z_and_make_se3():
+def test_make_se3_puts_rot_z_and_the_translation_in_place():
     R = geometry.rot_z(0.3)
     T = geometry.make_se3(R, [1.0, 2.0, 3.0])
     assert np.allclose(geometry.se3_to_xytheta(T), [1.0, 2.0, 0.3])

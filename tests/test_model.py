@@ -48,7 +48,7 @@ def test_paper_size_parameter_count_without_running():
     assert out.shape == (2, 3) and out.dtype == jnp.float32
 
 
-def test_tiny_width_forward_shape_and_count():
+def test_tiny_width_count_is_the_closed_form_at_any_image_size_and_dropout_acts_only_in_training():
     model = DeepMEL(**TINY)
     params = init_params(model, jax.random.key(0), 96, 128)
     assert count_params(params) == expected_params(TINY["conv_features"], TINY["fc_features"])

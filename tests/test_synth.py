@@ -263,11 +263,12 @@ def test_preview_writes_sheet_and_plot(tiny_synth, tmp_path):
     assert cv2.imread(str(plot)) is not None
 
 
-def test_cli_generate_and_preview(tmp_path, capsys):
+def test_cli_refuses_an_unknown_preset_and_a_taken_folder(tmp_path, capsys):
     from deepmel_jax.synth import main
 
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:
         main(["--preset", "nope", "--out", str(tmp_path / "a")])
+    assert e.value.code == 2 and "nope" in capsys.readouterr().err
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "f").write_text("")
     assert main(["--preset", "tiny", "--out", str(tmp_path / "taken")]) == 2
