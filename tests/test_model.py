@@ -169,9 +169,8 @@ def test_bfloat16_compute_keeps_float32_params_and_output():
     shapes = jax.eval_shape(lambda k: init_params(bf16, k, 96, 128), jax.random.key(0))
     assert all(p.dtype == jnp.float32 for p in jax.tree_util.tree_leaves(shapes))
     x = jax.random.randint(jax.random.key(1), (2, 96, 128, 12), 0, 256).astype(jnp.uint8)
-    y16, y32 = jax.jit(bf16.apply)(params, x), jax.jit(f32.apply)(params, x)
-    assert y16.dtype == jnp.float32
-    np.testing.assert_allclose(y16, y32, rtol=0.1, atol=0.02)  # same network, bfloat16 rounding only
+    y16 = jax.jit(bf16.apply)(params, x)
+    assert y16.dtype == jnp.float32  # bf16's values, bounded and unlike f32's: test_model_values
 
 
 def test_space_to_depth_conv1_equals_the_plain_conv_with_the_same_params():

@@ -192,7 +192,7 @@ def test_cache_respects_its_byte_budget_and_evicts_least_recently_used(data):
     cache.get(vertices[1], "left")  # evicted long ago
     assert cache.misses == misses + 1
     img = cache.get(vertices[0], "left")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         img[0, 0, 0] = 0  # cached arrays are shared and read-only
 
 

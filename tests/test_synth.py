@@ -189,7 +189,7 @@ def test_interrupted_generation_leaves_no_dataset_and_rerun_finishes(tmp_path, m
     with pytest.raises(KeyboardInterrupt):
         synth.generate(small, out, seed=0, workers=1, progress=False)
     assert not out.exists()
-    with pytest.raises(DatasetError):
+    with pytest.raises(DatasetError, match="dataset folder does not exist"):
         PoseGraph.from_dataset(out)
     monkeypatch.setattr(dataset, "_render_task", real)
     done = synth.generate(small, out, seed=0, workers=1, progress=False)

@@ -543,7 +543,7 @@ class PoseGraph:
 
     @classmethod
     def from_dataset(cls, root: Path | str, check_images: bool = True, drop_dangling: bool = False) -> "PoseGraph":
-        """Read and validate a dataset root in the UTIAS VT&R layout (see DATA_FORMAT.md)."""
+        """Read and validate a dataset root in the UTIAS VT&R layout (docs/data.md)."""
         import json
 
         root = Path(root)

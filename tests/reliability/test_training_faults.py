@@ -180,7 +180,8 @@ def test_a_resume_sets_unreadable_steps_aside_only_when_an_older_one_reads(tmp_p
     assert fh.steps_on_disk(tmp_path / "none-left") == [1, 2]  # nothing moved: a rerun says so again, not afresh
     with Checkpoints(tmp_path / "one-left") as ck:
         with pytest.warns(CheckpointWarning, match=r"instead of the unreadable step\(s\) \[2\] \(moved to"):
-            assert ck.restore(ck.latest, tree, set_aside=True) is not None
+            restored, _ = ck.restore(ck.latest, tree, set_aside=True)
+        np.testing.assert_array_equal(restored["params"]["w"], tree["params"]["w"])
         assert ck.latest.all_steps() == [1]
     assert (tmp_path / "one-left" / "checkpoints" / "unreadable" / "latest-2").is_dir()
 

@@ -117,7 +117,7 @@ def _tiny_runs() -> tuple[RunSpec, ...]:
     )
 
 
-# The same lab's published splits (DATA_FORMAT.md), applied to the run ids of the paper-scale analogues.
+# The same lab's published splits (docs/data.md), applied to the run ids of the paper-scale analogues.
 _ITD_TEST = {2, 11, 16, 17, 23, 28, 35}
 _ITD_VAL = {3, 7, 9, 12, 15, 19, 25, 32, 37}
 _MS_TEST = {3, 5, 29, 43, 64, 105, 125}

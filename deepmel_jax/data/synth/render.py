@@ -15,7 +15,7 @@ from ... import geometry
 from .conditions import Look, make_look, run_objects
 from .world import BUILDING, BUSH, CAR, CROWN, FENCE, LAMP, POLE, SHED, Prims, World, hash01
 
-# Left-camera-from-vehicle transform of the real rig (DATA_FORMAT.md): 1.5 m up, pitched down ~19 degrees.
+# Left-camera-from-vehicle transform of the real rig (docs/data.md): 1.5 m up, pitched down ~19 degrees.
 T_S_V = np.array(
     [
         [0.000796327, -1.0, 0.0, 0.119873],
