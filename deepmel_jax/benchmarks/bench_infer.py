@@ -2,9 +2,12 @@
 largest prediction difference to JAX float32 on the same input.
 
 Backends: jax (jitted model.apply, fp32 and bf16 compute), and, where the [deploy] extra is installed, the exported
-ONNX graph through deploy.Localizer on onnxruntime (f32) and openvino (f32, bf16). Random initial parameters (the
-same for all: init key 0; the ONNX graph is exported from them), random uint8 batches in memory; a fresh
-subprocess per figure. --vs-torch: the PyTorch twin holding the same weights, channels_last (bf16: autocast).
+ONNX graph through deploy.Localizer on onnxruntime (f32) and openvino (f32, bf16). refine: the second stage alone
+(the config's [refine] U-Net on the live and taught left images, then its unrolled solver from the first stage's
+pose), pairs per second, jitted, the taught keyframe's stereo points given (computed once per teach keyframe).
+Random initial parameters (the same for all: init key 0; the ONNX graph is exported from them), random uint8
+batches in memory; a fresh subprocess per figure. --vs-torch: the PyTorch twin holding the same weights,
+channels_last (bf16: autocast).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ ROWS = [
     ("openvino", "float32"),
     ("jax", "bfloat16"),
     ("openvino", "bfloat16"),
+    ("refine", "float32"),
 ]
 
 
@@ -74,6 +78,56 @@ def jax_worker(spec: dict) -> dict:
         "compile_s": compile_s,
         "iters": iters,
         "flops_per_sample": float(cost.get("flops", 0.0)) / spec["batch"],
+        "peak_mem_mb": harness.peak_rss_mb(),
+        **harness.jax_device_fields(),
+    }
+
+
+def refine_worker(spec: dict) -> dict:
+    """The refinement of `batch` pairs: random initial parameters and images, the taught points back-projected from
+    pixels of the config's grid at 3-15 m, every point valid, initial poses near the identity."""
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from ..config import load_config
+    from ..data import depth
+    from ..data.synth import render
+    from ..nets.refine import batches
+    from ..nets.refine import geometry as G
+    from ..nets.refine.model import Refiner
+
+    cfg = load_config(spec["config"])
+    h, w, b, rc = cfg.data.image_height, cfg.data.image_width, spec["batch"], cfg.refine
+    cam = G.Camera.from_intrinsics(depth.scaled_intrinsics(render.make_rig(w, h), w, h))
+    refiner = Refiner(cam, batches.settings_from(rc), (h, w))
+    params = refiner.init(jax.random.key(0))
+    rng = np.random.default_rng(0)
+    n = rc.grid_rows * rc.grid_cols
+    uv = np.stack([rng.uniform(2, w - 3, (b, n)), rng.uniform(2, h - 3, (b, n))], -1).astype(np.float32)
+    left = rng.integers(0, 256, (2, b, h, w, 3), dtype=np.uint8)
+    batch = {
+        "live": left[0],
+        "taught": left[1],
+        "points": np.asarray(G.backproject(cam, jnp.asarray(uv), jnp.asarray(rng.uniform(3, 15, (b, n)), jnp.float32))),
+        "valid": np.ones((b, n), bool),
+        "uv": uv,
+        "init": rng.normal(0, [0.03, 0.05, 0.02], (b, 3)).astype(np.float32),
+    }
+    batch = jax.device_put(batch)
+    t0 = time.perf_counter()
+    fn = jax.jit(refiner.apply).lower(params, batch).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(fn(params, batch))  # warm-up
+    iters, dt, cpu = harness.timed(
+        lambda: jax.block_until_ready(fn(params, batch)), spec["min_iters"], spec["min_seconds"]
+    )
+    return {
+        "samples_per_s": b * iters / dt,
+        "samples_per_cpu_s": b * iters / cpu,
+        "compile_s": compile_s,
+        "iters": iters,
         "peak_mem_mb": harness.peak_rss_mb(),
         **harness.jax_device_fields(),
     }
@@ -136,9 +190,13 @@ def torch_worker(spec: dict) -> dict:
 
 
 def _installed(backend: str) -> bool:
-    need = {"jax": [], "onnxruntime": ["onnx", "onnxruntime"], "openvino": ["onnx", "openvino"], "torch": ["torch"]}[
-        backend
-    ]
+    need = {
+        "jax": [],
+        "refine": [],
+        "onnxruntime": ["onnx", "onnxruntime"],
+        "openvino": ["onnx", "openvino"],
+        "torch": ["torch"],
+    }[backend]
     return all(importlib.util.find_spec(m) is not None for m in need)
 
 
@@ -165,9 +223,9 @@ def plan(args) -> list[dict]:
                     or not harness.keep_row(args, dtype, where_cpu)
                 ):
                     continue
-                start = ("jax-paper" if size == "paper" else "jax") if backend == "jax" else "runtime"
+                start = ("jax-paper" if size == "paper" else "jax") if backend in ("jax", "refine") else "runtime"
                 est = harness.estimate_s(fwd * batch, dtype, where_cpu, start, args.min_iters, args.min_seconds)
-                twin = args.vs_torch and _installed("torch") and dtype not in torch_dtypes
+                twin = args.vs_torch and _installed("torch") and dtype not in torch_dtypes and backend != "refine"
                 if twin:  # the torch twin right after our first row of this dtype: alternating, same minute
                     torch_dtypes.add(dtype)
                     est += harness.estimate_s(fwd * batch, dtype, on_cpu, "torch", args.min_iters, args.min_seconds)
@@ -282,8 +340,8 @@ def figures(args, tmp: Path, groups: list[dict]) -> list[dict]:
             t = torch_rate.get(rec["dtype"], {})
             if t:
                 harness.add_torch(rec, t)
-            # the network's work (XLA's fp32 count) at each backend's rate
-            harness.add_flops(rec, flops)
+            # the network's work (XLA's fp32 count) at each backend's rate; the refinement is other work
+            harness.add_flops(rec, flops if rec["backend"] != "refine" else None)
             for k, nd in (("samples_per_s", 3), ("samples_per_cpu_s", 3), ("compile_s", 1), ("peak_mem_mb", 0)):
                 if rec.get(k) is not None:
                     rec[k] = round(rec[k], nd)
@@ -313,7 +371,8 @@ def main(argv: list[str]) -> int:
 
     if args.worker:
         spec = json.loads(args.worker)
-        fn = {"export": export_worker, "jax": jax_worker, "torch": torch_worker}.get(spec["backend"], deploy_worker)
+        workers = {"export": export_worker, "jax": jax_worker, "torch": torch_worker, "refine": refine_worker}
+        fn = workers.get(spec["backend"], deploy_worker)
         print(json.dumps(fn(spec)))
         return 0
 
