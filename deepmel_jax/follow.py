@@ -47,6 +47,13 @@ def main(argv: list[str] | None = None) -> int:
         help="an eval setting over the workdirs' own, e.g. --set eval.follow_recovery=true (repeatable)",
     )
     p.add_argument(
+        "--refine",
+        default=None,
+        metavar="WORKDIR",
+        help="refine the network's localizations and VO steps with this refinement (train --task refine) and fuse "
+        "by its covariance",
+    )
+    p.add_argument(
         "--all",
         action="store_true",
         help="every ordered pair of the test runs (network localizer), one integrity table in --out",
@@ -54,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.all:
         try:
-            res = library.follow_all(args.vo, args.loc, data_root=args.data, out=args.out, overrides=args.set)
+            res = library.follow_all(
+                args.vo, args.loc, data_root=args.data, out=args.out, overrides=args.set, refine=args.refine
+            )
         except DeepMELError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -72,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             features=args.features,
             calibration=args.calibration,
             overrides=args.set,
+            refine=args.refine,
         )
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -2,8 +2,9 @@
 plus a per-keyframe status (tracking / uncertain / lost) and, as an option, recovery by a wide search of the teach run.
 
 The algorithm is `follow_path`, one `follow_step` per live keyframe (choose_teach, gate, a `Fusion` rule: Fixed,
-Kalman or Variance, and `search` when lost); networks come in as arrays/callables, so a test can feed it perfect or
-broken ones; `follow` loads the two workdirs, runs it and writes follow.json and the figures. It never trains anything.
+Kalman, Variance or Covariance, and `search` when lost); networks come in as arrays/callables, so a test can feed
+it perfect or broken ones; `follow` loads the two workdirs, runs it and writes follow.json and the figures. It
+never trains anything.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from ..data import sampling, workdirs
 from ..data.pipeline import Pipeline, load_batch
 from ..errors import ConfigError
 from ..nets import inference, metrics
-from . import baseline, integrity, report, trajectories
+from . import baseline, follow_refine, integrity, report, trajectories
 from .integrity import LOST, STATUS_NAMES, TRACKING, UNCERTAIN  # noqa: F401  (follow's status codes)
 
 INITIAL_ESTIMATE = (
@@ -34,9 +35,16 @@ INITIAL_ESTIMATE = (
 
 def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarray:
     """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos).
-    weight_loc: the localization's weight, one for all DOF (the paper's 0.7) or one per DOF (x, y, theta)."""
+    weight_loc: the localization's weight, one for all DOF (the paper's 0.7) or one per DOF (x, y, theta); or a
+    Kalman gain matrix [3, 3] (Covariance): propagated + K (localized - propagated), the heading gap wrapped."""
     p = np.asarray(propagated, np.float64)
     q = np.asarray(localized, np.float64)
+    if np.ndim(weight_loc) == 2:
+        d = q - p
+        d[..., 2] = geometry.wrap_angle(d[..., 2])
+        out = p + d @ np.asarray(weight_loc, np.float64).T
+        out[..., 2] = geometry.wrap_angle(out[..., 2])
+        return out
     w = np.broadcast_to(np.asarray(weight_loc, np.float64), (3,))
     xy = (1.0 - w[:2]) * p[..., :2] + w[:2] * q[..., :2]
     s = (1.0 - w[2]) * np.sin(p[..., 2]) + w[2] * np.sin(q[..., 2])
@@ -179,6 +187,48 @@ class Variance(Fusion):
 
     def record(self) -> dict:
         return {"weight_loc": "variance", "weight_propagated": "variance"}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"gain": self.gain}
+
+
+class Covariance(Fusion):
+    """A Kalman filter on the full 3x3 covariance (follow --refine: the refinement's calibrated covariances).
+
+    q [n-1, 3, 3]: each VO step T_{k, k-1}'s covariance; r(k, c) -> [3, 3]: the localization's. The estimate
+    T_{c, k} = T_{c, k-1} (+) T_{k-1, k} is linearised at a small heading of the live keyframe against the teach
+    one (as Variance is): P <- F P F^T + J q J^T, F = [[1, 0, -b_y], [0, 1, b_x], [0, 0, 1]] with b the inverse
+    step, J the inverse's Jacobian. The gain is K = P (P + R)^-1 and the posterior (I - K) P (I - K)^T + K R K^T.
+    The initial estimate is exact (P = 0); each fused keyframe's gain diagonal is recorded ("gain")."""
+
+    name = "covariance"
+
+    def __init__(self, q: np.ndarray, r: Callable[[int, int], np.ndarray]):
+        self.q, self.r = np.asarray(q, np.float64).reshape(-1, 3, 3), r
+        self.P = np.zeros((3, 3))
+        self.gain = np.full((len(self.q), 3), np.nan)
+
+    def propagate(self, k: int, vo_step: np.ndarray) -> None:
+        x, y, th = np.asarray(vo_step, np.float64)
+        c, s = np.cos(th), np.sin(th)
+        b = geometry.se2_invert(np.array([x, y, th]))
+        F = np.array([[1.0, 0.0, -b[1]], [0.0, 1.0, b[0]], [0.0, 0.0, 1.0]])
+        J = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])  # d inverse / d step
+        self.P = F @ self.P @ F.T + J @ self.q[k - 1] @ J.T
+
+    def weights(self, k: int, c: int):
+        R = np.asarray(self.r(k, c), np.float64)
+        K = self.P @ np.linalg.inv(self.P + R)
+        I_K = np.eye(3) - K
+        self.P = I_K @ self.P @ I_K.T + K @ R @ K.T
+        self.gain[k - 1] = np.diag(K)
+        return K
+
+    def restart(self, k: int, c: int) -> None:
+        self.P = np.asarray(self.r(k, c), np.float64).copy()
+
+    def record(self) -> dict:
+        return {"weight_loc": "covariance", "weight_propagated": "covariance"}
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"gain": self.gain}
@@ -983,6 +1033,8 @@ def follow(
     calibration=None,
     overrides: Sequence[str] = (),
     variance_scales: dict | None = None,
+    refine=None,
+    refine_cache: dict | None = None,
 ) -> dict:
     """Run path following of `repeat_run` along `teach_run` with the VO network and a localizer; write `out`.
 
@@ -992,11 +1044,19 @@ def follow(
     `overrides`: `eval.key=value` settings over the workdirs' own (e.g. eval.follow_recovery=true).
     variance_scales: {"loc": [3], "vo": [3]}, the variance heads' validation calibrations (variance_scale) when
     already known (follow_all).
+    refine: a refinement's workdir (train --task refine): the network's localization of the chosen teach keyframe
+    (and of its neighbours, for the protection level) and every VO step are refined, fused by `Covariance` on the
+    refinement's covariance calibrated on the validation tables (follow_refine.calibrate; its sigma is what the
+    protection level claims), and a refined pair that failed, or has too few valid points or too high a cost, is no
+    localization. eval.follow_fusion is not used then. refine_cache: the calibrations and refined VO steps already
+    computed (follow_all).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
     if localizer == "network" and loc_workdir is None:
         raise ConfigError("--loc WORKDIR is needed with the network localizer (or pass --localizer baseline)")
+    if refine is not None and localizer != "network":
+        raise ConfigError("--refine refines the localization network's answers: it needs --localizer network")
     for text in overrides:
         if not text.startswith("eval."):
             raise ConfigError(f"--set {text!r}: follow takes eval.* settings only (the networks are trained)")
@@ -1021,7 +1081,9 @@ def follow(
     out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
     out.mkdir(parents=True, exist_ok=True)
 
-    by_variance = cfg.eval.follow_fusion == "variance"
+    stage = follow_refine.load_stage(refine, graph, loc_cfg) if refine is not None else None
+    cache = refine_cache if refine_cache is not None else {}
+    by_variance = cfg.eval.follow_fusion == "variance" and stage is None
     if by_variance and (loc is None or not loc[0].variance_head):
         where = loc_workdir if loc is not None else "the classical localizer has none"
         raise ConfigError(
@@ -1042,7 +1104,7 @@ def follow(
             vo_cfg.eval.symmetric,
             by_variance or vo_model.variance_head,
         )
-        if vo_model.variance_head and "vo" not in scales:
+        if vo_model.variance_head and "vo" not in scales and stage is None:
             scales["vo"] = variance_scale(
                 vo_model,
                 vo_params,
@@ -1051,18 +1113,50 @@ def follow(
                 vo_cfg.eval.symmetric,
                 vo_cfg.train.max_eval_samples,
             )
+        if stage is not None and "vo_calibration" not in cache:
+            cache["vo_calibration"] = follow_refine.calibrate(stage, graph, vo_cfg, vo_model, vo_params, pipe)
     # the model-based bound's VO noise: the head's variances, calibrated on the VO validation table
-    vo_var = q * np.asarray(scales["vo"], np.float64) ** 2 if vo_model.variance_head else None
+    vo_var = q * np.asarray(scales["vo"], np.float64) ** 2 if vo_model.variance_head and stage is None else None
     live = graph.poses(repeat_run)
     if len(vo_table) != len(live) - 1 or np.any(vo_table["src_pose"] != live[:-1]):
         raise ConfigError(f"run {repeat_run}: its VO pairs are not consecutive keyframes in order")
+    if stage is not None:
+        if ("vo", repeat_run) not in cache:
+            refined_vo = follow_refine.refine_vo(stage, vo_table, vo_steps, cache["vo_calibration"])
+            refined_vo["drift"] = follow_refine.drift(
+                vo_table, {"network": vo_steps, "refined": refined_vo["steps"]}, repeat_run, graph.run_name(repeat_run)
+            )
+            cache["vo", repeat_run] = refined_vo
+        refined_vo = cache["vo", repeat_run]
+        vo_steps, vo_var = refined_vo["steps"], np.diagonal(refined_vo["covariance"], axis1=1, axis2=2)
     with contextlib.ExitStack() as stack:
         if loc is not None:
             pipe = stack.enter_context(Pipeline(graph, loc_cfg))
             localize = network_localizer(
-                graph, loc[0], loc[1], pipe, teach_run, repeat_run, loc_cfg.eval.symmetric, loc[0].variance_head
+                graph,
+                loc[0],
+                loc[1],
+                pipe,
+                teach_run,
+                repeat_run,
+                loc_cfg.eval.symmetric,
+                loc[0].variance_head and stage is None,
             )
-            localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, scales.get("loc"))
+            if stage is None:
+                localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, scales.get("loc"))
+            else:
+                if "loc_calibration" not in cache:
+                    cache["loc_calibration"] = follow_refine.calibrate(stage, graph, loc_cfg, loc[0], loc[1], pipe)
+                cal = cache["loc_calibration"]
+                route = Route.of(graph, teach_run, cfg.eval.follow_window, cfg.eval)
+                refined = follow_refine.RefinedPairs(
+                    stage, localize.search, graph, teach_run, repeat_run, route.neighbours, route.T_0_teach, cal
+                )
+                localize = Localizer(refined.one, refined.many, refined.variance, np.asarray(cal["scale"]))
+                sigma = {
+                    "sigma_source": "the refinement's covariance, times its RMS error / sigma on the validation table",
+                    "variance_scale": dict(zip(("x", "y", "theta"), cal["scale"])),
+                }
         else:
             localize = Localizer(
                 baseline.make_localizer(
@@ -1071,14 +1165,17 @@ def follow(
                 variance=lambda k, c: np.full(3, np.inf),
             )
             sigma = {"sigma_source": "none: the classical localizer claims no error bound (never tracking)"}
-        fusion = make_fusion(
-            cfg.eval,
-            vo_workdir,
-            loc_workdir if loc is not None else None,
-            vo_steps,
-            q if by_variance else None,
-            localize.variance,
-        )
+        if stage is None:
+            fusion = make_fusion(
+                cfg.eval,
+                vo_workdir,
+                loc_workdir if loc is not None else None,
+                vo_steps,
+                q if by_variance else None,
+                localize.variance,
+            )
+        else:
+            fusion = Covariance(refined_vo["covariance"], refined.covariance)
         path = follow_path(
             graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window, cfg.eval, vo_var
         )
@@ -1103,6 +1200,18 @@ def follow(
     summary["vo"] = str(Path(vo_workdir).resolve())
     summary["loc"] = str(Path(loc_workdir).resolve()) if loc is not None else None
     summary["data_root"] = str(graph.root)
+    if stage is not None:
+        summary["refine"] = {
+            "workdir": stage.workdir,
+            "calibration": {"loc": cache["loc_calibration"], "vo": cache["vo_calibration"]},
+            "min_points": follow_refine.MIN_POINTS,
+            "cost_quantile": follow_refine.COST_QUANTILE,
+            "localizations_refined": refined.refined,
+            "localizations_rejected": refined.rejected,
+            "vo_steps_accepted": int(refined_vo["accepted"].sum()),
+            "vo_steps_retried": refined_vo["retried"],
+            "vo_drift": refined_vo["drift"],
+        }
     summary["trajectories"] = write_trajectories(out, graph, teach_run, repeat_run, path)
     atomic.write_text(out / "follow.json", json.dumps(summary, indent=2) + "\n")
     with atomic.replacing(out / "follow.npz") as tmp:
@@ -1133,11 +1242,18 @@ def follow(
 
 
 def follow_all(
-    vo_workdir, loc_workdir, data_root=None, out=None, progress: bool = True, overrides: Sequence[str] = ()
+    vo_workdir,
+    loc_workdir,
+    data_root=None,
+    out=None,
+    progress: bool = True,
+    overrides: Sequence[str] = (),
+    refine=None,
 ) -> dict:
     """Follow every ordered (teach, repeat) pair of the config's test runs with both networks (each pair's own
     folder under `out`, default LOC/follow_all) and write one table of their integrity: follow_all.json and
-    follow_all.md. Returns the follow_all.json dict plus "out"."""
+    follow_all.md; `refine`: with that refinement (follow's), calibrated once. Returns the follow_all.json dict
+    plus "out"."""
     if loc_workdir is None:
         raise ConfigError("follow --all needs --loc WORKDIR (it follows with the localization network)")
     _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
@@ -1145,7 +1261,7 @@ def follow_all(
     if len(runs) < 2:
         raise ConfigError(f"follow --all needs two test runs or more; the config's split has {runs}")
     out = Path(out) if out else Path(loc_workdir) / "follow_all"
-    rows, scales = [], {}
+    rows, scales, cache = [], {}, {}
     for teach in runs:
         for repeat in runs:
             if teach == repeat:
@@ -1160,6 +1276,8 @@ def follow_all(
                 progress=False,
                 overrides=overrides,
                 variance_scales=scales,
+                refine=refine,
+                refine_cache=cache,
             )
             it = res["integrity"]
             for key, name in (("loc", "variance_scale"), ("vo", "vo_variance_scale")):  # computed once
@@ -1193,6 +1311,12 @@ def follow_all(
         "pooled": pooled,
         "pairs": rows,
     }
+    if refine is not None:
+        result["refine"] = {
+            "workdir": str(Path(refine).resolve()),
+            "calibration": {"loc": cache["loc_calibration"], "vo": cache["vo_calibration"]},
+            "vo_drift": [cache[key]["drift"] for key in cache if isinstance(key, tuple)],
+        }
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "follow_all.json", json.dumps(result, indent=2) + "\n")
     atomic.write_text(out / "follow_all.md", all_pairs_markdown(result))
@@ -1263,6 +1387,23 @@ def all_pairs_markdown(result: dict) -> str:
         f"availability {p['availability']:.1%} (lowest pair {p['availability_min']:.1%}).",
         "",
     ]
+    if "refine" in result:
+        ref = result["refine"]
+        lines += [f"Refined by {ref['workdir']}; sigma scale on the validation tables (x / y / θ):"]
+        for kind, cal in ref["calibration"].items():
+            lines.append(
+                f"{kind} {' / '.join(f'{v:.2f}' for v in cal['scale'])} ({cal['accepted']} of {cal['rows']} "
+                f"validation pairs accepted, max cost {cal['max_cost']:.4f})."
+            )
+        lines += ["", "| VO lap | length (m) | end error, network | end error, refined |", "|---|---|---|---|"]
+        for d in ref["vo_drift"]:
+            a, b = d["network"], d["refined"]
+            lines.append(
+                f"| {a['name']} ({a['run']}) | {a['path_length_m']:.1f} | {a['end_error_m']:.3f} m "
+                f"({fmt(a['end_error_pct'], '.2f')} %) | {b['end_error_m']:.3f} m "
+                f"({fmt(b['end_error_pct'], '.2f')} %) |"
+            )
+        lines.append("")
     return "\n".join(lines)
 
 

@@ -115,7 +115,12 @@ def propagate_variance(var: np.ndarray, vo_var: np.ndarray, vo_step: np.ndarray)
 
 def fused_variance(prior: np.ndarray, weight, loc_var: np.ndarray) -> np.ndarray:
     """The error variance [3] of (1 - w) propagated + w localized, for any weight w (one, or one per DOF): the
-    Joseph form (1 - w)^2 P + w^2 R, exact when the two errors are independent, whichever rule chose w."""
+    Joseph form (1 - w)^2 P + w^2 R, exact when the two errors are independent, whichever rule chose w. A gain
+    matrix W [3, 3] (follow.Covariance): the diagonal of (I - W) P (I - W)^T + W R W^T, P and R diagonal."""
+    if np.ndim(weight) == 2:
+        W = np.asarray(weight, np.float64)
+        I_W = np.eye(3) - W
+        return np.diag(I_W @ np.diag(prior) @ I_W.T + W @ np.diag(np.asarray(loc_var, np.float64)) @ W.T).copy()
     w = np.broadcast_to(np.asarray(weight, np.float64), (3,))
     return (1.0 - w) ** 2 * prior + w**2 * np.asarray(loc_var, np.float64)
 

@@ -1,0 +1,95 @@
+"""Path following with the refinement (follow --refine): the covariance fusion on hand numbers, and the whole
+command on the tiny synthetic world with an unlearned refinement and random networks."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from deepmel_jax.config import RefineConfig
+from deepmel_jax.evaluation import follow as fo
+from deepmel_jax.evaluation import integrity
+from deepmel_jax.nets.refine.batches import flatten_params
+
+
+def test_covariance_fusion_weights_by_the_full_covariance():
+    # one VO step 1 m straight ahead, covariance diag(0.04 m^2, 0.01 m^2, 0.0004 rad^2): the inverse step's
+    # Jacobian J = [[-1, 0, 0], [0, -1, 1], [0, 0, -1]] puts the heading's variance into y, correlated -0.0004
+    q = np.diag([0.04, 0.01, 0.0004])[None]
+    R = np.diag([0.04, 1e6, 1e-12])  # the localization: as good as VO in x, nothing in y, exact in heading
+    fusion = fo.Covariance(q, lambda k, c: R)
+    fusion.propagate(1, np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_allclose(fusion.P, [[0.04, 0, 0], [0, 0.0104, -0.0004], [0, -0.0004, 0.0004]], atol=1e-15)
+    K = fusion.weights(1, 0)
+    # x: equal variances, half the weight; heading: all of it; y: nothing from its own measurement, but the
+    # heading's correction moves it by P_y0 / P_00 = -1 per radian (the correlation the per-DOF filters drop)
+    np.testing.assert_allclose(K, [[0.5, 0, 0], [0, 0, -1], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_allclose(np.diag(fusion.P), [0.02, 0.01, 0.0], atol=1e-8)
+    np.testing.assert_allclose(fusion.arrays()["gain"][0], [0.5, 0.0, 1.0], atol=1e-6)
+    fused = fo.fuse(np.zeros(3), np.array([0.2, 0.5, 0.01]), K)
+    np.testing.assert_allclose(fused, [0.1, -0.01, 0.01], atol=1e-6)
+    # the fused variance follow records for the model-based bound: the same Joseph form on the diagonals
+    np.testing.assert_allclose(
+        integrity.fused_variance(np.array([0.04, 0.0104, 0.0004]), K, np.diag(R)),
+        [0.02, 0.0104 + 0.0004, 0.0],
+        atol=1e-6,
+    )
+    # a restart takes the localization's covariance
+    fusion.restart(2, 0)
+    np.testing.assert_array_equal(fusion.P, R)
+
+
+def test_a_gain_matrix_wraps_the_heading_and_per_dof_weights_are_unchanged():
+    p, z = np.array([0.0, 0.0, np.pi - 0.1]), np.array([1.0, 2.0, -np.pi + 0.1])
+    out = fo.fuse(p, z, np.eye(3) * 0.5)
+    np.testing.assert_allclose(out[:2], [0.5, 1.0], atol=1e-12)
+    assert abs(np.cos(out[2]) + 1.0) < 1e-12  # at +-pi: across the seam, not through 0
+    # the paper's and the per-DOF weights keep their circular mean (the default path is the code it was)
+    w = np.array([0.7, 0.3, 0.5])
+    s = (1 - w[2]) * np.sin(p[2]) + w[2] * np.sin(z[2])
+    c = (1 - w[2]) * np.cos(p[2]) + w[2] * np.cos(z[2])
+    np.testing.assert_array_equal(fo.fuse(p, z, w), [0.7, 0.6, np.arctan2(s, c)])
+    P, R = np.array([0.04, 0.01, 0.0004]), np.array([0.01, 0.09, 0.0001])
+    np.testing.assert_array_equal(integrity.fused_variance(P, 0.7, R), (1 - 0.7) ** 2 * P + 0.7**2 * R)
+    np.testing.assert_array_equal(integrity.fused_variance(P, w, R), (1 - w) ** 2 * P + w**2 * R)
+
+
+def refine_workdir(path):
+    """An unlearned refinement (gradient features: no network to train) at a small size, as train writes it."""
+    path.mkdir(parents=True)
+    rc = RefineConfig(features="gradient", iterations=[1, 1], grid_rows=12, grid_cols=12, batch_size=2)
+    (path / "config.json").write_text(json.dumps({"refine": dataclasses.asdict(rc)}))
+    np.savez(path / "params.npz", **flatten_params({"log10_damping": np.full((2, 3), -1.0, np.float32)}))
+    return path
+
+
+def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
+    from conftest import random_workdir
+
+    vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
+    loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
+    ref = refine_workdir(tmp_path / "ref")
+    kw = dict(teach_run=0, repeat_run=3, data_root=tiny_synth, progress=False)
+    res = fo.follow(vo, loc, out=tmp_path / "refined", refine=ref, **kw)
+    path = np.load(tmp_path / "refined" / "follow.npz")
+    n = res["n"]
+    assert np.isfinite(path["fused"]).all() and np.isfinite(path["propagated"]).all()
+    assert set(np.unique(path["status"])) <= {fo.TRACKING, fo.UNCERTAIN, fo.LOST}
+    assert sum(res["status_counts"].values()) == n and res["weight_loc"] == "covariance"
+    r = res["refine"]
+    # the chosen teach keyframe and its neighbours, refined once per keyframe; every VO step refined
+    assert n <= r["localizations_refined"] <= 3 * n and set(r["vo_drift"]) == {"network", "refined"}
+    for kind in ("loc", "vo"):
+        cal = r["calibration"][kind]
+        assert 0 < cal["accepted"] <= cal["rows"] and all(np.isfinite(cal["scale"])) and min(cal["scale"]) > 0
+    # a localization that was refined and accepted moved away from the network's answer, and one rejected is NaN
+    plain = fo.follow(vo, loc, out=tmp_path / "plain", **kw)
+    base = np.load(tmp_path / "plain" / "follow.npz")
+    assert "refine" not in plain and plain["weight_loc"] == pytest.approx(0.7)
+    ok = np.isfinite(path["localized"]).all(1)
+    assert (~ok).sum() == res["localization_failures"] <= r["localizations_rejected"]
+    assert not np.allclose(path["localized"][ok], base["localized"][ok])
+    assert not np.allclose(path["propagated"], base["propagated"])  # the refined VO steps
