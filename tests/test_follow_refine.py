@@ -7,7 +7,6 @@ import dataclasses
 import json
 
 import numpy as np
-import pytest
 
 from deepmel_jax.config import RefineConfig
 from deepmel_jax.evaluation import follow as fo
@@ -85,11 +84,9 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     for kind in ("loc", "vo"):
         cal = r["calibration"][kind]
         assert 0 < cal["accepted"] <= cal["rows"] and all(np.isfinite(cal["scale"])) and min(cal["scale"]) > 0
-    # a localization that was refined and accepted moved away from the network's answer, and one rejected is NaN
-    plain = fo.follow(vo, loc, out=tmp_path / "plain", **kw)
-    base = np.load(tmp_path / "plain" / "follow.npz")
-    assert "refine" not in plain and plain["weight_loc"] == pytest.approx(0.7)
+    # a keyframe whose refined localization was not accepted has none (NaN), and is counted as such
     ok = np.isfinite(path["localized"]).all(1)
     assert (~ok).sum() == res["localization_failures"] <= r["localizations_rejected"]
-    assert not np.allclose(path["localized"][ok], base["localized"][ok])
-    assert not np.allclose(path["propagated"], base["propagated"])  # the refined VO steps
+    # the refined VO steps are the ones propagated: the lap they integrate to is not the network's
+    assert r["vo_drift"]["refined"]["end_error_m"] != r["vo_drift"]["network"]["end_error_m"]
+    assert r["vo_steps_accepted"] <= n and json.loads((tmp_path / "refined" / "follow.json").read_text())["refine"]

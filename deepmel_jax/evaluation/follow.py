@@ -94,7 +94,7 @@ class Fusion:
 
     follow_path calls `propagate` once per keyframe (VO moved the estimate), `weights` for each localization it
     fuses (by `fuse`), `restart` when a relocalization replaces the estimate by a localization alone, then `record` and
-    `arrays` for follow.json and follow.npz. A refinement's covariance is one more subclass. A rule may keep
+    `arrays` for follow.json and follow.npz; Covariance is the refinement's (follow --refine). A rule may keep
     state (Variance: the filter's variance), so each followed path gets its own.
     """
 
