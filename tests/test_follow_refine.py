@@ -59,9 +59,11 @@ def test_a_gain_matrix_wraps_the_heading_and_per_dof_weights_are_unchanged():
 def refine_workdir(path):
     """An unlearned refinement (gradient features: no network to train) at a small size, as train writes it."""
     path.mkdir(parents=True)
-    rc = RefineConfig(features="gradient", iterations=[1, 1], grid_rows=12, grid_cols=12, batch_size=2)
+    rc = RefineConfig(
+        features="gradient", iterations=[1], gradient_sigmas=[1.0], grid_rows=12, grid_cols=12, batch_size=2
+    )
     (path / "config.json").write_text(json.dumps({"refine": dataclasses.asdict(rc)}))
-    np.savez(path / "params.npz", **flatten_params({"log10_damping": np.full((2, 3), -1.0, np.float32)}))
+    np.savez(path / "params.npz", **flatten_params({"log10_damping": np.full((1, 3), -1.0, np.float32)}))
     return path
 
 
