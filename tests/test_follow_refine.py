@@ -7,8 +7,10 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 from deepmel_jax.config import RefineConfig
+from deepmel_jax.errors import ConfigError
 from deepmel_jax.evaluation import follow as fo
 from deepmel_jax.evaluation import integrity
 from deepmel_jax.nets.refine.batches import flatten_params
@@ -92,3 +94,8 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     # the refined VO steps are the ones propagated: the lap they integrate to is not the network's
     assert r["vo_drift"]["refined"]["end_error_m"] != r["vo_drift"]["network"]["end_error_m"]
     assert r["vo_steps_accepted"] <= n and json.loads((tmp_path / "refined" / "follow.json").read_text())["refine"]
+    # a user's mistakes: no trained refinement there, or nothing for it to refine
+    with pytest.raises(ConfigError, match="params.npz"):
+        fo.follow(vo, loc, out=tmp_path / "none", refine=tmp_path / "no-such-refinement", **kw)
+    with pytest.raises(ConfigError, match="--localizer network"):
+        fo.follow(vo, None, out=tmp_path / "base", localizer="baseline", refine=ref, **kw)
