@@ -16,6 +16,7 @@ from .deploy import runtime as deploy
 from .errors import DeepMELError
 from .evaluation import evaluate as library
 from .evaluation.evaluate import evaluate
+from .evaluation.refine import pooled_lines as refine_lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,11 +78,18 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="the runtime's precision (auto: bf16 only where the CPU has native bf16)",
     )
+    p.add_argument(
+        "--refine",
+        default=None,
+        metavar="WORKDIR",
+        help="a trained refinement (train --task refine): every cell also refined from the networks' predictions, "
+        "written to OUT/refine",
+    )
     args = p.parse_args(argv)
     try:
         if args.vo is None:
-            if args.baseline or args.runtime or args.cell:
-                p.error("--baseline, --runtime and --cell need --vo (the whole table and its report)")
+            if args.baseline or args.runtime or args.cell or args.refine:
+                p.error("--baseline, --runtime, --cell and --refine need --vo (the whole table and its report)")
             library.evaluate_loc(args.loc, data_root=args.data, runs=args.runs, out=args.out)
             return 0
         res = evaluate(
@@ -96,12 +104,16 @@ def main(argv: list[str] | None = None) -> int:
             precision=args.precision,
             example_cells=[tuple(c) for c in args.examples],
             recall_thresholds=args.recall,
+            refine=args.refine,
         )
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(Path(res["out"], "rmse.md").read_text())
     print(f"report: {Path(res['out'], 'report.html')}")
+    if "refine" in res:
+        print("\n".join(refine_lines(res["refine"])))
+        print(f"refinement table: {Path(res['out'], 'refine', 'refine.md')}")
     return 0
 
 

@@ -350,7 +350,7 @@ def test_the_localization_network_alone_gives_the_same_loc_cells_and_pool(evalua
     assert alone["cells"] == full and len(full) == 2
     with pytest.raises(SystemExit) as refused:
         cli.main(["--loc", str(loc), "--runtime", "openvino"])
-    assert refused.value.code == 2 and "--runtime and --cell need --vo" in capsys.readouterr().err
+    assert refused.value.code == 2 and "--cell and --refine need --vo" in capsys.readouterr().err
 
 
 def test_cells_of_a_condition_no_training_run_has_are_marked_and_pooled_apart(evaluated):

@@ -99,3 +99,31 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
         fo.follow(vo, loc, out=tmp_path / "none", refine=tmp_path / "no-such-refinement", **kw)
     with pytest.raises(ConfigError, match="--localizer network"):
         fo.follow(vo, None, out=tmp_path / "base", localizer="baseline", refine=ref, **kw)
+
+
+def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictions(tiny_synth, tmp_path):
+    """evaluate --refine on the tiny world: the refinement's table has every cell of rmse.json, and its first-stage
+    RMSE per cell is rmse.json's (it starts from the predictions evaluate wrote, not from noise); the refined
+    poses move off the network's."""
+    from deepmel_jax.evaluation import evaluate as ev
+
+    from conftest import random_workdir
+
+    vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
+    loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
+    ref = refine_workdir(tmp_path / "ref")
+    res = ev.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False, refine=ref)
+    refined = json.loads((tmp_path / "eval" / "refine" / "refine.json").read_text())
+    assert refined["runs"] == [0, 3] and set(refined["kinds"]) == {"vo", "loc"} == set(res["refine"]["kinds"])
+    names = res["run_names"]
+    cells = {f"{names[str(c['repeat'])]} on {names[str(c['teach'])]}": c for c in res["cells"]}
+    for kind, k in refined["kinds"].items():
+        assert k["init"].startswith("network (")
+        rows = {r["cell"]: r for r in k["rows"] if r["cell"] != "pooled"}
+        assert set(rows) == {name for name, c in cells.items() if c["kind"] == kind}
+        for name, row in rows.items():
+            for dof in ("x_m", "y_m", "theta_deg"):
+                assert row["first_stage"][dof] == pytest.approx(cells[name]["rmse"][dof], rel=1e-5)
+    pooled = refined["kinds"]["loc"]["rows"][-1]
+    assert pooled["n"] == sum(c["n"] for c in res["cells"] if c["kind"] == "loc")
+    assert pooled["first_stage"] != pooled["refined"]  # the refinement moved the poses

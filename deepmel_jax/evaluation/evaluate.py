@@ -20,6 +20,7 @@ from ..deploy import runtime as deploy
 from ..errors import ConfigError, read_json
 from ..nets import inference, metrics
 from . import compare, examples, recall, report, tables, trajectories
+from . import refine as refine_stage
 from .tables import cell_index, pooled
 
 # ----------------------------------------------------------------------------------------------- cells and tables
@@ -310,6 +311,7 @@ def evaluate(
     precision: str = "auto",
     example_cells: Sequence[tuple[int, int]] = (),
     recall_thresholds=None,
+    refine=None,
 ) -> dict:
     """Evaluate the VO and localization networks on every ordered pair of test runs; write the outputs to `out`.
 
@@ -321,7 +323,10 @@ def evaluate(
     Recall at `recall_thresholds` ([[m, deg], ...]; default: the localization workdir's eval.recall_*) is
     reported for the network and the baseline; report.html shows each test run's keyframes and the worst pairs of
     the three worst cells and of `example_cells`.
-    Returns the rmse.json dict plus "out" (the folder) and "follow_pair" ((teach, repeat) suggested for follow.py).
+    `refine`: a trained refinement's workdir (train --task refine): every cell is also refined from the networks'
+    own predictions, beside the baseline when given, into `out`/refine (refine.md, refine.json, alignment.png).
+    Returns the rmse.json dict plus "out" (the folder), "follow_pair" ((teach, repeat) suggested for follow.py)
+    and, with `refine`, "refine" (evaluation.refine's result).
     """
     if runtime is not None and precision == "auto":
         precision = deploy.auto_precision(runtime)
@@ -416,4 +421,17 @@ def evaluate(
     )
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
-    return {**result, "out": str(out), "follow_pair": follow_pair}
+    extra = {}
+    if refine is not None:
+        if progress:
+            print(f"[evaluate] refining every pair from the networks' predictions ({refine})", flush=True)
+        extra["refine"] = refine_stage.evaluate_refinement(
+            refine,
+            graph.root,
+            cfg=loc_cfg,
+            runs=runs,
+            predictions=out / "predictions.npz",
+            baseline=baseline,
+            out=out / "refine",
+        )
+    return {**result, "out": str(out), "follow_pair": follow_pair, **extra}

@@ -111,12 +111,15 @@ def evaluate_refinement(
     basin_pairs: int = 0,
     init_noise=None,
     vo_init_noise=None,
+    runs=None,
+    cfg=None,
 ) -> dict:
     """The table with and without refinement (see the module docstring); `max_pairs` > 0 keeps an evenly spaced
     subset of each kind's pairs; `basin_pairs` > 0 also measures success against the initial error on that many
-    localization pairs."""
+    localization pairs. `runs`: the test runs (default: the config's test split); `cfg`: a loaded Config to use
+    instead of `config` + `overrides` (evaluate passes its localization network's)."""
     wd = Path(refine_workdir)
-    cfg = load_config(config, list(overrides))
+    cfg = cfg if cfg is not None else load_config(config, list(overrides))
     if (wd / "config.json").exists():  # the refinement as it was trained
         saved = json.loads((wd / "config.json").read_text())
         cfg = dataclasses.replace(cfg, refine=RefineConfig(**saved["refine"]))
@@ -126,7 +129,7 @@ def evaluate_refinement(
     refiner = Refiner(data.cam, settings_from(cfg.refine), (cfg.data.image_height, cfg.data.image_width))
     params = load_params(wd / "params.npz")
     refine_fn = make_refine_fn(refiner)
-    runs = sampling.test_runs(graph, cfg.data)
+    runs = sampling.test_runs(graph, cfg.data, runs)
     cells = tables.cell_index(runs)
     names = {r: graph.run_name(r) for r in runs}
     # the mean predictor of each kind: the mean of that network's training labels (as evaluate's)
