@@ -58,11 +58,25 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="every ordered pair of the test runs (network localizer), one integrity table in --out",
     )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="RUN",
+        help="with --all: only the pairs whose live run is one of these (e.g. a held-out condition's runs)",
+    )
     args = p.parse_args(argv)
     if args.all:
         try:
             res = library.follow_all(
-                args.vo, args.loc, data_root=args.data, out=args.out, overrides=args.set, refine=args.refine
+                args.vo,
+                args.loc,
+                data_root=args.data,
+                out=args.out,
+                overrides=args.set,
+                refine=args.refine,
+                repeats=args.repeats,
             )
         except DeepMELError as e:
             print(f"error: {e}", file=sys.stderr)

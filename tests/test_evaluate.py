@@ -567,6 +567,11 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     assert (tmp_path / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"
     table = (tmp_path / "follow_all.md").read_text()
     assert table.count("\n| ") == 3 and "Pooled: 2 pairs" in table  # header and the two pairs
+    # --repeats: only the pairs with that live run, the same figures as in the whole table
+    one = fo.follow_all(vo, loc, data_root=root, out=tmp_path / "one", progress=False, repeats=[4])
+    assert [(r["teach"], r["repeat"]) for r in one["pairs"]] == [(3, 4)] and one["pairs"][0] == res["pairs"][0]
+    with pytest.raises(ConfigError, match="not all among the test runs"):
+        fo.follow_all(vo, loc, data_root=root, out=tmp_path / "two", progress=False, repeats=[1])
 
 
 def test_evaluate_s_predictions_are_the_network_s_on_those_images(evaluated):

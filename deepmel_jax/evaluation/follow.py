@@ -1249,22 +1249,27 @@ def follow_all(
     progress: bool = True,
     overrides: Sequence[str] = (),
     refine=None,
+    repeats: Sequence[int] | None = None,
 ) -> dict:
     """Follow every ordered (teach, repeat) pair of the config's test runs with both networks (each pair's own
     folder under `out`, default LOC/follow_all) and write one table of their integrity: follow_all.json and
-    follow_all.md; `refine`: with that refinement (follow's), calibrated once. Returns the follow_all.json dict
-    plus "out"."""
+    follow_all.md; `refine`: with that refinement (follow's), calibrated once; `repeats`: only the pairs whose live
+    run is one of these (e.g. the runs of a held-out condition). Returns the follow_all.json dict plus "out"."""
     if loc_workdir is None:
         raise ConfigError("follow --all needs --loc WORKDIR (it follows with the localization network)")
     _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
     runs = sampling.test_runs(graph, loc_cfg.data)
     if len(runs) < 2:
         raise ConfigError(f"follow --all needs two test runs or more; the config's split has {runs}")
+    if repeats is not None:
+        repeats = [int(r) for r in repeats]
+        if not set(repeats) <= set(runs):
+            raise ConfigError(f"--repeats {repeats}: not all among the test runs {runs}")
     out = Path(out) if out else Path(loc_workdir) / "follow_all"
     rows, scales, cache = [], {}, {}
     for teach in runs:
         for repeat in runs:
-            if teach == repeat:
+            if teach == repeat or (repeats is not None and repeat not in repeats):
                 continue
             res = follow(
                 vo_workdir,
@@ -1307,6 +1312,7 @@ def follow_all(
         "data_root": str(graph.root),
         "overrides": list(overrides),
         "test_runs": [int(r) for r in runs],
+        "repeats": repeats,
         "limits": {k: v for k, v in rows[0].items() if k.startswith(("alert_", "integrity_", "kappa"))},
         "pooled": pooled,
         "pairs": rows,
