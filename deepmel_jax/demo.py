@@ -47,6 +47,16 @@ def headline(ev: dict, fo: dict) -> list[str]:
     return lines
 
 
+def refined_follow_line(fo: dict) -> str:
+    """Path following with the refinement: its fused error and its integrity (availability, HMI, lost)."""
+    f, it = fo["rmse_fused"], fo["integrity"]
+    return (
+        f"path following with refinement, {fo['repeat_name']} on {fo['teach_name']}: fused y "
+        f"{follow.fmt(f['y_m'], '.3f')} m / θ {follow.fmt(f['theta_deg'], '.2f')}°, tracking {it['availability']:.1%}, "
+        f"{it['hmi']} HMI, {fo['status_counts'].get('lost', 0)} lost"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bin/demo", description=__doc__)
     p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
@@ -122,6 +132,19 @@ def main(argv: list[str] | None = None) -> int:
         figures = headline(ev, fo) + refined
         results["path following"] = out / "follow" / "follow.json"
         results["path-following plots"] = out / "follow" / "follow_path.png"
+        if cfg.refine.enabled:
+            print("[demo] 4b: path following with the refinement", flush=True)
+            fr = follow.follow(
+                out / "vo",
+                out / "loc",
+                teach_run=teach,
+                repeat_run=repeat,
+                data_root=data_root,
+                out=out / "follow_refined",
+                refine=out / "refine",
+            )
+            figures.append(refined_follow_line(fr))
+            results["refined path following"] = out / "follow_refined" / "follow.json"
     except DeepMELError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -262,6 +262,15 @@ def test_summary_lines_survive_a_path_without_any_localization():
         "path following, Night on Morning (12 keyframes): fused y 0.250 m / θ 3.50° vs localization alone y - m / θ -°"
     )
     assert fo.fmt(None, ".4f") == "-" and fo.fmt(0.5, ".2f") == "0.50"
+    refined = {
+        **summary,
+        "rmse_fused": {"x_m": 0.004, "y_m": 0.005, "theta_deg": 0.131},
+        "integrity": {"availability": 102 / 134, "hmi": 0},
+        "status_counts": {"tracking": 102, "uncertain": 8, "lost": 24},
+    }
+    assert demo.refined_follow_line(refined) == (
+        "path following with refinement, Night on Morning: fused y 0.005 m / θ 0.13°, tracking 76.1%, 0 HMI, 24 lost"
+    )
 
 
 def test_steady_state_gains_solve_the_riccati_fixed_point_and_minimise_a_simulated_error():
