@@ -174,8 +174,7 @@ class Variance(Fusion):
         self.gain = np.full((len(self.q), 3), np.nan)
 
     def propagate(self, k: int, vo_step: np.ndarray) -> None:
-        step_m = float(np.hypot(vo_step[0], vo_step[1]))
-        self.var = self.var + self.q[k - 1] + np.array([0.0, step_m**2 * self.var[2], 0.0])
+        self.var = integrity.propagate_variance(self.var, self.q[k - 1], vo_step)
 
     def weights(self, k: int, c: int):
         w = self.gain[k - 1] = self.var / (self.var + np.asarray(self.r(k, c), np.float64))
