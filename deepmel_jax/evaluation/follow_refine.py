@@ -7,64 +7,23 @@ to calibrate. follow.py wraps these callables in its Localizer and fuses by foll
 
 from __future__ import annotations
 
-import dataclasses
-import json
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .. import geometry
-from ..config import RefineConfig
 from ..data import sampling
 from ..errors import ConfigError
 from ..nets import inference
-from ..nets.refine.batches import RefineData, load_params, make_refine_fn, refine_table, settings_from
-from ..nets.refine.model import Refiner
 from ..nets.refine.solver import FAILED_VARIANCE
-from .baseline import load_calibration
 from .evaluate import vo_drift
+from .refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)
 
 NEIGHBOURS = 2  # the teach keyframes either side of the chosen one: the second static batch shape per keyframe
 MIN_POINTS = 32  # a refined pair with fewer valid taught points than this is no localization
 COST_QUANTILE = 0.99  # ... and so is one whose final cost is above this quantile of the validation pairs' costs
 RETRY_DEG = (-8.0, -4.0, 4.0, 8.0)  # a VO step not accepted is refined again from the network's turned by these
 CALIBRATION_ROWS = 512  # validation rows (evenly spaced) each kind's calibration refines
-
-
-@dataclass(frozen=True)
-class Stage:
-    """A trained refinement, ready to run: its jitted function, parameters, images and taught points."""
-
-    fn: Callable
-    params: dict
-    data: RefineData
-    batch_size: int
-    workdir: str
-
-    def refine(self, rows: np.ndarray, init: np.ndarray, batch_size: int | None = None) -> dict[str, np.ndarray]:
-        """Each row (T_tgt_src, live = source) refined from init [n, 3]: xi, covariance, cost, num_valid, failed."""
-        init = np.asarray(init, np.float32)
-        return refine_table(self.fn, self.params, self.data, rows, init, batch_size or self.batch_size)
-
-
-def load_stage(workdir, graph, cfg) -> Stage:
-    """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
-    [refine] settings it was trained with (its config.json)."""
-    wd = Path(workdir)
-    if not (wd / "params.npz").is_file():
-        raise ConfigError(
-            f"{wd / 'params.npz'}: no trained refinement there (python -m deepmel_jax.train --task refine "
-            f"--workdir {wd})"
-        )
-    rc = cfg.refine
-    if (wd / "config.json").is_file():
-        rc = RefineConfig(**json.loads((wd / "config.json").read_text())["refine"])
-    cfg = dataclasses.replace(cfg, refine=rc)
-    data = RefineData(graph, load_calibration(graph.root), cfg)
-    refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
-    return Stage(make_refine_fn(refiner), load_params(wd / "params.npz"), data, rc.batch_size, str(wd.resolve()))
 
 
 def accepted(res: dict, max_cost: float) -> np.ndarray:

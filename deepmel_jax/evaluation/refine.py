@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
 
 from .. import atomic, geometry
-from ..config import RefineConfig, load_config
+from ..config import Config, RefineConfig, load_config
 from ..data import sampling
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError
@@ -99,6 +101,41 @@ def _baseline(path, table) -> np.ndarray | None:
     return out
 
 
+@dataclass(frozen=True)
+class Stage:
+    """A trained refinement, ready to run: its jitted function, parameters, images and taught points."""
+
+    fn: Callable
+    params: dict
+    data: RefineData
+    batch_size: int
+    workdir: str
+    cfg: Config  # the config it runs under: the caller's, with the [refine] section it was trained with
+
+    def refine(self, rows: np.ndarray, init: np.ndarray, batch_size: int | None = None) -> dict[str, np.ndarray]:
+        """Each row (T_tgt_src, live = source) refined from init [n, 3]: xi, covariance, cost, num_valid, failed."""
+        init = np.asarray(init, np.float32)
+        return refine_table(self.fn, self.params, self.data, rows, init, batch_size or self.batch_size)
+
+
+def load_stage(workdir, graph, cfg) -> Stage:
+    """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
+    [refine] settings it was trained with (its config.json)."""
+    wd = Path(workdir)
+    if not (wd / "params.npz").is_file():
+        raise ConfigError(
+            f"{wd / 'params.npz'}: no trained refinement there (python -m deepmel_jax.train --task refine "
+            f"--workdir {wd})"
+        )
+    rc = cfg.refine
+    if (wd / "config.json").is_file():
+        rc = RefineConfig(**json.loads((wd / "config.json").read_text())["refine"])
+    cfg = dataclasses.replace(cfg, refine=rc)
+    data = RefineData(graph, load_calibration(graph.root), cfg)
+    refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
+    return Stage(make_refine_fn(refiner), load_params(wd / "params.npz"), data, rc.batch_size, str(wd.resolve()), cfg)
+
+
 def evaluate_refinement(
     refine_workdir,
     data_root,
@@ -120,15 +157,9 @@ def evaluate_refinement(
     instead of `config` + `overrides` (evaluate passes its localization network's)."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
-    if (wd / "config.json").exists():  # the refinement as it was trained
-        saved = json.loads((wd / "config.json").read_text())
-        cfg = dataclasses.replace(cfg, refine=RefineConfig(**saved["refine"]))
-    root = Path(data_root)
-    graph = PoseGraph.from_dataset(root, check_images=False)
-    data = RefineData(graph, load_calibration(root), cfg)
-    refiner = Refiner(data.cam, settings_from(cfg.refine), (cfg.data.image_height, cfg.data.image_width))
-    params = load_params(wd / "params.npz")
-    refine_fn = make_refine_fn(refiner)
+    graph = PoseGraph.from_dataset(Path(data_root), check_images=False)
+    stage = load_stage(wd, graph, cfg)  # the refinement as it was trained
+    cfg, data, params, refine_fn = stage.cfg, stage.data, stage.params, stage.fn
     runs = sampling.test_runs(graph, cfg.data, runs)
     cells = tables.cell_index(runs)
     names = {r: graph.run_name(r) for r in runs}
