@@ -21,6 +21,8 @@ from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.evaluation import evaluate as ev
 from deepmel_jax.evaluation import follow as fo
 
+from conftest import metrics
+
 # Only sizes change: every option below the sizes is default.toml's own (the test below checks they arrived).
 SMALL = [
     "data.train_runs=[1]",
@@ -46,7 +48,7 @@ SMALL = [
 
 def _args(workdir, data, task):
     return ["--config", "default", "--data", str(data), "--workdir", str(workdir), "--no-progress"] + [
-        a for s in SMALL + [f"train.task={task!r}".replace("'", '"')] for a in ("--set", s)
+        a for s in SMALL + [f'train.task="{task}"'] for a in ("--set", s)
     ]
 
 
@@ -82,16 +84,12 @@ def test_the_runs_train_default_toml_s_options(recipe):
         assert cfg["train"]["loss_weights"] == [80.0, 25.0, 125.0] and cfg["train"]["lr_schedule"] == "cosine"
         assert cfg["augment"]["swap"] and cfg["augment"]["photometric"]
         assert cfg["eval"]["symmetric"] and cfg["eval"]["follow_fusion"] == "variance"
-        logged = {r["step"]: r["lr"] for r in fh_metrics(w) if r["kind"] == "train"}
+        logged = {r["step"]: r["lr"] for r in metrics(w) if r["kind"] == "train"}
         assert sorted(logged) == [3, 6, 9, 12]
         for step, lr in logged.items():
             s = step - 1  # the rate the step's update used (optax counts updates from 0)
             want = 1e-3 * s / 3 if s < 3 else 1e-3 * 0.5 * (1 + math.cos(math.pi * (s - 3) / (12 - 3)))
             assert lr == pytest.approx(want, rel=1e-6, abs=1e-12), (step, lr, want)
-
-
-def fh_metrics(workdir):
-    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
 
 
 def test_killed_and_resumed_the_recipe_ends_bit_identical(recipe):
