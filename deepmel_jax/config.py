@@ -199,6 +199,9 @@ class RefineConfig:
     checkpoint_every: int = 100
     log_every: int = 25
     val_pairs: int = 192
+    # how the stage runs (taken from the caller's config, not the trained workdir's): from the first stage's pose
+    # turned by each of these (deg), the lowest-cost answer kept; [0.0] = the first stage's pose only
+    start_heading_deg: list[float] = field(default_factory=lambda: [0.0, -5.0, 5.0, -10.0, 10.0])
 
 
 @dataclass
@@ -483,6 +486,10 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "refine.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
     "refine.log_every": (lambda v: v >= 1, "a positive integer"),
     "refine.val_pairs": (lambda v: v >= 1, "a positive count"),
+    "refine.start_heading_deg": (
+        lambda v: len(v) >= 1 and all(abs(d) < 90 for d in v),
+        "at least one heading offset, each within +-90 deg",
+    ),
 }
 
 

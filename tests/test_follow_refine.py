@@ -64,7 +64,9 @@ def refine_workdir(path):
     rc = RefineConfig(
         features="gradient", iterations=[1], gradient_sigmas=[1.0], grid_rows=12, grid_cols=12, batch_size=2
     )
-    (path / "config.json").write_text(json.dumps({"refine": dataclasses.asdict(rc)}))
+    (path / "config.json").write_text(
+        json.dumps({"refine": dataclasses.asdict(rc), "data": {"image_width": 128, "image_height": 96}})
+    )
     np.savez(path / "params.npz", **flatten_params({"log10_damping": np.full((1, 3), -1.0, np.float32)}))
     return path
 
@@ -127,3 +129,42 @@ def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictio
     pooled = refined["kinds"]["loc"]["rows"][-1]
     assert pooled["n"] == sum(c["n"] for c in res["cells"] if c["kind"] == "loc")
     assert pooled["first_stage"] != pooled["refined"]  # the refinement moved the poses
+
+
+def test_the_refined_localizer_regresses_then_refines_in_one_call(tiny_synth, tmp_path):
+    """RefinedLocalizer on the tiny world: its first stage is deepmel_jax.predict of the network (as evaluate runs
+    it), its answer the evaluation's refinement of the same pairs from that first stage, in any batch count; a
+    callable first stage (a deployed Localizer) is used as given; a wrong image size is a one-line error."""
+    import deepmel_jax
+    from deepmel_jax.config import load_config
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.pipeline import ImageCache, load_batch
+    from deepmel_jax.data.posegraph import PoseGraph
+    from deepmel_jax.evaluation.refine import load_stage
+    from deepmel_jax.nets.refine.localizer import RefinedLocalizer
+
+    from conftest import random_workdir
+
+    loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
+    ref = refine_workdir(tmp_path / "ref")
+    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    cfg = load_config("tiny")
+    rows = sampling.task_tables(graph, cfg)[1][:3]  # 3 pairs: the refinement's batch of 2, and one padded
+    images = load_batch(ImageCache(graph, 128, 96, 64 << 20), rows, np.arange(3))["images"]
+    model, params, net_cfg = deepmel_jax.load(loc)
+    first = deepmel_jax.predict(model, params, images, symmetric=net_cfg.eval.symmetric)
+    stage = load_stage(ref, graph, cfg)
+    localizer = RefinedLocalizer.open(ref, loc, calibration=tiny_synth)
+    out = localizer.localize(images)
+    np.testing.assert_allclose(out["first_stage"], first, atol=1e-6)
+    want = stage.refine(rows, first)
+    for k in ("xi", "cost", "covariance"):
+        np.testing.assert_allclose(out[k], want[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    np.testing.assert_array_equal(out["num_valid"], want["num_valid"])
+    assert not np.allclose(out["xi"], first)  # it refined
+    np.testing.assert_allclose(localizer.predict(images), out["xi"])
+    labels = sampling.labels(rows)
+    given = RefinedLocalizer.open(ref, lambda im: labels[: len(im)], calibration=tiny_synth)
+    np.testing.assert_allclose(given(images), stage.refine(rows, labels)["xi"], rtol=1e-4, atol=1e-6)
+    with pytest.raises(ConfigError, match=r"\[B, 96, 128, 12\]"):
+        localizer.predict(images[:, :48])

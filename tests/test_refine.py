@@ -3,6 +3,8 @@ convergence, NaN-free degenerate cases, and gradients to the feature network; al
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -274,3 +276,53 @@ def test_feature_net_gradient_matches_finite_differences_and_one_batch_overfits(
             loss, g = vg(params)
             params, state = adam(params, state, g)
         assert float(loss) < 0.3 * float(first), (float(first), float(loss))
+
+
+def test_select_keeps_the_lowest_cost_start_that_did_not_fail_and_kept_its_points():
+    """Per pair of a multi-start Result: the lowest cost among starts that did not fail and kept min_points, every
+    field taken from that one start; where none kept min_points, the lowest cost of those not failed; where every
+    start failed, the first start, still failed."""
+    cost = jnp.array([[0.3, 0.1, 0.2], [0.3, 0.05, 0.2], [0.3, 0.1, 0.2], [0.3, 0.01, 0.2], [0.3, 0.1, 0.2]])
+    failed = jnp.array([[0, 0, 0], [0, 0, 0], [1, 1, 1], [0, 1, 0], [0, 0, 0]], bool)
+    num_valid = jnp.array([[50, 50, 50], [50, 10, 50], [50, 50, 50], [50, 50, 50], [10, 20, 5]])
+    B, K = cost.shape
+    xi = jnp.arange(B * K * 3, dtype=jnp.float32).reshape(B, K, 3)
+    res = S.Result(xi, xi[:, :, None], jnp.broadcast_to(xi[..., None], (B, K, 3, 3)), cost, num_valid, failed)
+    picked, k = M.select(res, min_points=32)
+    np.testing.assert_array_equal(k, [1, 2, 0, 2, 1])
+    rows = np.arange(B)
+    np.testing.assert_array_equal(picked.xi, xi[rows, k])
+    np.testing.assert_array_equal(picked.xi_levels, xi[rows, k][:, None])
+    np.testing.assert_array_equal(picked.covariance, res.covariance[rows, k])
+    np.testing.assert_array_equal(picked.cost, cost[rows, k])
+    np.testing.assert_array_equal(picked.num_valid, num_valid[rows, k])
+    np.testing.assert_array_equal(picked.failed, [False, False, True, False, False])
+
+
+def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth):
+    """On a rendered pair of the tiny world (unlearned features), a first-stage pose 12 deg off stays off from its
+    one start; with starts turned by 0, -12 and +12 deg the lowest-cost answer is the one started at the truth's
+    heading: the same answer as one start at the truth's heading."""
+    from deepmel_jax.config import load_config
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.posegraph import PoseGraph
+    from deepmel_jax.evaluation.baseline import load_calibration
+    from deepmel_jax.nets.refine import batches
+
+    cfg = load_config("tiny", ["refine.features=gradient", "refine.iterations=[12,10]"])
+    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
+    table = sampling.task_tables(graph, cfg)[0][:4]
+    labels = sampling.labels(table)
+    init = labels + np.float32([0.0, 0.0, np.deg2rad(12.0)])
+    turned = M.RefineSettings(features="gradient", iterations=(12, 10), start_heading_deg=(0.0, -12.0, 12.0))
+    one = dataclasses.replace(turned, start_heading_deg=(0.0,))
+    params = {"log10_damping": jnp.full((2, 3), -1.0)}
+    out = {}
+    for name, settings, x0 in (("one", one, init), ("turned", turned, init), ("at truth", one, labels)):
+        fn = batches.make_refine_fn(M.Refiner(data.cam, settings, (cfg.data.image_height, cfg.data.image_width)))
+        out[name] = jax.device_get(fn(params, data.batch(table, np.arange(4), x0)))
+    assert (np.rad2deg(np.abs(out["one"]["xi"] - labels)[:, 2]) > 3.0).all(), out["one"]["xi"] - labels
+    np.testing.assert_array_equal(out["turned"]["start"], 1)
+    for k in ("xi", "cost", "covariance"):
+        np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)

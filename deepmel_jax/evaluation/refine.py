@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from .. import atomic, geometry
-from ..config import Config, RefineConfig, load_config
+from ..config import Config, load_config
 from ..data import sampling
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError
@@ -29,13 +29,24 @@ from ..nets.refine.batches import (
     pair_errors,
     refine_table,
     settings_from,
+    trained_config,
 )
 from ..nets.refine.geometry import apply_pose, project, se2_invert
 from ..nets.refine.model import Refiner
 from . import tables
 from .baseline import load_calibration
 
-BASINS_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0)  # the basin: theta offsets of the initial pose (with x, y scaled)
+BASINS_DEG = (
+    0.5,
+    1.0,
+    2.0,
+    3.0,
+    5.0,
+    7.5,
+    10.0,
+    15.0,
+    20.0,
+)  # the basin: theta offsets of the initial pose (with x, y scaled)
 
 
 def _rmse(err: np.ndarray) -> dict:
@@ -120,16 +131,9 @@ class Stage:
 
 def load_stage(workdir, graph, cfg) -> Stage:
     """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
-    [refine] settings it was trained with (its config.json)."""
+    [refine] settings it was trained with (its config.json) except batches.RUN_KEYS, which come from cfg."""
     wd = Path(workdir)
-    if not (wd / "params.npz").is_file():
-        raise ConfigError(
-            f"{wd / 'params.npz'}: no trained refinement there (python -m deepmel_jax.train --task refine "
-            f"--workdir {wd})"
-        )
-    rc = cfg.refine
-    if (wd / "config.json").is_file():
-        rc = RefineConfig(**json.loads((wd / "config.json").read_text())["refine"])
+    rc, _ = trained_config(wd, cfg.refine)
     cfg = dataclasses.replace(cfg, refine=rc)
     data = RefineData(graph, load_calibration(graph.root), cfg)
     refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))

@@ -144,7 +144,7 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     train_s = time.time() - t0
     if not learned:
         save_state(workdir, params, opt_state, 0)
-    ev = validate(make_refine_fn(refiner), params, data, val_table, cfg)
+    ev = validate(make_refine_fn(refiner, multi_start=False), params, data, val_table, cfg)  # as trained: one start
     summary = {
         "config": cfg.name,
         "task": "refine",

@@ -4,6 +4,7 @@ stereo points), and the refinement of a whole table in padded batches. No traini
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -13,8 +14,9 @@ import numpy as np
 
 from ...data import depth, sampling
 from ...data.pipeline import ImageCache, eval_indices, num_eval_batches
+from ...errors import ConfigError
 from .geometry import Camera
-from .model import Refiner, RefineSettings, reprojection_errors
+from .model import Refiner, RefineSettings, reprojection_errors, select
 
 SUCCESS_PX = 1.0  # a refined pair succeeds when its taught points' median reprojection error is below this
 
@@ -44,6 +46,7 @@ def settings_from(rc) -> RefineSettings:
         out_features=tuple(rc.out_features),
         iterations=tuple(rc.iterations),
         gradient_sigmas=tuple(rc.gradient_sigmas),
+        start_heading_deg=tuple(float(d) for d in rc.start_heading_deg),
     )
 
 
@@ -78,11 +81,27 @@ class RefineData:
         }
 
 
-def make_refine_fn(refiner: Refiner):
+def make_refine_fn(refiner: Refiner, multi_start: bool = True):
+    """The jitted refinement of a batch: xi, covariance, cost, num_valid, failed and start (the index into
+    settings.start_heading_deg of the start kept; 0 with a single start). multi_start=False: the first stage's
+    pose only (training's validation)."""
+    offsets = refiner.settings.start_offsets if multi_start else None
+
     @jax.jit
     def refine(params, batch):
-        r = refiner.apply(params, batch)
-        return {"xi": r.xi, "covariance": r.covariance, "cost": r.cost, "num_valid": r.num_valid, "failed": r.failed}
+        r = refiner.apply(params, batch, offsets)
+        if offsets is None:
+            start = jnp.zeros(r.cost.shape, jnp.int32)
+        else:
+            r, start = select(r, refiner.settings.select_min_points)
+        return {
+            "xi": r.xi,
+            "covariance": r.covariance,
+            "cost": r.cost,
+            "num_valid": r.num_valid,
+            "failed": r.failed,
+            "start": start.astype(jnp.int32),
+        }
 
     return refine
 
@@ -103,6 +122,25 @@ def refine_table(
     result = {k: np.concatenate(v) for k, v in out.items()}
     result["seconds"] = np.float64(time.perf_counter() - t0)
     return result
+
+
+RUN_KEYS = ("start_heading_deg",)  # [refine] keys of how the stage runs: the caller's, not the trained workdir's
+
+
+def trained_config(workdir: Path | str, rc):
+    """(the [refine] section a workdir was trained with, except RUN_KEYS taken from rc; its config.json's data
+    section or None): rc itself where the workdir has no config.json. ConfigError where it has no params.npz."""
+    wd = Path(workdir)
+    if not (wd / "params.npz").is_file():
+        raise ConfigError(
+            f"{wd / 'params.npz'}: no trained refinement there (python -m deepmel_jax.train --task refine "
+            f"--workdir {wd})"
+        )
+    if not (wd / "config.json").is_file():
+        return rc, None
+    saved = json.loads((wd / "config.json").read_text())
+    run = {k: getattr(rc, k) for k in RUN_KEYS}
+    return type(rc)(**{**saved["refine"], **run}), saved.get("data")
 
 
 def load_params(path: Path | str) -> dict:

@@ -6,6 +6,7 @@ differentiates. A batch holds fixed shapes only (pipeline: deepmel_jax.data.dept
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax
@@ -32,6 +33,9 @@ class RefineSettings:
     init_log10_damping: float = -1.0
     loss_clamp_px: float = 20.0  # a point's reprojection error counts at most this much
     converged_px: float = 4.0  # a finer level is counted where the coarser one's median error is below this
+    # inference: refine from the first stage's pose turned by each of these (deg) and keep the lowest-cost answer
+    start_heading_deg: tuple[float, ...] = (0.0,)
+    select_min_points: int = 32  # a start with fewer valid points than this is chosen only where every one has
 
     def __post_init__(self):
         if self.features not in FEATURES:
@@ -43,12 +47,21 @@ class RefineSettings:
             )
         if any(i < 1 for i in self.iterations):
             raise ConfigError(f"refine.iterations: each must be >= 1, got {list(self.iterations)}")
+        if not self.start_heading_deg:
+            raise ConfigError("refine.start_heading_deg: at least one start (0.0: the first stage's pose)")
         if self.features == "learned" and len(self.out_features) != 2:
             raise ConfigError("refine.out_features: the U-Net has two levels (1/4 and full size)")
 
     @property
     def num_levels(self) -> int:
         return len(self.iterations)
+
+    @property
+    def start_offsets(self):
+        """[S, 3] (x_m, y_m, theta_rad) offsets of the starts; None: one start, the first stage's pose."""
+        if tuple(self.start_heading_deg) == (0.0,):
+            return None
+        return jnp.asarray([[0.0, 0.0, math.radians(d)] for d in self.start_heading_deg], jnp.float32)
 
 
 def reprojection_errors(cam: Camera, points_v, valid, xi, xi_true):
@@ -83,9 +96,12 @@ class Refiner:
             return self.net.apply({"params": params["net"]}, images)
         return feats.gradient_direction(images, self.settings.gradient_sigmas)
 
-    def apply(self, params: dict, batch: dict) -> Result:
+    def apply(self, params: dict, batch: dict, offsets=None) -> Result:
         """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
-        taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis."""
+        taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis.
+
+        offsets [S, 3] (static, x_m, y_m, theta_rad): refine from init + each offset, on the features computed
+        once; the Result then has axes [B, S, ...] (`select` picks one start per pair)."""
         B = batch["live"].shape[0]
         maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
         sample_points = jax.vmap(lambda m, uv: sample(m, uv)[0])
@@ -99,7 +115,15 @@ class Refiner:
 
         def one(points, valid, xi, *lv):
             lvls = [Level(*x, scale=m[2]) for x, m in zip(lv, maps)]
-            return refine_pair(self.cam, points, valid, xi, lvls, params["log10_damping"], s.iterations, s.cauchy_c2)
+
+            def from_start(x0):
+                return refine_pair(
+                    self.cam, points, valid, x0, lvls, params["log10_damping"], s.iterations, s.cauchy_c2
+                )
+
+            if offsets is None:
+                return from_start(xi)
+            return jax.vmap(from_start)(xi[None] + jnp.asarray(offsets, xi.dtype))
 
         lv_arrays = [(L.live, L.live_conf, L.taught, L.taught_conf) for L in levels]
         return jax.vmap(one)(batch["points"], batch["valid"], batch["init"], *lv_arrays)
@@ -125,6 +149,21 @@ class Refiner:
         metrics["success"] = jnp.sum(gate * mask) / jnp.maximum(jnp.sum(mask), 1.0)
         metrics["failed"] = jnp.sum(res.failed * mask) / jnp.maximum(jnp.sum(mask), 1.0)
         return total, metrics
+
+
+def select(res: Result, min_points: int) -> tuple[Result, jax.Array]:
+    """Per pair of a multi-start Result [B, S, ...], the start of lowest cost among those not failed that kept at
+    least min_points valid points (among those not failed where none kept that many; the first start, failed, where
+    every start failed): (Result [B, ...], the chosen start's index [B])."""
+    live = ~res.failed
+    enough = live & (res.num_valid >= min_points)
+    pool = jnp.where(jnp.any(enough, -1, keepdims=True), enough, live)
+    k = jnp.argmin(jnp.where(pool, res.cost, jnp.inf), -1)
+    k = jnp.where(jnp.any(live, -1), k, 0)
+    picked = jax.tree_util.tree_map(
+        lambda a: jnp.take_along_axis(a, k.reshape(k.shape + (1,) * (a.ndim - 1)), 1)[:, 0], res
+    )
+    return picked, k
 
 
 def _masked_median(x: jax.Array, m: jax.Array) -> jax.Array:
