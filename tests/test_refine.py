@@ -326,3 +326,33 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
     np.testing.assert_array_equal(out["turned"]["start"], 1)
     for k in ("xi", "cost", "covariance"):
         np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def test_a_table_refined_with_each_keyframe_s_features_once_equals_it_refined_pair_by_pair(tiny_synth):
+    """RefineFn.table (live maps per live keyframe, taught features per taught keyframe, rows regrouped by live
+    keyframe, batches padded) against RefineFn on each pair's own batch: the same answer for every row, in the
+    table's order, with the learned features (random weights) and three starts."""
+    from deepmel_jax.config import load_config
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.posegraph import PoseGraph
+    from deepmel_jax.evaluation.baseline import load_calibration
+    from deepmel_jax.nets.refine import batches
+
+    cfg = load_config("tiny")
+    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
+    train, val = sampling.task_tables(graph, cfg)
+    table = np.concatenate([val[:4], train[:3], val[:1]])  # a repeated row; live keyframes shared and not
+    init = (sampling.labels(table) + np.random.default_rng(0).normal(0, [0.03, 0.05, 0.03], (len(table), 3))).astype(
+        np.float32
+    )
+    settings = dataclasses.replace(TINY, iterations=(3, 2), start_heading_deg=(0.0, -5.0, 5.0))
+    ref = M.Refiner(data.cam, settings, (cfg.data.image_height, cfg.data.image_width))
+    params = ref.init(jax.random.PRNGKey(1))
+    fn = batches.make_refine_fn(ref)
+    whole = fn.table(params, data, table, init, batch_size=3)
+    for i in range(len(table)):
+        one = jax.device_get(fn(params, data.batch(table, np.array([i]), init[i : i + 1])))
+        for k in ("xi", "covariance", "cost", "num_valid", "failed", "start"):
+            np.testing.assert_allclose(whole[k][i], one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"row {i}: {k}")
+    assert len(set(map(tuple, sampling.vertices(table)[0].tolist()))) < len(table)  # live keyframes are shared

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...data import depth, sampling
-from ...data.pipeline import ImageCache, eval_indices, num_eval_batches
+from ...data.pipeline import ImageCache
 from ...errors import ConfigError
 from .geometry import Camera
 from .model import Refiner, RefineSettings, reprojection_errors, select
@@ -81,45 +81,116 @@ class RefineData:
         }
 
 
-def make_refine_fn(refiner: Refiner, multi_start: bool = True):
-    """The jitted refinement of a batch: xi, covariance, cost, num_valid, failed and start (the index into
-    settings.start_heading_deg of the start kept; 0 with a single start). multi_start=False: the first stage's
-    pose only (training's validation)."""
-    offsets = refiner.settings.start_offsets if multi_start else None
+class RefineFn:
+    """A Refiner's jitted refinement. `fn(params, batch)` refines a batch dict (RefineData.batch's);
+    `fn.table(params, data, table, init, batch_size)` refines a whole table with each keyframe's features computed
+    once (a live keyframe's maps, a taught keyframe's features at its points) instead of once per pair. Both give
+    xi, covariance, cost, num_valid, failed and start (the index into settings.start_heading_deg of the start
+    kept; 0 with a single start). multi_start=False: the first stage's pose only (training's validation)."""
 
-    @jax.jit
-    def refine(params, batch):
-        r = refiner.apply(params, batch, offsets)
-        if offsets is None:
-            start = jnp.zeros(r.cost.shape, jnp.int32)
-        else:
-            r, start = select(r, refiner.settings.select_min_points)
-        return {
-            "xi": r.xi,
-            "covariance": r.covariance,
-            "cost": r.cost,
-            "num_valid": r.num_valid,
-            "failed": r.failed,
-            "start": start.astype(jnp.int32),
-        }
+    def __init__(self, refiner: Refiner, multi_start: bool = True):
+        self.refiner = refiner
+        offsets = refiner.settings.start_offsets if multi_start else None
+        min_points = refiner.settings.select_min_points
 
-    return refine
+        def finish(r):
+            if offsets is None:
+                start = jnp.zeros(r.cost.shape, jnp.int32)
+            else:
+                r, start = select(r, min_points)
+            return {
+                "xi": r.xi,
+                "covariance": r.covariance,
+                "cost": r.cost,
+                "num_valid": r.num_valid,
+                "failed": r.failed,
+                "start": start.astype(jnp.int32),
+            }
+
+        def solve(params, live, idx, taught, points, valid, init):
+            live = [(jnp.take(f, idx, 0), jnp.take(c, idx, 0)) for f, c in live]
+            return finish(refiner.solve(params, live, taught, points, valid, init, offsets))
+
+        self._batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
+        self._live = jax.jit(refiner.live_levels)
+        self._taught = jax.jit(refiner.taught_levels)
+        self._solve = jax.jit(solve)
+
+    def __call__(self, params, batch: dict) -> dict:
+        return self._batch(params, batch)
+
+    def table(self, params, data: "RefineData", table: np.ndarray, init: np.ndarray, batch_size: int) -> dict:
+        n = len(table)
+        src, tgt = (np.asarray(v) for v in sampling.vertices(table))
+        # each taught keyframe's features at its points, once
+        taught: dict[tuple[int, int], list] = {}
+        keys = list(dict.fromkeys(map(tuple, tgt.tolist())))
+        for i in range(0, len(keys), batch_size):
+            part = _padded(keys[i : i + batch_size], batch_size)
+            images = np.stack([data.images.get(v, "left") for v in part])
+            uv = np.stack([data.points.get(v).uv for v in part])
+            levels = jax.device_get(self._taught(params, images, uv))
+            for j, v in enumerate(part[: min(batch_size, len(keys) - i)]):
+                taught[v] = [(f[j], c[j]) for f, c in levels]
+        # rows by live keyframe: a group of batch_size live keyframes' maps computed once, then its rows solved
+        order = np.lexsort((src[:, 1], src[:, 0]))
+        live_keys = list(dict.fromkeys(map(tuple, src[order].tolist())))
+        row_key = [tuple(v) for v in src.tolist()]
+        out: dict[str, np.ndarray] = {}
+        pos = 0
+        for g in range(0, len(live_keys), batch_size):
+            group = live_keys[g : g + batch_size]
+            slot = {v: j for j, v in enumerate(group)}
+            live = self._live(params, np.stack([data.images.get(v, "left") for v in _padded(group, batch_size)]))
+            rows = []
+            while pos < n and row_key[order[pos]] in slot:
+                rows.append(order[pos])
+                pos += 1
+            for i in range(0, len(rows), batch_size):
+                r = np.asarray(rows[i : i + batch_size])
+                k = len(r)
+                r = np.concatenate([r, np.repeat(r[:1], batch_size - k)])
+                pts = [data.points.get(tuple(v)) for v in tgt[r].tolist()]
+                t = [tuple(v) for v in tgt[r].tolist()]
+                lv = [
+                    (np.stack([taught[v][lvl][0] for v in t]), np.stack([taught[v][lvl][1] for v in t]))
+                    for lvl in range(len(taught[t[0]]))
+                ]
+                res = jax.device_get(
+                    self._solve(
+                        params,
+                        live,
+                        np.asarray([slot[row_key[j]] for j in r], np.int32),
+                        lv,
+                        np.stack([p.xyz_v for p in pts]),
+                        np.stack([p.valid for p in pts]),
+                        np.asarray(init[r], np.float32),
+                    )
+                )
+                for key, v in res.items():
+                    v = np.asarray(v)
+                    if key not in out:
+                        out[key] = np.zeros((n,) + v.shape[1:], v.dtype)
+                    out[key][r[:k]] = v[:k]
+        return out
+
+
+def _padded(items: list, size: int) -> list:
+    """items with its first one repeated up to size (one compiled shape for every chunk)."""
+    return items + [items[0]] * (size - len(items))
+
+
+def make_refine_fn(refiner: Refiner, multi_start: bool = True) -> RefineFn:
+    return RefineFn(refiner, multi_start)
 
 
 def refine_table(
-    refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray, batch_size: int
+    refine_fn: RefineFn, params, data: RefineData, table: np.ndarray, init: np.ndarray, batch_size: int
 ) -> dict[str, np.ndarray]:
     """Every row of table refined from init [n, 3]: xi [n, 3], covariance [n, 3, 3], cost [n], num_valid [n],
-    failed [n], and seconds (the refinement's wall time, batches included)."""
-    n = len(table)
-    out: dict[str, list] = {}
+    failed [n], start [n], and seconds (the refinement's wall time, features and batches included)."""
     t0 = time.perf_counter()
-    for i in range(num_eval_batches(n, batch_size)):
-        idx, mask = eval_indices(n, batch_size, i)
-        res = jax.device_get(refine_fn(params, data.batch(table, idx, init[idx], mask)))
-        for k, v in res.items():
-            out.setdefault(k, []).append(np.asarray(v)[mask])
-    result = {k: np.concatenate(v) for k, v in out.items()}
+    result = refine_fn.table(params, data, table, np.asarray(init, np.float32), batch_size)
     result["seconds"] = np.float64(time.perf_counter() - t0)
     return result
 

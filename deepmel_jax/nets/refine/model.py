@@ -96,25 +96,29 @@ class Refiner:
             return self.net.apply({"params": params["net"]}, images)
         return feats.gradient_direction(images, self.settings.gradient_sigmas)
 
-    def apply(self, params: dict, batch: dict, offsets=None) -> Result:
-        """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
-        taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis.
+    @property
+    def scales(self) -> tuple[float, ...]:
+        """Each level's map size over the image's, coarse first (static)."""
+        if self.settings.features == "learned":
+            return (0.25, 1.0)
+        return (1.0,) * self.settings.num_levels
 
-        offsets [S, 3] (static, x_m, y_m, theta_rad): refine from init + each offset, on the features computed
-        once; the Result then has axes [B, S, ...] (`select` picks one start per pair)."""
-        B = batch["live"].shape[0]
-        maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
-        sample_points = jax.vmap(lambda m, uv: sample(m, uv)[0])
-        levels = []
-        for fmap, conf, scale in maps:
-            uv_l = to_level(batch["uv"], scale)
-            taught = feats.l2_normalize(sample_points(fmap[B:], uv_l))
-            taught_conf = sample_points(conf[B:, ..., None], uv_l)[..., 0]
-            levels.append(Level(fmap[:B], conf[:B], taught, taught_conf, scale))
+    def live_levels(self, params: dict, images: jax.Array) -> list[tuple[jax.Array, jax.Array]]:
+        """Per level, (features [B, h, w, C], confidence [B, h, w]) of live left images [B, H, W, 3]."""
+        return [(fmap, conf) for fmap, conf, _ in self.levels(params, images)]
+
+    def taught_levels(self, params: dict, images: jax.Array, uv: jax.Array) -> list[tuple[jax.Array, jax.Array]]:
+        """Per level, (features [B, N, C] L2-normalised, confidence [B, N]) of taught left images [B, H, W, 3] at
+        their points' pixels uv [B, N, 2]."""
+        return _at_points(self.levels(params, images), uv)
+
+    def solve(self, params: dict, live, taught, points, valid, init, offsets=None) -> Result:
+        """Refine init [B, 3] from the live and taught levels (live_levels, taught_levels) and the taught points
+        [B, N, 3] with their mask [B, N]; offsets as in apply."""
         s = self.settings
 
         def one(points, valid, xi, *lv):
-            lvls = [Level(*x, scale=m[2]) for x, m in zip(lv, maps)]
+            lvls = [Level(*x, scale=scale) for x, scale in zip(lv, self.scales)]
 
             def from_start(x0):
                 return refine_pair(
@@ -125,8 +129,20 @@ class Refiner:
                 return from_start(xi)
             return jax.vmap(from_start)(xi[None] + jnp.asarray(offsets, xi.dtype))
 
-        lv_arrays = [(L.live, L.live_conf, L.taught, L.taught_conf) for L in levels]
-        return jax.vmap(one)(batch["points"], batch["valid"], batch["init"], *lv_arrays)
+        lv_arrays = [(fmap, conf, t, t_conf) for (fmap, conf), (t, t_conf) in zip(live, taught)]
+        return jax.vmap(one)(points, valid, init, *lv_arrays)
+
+    def apply(self, params: dict, batch: dict, offsets=None) -> Result:
+        """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
+        taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis.
+
+        offsets [S, 3] (static, x_m, y_m, theta_rad): refine from init + each offset, on the features computed
+        once; the Result then has axes [B, S, ...] (`select` picks one start per pair)."""
+        B = batch["live"].shape[0]
+        maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
+        live = [(fmap[:B], conf[:B]) for fmap, conf, _ in maps]
+        taught = _at_points([(fmap[B:], conf[B:], scale) for fmap, conf, scale in maps], batch["uv"])
+        return self.solve(params, live, taught, batch["points"], batch["valid"], batch["init"], offsets)
 
     def loss(self, params: dict, batch: dict) -> tuple[jax.Array, dict]:
         """Mean over pairs and levels of the clamped reprojection error of the taught points under each level's
@@ -149,6 +165,17 @@ class Refiner:
         metrics["success"] = jnp.sum(gate * mask) / jnp.maximum(jnp.sum(mask), 1.0)
         metrics["failed"] = jnp.sum(res.failed * mask) / jnp.maximum(jnp.sum(mask), 1.0)
         return total, metrics
+
+
+def _at_points(maps, uv: jax.Array) -> list[tuple[jax.Array, jax.Array]]:
+    """Per level (fmap [B, h, w, C], conf [B, h, w], scale): the L2-normalised features and the confidence at the
+    full-size pixels uv [B, N, 2]."""
+    sample_points = jax.vmap(lambda m, p: sample(m, p)[0])
+    out = []
+    for fmap, conf, scale in maps:
+        uv_l = to_level(uv, scale)
+        out.append((feats.l2_normalize(sample_points(fmap, uv_l)), sample_points(conf[..., None], uv_l)[..., 0]))
+    return out
 
 
 def select(res: Result, min_points: int) -> tuple[Result, jax.Array]:
