@@ -44,12 +44,14 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("X_M", "Y_M", "THETA_DEG"),
         help="the same for the VO pairs (default: --init-noise)",
     )
+    p.add_argument("--config", default="default", help="the config whose split and sizes to use (default: default)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
     try:
         evaluate_refinement(
             args.refine,
             args.data,
+            config=args.config,
             overrides=args.set,
             predictions=args.predictions,
             baseline=args.baseline,

@@ -121,11 +121,19 @@ def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictio
     cells = {f"{names[str(c['repeat'])]} on {names[str(c['teach'])]}": c for c in res["cells"]}
     for kind, k in refined["kinds"].items():
         assert k["init"].startswith("network (")
-        rows = {r["cell"]: r for r in k["rows"] if r["cell"] != "pooled"}
+        rows = {r["cell"]: r for r in k["rows"] if not r["cell"].startswith("pooled")}
         assert set(rows) == {name for name, c in cells.items() if c["kind"] == kind}
         for name, row in rows.items():
             for dof in ("x_m", "y_m", "theta_deg"):
                 assert row["first_stage"][dof] == pytest.approx(cells[name]["rmse"][dof], rel=1e-5)
+        # the cells with a condition the networks never trained on, pooled apart (as rmse.json flags them)
+        split = {r["cell"]: r["n"] for r in k["rows"] if r["cell"].startswith("pooled, ")}
+        unseen = sum(c["n"] for c in cells.values() if c["kind"] == kind and c["unseen_condition"])
+        if 0 < unseen < k["rows"][-1]["n"]:
+            assert split == {"pooled, unseen condition": unseen, "pooled, seen conditions": k["rows"][-1]["n"] - unseen}
+        else:
+            assert split == {}
+    assert any(r["cell"] == "pooled, unseen condition" for k in refined["kinds"].values() for r in k["rows"])
     pooled = refined["kinds"]["loc"]["rows"][-1]
     assert pooled["n"] == sum(c["n"] for c in res["cells"] if c["kind"] == "loc")
     assert pooled["first_stage"] != pooled["refined"]  # the refinement moved the poses

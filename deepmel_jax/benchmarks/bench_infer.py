@@ -3,8 +3,9 @@ largest prediction difference to JAX float32 on the same input.
 
 Backends: jax (jitted model.apply, fp32 and bf16 compute), and, where the [deploy] extra is installed, the exported
 ONNX graph through deploy.Localizer on onnxruntime (f32) and openvino (f32, bf16). refine: the second stage alone
-(the config's [refine] U-Net on the live and taught left images, then its unrolled solver from the first stage's
-pose), pairs per second, jitted, the taught keyframe's stereo points given (computed once per teach keyframe).
+(the config's [refine] U-Net on the live and taught left images, then its unrolled solver from each of the
+config's refine.start_heading_deg starts, the lowest-cost one kept), pairs per second, jitted, the taught
+keyframe's stereo points given (computed once per teach keyframe).
 Random initial parameters (the same for all: init key 0; the ONNX graph is exported from them), random uint8
 batches in memory; a fresh subprocess per figure. --vs-torch: the PyTorch twin holding the same weights,
 channels_last (bf16: autocast).
@@ -117,7 +118,7 @@ def refine_worker(spec: dict) -> dict:
     }
     batch = jax.device_put(batch)
     t0 = time.perf_counter()
-    fn = jax.jit(refiner.apply).lower(params, batch).compile()
+    fn = batches.make_refine_fn(refiner).batch.lower(params, batch).compile()  # every start, the best one kept
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(fn(params, batch))  # warm-up
     iters, dt, cpu = harness.timed(

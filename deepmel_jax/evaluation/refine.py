@@ -17,6 +17,7 @@ import numpy as np
 from .. import atomic, geometry
 from ..config import Config, load_config
 from ..data import sampling
+from ..data.calibration import load_calibration
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError
 from ..nets import metrics
@@ -34,7 +35,6 @@ from ..nets.refine.batches import (
 from ..nets.refine.geometry import apply_pose, project, se2_invert
 from ..nets.refine.model import Refiner
 from . import tables
-from .baseline import load_calibration
 
 BASINS_DEG = (
     0.5,
@@ -154,11 +154,14 @@ def evaluate_refinement(
     vo_init_noise=None,
     runs=None,
     cfg=None,
+    vo_cfg=None,
 ) -> dict:
     """The table with and without refinement (see the module docstring); `max_pairs` > 0 keeps an evenly spaced
     subset of each kind's pairs; `basin_pairs` > 0 also measures success against the initial error on that many
     localization pairs. `runs`: the test runs (default: the config's test split); `cfg`: a loaded Config to use
-    instead of `config` + `overrides` (evaluate passes its localization network's)."""
+    instead of `config` + `overrides` (evaluate passes its localization network's; `vo_cfg` its VO network's, for
+    which VO cells have a condition its training runs lack: default cfg). Where some cells have a condition no
+    training run has, rows "pooled, unseen condition" and "pooled, seen conditions" come before "pooled"."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
     graph = PoseGraph.from_dataset(Path(data_root), check_images=False)
@@ -172,6 +175,7 @@ def evaluate_refinement(
         k: sampling.labels(sampling.task_tables(graph, _task(cfg, k))[0]).astype(np.float64).mean(0)
         for k in ("vo", "loc")
     }
+    unseen = tables.unseen_cells(graph, runs, vo_cfg or cfg, cfg)
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
     for kind, (table, cell_ids) in tables.cell_tables(graph, runs).items():
@@ -192,11 +196,16 @@ def evaluate_refinement(
         target = sampling.labels(table).astype(np.float64)
         base = _baseline(baseline, table)
         rows = []
-        for c in sorted(set(cell_ids.tolist())) + [None]:
-            sel = np.ones(len(table), bool) if c is None else cell_ids == c
+        groups = [
+            (f"{names[cells[c][0]]} on {names[cells[c][1]]}", cell_ids == c) for c in sorted(set(cell_ids.tolist()))
+        ]
+        if unseen is not None and unseen[cell_ids].any() and not unseen[cell_ids].all():
+            # a condition no training run has (heldout.toml): its cells pooled apart from the others
+            groups += [("pooled, unseen condition", unseen[cell_ids]), ("pooled, seen conditions", ~unseen[cell_ids])]
+        for name, sel in groups + [("pooled", np.ones(len(table), bool))]:
             mp = _rmse(means[kind][None] - target[sel])
             row = {
-                "cell": "pooled" if c is None else f"{names[cells[c][0]]} on {names[cells[c][1]]}",
+                "cell": name,
                 "n": int(sel.sum()),
                 "first_stage": _rmse(init[sel] - target[sel]),
                 "refined": _rmse(res["xi"][sel] - target[sel]),

@@ -46,6 +46,31 @@ def cell_index(runs: Sequence[int]) -> list[tuple[int, int]]:
     return [(r, m) for r in runs for m in runs]
 
 
+def run_conditions(graph) -> dict[int, str]:
+    """Run id -> its condition, "season / weather", from dataset.json's runs list (the synthetic world writes
+    both); {} when the dataset does not describe its runs' conditions."""
+    runs = graph.meta.get("runs", []) if isinstance(graph.meta, dict) else []
+    return {
+        int(r["run"]): f"{r.get('season', '?')} / {r.get('weather', '?')}"
+        for r in runs
+        if isinstance(r, dict) and "run" in r and ("season" in r or "weather" in r)
+    }
+
+
+def unseen_cells(graph, runs: Sequence[int], vo_cfg, loc_cfg) -> np.ndarray | None:
+    """Per cell (cell_index order), whether one of its runs has a condition that none of the training runs of the
+    cell's network has (VO cells: the VO network's training runs; localization cells: the localization
+    network's, the teach run included when it trains on it). None when the dataset names no conditions."""
+    cond = run_conditions(graph)
+    if not cond or any(r not in cond for r in runs):
+        return None
+    seen = {
+        kind: {cond[r] for r in sampling.training_runs(graph, cfg.data) if r in cond}
+        for kind, cfg in (("vo", vo_cfg), ("loc", loc_cfg))
+    }
+    return np.array([not {cond[r], cond[m]} <= seen["vo" if r == m else "loc"] for r, m in cell_index(runs)])
+
+
 def cell_kinds(runs: Sequence[int]) -> np.ndarray:
     """Per cell (cell_index order), "vo" on the diagonal and "loc" elsewhere."""
     return np.array(["vo" if r == m else "loc" for r, m in cell_index(runs)])

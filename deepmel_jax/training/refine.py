@@ -19,9 +19,9 @@ from tqdm import tqdm
 from .. import atomic
 from ..config import Config
 from ..data import sampling, workdirs
+from ..data.calibration import load_calibration
 from ..data.posegraph import PoseGraph
 from ..data.workdirs import MetricsLog
-from ..evaluation.baseline import load_calibration
 from ..nets.refine.batches import (
     SUCCESS_PX,
     RefineData,

@@ -111,13 +111,13 @@ class RefineFn:
             live = [(jnp.take(f, idx, 0), jnp.take(c, idx, 0)) for f, c in live]
             return finish(refiner.solve(params, live, taught, points, valid, init, offsets))
 
-        self._batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
+        self.batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
         self._live = jax.jit(refiner.live_levels)
         self._taught = jax.jit(refiner.taught_levels)
         self._solve = jax.jit(solve)
 
     def __call__(self, params, batch: dict) -> dict:
-        return self._batch(params, batch)
+        return self.batch(params, batch)
 
     def table(self, params, data: "RefineData", table: np.ndarray, init: np.ndarray, batch_size: int) -> dict:
         n = len(table)

@@ -20,7 +20,9 @@ import numpy as np
 
 from ...config import RefineConfig
 from ...data import depth
+from ...data.calibration import Calibration, load_calibration
 from ...errors import ConfigError
+from .. import inference
 from .batches import depth_params, load_params, make_refine_fn, settings_from, trained_config
 from .geometry import Camera
 from .model import Refiner
@@ -45,8 +47,6 @@ class RefinedLocalizer:
         deepmel_jax.load, run as evaluate runs it: with its eval.symmetric) or any callable images -> [B, 3] (a
         deploy.Localizer). calibration: a dataset root (its dataset.json) or a Calibration. starts_deg: the
         refinement's heading starts (default: the config default's refine.start_heading_deg)."""
-        from ...evaluation.baseline import Calibration, load_calibration
-
         rc = RefineConfig()
         if starts_deg is not None:
             rc = dataclasses.replace(rc, start_heading_deg=[float(d) for d in starts_deg])
@@ -58,8 +58,6 @@ class RefinedLocalizer:
         K = depth.scaled_intrinsics(calib, w, h)
         refiner = Refiner(Camera.from_intrinsics(K), settings_from(rc), (h, w))
         if not callable(first_stage):
-            from .. import inference
-
             model, net_params, net_cfg = inference.load(first_stage)
             if (net_cfg.data.image_width, net_cfg.data.image_height) != (w, h):
                 raise ConfigError(
