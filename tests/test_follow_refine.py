@@ -176,3 +176,16 @@ def test_the_refined_localizer_regresses_then_refines_in_one_call(tiny_synth, tm
     np.testing.assert_allclose(given(images), stage.refine(rows, labels)["xi"], rtol=1e-4, atol=1e-6)
     with pytest.raises(ConfigError, match=r"\[B, 96, 128, 12\]"):
         localizer.predict(images[:, :48])
+
+
+def test_a_refined_pair_counts_unless_it_failed_or_kept_too_few_points():
+    """follow's acceptance of a refined pair: not failed and MIN_POINTS valid points; its cost is no gate (a right
+    Evening or Snow pair costs more than a wrong same-light one)."""
+    from deepmel_jax.evaluation import follow_refine as fr
+
+    res = {
+        "failed": np.array([False, True, False, False, False]),
+        "num_valid": np.array([40, 40, fr.MIN_POINTS - 1, fr.MIN_POINTS, 200]),
+        "cost": np.array([9.0, 0.0, 0.0, 0.01, 0.3]),
+    }
+    np.testing.assert_array_equal(fr.accepted(res), [True, False, False, True, True])

@@ -324,6 +324,8 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
         out[name] = jax.device_get(fn(params, data.batch(table, np.arange(4), x0)))
     assert (np.rad2deg(np.abs(out["one"]["xi"] - labels)[:, 2]) > 3.0).all(), out["one"]["xi"] - labels
     np.testing.assert_array_equal(out["turned"]["start"], 1)
+    np.testing.assert_array_equal(out["turned"]["agree"], 1)  # the other two starts ended elsewhere
+    np.testing.assert_array_equal(out["one"]["agree"], 1)
     for k in ("xi", "cost", "covariance"):
         np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)
 
@@ -353,6 +355,6 @@ def test_a_table_refined_with_each_keyframe_s_features_once_equals_it_refined_pa
     whole = fn.table(params, data, table, init, batch_size=3)
     for i in range(len(table)):
         one = jax.device_get(fn(params, data.batch(table, np.array([i]), init[i : i + 1])))
-        for k in ("xi", "covariance", "cost", "num_valid", "failed", "start"):
+        for k in ("xi", "covariance", "cost", "num_valid", "failed", "start", "agree"):
             np.testing.assert_allclose(whole[k][i], one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"row {i}: {k}")
     assert len(set(map(tuple, sampling.vertices(table)[0].tolist()))) < len(table)  # live keyframes are shared

@@ -1204,7 +1204,6 @@ def follow(
             "workdir": stage.workdir,
             "calibration": {"loc": cache["loc_calibration"], "vo": cache["vo_calibration"]},
             "min_points": follow_refine.MIN_POINTS,
-            "cost_quantile": follow_refine.COST_QUANTILE,
             "localizations_refined": refined.refined,
             "localizations_rejected": refined.rejected,
             "vo_steps_accepted": int(refined_vo["accepted"].sum()),
@@ -1398,7 +1397,7 @@ def all_pairs_markdown(result: dict) -> str:
         for kind, cal in ref["calibration"].items():
             lines.append(
                 f"{kind} {' / '.join(f'{v:.2f}' for v in cal['scale'])} ({cal['accepted']} of {cal['rows']} "
-                f"validation pairs accepted, max cost {cal['max_cost']:.4f})."
+                "validation pairs accepted)."
             )
         lines += ["", "| VO lap | length (m) | end error, network | end error, refined |", "|---|---|---|---|"]
         for d in ref["vo_drift"]:

@@ -20,31 +20,30 @@ from .evaluate import vo_drift
 from .refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)
 
 NEIGHBOURS = 2  # the teach keyframes either side of the chosen one: the second static batch shape per keyframe
-MIN_POINTS = 32  # a refined pair with fewer valid taught points than this is no localization
-COST_QUANTILE = 0.99  # ... and so is one whose final cost is above this quantile of the validation pairs' costs
+MIN_POINTS = 32  # a refined pair with fewer valid taught points than this is no localization (nor is a failed one)
 RETRY_DEG = (-8.0, -4.0, 4.0, 8.0)  # a VO step not accepted is refined again from the network's turned by these
 CALIBRATION_ROWS = 512  # validation rows (evenly spaced) each kind's calibration refines
 
 
-def accepted(res: dict, max_cost: float) -> np.ndarray:
-    """[n] bool: refined pairs that count as a localization (not failed, enough valid points, cost within max_cost)."""
-    return ~np.asarray(res["failed"], bool) & (res["num_valid"] >= MIN_POINTS) & (res["cost"] <= max_cost)
+def accepted(res: dict) -> np.ndarray:
+    """[n] bool: refined pairs that count as a localization: not failed, with MIN_POINTS valid points or more. The
+    final cost is no gate: its level is set by the conditions of the two images (an Evening or Snow pair costs
+    more when right than a same-light pair when wrong), so follow's gates against the propagated pose and the
+    neighbours' consistency judge the answer instead."""
+    return ~np.asarray(res["failed"], bool) & (res["num_valid"] >= MIN_POINTS)
 
 
 def calibrate(stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CALIBRATION_ROWS) -> dict:
     """One kind's calibration on its validation table (cfg.train.task's; evenly spaced max_rows rows), refined
-    from the network's own predictions: max_cost (the COST_QUANTILE of the costs of the pairs not failed) and, per
-    DOF, the RMS of error / sigma (sigma from the refinement's covariance) over the accepted pairs: the factor the
-    protection level and the fusion multiply sigma by."""
+    from the network's own predictions: per DOF, the RMS of error / sigma (sigma from the refinement's covariance)
+    over the accepted pairs: the factor the protection level and the fusion multiply sigma by."""
     val = sampling.task_tables(graph, cfg)[1]
     if len(val) == 0:
         raise ConfigError(f"the {cfg.train.task} validation table is empty: the refinement cannot be calibrated")
     val = val[np.unique(np.linspace(0, len(val) - 1, min(max_rows, len(val))).astype(int))]
     init = inference.predict_table(model, params, pipe, val, cfg.eval.symmetric)
     res = stage.refine(val, init)
-    live = ~np.asarray(res["failed"], bool) & (res["num_valid"] >= MIN_POINTS)
-    max_cost = float(np.quantile(res["cost"][live], COST_QUANTILE)) if live.any() else -np.inf
-    ok = accepted(res, max_cost)
+    ok = accepted(res)
     if not ok.any():
         raise ConfigError(f"no {cfg.train.task} validation pair refined: the refinement cannot be calibrated")
     d = np.asarray(res["xi"], np.float64) - sampling.labels(val).astype(np.float64)
@@ -54,7 +53,6 @@ def calibrate(stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CAL
     return {
         "rows": int(len(val)),
         "accepted": int(ok.sum()),
-        "max_cost": max_cost,
         "scale": scale.tolist(),
         "rmse": np.sqrt(np.mean(d[ok] ** 2, axis=0)).tolist(),
     }
@@ -77,7 +75,7 @@ def refine_vo(stage: Stage, vo_table: np.ndarray, steps: np.ndarray, cal: dict) 
     xi, cov, ok = (
         np.asarray(res["xi"], np.float64),
         np.asarray(res["covariance"], np.float64),
-        accepted(res, cal["max_cost"]),
+        accepted(res),
     )
     bad = np.flatnonzero(~ok)
     if len(bad):
@@ -85,7 +83,7 @@ def refine_vo(stage: Stage, vo_table: np.ndarray, steps: np.ndarray, cal: dict) 
         starts = np.repeat(steps[bad], len(turns), axis=0)
         starts[:, 2] += np.tile(turns, len(bad))
         again = stage.refine(vo_table[np.repeat(bad, len(turns))], starts)
-        cost = np.where(accepted(again, cal["max_cost"]), again["cost"], np.inf).reshape(len(bad), len(turns))
+        cost = np.where(accepted(again), again["cost"], np.inf).reshape(len(bad), len(turns))
         best = np.argmin(cost, axis=1)
         for i, j in zip(bad, np.flatnonzero(np.isfinite(cost[np.arange(len(bad)), best]))):
             row = j * len(turns) + best[j]
@@ -133,7 +131,7 @@ class RefinedPairs:
         padded = np.asarray(cs + [cs[-1]] * pad)
         init = np.concatenate([np.asarray(init, np.float64), np.repeat(init[-1:], pad, 0)])
         res = self.stage.refine(self._rows(k, padded), init, batch)
-        ok = accepted(res, self.cal["max_cost"]) & np.isfinite(init).all(axis=1)
+        ok = accepted(res) & np.isfinite(init).all(axis=1)
         for j, s in enumerate(cs):
             self.kept[s] = (np.asarray(res["xi"][j], np.float64) if ok[j] else None, res["covariance"][j])
             self.refined += 1

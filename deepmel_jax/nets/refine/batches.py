@@ -5,6 +5,7 @@ stereo points), and the refinement of a whole table in padded batches. No traini
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -85,8 +86,9 @@ class RefineFn:
     """A Refiner's jitted refinement. `fn(params, batch)` refines a batch dict (RefineData.batch's);
     `fn.table(params, data, table, init, batch_size)` refines a whole table with each keyframe's features computed
     once (a live keyframe's maps, a taught keyframe's features at its points) instead of once per pair. Both give
-    xi, covariance, cost, num_valid, failed and start (the index into settings.start_heading_deg of the start
-    kept; 0 with a single start). multi_start=False: the first stage's pose only (training's validation)."""
+    xi, covariance, cost, num_valid, failed, start (the index into settings.start_heading_deg of the start
+    kept; 0 with a single start) and agree (how many starts, the kept one included, ended at its pose).
+    multi_start=False: the first stage's pose only (training's validation)."""
 
     def __init__(self, refiner: Refiner, multi_start: bool = True):
         self.refiner = refiner
@@ -96,8 +98,11 @@ class RefineFn:
         def finish(r):
             if offsets is None:
                 start = jnp.zeros(r.cost.shape, jnp.int32)
+                agree = (~r.failed).astype(jnp.int32)
             else:
-                r, start = select(r, min_points)
+                every = r
+                r, start = select(every, min_points)
+                agree = jnp.sum(~every.failed & same_pose(every.xi, r.xi[:, None]), -1).astype(jnp.int32)
             return {
                 "xi": r.xi,
                 "covariance": r.covariance,
@@ -105,6 +110,7 @@ class RefineFn:
                 "num_valid": r.num_valid,
                 "failed": r.failed,
                 "start": start.astype(jnp.int32),
+                "agree": agree,
             }
 
         def solve(params, live, idx, taught, points, valid, init):
@@ -173,6 +179,16 @@ class RefineFn:
                         out[key] = np.zeros((n,) + v.shape[1:], v.dtype)
                     out[key][r[:k]] = v[:k]
         return out
+
+
+AGREE_M, AGREE_RAD = 0.02, math.radians(0.3)  # two starts that ended this close reached the same pose
+
+
+def same_pose(a: jax.Array, b: jax.Array) -> jax.Array:
+    """[...] bool: poses a and b [..., 3] within AGREE_M in x and y and AGREE_RAD in heading."""
+    d = a - b
+    dth = jnp.arctan2(jnp.sin(d[..., 2]), jnp.cos(d[..., 2]))
+    return (jnp.abs(d[..., 0]) < AGREE_M) & (jnp.abs(d[..., 1]) < AGREE_M) & (jnp.abs(dth) < AGREE_RAD)
 
 
 def _padded(items: list, size: int) -> list:
