@@ -23,9 +23,6 @@ from . import compare, examples, recall, report, tables, trajectories
 from . import refine as refine_stage
 from .tables import cell_index, pooled, run_conditions, unseen_cells  # noqa: F401  (run_conditions: evaluate's API)
 
-# ----------------------------------------------------------------------------------------------- cells and tables
-
-
 # ----------------------------------------------------------------------------------------------- the whole job
 
 

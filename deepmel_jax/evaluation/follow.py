@@ -1046,8 +1046,8 @@ def follow(
     refine: a refinement's workdir (train --task refine): the network's localization of the chosen teach keyframe
     (and of its neighbours, for the protection level) and every VO step are refined, fused by `Covariance` on the
     refinement's covariance calibrated on the validation tables (follow_refine.calibrate; its sigma is what the
-    protection level claims), and a refined pair that failed, or has too few valid points or too high a cost, is no
-    localization. eval.follow_fusion is not used then. refine_cache: the calibrations and refined VO steps already
+    protection level claims), and a refined pair that failed or has too few valid points (follow_refine.accepted)
+    is no localization. eval.follow_fusion is not used then. refine_cache: the calibrations and refined VO steps already
     computed (follow_all).
     """
     if localizer not in ("network", "baseline"):

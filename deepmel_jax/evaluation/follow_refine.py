@@ -15,12 +15,13 @@ from .. import geometry
 from ..data import sampling
 from ..errors import ConfigError
 from ..nets import inference
+from ..nets.refine.model import ANSWER_POINTS
 from ..nets.refine.solver import FAILED_VARIANCE
 from .evaluate import vo_drift
 from .refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)
 
 NEIGHBOURS = 2  # the teach keyframes either side of the chosen one: the second static batch shape per keyframe
-MIN_POINTS = 32  # a refined pair with fewer valid taught points than this is no localization (nor is a failed one)
+MIN_POINTS = ANSWER_POINTS  # a refined pair with fewer valid taught points is no localization (nor is a failed one)
 RETRY_DEG = (-8.0, -4.0, 4.0, 8.0)  # a VO step not accepted is refined again from the network's turned by these
 CALIBRATION_ROWS = 512  # validation rows (evenly spaced) each kind's calibration refines
 

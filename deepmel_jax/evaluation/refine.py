@@ -36,17 +36,8 @@ from ..nets.refine.geometry import apply_pose, project, se2_invert
 from ..nets.refine.model import Refiner
 from . import tables
 
-BASINS_DEG = (
-    0.5,
-    1.0,
-    2.0,
-    3.0,
-    5.0,
-    7.5,
-    10.0,
-    15.0,
-    20.0,
-)  # the basin: theta offsets of the initial pose (with x, y scaled)
+# the basin: theta offsets of the initial pose (with x, y scaled)
+BASINS_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0)
 
 
 def _rmse(err: np.ndarray) -> dict:
@@ -178,7 +169,8 @@ def evaluate_refinement(
     unseen = tables.unseen_cells(graph, runs, vo_cfg or cfg, cfg)
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
-    for kind, (table, cell_ids) in tables.cell_tables(graph, runs).items():
+    by_kind = tables.cell_tables(graph, runs)  # every test pair, once: the table, the basin and the figure draw on it
+    for kind, (table, cell_ids) in by_kind.items():
         if len(table) == 0:
             continue
         if max_pairs:
@@ -230,7 +222,7 @@ def evaluate_refinement(
         result["kinds"][kind] = {"init": source, "seconds": float(res["seconds"]), "pairs": len(table), "rows": rows}
         md += _markdown(kind, source, rows, float(res["seconds"]))
     if basin_pairs:
-        result["basin"] = basin(refine_fn, params, data, tables.cell_tables(graph, runs)["loc"][0], basin_pairs, cfg)
+        result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg)
         md += [
             "## Basin (localization pairs, initial error = truth offset by +-a in theta and +-a/10 m per deg "
             "in x and y, random signs)",
@@ -242,7 +234,7 @@ def evaluate_refinement(
     if out:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        loc_table = tables.cell_tables(graph, runs)["loc"][0]
+        loc_table = by_kind["loc"][0]
         pick = loc_table[np.linspace(0, len(loc_table) - 1, 3).astype(int)]
         result["alignment_figure"] = alignment_figure(
             refine_fn, params, data, pick, _initial(graph, cfg, pick, None, 5)[0], out / "alignment.png"

@@ -17,7 +17,7 @@ from ...data import depth, sampling
 from ...data.pipeline import ImageCache
 from ...errors import ConfigError
 from .geometry import Camera
-from .model import Refiner, RefineSettings, reprojection_errors, select
+from .model import ANSWER_POINTS, Refiner, RefineSettings, reprojection_errors, select
 
 SUCCESS_PX = 1.0  # a refined pair succeeds when its taught points' median reprojection error is below this
 
@@ -93,7 +93,6 @@ class RefineFn:
     def __init__(self, refiner: Refiner, multi_start: bool = True):
         self.refiner = refiner
         offsets = refiner.settings.start_offsets if multi_start else None
-        min_points = refiner.settings.select_min_points
 
         def finish(r):
             if offsets is None:
@@ -101,7 +100,7 @@ class RefineFn:
                 agree = (~r.failed).astype(jnp.int32)
             else:
                 every = r
-                r, start = select(every, min_points)
+                r, start = select(every, ANSWER_POINTS)
                 agree = jnp.sum(~every.failed & same_pose(every.xi, r.xi[:, None]), -1).astype(jnp.int32)
             return {
                 "xi": r.xi,
@@ -156,8 +155,8 @@ class RefineFn:
                 r = np.asarray(rows[i : i + batch_size])
                 k = len(r)
                 r = np.concatenate([r, np.repeat(r[:1], batch_size - k)])
-                pts = [data.points.get(tuple(v)) for v in tgt[r].tolist()]
                 t = [tuple(v) for v in tgt[r].tolist()]
+                pts = [data.points.get(v) for v in t]
                 lv = [
                     (np.stack([taught[v][lvl][0] for v in t]), np.stack([taught[v][lvl][1] for v in t]))
                     for lvl in range(len(taught[t[0]]))

@@ -18,6 +18,7 @@ from .geometry import Camera, apply_pose, project, sample, se2_invert, to_level
 from .solver import Level, Result, refine_pair
 
 FEATURES = ("learned", "gradient")
+ANSWER_POINTS = 32  # a refined pair with fewer valid taught points than this is no answer (select; follow --refine)
 
 
 @dataclass(frozen=True)
@@ -35,7 +36,6 @@ class RefineSettings:
     converged_px: float = 4.0  # a finer level is counted where the coarser one's median error is below this
     # inference: refine from the first stage's pose turned by each of these (deg) and keep the lowest-cost answer
     start_heading_deg: tuple[float, ...] = (0.0,)
-    select_min_points: int = 32  # a start with fewer valid points than this is chosen only where every one has
 
     def __post_init__(self):
         if self.features not in FEATURES:
