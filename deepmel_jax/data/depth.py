@@ -14,6 +14,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import ConfigError
+from .calibration import Calibration
 
 
 @dataclass(frozen=True)
@@ -48,29 +49,16 @@ class DepthParams:
         return self.grid_rows * self.grid_cols
 
 
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole (f, cu, cv) in px at width x height, stereo baseline in m, T_s_v (left camera <- vehicle)."""
-
-    width: int
-    height: int
-    f: float
-    cu: float
-    cv: float
-    baseline_m: float
-    T_s_v: np.ndarray
-
-
-def scaled_intrinsics(calib, width: int, height: int) -> Intrinsics:
-    """The rig `calib` (fields width, height, f, cu, cv, baseline_m, T_s_v) for images resized to width x height
-    (cv2.resize maps pixel centres: u_new = (u + 0.5) * s - 0.5)."""
+def scaled_intrinsics(calib, width: int, height: int) -> Calibration:
+    """The rig `calib` (fields width, height, f, cu, cv, baseline_m, T_s_v) as a Calibration for images resized to
+    width x height (cv2.resize maps pixel centres: u_new = (u + 0.5) * s - 0.5)."""
     sx, sy = width / calib.width, height / calib.height
     if abs(sx - sy) > 1e-6:
         raise ConfigError(
             f"refine: images of {width}x{height} do not keep the aspect of the calibration's "
             f"{calib.width}x{calib.height}"
         )
-    return Intrinsics(
+    return Calibration(
         int(width),
         int(height),
         calib.f * sx,
@@ -78,6 +66,7 @@ def scaled_intrinsics(calib, width: int, height: int) -> Intrinsics:
         (calib.cv + 0.5) * sy - 0.5,
         float(calib.baseline_m),
         np.asarray(calib.T_s_v, np.float64),
+        f"{getattr(calib, 'source', 'the rig')}, scaled to {width}x{height}",
     )
 
 
@@ -119,7 +108,7 @@ def disparity(left: np.ndarray, right: np.ndarray, params: DepthParams) -> np.nd
     return np.where(ok, d_l, np.nan).astype(np.float32)
 
 
-def depth_map(left: np.ndarray, right: np.ndarray, K: Intrinsics, params: DepthParams) -> np.ndarray:
+def depth_map(left: np.ndarray, right: np.ndarray, K: Calibration, params: DepthParams) -> np.ndarray:
     """Depth along the optical axis (m) float32 [H,W] from the stereo pair; NaN where unknown or out of range."""
     if _gray(left).shape != (K.height, K.width) or _gray(right).shape != (K.height, K.width):
         raise ConfigError(f"refine depth: images of {_gray(left).shape[::-1]} for intrinsics at {K.width}x{K.height}")
@@ -138,7 +127,7 @@ class KeyframePoints:
     valid: np.ndarray
 
 
-def select_points(depth: np.ndarray, left: np.ndarray, K: Intrinsics, params: DepthParams) -> KeyframePoints:
+def select_points(depth: np.ndarray, left: np.ndarray, K: Calibration, params: DepthParams) -> KeyframePoints:
     """The pixel of largest grey-gradient magnitude with a depth in each cell of a grid_rows x grid_cols grid,
     back-projected through K and T_s_v into the vehicle frame."""
     g = cv2.GaussianBlur(_gray(left).astype(np.float32), (0, 0), 1.0)
@@ -179,7 +168,7 @@ def select_points(depth: np.ndarray, left: np.ndarray, K: Intrinsics, params: De
     return KeyframePoints(xyz_v.astype(np.float32), uv, valid)
 
 
-def keyframe_points(left: np.ndarray, right: np.ndarray, K: Intrinsics, params: DepthParams) -> KeyframePoints:
+def keyframe_points(left: np.ndarray, right: np.ndarray, K: Calibration, params: DepthParams) -> KeyframePoints:
     """A keyframe's stereo pair (RGB or grey at K's size) -> its N points."""
     return select_points(depth_map(left, right, K, params), left, K, params)
 
@@ -188,7 +177,7 @@ class PointCache:
     """KeyframePoints per vertex, computed once from an ImageCache's decoded images (thread-safe, unbounded: a
     keyframe's points are a few kB)."""
 
-    def __init__(self, images, K: Intrinsics, params: DepthParams):
+    def __init__(self, images, K: Calibration, params: DepthParams):
         self.images = images
         self.K = K
         self.params = params

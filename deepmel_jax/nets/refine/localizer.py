@@ -31,7 +31,7 @@ from .model import Refiner
 class RefinedLocalizer:
     """A first stage (images [B, H, W, 12] -> [B, 3]) and a trained refinement at one image size and rig."""
 
-    def __init__(self, first_stage: Callable, refiner: Refiner, params: dict, K: depth.Intrinsics, rc):
+    def __init__(self, first_stage: Callable, refiner: Refiner, params: dict, K: Calibration, rc):
         self.first_stage = first_stage
         self.refiner = refiner
         self.params = params
