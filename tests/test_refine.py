@@ -330,10 +330,11 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
         np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
-def test_a_table_refined_with_each_keyframe_s_features_once_equals_it_refined_pair_by_pair(tiny_synth):
-    """RefineFn.table (live maps per live keyframe, taught features per taught keyframe, rows regrouped by live
-    keyframe, batches padded) against RefineFn on each pair's own batch: the same answer for every row, in the
-    table's order, with the learned features (random weights) and three starts."""
+def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pair_by_pair(tiny_synth):
+    """RefineFn.table (one feature pass per keyframe for both roles, rows regrouped by live keyframe, batches
+    padded), with its live maps kept or (no budget) encoded again, and RefineFn.tables over two parts, against
+    RefineFn on each pair's own batch: the same answer for every row, in the table's order, with the learned
+    features (random weights) and three starts."""
     from deepmel_jax.config import load_config
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
@@ -352,9 +353,22 @@ def test_a_table_refined_with_each_keyframe_s_features_once_equals_it_refined_pa
     ref = M.Refiner(data.cam, settings, (cfg.data.image_height, cfg.data.image_width))
     params = ref.init(jax.random.PRNGKey(1))
     fn = batches.make_refine_fn(ref)
+    src, tgt = sampling.vertices(table)
+    keyframes = len(set(map(tuple, src.tolist())) | set(map(tuple, tgt.tolist())))
     whole = fn.table(params, data, table, init, batch_size=3)
+    assert fn.encoded == keyframes  # one feature pass per keyframe, live and taught roles both
+    fn.encoded = 0
+    # no room for any live map: each live keyframe encoded a second time, when its rows are solved; same answers
+    starved = fn.table(params, data, table, init, batch_size=3, map_budget_mb=0)
+    assert fn.encoded == keyframes + len(set(map(tuple, src.tolist())))
+    # two parts sharing keyframes (a table split in two): one pass per keyframe for both, each part's rows back
+    fn.encoded = 0
+    parts = fn.tables(params, data, [(table[:5], init[:5]), (table[5:], init[5:])], batch_size=3)
+    assert fn.encoded == keyframes and [len(p["xi"]) for p in parts] == [5, len(table) - 5]
     for i in range(len(table)):
         one = jax.device_get(fn(params, data.batch(table, np.array([i]), init[i : i + 1])))
+        part, j = (parts[0], i) if i < 5 else (parts[1], i - 5)
         for k in ("xi", "covariance", "cost", "num_valid", "failed", "start", "agree"):
-            np.testing.assert_allclose(whole[k][i], one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"row {i}: {k}")
-    assert len(set(map(tuple, sampling.vertices(table)[0].tolist()))) < len(table)  # live keyframes are shared
+            for name, got in (("table", whole[k][i]), ("starved", starved[k][i]), ("tables", part[k][j])):
+                np.testing.assert_allclose(got, one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"{name} row {i}: {k}")
+    assert len(set(map(tuple, src.tolist()))) < len(table)  # live keyframes are shared

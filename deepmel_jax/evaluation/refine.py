@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -170,6 +171,7 @@ def evaluate_refinement(
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
     by_kind = tables.cell_tables(graph, runs)  # every test pair, once: the table, the basin and the figure draw on it
+    todo = {}
     for kind, (table, cell_ids) in by_kind.items():
         if len(table) == 0:
             continue
@@ -184,7 +186,13 @@ def evaluate_refinement(
             0 if kind == "loc" else 1,
             init_noise if kind == "loc" else (vo_init_noise or init_noise),
         )
-        res = refine_table(refine_fn, params, data, table, init, cfg.refine.batch_size)
+        todo[kind] = (table, cell_ids, init, source)
+    # both kinds refined as one table: each test keyframe through the features once, whichever tables use it
+    t0 = time.perf_counter()
+    refined = refine_fn.tables(params, data, [(t, i) for t, _, i, _ in todo.values()], cfg.refine.batch_size)
+    result["seconds"] = time.perf_counter() - t0
+    md += [f"Refinement of both tables: {result['seconds']:.0f} s (each keyframe's features computed once).", ""]
+    for (kind, (table, cell_ids, init, source)), res in zip(todo.items(), refined):
         target = sampling.labels(table).astype(np.float64)
         base = _baseline(baseline, table)
         rows = []
@@ -219,8 +227,8 @@ def evaluate_refinement(
                     "first_stage": _rmse(init[both] - target[both]),
                 }
             rows.append(row)
-        result["kinds"][kind] = {"init": source, "seconds": float(res["seconds"]), "pairs": len(table), "rows": rows}
-        md += _markdown(kind, source, rows, float(res["seconds"]))
+        result["kinds"][kind] = {"init": source, "pairs": len(table), "rows": rows}
+        md += _markdown(kind, source, rows)
     if basin_pairs:
         result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg)
         md += [
@@ -237,7 +245,13 @@ def evaluate_refinement(
         loc_table = by_kind["loc"][0]
         pick = loc_table[np.linspace(0, len(loc_table) - 1, 3).astype(int)]
         result["alignment_figure"] = alignment_figure(
-            refine_fn, params, data, pick, _initial(graph, cfg, pick, None, 5)[0], out / "alignment.png"
+            refine_fn,
+            params,
+            data,
+            pick,
+            _initial(graph, cfg, pick, None, 5)[0],
+            out / "alignment.png",
+            batch_size=cfg.refine.batch_size,
         )
         atomic.write_text(out / "refine.json", json.dumps(result, indent=2))
         atomic.write_text(out / "refine.md", "\n".join(md) + "\n")
@@ -253,12 +267,15 @@ def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -
     table = table[np.linspace(0, len(table) - 1, min(n, len(table))).astype(int)]
     lab = sampling.labels(table)
     rng = np.random.default_rng([cfg.train.seed, 99])
-    out = []
+    inits = []
     for deg in BASINS_DEG:
         signs = rng.choice([-1.0, 1.0], size=lab.shape)
         off = signs * np.array([deg / 10 * 0.1, deg / 10 * 0.1, np.deg2rad(deg)])  # 10 deg <-> 0.1 m
-        init = (lab + off).astype(np.float32)
-        res = refine_table(refine_fn, params, data, table, init, cfg.refine.batch_size)
+        inits.append((lab + off).astype(np.float32))
+    # every offset's rows as one table: the pairs' keyframes through the features once
+    results = refine_fn.tables(params, data, [(table, init) for init in inits], cfg.refine.batch_size)
+    out = []
+    for deg, res in zip(BASINS_DEG, results):
         med = pair_errors(data.cam, data.batch(table, np.arange(len(table)), res["xi"]), res["xi"])
         out.append(
             {
@@ -272,11 +289,19 @@ def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -
 
 
 def alignment_figure(
-    refine_fn, params, data: RefineData, table: np.ndarray, init: np.ndarray, path: Path, scale: int = 4
+    refine_fn,
+    params,
+    data: RefineData,
+    table: np.ndarray,
+    init: np.ndarray,
+    path: Path,
+    scale: int = 4,
+    batch_size: int | None = None,
 ) -> dict:
     """A PNG per pair side by side (live left image, enlarged): the taught points projected under the initial pose
-    (red), the refined one (green) and the true one (white dots); returns the pairs' median errors (px)."""
-    res = refine_table(refine_fn, params, data, table, init, len(table))
+    (red), the refined one (green) and the true one (white dots); returns the pairs' median errors (px).
+    batch_size: the refinement's batch shape (the table's one, compiled already; default len(table))."""
+    res = refine_table(refine_fn, params, data, table, init, batch_size or len(table))
     batch = data.batch(table, np.arange(len(table)), init)
     tiles, errs = [], []
     for i in range(len(table)):
@@ -323,10 +348,10 @@ def _f(v, fmt=".3f"):
     return "-" if v is None else format(v, fmt)
 
 
-def _markdown(kind, source, rows, seconds) -> list[str]:
+def _markdown(kind, source, rows) -> list[str]:
     has_base = "on_baseline_pairs" in rows[0]
     lines = [
-        f"## {kind} ({rows[-1]['n']} pairs; initial poses: {source}; refinement {seconds:.0f} s)",
+        f"## {kind} ({rows[-1]['n']} pairs; initial poses: {source})",
         "",
         "| cell | n | first stage RMSE x / y / θ° | refined RMSE x / y / θ° | skill first | skill refined "
         "| refine failed |" + (" baseline coverage | on baseline's pairs: baseline / refined |" if has_base else ""),

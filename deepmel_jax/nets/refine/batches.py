@@ -20,6 +20,7 @@ from .geometry import Camera
 from .model import ANSWER_POINTS, Refiner, RefineSettings, reprojection_errors, select
 
 SUCCESS_PX = 1.0  # a refined pair succeeds when its taught points' median reprojection error is below this
+MAP_BUDGET_MB = 2048  # RefineFn.table keeps at most this much of live keyframes' feature maps between passes
 
 
 def init_poses(labels: np.ndarray, noise: list[float], seed: int, step: int) -> np.ndarray:
@@ -84,8 +85,10 @@ class RefineData:
 
 class RefineFn:
     """A Refiner's jitted refinement. `fn(params, batch)` refines a batch dict (RefineData.batch's);
-    `fn.table(params, data, table, init, batch_size)` refines a whole table with each keyframe's features computed
-    once (a live keyframe's maps, a taught keyframe's features at its points) instead of once per pair. Both give
+    `fn.table(params, data, table, init, batch_size)` refines a whole table with one feature pass per keyframe,
+    whether it is live, taught or both (a live keyframe's maps are kept up to MAP_BUDGET_MB, a taught keyframe's
+    features at its points always), instead of one per pair; `fn.tables` refines several tables that way at once
+    (evaluate's VO and localization tables share their keyframes). All give
     xi, covariance, cost, num_valid, failed, start (the index into settings.start_heading_deg of the start
     kept; 0 with a single start) and agree (how many starts, the kept one included, ended at its pose).
     multi_start=False: the first stage's pose only (training's validation)."""
@@ -118,35 +121,74 @@ class RefineFn:
 
         self.batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
         self._live = jax.jit(refiner.live_levels)
-        self._taught = jax.jit(refiner.taught_levels)
+        self._keyframes = jax.jit(refiner.keyframe_levels)
         self._solve = jax.jit(solve)
+        self.encoded = 0  # keyframes passed through the features by `table` (each once where the maps fit)
 
     def __call__(self, params, batch: dict) -> dict:
         return self.batch(params, batch)
 
-    def table(self, params, data: "RefineData", table: np.ndarray, init: np.ndarray, batch_size: int) -> dict:
+    def table(
+        self,
+        params,
+        data: "RefineData",
+        table: np.ndarray,
+        init: np.ndarray,
+        batch_size: int,
+        map_budget_mb: int = MAP_BUDGET_MB,
+    ) -> dict:
         n = len(table)
         src, tgt = (np.asarray(v) for v in sampling.vertices(table))
-        # each taught keyframe's features at its points, once
+        live_keys = list(dict.fromkeys(map(tuple, src[np.lexsort((src[:, 1], src[:, 0]))].tolist())))
+        taught_set = set(map(tuple, tgt.tolist()))
+        live_set = set(live_keys)
+        # one feature pass per keyframe, live and taught roles both: a taught keyframe keeps its features at its
+        # points (small); a live one keeps its maps while they fit map_budget_mb (the others are encoded again,
+        # once, when their rows are solved)
         taught: dict[tuple[int, int], list] = {}
-        keys = list(dict.fromkeys(map(tuple, tgt.tolist())))
+        maps: dict[tuple[int, int], list] = {}
+        budget = map_budget_mb << 20
+        keys = list(dict.fromkeys(live_keys + list(dict.fromkeys(map(tuple, tgt.tolist())))))
+        no_points = None
         for i in range(0, len(keys), batch_size):
-            part = _padded(keys[i : i + batch_size], batch_size)
+            real = keys[i : i + batch_size]
+            part = _padded(real, batch_size)
             images = np.stack([data.images.get(v, "left") for v in part])
-            uv = np.stack([data.points.get(v).uv for v in part])
-            levels = jax.device_get(self._taught(params, images, uv))
-            for j, v in enumerate(part[: min(batch_size, len(keys) - i)]):
-                taught[v] = [(f[j], c[j]) for f, c in levels]
-        # rows by live keyframe: a group of batch_size live keyframes' maps computed once, then its rows solved
+            if no_points is None:
+                no_points = np.zeros_like(data.points.get(next(iter(taught_set))).uv)
+            uv = np.stack([data.points.get(v).uv if v in taught_set else no_points for v in part])
+            lv, tv = jax.device_get(self._keyframes(params, images, uv))
+            self.encoded += len(real)
+            for j, v in enumerate(real):
+                if v in taught_set:
+                    taught[v] = [(f[j], c[j]) for f, c in tv]
+                if v in live_set:
+                    kept = [(f[j], c[j]) for f, c in lv]
+                    size = sum(f.nbytes + c.nbytes for f, c in kept)
+                    if size <= budget:
+                        maps[v], budget = [(np.array(f), np.array(c)) for f, c in kept], budget - size
+        # rows by live keyframe, solved in batches of batch_size rows over at most batch_size live keyframes
         order = np.lexsort((src[:, 1], src[:, 0]))
-        live_keys = list(dict.fromkeys(map(tuple, src[order].tolist())))
         row_key = [tuple(v) for v in src.tolist()]
         out: dict[str, np.ndarray] = {}
         pos = 0
         for g in range(0, len(live_keys), batch_size):
             group = live_keys[g : g + batch_size]
+            missing = [v for v in group if v not in maps]
+            if missing:
+                images = np.stack([data.images.get(v, "left") for v in _padded(missing, batch_size)])
+                again = jax.device_get(self._live(params, images))
+                self.encoded += len(missing)
+                for j, v in enumerate(missing):
+                    maps[v] = [(f[j], c[j]) for f, c in again]
             slot = {v: j for j, v in enumerate(group)}
-            live = self._live(params, np.stack([data.images.get(v, "left") for v in _padded(group, batch_size)]))
+            padded = _padded(group, batch_size)
+            live = [
+                (np.stack([maps[v][lvl][0] for v in padded]), np.stack([maps[v][lvl][1] for v in padded]))
+                for lvl in range(len(maps[group[0]]))
+            ]
+            for v in missing:
+                del maps[v]
             rows = []
             while pos < n and row_key[order[pos]] in slot:
                 rows.append(order[pos])
@@ -178,6 +220,23 @@ class RefineFn:
                         out[key] = np.zeros((n,) + v.shape[1:], v.dtype)
                     out[key][r[:k]] = v[:k]
         return out
+
+    def tables(
+        self, params, data: "RefineData", parts, batch_size: int, map_budget_mb: int = MAP_BUDGET_MB
+    ) -> list[dict]:
+        """Several (table, init) parts refined as one table (`table`): a keyframe in several parts (a VO pair's and
+        a localization pair's, live in one and taught in another) is encoded once; one result per part."""
+        parts = [(np.asarray(t), np.asarray(i, np.float32)) for t, i in parts]
+        whole = self.table(
+            params,
+            data,
+            np.concatenate([t for t, _ in parts]),
+            np.concatenate([i for _, i in parts]),
+            batch_size,
+            map_budget_mb,
+        )
+        cuts = np.cumsum([0] + [len(t) for t, _ in parts])
+        return [{k: v[a:b] for k, v in whole.items()} for a, b in zip(cuts[:-1], cuts[1:])]
 
 
 AGREE_M, AGREE_RAD = 0.02, math.radians(0.3)  # two starts that ended this close reached the same pose

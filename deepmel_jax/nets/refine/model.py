@@ -107,13 +107,15 @@ class Refiner:
         """Per level, (features [B, h, w, C], confidence [B, h, w]) of live left images [B, H, W, 3]."""
         return [(fmap, conf) for fmap, conf, _ in self.levels(params, images)]
 
-    def taught_levels(self, params: dict, images: jax.Array, uv: jax.Array) -> list[tuple[jax.Array, jax.Array]]:
-        """Per level, (features [B, N, C] L2-normalised, confidence [B, N]) of taught left images [B, H, W, 3] at
-        their points' pixels uv [B, N, 2]."""
-        return _at_points(self.levels(params, images), uv)
+    def keyframe_levels(self, params: dict, images: jax.Array, uv: jax.Array):
+        """One feature pass over left images [B, H, W, 3], both roles: (live_levels' maps, the features and
+        confidence at the full-size pixels uv [B, N, 2] of each image's own taught points, per level: [B, N, C]
+        L2-normalised and [B, N])."""
+        maps = self.levels(params, images)
+        return [(fmap, conf) for fmap, conf, _ in maps], _at_points(maps, uv)
 
     def solve(self, params: dict, live, taught, points, valid, init, offsets=None) -> Result:
-        """Refine init [B, 3] from the live and taught levels (live_levels, taught_levels) and the taught points
+        """Refine init [B, 3] from the live and taught levels (live_levels, keyframe_levels) and the taught points
         [B, N, 3] with their mask [B, N]; offsets as in apply."""
         s = self.settings
 
