@@ -123,6 +123,28 @@ def test_residual_jacobian_matches_finite_differences(cam):
             np.testing.assert_allclose(J[mask][..., k], fd[mask], atol=1e-5, rtol=1e-4)
 
 
+def test_the_solver_s_normal_equations_are_those_of_the_explicit_jacobian(cam):
+    """normal_equations (channel sums per point, no [N, C, 3] Jacobian) against J^T W J and J^T W r formed from
+    linearize's J, in float64, with Cauchy weights and both confidences far from 1 and some points masked."""
+    with jax.enable_x64(True):
+        c64 = G.Camera(*(jnp.asarray(x, jnp.float64) for x in cam))
+        pts = jnp.asarray(ground_points(cam, N)[0], jnp.float64)
+        rng = np.random.default_rng(3)
+        live = jnp.asarray(smooth_field(), jnp.float64)
+        conf = jnp.asarray(rng.uniform(0.2, 1.0, (H, W)))
+        lvl = S.Level(live, conf, jnp.asarray(rng.normal(0, 0.3, (N, 4))), jnp.asarray(rng.uniform(0.2, 1, N)), 1.0)
+        valid = jnp.asarray(rng.uniform(size=N) > 0.2)
+        q = G.se2_invert(jnp.array([0.1, 0.05, 0.03], jnp.float64))
+        r, J, w, mask = S.linearize(c64, pts, valid, q, lvl, 0.1)
+        H_, g, sq, w2, mask2 = S.normal_equations(c64, pts, valid, q, lvl, 0.1)
+        assert 0 < int(mask.sum()) < N and float(w[mask].max()) > 1.5 * float(w[mask].min())  # weights differ
+        np.testing.assert_array_equal(mask, mask2)
+        np.testing.assert_allclose(w2, w, rtol=1e-12)
+        np.testing.assert_allclose(sq, jnp.sum(r * r, -1), rtol=1e-12)
+        np.testing.assert_allclose(H_, jnp.einsum("n,nci,ncj->ij", w, J, J), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(g, jnp.einsum("n,nci,nc->i", w, J, r), rtol=1e-10, atol=1e-12)
+
+
 def test_one_step_solves_a_linear_problem_exactly(cam):
     """Undamped, unit weights: the step is the least-squares solution of the linearised residuals r + J delta
     (numpy's lstsq on the same r and J), and on a live map linear in u, v it removes all but the projection's

@@ -647,6 +647,7 @@ def follow_path(
     window: int,
     gates: EvalConfig | None = None,
     vo_variance: np.ndarray | None = None,
+    route: Route | None = None,
 ) -> dict:
     """Follow `repeat_run` (live) along `teach_run`; returns per-step arrays (keyframes 1..n-1 of the live run).
 
@@ -660,7 +661,8 @@ def follow_path(
     alert limits accept, restarts from that teach keyframe's localization.
     gates: an EvalConfig (default: its defaults). The initial estimate is exact: the ground truth to the teach
     keyframe matched with the first live one. vo_variance [n-1, 3]: each VO step's calibrated error variance, for
-    the model-based bound recorded beside the status's ("protection_filter"; None: not recorded).
+    the model-based bound recorded beside the status's ("protection_filter"; None: not recorded). route: the
+    teach run's Route.of(graph, teach_run, window, gates) where the caller has it already.
     """
     g = gates if gates is not None else EvalConfig()
     localizer = localizer if isinstance(localizer, Localizer) else Localizer(localizer)
@@ -671,7 +673,7 @@ def follow_path(
     vo_steps = np.asarray(vo_steps, np.float64).reshape(-1, 3)
     if len(vo_steps) != n - 1:
         raise ValueError(f"vo_steps has {len(vo_steps)} rows for {n} live keyframes")
-    route = Route.of(graph, teach_run, window, g)
+    route = route if route is not None else Route.of(graph, teach_run, window, g)
     gt_c = ground_truth_teach(graph, repeat_run, teach_run)
     c = int(gt_c[0])
     est = relative_poses(graph, (repeat_run, live[:1]), (teach_run, teach[[c]]))[0]  # T_{c, live 0}
@@ -1147,7 +1149,7 @@ def follow(
                 if "loc_calibration" not in cache:
                     cache["loc_calibration"] = follow_refine.calibrate(stage, graph, loc_cfg, loc[0], loc[1], pipe)
                 cal = cache["loc_calibration"]
-                route = Route.of(graph, teach_run, cfg.eval.follow_window, cfg.eval)
+                route = Route.of(graph, teach_run, cfg.eval.follow_window, cfg.eval)  # follow_path's too
                 refined = follow_refine.RefinedPairs(
                     stage, localize.search, graph, teach_run, repeat_run, route.neighbours, route.T_0_teach, cal
                 )
@@ -1176,7 +1178,16 @@ def follow(
         else:
             fusion = Covariance(refined_vo["covariance"], refined.covariance)
         path = follow_path(
-            graph, teach_run, repeat_run, vo_steps, localize, fusion, cfg.eval.follow_window, cfg.eval, vo_var
+            graph,
+            teach_run,
+            repeat_run,
+            vo_steps,
+            localize,
+            fusion,
+            cfg.eval.follow_window,
+            cfg.eval,
+            vo_var,
+            route if stage is not None else None,
         )
     if "vo" in scales:
         sigma["vo_variance_scale"] = dict(zip(("x", "y", "theta"), np.asarray(scales["vo"]).tolist()))

@@ -92,6 +92,12 @@ def sample(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
     """Bilinear samples of fmap [H, W, C] at uv [N, 2] (u = column, v = row, pixel centres at integers):
     (values [N, C], d values / d uv [N, C, 2], inside bool [N]). Outside the map (less half a pixel) the sample is
     taken at the clamped position and inside is False."""
+    val, d_du, d_dv, inside = sample_parts(fmap, uv)
+    return val, jnp.stack([d_du, d_dv], axis=-1), inside
+
+
+def sample_parts(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """`sample` with the derivative in two arrays: (values [N, C], d / du [N, C], d / dv [N, C], inside [N])."""
     H, W = fmap.shape[0], fmap.shape[1]
     u, v = uv[..., 0], uv[..., 1]
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
@@ -107,7 +113,4 @@ def sample(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
     f10, f11 = fmap[v1, u0], fmap[v1, u1]
     top = f00 + a * (f01 - f00)
     bot = f10 + a * (f11 - f10)
-    val = top + b * (bot - top)
-    d_du = (1 - b) * (f01 - f00) + b * (f11 - f10)
-    d_dv = bot - top
-    return val, jnp.stack([d_du, d_dv], axis=-1), inside
+    return top + b * (bot - top), (1 - b) * (f01 - f00) + b * (f11 - f10), bot - top, inside

@@ -13,7 +13,7 @@ from typing import NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from .geometry import Camera, apply_pose, project, project_jacobian, sample, se2_compose, se2_invert, to_level
+from .geometry import Camera, apply_pose, project, project_jacobian, sample_parts, se2_compose, se2_invert, to_level
 
 MIN_POINTS = 8  # fewer valid points than this: no step, and the pair fails
 _TINY = 1e-12
@@ -58,43 +58,64 @@ def guarded_solve(A: jax.Array, b: jax.Array, ok: jax.Array) -> tuple[jax.Array,
     return jnp.where(ok, x, 0.0), ok
 
 
-def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level, cauchy_c2: float):
-    """At pose q = T_src_tgt: (residuals [N, C], Jacobians d r / d delta [N, C, 3] for the left update
-    q <- delta (+) q, weights [N], mask [N]) of the taught points in the live map."""
+def _point_terms(cam: Camera, points_v, valid, q_src_tgt, level: Level, cauchy_c2: float):
+    """At pose q = T_src_tgt, per taught point: residual r [N, C], the live features' derivative along u and v
+    (du, dv [N, C]), d uv / d delta M [N, 2, 3] for the left update q <- delta (+) q, squared residual sq [N],
+    weight w [N] and mask [N]. The live confidence is sampled with the features, as one more channel."""
     p_src = apply_pose(q_src_tgt, points_v)
     uv, front, p_cam = project(cam, p_src)
-    uv_l = to_level(uv, level.scale)
-    val, d_val, inside = sample(level.live, uv_l)
-    conf, _, _ = sample(level.live_conf[..., None], uv_l)
+    C = level.live.shape[-1]
+    val, du, dv, inside = sample_parts(
+        jnp.concatenate([level.live, level.live_conf[..., None]], -1), to_level(uv, level.scale)
+    )
+    conf, val, du, dv = val[:, C], val[:, :C], du[:, :C], dv[:, :C]
     r = val - level.taught
     mask = valid & front & inside
-    d_uv = project_jacobian(cam, p_cam, front) * level.scale  # [N, 2, 3]
-    zero, one = jnp.zeros_like(p_src[:, 0]), jnp.ones_like(p_src[:, 0])
-    d_p = jnp.stack(
-        [
-            jnp.stack([one, zero, -p_src[:, 1]], -1),
-            jnp.stack([zero, one, p_src[:, 0]], -1),
-            jnp.stack([zero, zero, zero], -1),
-        ],
-        axis=-2,
-    )  # d p_src / d delta [N, 3, 3]
-    J = d_val @ (d_uv @ d_p)
+    d_uv = project_jacobian(cam, p_cam, front) * level.scale  # d uv / d p_src [N, 2, 3]
+    # times d p_src / d delta = [[1, 0, -y], [0, 1, x], [0, 0, 0]], column by column
+    M = jnp.stack([d_uv[..., 0], d_uv[..., 1], d_uv[..., 1] * p_src[:, None, 0] - d_uv[..., 0] * p_src[:, None, 1]], -1)
     sq = jnp.sum(r * r, axis=-1)
-    w = jnp.where(mask, level.taught_conf * conf[:, 0] * cauchy_weight(sq, cauchy_c2), 0.0)
+    w = jnp.where(mask, level.taught_conf * conf * cauchy_weight(sq, cauchy_c2), 0.0)
+    return r, du, dv, M, sq, w, mask
+
+
+def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level, cauchy_c2: float):
+    """At pose q = T_src_tgt: (residuals [N, C], Jacobians d r / d delta [N, C, 3] for the left update
+    q <- delta (+) q, weights [N], mask [N]) of the taught points in the live map. The explicit Jacobian of what
+    normal_equations reduces (which the solver uses: it never forms J)."""
+    r, du, dv, M, _, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
+    J = du[..., None] * M[:, None, 0, :] + dv[..., None] * M[:, None, 1, :]
     return r, J, w, mask
+
+
+def normal_equations(cam: Camera, points_v, valid, q_src_tgt, level: Level, cauchy_c2: float):
+    """(H = J^T W J [3, 3], g = J^T W r [3], squared residuals [N], weights [N], mask [N]) at q = T_src_tgt, with
+    J and r as linearize gives them, reduced over the channels point by point (J_n = D_n M_n, D_n = [du dv] of
+    [C, 2], so J_n^T J_n = M_n^T (D_n^T D_n) M_n): no [N, C, 3] array is formed."""
+    r, du, dv, M, sq, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
+    m0, m1 = M[:, 0, :], M[:, 1, :]
+    uu, uv_, vv = jnp.sum(du * du, -1), jnp.sum(du * dv, -1), jnp.sum(dv * dv, -1)
+    H = (
+        jnp.einsum("n,ni,nj->ij", w * uu, m0, m0)
+        + jnp.einsum("n,ni,nj->ij", w * uv_, m0, m1)
+        + jnp.einsum("n,ni,nj->ij", w * uv_, m1, m0)
+        + jnp.einsum("n,ni,nj->ij", w * vv, m1, m1)
+    )
+    g = jnp.einsum("n,ni->i", w * jnp.sum(du * r, -1), m0) + jnp.einsum("n,ni->i", w * jnp.sum(dv * r, -1), m1)
+    return H, g, sq, w, mask
+
+
+def _robust_cost(sq, mask, n, cauchy_c2):
+    return jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
 
 
 def lm_step(cam, points_v, valid, q, level: Level, damping: jax.Array, cauchy_c2: float):
     """One damped Gauss-Newton step: (new q, cost, valid count, Hessian, step ok)."""
-    r, J, w, mask = linearize(cam, points_v, valid, q, level, cauchy_c2)
-    H = jnp.einsum("n,nci,ncj->ij", w, J, J)
-    g = jnp.einsum("n,nci,nc->i", w, J, r)
+    H, g, sq, _, mask = normal_equations(cam, points_v, valid, q, level, cauchy_c2)
     n = jnp.sum(mask)
     Hd = H + jnp.diag(damping * (jnp.diag(H) + 1e-6)) + 1e-9 * jnp.eye(3, dtype=H.dtype)
     delta, ok = guarded_solve(Hd, -g, (n >= MIN_POINTS) & (jnp.trace(H) > _NO_INFORMATION))
-    sq = jnp.sum(r * r, axis=-1)
-    cost = jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
-    return se2_compose(delta, q), cost, n, H, ok
+    return se2_compose(delta, q), _robust_cost(sq, mask, n, cauchy_c2), n, H, ok
 
 
 def refine_pair(
@@ -125,11 +146,9 @@ def refine_pair(
         (q, ok), _ = jax.lax.scan(body, (q, jnp.bool_(True)), None, length=n_iter)
         all_ok = all_ok & ok
         xi_levels.append(se2_invert(q))
-    r, J, w, mask = linearize(cam, points_v, valid, q, levels[-1], cauchy_c2)
-    H = jnp.einsum("n,nci,ncj->ij", w, J, J)
+    H, _, sq, w, mask = normal_equations(cam, points_v, valid, q, levels[-1], cauchy_c2)
     n = jnp.sum(mask)
-    sq = jnp.sum(r * r, axis=-1)
-    cost = jnp.sum(jnp.where(mask, cauchy_c2 * jnp.log1p(sq / cauchy_c2), 0.0)) / jnp.maximum(n, 1)
+    cost = _robust_cost(sq, mask, n, cauchy_c2)
     sigma2 = jnp.sum(w * sq) / jnp.maximum(jnp.sum(w) - 3.0, 1.0)
     H_inv, cov_ok = guarded_solve(
         H + 1e-9 * jnp.eye(3, dtype=H.dtype),
