@@ -189,3 +189,51 @@ def test_a_refined_pair_counts_unless_it_failed_or_kept_too_few_points():
         "cost": np.array([9.0, 0.0, 0.0, 0.01, 0.3]),
     }
     np.testing.assert_array_equal(fr.accepted(res), [True, False, False, True, True])
+
+
+def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
+    """RefinedPairs.one(k, c): c refined from the network's answer with the heading starts, then c's neighbours
+    from c's refined pose carried along the teach run, from that pose alone (one_start: a turned start of lower
+    cost would be a false disagreement); a refined pair not accepted is no localization."""
+    from deepmel_jax import geometry
+    from deepmel_jax.evaluation import follow_refine as fr
+
+    calls = []
+
+    class Stage:
+        def refine(self, rows, init, batch_size=None, one_start=False):
+            calls.append((rows["tgt_pose"].tolist(), np.asarray(init, np.float64), one_start))
+            n = len(rows)
+            xi = np.asarray(init, np.float64) + [0.01, 0.0, 0.0]  # the refinement moves every pose by 1 cm
+            return {
+                "xi": xi,
+                "covariance": np.tile(np.eye(3) * 1e-4, (n, 1, 1)),
+                "failed": np.zeros(n, bool),
+                "num_valid": np.full(n, fr.MIN_POINTS if not one_start else fr.MIN_POINTS - 1),
+            }
+
+    class Graph:
+        def poses(self, run):
+            return np.arange(10) + 100 * run
+
+    T_0_teach = np.stack([np.arange(10) * 0.25, np.zeros(10), np.zeros(10)], 1)  # a straight teach run
+    network = np.array([0.05, 0.02, 0.01])
+    pairs = fr.RefinedPairs(
+        Stage(),
+        lambda k, cs: np.tile(network, (len(cs), 1)),
+        Graph(),
+        1,
+        2,
+        lambda c: np.array([c - 1, c + 1]),
+        T_0_teach,
+        {"scale": [1.0, 1.0, 1.0]},
+    )
+    xi = pairs.one(3, 4)
+    np.testing.assert_allclose(xi, network + [0.01, 0, 0])
+    (c_rows, c_init, c_one), (nb_rows, nb_init, nb_one) = calls
+    assert c_rows == [104] and not c_one and nb_rows == [103, 105] and nb_one
+    np.testing.assert_allclose(c_init[0], network)
+    T_nb_c = geometry.se2_compose(geometry.se2_invert(T_0_teach[[3, 5]]), T_0_teach[4])
+    np.testing.assert_allclose(nb_init, geometry.se2_compose(T_nb_c, xi[None]), atol=1e-6)
+    # the neighbours kept too few points here: no localization against them, and they are not refined again
+    assert np.isnan(pairs.many(3, np.array([3, 5]))).all() and len(calls) == 2

@@ -102,8 +102,10 @@ class RefinedPairs:
 
     one(k, c) refines the network's answer for c, then its neighbours (neighbours(c): the ones follow's protection
     level asks for next) from that refined pose carried along the teach run (T_{c', c} T_{c, k}, T_0_teach [n, 3]
-    each teach keyframe in the first one's frame), and keeps them for keyframe k: a neighbour's refinement then
-    asks whether c's pose also explains the next taught keyframes' points, and moves off it when it does not. A
+    each teach keyframe in the first one's frame), from that pose alone (no heading starts: those cover the first
+    stage's errors, and from an already refined pose a wrong start of lower cost is a false disagreement), and
+    keeps them for keyframe k: a neighbour's refinement then asks whether c's pose also explains the next taught
+    keyframes' points, and moves off it when it does not. A
     pair not `accepted` is no localization (None / NaN). many(k, cs) answers from what is kept and refines the rest
     from the network's answers (a relocalization's search). variance(k, c) is the diagonal of the refinement's own
     covariance (follow multiplies its sigma by the calibration's scale); covariance(k, c) is the full calibrated
@@ -124,14 +126,15 @@ class RefinedPairs:
         rows["tgt_run"], rows["tgt_pose"] = self.teach_run, self.teach[np.asarray(cs)]
         return rows
 
-    def _keep(self, k: int, cs: list[int], init: np.ndarray, batch: int) -> None:
-        """Refine teach indices cs (at most `batch`) from init [len(cs), 3], padded to `batch` rows."""
+    def _keep(self, k: int, cs: list[int], init: np.ndarray, batch: int, one_start: bool = False) -> None:
+        """Refine teach indices cs (at most `batch`) from init [len(cs), 3], padded to `batch` rows (one_start:
+        from init alone, Stage.refine's)."""
         if k != self.k:
             self.k, self.kept = k, {}
         pad = batch - len(cs)
         padded = np.asarray(cs + [cs[-1]] * pad)
         init = np.concatenate([np.asarray(init, np.float64), np.repeat(init[-1:], pad, 0)])
-        res = self.stage.refine(self._rows(k, padded), init, batch)
+        res = self.stage.refine(self._rows(k, padded), init, batch, one_start)
         ok = accepted(res) & np.isfinite(init).all(axis=1)
         for j, s in enumerate(cs):
             self.kept[s] = (np.asarray(res["xi"][j], np.float64) if ok[j] else None, res["covariance"][j])
@@ -157,7 +160,7 @@ class RefinedPairs:
         nb = [int(s) for s in np.asarray(self.neighbours(c)).tolist() if int(s) not in self.kept]
         if xi is not None and nb:
             T_nb_c = geometry.se2_compose(geometry.se2_invert(self.T_0_teach[nb]), self.T_0_teach[c])
-            self._keep(k, nb, geometry.se2_compose(T_nb_c, xi[None]), NEIGHBOURS)
+            self._keep(k, nb, geometry.se2_compose(T_nb_c, xi[None]), NEIGHBOURS, one_start=True)
         return xi
 
     def many(self, k: int, cs: np.ndarray) -> np.ndarray:

@@ -114,11 +114,17 @@ class Stage:
     batch_size: int
     workdir: str
     cfg: Config  # the config it runs under: the caller's, with the [refine] section it was trained with
+    fn_one_start: Callable | None = None  # fn from the initial pose only (refine(..., one_start=True))
 
-    def refine(self, rows: np.ndarray, init: np.ndarray, batch_size: int | None = None) -> dict[str, np.ndarray]:
-        """Each row (T_tgt_src, live = source) refined from init [n, 3]: xi, covariance, cost, num_valid, failed."""
+    def refine(
+        self, rows: np.ndarray, init: np.ndarray, batch_size: int | None = None, one_start: bool = False
+    ) -> dict[str, np.ndarray]:
+        """Each row (T_tgt_src, live = source) refined from init [n, 3]: xi, covariance, cost, num_valid, failed.
+        one_start: from init alone, not from refine.start_heading_deg's turns of it (an init already as good as
+        a refined pose: the starts are there for the first stage's errors)."""
         init = np.asarray(init, np.float32)
-        return refine_table(self.fn, self.params, self.data, rows, init, batch_size or self.batch_size)
+        fn = self.fn_one_start if one_start and self.fn_one_start is not None else self.fn
+        return refine_table(fn, self.params, self.data, rows, init, batch_size or self.batch_size)
 
 
 def load_stage(workdir, graph, cfg) -> Stage:
@@ -129,7 +135,15 @@ def load_stage(workdir, graph, cfg) -> Stage:
     cfg = dataclasses.replace(cfg, refine=rc)
     data = RefineData(graph, load_calibration(graph.root), cfg)
     refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
-    return Stage(make_refine_fn(refiner), load_params(wd / "params.npz"), data, rc.batch_size, str(wd.resolve()), cfg)
+    return Stage(
+        make_refine_fn(refiner),
+        load_params(wd / "params.npz"),
+        data,
+        rc.batch_size,
+        str(wd.resolve()),
+        cfg,
+        make_refine_fn(refiner, multi_start=False),
+    )
 
 
 def evaluate_refinement(
