@@ -237,3 +237,55 @@ def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
     np.testing.assert_allclose(nb_init, geometry.se2_compose(T_nb_c, xi[None]), atol=1e-6)
     # the neighbours kept too few points here: no localization against them, and they are not refined again
     assert np.isnan(pairs.many(3, np.array([3, 5]))).all() and len(calls) == 2
+
+    # with_neighbours (follow --refine): the answer is c's combined with the neighbours' that agree with it; each
+    # neighbour's answer, placed in c's frame, is 1 cm further along x than c's, so with equal covariances the
+    # combination is 2/3 cm past c's own, and its variance a third
+    class Accepting(Stage):
+        def refine(self, rows, init, batch_size=None, one_start=False):
+            out = super().refine(rows, init, batch_size, one_start)
+            out["num_valid"] = np.full(len(rows), fr.MIN_POINTS)
+            return out
+
+    pairs = fr.RefinedPairs(
+        Accepting(),
+        lambda k, cs: np.tile(network, (len(cs), 1)),
+        Graph(),
+        1,
+        2,
+        lambda c: np.array([c - 1, c + 1]),
+        T_0_teach,
+        {"scale": [1.0, 1.0, 1.0]},
+        with_neighbours=True,
+    )
+    z = pairs.one(3, 4)
+    np.testing.assert_allclose(z, network + [0.01 + 0.02 / 3, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(pairs.variance(3, 4), np.full(3, 1e-4 / 3), rtol=1e-9)
+    np.testing.assert_allclose(pairs.many(3, np.array([4]))[0], network + [0.01, 0.0, 0.0])  # c's own, for spread
+
+
+def test_combine_weights_each_answer_by_its_information_in_c_s_frame():
+    """follow_refine.combine on hand numbers: c's answer and a neighbour's placed through T_{c, c'} (a quarter turn,
+    so the neighbour's x variance becomes y's), the information-weighted mean, the heading taken about c's across
+    +-pi, and the summed information's inverse; a neighbour's answer elsewhere (beyond same_pose) is left out."""
+    from deepmel_jax import geometry
+    from deepmel_jax.evaluation import follow_refine as fr
+
+    xi = np.array([1.0, 2.0, np.pi - 0.001])
+    cov = np.diag([1e-4, 1e-4, 1e-4])
+    T_c_nb = np.array([[0.5, 0.0, np.pi / 2]])
+
+    def neighbour(offset):  # the neighbour's T_{c', k} that places at xi + offset
+        return geometry.se2_compose(geometry.se2_invert(T_c_nb[0]), xi + offset)[None]
+
+    cov_nb = np.diag([4e-4, 1e-4, 1e-4])[None]  # x (along c') is 4x less sure: y in c's frame
+    z, P = fr.combine(xi, cov, T_c_nb, neighbour([0.01, 0.0, 0.004]), cov_nb)
+    np.testing.assert_allclose(P, np.diag([0.5e-4, 0.8e-4, 0.5e-4]), rtol=1e-9, atol=1e-15)
+    # x: equal information, the mean half way; y: both agree; heading: half way, wrapped across pi
+    np.testing.assert_allclose(z[:2], [1.005, 2.0], atol=1e-9)
+    np.testing.assert_allclose(geometry.wrap_angle(z[2] - xi[2]), 0.002, atol=1e-9)
+    assert -np.pi <= z[2] <= np.pi
+    for far in ([0.03, 0.0, 0.0], [0.0, 0.0, np.radians(0.5)]):  # elsewhere: c's own answer back
+        z1, P1 = fr.combine(xi, cov, T_c_nb, neighbour(far), cov_nb)
+        np.testing.assert_allclose(z1, xi, atol=1e-12)
+        np.testing.assert_allclose(P1, cov, rtol=1e-12)

@@ -1048,9 +1048,10 @@ def follow(
     refine: a refinement's workdir (train --task refine): the network's localization of the chosen teach keyframe
     (and of its neighbours, for the protection level) and every VO step are refined, fused by `Covariance` on the
     refinement's covariance calibrated on the validation tables (follow_refine.calibrate; its sigma is what the
-    protection level claims), and a refined pair that failed or has too few valid points (follow_refine.accepted)
-    is no localization. eval.follow_fusion is not used then. refine_cache: the calibrations and refined VO steps already
-    computed (follow_all).
+    protection level claims); a localization is the chosen keyframe's refinement combined with its neighbours'
+    that agree with it (follow_refine.combine); a refined pair that failed or has too few valid points
+    (follow_refine.accepted) is no localization. eval.follow_fusion is not used then. refine_cache: the
+    calibrations and refined VO steps already computed (follow_all).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
@@ -1147,15 +1148,26 @@ def follow(
                 localize, sigma = with_sigma(localize, graph, loc_cfg, loc, pipe, loc_workdir, scales.get("loc"))
             else:
                 if "loc_calibration" not in cache:
-                    cache["loc_calibration"] = follow_refine.calibrate(stage, graph, loc_cfg, loc[0], loc[1], pipe)
+                    cache["loc_calibration"] = follow_refine.calibrate(
+                        stage, graph, loc_cfg, loc[0], loc[1], pipe, with_neighbours=True
+                    )
                 cal = cache["loc_calibration"]
                 route = Route.of(graph, teach_run, cfg.eval.follow_window, cfg.eval)  # follow_path's too
                 refined = follow_refine.RefinedPairs(
-                    stage, localize.search, graph, teach_run, repeat_run, route.neighbours, route.T_0_teach, cal
+                    stage,
+                    localize.search,
+                    graph,
+                    teach_run,
+                    repeat_run,
+                    route.neighbours,
+                    route.T_0_teach,
+                    cal,
+                    with_neighbours=True,
                 )
                 localize = Localizer(refined.one, refined.many, refined.variance, np.asarray(cal["scale"]))
                 sigma = {
-                    "sigma_source": "the refinement's covariance, times its RMS error / sigma on the validation table",
+                    "sigma_source": "the covariance of the refinement combined with its agreeing neighbours', "
+                    "times its RMS error / sigma on the validation table (the same combination)",
                     "variance_scale": dict(zip(("x", "y", "theta"), cal["scale"])),
                 }
         else:

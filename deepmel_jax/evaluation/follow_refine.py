@@ -15,6 +15,7 @@ from .. import geometry
 from ..data import sampling
 from ..errors import ConfigError
 from ..nets import inference
+from ..nets.refine.batches import same_pose
 from ..nets.refine.model import ANSWER_POINTS
 from ..nets.refine.solver import FAILED_VARIANCE
 from .evaluate import vo_drift
@@ -34,10 +35,15 @@ def accepted(res: dict) -> np.ndarray:
     return ~np.asarray(res["failed"], bool) & (res["num_valid"] >= MIN_POINTS)
 
 
-def calibrate(stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CALIBRATION_ROWS) -> dict:
+def calibrate(
+    stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CALIBRATION_ROWS, with_neighbours: bool = False
+) -> dict:
     """One kind's calibration on its validation table (cfg.train.task's; evenly spaced max_rows rows), refined
     from the network's own predictions: per DOF, the RMS of error / sigma (sigma from the refinement's covariance)
-    over the accepted pairs: the factor the protection level and the fusion multiply sigma by."""
+    over the accepted pairs: the factor the protection level and the fusion multiply sigma by. with_neighbours
+    (localization): each row's estimate is what follow uses, the row's refinement combined with its teach
+    keyframe's neighbours' (`combine`), each refined from the row's refined pose carried to it, from that pose
+    alone; "scale_single" and "rmse_single" are the row's own."""
     val = sampling.task_tables(graph, cfg)[1]
     if len(val) == 0:
         raise ConfigError(f"the {cfg.train.task} validation table is empty: the refinement cannot be calibrated")
@@ -47,16 +53,76 @@ def calibrate(stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CAL
     ok = accepted(res)
     if not ok.any():
         raise ConfigError(f"no {cfg.train.task} validation pair refined: the refinement cannot be calibrated")
-    d = np.asarray(res["xi"], np.float64) - sampling.labels(val).astype(np.float64)
+    xi, cov = np.asarray(res["xi"], np.float64), np.asarray(res["covariance"], np.float64)
+    out = {"rows": int(len(val)), "accepted": int(ok.sum())}
+    if with_neighbours:
+        out["scale_single"], out["rmse_single"] = _scale(xi, cov, val, ok)
+        xi, cov = _with_neighbours(stage, graph, cfg, val, xi, cov, ok)
+    out["scale"], out["rmse"] = _scale(xi, cov, val, ok)
+    return out
+
+
+def _scale(xi, cov, table, ok) -> tuple[list, list]:
+    d = xi - sampling.labels(table).astype(np.float64)
     d[:, 2] = geometry.wrap_angle(d[:, 2])
-    var = np.diagonal(np.asarray(res["covariance"], np.float64), axis1=1, axis2=2)
-    scale = np.sqrt(np.mean(d[ok] ** 2 / var[ok], axis=0))
-    return {
-        "rows": int(len(val)),
-        "accepted": int(ok.sum()),
-        "scale": scale.tolist(),
-        "rmse": np.sqrt(np.mean(d[ok] ** 2, axis=0)).tolist(),
-    }
+    var = np.diagonal(cov, axis1=1, axis2=2)
+    return np.sqrt(np.mean(d[ok] ** 2 / var[ok], axis=0)).tolist(), np.sqrt(np.mean(d[ok] ** 2, axis=0)).tolist()
+
+
+def _with_neighbours(stage, graph, cfg, val, xi, cov, ok):
+    """Each accepted row's (xi, cov) combined with its teach keyframe's neighbours', as RefinedPairs.one does."""
+    from .follow import Route  # follow imports this module
+
+    routes, rows, owner, carried, T_c_nb = {}, [], [], [], []
+    for i in np.flatnonzero(ok):
+        run = int(val[i]["tgt_run"])
+        if run not in routes:
+            routes[run] = Route.of(graph, run, cfg.eval.follow_window, cfg.eval)
+        route, poses = routes[run], graph.poses(run)
+        c = int(np.searchsorted(poses, val[i]["tgt_pose"]))
+        for nb in route.neighbours(c).tolist():
+            T = geometry.se2_compose(geometry.se2_invert(route.T_0_teach[c]), route.T_0_teach[nb])  # T_{c, c'}
+            row = val[i].copy()
+            row["tgt_pose"] = poses[nb]
+            rows.append(row)
+            owner.append(i)
+            carried.append(geometry.se2_compose(geometry.se2_invert(T), xi[i]))
+            T_c_nb.append(T)
+    xi, cov = xi.copy(), cov.copy()
+    if not rows:
+        return xi, cov
+    owner = np.asarray(owner)
+    res = stage.refine(np.asarray(rows, dtype=val.dtype), np.asarray(carried), one_start=True)
+    good = accepted(res)
+    for i in np.unique(owner):
+        j = np.flatnonzero((owner == i) & good)
+        xi[i], cov[i] = combine(
+            xi[i], cov[i], np.asarray(T_c_nb)[j], np.asarray(res["xi"], np.float64)[j], np.asarray(res["covariance"])[j]
+        )
+    return xi, cov
+
+
+def combine(xi, cov, T_c_nb, xi_nb, cov_nb) -> tuple[np.ndarray, np.ndarray]:
+    """One localization T_{c, k} from c's own (xi [3], cov [3, 3]) and its neighbours' T_{c', k} (xi_nb [m, 3],
+    cov_nb [m, 3, 3]) placed in c's frame through T_c_nb [m, 3] (T_{c, c'}) that agree with xi (same_pose: within
+    2 cm and 0.3 deg): the information-weighted mean, its heading taken about xi's, and its covariance (the sum of
+    the informations, inverted). The same live image is
+    in every term, so the errors are not independent; the calibration (on the same combination) absorbs that."""
+    xi = np.asarray(xi, np.float64)
+    zs, infos = [xi], [np.linalg.inv(np.asarray(cov, np.float64))]
+    for T, x, P in zip(np.asarray(T_c_nb, np.float64), np.asarray(xi_nb, np.float64), np.asarray(cov_nb, np.float64)):
+        z = geometry.se2_compose(T, x)
+        z[2] = xi[2] + geometry.wrap_angle(z[2] - xi[2])
+        if not bool(same_pose(z, xi)):
+            continue  # an answer elsewhere is no second measurement of this one (the spread still sees it)
+        c, s = np.cos(T[2]), np.sin(T[2])
+        J = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # d z / d x
+        zs.append(z)
+        infos.append(np.linalg.inv(J @ P @ J.T))
+    total = np.linalg.inv(sum(infos))
+    z = total @ sum(L @ v for L, v in zip(infos, zs))
+    z[2] = geometry.wrap_angle(z[2])
+    return z, total
 
 
 def scale_matrix(cov: np.ndarray, scale) -> np.ndarray:
@@ -105,15 +171,30 @@ class RefinedPairs:
     each teach keyframe in the first one's frame), from that pose alone (no heading starts: those cover the first
     stage's errors, and from an already refined pose a wrong start of lower cost is a false disagreement), and
     keeps them for keyframe k: a neighbour's refinement then asks whether c's pose also explains the next taught
-    keyframes' points, and moves off it when it does not. A
-    pair not `accepted` is no localization (None / NaN). many(k, cs) answers from what is kept and refines the rest
-    from the network's answers (a relocalization's search). variance(k, c) is the diagonal of the refinement's own
-    covariance (follow multiplies its sigma by the calibration's scale); covariance(k, c) is the full calibrated
+    keyframes' points, and moves off it when it does not. with_neighbours: one(k, c) answers c's refinement combined
+    with the neighbours' that agree with it (`combine`; follow --refine, calibrated the same way: calibrate's
+    with_neighbours), else c's own. A pair not `accepted` is no localization (None / NaN). many(k, cs) answers
+    from what is kept (each keyframe's own refinement) and refines the rest from the network's answers (a
+    relocalization's search). variance(k, c) is the diagonal of the covariance of one(k, c)'s answer (follow
+    multiplies its sigma by the calibration's scale); covariance(k, c) is the full calibrated
     3x3, for follow.Covariance. Batches: one pair, then NEIGHBOURS pairs (padded): two static shapes.
     """
 
-    def __init__(self, stage: Stage, first_stage: Callable, graph, teach_run, repeat_run, neighbours, T_0_teach, cal):
+    def __init__(
+        self,
+        stage: Stage,
+        first_stage: Callable,
+        graph,
+        teach_run,
+        repeat_run,
+        neighbours,
+        T_0_teach,
+        cal,
+        with_neighbours: bool = False,
+    ):
         self.stage, self.first_stage, self.neighbours, self.cal = stage, first_stage, neighbours, cal
+        self.with_neighbours = with_neighbours
+        self.combined: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.T_0_teach = np.asarray(T_0_teach, np.float64)
         self.live, self.teach = graph.poses(repeat_run), graph.poses(teach_run)
         self.teach_run, self.repeat_run = teach_run, repeat_run
@@ -130,7 +211,7 @@ class RefinedPairs:
         """Refine teach indices cs (at most `batch`) from init [len(cs), 3], padded to `batch` rows (one_start:
         from init alone, Stage.refine's)."""
         if k != self.k:
-            self.k, self.kept = k, {}
+            self.k, self.kept, self.combined = k, {}, {}
         pad = batch - len(cs)
         padded = np.asarray(cs + [cs[-1]] * pad)
         init = np.concatenate([np.asarray(init, np.float64), np.repeat(init[-1:], pad, 0)])
@@ -143,7 +224,7 @@ class RefinedPairs:
 
     def _from_network(self, k: int, cs) -> None:
         if k != self.k:
-            self.k, self.kept = k, {}
+            self.k, self.kept, self.combined = k, {}, {}
         todo = [s for s in dict.fromkeys(int(s) for s in cs) if s not in self.kept]
         for i in range(0, len(todo), NEIGHBOURS):
             chunk = todo[i : i + NEIGHBOURS]
@@ -157,23 +238,39 @@ class RefinedPairs:
             init = np.asarray(self.first_stage(k, np.full(NEIGHBOURS, c)), np.float64).reshape(NEIGHBOURS, 3)[:1]
             self._keep(k, [c], init, 1)
         xi = self.kept[c][0]
-        nb = [int(s) for s in np.asarray(self.neighbours(c)).tolist() if int(s) not in self.kept]
+        around = [int(s) for s in np.asarray(self.neighbours(c)).tolist()]
+        nb = [s for s in around if s not in self.kept]
         if xi is not None and nb:
             T_nb_c = geometry.se2_compose(geometry.se2_invert(self.T_0_teach[nb]), self.T_0_teach[c])
             self._keep(k, nb, geometry.se2_compose(T_nb_c, xi[None]), NEIGHBOURS, one_start=True)
-        return xi
+        if xi is None or not self.with_neighbours:
+            return xi
+        got = [s for s in around if self.kept[s][0] is not None]
+        T_c_nb = geometry.se2_compose(geometry.se2_invert(self.T_0_teach[c]), self.T_0_teach[got]).reshape(-1, 3)
+        self.combined[c] = combine(
+            xi,
+            self.kept[c][1],
+            T_c_nb,
+            np.asarray([self.kept[s][0] for s in got]).reshape(-1, 3),
+            np.asarray([self.kept[s][1] for s in got]).reshape(-1, 3, 3),
+        )
+        return self.combined[c][0]
 
     def many(self, k: int, cs: np.ndarray) -> np.ndarray:
         self._from_network(k, cs)
         return np.stack([self.kept[int(s)][0] if self.kept[int(s)][0] is not None else np.full(3, np.nan) for s in cs])
 
-    def variance(self, k: int, c: int) -> np.ndarray:
+    def _cov(self, k: int, c: int) -> np.ndarray:
+        """The covariance of one(k, c)'s answer: the combined one where one(k, c) combined, else c's own."""
         self._from_network(k, [c])
-        return np.diagonal(np.asarray(self.kept[int(c)][1], np.float64)).copy()
+        hit = self.combined.get(int(c)) if k == self.k else None
+        return np.asarray(hit[1] if hit is not None else self.kept[int(c)][1], np.float64)
+
+    def variance(self, k: int, c: int) -> np.ndarray:
+        return np.diagonal(self._cov(k, c)).copy()
 
     def covariance(self, k: int, c: int) -> np.ndarray:
-        self._from_network(k, [c])
-        return scale_matrix(self.kept[int(c)][1], self.cal["scale"])
+        return scale_matrix(self._cov(k, c), self.cal["scale"])
 
 
 def drift(vo_table: np.ndarray, steps: dict[str, np.ndarray], run: int, name: str) -> dict:
