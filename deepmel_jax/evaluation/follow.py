@@ -1149,7 +1149,13 @@ def follow(
             else:
                 if "loc_calibration" not in cache:
                     cache["loc_calibration"] = follow_refine.calibrate(
-                        stage, graph, loc_cfg, loc[0], loc[1], pipe, with_neighbours=True
+                        stage,
+                        graph,
+                        loc_cfg,
+                        loc[0],
+                        loc[1],
+                        pipe,
+                        route_of=lambda run: Route.of(graph, run, cfg.eval.follow_window, cfg.eval),
                     )
                 cal = cache["loc_calibration"]
                 route = Route.of(graph, teach_run, cfg.eval.follow_window, cfg.eval)  # follow_path's too

@@ -36,13 +36,13 @@ def accepted(res: dict) -> np.ndarray:
 
 
 def calibrate(
-    stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CALIBRATION_ROWS, with_neighbours: bool = False
+    stage: Stage, graph, cfg, model, params, pipe, max_rows: int = CALIBRATION_ROWS, route_of: Callable | None = None
 ) -> dict:
     """One kind's calibration on its validation table (cfg.train.task's; evenly spaced max_rows rows), refined
     from the network's own predictions: per DOF, the RMS of error / sigma (sigma from the refinement's covariance)
-    over the accepted pairs: the factor the protection level and the fusion multiply sigma by. with_neighbours
-    (localization): each row's estimate is what follow uses, the row's refinement combined with its teach
-    keyframe's neighbours' (`combine`), each refined from the row's refined pose carried to it, from that pose
+    over the accepted pairs: the factor the protection level and the fusion multiply sigma by. route_of (run ->
+    follow.Route; localization): each row's estimate is what follow uses, the row's refinement combined with its
+    teach keyframe's neighbours' (`combine`), each refined from the row's refined pose carried to it, from that pose
     alone; "scale_single" and "rmse_single" are the row's own."""
     val = sampling.task_tables(graph, cfg)[1]
     if len(val) == 0:
@@ -55,9 +55,9 @@ def calibrate(
         raise ConfigError(f"no {cfg.train.task} validation pair refined: the refinement cannot be calibrated")
     xi, cov = np.asarray(res["xi"], np.float64), np.asarray(res["covariance"], np.float64)
     out = {"rows": int(len(val)), "accepted": int(ok.sum())}
-    if with_neighbours:
+    if route_of is not None:
         out["scale_single"], out["rmse_single"] = _scale(xi, cov, val, ok)
-        xi, cov = _with_neighbours(stage, graph, cfg, val, xi, cov, ok)
+        xi, cov = _with_neighbours(stage, graph, route_of, val, xi, cov, ok)
     out["scale"], out["rmse"] = _scale(xi, cov, val, ok)
     return out
 
@@ -69,15 +69,13 @@ def _scale(xi, cov, table, ok) -> tuple[list, list]:
     return np.sqrt(np.mean(d[ok] ** 2 / var[ok], axis=0)).tolist(), np.sqrt(np.mean(d[ok] ** 2, axis=0)).tolist()
 
 
-def _with_neighbours(stage, graph, cfg, val, xi, cov, ok):
+def _with_neighbours(stage, graph, route_of, val, xi, cov, ok):
     """Each accepted row's (xi, cov) combined with its teach keyframe's neighbours', as RefinedPairs.one does."""
-    from .follow import Route  # follow imports this module
-
     routes, rows, owner, carried, T_c_nb = {}, [], [], [], []
     for i in np.flatnonzero(ok):
         run = int(val[i]["tgt_run"])
         if run not in routes:
-            routes[run] = Route.of(graph, run, cfg.eval.follow_window, cfg.eval)
+            routes[run] = route_of(run)
         route, poses = routes[run], graph.poses(run)
         c = int(np.searchsorted(poses, val[i]["tgt_pose"]))
         for nb in route.neighbours(c).tolist():
@@ -173,7 +171,7 @@ class RefinedPairs:
     keeps them for keyframe k: a neighbour's refinement then asks whether c's pose also explains the next taught
     keyframes' points, and moves off it when it does not. with_neighbours: one(k, c) answers c's refinement combined
     with the neighbours' that agree with it (`combine`; follow --refine, calibrated the same way: calibrate's
-    with_neighbours), else c's own. A pair not `accepted` is no localization (None / NaN). many(k, cs) answers
+    route_of), else c's own. A pair not `accepted` is no localization (None / NaN). many(k, cs) answers
     from what is kept (each keyframe's own refinement) and refines the rest from the network's answers (a
     relocalization's search). variance(k, c) is the diagonal of the covariance of one(k, c)'s answer (follow
     multiplies its sigma by the calibration's scale); covariance(k, c) is the full calibrated
