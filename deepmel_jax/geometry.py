@@ -91,6 +91,11 @@ def se2_invert(xi_b_a: np.ndarray) -> np.ndarray:
     return np.stack([-(c * x + s * y), s * x - c * y, wrap_angle(-xi_b_a[..., 2])], axis=-1)
 
 
+def se2_between(xi_0_a: np.ndarray, xi_0_b: np.ndarray) -> np.ndarray:
+    """xi_a_b of two planar poses given in one frame 0: xi_0_a^-1 (+) xi_0_b (broadcasting)."""
+    return se2_compose(se2_invert(xi_0_a), xi_0_b)
+
+
 def rotation_to_quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     """Unit quaternions [..., 4] as (qx, qy, qz, qw) with qw >= 0 from rotation matrices [..., 3, 3].
 

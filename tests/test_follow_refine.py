@@ -218,16 +218,21 @@ def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
 
     T_0_teach = np.stack([np.arange(10) * 0.25, np.zeros(10), np.zeros(10)], 1)  # a straight teach run
     network = np.array([0.05, 0.02, 0.01])
-    pairs = fr.RefinedPairs(
-        Stage(),
-        lambda k, cs: np.tile(network, (len(cs), 1)),
-        Graph(),
-        1,
-        2,
-        lambda c: np.array([c - 1, c + 1]),
-        T_0_teach,
-        {"scale": [1.0, 1.0, 1.0]},
-    )
+
+    def refined_pairs(stage, **kw):  # live run 2 along teach run 1, the network's answer constant
+        return fr.RefinedPairs(
+            stage,
+            lambda k, cs: np.tile(network, (len(cs), 1)),
+            Graph(),
+            1,
+            2,
+            lambda c: np.array([c - 1, c + 1]),
+            T_0_teach,
+            {"scale": [1.0, 1.0, 1.0]},
+            **kw,
+        )
+
+    pairs = refined_pairs(Stage())
     xi = pairs.one(3, 4)
     np.testing.assert_allclose(xi, network + [0.01, 0, 0])
     (c_rows, c_init, c_one), (nb_rows, nb_init, nb_one) = calls
@@ -247,17 +252,7 @@ def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
             out["num_valid"] = np.full(len(rows), fr.MIN_POINTS)
             return out
 
-    pairs = fr.RefinedPairs(
-        Accepting(),
-        lambda k, cs: np.tile(network, (len(cs), 1)),
-        Graph(),
-        1,
-        2,
-        lambda c: np.array([c - 1, c + 1]),
-        T_0_teach,
-        {"scale": [1.0, 1.0, 1.0]},
-        with_neighbours=True,
-    )
+    pairs = refined_pairs(Accepting(), with_neighbours=True)
     z = pairs.one(3, 4)
     np.testing.assert_allclose(z, network + [0.01 + 0.02 / 3, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(pairs.variance(3, 4), np.full(3, 1e-4 / 3), rtol=1e-9)

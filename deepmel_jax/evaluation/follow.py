@@ -509,7 +509,7 @@ def protect(
     if not np.isfinite(loc).all():
         return np.full(3, np.inf), np.full(3, np.nan), np.full(3, np.nan)
     nb = route.neighbours(c)
-    T_c_nb = geometry.se2_compose(geometry.se2_invert(route.T_0_teach[c]), route.T_0_teach[nb])  # T_{c, c'}
+    T_c_nb = geometry.se2_between(route.T_0_teach[c], route.T_0_teach[nb])  # T_{c, c'}
     placed = geometry.se2_compose(T_c_nb, localizer.search(k, nb)) if len(nb) else np.empty((0, 3))
     sigma, spread = localizer.sigma(k, c), integrity.neighbour_spread(loc, placed)
     pl = integrity.protection_level(loc, fused, sigma, spread, limits.kappa, float(route.spacing_m[c]))
@@ -577,7 +577,7 @@ def search(
     if not limits.within(evidence[0]):
         return None
     # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
-    return s, found_loc[row], geometry.se2_compose(geometry.se2_invert(route.T_0_teach[s]), prior_0), support, evidence
+    return s, found_loc[row], geometry.se2_between(route.T_0_teach[s], prior_0), support, evidence
 
 
 def follow_step(

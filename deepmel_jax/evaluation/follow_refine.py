@@ -78,14 +78,15 @@ def _with_neighbours(stage, graph, route_of, val, xi, cov, ok):
             routes[run] = route_of(run)
         route, poses = routes[run], graph.poses(run)
         c = int(np.searchsorted(poses, val[i]["tgt_pose"]))
-        for nb in route.neighbours(c).tolist():
-            T = geometry.se2_compose(geometry.se2_invert(route.T_0_teach[c]), route.T_0_teach[nb])  # T_{c, c'}
+        nbs = route.neighbours(c)
+        T = geometry.se2_between(route.T_0_teach[c], route.T_0_teach[nbs]).reshape(-1, 3)  # T_{c, c'}
+        for nb, T_nb, x0 in zip(nbs.tolist(), T, geometry.se2_between(T, xi[i])):  # x0: T_{c', k} carried
             row = val[i].copy()
             row["tgt_pose"] = poses[nb]
             rows.append(row)
             owner.append(i)
-            carried.append(geometry.se2_compose(geometry.se2_invert(T), xi[i]))
-            T_c_nb.append(T)
+            carried.append(x0)
+            T_c_nb.append(T_nb)
     xi, cov = xi.copy(), cov.copy()
     if not rows:
         return xi, cov
@@ -104,8 +105,8 @@ def combine(xi, cov, T_c_nb, xi_nb, cov_nb) -> tuple[np.ndarray, np.ndarray]:
     """One localization T_{c, k} from c's own (xi [3], cov [3, 3]) and its neighbours' T_{c', k} (xi_nb [m, 3],
     cov_nb [m, 3, 3]) placed in c's frame through T_c_nb [m, 3] (T_{c, c'}) that agree with xi (same_pose: within
     2 cm and 0.3 deg): the information-weighted mean, its heading taken about xi's, and its covariance (the sum of
-    the informations, inverted). The same live image is
-    in every term, so the errors are not independent; the calibration (on the same combination) absorbs that."""
+    the informations, inverted). The same live image is in every term, so the errors are not independent; the
+    calibration (on the same combination) absorbs that."""
     xi = np.asarray(xi, np.float64)
     zs, infos = [xi], [np.linalg.inv(np.asarray(cov, np.float64))]
     for T, x, P in zip(np.asarray(T_c_nb, np.float64), np.asarray(xi_nb, np.float64), np.asarray(cov_nb, np.float64)):
@@ -236,19 +237,20 @@ class RefinedPairs:
             init = np.asarray(self.first_stage(k, np.full(NEIGHBOURS, c)), np.float64).reshape(NEIGHBOURS, 3)[:1]
             self._keep(k, [c], init, 1)
         xi = self.kept[c][0]
+        if xi is None:
+            return None
         around = [int(s) for s in np.asarray(self.neighbours(c)).tolist()]
+        T_c_nb = dict(zip(around, geometry.se2_between(self.T_0_teach[c], self.T_0_teach[around]).reshape(-1, 3)))
         nb = [s for s in around if s not in self.kept]
-        if xi is not None and nb:
-            T_nb_c = geometry.se2_compose(geometry.se2_invert(self.T_0_teach[nb]), self.T_0_teach[c])
-            self._keep(k, nb, geometry.se2_compose(T_nb_c, xi[None]), NEIGHBOURS, one_start=True)
-        if xi is None or not self.with_neighbours:
+        if nb:  # refined from T_{c', k} = T_{c, c'}^-1 T_{c, k}
+            self._keep(k, nb, geometry.se2_between(np.stack([T_c_nb[s] for s in nb]), xi), NEIGHBOURS, one_start=True)
+        if not self.with_neighbours:
             return xi
         got = [s for s in around if self.kept[s][0] is not None]
-        T_c_nb = geometry.se2_compose(geometry.se2_invert(self.T_0_teach[c]), self.T_0_teach[got]).reshape(-1, 3)
         self.combined[c] = combine(
             xi,
             self.kept[c][1],
-            T_c_nb,
+            np.asarray([T_c_nb[s] for s in got]).reshape(-1, 3),
             np.asarray([self.kept[s][0] for s in got]).reshape(-1, 3),
             np.asarray([self.kept[s][1] for s in got]).reshape(-1, 3, 3),
         )
@@ -260,8 +262,8 @@ class RefinedPairs:
 
     def _cov(self, k: int, c: int) -> np.ndarray:
         """The covariance of one(k, c)'s answer: the combined one where one(k, c) combined, else c's own."""
-        self._from_network(k, [c])
-        hit = self.combined.get(int(c)) if k == self.k else None
+        self._from_network(k, [c])  # keyframe k's answers from here on (self.combined too)
+        hit = self.combined.get(int(c))
         return np.asarray(hit[1] if hit is not None else self.kept[int(c)][1], np.float64)
 
     def variance(self, k: int, c: int) -> np.ndarray:

@@ -114,7 +114,7 @@ class Stage:
     batch_size: int
     workdir: str
     cfg: Config  # the config it runs under: the caller's, with the [refine] section it was trained with
-    fn_one_start: Callable | None = None  # fn from the initial pose only (refine(..., one_start=True))
+    fn_one_start: Callable  # fn from the initial pose only (refine(..., one_start=True))
 
     def refine(
         self, rows: np.ndarray, init: np.ndarray, batch_size: int | None = None, one_start: bool = False
@@ -123,7 +123,7 @@ class Stage:
         one_start: from init alone, not from refine.start_heading_deg's turns of it (an init already as good as
         a refined pose: the starts are there for the first stage's errors)."""
         init = np.asarray(init, np.float32)
-        fn = self.fn_one_start if one_start and self.fn_one_start is not None else self.fn
+        fn = self.fn_one_start if one_start else self.fn
         return refine_table(fn, self.params, self.data, rows, init, batch_size or self.batch_size)
 
 

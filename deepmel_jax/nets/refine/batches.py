@@ -139,7 +139,8 @@ class RefineFn:
     ) -> dict:
         n = len(table)
         src, tgt = (np.asarray(v) for v in sampling.vertices(table))
-        live_keys = list(dict.fromkeys(map(tuple, src[np.lexsort((src[:, 1], src[:, 0]))].tolist())))
+        order = np.lexsort((src[:, 1], src[:, 0]))  # rows by live keyframe
+        live_keys = list(dict.fromkeys(map(tuple, src[order].tolist())))
         taught_set = set(map(tuple, tgt.tolist()))
         live_set = set(live_keys)
         # one feature pass per keyframe, live and taught roles both: a taught keyframe keeps its features at its
@@ -148,7 +149,7 @@ class RefineFn:
         taught: dict[tuple[int, int], list] = {}
         maps: dict[tuple[int, int], list] = {}
         budget = map_budget_mb << 20
-        keys = list(dict.fromkeys(live_keys + list(dict.fromkeys(map(tuple, tgt.tolist())))))
+        keys = list(dict.fromkeys(live_keys + [tuple(v) for v in tgt.tolist()]))
         no_points = None
         for i in range(0, len(keys), batch_size):
             real = keys[i : i + batch_size]
@@ -168,7 +169,6 @@ class RefineFn:
                     if size <= budget:
                         maps[v], budget = [(np.array(f), np.array(c)) for f, c in kept], budget - size
         # rows by live keyframe, solved in batches of batch_size rows over at most batch_size live keyframes
-        order = np.lexsort((src[:, 1], src[:, 0]))
         row_key = [tuple(v) for v in src.tolist()]
         out: dict[str, np.ndarray] = {}
         pos = 0
