@@ -52,35 +52,48 @@ def apply_pose(q_b_a: jax.Array, p_a: jax.Array) -> jax.Array:
     return jnp.stack([x, y, p_a[..., 2]], axis=-1)
 
 
+def _rotate(R: jax.Array, p: jax.Array, t: jax.Array | None = None) -> list[jax.Array]:
+    """R p (+ t) for points [..., 3], as three arrays [...] (element by element: no tiny matrix products)."""
+    out = [R[i, 0] * p[..., 0] + R[i, 1] * p[..., 1] + R[i, 2] * p[..., 2] for i in range(3)]
+    return out if t is None else [c + t[i] for i, c in enumerate(out)]
+
+
+def project_parts(cam: Camera, p_v: jax.Array):
+    """`project` as separate arrays [..., N]: (u, v, in_front, (x, y, z) of p_s)."""
+    x, y, z = _rotate(cam.T_s_v[:3, :3], p_v, cam.T_s_v[:3, 3])
+    front = z > MIN_DEPTH_M
+    inv = 1.0 / jnp.where(front, z, MIN_DEPTH_M)
+    return cam.f * x * inv + cam.cu, cam.f * y * inv + cam.cv, front, (x, y, z)
+
+
 def project(cam: Camera, p_v: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(uv [..., N, 2] px, in_front bool [..., N], p_s [..., N, 3]) of vehicle-frame points in the left camera.
 
     A point behind or too near the camera gets in_front False and is projected at the clamped depth (finite)."""
-    p_s = jnp.einsum("ij,...nj->...ni", cam.T_s_v[:3, :3], p_v) + cam.T_s_v[:3, 3]
-    z = p_s[..., 2]
-    front = z > MIN_DEPTH_M
-    zc = jnp.where(front, z, MIN_DEPTH_M)
-    uv = jnp.stack([cam.f * p_s[..., 0] / zc + cam.cu, cam.f * p_s[..., 1] / zc + cam.cv], axis=-1)
-    return uv, front, p_s
+    u, v, front, p_s = project_parts(cam, p_v)
+    return jnp.stack([u, v], axis=-1), front, jnp.stack(p_s, axis=-1)
 
 
-def project_jacobian(cam: Camera, p_s: jax.Array, front: jax.Array) -> jax.Array:
-    """d uv / d p_v [..., N, 2, 3] at camera-frame points p_s (zero for points not in front)."""
-    z = jnp.where(front, p_s[..., 2], 1.0)
-    fx = cam.f / z
-    zero = jnp.zeros_like(z)
-    d_uv_d_ps = jnp.stack(
-        [jnp.stack([fx, zero, -fx * p_s[..., 0] / z], -1), jnp.stack([zero, fx, -fx * p_s[..., 1] / z], -1)], axis=-2
+def project_jacobian(cam: Camera, p_s, front: jax.Array):
+    """(d u / d p_v, d v / d p_v) at camera-frame points p_s ([..., N, 3] or project_parts' (x, y, z)): two triples
+    of arrays [..., N], one per vehicle-frame axis (zero for points not in front)."""
+    x, y, z = (p_s[..., i] for i in range(3)) if hasattr(p_s, "shape") else p_s
+    z = jnp.where(front, z, 1.0)
+    fx = jnp.where(front, cam.f / z, 0.0)
+    du = (fx, -fx * x / z)  # d u / d p_s = [fx, 0, du[1]]
+    dv = (fx, -fx * y / z)  # d v / d p_s = [0, fx, dv[1]]
+    R = cam.T_s_v[:3, :3]  # d p_s / d p_v
+    return (
+        tuple(du[0] * R[0, j] + du[1] * R[2, j] for j in range(3)),
+        tuple(dv[0] * R[1, j] + dv[1] * R[2, j] for j in range(3)),
     )
-    d_uv_d_ps = jnp.where(front[..., None, None], d_uv_d_ps, 0.0)
-    return d_uv_d_ps @ cam.T_s_v[:3, :3]
 
 
 def backproject(cam: Camera, uv: jax.Array, depth_m: jax.Array) -> jax.Array:
     """Vehicle-frame points [..., N, 3] of pixels uv [..., N, 2] at depths (along the optical axis) [..., N]."""
     p_s = jnp.stack([(uv[..., 0] - cam.cu) * depth_m / cam.f, (uv[..., 1] - cam.cv) * depth_m / cam.f, depth_m], -1)
     R, t = cam.T_s_v[:3, :3], cam.T_s_v[:3, 3]
-    return jnp.einsum("ji,...nj->...ni", R, p_s - t)
+    return jnp.stack(_rotate(R.T, p_s - t), -1)
 
 
 def to_level(uv: jax.Array, scale: float) -> jax.Array:
@@ -98,19 +111,25 @@ def sample(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
 
 def sample_parts(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """`sample` with the derivative in two arrays: (values [N, C], d / du [N, C], d / dv [N, C], inside [N])."""
+    return sample_uv(fmap, uv[..., 0], uv[..., 1])
+
+
+def sample_uv(fmap: jax.Array, u: jax.Array, v: jax.Array):
+    """`sample_parts` at columns u and rows v [N] given apart."""
     H, W = fmap.shape[0], fmap.shape[1]
-    u, v = uv[..., 0], uv[..., 1]
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     u = jnp.clip(u, 0.0, W - 1.0)
     v = jnp.clip(v, 0.0, H - 1.0)
     u0 = jnp.clip(jnp.floor(u), 0, max(W - 2, 0)).astype(jnp.int32)
     v0 = jnp.clip(jnp.floor(v), 0, max(H - 2, 0)).astype(jnp.int32)
-    u1 = jnp.minimum(u0 + 1, W - 1)
-    v1 = jnp.minimum(v0 + 1, H - 1)
     a = (u - u0)[..., None]
     b = (v - v0)[..., None]
-    f00, f01 = fmap[v0, u0], fmap[v0, u1]
-    f10, f11 = fmap[v1, u0], fmap[v1, u1]
+    # the four neighbours in one gather from the flattened map; the clamps above keep every index inside it
+    i00 = v0 * W + u0
+    du, dv = min(1, W - 1), min(1, H - 1) * W
+    idx = jnp.stack([i00, i00 + du, i00 + dv, i00 + dv + du], -1)
+    f = fmap.reshape(H * W, *fmap.shape[2:]).at[idx].get(mode="promise_in_bounds")
+    f00, f01, f10, f11 = f[..., 0, :], f[..., 1, :], f[..., 2, :], f[..., 3, :]
     top = f00 + a * (f01 - f00)
     bot = f10 + a * (f11 - f10)
     return top + b * (bot - top), (1 - b) * (f01 - f00) + b * (f11 - f10), bot - top, inside

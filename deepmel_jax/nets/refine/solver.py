@@ -13,7 +13,7 @@ from typing import NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from .geometry import Camera, apply_pose, project, project_jacobian, sample_parts, se2_compose, se2_invert, to_level
+from .geometry import Camera, apply_pose, project_jacobian, project_parts, sample_uv, se2_compose, se2_invert, to_level
 
 MIN_POINTS = 8  # fewer valid points than this: no step, and the pair fails
 _TINY = 1e-12
@@ -47,44 +47,59 @@ def cauchy_weight(sq: jax.Array, c2: float) -> jax.Array:
     return 1.0 / (1.0 + sq / c2)
 
 
+def _adjugate_det(A: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(adj(A), det(A)) of a 3x3 A in closed form: a few dozen products, nothing to factorize or compile."""
+    c = [
+        [
+            A[(i + 1) % 3, (j + 1) % 3] * A[(i + 2) % 3, (j + 2) % 3]
+            - A[(i + 1) % 3, (j + 2) % 3] * A[(i + 2) % 3, (j + 1) % 3]
+            for j in range(3)
+        ]
+        for i in range(3)
+    ]  # cofactors
+    det = A[0, 0] * c[0][0] + A[0, 1] * c[0][1] + A[0, 2] * c[0][2]
+    return jnp.stack([jnp.stack([c[j][i] for j in range(3)]) for i in range(3)]), det
+
+
 def guarded_solve(A: jax.Array, b: jax.Array, ok: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(A^-1 b, ok) for a symmetric 3x3 A, (0, False) where ok is False or A is near singular; finite gradients
-    either way (A is swapped for the identity before the solve, not after)."""
+    """(A^-1 b, ok) for a symmetric 3x3 A (b [3] or [3, k]), (0, False) where ok is False or A is near singular;
+    finite gradients either way (A is swapped for the identity before the solve, not after)."""
     scale = jnp.maximum(jnp.trace(A) / 3.0, _TINY)
-    det = jnp.linalg.det(A / scale)
+    _, det = _adjugate_det(A / scale)
     ok = ok & jnp.isfinite(det) & (det > 1e-9) & jnp.all(jnp.isfinite(b))
-    A_safe = jnp.where(ok, A / scale, jnp.eye(3, dtype=A.dtype))
-    x = jnp.linalg.solve(A_safe, jnp.where(ok, b, 0.0)) / jnp.where(ok, scale, 1.0)
+    adj, det = _adjugate_det(jnp.where(ok, A / scale, jnp.eye(3, dtype=A.dtype)))
+    x = (adj @ jnp.where(ok, b, 0.0)) / (det * jnp.where(ok, scale, 1.0))
     return jnp.where(ok, x, 0.0), ok
 
 
 def _point_terms(cam: Camera, points_v, valid, q_src_tgt, level: Level, cauchy_c2: float):
     """At pose q = T_src_tgt, per taught point: residual r [N, C], the live features' derivative along u and v
-    (du, dv [N, C]), d uv / d delta M [N, 2, 3] for the left update q <- delta (+) q, squared residual sq [N],
-    weight w [N] and mask [N]. The live confidence is sampled with the features, as one more channel."""
+    (du, dv [N, C]), the rows of d uv / d delta for the left update q <- delta (+) q (m0 = d u, m1 = d v: triples
+    of [N], one per DOF), squared residual sq [N], weight w [N] and mask [N]. The live confidence is sampled with
+    the features, as one more channel. Element by element throughout: no small matrix products per point."""
     p_src = apply_pose(q_src_tgt, points_v)
-    uv, front, p_cam = project(cam, p_src)
-    C = level.live.shape[-1]
-    val, du, dv, inside = sample_parts(
-        jnp.concatenate([level.live, level.live_conf[..., None]], -1), to_level(uv, level.scale)
+    u, v, front, p_cam = project_parts(cam, p_src)
+    C, s = level.live.shape[-1], level.scale
+    val, du, dv, inside = sample_uv(
+        jnp.concatenate([level.live, level.live_conf[..., None]], -1), to_level(u, s), to_level(v, s)
     )
     conf, val, du, dv = val[:, C], val[:, :C], du[:, :C], dv[:, :C]
     r = val - level.taught
     mask = valid & front & inside
-    d_uv = project_jacobian(cam, p_cam, front) * level.scale  # d uv / d p_src [N, 2, 3]
-    # times d p_src / d delta = [[1, 0, -y], [0, 1, x], [0, 0, 0]], column by column
-    M = jnp.stack([d_uv[..., 0], d_uv[..., 1], d_uv[..., 1] * p_src[:, None, 0] - d_uv[..., 0] * p_src[:, None, 1]], -1)
+    # d uv / d p_src (level pixels), times d p_src / d delta = [[1, 0, -y], [0, 1, x], [0, 0, 0]]
+    x, y = p_src[:, 0], p_src[:, 1]
+    m0, m1 = ((s * d[0], s * d[1], s * (d[1] * x - d[0] * y)) for d in project_jacobian(cam, p_cam, front))
     sq = jnp.sum(r * r, axis=-1)
     w = jnp.where(mask, level.taught_conf * conf * cauchy_weight(sq, cauchy_c2), 0.0)
-    return r, du, dv, M, sq, w, mask
+    return r, du, dv, m0, m1, sq, w, mask
 
 
 def linearize(cam: Camera, points_v: jax.Array, valid: jax.Array, q_src_tgt: jax.Array, level: Level, cauchy_c2: float):
     """At pose q = T_src_tgt: (residuals [N, C], Jacobians d r / d delta [N, C, 3] for the left update
     q <- delta (+) q, weights [N], mask [N]) of the taught points in the live map. The explicit Jacobian of what
     normal_equations reduces (which the solver uses: it never forms J)."""
-    r, du, dv, M, _, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
-    J = du[..., None] * M[:, None, 0, :] + dv[..., None] * M[:, None, 1, :]
+    r, du, dv, m0, m1, _, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
+    J = du[..., None] * jnp.stack(m0, -1)[:, None, :] + dv[..., None] * jnp.stack(m1, -1)[:, None, :]
     return r, J, w, mask
 
 
@@ -92,16 +107,17 @@ def normal_equations(cam: Camera, points_v, valid, q_src_tgt, level: Level, cauc
     """(H = J^T W J [3, 3], g = J^T W r [3], squared residuals [N], weights [N], mask [N]) at q = T_src_tgt, with
     J and r as linearize gives them, reduced over the channels point by point (J_n = D_n M_n, D_n = [du dv] of
     [C, 2], so J_n^T J_n = M_n^T (D_n^T D_n) M_n): no [N, C, 3] array is formed."""
-    r, du, dv, M, sq, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
-    m0, m1 = M[:, 0, :], M[:, 1, :]
-    uu, uv_, vv = jnp.sum(du * du, -1), jnp.sum(du * dv, -1), jnp.sum(dv * dv, -1)
-    H = (
-        jnp.einsum("n,ni,nj->ij", w * uu, m0, m0)
-        + jnp.einsum("n,ni,nj->ij", w * uv_, m0, m1)
-        + jnp.einsum("n,ni,nj->ij", w * uv_, m1, m0)
-        + jnp.einsum("n,ni,nj->ij", w * vv, m1, m1)
-    )
-    g = jnp.einsum("n,ni->i", w * jnp.sum(du * r, -1), m0) + jnp.einsum("n,ni->i", w * jnp.sum(dv * r, -1), m1)
+    r, du, dv, m0, m1, sq, w, mask = _point_terms(cam, points_v, valid, q_src_tgt, level, cauchy_c2)
+    wuu, wuv, wvv = w * jnp.sum(du * du, -1), w * jnp.sum(du * dv, -1), w * jnp.sum(dv * dv, -1)
+    # the six entries of the symmetric H, each one sum over the points of element-wise products
+    entries = {
+        (i, j): jnp.sum(wuu * m0[i] * m0[j] + wuv * (m0[i] * m1[j] + m1[i] * m0[j]) + wvv * m1[i] * m1[j])
+        for i in range(3)
+        for j in range(i, 3)
+    }
+    H = jnp.stack([jnp.stack([entries[min(i, j), max(i, j)] for j in range(3)]) for i in range(3)])
+    wur, wvr = w * jnp.sum(du * r, -1), w * jnp.sum(dv * r, -1)
+    g = jnp.stack([jnp.sum(wur * m0[i] + wvr * m1[i]) for i in range(3)])
     return H, g, sq, w, mask
 
 
