@@ -6,7 +6,9 @@ cell (static shapes, a validity mask for cells without depth). No JAX and no net
 
 from __future__ import annotations
 
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -144,28 +146,37 @@ def select_points(depth: np.ndarray, left: np.ndarray, K: Calibration, params: D
     score = np.where(ok, score, -1.0)
     rows = np.linspace(0, H, params.grid_rows + 1).astype(int)
     cols = np.linspace(0, W, params.grid_cols + 1).astype(int)
+    # every cell at once: each cell's pixels padded to the largest cell (padding scores below any real one), in
+    # row-major order within the cell, so argmax picks what a loop over the cells would
+    ri, rok = _cell_index(rows)
+    ci, cok = _cell_index(cols)
+    cells = np.where(rok[:, :, None, None] & cok[None, None], score[ri[:, :, None, None], ci[None, None]], -2.0)
+    R, hm, C, wm = cells.shape
+    flat = cells.transpose(0, 2, 1, 3).reshape(R, C, hm * wm)
+    pick = flat.argmax(-1)
+    best = np.take_along_axis(flat, pick[..., None], -1)[..., 0]
+    r, c = np.divmod(pick, wm)
+    v_ = np.take_along_axis(ri, r, 1)  # [R, C]: the row of each cell's pick
+    u_ = ci[np.arange(C)[None, :], c]
+    valid = (best >= 0).reshape(-1)
+    uv = np.stack([u_, v_], -1).reshape(-1, 2).astype(np.float32)
+    z = np.where(valid, depth[v_.reshape(-1), u_.reshape(-1)], 0.0).astype(np.float64)
+    uv[~valid] = 0.0
     n = params.num_points
-    uv = np.zeros((n, 2), np.float32)
-    z = np.zeros(n, np.float64)
-    valid = np.zeros(n, bool)
-    for i in range(params.grid_rows):
-        for j in range(params.grid_cols):
-            cell = score[rows[i] : rows[i + 1], cols[j] : cols[j + 1]]
-            if cell.size == 0:
-                continue
-            k = int(np.argmax(cell))
-            r, c = divmod(k, cell.shape[1])
-            if cell[r, c] < 0:
-                continue
-            p = i * params.grid_cols + j
-            v_, u_ = rows[i] + r, cols[j] + c
-            uv[p] = (u_, v_)
-            z[p] = depth[v_, u_]
-            valid[p] = True
     p_s = np.stack([(uv[:, 0] - K.cu) * z / K.f, (uv[:, 1] - K.cv) * z / K.f, z, np.ones(n)], axis=1)
     xyz_v = (geometry.invert(K.T_s_v) @ p_s.T).T[:, :3]
     xyz_v[~valid] = 0.0
     return KeyframePoints(xyz_v.astype(np.float32), uv, valid)
+
+
+def _cell_index(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For cells [edges[i], edges[i + 1]): (their pixel indices [cells, largest], which are real) padded with the
+    cell's first pixel."""
+    size = np.diff(edges)
+    m = max(int(size.max()), 1)
+    off = np.arange(m)[None, :]
+    ok = off < size[:, None]
+    return np.where(ok, edges[:-1, None] + off, edges[:-1, None]).clip(0, max(edges[-1] - 1, 0)), ok
 
 
 def keyframe_points(left: np.ndarray, right: np.ndarray, K: Calibration, params: DepthParams) -> KeyframePoints:
@@ -197,3 +208,17 @@ class PointCache:
         with self._lock:
             self._items[key] = pts
         return pts
+
+    def prefetch(self, vertices, workers: int | None = None) -> None:
+        """Compute the points of every vertex not cached yet, on `workers` threads (default: one per CPU; OpenCV
+        releases the GIL while it decodes and matches)."""
+        todo = list(dict.fromkeys((int(v[0]), int(v[1])) for v in vertices))
+        with self._lock:
+            todo = [v for v in todo if v not in self._items]
+        workers = workers or os.cpu_count() or 1
+        if workers == 1 or len(todo) < 2:
+            for v in todo:
+                self.get(v)
+            return
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(self.get, todo))

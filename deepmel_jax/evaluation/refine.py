@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Callable
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .. import atomic, geometry
@@ -302,6 +304,13 @@ def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -
     return out
 
 
+@jax.jit
+def _projected(cam, xi: jax.Array, points: jax.Array) -> jax.Array:
+    """Pixels [..., B, N, 2] of taught points [B, N, 3] under poses xi [..., B, 3] (T_tgt_src)."""
+    points = jnp.broadcast_to(points, xi.shape[:-1] + points.shape[-2:])
+    return project(cam, apply_pose(se2_invert(xi), points))[0]
+
+
 def alignment_figure(
     refine_fn,
     params,
@@ -317,29 +326,20 @@ def alignment_figure(
     batch_size: the refinement's batch shape (the table's one, compiled already; default len(table))."""
     res = refine_table(refine_fn, params, data, table, init, batch_size or len(table))
     batch = data.batch(table, np.arange(len(table)), init)
+    poses = np.stack([init, res["xi"], batch["labels"]]).astype(np.float32)  # [3, B, 3]
+    uv_all = np.asarray(_projected(data.cam, poses, batch["points"]))  # [3, B, N, 2]
+    before, after = (pair_errors(data.cam, batch, xi) for xi in (init, res["xi"]))
     tiles, errs = [], []
     for i in range(len(table)):
         img = cv2.resize(
             cv2.cvtColor(batch["live"][i], cv2.COLOR_RGB2BGR), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST
         )
-        pts = batch["points"][i][batch["valid"][i]]
-        for xi, colour, r in (
-            (init[i], (0, 0, 255), 3),
-            (res["xi"][i], (0, 255, 0), 3),
-            (batch["labels"][i], (255, 255, 255), 1),
-        ):
-            uv = np.asarray(project(data.cam, apply_pose(se2_invert(np.asarray(xi, np.float32)), pts))[0])
-            for u, v in uv:
+        for uv, colour, r in zip(uv_all[:, i], ((0, 0, 255), (0, 255, 0), (255, 255, 255)), (3, 3, 1)):
+            for u, v in uv[batch["valid"][i]]:
                 if np.isfinite(u) and np.isfinite(v):
                     cv2.circle(img, (int(round((u + 0.5) * scale)), int(round((v + 0.5) * scale))), r, colour, -1)
         tiles.append(img)
-        one = {k: v[i : i + 1] for k, v in batch.items()}
-        errs.append(
-            {
-                "init_px": float(pair_errors(data.cam, one, init[i : i + 1])[0]),
-                "refined_px": float(pair_errors(data.cam, one, res["xi"][i : i + 1])[0]),
-            }
-        )
+        errs.append({"init_px": float(before[i]), "refined_px": float(after[i])})
     cv2.imwrite(str(path), np.concatenate(tiles, axis=1))
     return {"pairs": errs}
 
