@@ -202,6 +202,9 @@ class RefineConfig:
     # how the stage runs (taken from the caller's config, not the trained workdir's): from the first stage's pose
     # turned by each of these (deg), the lowest-cost answer kept; [0.0] = the first stage's pose only
     start_heading_deg: list[float] = field(default_factory=lambda: [0.0, -5.0, 5.0, -10.0, 10.0])
+    # how many of those starts go on past the coarse level (the lowest-cost ones there); 0 = every start through
+    # every level
+    carry_starts: int = 2
 
 
 @dataclass
@@ -486,6 +489,7 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "refine.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
     "refine.log_every": (lambda v: v >= 1, "a positive integer"),
     "refine.val_pairs": (lambda v: v >= 1, "a positive count"),
+    "refine.carry_starts": (lambda v: v >= 0, "0 (every start) or a positive count"),
     "refine.start_heading_deg": (
         lambda v: len(v) >= 1 and all(abs(d) < 90 for d in v),
         "at least one heading offset, each within +-90 deg",

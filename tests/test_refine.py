@@ -394,3 +394,56 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
             for name, got in (("table", whole[k][i]), ("starved", starved[k][i]), ("tables", part[k][j])):
                 np.testing.assert_allclose(got, one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"{name} row {i}: {k}")
     assert len(set(map(tuple, src.tolist()))) < len(table)  # live keyframes are shared
+
+
+def test_carried_starts_race_the_first_level_and_answer_as_if_refined_alone(tiny_synth):
+    """carry_starts = 1: every start runs the coarse level, the lowest-cost one there goes on, and its answer is
+    exactly that start refined alone through every level (the solver carries only the pose between levels); the
+    reported start is its index among the turned starts. carry_starts = 0 keeps every start to the end."""
+    from deepmel_jax.config import load_config
+    from deepmel_jax.data import sampling
+    from deepmel_jax.data.posegraph import PoseGraph
+    from deepmel_jax.evaluation.baseline import load_calibration
+    from deepmel_jax.nets.refine import batches
+
+    cfg = load_config("tiny")
+    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
+    table = sampling.task_tables(graph, cfg)[0][:4]
+    labels = sampling.labels(table)
+    turns = (0.0, -8.0, 8.0)
+    init = labels + np.float32([0.0, 0.0, np.deg2rad(8.0)])
+    hw = (cfg.data.image_height, cfg.data.image_width)
+    ref = M.Refiner(data.cam, dataclasses.replace(TINY, iterations=(4, 3), start_heading_deg=turns), hw)
+    params = ref.init(jax.random.PRNGKey(2))
+    batch = data.batch(table, np.arange(4), init)
+    every = jax.device_get(batches.make_refine_fn(ref)(params, batch))
+    carried_ref = M.Refiner(data.cam, dataclasses.replace(ref.settings, carry_starts=1), hw)
+    carried = jax.device_get(batches.make_refine_fn(carried_ref)(params, batch))
+    res, start = carried_ref.apply(params, batch, carried_ref.settings.start_offsets)
+    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)
+    np.testing.assert_array_equal(carried["start"], np.asarray(start)[:, 0])
+    alone = batches.make_refine_fn(M.Refiner(data.cam, dataclasses.replace(ref.settings, start_heading_deg=(0.0,)), hw))
+    for i, s in enumerate(carried["start"]):
+        x0 = init[i : i + 1] + np.float32([0.0, 0.0, np.deg2rad(turns[s])])
+        one = jax.device_get(alone(params, data.batch(table, np.array([i]), x0)))
+        for k in ("xi", "covariance", "cost", "num_valid", "failed"):
+            np.testing.assert_allclose(carried[k][i], one[k][0], rtol=1e-5, atol=1e-6, err_msg=f"row {i}: {k}")
+    assert np.asarray(every["agree"]).max() <= 3 and np.asarray(carried["agree"]).max() <= 1
+
+
+def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
+    """RefineFn encodes a batch ENCODE_CHUNK images at a time (lax.map): the same maps and point features as one
+    call over the whole batch."""
+    from deepmel_jax.nets.refine import batches
+
+    rng = np.random.default_rng(4)
+    ref = M.Refiner(G.Camera(97.0, 63.5, 47.5, jnp.eye(4)), TINY, (96, 128))
+    params = ref.init(jax.random.PRNGKey(3))
+    images = rng.integers(0, 255, (8, 96, 128, 3), dtype=np.uint8)
+    uv = rng.uniform(0, 95, (8, 16, 2)).astype(np.float32)
+    chunked = jax.jit(lambda p, i, u: batches._in_chunks(ref.keyframe_levels, p, i, u))(params, images, uv)
+    whole = jax.jit(ref.keyframe_levels)(params, images, uv)
+    for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

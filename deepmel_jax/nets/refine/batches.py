@@ -30,9 +30,12 @@ def init_poses(labels: np.ndarray, noise: list[float], seed: int, step: int) -> 
     return (labels + eps).astype(np.float32)
 
 
+_reprojection_errors = jax.jit(reprojection_errors)  # compiled once per shape, not op by op
+
+
 def pair_errors(cam, batch: dict, xi: np.ndarray) -> np.ndarray:
     """Median reprojection error (px) of each pair's taught points under xi against the label."""
-    err, m = reprojection_errors(
+    err, m = _reprojection_errors(
         cam, jnp.asarray(batch["points"]), jnp.asarray(batch["valid"]), jnp.asarray(xi), jnp.asarray(batch["labels"])
     )
     err = np.where(np.asarray(m), np.asarray(err), np.nan)
@@ -49,6 +52,7 @@ def settings_from(rc) -> RefineSettings:
         iterations=tuple(rc.iterations),
         gradient_sigmas=tuple(rc.gradient_sigmas),
         start_heading_deg=tuple(float(d) for d in rc.start_heading_deg),
+        carry_starts=int(rc.carry_starts),
     )
 
 
@@ -90,7 +94,8 @@ class RefineFn:
     features at its points always), instead of one per pair; `fn.tables` refines several tables that way at once
     (evaluate's VO and localization tables share their keyframes). All give
     xi, covariance, cost, num_valid, failed, start (the index into settings.start_heading_deg of the start
-    kept; 0 with a single start) and agree (how many starts, the kept one included, ended at its pose).
+    kept; 0 with a single start) and agree (how many of the starts carried through every level, the kept one
+    included, ended at its pose: settings.carry_starts).
     multi_start=False: the first stage's pose only (training's validation)."""
 
     def __init__(self, refiner: Refiner, multi_start: bool = True):
@@ -102,8 +107,9 @@ class RefineFn:
                 start = jnp.zeros(r.cost.shape, jnp.int32)
                 agree = (~r.failed).astype(jnp.int32)
             else:
-                every = r
-                r, start = select(every, ANSWER_POINTS)
+                every, carried = r
+                r, k = select(every, ANSWER_POINTS)
+                start = jnp.take_along_axis(carried, k[:, None], 1)[:, 0]
                 agree = jnp.sum(~every.failed & same_pose(every.xi, r.xi[:, None]), -1).astype(jnp.int32)
             return {
                 "xi": r.xi,
@@ -120,8 +126,8 @@ class RefineFn:
             return finish(refiner.solve(params, live, taught, points, valid, init, offsets))
 
         self.batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
-        self._live = jax.jit(refiner.live_levels)
-        self._keyframes = jax.jit(refiner.keyframe_levels)
+        self._live = jax.jit(lambda params, images: _in_chunks(refiner.live_levels, params, images))
+        self._keyframes = jax.jit(lambda params, images, uv: _in_chunks(refiner.keyframe_levels, params, images, uv))
         self._solve = jax.jit(solve)
         self.encoded = 0  # keyframes passed through the features by `table` (each once where the maps fit)
 
@@ -142,53 +148,41 @@ class RefineFn:
         order = np.lexsort((src[:, 1], src[:, 0]))  # rows by live keyframe
         live_keys = list(dict.fromkeys(map(tuple, src[order].tolist())))
         taught_set = set(map(tuple, tgt.tolist()))
-        live_set = set(live_keys)
-        # one feature pass per keyframe, live and taught roles both: a taught keyframe keeps its features at its
-        # points (small); a live one keeps its maps while they fit map_budget_mb (the others are encoded again,
-        # once, when their rows are solved)
+        # one feature pass per keyframe, live and taught roles both, in chunks of batch_size: the live keyframes
+        # first, so chunk g holds the live keyframes of solve group g. A taught keyframe keeps its features at its
+        # points (small); a chunk keeps its maps, as the pass returned them, while they fit map_budget_mb (the
+        # others are encoded again, once, when their rows are solved)
         taught: dict[tuple[int, int], list] = {}
-        maps: dict[tuple[int, int], list] = {}
+        chunk_maps: dict[int, list] = {}
         budget = map_budget_mb << 20
         keys = list(dict.fromkeys(live_keys + [tuple(v) for v in tgt.tolist()]))
-        no_points = None
-        for i in range(0, len(keys), batch_size):
+        data.points.prefetch(taught_set)
+        no_points = np.zeros_like(data.points.get(next(iter(taught_set))).uv)
+        for g, i in enumerate(range(0, len(keys), batch_size)):
             real = keys[i : i + batch_size]
             part = _padded(real, batch_size)
             images = np.stack([data.images.get(v, "left") for v in part])
-            if no_points is None:
-                no_points = np.zeros_like(data.points.get(next(iter(taught_set))).uv)
             uv = np.stack([data.points.get(v).uv if v in taught_set else no_points for v in part])
-            lv, tv = jax.device_get(self._keyframes(params, images, uv))
+            lv, tv = self._keyframes(params, images, uv)
             self.encoded += len(real)
+            tv = jax.device_get(tv)
             for j, v in enumerate(real):
                 if v in taught_set:
                     taught[v] = [(f[j], c[j]) for f, c in tv]
-                if v in live_set:
-                    kept = [(f[j], c[j]) for f, c in lv]
-                    size = sum(f.nbytes + c.nbytes for f, c in kept)
-                    if size <= budget:
-                        maps[v], budget = [(np.array(f), np.array(c)) for f, c in kept], budget - size
-        # rows by live keyframe, solved in batches of batch_size rows over at most batch_size live keyframes
+            size = sum(f.nbytes + c.nbytes for f, c in lv)
+            if i < len(live_keys) and size <= budget:
+                chunk_maps[g], budget = lv, budget - size
+        # rows by live keyframe, solved in batches of batch_size rows over one group's live keyframes
         row_key = [tuple(v) for v in src.tolist()]
         out: dict[str, np.ndarray] = {}
         pos = 0
-        for g in range(0, len(live_keys), batch_size):
-            group = live_keys[g : g + batch_size]
-            missing = [v for v in group if v not in maps]
-            if missing:
-                images = np.stack([data.images.get(v, "left") for v in _padded(missing, batch_size)])
-                again = jax.device_get(self._live(params, images))
-                self.encoded += len(missing)
-                for j, v in enumerate(missing):
-                    maps[v] = [(f[j], c[j]) for f, c in again]
+        for g, i in enumerate(range(0, len(live_keys), batch_size)):
+            group = live_keys[i : i + batch_size]
+            live = chunk_maps.pop(g, None)
+            if live is None:
+                live = self._live(params, np.stack([data.images.get(v, "left") for v in _padded(group, batch_size)]))
+                self.encoded += len(group)
             slot = {v: j for j, v in enumerate(group)}
-            padded = _padded(group, batch_size)
-            live = [
-                (np.stack([maps[v][lvl][0] for v in padded]), np.stack([maps[v][lvl][1] for v in padded]))
-                for lvl in range(len(maps[group[0]]))
-            ]
-            for v in missing:
-                del maps[v]
             rows = []
             while pos < n and row_key[order[pos]] in slot:
                 rows.append(order[pos])
@@ -249,6 +243,20 @@ def same_pose(a: jax.Array, b: jax.Array) -> jax.Array:
     return (jnp.abs(d[..., 0]) < AGREE_M) & (jnp.abs(d[..., 1]) < AGREE_M) & (jnp.abs(dth) < AGREE_RAD)
 
 
+ENCODE_CHUNK = 4  # the feature pass runs over this many images at a time (its full-size activations stay small)
+
+
+def _in_chunks(fn, params, *arrays):
+    """fn(params, *arrays) over the leading axis ENCODE_CHUNK (or the largest divisor below it) at a time, in
+    sequence (lax.map): the same values as one call, with the activations of a few images alive at once."""
+    B = arrays[0].shape[0]
+    k = max(d for d in range(1, min(ENCODE_CHUNK, B) + 1) if B % d == 0)
+    if k == B:
+        return fn(params, *arrays)
+    out = jax.lax.map(lambda a: fn(params, *a), tuple(x.reshape(B // k, k, *x.shape[1:]) for x in arrays))
+    return jax.tree_util.tree_map(lambda x: x.reshape(B, *x.shape[2:]), out)
+
+
 def _padded(items: list, size: int) -> list:
     """items with its first one repeated up to size (one compiled shape for every chunk)."""
     return items + [items[0]] * (size - len(items))
@@ -269,7 +277,8 @@ def refine_table(
     return result
 
 
-RUN_KEYS = ("start_heading_deg",)  # [refine] keys of how the stage runs: the caller's, not the trained workdir's
+# [refine] keys of how the stage runs: the caller's, not the trained workdir's
+RUN_KEYS = ("start_heading_deg", "carry_starts")
 
 
 def trained_config(workdir: Path | str, rc):

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from ...errors import ConfigError
 from . import features as feats
 from .geometry import Camera, apply_pose, project, sample, se2_invert, to_level
-from .solver import Level, Result, refine_pair
+from .solver import FAILED_VARIANCE, Level, Result, refine_pair
 
 FEATURES = ("learned", "gradient")
 ANSWER_POINTS = 32  # a refined pair with fewer valid taught points than this is no answer (select; follow --refine)
@@ -36,6 +36,8 @@ class RefineSettings:
     converged_px: float = 4.0  # a finer level is counted where the coarser one's median error is below this
     # inference: refine from the first stage's pose turned by each of these (deg) and keep the lowest-cost answer
     start_heading_deg: tuple[float, ...] = (0.0,)
+    # of those starts, how many go on past the first level: the lowest-cost ones there (0: every start, every level)
+    carry_starts: int = 0
 
     def __post_init__(self):
         if self.features not in FEATURES:
@@ -49,6 +51,8 @@ class RefineSettings:
             raise ConfigError(f"refine.iterations: each must be >= 1, got {list(self.iterations)}")
         if not self.start_heading_deg:
             raise ConfigError("refine.start_heading_deg: at least one start (0.0: the first stage's pose)")
+        if self.carry_starts < 0:
+            raise ConfigError(f"refine.carry_starts: 0 (every start) or a positive count, got {self.carry_starts}")
         if self.features == "learned" and len(self.out_features) != 2:
             raise ConfigError("refine.out_features: the U-Net has two levels (1/4 and full size)")
 
@@ -114,32 +118,59 @@ class Refiner:
         maps = self.levels(params, images)
         return [(fmap, conf) for fmap, conf, _ in maps], _at_points(maps, uv)
 
-    def solve(self, params: dict, live, taught, points, valid, init, offsets=None) -> Result:
+    def carried(self, num_starts: int) -> int:
+        """How many of num_starts starts go on past the first level (settings.carry_starts; all where 0)."""
+        k = self.settings.carry_starts
+        return num_starts if not k or self.settings.num_levels == 1 else min(k, num_starts)
+
+    def solve(self, params: dict, live, taught, points, valid, init, offsets=None):
         """Refine init [B, 3] from the live and taught levels (live_levels, keyframe_levels) and the taught points
-        [B, N, 3] with their mask [B, N]; offsets as in apply."""
+        [B, N, 3] with their mask [B, N]: a Result [B, ...]. With offsets [S, 3] (apply's): (Result [B, k, ...],
+        start [B, k]): every start runs the first level, and the k = carried(S) lowest-cost ones there (select's
+        rule, best first) go on through the rest; start: which of the S each one is. A carried start's answer is
+        the one it would get alone (the solver carries nothing but the pose from one level to the next)."""
         s = self.settings
+        damping = params["log10_damping"]
+
+        def run(points, valid, x0, lvls, cut=slice(None)):
+            return refine_pair(self.cam, points, valid, x0, lvls[cut], damping[cut], s.iterations[cut], s.cauchy_c2)
 
         def one(points, valid, xi, *lv):
             lvls = [Level(*x, scale=scale) for x, scale in zip(lv, self.scales)]
-
-            def from_start(x0):
-                return refine_pair(
-                    self.cam, points, valid, x0, lvls, params["log10_damping"], s.iterations, s.cauchy_c2
-                )
-
             if offsets is None:
-                return from_start(xi)
-            return jax.vmap(from_start)(xi[None] + jnp.asarray(offsets, xi.dtype))
+                return run(points, valid, xi, lvls)
+            starts = xi[None] + jnp.asarray(offsets, xi.dtype)
+            S = len(offsets)
+            k = self.carried(S)
+            if k == S:
+                return jax.vmap(lambda x0: run(points, valid, x0, lvls))(starts), jnp.arange(S)
+            head = jax.vmap(lambda x0: run(points, valid, x0, lvls, slice(0, 1)))(starts)
+            keep = _ranked(head, ANSWER_POINTS)[:k]
+            head = jax.tree_util.tree_map(lambda a: a[keep], head)
+            rest = jax.vmap(lambda x0: run(points, valid, x0, lvls, slice(1, None)))(head.xi)
+            failed = head.failed | rest.failed
+            x0 = starts[keep]
+            xi_levels = jnp.concatenate([head.xi_levels, rest.xi_levels], 1)
+            return Result(
+                xi=jnp.where(failed[:, None], x0, rest.xi),
+                xi_levels=jnp.where(failed[:, None, None], x0[:, None], xi_levels),
+                covariance=jnp.where(
+                    failed[:, None, None], FAILED_VARIANCE * jnp.eye(3, dtype=x0.dtype), rest.covariance
+                ),
+                cost=rest.cost,
+                num_valid=rest.num_valid,
+                failed=failed,
+            ), keep
 
         lv_arrays = [(fmap, conf, t, t_conf) for (fmap, conf), (t, t_conf) in zip(live, taught)]
         return jax.vmap(one)(points, valid, init, *lv_arrays)
 
-    def apply(self, params: dict, batch: dict, offsets=None) -> Result:
+    def apply(self, params: dict, batch: dict, offsets=None):
         """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
         taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis.
 
         offsets [S, 3] (static, x_m, y_m, theta_rad): refine from init + each offset, on the features computed
-        once; the Result then has axes [B, S, ...] (`select` picks one start per pair)."""
+        once; then (Result [B, k, ...], start [B, k]) as solve gives them (`select` picks one start per pair)."""
         B = batch["live"].shape[0]
         maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
         live = [(fmap[:B], conf[:B]) for fmap, conf, _ in maps]
@@ -180,15 +211,21 @@ def _at_points(maps, uv: jax.Array) -> list[tuple[jax.Array, jax.Array]]:
     return out
 
 
+def _ranked(res: Result, min_points: int) -> jax.Array:
+    """[S] the starts of one pair's multi-start Result [S, ...], best first: those not failed that kept at least
+    min_points valid points by cost, then the others not failed by cost, then the failed ones in their order."""
+    live = ~res.failed
+    enough = live & (res.num_valid >= min_points)
+    tier = jnp.where(enough, 0, jnp.where(live, 1, 2))
+    cost = jnp.where(tier < 2, jnp.where(jnp.isfinite(res.cost), res.cost, jnp.inf), 0.0)
+    return jnp.lexsort((jnp.arange(tier.shape[0]), cost, tier))
+
+
 def select(res: Result, min_points: int) -> tuple[Result, jax.Array]:
     """Per pair of a multi-start Result [B, S, ...], the start of lowest cost among those not failed that kept at
     least min_points valid points (among those not failed where none kept that many; the first start, failed, where
     every start failed): (Result [B, ...], the chosen start's index [B])."""
-    live = ~res.failed
-    enough = live & (res.num_valid >= min_points)
-    pool = jnp.where(jnp.any(enough, -1, keepdims=True), enough, live)
-    k = jnp.argmin(jnp.where(pool, res.cost, jnp.inf), -1)
-    k = jnp.where(jnp.any(live, -1), k, 0)
+    k = jax.vmap(lambda r: _ranked(r, min_points)[0])(res)
     picked = jax.tree_util.tree_map(
         lambda a: jnp.take_along_axis(a, k.reshape(k.shape + (1,) * (a.ndim - 1)), 1)[:, 0], res
     )
