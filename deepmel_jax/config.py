@@ -154,6 +154,11 @@ class EvalConfig:
     follow_alert_heading_deg: float = 3.0
     follow_alert_along_keyframes: float = 1.0  # teach keyframes between the chosen one and the true one
     follow_integrity_risk: float = 1e-3
+    # the bound a status rests on (follow.bound_after): "fused", the smaller of the localization's own bound and
+    # the one through the fusion (the previous keyframe's bound carried by VO and the localization's, by their
+    # weights; needs both networks' variances, else the localization's alone), or "localization" (its own alone,
+    # whatever the fusion did)
+    follow_protection: str = "fused"
 
     # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
     # then the Long-Term Visual Localization benchmark's three
@@ -412,6 +417,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.task": ("vo", "loc"),
     "train.lr_schedule": ("constant", "cosine"),
     "eval.follow_fusion": ("fixed", "kalman", "variance"),
+    "eval.follow_protection": ("localization", "fused"),
     "distributed.cpu_collectives": ("gloo", "mpi"),
     "refine.features": ("learned", "gradient"),
 }

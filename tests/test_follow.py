@@ -515,3 +515,112 @@ def test_alert_limits_are_checked_when_the_config_loads():
     with pytest.raises(ConfigError, match="follow_alert_heading_deg"):
         load_config("tiny", ["eval.follow_alert_heading_deg=0.0"])
     assert load_config("tiny", ["eval.follow_integrity_risk=1e-4"]).eval.follow_integrity_risk == 1e-4
+
+
+def test_fused_bound_is_the_fusion_s_own_error_decomposition():
+    """e_f = (I - W) e_p + W e_z for the fused estimate, so |I - W| B_p + |W| B_z bounds it for any errors within
+    their bounds (and is reached when the signs line up); a zero weight on an infinite bound adds nothing; a VO
+    step adds its own bound, and its length times the heading bound to y."""
+    rng = np.random.default_rng(3)
+    b_p, b_z = np.array([0.05, 0.02, 0.01]), np.array([0.01, 0.04, 0.03])
+    for W in (0.7, np.array([0.2, 0.5, 0.9]), np.array([[0.6, 0.1, 0.0], [-0.2, 0.5, 0.3], [0.0, 0.05, 0.4]])):
+        bound = integrity.fused_bound(b_p, W, b_z)
+        Wm = np.asarray(W) if np.ndim(W) == 2 else np.diag(np.broadcast_to(W, (3,)))
+        e_p = rng.uniform(-1, 1, (2000, 3)) * b_p
+        e_z = rng.uniform(-1, 1, (2000, 3)) * b_z
+        e_f = e_p @ (np.eye(3) - Wm).T + e_z @ Wm.T
+        assert np.all(np.abs(e_f) <= bound + 1e-15)
+        worst = np.sign(np.eye(3) - Wm) * b_p, np.sign(Wm) * b_z  # row i's worst case, per DOF
+        for i in range(3):
+            reach = (np.eye(3) - Wm)[i] @ worst[0][i] + Wm[i] @ worst[1][i]
+            assert reach == pytest.approx(bound[i], rel=1e-12)
+    assert np.array_equal(integrity.fused_bound(np.full(3, np.inf), 1.0, b_z), b_z)
+    assert np.array_equal(integrity.fused_bound(b_p, 0.0, np.full(3, np.inf)), b_p)
+    step = np.array([0.3, 0.4, 0.0])  # 0.5 m
+    np.testing.assert_allclose(
+        integrity.propagate_bound(b_p, b_z, step), b_p + b_z + np.array([0.0, 0.5 * b_p[2], 0.0]), rtol=1e-12
+    )
+
+
+def _weak_stretch(graph, sd_weak):
+    """Perfect networks whose localization claims sd_weak (a large sigma) on live keyframes 4-8 and a small one
+    elsewhere: (vo, VO variances, the Localizer)."""
+    vo, perfect_loc = _perfect(graph, 0, 1)
+    sd_vo, sd_good = np.array([0.01, 0.002, 0.0005]), np.array([0.02, 0.02, 0.002])
+    q = np.tile(sd_vo**2, (len(vo), 1))
+    return vo, q, fo.Localizer(perfect_loc, variance=lambda k, c: (sd_weak if 4 <= k <= 8 else sd_good) ** 2)
+
+
+@pytest.mark.parametrize("protection", ["localization", "fused"])
+def test_a_weak_localization_carried_by_vo_tracks_only_with_the_fused_bound(loop_dataset, protection):
+    """The localization claims a heading sigma of 1.1 deg (kappa sigma ~4 deg, over the 3 deg limit) on 5 live
+    keyframes while its answers and VO stay right. The localization's own bound cannot hold those keyframes under
+    the limit; the bound through the fusion can, since the estimate then rests on VO (small weight on the weak
+    answer), and it claims more there than elsewhere. Neither misleads, and with a localizer that claims no
+    variance "fused" is "localization"."""
+    root, W, loc, n_teach = loop_dataset
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_protection=protection)
+    path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2, gates, vo_variance=q)
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, localizer.variance), n_teach, True)
+    weak = np.arange(1, len(vo) + 1)
+    weak = (weak >= 4) & (weak <= 8)
+    heading_pl = path["protection"][:, 1]
+    assert s["integrity"]["hmi"] == 0 and path["gate_ok"].all()
+    assert np.all(path["status"][~weak] == fo.TRACKING)
+    if protection == "localization":
+        assert np.all(heading_pl[weak] > 3.0) and np.all(path["status"][weak] != fo.TRACKING)
+    else:
+        assert np.all(path["status"] == fo.TRACKING)
+        assert heading_pl[weak].min() > heading_pl[~weak].max()  # the weak stretch still claims more
+    plain = fo.Localizer(localizer.one)  # claims nothing: no bound through the fusion
+    a, b = (
+        fo.follow_path(
+            graph,
+            0,
+            1,
+            vo,
+            plain,
+            fo.Fixed(0.7),
+            2,
+            EvalConfig(follow_max_teach_distance_m=2.0, follow_protection=m),
+            vo_variance=q,
+        )
+        for m in ("localization", "fused")
+    )
+    np.testing.assert_array_equal(a["protection"], b["protection"])
+
+
+@pytest.mark.parametrize("sequence", ["shuffled", "swapped"])
+def test_broken_localizations_claiming_small_sigmas_stay_lost_with_the_fused_bound(dense_loop, sequence):
+    """The broken sequences again, the localizer claiming a small sigma and VO a calibrated one, under "fused": a
+    wrong answer that claims to be precise gets a large weight, so its disagreement with its neighbours still
+    counts in full and nothing misleads."""
+    graph, vo, truth, garbage = dense_loop
+    k_of = {
+        "shuffled": np.random.default_rng(1).permutation(N_LIVE),
+        "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE,
+    }[sequence]
+    k_of[0] = 0
+    steps = vo.copy()
+    j = k_of[1:]
+    steps[1:] = [
+        geometry.se2_compose(
+            geometry.se2_invert(np.asarray(truth(a, 0), np.float64)), np.asarray(truth(b, 0), np.float64)
+        )
+        for a, b in zip(j[:-1], j[1:])
+    ]
+
+    def localize(k, c):
+        t = truth(k_of[k], c)
+        return t if k == 0 or np.hypot(t[0], t[1]) <= 0.6 else garbage[k, c]
+
+    sd = np.array([0.01, 0.01, 0.002])
+    q = np.tile(np.array([0.01, 0.01, 0.005]) ** 2, (len(vo), 1))
+    claims = fo.Localizer(localize, variance=lambda k, c: sd**2)
+    gates = EvalConfig(follow_protection="fused")
+    path = fo.follow_path(graph, 0, 1, steps, claims, fo.Variance(q, claims.variance), 5, gates, vo_variance=q)
+    s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 5, fo.Variance(q, claims.variance), N_TEACH, True)
+    assert path["status"][-1] == fo.LOST and np.mean(path["status"] == fo.LOST) > 0.8
+    assert s["integrity"]["hmi"] == 0

@@ -84,26 +84,65 @@ def neighbour_spread(loc: np.ndarray, placed: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.inf).max(axis=0)
 
 
-def protection_level(
-    loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float, spacing_m: float
+def localization_bound(
+    loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float
 ) -> np.ndarray:
-    """[3] the bound (lateral m, heading deg, along-track teach keyframes) a keyframe claims on its fused error.
+    """[3] the bound (x m, y m, theta rad) on the fused estimate's error that rests on the localization alone.
 
     The fused estimate f and the localization z (both T_{c,k}) satisfy f = z - (z - f), so |e_f| <= |e_z| + |z - f|
     per DOF, whatever the fusion did. |e_z| is bounded by kappa sigma (the localization's predicted standard
     deviation, x m, y m, theta rad) plus `spread`, the disagreement of z with the same network's answers against
     the neighbouring teach keyframes: a nominal network agrees with itself across neighbours, a broken one (blank,
-    shuffled, unseen images) does not, and a constant answer disagrees by the keyframe spacing. The along-track
-    component is the x bound in teach keyframes (spacing_m apart): the chosen keyframe is then at most that many
-    keyframes from the true one. No localization (NaN): an infinite bound.
+    shuffled, unseen images) does not, and a constant answer disagrees by the keyframe spacing. No localization
+    (NaN): an infinite bound.
     """
     z = np.asarray(loc, np.float64)
     if not np.isfinite(z).all():
         return np.full(3, np.inf)
     gap = np.abs(z - np.asarray(fused, np.float64))
     gap[2] = abs(float(geometry.wrap_angle(gap[2])))
-    bound = kappa * np.asarray(sigma, np.float64) + gap + spread  # x m, y m, theta rad
-    return np.array([bound[1], np.degrees(bound[2]), bound[0] / spacing_m if spacing_m > 0 else np.inf])
+    return kappa * np.asarray(sigma, np.float64) + gap + spread
+
+
+def as_protection(bound: np.ndarray, spacing_m: float) -> np.ndarray:
+    """A bound (x m, y m, theta rad) as a protection level [3]: lateral m, heading deg, and along track in teach
+    keyframes (x over their spacing: the chosen keyframe is then at most that many keyframes from the true one)."""
+    b = np.asarray(bound, np.float64)
+    return np.array([b[1], np.degrees(b[2]), b[0] / spacing_m if spacing_m > 0 else np.inf])
+
+
+def protection_level(
+    loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float, spacing_m: float
+) -> np.ndarray:
+    """[3] the bound (lateral m, heading deg, along-track teach keyframes) a keyframe claims on its fused error from
+    its localization alone (localization_bound, as_protection)."""
+    return as_protection(localization_bound(loc, fused, sigma, spread, kappa), spacing_m)
+
+
+def propagate_bound(bound: np.ndarray, vo_bound: np.ndarray, vo_step: np.ndarray) -> np.ndarray:
+    """The propagated estimate's error bound [3] (x m, y m, theta rad) after a VO step whose own error is within
+    vo_bound: plus that, and y's also plus the step length times the heading bound (as propagate_variance)."""
+    step_m = float(np.hypot(vo_step[0], vo_step[1]))
+    b = np.asarray(bound, np.float64)
+    return b + np.asarray(vo_bound, np.float64) + np.array([0.0, step_m * b[2], 0.0])
+
+
+def fused_bound(prior: np.ndarray, weight, loc_bound: np.ndarray) -> np.ndarray:
+    """The error bound [3] of propagated + W (localized - propagated), from bounds on the two errors (x m, y m,
+    theta rad): e_f = (I - W) e_p + W e_z exactly, so |e_f| <= |I - W| B_p + |W| B_z element-wise, whatever the two
+    errors' correlation. weight: one w for every DOF, one per DOF, or a gain matrix [3, 3] (follow.Covariance); a
+    zero weight on an infinite bound contributes nothing."""
+    if np.ndim(weight) == 2:
+        W = np.asarray(weight, np.float64)
+    else:
+        W = np.diag(np.broadcast_to(np.asarray(weight, np.float64), (3,)))
+
+    def mix(A, b):
+        A = np.abs(A)
+        with np.errstate(invalid="ignore"):  # 0 x inf
+            return np.where(A > 0, A * np.asarray(b, np.float64)[None, :], 0.0).sum(axis=1)
+
+    return mix(np.eye(3) - W, prior) + mix(W, loc_bound)
 
 
 def propagate_variance(var: np.ndarray, vo_var: np.ndarray, vo_step: np.ndarray) -> np.ndarray:
