@@ -133,3 +133,22 @@ def configure_cpu_flags(flags: str | None = None) -> str:
         # skips; that is the intended effect, not a fault, so keep it off the user's terminal.
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     return flags
+
+
+COMPILE_CACHE_MIN_S = 0.5  # a program that compiles faster than this is not worth a file
+
+
+def configure_compilation_cache() -> str:
+    """Point JAX's persistent compilation cache at <cache_root>/xla-cache, so a command run again loads its
+    compiled programs instead of compiling them anew (JAX keys each by the program, the jaxlib and the flags);
+    return the folder ("" when off). Never overrides the user's JAX_COMPILATION_CACHE_DIR; DEEPMEL_COMPILE_CACHE=""
+    turns it off, another value names the folder. Like configure_cpu_flags, it only sets environment variables
+    and must run before jax is imported."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    where = os.environ.get("DEEPMEL_COMPILE_CACHE", str(cache_root() / "xla-cache"))
+    if not where or backend_started():
+        return ""
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = where
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(COMPILE_CACHE_MIN_S))
+    return where

@@ -117,3 +117,21 @@ def test_opting_out_probes_nothing(clean_env, monkeypatch):
     monkeypatch.setenv("DEEPMEL_XLA_FLAGS", "")
     monkeypatch.setattr(xla, "cpu_client_starts", lambda flags: pytest.fail("nothing to probe"))
     assert xla.configure_cpu_flags() == "" and "XLA_FLAGS" not in os.environ
+
+
+def test_the_compilation_cache_goes_under_the_cache_root_unless_the_user_chose(clean_env, monkeypatch):
+    """A command's compiled programs are kept in <cache root>/xla-cache; the user's JAX_COMPILATION_CACHE_DIR
+    stands; DEEPMEL_COMPILE_CACHE="" turns it off and another value names the folder."""
+    for var in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "DEEPMEL_COMPILE_CACHE"):
+        monkeypatch.setenv(var, "")
+        monkeypatch.delenv(var)
+    assert xla.configure_compilation_cache() == str(clean_env / "xla-cache")
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(clean_env / "xla-cache")
+    assert float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]) == xla.COMPILE_CACHE_MIN_S
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", "/somewhere/else")
+    assert xla.configure_compilation_cache() == "/somewhere/else"
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("DEEPMEL_COMPILE_CACHE", "")
+    assert xla.configure_compilation_cache() == "" and "JAX_COMPILATION_CACHE_DIR" not in os.environ
+    monkeypatch.setenv("DEEPMEL_COMPILE_CACHE", str(clean_env / "mine"))
+    assert xla.configure_compilation_cache() == str(clean_env / "mine")
