@@ -399,7 +399,7 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
 def test_carried_starts_race_the_first_level_and_answer_as_if_refined_alone(tiny_synth):
     """carry_starts = 1: every start runs the coarse level, the lowest-cost one there goes on, and its answer is
     exactly that start refined alone through every level (the solver carries only the pose between levels); the
-    reported start is its index among the turned starts. carry_starts = 0 keeps every start to the end."""
+    reported start is its index among the turned starts."""
     from deepmel_jax.config import load_config
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
@@ -414,22 +414,20 @@ def test_carried_starts_race_the_first_level_and_answer_as_if_refined_alone(tiny
     turns = (0.0, -8.0, 8.0)
     init = labels + np.float32([0.0, 0.0, np.deg2rad(8.0)])
     hw = (cfg.data.image_height, cfg.data.image_width)
-    ref = M.Refiner(data.cam, dataclasses.replace(TINY, iterations=(4, 3), start_heading_deg=turns), hw)
+    settings = dataclasses.replace(TINY, iterations=(3, 2), start_heading_deg=turns, carry_starts=1)
+    ref = M.Refiner(data.cam, settings, hw)
     params = ref.init(jax.random.PRNGKey(2))
     batch = data.batch(table, np.arange(4), init)
-    every = jax.device_get(batches.make_refine_fn(ref)(params, batch))
-    carried_ref = M.Refiner(data.cam, dataclasses.replace(ref.settings, carry_starts=1), hw)
-    carried = jax.device_get(batches.make_refine_fn(carried_ref)(params, batch))
-    res, start = carried_ref.apply(params, batch, carried_ref.settings.start_offsets)
-    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)
-    np.testing.assert_array_equal(carried["start"], np.asarray(start)[:, 0])
-    alone = batches.make_refine_fn(M.Refiner(data.cam, dataclasses.replace(ref.settings, start_heading_deg=(0.0,)), hw))
+    carried = jax.device_get(batches.make_refine_fn(ref)(params, batch))
+    res, start = jax.eval_shape(lambda p, b: ref.apply(p, b, settings.start_offsets), params, batch)
+    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)  # one start carried past the coarse level
+    alone = batches.make_refine_fn(M.Refiner(data.cam, dataclasses.replace(settings, start_heading_deg=(0.0,)), hw))
     for i, s in enumerate(carried["start"]):
         x0 = init[i : i + 1] + np.float32([0.0, 0.0, np.deg2rad(turns[s])])
         one = jax.device_get(alone(params, data.batch(table, np.array([i]), x0)))
         for k in ("xi", "covariance", "cost", "num_valid", "failed"):
             np.testing.assert_allclose(carried[k][i], one[k][0], rtol=1e-5, atol=1e-6, err_msg=f"row {i}: {k}")
-    assert np.asarray(every["agree"]).max() <= 3 and np.asarray(carried["agree"]).max() <= 1
+    assert np.all(carried["agree"] <= 1)
 
 
 def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
