@@ -248,8 +248,8 @@ def evaluate_refinement(
     if basin_pairs:
         result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg)
         md += [
-            "## Basin (localization pairs, initial error = truth offset by +-a in theta and +-a/10 m per deg "
-            "in x and y, random signs)",
+            "## Basin (localization pairs, initial error = truth offset by +-a deg in theta and +-a/100 m in x "
+            "and y, random signs)",
             "",
             "| theta offset (deg) | x, y offset (m) | success (< 1 px) |",
             "|---|---|---|",
