@@ -341,6 +341,28 @@ def test_variance_fusion_is_a_kalman_filter_that_settles_on_the_steady_state_gai
 # ----------------------------------------------------------------------------------------------------- integrity
 
 
+def _broken_sequence(sequence, vo, truth):
+    """(which keyframe's images each live keyframe k shows, the VO steps those images give): blank (VO sees no
+    motion), shuffled (a random order) or swapped (another run's, a quarter of the loop out of step)."""
+    k_of = {
+        "blank": np.arange(N_LIVE),
+        "shuffled": np.random.default_rng(1).permutation(N_LIVE),
+        "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE,
+    }[sequence]
+    k_of[0] = 0
+    if sequence == "blank":
+        return k_of, np.zeros_like(vo)
+    steps = vo.copy()
+    j = k_of[1:]
+    steps[1:] = [
+        geometry.se2_compose(
+            geometry.se2_invert(np.asarray(truth(a, 0), np.float64)), np.asarray(truth(b, 0), np.float64)
+        )
+        for a, b in zip(j[:-1], j[1:])
+    ]
+    return k_of, steps
+
+
 @pytest.mark.parametrize("recovery", [False, True])
 @pytest.mark.parametrize("sequence", ["blank", "shuffled", "swapped"])
 def test_broken_image_sequences_end_lost_without_misleading(dense_loop, sequence, recovery):
@@ -351,23 +373,7 @@ def test_broken_image_sequences_end_lost_without_misleading(dense_loop, sequence
     a quarter of the loop: true answers, of the wrong place. Each ends lost, and no keyframe is `tracking` with an
     error above its alert limit (HMI)."""
     graph, vo, truth, garbage = dense_loop
-    k_of = {
-        "blank": np.arange(N_LIVE),
-        "shuffled": np.random.default_rng(1).permutation(N_LIVE),
-        "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE,
-    }[sequence]
-    k_of[0] = 0
-    if sequence == "blank":
-        steps = np.zeros_like(vo)
-    else:
-        steps = vo.copy()
-        j = k_of[1:]
-        steps[1:] = [
-            geometry.se2_compose(
-                geometry.se2_invert(np.asarray(truth(a, 0), np.float64)), np.asarray(truth(b, 0), np.float64)
-            )
-            for a, b in zip(j[:-1], j[1:])
-        ]
+    k_of, steps = _broken_sequence(sequence, vo, truth)
 
     def localize(k, c):
         if k == 0 or sequence == "blank":
@@ -598,19 +604,7 @@ def test_broken_localizations_claiming_small_sigmas_stay_lost_with_the_fused_bou
     wrong answer that claims to be precise gets a large weight, so its disagreement with its neighbours still
     counts in full and nothing misleads."""
     graph, vo, truth, garbage = dense_loop
-    k_of = {
-        "shuffled": np.random.default_rng(1).permutation(N_LIVE),
-        "swapped": (np.arange(N_LIVE) + N_LIVE // 4) % N_LIVE,
-    }[sequence]
-    k_of[0] = 0
-    steps = vo.copy()
-    j = k_of[1:]
-    steps[1:] = [
-        geometry.se2_compose(
-            geometry.se2_invert(np.asarray(truth(a, 0), np.float64)), np.asarray(truth(b, 0), np.float64)
-        )
-        for a, b in zip(j[:-1], j[1:])
-    ]
+    k_of, steps = _broken_sequence(sequence, vo, truth)
 
     def localize(k, c):
         t = truth(k_of[k], c)
