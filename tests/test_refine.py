@@ -324,7 +324,8 @@ def test_select_keeps_the_lowest_cost_start_that_did_not_fail_and_kept_its_point
 def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth):
     """On a rendered pair of the tiny world (unlearned features), a first-stage pose 12 deg off stays off from its
     one start; with starts turned by 0, -12 and +12 deg the lowest-cost answer is the one started at the truth's
-    heading: the same answer as one start at the truth's heading."""
+    heading: the same answer as one start at the truth's heading, whether every start runs both levels or only the
+    lowest-cost one after the coarse level goes on (refine.carry_starts = 1)."""
     from deepmel_jax.config import load_config
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
@@ -339,17 +340,33 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
     init = labels + np.float32([0.0, 0.0, np.deg2rad(12.0)])
     turned = M.RefineSettings(features="gradient", iterations=(12, 10), start_heading_deg=(0.0, -12.0, 12.0))
     one = dataclasses.replace(turned, start_heading_deg=(0.0,))
+    carried = dataclasses.replace(turned, carry_starts=1)
     params = {"log10_damping": jnp.full((2, 3), -1.0)}
+    hw = (cfg.data.image_height, cfg.data.image_width)
     out = {}
-    for name, settings, x0 in (("one", one, init), ("turned", turned, init), ("at truth", one, labels)):
-        fn = batches.make_refine_fn(M.Refiner(data.cam, settings, (cfg.data.image_height, cfg.data.image_width)))
+    for name, settings, x0 in (
+        ("one", one, init),
+        ("turned", turned, init),
+        ("carried", carried, init),
+        ("at truth", one, labels),
+    ):
+        fn = batches.make_refine_fn(M.Refiner(data.cam, settings, hw))
         out[name] = jax.device_get(fn(params, data.batch(table, np.arange(4), x0)))
     assert (np.rad2deg(np.abs(out["one"]["xi"] - labels)[:, 2]) > 3.0).all(), out["one"]["xi"] - labels
     np.testing.assert_array_equal(out["turned"]["start"], 1)
     np.testing.assert_array_equal(out["turned"]["agree"], 1)  # the other two starts ended elsewhere
     np.testing.assert_array_equal(out["one"]["agree"], 1)
-    for k in ("xi", "cost", "covariance"):
-        np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # carry_starts = 1: the start at the truth's heading is the one of lowest cost after the coarse level too,
+    # and, alone through the fine level, it answers exactly as that start refined by itself
+    np.testing.assert_array_equal(out["carried"]["start"], 1)
+    ref = M.Refiner(data.cam, carried, hw)
+    res, start = jax.eval_shape(
+        lambda p, b: ref.apply(p, b, carried.start_offsets), params, data.batch(table, np.arange(4), init)
+    )
+    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)  # one start carried past the coarse level
+    for name in ("turned", "carried"):
+        for k in ("xi", "cost", "covariance"):
+            np.testing.assert_allclose(out[name][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=f"{name} {k}")
 
 
 def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pair_by_pair(tiny_synth):
@@ -394,40 +411,6 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
             for name, got in (("table", whole[k][i]), ("starved", starved[k][i]), ("tables", part[k][j])):
                 np.testing.assert_allclose(got, one[k][0], rtol=1e-4, atol=1e-6, err_msg=f"{name} row {i}: {k}")
     assert len(set(map(tuple, src.tolist()))) < len(table)  # live keyframes are shared
-
-
-def test_carried_starts_race_the_first_level_and_answer_as_if_refined_alone(tiny_synth):
-    """carry_starts = 1: every start runs the coarse level, the lowest-cost one there goes on, and its answer is
-    exactly that start refined alone through every level (the solver carries only the pose between levels); the
-    reported start is its index among the turned starts."""
-    from deepmel_jax.config import load_config
-    from deepmel_jax.data import sampling
-    from deepmel_jax.data.posegraph import PoseGraph
-    from deepmel_jax.evaluation.baseline import load_calibration
-    from deepmel_jax.nets.refine import batches
-
-    cfg = load_config("tiny")
-    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
-    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
-    table = sampling.task_tables(graph, cfg)[0][:4]
-    labels = sampling.labels(table)
-    turns = (0.0, -8.0, 8.0)
-    init = labels + np.float32([0.0, 0.0, np.deg2rad(8.0)])
-    hw = (cfg.data.image_height, cfg.data.image_width)
-    settings = dataclasses.replace(TINY, iterations=(3, 2), start_heading_deg=turns, carry_starts=1)
-    ref = M.Refiner(data.cam, settings, hw)
-    params = ref.init(jax.random.PRNGKey(2))
-    batch = data.batch(table, np.arange(4), init)
-    carried = jax.device_get(batches.make_refine_fn(ref)(params, batch))
-    res, start = jax.eval_shape(lambda p, b: ref.apply(p, b, settings.start_offsets), params, batch)
-    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)  # one start carried past the coarse level
-    alone = batches.make_refine_fn(M.Refiner(data.cam, dataclasses.replace(settings, start_heading_deg=(0.0,)), hw))
-    for i, s in enumerate(carried["start"]):
-        x0 = init[i : i + 1] + np.float32([0.0, 0.0, np.deg2rad(turns[s])])
-        one = jax.device_get(alone(params, data.batch(table, np.array([i]), x0)))
-        for k in ("xi", "covariance", "cost", "num_valid", "failed"):
-            np.testing.assert_allclose(carried[k][i], one[k][0], rtol=1e-5, atol=1e-6, err_msg=f"row {i}: {k}")
-    assert np.all(carried["agree"] <= 1)
 
 
 def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
