@@ -324,8 +324,8 @@ def test_select_keeps_the_lowest_cost_start_that_did_not_fail_and_kept_its_point
 def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth):
     """On a rendered pair of the tiny world (unlearned features), a first-stage pose 12 deg off stays off from its
     one start; with starts turned by 0, -12 and +12 deg the lowest-cost answer is the one started at the truth's
-    heading: the same answer as one start at the truth's heading, whether every start runs both levels or only the
-    lowest-cost one after the coarse level goes on (refine.carry_starts = 1)."""
+    heading, kept as the lowest-cost start after the coarse level (refine.carry_starts = 1): the same answer as one
+    start at the truth's heading."""
     from deepmel_jax.config import load_config
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
@@ -338,35 +338,24 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
     table = sampling.task_tables(graph, cfg)[0][:4]
     labels = sampling.labels(table)
     init = labels + np.float32([0.0, 0.0, np.deg2rad(12.0)])
-    turned = M.RefineSettings(features="gradient", iterations=(12, 10), start_heading_deg=(0.0, -12.0, 12.0))
+    # every start runs the coarse level; the one of lowest cost there goes on (every start through both levels is
+    # the table test's, below)
+    turned = M.RefineSettings(
+        features="gradient", iterations=(12, 10), start_heading_deg=(0.0, -12.0, 12.0), carry_starts=1
+    )
     one = dataclasses.replace(turned, start_heading_deg=(0.0,))
-    carried = dataclasses.replace(turned, carry_starts=1)
     params = {"log10_damping": jnp.full((2, 3), -1.0)}
     hw = (cfg.data.image_height, cfg.data.image_width)
     out = {}
-    for name, settings, x0 in (
-        ("one", one, init),
-        ("turned", turned, init),
-        ("carried", carried, init),
-        ("at truth", one, labels),
-    ):
+    for name, settings, x0 in (("one", one, init), ("turned", turned, init), ("at truth", one, labels)):
         fn = batches.make_refine_fn(M.Refiner(data.cam, settings, hw))
         out[name] = jax.device_get(fn(params, data.batch(table, np.arange(4), x0)))
     assert (np.rad2deg(np.abs(out["one"]["xi"] - labels)[:, 2]) > 3.0).all(), out["one"]["xi"] - labels
     np.testing.assert_array_equal(out["turned"]["start"], 1)
-    np.testing.assert_array_equal(out["turned"]["agree"], 1)  # the other two starts ended elsewhere
     np.testing.assert_array_equal(out["one"]["agree"], 1)
-    # carry_starts = 1: the start at the truth's heading is the one of lowest cost after the coarse level too,
-    # and, alone through the fine level, it answers exactly as that start refined by itself
-    np.testing.assert_array_equal(out["carried"]["start"], 1)
-    ref = M.Refiner(data.cam, carried, hw)
-    res, start = jax.eval_shape(
-        lambda p, b: ref.apply(p, b, carried.start_offsets), params, data.batch(table, np.arange(4), init)
-    )
-    assert res.xi.shape == (4, 1, 3) and start.shape == (4, 1)  # one start carried past the coarse level
-    for name in ("turned", "carried"):
-        for k in ("xi", "cost", "covariance"):
-            np.testing.assert_allclose(out[name][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=f"{name} {k}")
+    # the carried start, alone through the fine level, answers exactly as that start refined by itself
+    for k in ("xi", "cost", "covariance"):
+        np.testing.assert_allclose(out["turned"][k], out["at truth"][k], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
 def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pair_by_pair(tiny_synth):
