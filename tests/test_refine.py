@@ -4,6 +4,7 @@ convergence, NaN-free degenerate cases, and gradients to the feature network; al
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import cv2
 import jax
@@ -417,3 +418,21 @@ def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_a_workdir_with_a_refine_key_this_version_does_not_know_is_a_clear_error(tmp_path):
+    """A refinement workdir written by another version ([refine] with a key this one lacks) is refused naming the
+    file and the key, not with a TypeError from the dataclass."""
+    from deepmel_jax.config import RefineConfig
+    from deepmel_jax.errors import ConfigError
+    from deepmel_jax.nets.refine import batches
+
+    np.savez(tmp_path / "params.npz", x=np.zeros(1))
+    saved = {"refine": {**dataclasses.asdict(RefineConfig()), "race_after": 4}}
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"config\.json: \[refine\] race_after unknown"):
+        batches.trained_config(tmp_path, RefineConfig())
+    del saved["refine"]["race_after"]
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    rc, _ = batches.trained_config(tmp_path, RefineConfig(carry_starts=1))
+    assert rc.carry_starts == 1  # a run key comes from the caller

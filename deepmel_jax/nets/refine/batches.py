@@ -4,6 +4,7 @@ stereo points), and the refinement of a whole table in padded batches. No traini
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -293,6 +294,13 @@ def trained_config(workdir: Path | str, rc):
     if not (wd / "config.json").is_file():
         return rc, None
     saved = json.loads((wd / "config.json").read_text())
+    known = {f.name for f in dataclasses.fields(rc)}
+    unknown = sorted(set(saved.get("refine", {})) - known)
+    if unknown:
+        raise ConfigError(
+            f"{wd / 'config.json'}: [refine] {', '.join(unknown)} unknown to this version of deepmel-jax (a workdir "
+            "trained by another version: retrain it, or remove the key if it only said how the stage ran)"
+        )
     run = {k: getattr(rc, k) for k in RUN_KEYS}
     return type(rc)(**{**saved["refine"], **run}), saved.get("data")
 
