@@ -74,10 +74,10 @@ def project(cam: Camera, p_v: jax.Array) -> tuple[jax.Array, jax.Array, jax.Arra
     return jnp.stack([u, v], axis=-1), front, jnp.stack(p_s, axis=-1)
 
 
-def project_jacobian(cam: Camera, p_s, front: jax.Array):
-    """(d u / d p_v, d v / d p_v) at camera-frame points p_s ([..., N, 3] or project_parts' (x, y, z)): two triples
+def project_jacobian(cam: Camera, p_s: tuple[jax.Array, jax.Array, jax.Array], front: jax.Array):
+    """(d u / d p_v, d v / d p_v) at camera-frame points p_s (project_parts' (x, y, z), each [..., N]): two triples
     of arrays [..., N], one per vehicle-frame axis (zero for points not in front)."""
-    x, y, z = (p_s[..., i] for i in range(3)) if hasattr(p_s, "shape") else p_s
+    x, y, z = p_s
     z = jnp.where(front, z, 1.0)
     fx = jnp.where(front, cam.f / z, 0.0)
     du = (fx, -fx * x / z)  # d u / d p_s = [fx, 0, du[1]]
