@@ -159,6 +159,10 @@ class EvalConfig:
     # weights; needs both networks' variances, else the localization's alone), or "localization" (its own alone,
     # whatever the fusion did)
     follow_protection: str = "fused"
+    # of "fused": the DOFs (x, y, theta) whose VO step errors it adds as independent ones (a random walk, kappa
+    # sqrt(sum sigma^2)) instead of in the worst case (sum kappa sigma); the localizations' stay worst case. The
+    # refined VO's heading errors add like independent ones on the validation runs, its x and y errors do not
+    follow_vo_walk: list[str] = field(default_factory=lambda: ["theta"])
 
     # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
     # then the Long-Term Visual Localization benchmark's three
@@ -473,6 +477,10 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "eval.follow_alert_heading_deg": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (deg)"),
     "eval.follow_alert_along_keyframes": (lambda v: 0 < v < math.inf, "a positive, finite alert limit (keyframes)"),
     "eval.follow_integrity_risk": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "eval.follow_vo_walk": (
+        lambda v: set(v) <= {"x", "y", "theta"} and len(set(v)) == len(v),
+        'a list of distinct DOFs among "x", "y", "theta"',
+    ),
     "eval.recall_translation_m": (lambda v: len(v) >= 1 and min(v) > 0, "one or more distances > 0 (metres)"),
     "eval.recall_heading_deg": (lambda v: len(v) >= 1 and min(v) > 0, "one or more angles > 0 (degrees)"),
     "distributed.num_processes": (lambda v: v >= 0, ">= 0 (0 = from the cluster)"),

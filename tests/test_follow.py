@@ -542,10 +542,43 @@ def test_fused_bound_is_the_fusion_s_own_error_decomposition():
             assert reach == pytest.approx(bound[i], rel=1e-12)
     assert np.array_equal(integrity.fused_bound(np.full(3, np.inf), 1.0, b_z), b_z)
     assert np.array_equal(integrity.fused_bound(b_p, 0.0, np.full(3, np.inf)), b_p)
-    step = np.array([0.3, 0.4, 0.0])  # 0.5 m
-    np.testing.assert_allclose(
-        integrity.propagate_bound(b_p, b_z, step), b_p + b_z + np.array([0.0, 0.5 * b_p[2], 0.0]), rtol=1e-12
-    )
+    step, kappa = np.array([0.3, 0.4, 0.0]), 2.0  # 0.5 m
+    after = integrity.ChainBound.of(b_p).propagated(b_z**2, step, kappa, np.zeros(3, bool))
+    np.testing.assert_allclose(after.value(kappa), b_p + kappa * b_z + np.array([0.0, 0.5 * b_p[2], 0.0]), rtol=1e-12)
+    assert not after.walk.any()
+
+
+def test_a_walked_dof_carries_the_vo_errors_as_their_exact_covariance():
+    """Through a chain of VO steps and fusions (one with a gain matrix that mixes DOFs) the error is a part bounded
+    by `worst` (the localization's errors, here all +B_z, and the unwalked DOF's steps, here all +kappa sigma) plus
+    a Gaussian part from the walked DOFs' independent VO errors, whose variance over many draws is the walk's
+    diagonal. The walk is tighter than adding kappa sigma per step; tightened takes the smaller bound per DOF and
+    drops that DOF's walk."""
+    rng = np.random.default_rng(0)
+    kappa, n, draws = 2.5, 12, 20000
+    walked = integrity.walked_dofs(["x", "theta"])
+    sd_vo, b_z = np.array([0.01, 0.02, 0.003]), np.array([0.05, 0.04, 0.01])
+    W = [np.diag(rng.uniform(0.0, 0.6, 3)) for _ in range(n)]
+    W[5] = np.array([[0.5, 0.1, 0.0], [0.0, 0.3, 0.0], [0.3, 0.0, 0.2]])
+    no_lever = np.zeros(3)  # a zero-length step: y takes no heading error
+    chain, d, m = integrity.ChainBound.of(np.zeros(3)), np.zeros(3), np.zeros((draws, 3))
+    for Wk in W:
+        chain = chain.propagated(sd_vo**2, no_lever, kappa, walked).fused(Wk, b_z)
+        A = np.eye(3) - Wk
+        d = A @ (d + np.where(walked, 0.0, kappa * sd_vo)) + Wk @ b_z
+        m = (m + rng.normal(0.0, np.where(walked, sd_vo, 0.0), (draws, 3))) @ A.T
+        assert np.all(np.abs(d) <= chain.worst + 1e-12)
+        np.testing.assert_allclose(m.var(0)[walked], np.diag(chain.walk)[walked], rtol=0.05)
+    assert not chain.walk[1].any() and not chain.walk[:, 1].any()
+    plain = integrity.ChainBound.of(np.zeros(3))
+    for Wk in W:
+        plain = plain.propagated(sd_vo**2, no_lever, kappa, np.zeros(3, bool)).fused(Wk, b_z)
+    assert np.all(chain.value(kappa)[walked] < plain.value(kappa)[walked])
+    assert chain.value(kappa)[1] == pytest.approx(plain.value(kappa)[1], rel=1e-12)
+    own = chain.value(kappa) * np.array([0.5, 2.0, 2.0])  # x's smaller than the chain's
+    tight = chain.tightened(own, kappa)
+    np.testing.assert_allclose(tight.value(kappa), np.minimum(own, chain.value(kappa)), rtol=1e-12)
+    assert not tight.walk[0].any() and not tight.walk[:, 0].any() and tight.walk[2, 2] == chain.walk[2, 2]
 
 
 def _weak_stretch(graph, sd_weak):
@@ -562,12 +595,12 @@ def test_a_weak_localization_carried_by_vo_tracks_only_with_the_fused_bound(loop
     """The localization claims a heading sigma of 1.1 deg (kappa sigma ~4 deg, over the 3 deg limit) on 5 live
     keyframes while its answers and VO stay right. The localization's own bound cannot hold those keyframes under
     the limit; the bound through the fusion can, since the estimate then rests on VO (small weight on the weak
-    answer), and it claims more there than elsewhere. Neither misleads, and with a localizer that claims no
-    variance "fused" is "localization"."""
+    answer), and it claims more there than elsewhere (VO's steps added in the worst case, eval.follow_vo_walk
+    empty). Neither misleads, and with a localizer that claims no variance "fused" is "localization"."""
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
     vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
-    gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_protection=protection)
+    gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_protection=protection, follow_vo_walk=[])
     path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2, gates, vo_variance=q)
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, localizer.variance), n_teach, True)
     weak = np.arange(1, len(vo) + 1)
@@ -596,6 +629,31 @@ def test_a_weak_localization_carried_by_vo_tracks_only_with_the_fused_bound(loop
         for m in ("localization", "fused")
     )
     np.testing.assert_array_equal(a["protection"], b["protection"])
+
+
+def test_a_heading_walk_holds_a_weak_stretch_that_the_worst_case_chain_cannot(loop_dataset):
+    """The weak stretch again with a noisier VO heading (kappa sigma 0.6 deg a step): adding that per step takes
+    the heading bound over the 3 deg limit within the stretch; adding the steps' variances (eval.follow_vo_walk)
+    holds it under, still claiming more there than elsewhere. Neither misleads; x and y are unchanged."""
+    root, W, loc, n_teach = loop_dataset
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, _, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    q = np.tile(np.array([0.01, 0.002, 0.003]) ** 2, (len(vo), 1))
+    weak = np.arange(1, len(vo) + 1)
+    weak = (weak >= 4) & (weak <= 8)
+    paths = {}
+    for walk in ([], ["theta"]):
+        gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_vo_walk=walk)
+        path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2, gates, vo_variance=q)
+        s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, localizer.variance), n_teach, True)
+        assert s["integrity"]["hmi"] == 0 and path["gate_ok"].all()
+        paths[bool(walk)] = path
+    chain, walked = paths[False], paths[True]
+    assert chain["protection"][weak, 1].max() > 3.0 and np.any(chain["status"][weak] != fo.TRACKING)
+    assert np.all(walked["status"] == fo.TRACKING)
+    assert walked["protection"][weak, 1].max() > walked["protection"][~weak, 1].max()
+    assert np.all(walked["protection"][:, 1] <= chain["protection"][:, 1] + 1e-12)
+    np.testing.assert_allclose(walked["protection"][:, 2], chain["protection"][:, 2], rtol=1e-12)
 
 
 @pytest.mark.parametrize("sequence", ["shuffled", "swapped"])

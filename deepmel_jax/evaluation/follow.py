@@ -440,7 +440,7 @@ class Track:
     bad_run: int = 0  # bad keyframes in a row
     var: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the fused estimate's error variance (integrity)
     # the bound on the fused estimate's error (x m, y m, theta rad) its protection level claims (integrity)
-    bound: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bound: integrity.ChainBound = field(default_factory=lambda: integrity.ChainBound.of(np.zeros(3)))
     last_search: dict = field(default_factory=dict)  # the previous keyframe's search: teach index -> T_{s, k-1}
 
 
@@ -529,23 +529,24 @@ def bound_after(
     claims_variance: bool,
     limits: integrity.Limits,
     g: EvalConfig,
-) -> np.ndarray:
+) -> integrity.ChainBound:
     """The bound (x m, y m, theta rad) on the fused estimate's error that its protection level claims.
 
     eval.follow_protection "localization": the localization's alone (integrity.localization_bound). "fused": the
-    smaller, per DOF, of that and the bound through the fusion (integrity.fused_bound): the previous keyframe's
-    bound carried by the VO step (kappa times its calibrated sigma) weighted by (I - W), plus the localization's
-    kappa sigma + spread weighted by W. Where the localization is weak its weight is small and the estimate rests
-    on VO; the bound then says so instead of inheriting the localization's. Without VO variances (or the
-    localizer's) there is no bound through the fusion and the localization's alone is kept."""
+    smaller, per DOF, of that and the bound through the fusion (integrity.ChainBound): the previous keyframe's
+    bound carried by the VO step weighted by (I - W), plus the localization's kappa sigma + spread weighted by W.
+    The VO step adds kappa times its calibrated sigma, or on the DOFs of eval.follow_vo_walk its variance to a
+    random walk. Where the localization is weak its weight is small and the estimate rests on VO; the bound then
+    says so instead of inheriting the localization's. Without VO variances (or the localizer's) there is no bound
+    through the fusion and the localization's alone is kept."""
     sigma, spread = evidence[1], evidence[2]
     own = integrity.localization_bound(loc, track.est, sigma, spread, limits.kappa)
     if g.follow_protection != "fused" or vo_var is None or not claims_variance:
-        return own
-    prior = integrity.propagate_bound(track.bound, limits.kappa * np.sqrt(vo_var), vo_step)
-    if not use:  # the estimate is the propagated one
-        return np.minimum(own, prior)
-    return np.minimum(own, integrity.fused_bound(prior, weight, limits.kappa * sigma + spread))
+        return integrity.ChainBound.of(own)
+    chain = track.bound.propagated(vo_var, vo_step, limits.kappa, integrity.walked_dofs(g.follow_vo_walk))
+    if use:  # else the estimate is the propagated one
+        chain = chain.fused(weight, limits.kappa * sigma + spread)
+    return chain.tightened(own, limits.kappa)
 
 
 def filter_protection(
@@ -641,7 +642,8 @@ def follow_step(
     track.var = integrity.propagate_variance(track.var, vo_var, vo_step) if vo_var is not None else track.var
     track.var = integrity.fused_variance(track.var, w, evidence[1] ** 2) if use else track.var
     track.bound = bound_after(track, loc, use, w, vo_var, vo_step, evidence, localizer.variance is not None, limits, g)
-    evidence = (integrity.as_protection(track.bound, float(route.spacing_m[track.c])), *evidence[1:])
+    bound = track.bound.value(limits.kappa)
+    evidence = (integrity.as_protection(bound, float(route.spacing_m[track.c])), *evidence[1:])
     track.bad_run = 0 if good and limits.within(evidence[0]) else track.bad_run + 1
     st = status_after(track.bad_run, g)
     if good:
@@ -664,7 +666,9 @@ def follow_step(
             track.c, loc, p, step.support, (step.protection, step.sigma_loc, step.neighbour_spread) = found
             track.est = track.carried = loc
             track.var = step.sigma_loc**2
-            track.bound = integrity.localization_bound(loc, loc, step.sigma_loc, step.neighbour_spread, limits.kappa)
+            track.bound = integrity.ChainBound.of(
+                integrity.localization_bound(loc, loc, step.sigma_loc, step.neighbour_spread, limits.kappa)
+            )
             step.protection_filter = filter_protection(route, track, vo_var, localizer, step.neighbour_spread, limits)
             track.bad_run = 0
             fusion.restart(k, track.c)

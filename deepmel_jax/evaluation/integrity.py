@@ -119,23 +119,12 @@ def protection_level(
     return as_protection(localization_bound(loc, fused, sigma, spread, kappa), spacing_m)
 
 
-def propagate_bound(bound: np.ndarray, vo_bound: np.ndarray, vo_step: np.ndarray) -> np.ndarray:
-    """The propagated estimate's error bound [3] (x m, y m, theta rad) after a VO step whose own error is within
-    vo_bound: plus that, and y's also plus the step length times the heading bound (as propagate_variance)."""
-    step_m = float(np.hypot(vo_step[0], vo_step[1]))
-    b = np.asarray(bound, np.float64)
-    return b + np.asarray(vo_bound, np.float64) + np.array([0.0, step_m * b[2], 0.0])
-
-
 def fused_bound(prior: np.ndarray, weight, loc_bound: np.ndarray) -> np.ndarray:
     """The error bound [3] of propagated + W (localized - propagated), from bounds on the two errors (x m, y m,
     theta rad): e_f = (I - W) e_p + W e_z exactly, so |e_f| <= |I - W| B_p + |W| B_z element-wise, whatever the two
     errors' correlation. weight: one w for every DOF, one per DOF, or a gain matrix [3, 3] (follow.Covariance); a
     zero weight on an infinite bound contributes nothing."""
-    if np.ndim(weight) == 2:
-        W = np.asarray(weight, np.float64)
-    else:
-        W = np.diag(np.broadcast_to(np.asarray(weight, np.float64), (3,)))
+    W = gain_matrix(weight)
 
     def mix(A, b):
         A = np.abs(A)
@@ -143,6 +132,67 @@ def fused_bound(prior: np.ndarray, weight, loc_bound: np.ndarray) -> np.ndarray:
             return np.where(A > 0, A * np.asarray(b, np.float64)[None, :], 0.0).sum(axis=1)
 
     return mix(np.eye(3) - W, prior) + mix(W, loc_bound)
+
+
+WALK_DOFS = ("x", "y", "theta")  # eval.follow_vo_walk's names, in a pose's order
+
+
+@dataclass(frozen=True)
+class ChainBound:
+    """The bound (x m, y m, theta rad) on the estimate's error through the fusion, in two parts: `worst` [3], the
+    part carried as a worst case (the localizations' bounds by their weights, the VO steps' kappa sigma on the DOFs
+    not walked, the heading's lever arm), and `walk` [3, 3], the covariance of the VO steps' errors it carries on
+    the walked DOFs. Its value is worst + kappa sqrt(diag walk).
+
+    Walking a DOF assumes its VO step errors are independent of each other (a random walk, calibrated per step),
+    not of the localizations' errors: those stay in the worst case, whatever their correlation. With no DOF walked it
+    is the worst case throughout: each step adds kappa sigma, each fusion fused_bound.
+    """
+
+    worst: np.ndarray
+    walk: np.ndarray
+
+    @classmethod
+    def of(cls, bound: np.ndarray) -> "ChainBound":
+        """A bound that rests on no VO step (the initial estimate, a localization's own)."""
+        return cls(np.array(bound, np.float64), np.zeros((3, 3)))
+
+    def value(self, kappa: float) -> np.ndarray:
+        return self.worst + kappa * np.sqrt(np.maximum(np.diag(self.walk), 0.0))
+
+    def propagated(self, vo_var: np.ndarray, vo_step: np.ndarray, kappa: float, walked: np.ndarray) -> "ChainBound":
+        """After a VO step of variance vo_var [3]: walked DOFs add it to the walk, the others add kappa sigma to the
+        worst case, and y adds the step length times the heading's whole bound."""
+        var = np.asarray(vo_var, np.float64)
+        lever = float(np.hypot(vo_step[0], vo_step[1])) * self.value(kappa)[2]
+        worst = self.worst + np.where(walked, 0.0, kappa * np.sqrt(var)) + np.array([0.0, lever, 0.0])
+        return ChainBound(worst, self.walk + np.diag(np.where(walked, var, 0.0)))
+
+    def fused(self, weight, loc_bound: np.ndarray) -> "ChainBound":
+        """Of propagated + W (localized - propagated): e_f = (I - W) e_p + W e_z, the walk through (I - W) exactly and
+        the rest as fused_bound (the localization's whole bound is worst case)."""
+        W = gain_matrix(weight)
+        A = np.eye(3) - W
+        return ChainBound(fused_bound(self.worst, W, loc_bound), A @ self.walk @ A.T)
+
+    def tightened(self, other: np.ndarray, kappa: float) -> "ChainBound":
+        """Per DOF the smaller of this bound and `other` (one that rests on no VO step): where `other` is smaller the
+        DOF's bound is it, all worst case."""
+        take = np.asarray(other, np.float64) < self.value(kappa)
+        walk = np.where(take[:, None] | take[None, :], 0.0, self.walk)
+        return ChainBound(np.where(take, other, self.worst), walk)
+
+
+def walked_dofs(names) -> np.ndarray:
+    """[3] bool: eval.follow_vo_walk's DOFs (WALK_DOFS names)."""
+    return np.array([d in names for d in WALK_DOFS])
+
+
+def gain_matrix(weight) -> np.ndarray:
+    """A fusion weight (one w, one per DOF, or a gain matrix [3, 3]) as the gain matrix W [3, 3]."""
+    if np.ndim(weight) == 2:
+        return np.asarray(weight, np.float64)
+    return np.diag(np.broadcast_to(np.asarray(weight, np.float64), (3,)))
 
 
 def propagate_variance(var: np.ndarray, vo_var: np.ndarray, vo_step: np.ndarray) -> np.ndarray:
