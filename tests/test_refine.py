@@ -394,6 +394,9 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
     fn.encoded = 0
     parts = fn.tables(params, data, [(table[:5], init[:5]), (table[5:], init[5:])], batch_size=3)
     assert fn.encoded == keyframes and [len(p["xi"]) for p in parts] == [5, len(table) - 5]
+    alone = fn.table(params, data, table, init, batch_size=3, threads=1)  # one call in flight at a time
+    for k in whole:
+        np.testing.assert_array_equal(alone[k], whole[k], err_msg=k)
     for i in range(len(table)):
         one = jax.device_get(fn(params, data.batch(table, np.array([i]), init[i : i + 1])))
         part, j = (parts[0], i) if i < 5 else (parts[1], i - 5)
@@ -418,6 +421,18 @@ def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
         assert a.shape == b.shape
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_the_u_net_s_upsampling_is_bilinear_resize_at_a_factor_of_2():
+    """features._upsample2 (a fixed stencil) against jax.image.resize's "bilinear", edges included."""
+    from deepmel_jax.nets.refine import features
+
+    x = jnp.asarray(np.random.default_rng(5).standard_normal((2, 6, 8, 3)), jnp.float32)
+    like = jnp.zeros((2, 12, 16, 5))
+    want = jax.image.resize(x, (2, 12, 16, 3), "bilinear")
+    np.testing.assert_allclose(features._upsample2(x, like), want, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="does not double"):
+        features._upsample2(x, jnp.zeros((2, 12, 15, 5)))
 
 
 def test_a_workdir_with_a_refine_key_this_version_does_not_know_is_a_clear_error(tmp_path):

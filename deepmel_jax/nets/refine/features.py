@@ -21,7 +21,20 @@ def l2_normalize(x: jax.Array, axis: int = -1) -> jax.Array:
 
 
 def _upsample2(x: jax.Array, like: jax.Array) -> jax.Array:
-    return jax.image.resize(x, (x.shape[0], like.shape[1], like.shape[2], x.shape[3]), "bilinear")
+    """x [B, h, w, C] to like's [B, 2h, 2w, .]: bilinear with half-pixel centres and the edge row repeated, which
+    is jax.image.resize's "bilinear" at a factor of 2 (to float rounding) as a fixed 0.75 / 0.25 stencil."""
+    if like.shape[1:3] != (2 * x.shape[1], 2 * x.shape[2]):
+        raise ValueError(f"_upsample2: {x.shape[1:3]} does not double to {like.shape[1:3]}")
+
+    def double(x, axis):
+        n = x.shape[axis]
+        first, last = jax.lax.slice_in_dim(x, 0, 1, axis=axis), jax.lax.slice_in_dim(x, n - 1, n, axis=axis)
+        prev = jnp.concatenate([first, jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)], axis)
+        nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis), last], axis)
+        pair = jnp.stack([0.75 * x + 0.25 * prev, 0.75 * x + 0.25 * nxt], axis + 1)
+        return pair.reshape(x.shape[:axis] + (2 * n,) + x.shape[axis + 1 :])
+
+    return double(double(x, 1), 2)
 
 
 class FeatureNet(nn.Module):
