@@ -4,10 +4,12 @@ stereo points), and the refinement of a whole table in padded batches. No traini
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -22,6 +24,11 @@ from .model import ANSWER_POINTS, Refiner, RefineSettings, reprojection_errors, 
 
 SUCCESS_PX = 1.0  # a refined pair succeeds when its taught points' median reprojection error is below this
 MAP_BUDGET_MB = 2048  # RefineFn.table keeps at most this much of live keyframes' feature maps between passes
+# RefineFn.table's feature passes and solves in flight at once: XLA runs much of each on one core, and JAX releases
+# the GIL while a call runs, so two overlap
+THREADS = 2
+# the solve's XLA options: LLVM's level 1 compiles it in about 60 % of the default's time, to the same answers
+SOLVE_COMPILER_OPTIONS: dict = {"xla_backend_optimization_level": 1}
 
 
 def init_poses(labels: np.ndarray, noise: list[float], seed: int, step: int) -> np.ndarray:
@@ -93,7 +100,8 @@ class RefineFn:
     `fn.table(params, data, table, init, batch_size)` refines a whole table with one feature pass per keyframe,
     whether it is live, taught or both (a live keyframe's maps are kept up to MAP_BUDGET_MB, a taught keyframe's
     features at its points always), instead of one per pair; `fn.tables` refines several tables that way at once
-    (evaluate's VO and localization tables share their keyframes). All give
+    (evaluate's VO and localization tables share their keyframes), `threads` calls in flight at once (the same
+    answers as one). All give
     xi, covariance, cost, num_valid, failed, start (the index into settings.start_heading_deg of the start
     kept; 0 with a single start) and agree (how many of the starts carried through every level, the kept one
     included, ended at its pose: settings.carry_starts).
@@ -131,6 +139,35 @@ class RefineFn:
         self._keyframes = jax.jit(lambda params, images, uv: _in_chunks(refiner.keyframe_levels, params, images, uv))
         self._solve = jax.jit(solve)
         self.encoded = 0  # keyframes passed through the features by `table` (each once where the maps fit)
+        # table's two programs, compiled on a thread of their own while the stereo points and the feature pass run
+        self._compiler = ThreadPoolExecutor(1)
+        self._compiled: dict = {}
+
+    def _programs(self, params, images: jax.ShapeDtypeStruct, first: "depth.KeyframePoints"):
+        """(feature pass, solve) compiled for batches of `images` and points like `first`, as futures: started
+        once per shape and run on the compiler's thread, so their tracing and compiling overlap other work."""
+        B = images.shape[0]
+        key = (images.shape, first.uv.shape, first.uv.dtype, first.xyz_v.dtype, first.valid.dtype)
+        if key not in self._compiled:
+            uv = jax.ShapeDtypeStruct((B, *first.uv.shape), first.uv.dtype)
+
+            def solve():
+                live, taught = jax.eval_shape(self._keyframes, params, images, uv)
+                return self._solve.lower(
+                    params,
+                    live,
+                    jax.ShapeDtypeStruct((B,), np.int32),
+                    taught,
+                    jax.ShapeDtypeStruct((B, *first.xyz_v.shape), first.xyz_v.dtype),
+                    jax.ShapeDtypeStruct((B, *first.valid.shape), first.valid.dtype),
+                    jax.ShapeDtypeStruct((B, 3), np.float32),
+                ).compile(SOLVE_COMPILER_OPTIONS or None)
+
+            self._compiled[key] = (
+                self._compiler.submit(lambda: self._keyframes.lower(params, images, uv).compile()),
+                self._compiler.submit(solve),
+            )
+        return self._compiled[key]
 
     def __call__(self, params, batch: dict) -> dict:
         return self.batch(params, batch)
@@ -143,6 +180,7 @@ class RefineFn:
         init: np.ndarray,
         batch_size: int,
         map_budget_mb: int = MAP_BUDGET_MB,
+        threads: int = THREADS,
     ) -> dict:
         n = len(table)
         src, tgt = (np.asarray(v) for v in sampling.vertices(table))
@@ -157,67 +195,90 @@ class RefineFn:
         chunk_maps: dict[int, list] = {}
         budget = map_budget_mb << 20
         keys = list(dict.fromkeys(live_keys + [tuple(v) for v in tgt.tolist()]))
+        first = data.points.get(next(iter(taught_set)))
+        image = data.images.get(keys[0], "left")
+        keyframes, solve = self._programs(params, jax.ShapeDtypeStruct((batch_size, *image.shape), image.dtype), first)
         data.points.prefetch(taught_set)
-        no_points = np.zeros_like(data.points.get(next(iter(taught_set))).uv)
-        for g, i in enumerate(range(0, len(keys), batch_size)):
-            real = keys[i : i + batch_size]
-            part = _padded(real, batch_size)
-            images = np.stack([data.images.get(v, "left") for v in part])
-            uv = np.stack([data.points.get(v).uv if v in taught_set else no_points for v in part])
-            lv, tv = self._keyframes(params, images, uv)
-            self.encoded += len(real)
-            tv = jax.device_get(tv)
-            for j, v in enumerate(real):
-                if v in taught_set:
-                    taught[v] = [(f[j], c[j]) for f, c in tv]
-            size = sum(f.nbytes + c.nbytes for f, c in lv)
-            if i < len(live_keys) and size <= budget:
-                chunk_maps[g], budget = lv, budget - size
-        # rows by live keyframe, solved in batches of batch_size rows over one group's live keyframes
-        row_key = [tuple(v) for v in src.tolist()]
-        out: dict[str, np.ndarray] = {}
-        pos = 0
-        for g, i in enumerate(range(0, len(live_keys), batch_size)):
-            group = live_keys[i : i + batch_size]
-            live = chunk_maps.pop(g, None)
-            if live is None:
-                live = self._live(params, np.stack([data.images.get(v, "left") for v in _padded(group, batch_size)]))
-                self.encoded += len(group)
-            slot = {v: j for j, v in enumerate(group)}
-            rows = []
-            while pos < n and row_key[order[pos]] in slot:
-                rows.append(order[pos])
-                pos += 1
-            for i in range(0, len(rows), batch_size):
-                r = np.asarray(rows[i : i + batch_size])
-                k = len(r)
-                r = np.concatenate([r, np.repeat(r[:1], batch_size - k)])
-                t = [tuple(v) for v in tgt[r].tolist()]
-                pts = [data.points.get(v) for v in t]
-                lv = [
-                    (np.stack([taught[v][lvl][0] for v in t]), np.stack([taught[v][lvl][1] for v in t]))
-                    for lvl in range(len(taught[t[0]]))
-                ]
-                res = jax.device_get(
-                    self._solve(
-                        params,
-                        live,
-                        np.asarray([slot[row_key[j]] for j in r], np.int32),
-                        lv,
-                        np.stack([p.xyz_v for p in pts]),
-                        np.stack([p.valid for p in pts]),
-                        np.asarray(init[r], np.float32),
-                    )
-                )
+        no_points = np.zeros_like(first.uv)
+
+        def encode(images, uv):
+            lv, tv = keyframes.result()(params, images, uv)
+            return lv, jax.device_get(tv)
+
+        def chunks():
+            for i in range(0, len(keys), batch_size):
+                part = _padded(keys[i : i + batch_size], batch_size)
+                images = np.stack([data.images.get(v, "left") for v in part])
+                uv = np.stack([data.points.get(v).uv if v in taught_set else no_points for v in part])
+                yield (images, uv)
+
+        with ThreadPoolExecutor(max(1, threads)) as pool:
+            for g, (lv, tv) in enumerate(_in_order(pool, encode, chunks(), 2 * threads)):
+                i = g * batch_size
+                real = keys[i : i + batch_size]
+                self.encoded += len(real)
+                for j, v in enumerate(real):
+                    if v in taught_set:
+                        taught[v] = [(f[j], c[j]) for f, c in tv]
+                size = sum(f.nbytes + c.nbytes for f, c in lv)
+                if i < len(live_keys) and size <= budget:
+                    chunk_maps[g], budget = lv, budget - size
+            # rows by live keyframe, solved in batches of batch_size rows over one group's live keyframes
+            row_key = [tuple(v) for v in src.tolist()]
+            rows_of: list[np.ndarray] = []
+
+            def batches():
+                pos = 0
+                for g, i in enumerate(range(0, len(live_keys), batch_size)):
+                    group = live_keys[i : i + batch_size]
+                    live = chunk_maps.pop(g, None)
+                    if live is None:
+                        images = np.stack([data.images.get(v, "left") for v in _padded(group, batch_size)])
+                        live = self._live(params, images)
+                        self.encoded += len(group)
+                    slot = {v: j for j, v in enumerate(group)}
+                    rows = []
+                    while pos < n and row_key[order[pos]] in slot:
+                        rows.append(order[pos])
+                        pos += 1
+                    for i in range(0, len(rows), batch_size):
+                        r = np.asarray(rows[i : i + batch_size])
+                        rows_of.append(r)
+                        r = np.concatenate([r, np.repeat(r[:1], batch_size - len(r))])
+                        t = [tuple(v) for v in tgt[r].tolist()]
+                        pts = [data.points.get(v) for v in t]
+                        lv = [
+                            (np.stack([taught[v][lvl][0] for v in t]), np.stack([taught[v][lvl][1] for v in t]))
+                            for lvl in range(len(taught[t[0]]))
+                        ]
+                        yield (
+                            live,
+                            np.asarray([slot[row_key[j]] for j in r], np.int32),
+                            lv,
+                            np.stack([p.xyz_v for p in pts]),
+                            np.stack([p.valid for p in pts]),
+                            np.asarray(init[r], np.float32),
+                        )
+
+            out: dict[str, np.ndarray] = {}
+            run = lambda *a: jax.device_get(solve.result()(params, *a))  # noqa: E731
+            for b, res in enumerate(_in_order(pool, run, batches(), 2 * threads)):
+                rows = rows_of[b]
                 for key, v in res.items():
                     v = np.asarray(v)
                     if key not in out:
                         out[key] = np.zeros((n,) + v.shape[1:], v.dtype)
-                    out[key][r[:k]] = v[:k]
+                    out[key][rows] = v[: len(rows)]
         return out
 
     def tables(
-        self, params, data: "RefineData", parts, batch_size: int, map_budget_mb: int = MAP_BUDGET_MB
+        self,
+        params,
+        data: "RefineData",
+        parts,
+        batch_size: int,
+        map_budget_mb: int = MAP_BUDGET_MB,
+        threads: int = THREADS,
     ) -> list[dict]:
         """Several (table, init) parts refined as one table (`table`): a keyframe in several parts (a VO pair's and
         a localization pair's, live in one and taught in another) is encoded once; one result per part."""
@@ -229,6 +290,7 @@ class RefineFn:
             np.concatenate([i for _, i in parts]),
             batch_size,
             map_budget_mb,
+            threads,
         )
         cuts = np.cumsum([0] + [len(t) for t, _ in parts])
         return [{k: v[a:b] for k, v in whole.items()} for a, b in zip(cuts[:-1], cuts[1:])]
@@ -256,6 +318,18 @@ def _in_chunks(fn, params, *arrays):
         return fn(params, *arrays)
     out = jax.lax.map(lambda a: fn(params, *a), tuple(x.reshape(B // k, k, *x.shape[1:]) for x in arrays))
     return jax.tree_util.tree_map(lambda x: x.reshape(B, *x.shape[2:]), out)
+
+
+def _in_order(pool, fn, arg_tuples, depth: int):
+    """fn(*args) for each args of the iterable on pool's threads, at most `depth` submitted ahead; the results in
+    order. JAX releases the GIL while a jitted call runs, so small calls XLA keeps on one core overlap."""
+    pending: collections.deque = collections.deque()
+    for args in arg_tuples:
+        pending.append(pool.submit(fn, *args))
+        if len(pending) > depth:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
 
 
 def _padded(items: list, size: int) -> list:
