@@ -323,6 +323,12 @@ def evaluate(
     )
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
+    # the refinement's programs compile and its taught points are computed while the networks run
+    stage = (
+        refine_stage.load_stage(refine, graph, loc_cfg).prepare(np.concatenate([t for t, _ in pairs.values()]))
+        if refine is not None
+        else None
+    )
 
     parts = []
     for kind, (wd, model, params, cfg) in networks.items():
@@ -406,5 +412,6 @@ def evaluate(
             predictions=out / "predictions.npz",
             baseline=baseline,
             out=out / "refine",
+            stage=stage,
         )
     return {**result, "out": str(out), "follow_pair": follow_pair, **extra}

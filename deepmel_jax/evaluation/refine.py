@@ -128,6 +128,12 @@ class Stage:
         fn = self.fn_one_start if one_start else self.fn
         return refine_table(fn, self.params, self.data, rows, init, batch_size or self.batch_size)
 
+    def prepare(self, rows: np.ndarray) -> "Stage":
+        """Start compiling the refinement and computing the taught points of `rows` in the background (RefineFn
+        .prepare), for a refine of them later; returns self."""
+        self.fn.prepare(self.params, self.data, rows, self.batch_size)
+        return self
+
 
 def load_stage(workdir, graph, cfg) -> Stage:
     """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
@@ -163,17 +169,21 @@ def evaluate_refinement(
     runs=None,
     cfg=None,
     vo_cfg=None,
+    stage: Stage | None = None,
 ) -> dict:
     """The table with and without refinement (see the module docstring); `max_pairs` > 0 keeps an evenly spaced
     subset of each kind's pairs; `basin_pairs` > 0 also measures success against the initial error on that many
     localization pairs. `runs`: the test runs (default: the config's test split); `cfg`: a loaded Config to use
     instead of `config` + `overrides` (evaluate passes its localization network's; `vo_cfg` its VO network's, for
     which VO cells have a condition its training runs lack: default cfg). Where some cells have a condition no
-    training run has, rows "pooled, unseen condition" and "pooled, seen conditions" come before "pooled"."""
+    training run has, rows "pooled, unseen condition" and "pooled, seen conditions" come before "pooled".
+    `stage`: the workdir's Stage loaded (and prepared) by the caller on the same data and cfg."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
-    graph = PoseGraph.from_dataset(Path(data_root), check_images=False)
-    stage = load_stage(wd, graph, cfg)  # the refinement as it was trained
+    graph = (
+        stage.data.images.graph if stage is not None else PoseGraph.from_dataset(Path(data_root), check_images=False)
+    )
+    stage = stage or load_stage(wd, graph, cfg)  # the refinement as it was trained
     cfg, data, params, refine_fn = stage.cfg, stage.data, stage.params, stage.fn
     runs = sampling.test_runs(graph, cfg.data, runs)
     cells = tables.cell_index(runs)

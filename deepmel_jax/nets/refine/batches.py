@@ -142,6 +142,23 @@ class RefineFn:
         # table's two programs, compiled on a thread of their own while the stereo points and the feature pass run
         self._compiler = ThreadPoolExecutor(1)
         self._compiled: dict = {}
+        self._prefetching: dict = {}  # id(RefineData) -> prepare's points, computing
+
+    def prepare(self, params, data: "RefineData", table: np.ndarray, batch_size: int) -> None:
+        """Start what `table` will need, and return: its two programs compiling and every taught keyframe's points
+        computing, on threads of their own, so they overlap the caller's work (evaluate: the first stage's)."""
+        src, tgt = (np.asarray(v) for v in sampling.vertices(table))
+        taught = list(dict.fromkeys(map(tuple, tgt.tolist())))
+        self._start(params, data, tuple(src[0].tolist()), taught[0], batch_size)
+        self._prefetching[id(data)] = self._compiler.submit(data.points.prefetch, taught)
+
+    def _start(self, params, data: "RefineData", live, taught, batch_size: int):
+        """(feature pass, solve) futures (_programs) for data's image size and points, and the taught points of
+        `taught` (computed here)."""
+        first = data.points.get(taught)
+        image = data.images.get(live, "left")
+        images = jax.ShapeDtypeStruct((batch_size, *image.shape), image.dtype)
+        return (*self._programs(params, images, first), first)
 
     def _programs(self, params, images: jax.ShapeDtypeStruct, first: "depth.KeyframePoints"):
         """(feature pass, solve) compiled for batches of `images` and points like `first`, as futures: started
@@ -195,9 +212,10 @@ class RefineFn:
         chunk_maps: dict[int, list] = {}
         budget = map_budget_mb << 20
         keys = list(dict.fromkeys(live_keys + [tuple(v) for v in tgt.tolist()]))
-        first = data.points.get(next(iter(taught_set)))
-        image = data.images.get(keys[0], "left")
-        keyframes, solve = self._programs(params, jax.ShapeDtypeStruct((batch_size, *image.shape), image.dtype), first)
+        keyframes, solve, first = self._start(params, data, keys[0], next(iter(taught_set)), batch_size)
+        prepared = self._prefetching.pop(id(data), None)
+        if prepared is not None:
+            prepared.result()  # prepare's points
         data.points.prefetch(taught_set)
         no_points = np.zeros_like(first.uv)
 
