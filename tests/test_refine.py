@@ -395,8 +395,12 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
     parts = fn.tables(params, data, [(table[:5], init[:5]), (table[5:], init[5:])], batch_size=3)
     assert fn.encoded == keyframes and [len(p["xi"]) for p in parts] == [5, len(table) - 5]
     alone = fn.table(params, data, table, init, batch_size=3, threads=1)  # one call in flight at a time
+    data.points._items.clear()
+    fn.prepare(params, data, table, batch_size=3)  # points and programs started ahead, then used by table
+    ahead = fn.table(params, data, table, init, batch_size=3)
     for k in whole:
         np.testing.assert_array_equal(alone[k], whole[k], err_msg=k)
+        np.testing.assert_array_equal(ahead[k], whole[k], err_msg=k)
     for i in range(len(table)):
         one = jax.device_get(fn(params, data.batch(table, np.array([i]), init[i : i + 1])))
         part, j = (parts[0], i) if i < 5 else (parts[1], i - 5)
