@@ -27,7 +27,7 @@ MAP_BUDGET_MB = 2048  # RefineFn.table keeps at most this much of live keyframes
 # RefineFn.table's feature passes and solves in flight at once: XLA runs much of each on one core, and JAX releases
 # the GIL while a call runs, so two overlap
 THREADS = 2
-# the solve's XLA options: LLVM's level 1 compiles it in about 60 % of the default's time, to the same answers
+# the solve's XLA options: LLVM's optimization level 1 compiles it faster than the default, to the same answers
 SOLVE_COMPILER_OPTIONS: dict = {"xla_backend_optimization_level": 1}
 
 
