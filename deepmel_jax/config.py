@@ -163,6 +163,9 @@ class EvalConfig:
     # sqrt(sum sigma^2)) instead of in the worst case (sum kappa sigma); the localizations' stay worst case. The
     # refined VO's heading errors add like independent ones on the validation runs, its x and y errors do not
     follow_vo_walk: list[str] = field(default_factory=lambda: ["theta"])
+    # of "fused": also bound the estimate by a shadow estimate's bound plus the gap between the two, the shadow
+    # fused only where the localization's bound is below its own (follow.shadow_after)
+    follow_shadow: bool = True
 
     # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
     # then the Long-Term Visual Localization benchmark's three

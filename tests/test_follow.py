@@ -596,11 +596,13 @@ def test_a_weak_localization_carried_by_vo_tracks_only_with_the_fused_bound(loop
     keyframes while its answers and VO stay right. The localization's own bound cannot hold those keyframes under
     the limit; the bound through the fusion can, since the estimate then rests on VO (small weight on the weak
     answer), and it claims more there than elsewhere (VO's steps added in the worst case, eval.follow_vo_walk
-    empty). Neither misleads, and with a localizer that claims no variance "fused" is "localization"."""
+    empty, no shadow). Neither misleads, and with a localizer that claims no variance "fused" is "localization"."""
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
     vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
-    gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_protection=protection, follow_vo_walk=[])
+    gates = EvalConfig(
+        follow_max_teach_distance_m=2.0, follow_protection=protection, follow_vo_walk=[], follow_shadow=False
+    )
     path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2, gates, vo_variance=q)
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, localizer.variance), n_teach, True)
     weak = np.arange(1, len(vo) + 1)
@@ -654,6 +656,32 @@ def test_a_heading_walk_holds_a_weak_stretch_that_the_worst_case_chain_cannot(lo
     assert walked["protection"][weak, 1].max() > walked["protection"][~weak, 1].max()
     assert np.all(walked["protection"][:, 1] <= chain["protection"][:, 1] + 1e-12)
     np.testing.assert_allclose(walked["protection"][:, 2], chain["protection"][:, 2], rtol=1e-12)
+
+
+def test_the_shadow_estimate_only_tightens_the_bound_and_never_misleads(loop_dataset):
+    """The weak stretch with its answers biased by 2 deg in heading (inside the weak sigma): the shadow estimate
+    skips them, so the estimate's bound (its own, or the shadow's plus their gap, the smaller) is never larger
+    than without the shadow and smaller somewhere in the stretch, and neither misleads."""
+    root, W, loc, n_teach = loop_dataset
+    graph = PoseGraph.from_dataset(root, check_images=False)
+    vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    good = localizer.one
+    biased = fo.Localizer(
+        lambda k, c: good(k, c) + (np.array([0.0, 0.0, np.radians(2.0)]) if 4 <= k <= 8 else 0.0),
+        variance=localizer.variance,
+    )
+    paths = {}
+    for shadow in (False, True):
+        gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_vo_walk=[], follow_shadow=shadow)
+        path = fo.follow_path(graph, 0, 1, vo, biased, fo.Variance(q, biased.variance), 2, gates, vo_variance=q)
+        s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, biased.variance), n_teach, True)
+        assert s["integrity"]["hmi"] == 0
+        paths[shadow] = path
+    weak = np.arange(1, len(vo) + 1)
+    weak = (weak >= 4) & (weak <= 8)
+    on, off = paths[True]["protection"], paths[False]["protection"]
+    assert np.all(on <= off + 1e-12) and np.any(on[weak, 1] < off[weak, 1] - 1e-6)
+    np.testing.assert_array_equal(paths[True]["fused"], paths[False]["fused"])  # the estimate itself is the same
 
 
 @pytest.mark.parametrize("sequence", ["shuffled", "swapped"])

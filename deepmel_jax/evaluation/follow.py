@@ -441,6 +441,10 @@ class Track:
     var: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the fused estimate's error variance (integrity)
     # the bound on the fused estimate's error (x m, y m, theta rad) its protection level claims (integrity)
     bound: integrity.ChainBound = field(default_factory=lambda: integrity.ChainBound.of(np.zeros(3)))
+    # a second estimate T_{c, k} fused only on the DOFs where the localization's bound is below its own prior's, and
+    # its bound: |e_est| <= its bound + |est - shadow| is one more bound on the estimate (bound_after)
+    shadow: np.ndarray | None = None
+    shadow_bound: integrity.ChainBound = field(default_factory=lambda: integrity.ChainBound.of(np.zeros(3)))
     last_search: dict = field(default_factory=dict)  # the previous keyframe's search: teach index -> T_{s, k-1}
 
 
@@ -474,6 +478,8 @@ def choose_teach(route: Route, track: Track, step_back: np.ndarray) -> tuple[np.
     dist = np.where(route.cand_valid[track.c], np.hypot(cands[:, 0], cands[:, 1]), np.inf)
     o = int(np.argmin(dist))
     track.carried = geometry.se2_compose(route.cand_rel[track.c, o], geometry.se2_compose(track.carried, step_back))
+    if track.shadow is not None:
+        track.shadow = geometry.se2_compose(route.cand_rel[track.c, o], geometry.se2_compose(track.shadow, step_back))
     track.c = int(route.cand_idx[track.c, o])
     return cands[o], float(dist[o])
 
@@ -543,10 +549,41 @@ def bound_after(
     own = integrity.localization_bound(loc, track.est, sigma, spread, limits.kappa)
     if g.follow_protection != "fused" or vo_var is None or not claims_variance:
         return integrity.ChainBound.of(own)
-    chain = track.bound.propagated(vo_var, vo_step, limits.kappa, integrity.walked_dofs(g.follow_vo_walk))
+    walked = integrity.walked_dofs(g.follow_vo_walk)
+    b_z = limits.kappa * sigma + spread
+    chain = track.bound.propagated(vo_var, vo_step, limits.kappa, walked)
     if use:  # else the estimate is the propagated one
-        chain = chain.fused(weight, limits.kappa * sigma + spread)
-    return chain.tightened(own, limits.kappa)
+        chain = chain.fused(weight, b_z)
+    chain = chain.tightened(own, limits.kappa)
+    if track.shadow is not None:  # the shadow's bound plus the gap between the two: one more bound on the estimate
+        gap = np.abs(track.est - track.shadow)
+        gap[2] = abs(float(geometry.wrap_angle(gap[2])))
+        chain = chain.tightened(track.shadow_bound.value(limits.kappa) + gap, limits.kappa)
+    return chain
+
+
+def shadow_after(track: Track, loc: np.ndarray, use: bool, weight, vo_var, vo_step, evidence, limits, g) -> None:
+    """Move track's shadow estimate (Track.shadow, started as the initial estimate) past this keyframe: propagated
+    by VO, then fused with the estimate's own gain rows only on the DOFs where the localization's bound (kappa
+    sigma + spread) is below the shadow's propagated one, so a weak localization does not pull its bound towards
+    its own; its bound through that fusion (integrity.ChainBound) and its own localization bound, the smaller. It
+    restarts as the estimate wherever the estimate's bound is no larger on every DOF. Called before bound_after,
+    which bounds the estimate by it."""
+    if track.shadow is None or vo_var is None or g.follow_protection != "fused":
+        return
+    sigma, spread = evidence[1], evidence[2]
+    walked = integrity.walked_dofs(g.follow_vo_walk)
+    b_z = limits.kappa * sigma + spread
+    prior = track.shadow_bound.propagated(vo_var, vo_step, limits.kappa, walked)
+    h = track.shadow
+    if use and np.isfinite(b_z).all():
+        W = np.diag((b_z < prior.value(limits.kappa)).astype(np.float64)) @ integrity.gain_matrix(weight)
+        h = fuse(h, loc, W)
+        prior = prior.fused(W, b_z)
+    track.shadow = h
+    track.shadow_bound = prior.tightened(
+        integrity.localization_bound(loc, h, sigma, spread, limits.kappa), limits.kappa
+    )
 
 
 def filter_protection(
@@ -641,7 +678,12 @@ def follow_step(
     evidence = protect(route, localizer, k, track.c, loc, track.est, limits)
     track.var = integrity.propagate_variance(track.var, vo_var, vo_step) if vo_var is not None else track.var
     track.var = integrity.fused_variance(track.var, w, evidence[1] ** 2) if use else track.var
-    track.bound = bound_after(track, loc, use, w, vo_var, vo_step, evidence, localizer.variance is not None, limits, g)
+    claims = localizer.variance is not None
+    if claims:
+        shadow_after(track, loc, use, w, vo_var, vo_step, evidence, limits, g)
+    track.bound = bound_after(track, loc, use, w, vo_var, vo_step, evidence, claims, limits, g)
+    if track.shadow is not None and np.all(track.bound.value(limits.kappa) <= track.shadow_bound.value(limits.kappa)):
+        track.shadow, track.shadow_bound = track.est.copy(), track.bound
     bound = track.bound.value(limits.kappa)
     evidence = (integrity.as_protection(bound, float(route.spacing_m[track.c])), *evidence[1:])
     track.bad_run = 0 if good and limits.within(evidence[0]) else track.bad_run + 1
@@ -669,6 +711,8 @@ def follow_step(
             track.bound = integrity.ChainBound.of(
                 integrity.localization_bound(loc, loc, step.sigma_loc, step.neighbour_spread, limits.kappa)
             )
+            if track.shadow is not None:
+                track.shadow, track.shadow_bound = loc.copy(), track.bound
             step.protection_filter = filter_protection(route, track, vo_var, localizer, step.neighbour_spread, limits)
             track.bad_run = 0
             fusion.restart(k, track.c)
@@ -716,7 +760,7 @@ def follow_path(
     gt_c = ground_truth_teach(graph, repeat_run, teach_run)
     c = int(gt_c[0])
     est = relative_poses(graph, (repeat_run, live[:1]), (teach_run, teach[[c]]))[0]  # T_{c, live 0}
-    track = Track(c, est, est)
+    track = Track(c, est, est, shadow=est.copy() if g.follow_shadow else None)
     limits = integrity.Limits.of(g)
     vo_var = None if vo_variance is None else np.asarray(vo_variance, np.float64).reshape(n - 1, 3)
     steps = [
