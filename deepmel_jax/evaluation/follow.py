@@ -510,80 +510,57 @@ def status_after(bad_run: int, g: EvalConfig) -> int:
 def protect(
     route: Route, localizer: Localizer, k: int, c: int, loc: np.ndarray, fused: np.ndarray, limits: integrity.Limits
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(protection level [3], sigma [3], spread [3]) of live keyframe k's fused estimate against teach keyframe c:
-    the bound (lateral m, heading deg, along-track keyframes; integrity.protection_level) from the localization's
-    predicted sigma (x m, y m, theta rad), the gap between the fused estimate and the localization, and the
-    localization's disagreement with the network's answers against c's neighbours (spread, x m, y m, theta rad)."""
+    """(bound [3], sigma [3], spread [3]) of live keyframe k's fused estimate against teach keyframe c, x m, y m,
+    theta rad: the bound from the localization alone (integrity.localization_bound: kappa times the localization's
+    predicted sigma, the gap between the fused estimate and the localization, and `spread`, the localization's
+    disagreement with the network's answers against c's neighbours); integrity.as_protection makes it a
+    protection level."""
     if not np.isfinite(loc).all():
         return np.full(3, np.inf), np.full(3, np.nan), np.full(3, np.nan)
     nb = route.neighbours(c)
     T_c_nb = geometry.se2_between(route.T_0_teach[c], route.T_0_teach[nb])  # T_{c, c'}
     placed = geometry.se2_compose(T_c_nb, localizer.search(k, nb)) if len(nb) else np.empty((0, 3))
     sigma, spread = localizer.sigma(k, c), integrity.neighbour_spread(loc, placed)
-    pl = integrity.protection_level(loc, fused, sigma, spread, limits.kappa, float(route.spacing_m[c]))
-    return pl, sigma, spread
+    return integrity.localization_bound(loc, fused, sigma, spread, limits.kappa), sigma, spread
 
 
 def bound_after(
-    track: Track,
-    loc: np.ndarray,
-    use: bool,
-    weight,
-    vo_var: np.ndarray | None,
-    vo_step: np.ndarray,
-    evidence: tuple,
-    claims_variance: bool,
-    limits: integrity.Limits,
-    g: EvalConfig,
+    track: Track, use: bool, weight, vo_var, vo_step, own, loc_bound, walked, kappa: float
 ) -> integrity.ChainBound:
-    """The bound (x m, y m, theta rad) on the fused estimate's error that its protection level claims.
-
-    eval.follow_protection "localization": the localization's alone (integrity.localization_bound). "fused": the
-    smaller, per DOF, of that and the bound through the fusion (integrity.ChainBound): the previous keyframe's
-    bound carried by the VO step weighted by (I - W), plus the localization's kappa sigma + spread weighted by W.
-    The VO step adds kappa times its calibrated sigma, or on the DOFs of eval.follow_vo_walk its variance to a
-    random walk. Where the localization is weak its weight is small and the estimate rests on VO; the bound then
-    says so instead of inheriting the localization's. Without VO variances (or the localizer's) there is no bound
-    through the fusion and the localization's alone is kept."""
-    sigma, spread = evidence[1], evidence[2]
-    own = integrity.localization_bound(loc, track.est, sigma, spread, limits.kappa)
-    if g.follow_protection != "fused" or vo_var is None or not claims_variance:
-        return integrity.ChainBound.of(own)
-    walked = integrity.walked_dofs(g.follow_vo_walk)
-    b_z = limits.kappa * sigma + spread
-    chain = track.bound.propagated(vo_var, vo_step, limits.kappa, walked)
+    """The bound (x m, y m, theta rad) on the fused estimate's error through the fusion (eval.follow_protection
+    "fused", integrity.ChainBound): the previous keyframe's bound carried by the VO step (kappa times its calibrated
+    sigma, or on the `walked` DOFs its variance to a random walk) weighted by (I - W), plus the localization's
+    bound `loc_bound` (kappa sigma + spread) weighted by W; per DOF the smaller of that, `own` (the localization's
+    alone, protect) and the shadow's bound plus the gap between the two estimates. Where the localization is weak
+    its weight is small and the estimate rests on VO; the bound then says so instead of inheriting the
+    localization's."""
+    chain = track.bound.propagated(vo_var, vo_step, kappa, walked)
     if use:  # else the estimate is the propagated one
-        chain = chain.fused(weight, b_z)
-    chain = chain.tightened(own, limits.kappa)
+        chain = chain.fused(weight, loc_bound)
+    chain = chain.tightened(own, kappa)
     if track.shadow is not None:  # the shadow's bound plus the gap between the two: one more bound on the estimate
-        gap = np.abs(track.est - track.shadow)
-        gap[2] = abs(float(geometry.wrap_angle(gap[2])))
-        chain = chain.tightened(track.shadow_bound.value(limits.kappa) + gap, limits.kappa)
+        chain = chain.tightened(
+            track.shadow_bound.value(kappa) + integrity.pose_difference(track.est, track.shadow), kappa
+        )
     return chain
 
 
-def shadow_after(track: Track, loc: np.ndarray, use: bool, weight, vo_var, vo_step, evidence, limits, g) -> None:
+def shadow_after(track: Track, loc, use: bool, weight, vo_var, vo_step, sigma, spread, walked, kappa: float) -> None:
     """Move track's shadow estimate (Track.shadow, started as the initial estimate) past this keyframe: propagated
     by VO, then fused with the estimate's own gain rows only on the DOFs where the localization's bound (kappa
     sigma + spread) is below the shadow's propagated one, so a weak localization does not pull its bound towards
     its own; its bound through that fusion (integrity.ChainBound) and its own localization bound, the smaller. It
-    restarts as the estimate wherever the estimate's bound is no larger on every DOF. Called before bound_after,
-    which bounds the estimate by it."""
-    if track.shadow is None or vo_var is None or g.follow_protection != "fused":
-        return
-    sigma, spread = evidence[1], evidence[2]
-    walked = integrity.walked_dofs(g.follow_vo_walk)
-    b_z = limits.kappa * sigma + spread
-    prior = track.shadow_bound.propagated(vo_var, vo_step, limits.kappa, walked)
+    restarts as the estimate (follow_step) wherever the estimate's bound is no larger on every DOF. Called before
+    bound_after, which bounds the estimate by it."""
+    b_z = kappa * sigma + spread
+    prior = track.shadow_bound.propagated(vo_var, vo_step, kappa, walked)
     h = track.shadow
     if use and np.isfinite(b_z).all():
-        W = np.diag((b_z < prior.value(limits.kappa)).astype(np.float64)) @ integrity.gain_matrix(weight)
+        W = np.diag((b_z < prior.value(kappa)).astype(np.float64)) @ integrity.gain_matrix(weight)
         h = fuse(h, loc, W)
         prior = prior.fused(W, b_z)
     track.shadow = h
-    track.shadow_bound = prior.tightened(
-        integrity.localization_bound(loc, h, sigma, spread, limits.kappa), limits.kappa
-    )
+    track.shadow_bound = prior.tightened(integrity.localization_bound(loc, h, sigma, spread, kappa), kappa)
 
 
 def filter_protection(
@@ -612,12 +589,12 @@ def search(
     window: int,
     g: EvalConfig,
     limits: integrity.Limits,
-) -> tuple[int, np.ndarray, np.ndarray, int, np.ndarray] | None:
+) -> tuple[int, np.ndarray, np.ndarray, int, tuple] | None:
     """A lost keyframe's relocalization: localize against the search candidates (recorded in track.last_search for
     the next keyframe), and `relocalize` among them with the previous keyframe's answers (`searched`) carried by VO.
     The winner is accepted only when its own protection level is within the alert limits (a wrong restart is worse
-    than staying lost). Returns (teach index s, T_{s, k} localized, T_{s, k} propagated, support, protection level)
-    or None."""
+    than staying lost). Returns (teach index s, T_{s, k} localized, T_{s, k} propagated, support, protect's
+    (bound, sigma, spread)) or None."""
     tries = search_candidates(track.c, route.size, g.follow_search_window, g.follow_search_stride, route.loop)
     found_loc = localizer.search(k, tries)
     track.last_search = dict(zip(tries.tolist(), found_loc))
@@ -644,7 +621,7 @@ def search(
     row, support = found
     s = int(tries[row])
     evidence = protect(route, localizer, k, s, found_loc[row], found_loc[row], limits)
-    if not limits.within(evidence[0]):
+    if not limits.within(integrity.as_protection(evidence[0], float(route.spacing_m[s]))):
         return None
     # the propagated pose against the new teach keyframe, for the record: T_{s,k} = T_{0,s}^-1 T_{0,c} p
     return s, found_loc[row], geometry.se2_between(route.T_0_teach[s], prior_0), support, evidence
@@ -678,14 +655,23 @@ def follow_step(
     evidence = protect(route, localizer, k, track.c, loc, track.est, limits)
     track.var = integrity.propagate_variance(track.var, vo_var, vo_step) if vo_var is not None else track.var
     track.var = integrity.fused_variance(track.var, w, evidence[1] ** 2) if use else track.var
-    claims = localizer.variance is not None
-    if claims:
-        shadow_after(track, loc, use, w, vo_var, vo_step, evidence, limits, g)
-    track.bound = bound_after(track, loc, use, w, vo_var, vo_step, evidence, claims, limits, g)
-    if track.shadow is not None and np.all(track.bound.value(limits.kappa) <= track.shadow_bound.value(limits.kappa)):
-        track.shadow, track.shadow_bound = track.est.copy(), track.bound
-    bound = track.bound.value(limits.kappa)
-    evidence = (integrity.as_protection(bound, float(route.spacing_m[track.c])), *evidence[1:])
+    own, sigma, spread = evidence
+    # eval.follow_protection "fused" needs both networks' variances; else (or "localization") the localization's
+    # own bound alone
+    if g.follow_protection == "fused" and vo_var is not None and localizer.variance is not None:
+        kappa, walked = limits.kappa, integrity.walked_dofs(g.follow_vo_walk)
+        if track.shadow is not None:
+            shadow_after(track, loc, use, w, vo_var, vo_step, sigma, spread, walked, kappa)
+        track.bound = bound_after(track, use, w, vo_var, vo_step, own, kappa * sigma + spread, walked, kappa)
+        if track.shadow is not None and np.all(track.bound.value(kappa) <= track.shadow_bound.value(kappa)):
+            track.shadow, track.shadow_bound = track.est.copy(), track.bound
+    else:
+        track.bound = integrity.ChainBound.of(own)
+    evidence = (
+        integrity.as_protection(track.bound.value(limits.kappa), float(route.spacing_m[track.c])),
+        sigma,
+        spread,
+    )
     track.bad_run = 0 if good and limits.within(evidence[0]) else track.bad_run + 1
     st = status_after(track.bad_run, g)
     if good:
@@ -705,12 +691,11 @@ def follow_step(
     if g.follow_recovery and st == LOST:
         found = search(route, track, k, p, step_back, searched, localizer, window, g, limits)
         if found is not None:
-            track.c, loc, p, step.support, (step.protection, step.sigma_loc, step.neighbour_spread) = found
+            track.c, loc, p, step.support, (own, step.sigma_loc, step.neighbour_spread) = found
+            step.protection = integrity.as_protection(own, float(route.spacing_m[track.c]))
             track.est = track.carried = loc
             track.var = step.sigma_loc**2
-            track.bound = integrity.ChainBound.of(
-                integrity.localization_bound(loc, loc, step.sigma_loc, step.neighbour_spread, limits.kappa)
-            )
+            track.bound = integrity.ChainBound.of(own)
             if track.shadow is not None:
                 track.shadow, track.shadow_bound = loc.copy(), track.bound
             step.protection_filter = filter_protection(route, track, vo_var, localizer, step.neighbour_spread, limits)

@@ -74,13 +74,19 @@ def check_limits(g: EvalConfig) -> None:
         raise ConfigError(f"eval.follow_integrity_risk must be in (0, 1), got {g.follow_integrity_risk}")
 
 
+def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[..., 3] |a - b| per DOF of planar poses in the same frame (x m, y m, theta rad, the heading wrapped)."""
+    d = np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+    d[..., 2] = np.abs(geometry.wrap_angle(d[..., 2]))
+    return d
+
+
 def neighbour_spread(loc: np.ndarray, placed: np.ndarray) -> np.ndarray:
     """[3] |x| m, |y| m, |theta| rad: the largest gap between the localization T_{c,k} and the neighbouring teach
     keyframes' localizations placed in c's frame (placed [m, 3]; NaN rows: no answer, an infinite gap); 0 for none."""
     if len(placed) == 0:
         return np.zeros(3)
-    d = np.abs(np.asarray(placed, np.float64) - loc)
-    d[:, 2] = np.abs(geometry.wrap_angle(d[:, 2]))
+    d = pose_difference(placed, loc)
     return np.where(np.isfinite(d), d, np.inf).max(axis=0)
 
 
@@ -96,12 +102,9 @@ def localization_bound(
     shuffled, unseen images) does not, and a constant answer disagrees by the keyframe spacing. No localization
     (NaN): an infinite bound.
     """
-    z = np.asarray(loc, np.float64)
-    if not np.isfinite(z).all():
+    if not np.isfinite(np.asarray(loc, np.float64)).all():
         return np.full(3, np.inf)
-    gap = np.abs(z - np.asarray(fused, np.float64))
-    gap[2] = abs(float(geometry.wrap_angle(gap[2])))
-    return kappa * np.asarray(sigma, np.float64) + gap + spread
+    return kappa * np.asarray(sigma, np.float64) + pose_difference(loc, fused) + spread
 
 
 def as_protection(bound: np.ndarray, spacing_m: float) -> np.ndarray:
@@ -109,14 +112,6 @@ def as_protection(bound: np.ndarray, spacing_m: float) -> np.ndarray:
     keyframes (x over their spacing: the chosen keyframe is then at most that many keyframes from the true one)."""
     b = np.asarray(bound, np.float64)
     return np.array([b[1], np.degrees(b[2]), b[0] / spacing_m if spacing_m > 0 else np.inf])
-
-
-def protection_level(
-    loc: np.ndarray, fused: np.ndarray, sigma: np.ndarray, spread: np.ndarray, kappa: float, spacing_m: float
-) -> np.ndarray:
-    """[3] the bound (lateral m, heading deg, along-track teach keyframes) a keyframe claims on its fused error from
-    its localization alone (localization_bound, as_protection)."""
-    return as_protection(localization_bound(loc, fused, sigma, spread, kappa), spacing_m)
 
 
 def fused_bound(prior: np.ndarray, weight, loc_bound: np.ndarray) -> np.ndarray:
