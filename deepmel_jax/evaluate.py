@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 if __name__ == "__main__":
-    # As a command: the CPU XLA flags (and XLA's log level) and the compilation cache before jax is imported. A
-    # library import changes nothing.
+    # As a command: the CPU XLA flags and the compilation cache before jax is imported. A library import changes
+    # nothing.
     from deepmel_jax import xla as _xla
 
-    _xla.configure_cpu_flags()
-    _xla.configure_compilation_cache()
+    _xla.configure_command()
 
 import argparse
 import sys

@@ -152,3 +152,10 @@ def configure_compilation_cache() -> str:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = where
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(COMPILE_CACHE_MIN_S))
     return where
+
+
+def configure_command() -> None:
+    """What a command (`python -m deepmel_jax.X` that runs JAX) sets before jax is imported: the CPU XLA flags (and
+    XLA's log level) and the compilation cache. A library import calls neither."""
+    configure_cpu_flags()
+    configure_compilation_cache()
