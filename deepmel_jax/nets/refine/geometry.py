@@ -105,17 +105,13 @@ def sample(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
     """Bilinear samples of fmap [H, W, C] at uv [N, 2] (u = column, v = row, pixel centres at integers):
     (values [N, C], d values / d uv [N, C, 2], inside bool [N]). Outside the map (less half a pixel) the sample is
     taken at the clamped position and inside is False."""
-    val, d_du, d_dv, inside = sample_parts(fmap, uv)
+    val, d_du, d_dv, inside = sample_uv(fmap, uv[..., 0], uv[..., 1])
     return val, jnp.stack([d_du, d_dv], axis=-1), inside
 
 
-def sample_parts(fmap: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """`sample` with the derivative in two arrays: (values [N, C], d / du [N, C], d / dv [N, C], inside [N])."""
-    return sample_uv(fmap, uv[..., 0], uv[..., 1])
-
-
 def sample_uv(fmap: jax.Array, u: jax.Array, v: jax.Array):
-    """`sample_parts` at columns u and rows v [N] given apart."""
+    """`sample` at columns u and rows v [N] given apart, with the derivative in two arrays: (values [N, C],
+    d / du [N, C], d / dv [N, C], inside [N])."""
     H, W = fmap.shape[0], fmap.shape[1]
     inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
     u = jnp.clip(u, 0.0, W - 1.0)
