@@ -581,13 +581,18 @@ def test_a_walked_dof_carries_the_vo_errors_as_their_exact_covariance():
     assert not tight.walk[0].any() and not tight.walk[:, 0].any() and tight.walk[2, 2] == chain.walk[2, 2]
 
 
+WEAK = (4, 8)  # the weak stretch's first and last live keyframes
+
+
 def _weak_stretch(graph, sd_weak):
-    """Perfect networks whose localization claims sd_weak (a large sigma) on live keyframes 4-8 and a small one
-    elsewhere: (vo, VO variances, the Localizer)."""
+    """Perfect networks whose localization claims sd_weak (a large sigma) on live keyframes WEAK and a small one
+    elsewhere: (vo, VO variances, the Localizer, which of follow_path's keyframes are weak)."""
     vo, perfect_loc = _perfect(graph, 0, 1)
     sd_vo, sd_good = np.array([0.01, 0.002, 0.0005]), np.array([0.02, 0.02, 0.002])
     q = np.tile(sd_vo**2, (len(vo), 1))
-    return vo, q, fo.Localizer(perfect_loc, variance=lambda k, c: (sd_weak if 4 <= k <= 8 else sd_good) ** 2)
+    is_weak = lambda k: WEAK[0] <= k <= WEAK[1]  # noqa: E731
+    localizer = fo.Localizer(perfect_loc, variance=lambda k, c: (sd_weak if is_weak(k) else sd_good) ** 2)
+    return vo, q, localizer, np.array([is_weak(k) for k in range(1, len(vo) + 1)])
 
 
 @pytest.mark.parametrize("protection", ["localization", "fused"])
@@ -599,14 +604,12 @@ def test_a_weak_localization_carried_by_vo_tracks_only_with_the_fused_bound(loop
     empty, no shadow). Neither misleads, and with a localizer that claims no variance "fused" is "localization"."""
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
-    vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    vo, q, localizer, weak = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
     gates = EvalConfig(
         follow_max_teach_distance_m=2.0, follow_protection=protection, follow_vo_walk=[], follow_shadow=False
     )
     path = fo.follow_path(graph, 0, 1, vo, localizer, fo.Variance(q, localizer.variance), 2, gates, vo_variance=q)
     s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, localizer.variance), n_teach, True)
-    weak = np.arange(1, len(vo) + 1)
-    weak = (weak >= 4) & (weak <= 8)
     heading_pl = path["protection"][:, 1]
     assert s["integrity"]["hmi"] == 0 and path["gate_ok"].all()
     assert np.all(path["status"][~weak] == fo.TRACKING)
@@ -639,10 +642,8 @@ def test_a_heading_walk_holds_a_weak_stretch_that_the_worst_case_chain_cannot(lo
     holds it under, still claiming more there than elsewhere. Neither misleads; x and y are unchanged."""
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
-    vo, _, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    vo, _, localizer, weak = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
     q = np.tile(np.array([0.01, 0.002, 0.003]) ** 2, (len(vo), 1))
-    weak = np.arange(1, len(vo) + 1)
-    weak = (weak >= 4) & (weak <= 8)
     paths = {}
     for walk in ([], ["theta"]):
         gates = EvalConfig(follow_max_teach_distance_m=2.0, follow_vo_walk=walk)
@@ -664,10 +665,10 @@ def test_the_shadow_estimate_only_tightens_the_bound_and_never_misleads(loop_dat
     than without the shadow and smaller somewhere in the stretch, and neither misleads."""
     root, W, loc, n_teach = loop_dataset
     graph = PoseGraph.from_dataset(root, check_images=False)
-    vo, q, localizer = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
+    vo, q, localizer, weak = _weak_stretch(graph, np.array([0.02, 0.02, np.radians(1.1)]))
     good = localizer.one
     biased = fo.Localizer(
-        lambda k, c: good(k, c) + (np.array([0.0, 0.0, np.radians(2.0)]) if 4 <= k <= 8 else 0.0),
+        lambda k, c: good(k, c) + (np.array([0.0, 0.0, np.radians(2.0)]) if WEAK[0] <= k <= WEAK[1] else 0.0),
         variance=localizer.variance,
     )
     paths = {}
@@ -677,8 +678,6 @@ def test_the_shadow_estimate_only_tightens_the_bound_and_never_misleads(loop_dat
         s = fo.summarize(path, 0, 1, {0: "t", 1: "r"}, 2, fo.Variance(q, biased.variance), n_teach, True)
         assert s["integrity"]["hmi"] == 0
         paths[shadow] = path
-    weak = np.arange(1, len(vo) + 1)
-    weak = (weak >= 4) & (weak <= 8)
     on, off = paths[True]["protection"], paths[False]["protection"]
     assert np.all(on <= off + 1e-12) and np.any(on[weak, 1] < off[weak, 1] - 1e-6)
     np.testing.assert_array_equal(paths[True]["fused"], paths[False]["fused"])  # the estimate itself is the same
