@@ -166,6 +166,9 @@ class EvalConfig:
     # of "fused": also bound the estimate by a shadow estimate's bound plus the gap between the two, the shadow
     # fused only where the localization's bound is below its own (follow.shadow_after)
     follow_shadow: bool = True
+    # of "fused": the gain matrix's cross-DOF terms act on the innovation (localization - prior), which is observed:
+    # bound them as that known offset where it is smaller than both errors' worst cases (integrity.ChainBound.fused)
+    follow_observed_coupling: bool = True
 
     # recall thresholds of evaluate, pairs (recall_translation_m[i], recall_heading_deg[i]): two tight VT&R ones,
     # then the Long-Term Visual Localization benchmark's three

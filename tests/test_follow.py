@@ -581,6 +581,36 @@ def test_a_walked_dof_carries_the_vo_errors_as_their_exact_covariance():
     assert not tight.walk[0].any() and not tight.walk[:, 0].any() and tight.walk[2, 2] == chain.walk[2, 2]
 
 
+def test_the_gains_cross_terms_on_the_observed_innovation_are_a_known_offset():
+    """e_f = (I - W) e_p + W e_z, and nu = e_z - e_p is observed: row i is (1 - W_ii) e_p,i + W_ii e_z,i plus the
+    known sum_{j != i} W_ij nu_j. Over random gain matrices that mix DOFs and errors anywhere within their bounds
+    (a walked heading part drawn Gaussian), the bound with the innovation holds like the one without (the worst
+    case always, the walk at its Gaussian rate), is never larger, and is smaller where the cross terms weigh;
+    a diagonal gain gives the same bound."""
+    rng = np.random.default_rng(3)
+    kappa, draws = 2.5, 20
+    b_p, b_z, sd_walk = np.array([0.05, 0.2, 0.01]), np.array([0.03, 0.1, 0.06]), np.array([0.0, 0.0, 0.02])
+    prior = integrity.ChainBound(b_p, np.diag(sd_walk**2))
+    over, ratio = np.zeros(3), []
+    for _ in range(50):  # 1,000 draws in all
+        W = np.diag(rng.uniform(0.05, 0.5, 3)) + rng.uniform(-0.3, 0.3, (3, 3)) * (1 - np.eye(3))
+        coupled = prior.fused(W, b_z).value(kappa)
+        e_p = rng.uniform(-1, 1, (draws, 3)) * b_p + rng.normal(0.0, 1.0, (draws, 3)) * sd_walk
+        e_z = rng.uniform(-1, 1, (draws, 3)) * b_z
+        for p_, z_ in zip(e_p, e_z):
+            bound = prior.fused(W, b_z, z_ - p_, kappa).value(kappa)
+            assert np.all(bound <= coupled + 1e-12)
+            over += np.abs((np.eye(3) - W) @ p_ + W @ z_) > bound + 1e-12
+            ratio.append(bound / coupled)
+    # the walked heading's Gaussian tail: 2 (1 - Phi(2.5)) = 1.2 % of 1,000 draws; x and y, all worst case: none
+    assert over[0] == 0 and over[1] == 0 and over[2] <= 0.03 * 1000
+    assert np.mean(np.asarray(ratio)[:, 2]) < 0.8
+    D = np.diag([0.2, 0.3, 0.4])
+    np.testing.assert_allclose(
+        prior.fused(D, b_z, np.array([0.1, -0.2, 0.3]), kappa).value(kappa), prior.fused(D, b_z).value(kappa)
+    )
+
+
 WEAK = (4, 8)  # the weak stretch's first and last live keyframes
 
 

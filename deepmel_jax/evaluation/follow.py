@@ -33,6 +33,13 @@ INITIAL_ESTIMATE = (
 )
 
 
+def innovation(loc: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """loc - prior per DOF (x m, y m, theta rad, the heading wrapped): what fuse's gain matrix multiplies."""
+    d = np.asarray(loc, np.float64) - np.asarray(prior, np.float64)
+    d[..., 2] = geometry.wrap_angle(d[..., 2])
+    return d
+
+
 def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarray:
     """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos).
     weight_loc: the localization's weight, one for all DOF (the paper's 0.7) or one per DOF (x, y, theta); or a
@@ -40,9 +47,7 @@ def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarra
     p = np.asarray(propagated, np.float64)
     q = np.asarray(localized, np.float64)
     if np.ndim(weight_loc) == 2:
-        d = q - p
-        d[..., 2] = geometry.wrap_angle(d[..., 2])
-        out = p + d @ np.asarray(weight_loc, np.float64).T
+        out = p + innovation(q, p) @ np.asarray(weight_loc, np.float64).T
         out[..., 2] = geometry.wrap_angle(out[..., 2])
         return out
     w = np.broadcast_to(np.asarray(weight_loc, np.float64), (3,))
@@ -525,7 +530,7 @@ def protect(
 
 
 def bound_after(
-    track: Track, use: bool, weight, vo_var, vo_step, own, loc_bound, walked, kappa: float
+    track: Track, use: bool, weight, vo_var, vo_step, own, loc_bound, walked, kappa: float, innovation=None
 ) -> integrity.ChainBound:
     """The bound (x m, y m, theta rad) on the fused estimate's error through the fusion (eval.follow_protection
     "fused", integrity.ChainBound): the previous keyframe's bound carried by the VO step (kappa times its calibrated
@@ -533,10 +538,11 @@ def bound_after(
     bound `loc_bound` (kappa sigma + spread) weighted by W; per DOF the smaller of that, `own` (the localization's
     alone, protect) and the shadow's bound plus the gap between the two estimates. Where the localization is weak
     its weight is small and the estimate rests on VO; the bound then says so instead of inheriting the
-    localization's."""
+    localization's. innovation: the localization minus the propagated estimate (eval.follow_observed_coupling; None:
+    the gain's cross-DOF terms in the worst case, integrity.ChainBound.fused)."""
     chain = track.bound.propagated(vo_var, vo_step, kappa, walked)
     if use:  # else the estimate is the propagated one
-        chain = chain.fused(weight, loc_bound)
+        chain = chain.fused(weight, loc_bound, innovation, kappa)
     chain = chain.tightened(own, kappa)
     if track.shadow is not None:  # the shadow's bound plus the gap between the two: one more bound on the estimate
         chain = chain.tightened(
@@ -545,20 +551,23 @@ def bound_after(
     return chain
 
 
-def shadow_after(track: Track, loc, use: bool, weight, vo_var, vo_step, sigma, spread, walked, kappa: float) -> None:
+def shadow_after(
+    track: Track, loc, use: bool, weight, vo_var, vo_step, sigma, spread, walked, kappa: float, observed: bool = False
+) -> None:
     """Move track's shadow estimate (Track.shadow, started as the initial estimate) past this keyframe: propagated
     by VO, then fused with the estimate's own gain rows only on the DOFs where the localization's bound (kappa
     sigma + spread) is below the shadow's propagated one, so a weak localization does not pull its bound towards
     its own; its bound through that fusion (integrity.ChainBound) and its own localization bound, the smaller. It
     restarts as the estimate (follow_step) wherever the estimate's bound is no larger on every DOF. Called before
-    bound_after, which bounds the estimate by it."""
+    bound_after, which bounds the estimate by it. observed: the gain's cross-DOF terms on the shadow's innovation
+    (eval.follow_observed_coupling)."""
     b_z = kappa * sigma + spread
     prior = track.shadow_bound.propagated(vo_var, vo_step, kappa, walked)
     h = track.shadow
     if use and np.isfinite(b_z).all():
         W = np.diag((b_z < prior.value(kappa)).astype(np.float64)) @ integrity.gain_matrix(weight)
+        prior = prior.fused(W, b_z, innovation(loc, h) if observed else None, kappa)
         h = fuse(h, loc, W)
-        prior = prior.fused(W, b_z)
     track.shadow = h
     track.shadow_bound = prior.tightened(integrity.localization_bound(loc, h, sigma, spread, kappa), kappa)
 
@@ -660,9 +669,11 @@ def follow_step(
     # own bound alone
     if g.follow_protection == "fused" and vo_var is not None and localizer.variance is not None:
         kappa, walked = limits.kappa, integrity.walked_dofs(g.follow_vo_walk)
+        observed = g.follow_observed_coupling
         if track.shadow is not None:
-            shadow_after(track, loc, use, w, vo_var, vo_step, sigma, spread, walked, kappa)
-        track.bound = bound_after(track, use, w, vo_var, vo_step, own, kappa * sigma + spread, walked, kappa)
+            shadow_after(track, loc, use, w, vo_var, vo_step, sigma, spread, walked, kappa, observed)
+        nu = innovation(loc, p) if observed else None
+        track.bound = bound_after(track, use, w, vo_var, vo_step, own, kappa * sigma + spread, walked, kappa, nu)
         if track.shadow is not None and np.all(track.bound.value(kappa) <= track.shadow_bound.value(kappa)):
             track.shadow, track.shadow_bound = track.est.copy(), track.bound
     else:

@@ -163,12 +163,28 @@ class ChainBound:
         worst = self.worst + np.where(walked, 0.0, kappa * np.sqrt(var)) + np.array([0.0, lever, 0.0])
         return ChainBound(worst, self.walk + np.diag(np.where(walked, var, 0.0)))
 
-    def fused(self, weight, loc_bound: np.ndarray) -> "ChainBound":
+    def fused(self, weight, loc_bound: np.ndarray, innovation: np.ndarray | None = None, kappa: float = 0.0):
         """Of propagated + W (localized - propagated): e_f = (I - W) e_p + W e_z, the walk through (I - W) exactly and
-        the rest as fused_bound (the localization's whole bound is worst case)."""
+        the rest as fused_bound (the localization's whole bound is worst case).
+
+        With the innovation nu = z - p (x m, y m, theta rad, observed): row by row, also
+        e_f,i = (1 - W_ii) e_p,i + W_ii e_z,i + sum_{j != i} W_ij nu_j exactly (nu_j = e_z,j - e_p,j), so the gain's
+        cross-DOF terms are a known offset instead of both errors' worst cases; each row takes the smaller of the
+        two bounds (value at `kappa`)."""
         W = gain_matrix(weight)
         A = np.eye(3) - W
-        return ChainBound(fused_bound(self.worst, W, loc_bound), A @ self.walk @ A.T)
+        coupled = ChainBound(fused_bound(self.worst, W, loc_bound), A @ self.walk @ A.T)
+        D = np.diag(np.diag(W))
+        if innovation is None or not np.any(W != D):
+            return coupled
+        Ad = np.eye(3) - D
+        own_rows = ChainBound(
+            fused_bound(self.worst, D, loc_bound) + np.abs((W - D) @ np.asarray(innovation, np.float64)),
+            Ad @ self.walk @ Ad.T,
+        )
+        take = own_rows.value(kappa) < coupled.value(kappa)
+        R = np.where(take[:, None], Ad, A)
+        return ChainBound(np.where(take, own_rows.worst, coupled.worst), R @ self.walk @ R.T)
 
     def tightened(self, other: np.ndarray, kappa: float) -> "ChainBound":
         """Per DOF the smaller of this bound and `other` (one that rests on no VO step): where `other` is smaller the
