@@ -7,6 +7,7 @@ rmse.json/.csv/.md and predictions.npz and asks report.py for the figures and HT
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -341,6 +342,26 @@ def evaluate(
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)
+    # the refinement needs only the predictions: it runs on a thread of its own while the report is written
+    background = ThreadPoolExecutor(1)
+    refining = (
+        background.submit(
+            refine_stage.evaluate_refinement,
+            refine,
+            graph.root,
+            cfg=loc_cfg,
+            vo_cfg=vo_cfg,
+            runs=runs,
+            predictions=(out / "predictions.npz", predictions),
+            baseline=baseline,
+            out=out / "refine",
+            stage=stage,
+        )
+        if refine is not None
+        else None
+    )
+    if refining is not None and progress:
+        print(f"[evaluate] refining every pair from the networks' predictions ({refine})", flush=True)
     cell_records = tables.network_cells(runs, names, sq_sums, counts, mean_sq)
     unseen = unseen_cells(graph, runs, vo_cfg, loc_cfg)
     for c, flag in zip(cell_records, unseen if unseen is not None else []):
@@ -399,19 +420,6 @@ def evaluate(
     )
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
-    extra = {}
-    if refine is not None:
-        if progress:
-            print(f"[evaluate] refining every pair from the networks' predictions ({refine})", flush=True)
-        extra["refine"] = refine_stage.evaluate_refinement(
-            refine,
-            graph.root,
-            cfg=loc_cfg,
-            vo_cfg=vo_cfg,
-            runs=runs,
-            predictions=out / "predictions.npz",
-            baseline=baseline,
-            out=out / "refine",
-            stage=stage,
-        )
+    extra = {} if refining is None else {"refine": refining.result()}
+    background.shutdown()
     return {**result, "out": str(out), "follow_pair": follow_pair, **extra}

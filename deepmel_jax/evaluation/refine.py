@@ -65,20 +65,25 @@ def _skill(rmse: dict, mp: dict) -> dict:
 
 
 def _initial(graph, cfg, table, pred_path, kind_seed, noise=None):
-    """(initial poses [n, 3], source): the rows of an evaluate predictions.npz matched by vertices, else the truth
-    plus Gaussian noise of std `noise` (x_m, y_m, theta_deg; default refine.init_noise)."""
+    """(initial poses [n, 3], source): the rows of an evaluate predictions.npz matched by vertices (or of such a
+    record in memory, as (its path, its columns)), else the truth plus Gaussian noise of std `noise` (x_m, y_m,
+    theta_deg; default refine.init_noise)."""
     if pred_path is None:
         noise = list(noise or cfg.refine.init_noise)
         return (
             init_poses(sampling.labels(table), noise, cfg.train.seed + 7, kind_seed),
             f"truth + Gaussian noise of std x {noise[0]:g} m, y {noise[1]:g} m, θ {noise[2]:g}°",
         )
-    with np.load(pred_path) as z:
-        keys = {
-            (int(a), int(b), int(c), int(d)): i
-            for i, (a, b, c, d) in enumerate(zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"]))
-        }
-        pred = z["pred"]
+    if isinstance(pred_path, tuple):
+        pred_path, z = pred_path
+    else:
+        with np.load(pred_path) as f:
+            z = {k: f[k] for k in ("src_run", "src_pose", "tgt_run", "tgt_pose", "pred")}
+    keys = {
+        (int(a), int(b), int(c), int(d)): i
+        for i, (a, b, c, d) in enumerate(zip(z["src_run"], z["src_pose"], z["tgt_run"], z["tgt_pose"]))
+    }
+    pred = z["pred"]
     idx = [keys.get((int(r["src_run"]), int(r["src_pose"]), int(r["tgt_run"]), int(r["tgt_pose"]))) for r in table]
     if any(i is None for i in idx):
         raise ConfigError(
@@ -177,7 +182,8 @@ def evaluate_refinement(
     instead of `config` + `overrides` (evaluate passes its localization network's; `vo_cfg` its VO network's, for
     which VO cells have a condition its training runs lack: default cfg). Where some cells have a condition no
     training run has, rows "pooled, unseen condition" and "pooled, seen conditions" come before "pooled".
-    `stage`: the workdir's Stage loaded (and prepared) by the caller on the same data and cfg."""
+    `stage`: the workdir's Stage loaded (and prepared) by the caller on the same data and cfg. `predictions`: an
+    evaluate output's predictions.npz, or (its path, its columns) in memory."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
     graph = (
