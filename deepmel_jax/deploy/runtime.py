@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import cpu
 from ..errors import DeepMELError, read_json
-from ..nets.chunks import run_in_chunks
+from ..nets.chunks import checked_images, run_in_chunks
 
 MODEL_FILE = "deepmel.onnx"  # the export writes the weights beside it as deepmel.onnx.data
 META_FILE = "deepmel.json"
@@ -113,18 +113,14 @@ class Localizer:
         return cls(_RUNNERS[runtime](Path(path) / MODEL_FILE, precision, threads), meta, runtime, precision)
 
     def predict(self, images) -> np.ndarray:
-        images = np.asarray(images)
-        expected = (self.height, self.width, self.channels)
-        if images.ndim != 4 or images.shape[1:] != expected:
-            raise DeepMELError(
-                f"Localizer.predict: expected images [B, {self.height}, {self.width}, "
-                f"{self.channels}] (the export's size), got shape {images.shape}; resize the "
-                f"images or export at this size with --height/--width"
-            )
-        if images.dtype != np.uint8:
-            raise DeepMELError(
-                f"Localizer.predict: expected uint8 images (0-255, normalised inside the network), got {images.dtype}"
-            )
+        images = checked_images(
+            images,
+            self.height,
+            self.width,
+            self.channels,
+            "Localizer.predict",
+            "the export's size; resize the images or export at this size with --height/--width",
+        )
         return run_in_chunks(lambda x: self._run(np.ascontiguousarray(x)), images, self.batch_size)
 
     __call__ = predict

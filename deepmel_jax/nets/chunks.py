@@ -1,5 +1,6 @@
-"""Run a fixed-batch forward function over any number of samples: numpy only, so the JAX path
-(`inference.predict`) and the exported-runtime path (`deploy.Localizer`) share it.
+"""Run a fixed-batch forward function over any number of samples, and check the images a deployed localizer is
+given: numpy only, so the JAX path (`inference.predict`), the exported-runtime path (`deploy.Localizer`) and the
+refined one (`RefinedLocalizer`) share them.
 """
 
 from __future__ import annotations
@@ -7,6 +8,8 @@ from __future__ import annotations
 from typing import Callable
 
 import numpy as np
+
+from ..errors import DeepMELError
 
 
 def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarray, chunk: int) -> np.ndarray:
@@ -25,3 +28,18 @@ def run_in_chunks(forward: Callable[[np.ndarray], np.ndarray], images: np.ndarra
             out = np.empty((n,) + y.shape[1:], np.float32)
         out[i : i + k] = y
     return out
+
+
+def checked_images(
+    images, height: int, width: int, channels: int, who: str, size_hint: str, error: type = DeepMELError
+) -> np.ndarray:
+    """images as an array, or `error` naming `who`: they must be uint8 [B, height, width, channels] (size_hint says
+    whose size that is and what to do about another)."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[1:] != (height, width, channels):
+        raise error(
+            f"{who}: expected images [B, {height}, {width}, {channels}] ({size_hint}), got shape {images.shape}"
+        )
+    if images.dtype != np.uint8:
+        raise error(f"{who}: expected uint8 images (0-255, normalised inside the network), got {images.dtype}")
+    return images

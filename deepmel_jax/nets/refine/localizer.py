@@ -23,6 +23,7 @@ from ...data import depth
 from ...data.calibration import Calibration, load_calibration
 from ...errors import ConfigError
 from .. import inference
+from ..chunks import checked_images
 from .batches import depth_params, load_params, make_refine_fn, settings_from, trained_config
 from .geometry import Camera
 from .model import Refiner
@@ -72,15 +73,15 @@ class RefinedLocalizer:
         return cls(first_stage, refiner, load_params(Path(refine_workdir) / "params.npz"), K, rc)
 
     def _check(self, images) -> np.ndarray:
-        images = np.asarray(images)
-        if images.ndim != 4 or images.shape[1:] != (self.height, self.width, 12):
-            raise ConfigError(
-                f"RefinedLocalizer: expected images [B, {self.height}, {self.width}, 12] (the refinement's size; "
-                f"source left, source right, target left, target right), got shape {images.shape}"
-            )
-        if images.dtype != np.uint8:
-            raise ConfigError(f"RefinedLocalizer: expected uint8 images, got {images.dtype}")
-        return images
+        return checked_images(
+            images,
+            self.height,
+            self.width,
+            12,
+            "RefinedLocalizer",
+            "the refinement's size; source left, source right, target left, target right",
+            ConfigError,
+        )
 
     def localize(self, images, first_stage: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Each pair regressed (or from first_stage [B, 3] where given) then refined: xi (the refined pose; the
