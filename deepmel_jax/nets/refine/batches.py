@@ -134,8 +134,9 @@ class RefineFn:
             live = [(jnp.take(f, idx, 0), jnp.take(c, idx, 0)) for f, c in live]
             return finish(refiner.solve(params, live, taught, points, valid, init, offsets))
 
-        self.batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets)))
-        self._live = jax.jit(lambda params, images: _in_chunks(refiner.live_levels, params, images))
+        chunked = lambda params, images: _in_chunks(refiner.live_levels, params, images)  # noqa: E731
+        self.batch = jax.jit(lambda params, batch: finish(refiner.apply(params, batch, offsets, chunked)))
+        self._live = jax.jit(chunked)
         self._keyframes = jax.jit(lambda params, images, uv: _in_chunks(refiner.keyframe_levels, params, images, uv))
         self._solve = jax.jit(solve)
         self.encoded = 0  # keyframes passed through the features by `table` (each once where the maps fit)

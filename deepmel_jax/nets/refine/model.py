@@ -165,14 +165,21 @@ class Refiner:
         lv_arrays = [(fmap, conf, t, t_conf) for (fmap, conf), (t, t_conf) in zip(live, taught)]
         return jax.vmap(one)(points, valid, init, *lv_arrays)
 
-    def apply(self, params: dict, batch: dict, offsets=None):
+    def apply(self, params: dict, batch: dict, offsets=None, encode=None):
         """Refine batch["init"] [B, 3] (T_tgt_src) with the live (source) and taught (target) left images, the
         taught points [B, N, 3], their mask [B, N] and pixels [B, N, 2]; a Result with a leading batch axis.
 
         offsets [S, 3] (static, x_m, y_m, theta_rad): refine from init + each offset, on the features computed
-        once; then (Result [B, k, ...], start [B, k]) as solve gives them (`select` picks one start per pair)."""
+        once; then (Result [B, k, ...], start [B, k]) as solve gives them (`select` picks one start per pair).
+        encode(params, images) -> live_levels' maps: how the features are computed (default: live_levels in one
+        pass; inference passes it in chunks, which keeps a large batch's activations small)."""
         B = batch["live"].shape[0]
-        maps = self.levels(params, jnp.concatenate([batch["live"], batch["taught"]], 0))
+        images = jnp.concatenate([batch["live"], batch["taught"]], 0)
+        maps = (
+            self.levels(params, images)
+            if encode is None
+            else [(f, c, scale) for (f, c), scale in zip(encode(params, images), self.scales)]
+        )
         live = [(fmap[:B], conf[:B]) for fmap, conf, _ in maps]
         taught = _at_points([(fmap[B:], conf[B:], scale) for fmap, conf, scale in maps], batch["uv"])
         return self.solve(params, live, taught, batch["points"], batch["valid"], batch["init"], offsets)
