@@ -186,9 +186,7 @@ def evaluate_refinement(
     evaluate output's predictions.npz, or (its path, its columns) in memory."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
-    graph = (
-        stage.data.images.graph if stage is not None else PoseGraph.from_dataset(Path(data_root), check_images=False)
-    )
+    graph = stage.data.graph if stage is not None else PoseGraph.from_dataset(Path(data_root), check_images=False)
     stage = stage or load_stage(wd, graph, cfg)  # the refinement as it was trained
     cfg, data, params, refine_fn = stage.cfg, stage.data, stage.params, stage.fn
     runs = sampling.test_runs(graph, cfg.data, runs)

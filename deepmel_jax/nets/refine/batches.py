@@ -73,6 +73,7 @@ class RefineData:
 
     def __init__(self, graph, calib, cfg, cache_mb: int | None = None):
         w, h = cfg.data.image_width, cfg.data.image_height
+        self.graph = graph
         self.images = ImageCache(graph, w, h, (cache_mb if cache_mb is not None else cfg.pipeline.cache_mb) << 20)
         self.K = depth.scaled_intrinsics(calib, w, h)
         self.cam = Camera.from_intrinsics(self.K)
