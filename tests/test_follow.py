@@ -611,6 +611,21 @@ def test_the_gains_cross_terms_on_the_observed_innovation_are_a_known_offset():
     )
 
 
+def test_the_record_names_the_bound_the_status_rested_on():
+    """follow.json's integrity "bound": the settings that formed the status's bound, as given; without both
+    networks' variances "fused" falls back to the localization's own bound, and the record says so."""
+    g = EvalConfig(follow_vo_walk=[], follow_shadow=False, follow_observed_coupling=False)
+    assert fo.bound_settings(g, True) == {
+        "protection": "fused",
+        "protection_used": "fused",
+        "vo_walk": [],
+        "shadow": False,
+        "observed_coupling": False,
+    }
+    assert fo.bound_settings(g, False) == {"protection": "fused", "protection_used": "localization"}
+    assert fo.bound_settings(EvalConfig(follow_protection="localization"), True)["protection_used"] == "localization"
+
+
 WEAK = (4, 8)  # the weak stretch's first and last live keyframes
 
 

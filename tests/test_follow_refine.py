@@ -95,7 +95,16 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     assert (~ok).sum() == res["localization_failures"] <= r["localizations_rejected"]
     # the refined VO steps are the ones propagated: the lap they integrate to is not the network's
     assert r["vo_drift"]["refined"]["end_error_m"] != r["vo_drift"]["network"]["end_error_m"]
-    assert r["vo_steps_accepted"] <= n and json.loads((tmp_path / "refined" / "follow.json").read_text())["refine"]
+    saved = json.loads((tmp_path / "refined" / "follow.json").read_text())
+    assert r["vo_steps_accepted"] <= n and saved["refine"]
+    # the record says how the status's bound was formed: the refinement's variances make it the fused one
+    assert saved["integrity"]["bound"] == {
+        "protection": "fused",
+        "protection_used": "fused",
+        "vo_walk": ["theta"],
+        "shadow": True,
+        "observed_coupling": True,
+    }
     # a user's mistakes: no trained refinement there, or nothing for it to refine
     with pytest.raises(ConfigError, match="params.npz"):
         fo.follow(vo, loc, out=tmp_path / "none", refine=tmp_path / "no-such-refinement", **kw)

@@ -920,6 +920,25 @@ def detection_settings(gates: EvalConfig) -> dict:
     return {k.removeprefix("follow_"): getattr(gates, k) for k in keys}
 
 
+def bound_settings(gates: EvalConfig, fused_available: bool) -> dict:
+    """How the status's bound was formed, as follow.json's integrity records it: the eval.follow_* settings of the
+    bound, and the one it rested on ("fused" needs both networks' variances, else the localization's own)."""
+    used = gates.follow_protection if fused_available else "localization"
+    return {
+        "protection": gates.follow_protection,
+        "protection_used": used,
+        **(
+            {
+                "vo_walk": list(gates.follow_vo_walk),
+                "shadow": gates.follow_shadow,
+                "observed_coupling": gates.follow_observed_coupling,
+            }
+            if used == "fused"
+            else {}
+        ),
+    }
+
+
 def in_teach_frame(graph, teach_run: int, path: dict) -> dict[str, np.ndarray]:
     """The followed path as one trajectory in the first teach keyframe's frame: T_{0,k} = T_{0,c} T_{c,k} for the
     fused estimate, localization alone and the ground truth (each relative to the chosen teach keyframe c)."""
@@ -1302,6 +1321,7 @@ def follow(
         integrity.Limits.of(cfg.eval),
     )
     summary["integrity"].update(sigma)
+    summary["integrity"]["bound"] = bound_settings(cfg.eval, vo_var is not None and localize.variance is not None)
     summary["detection"] = detection_settings(cfg.eval)
     summary["localizer"] = "network" if loc is not None else f"baseline ({features})"
     summary["vo"] = str(Path(vo_workdir).resolve())
