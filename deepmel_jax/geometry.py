@@ -72,6 +72,13 @@ def wrap_angle(theta_rad):
     return (np.asarray(theta_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def se2_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[..., 3] a - b per DOF of planar poses (x, y, theta) in the same frame, float64, the heading wrapped."""
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    d[..., 2] = wrap_angle(d[..., 2])
+    return d
+
+
 def se2_compose(xi_c_b: np.ndarray, xi_b_a: np.ndarray) -> np.ndarray:
     """SE(2) composition of planar poses (x, y, theta_rad): xi_c_a = xi_c_b (+) xi_b_a."""
     xi_c_b = np.asarray(xi_c_b, dtype=np.float64)

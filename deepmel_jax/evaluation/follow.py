@@ -33,13 +33,6 @@ INITIAL_ESTIMATE = (
 )
 
 
-def innovation(loc: np.ndarray, prior: np.ndarray) -> np.ndarray:
-    """loc - prior per DOF (x m, y m, theta rad, the heading wrapped): what fuse's gain matrix multiplies."""
-    d = np.asarray(loc, np.float64) - np.asarray(prior, np.float64)
-    d[..., 2] = geometry.wrap_angle(d[..., 2])
-    return d
-
-
 def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarray:
     """Weighted average of planar poses [..., 3]: x, y linearly, theta on the circle (atan2 of weighted sin, cos).
     weight_loc: the localization's weight, one for all DOF (the paper's 0.7) or one per DOF (x, y, theta); or a
@@ -47,7 +40,7 @@ def fuse(propagated: np.ndarray, localized: np.ndarray, weight_loc) -> np.ndarra
     p = np.asarray(propagated, np.float64)
     q = np.asarray(localized, np.float64)
     if np.ndim(weight_loc) == 2:
-        out = p + innovation(q, p) @ np.asarray(weight_loc, np.float64).T
+        out = p + geometry.se2_difference(q, p) @ np.asarray(weight_loc, np.float64).T
         out[..., 2] = geometry.wrap_angle(out[..., 2])
         return out
     w = np.broadcast_to(np.asarray(weight_loc, np.float64), (3,))
@@ -566,7 +559,7 @@ def shadow_after(
     h = track.shadow
     if use and np.isfinite(b_z).all():
         W = np.diag((b_z < prior.value(kappa)).astype(np.float64)) @ integrity.gain_matrix(weight)
-        prior = prior.fused(W, b_z, innovation(loc, h) if observed else None, kappa)
+        prior = prior.fused(W, b_z, geometry.se2_difference(loc, h) if observed else None, kappa)
         h = fuse(h, loc, W)
     track.shadow = h
     track.shadow_bound = prior.tightened(integrity.localization_bound(loc, h, sigma, spread, kappa), kappa)
@@ -672,7 +665,7 @@ def follow_step(
         observed = g.follow_observed_coupling
         if track.shadow is not None:
             shadow_after(track, loc, use, w, vo_var, vo_step, sigma, spread, walked, kappa, observed)
-        nu = innovation(loc, p) if observed else None
+        nu = geometry.se2_difference(loc, p) if observed else None
         track.bound = bound_after(track, use, w, vo_var, vo_step, own, kappa * sigma + spread, walked, kappa, nu)
         if track.shadow is not None and np.all(track.bound.value(kappa) <= track.shadow_bound.value(kappa)):
             track.shadow, track.shadow_bound = track.est.copy(), track.bound
@@ -1055,8 +1048,7 @@ def variance_scale(model, params, pipe: Pipeline, table: np.ndarray, symmetric: 
         keep = np.asarray(batch["mask"], bool)
         pose, var = inference.predict_with_variance(model, params, batch["images"], symmetric=symmetric)
         truth = sampling.labels(table[batch["index"][keep]]).astype(np.float64)
-        d = np.asarray(pose[keep], np.float64) - truth
-        d[:, 2] = geometry.wrap_angle(d[:, 2])
+        d = geometry.se2_difference(pose[keep], truth)
         ratio_sq += (d**2 / np.asarray(var[keep], np.float64)).sum(axis=0)
         count += int(keep.sum())
     if not count:

@@ -63,8 +63,7 @@ def calibrate(
 
 
 def _scale(xi, cov, table, ok) -> tuple[list, list]:
-    d = xi - sampling.labels(table).astype(np.float64)
-    d[:, 2] = geometry.wrap_angle(d[:, 2])
+    d = geometry.se2_difference(xi, sampling.labels(table))
     var = np.diagonal(cov, axis1=1, axis2=2)
     return np.sqrt(np.mean(d[ok] ** 2 / var[ok], axis=0)).tolist(), np.sqrt(np.mean(d[ok] ** 2, axis=0)).tolist()
 

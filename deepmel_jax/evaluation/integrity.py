@@ -76,9 +76,7 @@ def check_limits(g: EvalConfig) -> None:
 
 def pose_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[..., 3] |a - b| per DOF of planar poses in the same frame (x m, y m, theta rad, the heading wrapped)."""
-    d = np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
-    d[..., 2] = np.abs(geometry.wrap_angle(d[..., 2]))
-    return d
+    return np.abs(geometry.se2_difference(a, b))
 
 
 def neighbour_spread(loc: np.ndarray, placed: np.ndarray) -> np.ndarray:
@@ -163,28 +161,30 @@ class ChainBound:
         worst = self.worst + np.where(walked, 0.0, kappa * np.sqrt(var)) + np.array([0.0, lever, 0.0])
         return ChainBound(worst, self.walk + np.diag(np.where(walked, var, 0.0)))
 
-    def fused(self, weight, loc_bound: np.ndarray, innovation: np.ndarray | None = None, kappa: float = 0.0):
+    def fused(self, weight, loc_bound: np.ndarray, innovation: np.ndarray | None = None, kappa: float | None = None):
         """Of propagated + W (localized - propagated): e_f = (I - W) e_p + W e_z, the walk through (I - W) exactly and
         the rest as fused_bound (the localization's whole bound is worst case).
 
         With the innovation nu = z - p (x m, y m, theta rad, observed): row by row, also
         e_f,i = (1 - W_ii) e_p,i + W_ii e_z,i + sum_{j != i} W_ij nu_j exactly (nu_j = e_z,j - e_p,j), so the gain's
         cross-DOF terms are a known offset instead of both errors' worst cases; each row takes the smaller of the
-        two bounds (value at `kappa`)."""
+        two bounds (value at `kappa`, which it then needs)."""
         W = gain_matrix(weight)
         A = np.eye(3) - W
         coupled = ChainBound(fused_bound(self.worst, W, loc_bound), A @ self.walk @ A.T)
         D = np.diag(np.diag(W))
         if innovation is None or not np.any(W != D):
             return coupled
+        if kappa is None:
+            raise ValueError("ChainBound.fused: an innovation needs kappa, to compare the two bounds")
         Ad = np.eye(3) - D
-        own_rows = ChainBound(
+        decoupled = ChainBound(
             fused_bound(self.worst, D, loc_bound) + np.abs((W - D) @ np.asarray(innovation, np.float64)),
             Ad @ self.walk @ Ad.T,
         )
-        take = own_rows.value(kappa) < coupled.value(kappa)
+        take = decoupled.value(kappa) < coupled.value(kappa)
         R = np.where(take[:, None], Ad, A)
-        return ChainBound(np.where(take, own_rows.worst, coupled.worst), R @ self.walk @ R.T)
+        return ChainBound(np.where(take, decoupled.worst, coupled.worst), R @ self.walk @ R.T)
 
     def tightened(self, other: np.ndarray, kappa: float) -> "ChainBound":
         """Per DOF the smaller of this bound and `other` (one that rests on no VO step): where `other` is smaller the

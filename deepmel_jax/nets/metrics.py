@@ -18,8 +18,7 @@ SKILL_KEYS = ("x", "y", "theta")  # skill = RMSE / mean-predictor RMSE, unitless
 
 def squared_errors(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     """[N,3] squared errors (m^2, m^2, rad^2) with the theta difference wrapped: numpy twin of loss.squared_errors."""
-    d = np.asarray(pred, np.float64) - np.asarray(target, np.float64)
-    d[:, 2] = geometry.wrap_angle(d[:, 2])
+    d = geometry.se2_difference(pred, target)
     return d * d
 
 
