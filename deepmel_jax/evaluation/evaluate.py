@@ -343,9 +343,10 @@ def evaluate(
 
     predictions = predictions_record(parts, cells)
     # the refinement needs only the predictions: it runs on a thread of its own while the report is written
-    background = ThreadPoolExecutor(1)
-    refining = (
-        background.submit(
+    refining = None
+    if refine is not None:
+        background = ThreadPoolExecutor(1)
+        refining = background.submit(
             refine_stage.evaluate_refinement,
             refine,
             graph.root,
@@ -357,11 +358,9 @@ def evaluate(
             out=out / "refine",
             stage=stage,
         )
-        if refine is not None
-        else None
-    )
-    if refining is not None and progress:
-        print(f"[evaluate] refining every pair from the networks' predictions ({refine})", flush=True)
+        background.shutdown(wait=False)  # the refinement still runs; the thread ends with it
+        if progress:
+            print(f"[evaluate] refining every pair from the networks' predictions ({refine})", flush=True)
     cell_records = tables.network_cells(runs, names, sq_sums, counts, mean_sq)
     unseen = unseen_cells(graph, runs, vo_cfg, loc_cfg)
     for c, flag in zip(cell_records, unseen if unseen is not None else []):
@@ -421,5 +420,4 @@ def evaluate(
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
     extra = {} if refining is None else {"refine": refining.result()}
-    background.shutdown()
     return {**result, "out": str(out), "follow_pair": follow_pair, **extra}
