@@ -228,6 +228,26 @@ def test_zero_budget_caches_nothing(data):
     assert len(cache) == 0 and cache.nbytes == 0 and cache.misses == 8
 
 
+def test_pipelines_sharing_a_cache_decode_each_image_once(data):
+    graph, table = data
+    caches = {}
+    cfg = make_cfg()
+    shared = ImageCache.shared(caches, graph, cfg)
+    assert ImageCache.shared(caches, graph, make_cfg(batch_size=4)) is shared  # the same size: the same cache
+    assert ImageCache.shared(caches, graph, make_cfg(width=64, height=48)) is not shared
+    assert shared.budget_bytes == cfg.pipeline.cache_mb * 2**20
+    rows = table[:8]
+    with Pipeline(graph, cfg, cache=shared) as a, Pipeline(graph, cfg, cache=shared) as b:
+        assert a.cache is b.cache is shared
+        first = next(iter(a.eval_batches(rows)))
+        again = next(iter(b.eval_batches(rows)))
+    np.testing.assert_array_equal(first["images"], again["images"])
+    decoded = len({(int(r[f"{e}_run"]), int(r[f"{e}_pose"])) for r in rows for e in ("src", "tgt")}) * 2
+    assert shared.misses == decoded and shared.hits >= decoded
+    with pytest.raises(ValueError, match="64x48 image cache for a 128x96 config"):
+        Pipeline(graph, cfg, cache=caches[(64, 48)])
+
+
 # ----------------------------------------------------------------------------------------------- resize
 
 

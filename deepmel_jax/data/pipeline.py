@@ -112,6 +112,22 @@ class ImageCache:
         self.misses = 0
         self.evictions = 0
 
+    @classmethod
+    def shared(cls, caches: dict, graph, cfg) -> "ImageCache":
+        """The one cache in `caches` (image size -> ImageCache) for cfg's image size, made at cfg's budget when
+        missing: the consumers of one command (both networks' pipelines, the refinement) then decode each image
+        once between them."""
+        size = (cfg.data.image_width, cfg.data.image_height)
+        if size not in caches:
+            caches[size] = cls(graph, *size, cfg.pipeline.cache_mb * 2**20)
+        return caches[size]
+
+    def check_size(self, width: int, height: int, user: str) -> "ImageCache":
+        """self, or ValueError where `user` (a consumer of width x height images) was handed it at another size."""
+        if (self.width, self.height) != (width, height):
+            raise ValueError(f"{user}: a {self.width}x{self.height} image cache for a {width}x{height} config")
+        return self
+
     def __len__(self) -> int:
         return len(self._items)
 
@@ -339,10 +355,11 @@ class Pipeline:
     `bad_images` then lists each bad image once (BadImage, in the order the consumer met them) and
     `skipped_samples` counts the samples dropped, both updated as batches are handed out, not as prefetched.
     `local_rows(batch_size) -> slice` names the rows of each global batch this process loads (several processes
-    each decode only their own share); the batches hold those rows only. None: every row.
+    each decode only their own share); the batches hold those rows only. None: every row. `cache`: an ImageCache at
+    cfg's image size shared with other consumers (ImageCache.shared), instead of one of its own.
     """
 
-    def __init__(self, graph, cfg, local_rows: Callable[[int], slice] | None = None):
+    def __init__(self, graph, cfg, local_rows: Callable[[int], slice] | None = None, cache: ImageCache | None = None):
         p = cfg.pipeline
         if p.workers < 1:
             raise ConfigError(f"pipeline.workers must be >= 1, got {p.workers}")
@@ -362,7 +379,10 @@ class Pipeline:
         self.skipped_samples = 0
         self._bad_seen: set[tuple[tuple[int, int], str]] = set()
         self.local_rows = local_rows or (lambda batch_size: slice(0, batch_size))
-        self.cache = ImageCache(graph, cfg.data.image_width, cfg.data.image_height, p.cache_mb * 2**20)
+        w, h = cfg.data.image_width, cfg.data.image_height
+        self.cache = (
+            cache.check_size(w, h, "Pipeline") if cache is not None else ImageCache(graph, w, h, p.cache_mb * 2**20)
+        )
         self._decode_pool = ThreadPoolExecutor(p.workers, thread_name_prefix="deepmel-decode")
         # one assembler thread: batches come out in order, each using every decode thread
         self._batch_pool = ThreadPoolExecutor(1, thread_name_prefix="deepmel-batch")

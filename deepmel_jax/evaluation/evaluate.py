@@ -15,7 +15,7 @@ import numpy as np
 
 from .. import atomic, geometry
 from ..data import sampling, workdirs
-from ..data.pipeline import Pipeline
+from ..data.pipeline import ImageCache, Pipeline
 from ..data.posegraph import PoseGraph
 from ..deploy import runtime as deploy
 from ..errors import ConfigError, read_json
@@ -60,10 +60,12 @@ def run_kind(
     num_cells: int,
     runtime: str | None = None,
     precision: str = "f32",
+    images: ImageCache | None = None,
 ) -> dict:
-    """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions."""
+    """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions
+    (images: the command's shared ImageCache at cfg's size, else one of its own)."""
     evaluator = network_evaluator(workdir, model, num_cells, runtime, precision, cfg.eval.symmetric)
-    with Pipeline(graph, cfg) as pipe:
+    with Pipeline(graph, cfg, cache=images) as pipe:
         res = inference.run_table(evaluator, params, pipe.eval_batches(table), cell_ids, num_cells)
     target = sampling.labels(table)
     mu = workdirs.train_label_mean(workdir, graph, cfg)
@@ -324,9 +326,12 @@ def evaluate(
     )
     pairs = tables.cell_tables(graph, runs)
     networks = {"vo": (vo_workdir, *inference.load(vo_workdir)), "loc": (loc_workdir, *inference.load(loc_workdir))}
+    caches: dict = {}  # one ImageCache per image size: both networks and the refinement decode each image once
     # the refinement's programs compile and its taught points are computed while the networks run
     stage = (
-        refine_stage.load_stage(refine, graph, loc_cfg).prepare(np.concatenate([t for t, _ in pairs.values()]))
+        refine_stage.load_stage(refine, graph, loc_cfg, ImageCache.shared(caches, graph, loc_cfg)).prepare(
+            np.concatenate([t for t, _ in pairs.values()])
+        )
         if refine is not None
         else None
     )
@@ -338,7 +343,8 @@ def evaluate(
             continue
         if progress:
             print(f"[evaluate] {kind}: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
-        parts.append(run_kind(graph, wd, model, params, cfg, table, cell_ids, S, runtime, precision))
+        images = ImageCache.shared(caches, graph, cfg)
+        parts.append(run_kind(graph, wd, model, params, cfg, table, cell_ids, S, runtime, precision, images))
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)

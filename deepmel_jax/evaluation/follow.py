@@ -21,7 +21,7 @@ import numpy as np
 from .. import atomic, geometry
 from ..config import EvalConfig, apply_overrides
 from ..data import sampling, workdirs
-from ..data.pipeline import Pipeline, load_batch
+from ..data.pipeline import ImageCache, Pipeline, load_batch
 from ..errors import ConfigError
 from ..nets import inference, metrics
 from . import baseline, follow_refine, integrity, report, trajectories
@@ -1141,7 +1141,7 @@ def follow(
     protection level claims); a localization is the chosen keyframe's refinement combined with its neighbours'
     that agree with it (follow_refine.combine); a refined pair that failed or has too few valid points
     (follow_refine.accepted) is no localization. eval.follow_fusion is not used then. refine_cache: the
-    calibrations and refined VO steps already computed (follow_all).
+    decoded images, the calibrations and the refined VO steps already computed (follow_all).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
@@ -1173,8 +1173,13 @@ def follow(
     out = Path(out) if out else home / (f"follow_{repeat_run}_on_{teach_run}" + ("" if loc else "_baseline"))
     out.mkdir(parents=True, exist_ok=True)
 
-    stage = follow_refine.load_stage(refine, graph, loc_cfg) if refine is not None else None
     cache = refine_cache if refine_cache is not None else {}
+    caches = cache.setdefault("images", {})  # ImageCache.shared: every consumer, every pair of follow_all
+    stage = (
+        follow_refine.load_stage(refine, graph, loc_cfg, ImageCache.shared(caches, graph, loc_cfg))
+        if refine is not None
+        else None
+    )
     by_variance = cfg.eval.follow_fusion == "variance" and stage is None
     if by_variance and (loc is None or not loc[0].variance_head):
         where = loc_workdir if loc is not None else "the classical localizer has none"
@@ -1186,7 +1191,7 @@ def follow(
     # every VO step of the live run in one batched pass: it does not depend on the teach keyframes chosen
     vo_table = sampling.vo_pairs(graph, [repeat_run])
     scales = dict(variance_scales or {})
-    with Pipeline(graph, vo_cfg) as pipe:
+    with Pipeline(graph, vo_cfg, cache=ImageCache.shared(caches, graph, vo_cfg)) as pipe:
         vo_steps, q = vo_steps_and_variance(
             vo_model,
             vo_params,
@@ -1223,7 +1228,7 @@ def follow(
         vo_steps, vo_var = refined_vo["steps"], np.diagonal(refined_vo["covariance"], axis1=1, axis2=2)
     with contextlib.ExitStack() as stack:
         if loc is not None:
-            pipe = stack.enter_context(Pipeline(graph, loc_cfg))
+            pipe = stack.enter_context(Pipeline(graph, loc_cfg, cache=ImageCache.shared(caches, graph, loc_cfg)))
             localize = network_localizer(
                 graph,
                 loc[0],

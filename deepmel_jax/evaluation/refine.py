@@ -21,6 +21,7 @@ from .. import atomic, geometry
 from ..config import Config, load_config
 from ..data import sampling
 from ..data.calibration import load_calibration
+from ..data.pipeline import ImageCache
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError
 from ..nets import metrics
@@ -140,13 +141,14 @@ class Stage:
         return self
 
 
-def load_stage(workdir, graph, cfg) -> Stage:
+def load_stage(workdir, graph, cfg, images: ImageCache | None = None) -> Stage:
     """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
-    [refine] settings it was trained with (its config.json) except batches.RUN_KEYS, which come from cfg."""
+    [refine] settings it was trained with (its config.json) except batches.RUN_KEYS, which come from cfg.
+    images: the command's shared ImageCache at that size (ImageCache.shared), else one of its own."""
     wd = Path(workdir)
     rc, _ = trained_config(wd, cfg.refine)
     cfg = dataclasses.replace(cfg, refine=rc)
-    data = RefineData(graph, load_calibration(graph.root), cfg)
+    data = RefineData(graph, load_calibration(graph.root), cfg, images=images)
     refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
     return Stage(
         make_refine_fn(refiner),

@@ -69,12 +69,17 @@ def depth_params(rc) -> depth.DepthParams:
 
 
 class RefineData:
-    """Decoded images and taught points of one dataset at the model's size (both cached per keyframe)."""
+    """Decoded images and taught points of one dataset at the model's size (both cached per keyframe; `images`: an
+    ImageCache shared with the command's other consumers, ImageCache.shared)."""
 
-    def __init__(self, graph, calib, cfg, cache_mb: int | None = None):
+    def __init__(self, graph, calib, cfg, cache_mb: int | None = None, images: ImageCache | None = None):
         w, h = cfg.data.image_width, cfg.data.image_height
         self.graph = graph
-        self.images = ImageCache(graph, w, h, (cache_mb if cache_mb is not None else cfg.pipeline.cache_mb) << 20)
+        self.images = (
+            images.check_size(w, h, "RefineData")
+            if images is not None
+            else ImageCache(graph, w, h, (cache_mb if cache_mb is not None else cfg.pipeline.cache_mb) << 20)
+        )
         self.K = depth.scaled_intrinsics(calib, w, h)
         self.cam = Camera.from_intrinsics(self.K)
         self.points = depth.PointCache(self.images, self.K, depth_params(cfg.refine))
