@@ -78,8 +78,19 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
     ref = refine_workdir(tmp_path / "ref")
     kw = dict(teach_run=0, repeat_run=3, data_root=tiny_synth, progress=False)
-    res = fo.follow(vo, loc, out=tmp_path / "refined", refine=ref, **kw)
+    cache = {}
+    res = fo.follow(vo, loc, out=tmp_path / "refined", refine=ref, refine_cache=cache, **kw)
     path = np.load(tmp_path / "refined" / "follow.npz")
+    # follow --all's next pair reuses the loaded refinement (its programs, images and points) and answers the same
+    stage = cache["stage"]
+    fo.follow(vo, loc, out=tmp_path / "again", refine=ref, refine_cache=cache, **kw)
+    assert cache["stage"] is stage
+    again = np.load(tmp_path / "again" / "follow.npz")
+    assert set(again.files) == set(path.files)
+    for key in path.files:
+        np.testing.assert_array_equal(again[key], path[key], err_msg=key)
+    other = refine_workdir(tmp_path / "other")
+    assert fo.refine_stage(cache, other, stage.data.graph, stage.cfg).workdir == str(other.resolve())
     n = res["n"]
     assert np.isfinite(path["fused"]).all() and np.isfinite(path["propagated"]).all()
     assert set(np.unique(path["status"])) <= {fo.TRACKING, fo.UNCERTAIN, fo.LOST}

@@ -1141,7 +1141,8 @@ def follow(
     protection level claims); a localization is the chosen keyframe's refinement combined with its neighbours'
     that agree with it (follow_refine.combine); a refined pair that failed or has too few valid points
     (follow_refine.accepted) is no localization. eval.follow_fusion is not used then. refine_cache: the
-    decoded images, the calibrations and the refined VO steps already computed (follow_all).
+    loaded refinement, the decoded images, the calibrations and the refined VO steps already computed (follow_all;
+    refine_stage).
     """
     if localizer not in ("network", "baseline"):
         raise ConfigError(f"--localizer: expected network or baseline, got {localizer!r}")
@@ -1175,11 +1176,7 @@ def follow(
 
     cache = refine_cache if refine_cache is not None else {}
     caches = cache.setdefault("images", {})  # ImageCache.shared: every consumer, every pair of follow_all
-    stage = (
-        follow_refine.load_stage(refine, graph, loc_cfg, ImageCache.shared(caches, graph, loc_cfg))
-        if refine is not None
-        else None
-    )
+    stage = refine_stage(cache, refine, graph, loc_cfg) if refine is not None else None
     by_variance = cfg.eval.follow_fusion == "variance" and stage is None
     if by_variance and (loc is None or not loc[0].variance_head):
         where = loc_workdir if loc is not None else "the classical localizer has none"
@@ -1362,6 +1359,17 @@ def follow(
             flush=True,
         )
     return {**summary, "out": str(out)}
+
+
+def refine_stage(cache: dict, refine, graph, loc_cfg) -> follow_refine.Stage:
+    """The refinement of workdir `refine` on `graph`'s dataset, loaded once into `cache` (follow's refine_cache)
+    and reused by every pair that follows with it: its compiled programs, decoded images and taught points carry
+    over from one pair to the next instead of being made again."""
+    stage = cache.get("stage")
+    if stage is None or stage.workdir != str(Path(refine).resolve()) or stage.data.graph.root != graph.root:
+        images = ImageCache.shared(cache.setdefault("images", {}), graph, loc_cfg)
+        stage = cache["stage"] = follow_refine.load_stage(refine, graph, loc_cfg, images)
+    return stage
 
 
 def follow_all(
