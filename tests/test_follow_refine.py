@@ -90,7 +90,7 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     for key in path.files:
         np.testing.assert_array_equal(again[key], path[key], err_msg=key)
     other = refine_workdir(tmp_path / "other")
-    assert fo.refine_stage(cache, other, stage.data.graph, stage.cfg).workdir == str(other.resolve())
+    assert fo.refine_stage(cache, other, stage.data.graph, stage.cfg, stage.data.images).workdir == str(other.resolve())
     n = res["n"]
     assert np.isfinite(path["fused"]).all() and np.isfinite(path["propagated"]).all()
     assert set(np.unique(path["status"])) <= {fo.TRACKING, fo.UNCERTAIN, fo.LOST}

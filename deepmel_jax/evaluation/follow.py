@@ -1176,7 +1176,11 @@ def follow(
 
     cache = refine_cache if refine_cache is not None else {}
     caches = cache.setdefault("images", {})  # ImageCache.shared: every consumer, every pair of follow_all
-    stage = refine_stage(cache, refine, graph, loc_cfg) if refine is not None else None
+    stage = (
+        refine_stage(cache, refine, graph, loc_cfg, ImageCache.shared(caches, graph, loc_cfg))
+        if refine is not None
+        else None
+    )
     by_variance = cfg.eval.follow_fusion == "variance" and stage is None
     if by_variance and (loc is None or not loc[0].variance_head):
         where = loc_workdir if loc is not None else "the classical localizer has none"
@@ -1361,13 +1365,17 @@ def follow(
     return {**summary, "out": str(out)}
 
 
-def refine_stage(cache: dict, refine, graph, loc_cfg) -> follow_refine.Stage:
-    """The refinement of workdir `refine` on `graph`'s dataset, loaded once into `cache` (follow's refine_cache)
-    and reused by every pair that follows with it: its compiled programs, decoded images and taught points carry
-    over from one pair to the next instead of being made again."""
+def refine_stage(cache: dict, refine, graph, loc_cfg, images: ImageCache) -> follow_refine.Stage:
+    """The refinement of workdir `refine` on `graph`'s dataset at loc_cfg's image size (decoding into `images`),
+    loaded once into `cache` (follow's refine_cache) and reused by every pair that follows with it: its compiled
+    programs, decoded images and taught points carry over from one pair to the next instead of being made again."""
     stage = cache.get("stage")
-    if stage is None or stage.workdir != str(Path(refine).resolve()) or stage.data.graph.root != graph.root:
-        images = ImageCache.shared(cache.setdefault("images", {}), graph, loc_cfg)
+    same = stage is not None and (
+        stage.workdir == str(Path(refine).resolve())
+        and stage.data.graph.root == graph.root
+        and stage.data.images is images
+    )
+    if not same:
         stage = cache["stage"] = follow_refine.load_stage(refine, graph, loc_cfg, images)
     return stage
 
