@@ -22,7 +22,7 @@ from pathlib import Path
 from .config import load_config
 from .data import synth
 from .errors import DeepMELError
-from .evaluation import baseline, evaluate, follow, tables
+from .evaluation import baseline, evaluate, follow, integrity, tables
 from .evaluation import refine as refine_eval
 from .training import refine as refine_training
 from .training import train
@@ -54,7 +54,7 @@ def refined_follow_line(fo: dict) -> str:
     return (
         f"path following with refinement, {fo['repeat_name']} on {fo['teach_name']}: fused y "
         f"{follow.fmt(f['y_m'], '.3f')} m / θ {follow.fmt(f['theta_deg'], '.2f')}°, tracking {it['availability']:.1%}, "
-        f"{it['hmi']} HMI, {fo['status_counts'].get('lost', 0)} lost"
+        f"{integrity.hmi_text(it)}, {fo['status_counts'].get('lost', 0)} lost"
     )
 
 

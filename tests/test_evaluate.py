@@ -562,6 +562,7 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     assert p["availability"] == pytest.approx(sum(r["tracking"] for r in res["pairs"]) / p["n"])
     # no variance head and no validation RMSE: these networks claim no bound, so they never say tracking
     assert p["availability"] == 0.0 and p["hmi"] == 0
+    assert p["hmi_bound"] == pytest.approx(1 - 0.05 ** (1 / p["n"]))  # no event: the 95 % bound, about 3 / N
     saved = json.loads((tmp_path / "3_on_4" / "follow.json").read_text())
     assert saved["integrity"]["sigma_source"].startswith("none") and saved["teach"] == 4
     assert (tmp_path / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"

@@ -423,6 +423,28 @@ def test_integrity_summary_counts_hmi_only_while_tracking():
     assert s["flagged_over_limit"] == 1 and s["per_status"]["lost"]["n"] == 1
     assert s["per_status"]["tracking"]["lateral_m"]["max"] == pytest.approx(0.5)
     assert integrity.Limits(0.3, 3.0, 1.0, 1e-3).kappa == pytest.approx(3.588, abs=1e-3)
+    # 3 events in 5 keyframes: the 95 % Clopper-Pearson upper bound (the Beta(4, 2) quantile at 0.95)
+    assert s["hmi_bound"] == pytest.approx(integrity.rate_upper_bound(3, 5)) and s["hmi_bound_confidence"] == 0.95
+
+
+def test_rate_upper_bound_against_known_values():
+    """The 95 % one-sided Clopper-Pearson bound: 1 - 0.05^(1/N) with no event (about 3/N, the rule of three), and
+    the Beta(k + 1, N - k) quantile with k events, checked against an independent implementation (scipy)."""
+    from scipy.special import betaincinv
+
+    ub = integrity.rate_upper_bound
+    assert ub(0, 4065) == pytest.approx(1 - 0.05 ** (1 / 4065), rel=1e-12)
+    assert ub(0, 4065) == pytest.approx(3 / 4065, rel=2e-3)  # 7.37e-4: the rule of three
+    assert ub(0, 15000) <= 2e-4 < ub(0, 14000)  # the issue's goal needs 15,000 keyframes with no event
+    for k, n in ((1, 100), (3, 5), (4, 4175), (28, 4175), (10, 10**6), (1, 2)):
+        assert ub(k, n) == pytest.approx(float(betaincinv(k + 1, n - k, 0.95)), rel=1e-8), (k, n)
+    assert ub(1, 100) == pytest.approx(0.0466, abs=1e-4)  # the textbook figure for 1 in 100
+    assert ub(5, 5) == 1.0 and ub(0, 0) == 1.0  # every trial an event, or none seen: nothing bounded
+    assert ub(3, 100, confidence=0.99) > ub(3, 100) > 3 / 100  # more confidence, a wider bound, above the rate
+    with pytest.raises(ValueError):
+        ub(6, 5)
+    rec = integrity.hmi_record(0, 4065)
+    assert integrity.hmi_text({**rec, "n": 4065}) == "0 HMI in 4065 keyframes (95 % bound 7.4e-04 per keyframe)"
 
 
 @pytest.mark.parametrize(

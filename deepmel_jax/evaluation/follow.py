@@ -1357,7 +1357,7 @@ def follow(
             flush=True,
         )
         print(
-            f"[follow] integrity: availability {it['availability']:.1%}, {it['hmi']} HMI ({it['hmi_rate']:.2%}) "
+            f"[follow] integrity: availability {it['availability']:.1%}, {integrity.hmi_text(it)} "
             f"at alert limits {it['alert_lateral_m']} m / {it['alert_heading_deg']}° / "
             f"{it['alert_along_keyframes']} keyframe(s)",
             flush=True,
@@ -1440,8 +1440,7 @@ def follow_all(
     pooled = {
         "pairs": len(rows),
         "n": n,
-        "hmi": hmi,
-        "hmi_rate": hmi / n if n else 0.0,
+        **integrity.hmi_record(hmi, n),
         "availability": sum(r["tracking"] for r in rows) / n if n else 0.0,
         "availability_min": min(r["availability"] for r in rows),
     }
@@ -1467,7 +1466,7 @@ def follow_all(
     atomic.write_text(out / "follow_all.md", all_pairs_markdown(result))
     if progress:
         print(
-            f"[follow --all] {len(rows)} pairs, {n} keyframes: {hmi} HMI ({pooled['hmi_rate']:.3%}), availability "
+            f"[follow --all] {len(rows)} pairs: {integrity.hmi_text(pooled)}, availability "
             f"{pooled['availability']:.1%} (lowest pair {pooled['availability_min']:.1%}); wrote "
             f"{out / 'follow_all.md'}",
             flush=True,
@@ -1486,8 +1485,7 @@ def pair_row(res: dict) -> dict:
         "n": it["n"],
         "tracking": res["status_counts"]["tracking"],
         "availability": it["availability"],
-        "hmi": it["hmi"],
-        "hmi_rate": it["hmi_rate"],
+        **{k: it[k] for k in ("hmi", "hmi_rate", "hmi_bound", "hmi_bound_confidence")},
         "hmi_per_component": it["hmi_per_component"],
         "lost": res["status_counts"]["lost"],
         "relocalizations": res["relocalizations"],
@@ -1528,7 +1526,7 @@ def all_pairs_markdown(result: dict) -> str:
         )
     lines += [
         "",
-        f"Pooled: {p['pairs']} pairs, {p['n']} keyframes, {p['hmi']} HMI ({p['hmi_rate']:.3%}), "
+        f"Pooled: {p['pairs']} pairs, {integrity.hmi_text(p)}, "
         f"availability {p['availability']:.1%} (lowest pair {p['availability_min']:.1%}).",
         "",
     ]

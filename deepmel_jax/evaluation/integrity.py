@@ -6,6 +6,7 @@ Pure numpy over the arrays follow_path records; it runs no network and reads no 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from statistics import NormalDist
 
@@ -259,6 +260,61 @@ def distribution(e: np.ndarray) -> dict:
     }
 
 
+def rate_upper_bound(events: int, trials: int, confidence: float = 0.95) -> float:
+    """The one-sided Clopper-Pearson upper bound on an event's rate per trial, at `confidence`, after `events` in
+    `trials` independent trials: the rate p at which seeing `events` or fewer has probability 1 - confidence.
+
+    With no event it is 1 - (1 - confidence)^(1 / trials), about 3 / trials at 95 % (the rule of three); with no
+    trial nothing is known and it is 1.
+    """
+    if trials < 0 or not 0 <= events <= max(trials, 0):
+        raise ValueError(f"rate_upper_bound: {events} events in {trials} trials")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"rate_upper_bound: confidence {confidence} is not in (0, 1)")
+    alpha = 1.0 - confidence
+    if events == trials:
+        return 1.0
+    if events == 0:
+        return -math.expm1(math.log(alpha) / trials)
+
+    def at_most(p: float) -> float:  # P(X <= events) for X ~ Binomial(trials, p), summed in logs
+        lp, lq = math.log(p), math.log1p(-p)
+        log_c = math.lgamma(trials + 1)
+        terms = [
+            log_c - math.lgamma(i + 1) - math.lgamma(trials - i + 1) + i * lp + (trials - i) * lq
+            for i in range(events + 1)
+        ]
+        top = max(terms)
+        return math.exp(top) * math.fsum(math.exp(t - top) for t in terms)
+
+    lo, hi = events / trials, 1.0  # at_most falls from >= 1/2 at the observed rate to 0 at p = 1
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if at_most(mid) > alpha:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-12 * hi:
+            break
+    return hi
+
+
+def hmi_record(events: int, keyframes: int, confidence: float = 0.95) -> dict:
+    """HMI as every report states it: the events, the keyframes, their share and the upper bound on the rate."""
+    return {
+        "hmi": int(events),
+        "hmi_rate": events / keyframes if keyframes else 0.0,
+        "hmi_bound": rate_upper_bound(events, keyframes, confidence),
+        "hmi_bound_confidence": confidence,
+    }
+
+
+def hmi_text(rec: dict) -> str:
+    """'0 HMI in 4065 keyframes (95 % bound 7.4e-04 per keyframe)' from a record with hmi, n and hmi_bound."""
+    conf = rec.get("hmi_bound_confidence", 0.95)
+    return f"{rec['hmi']} HMI in {rec['n']} keyframes ({100 * conf:.0f} % bound {rec['hmi_bound']:.1e} per keyframe)"
+
+
 def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
     """follow.json's "integrity": per status the count and error distribution; HMI (an error above its alert
     limit while `tracking`) in total and per component, as a count and a share of all keyframes; availability
@@ -275,8 +331,7 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
         side = {
             "filter_bound": {
                 "availability": float(ok.mean()) if n else 0.0,
-                "hmi": int((over.any(axis=1) & ok).sum()),
-                "hmi_rate": float((over.any(axis=1) & ok).mean()) if n else 0.0,
+                **hmi_record(int((over.any(axis=1) & ok).sum()), int(n)),
                 "note": "kappa x the fused estimate's sigma + the neighbours' disagreement; "
                 "recorded beside the status, which does not use it",
             }
@@ -285,8 +340,7 @@ def summary(path: dict, limits: Limits, num_teach: int, loop: bool) -> dict:
         **limits.record(),
         "n": int(n),
         "availability": float(tracking.mean()) if n else 0.0,
-        "hmi": int(hmi.sum()),
-        "hmi_rate": float(hmi.mean()) if n else 0.0,
+        **hmi_record(int(hmi.sum()), int(n)),
         "hmi_per_component": {name: int((over[:, i] & tracking).sum()) for i, name in enumerate(DOF)},
         "flagged_over_limit": int((over.any(axis=1) & ~tracking).sum()),
         "per_status": {
