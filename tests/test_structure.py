@@ -116,6 +116,7 @@ LAYERS = [
     ("deploy", {"deepmel_jax.deploy"}),
     ("evaluation", {"deepmel_jax.evaluation"}),
     ("training", {"deepmel_jax.training"}),
+    ("recipes", {"deepmel_jax.recipes"}),
     (
         "command line",
         {
@@ -129,6 +130,7 @@ LAYERS = [
             "deepmel_jax.bench",
             "deepmel_jax.refine",
             "deepmel_jax.demo",
+            "deepmel_jax.sweep",
         },
     ),
 ]
@@ -165,7 +167,7 @@ def test_library_layers_run_one_way():
 
 def test_command_line_modules_only_parse_and_call():
     """Each `python -m deepmel_jax.X` module is argparse plus one library call: no library code defined there."""
-    for name in ("train", "evaluate", "follow", "baseline", "synth", "export", "refine"):
+    for name in ("train", "evaluate", "follow", "baseline", "synth", "export", "refine", "sweep"):
         tree = ast.parse((PKG / f"{name}.py").read_text())
         defs = [n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
         assert defs == ["main"], f"deepmel_jax/{name}.py defines {defs}: library code belongs in a subpackage"
