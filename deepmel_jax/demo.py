@@ -1,8 +1,10 @@
-"""`bin/demo`: the paper's pipeline end to end on the embedded synthetic default, printing where results are.
+"""`bin/demo`: the system end to end on the embedded synthetic world, printing its figures and where results are.
 
-Generate (or reuse) the default data, train the VO network (shorter than the config's steps so the demo stays
-short on a CPU), train the localization network, evaluate every test (repeat, teach) pair, and run one
-path-following pair. No library logic lives here.
+Generate (or reuse) the data, train the VO network (shorter than the config's steps so the demo stays short on a
+CPU), train the localization network, run the classical baseline, evaluate every test (repeat, teach) pair, train
+the refinement and evaluate with it, and follow one pair with and without it. The default config, `refine`, is
+both stages; `--config default` is the first stage alone (the paper's pipeline at CPU size). No library logic
+lives here.
 """
 
 from __future__ import annotations
@@ -60,7 +62,11 @@ def refined_follow_line(fo: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bin/demo", description=__doc__)
-    p.add_argument("--config", default="default", help="config name in configs/ or a TOML path (default: default)")
+    p.add_argument(
+        "--config",
+        default="refine",
+        help="config name in configs/ or a TOML path (default: refine, both stages; default: the first stage alone)",
+    )
     p.add_argument("--out", default="runs/demo", help="folder for both workdirs, the evaluation and path following")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)")
     p.add_argument(
