@@ -67,6 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         metavar="RUN",
         help="with --all: only the pairs whose live run is one of these (e.g. a held-out condition's runs)",
     )
+    p.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="with --all: the test runs' pairs (default) or the validation runs' (where options are chosen)",
+    )
     args = p.parse_args(argv)
     if args.all:
         try:
@@ -78,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                 overrides=args.set,
                 refine=args.refine,
                 repeats=args.repeats,
+                split=args.split,
             )
         except DeepMELError as e:
             print(f"error: {e}", file=sys.stderr)

@@ -573,6 +573,9 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     assert [(r["teach"], r["repeat"]) for r in one["pairs"]] == [(3, 4)] and one["pairs"][0] == res["pairs"][0]
     with pytest.raises(ConfigError, match="not all among the test runs"):
         fo.follow_all(vo, loc, data_root=root, out=tmp_path / "two", progress=False, repeats=[1])
+    # --split val: the validation runs' pairs, where options are chosen; this dataset has one validation run
+    with pytest.raises(ConfigError, match=r"two val runs or more; the config's split has \[2\]"):
+        fo.follow_all(vo, loc, data_root=root, out=tmp_path / "three", progress=False, split="val")
 
 
 def test_evaluate_s_predictions_are_the_network_s_on_those_images(evaluated):

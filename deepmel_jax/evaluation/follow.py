@@ -1389,21 +1389,27 @@ def follow_all(
     overrides: Sequence[str] = (),
     refine=None,
     repeats: Sequence[int] | None = None,
+    split: str = "test",
 ) -> dict:
     """Follow every ordered (teach, repeat) pair of the config's test runs with both networks (each pair's own
     folder under `out`, default LOC/follow_all) and write one table of their integrity: follow_all.json and
     follow_all.md; `refine`: with that refinement (follow's), calibrated once; `repeats`: only the pairs whose live
-    run is one of these (e.g. the runs of a held-out condition). Returns the follow_all.json dict plus "out"."""
+    run is one of these (e.g. the runs of a held-out condition); `split` "val": the validation runs' pairs instead
+    (where options are chosen). Returns the follow_all.json dict plus "out"."""
     if loc_workdir is None:
         raise ConfigError("follow --all needs --loc WORKDIR (it follows with the localization network)")
+    if split not in ("test", "val"):
+        raise ConfigError(f"follow --all --split {split!r}: 'test' or 'val'")
     _, loc_cfg, graph = workdirs.read_network_pair(vo_workdir, loc_workdir, data_root)
-    runs = sampling.test_runs(graph, loc_cfg.data)
+    runs = (
+        sampling.test_runs(graph, loc_cfg.data) if split == "test" else sampling.split_runs(graph, loc_cfg.data)["val"]
+    )
     if len(runs) < 2:
-        raise ConfigError(f"follow --all needs two test runs or more; the config's split has {runs}")
+        raise ConfigError(f"follow --all needs two {split} runs or more; the config's split has {runs}")
     if repeats is not None:
         repeats = [int(r) for r in repeats]
         if not set(repeats) <= set(runs):
-            raise ConfigError(f"--repeats {repeats}: not all among the test runs {runs}")
+            raise ConfigError(f"--repeats {repeats}: not all among the {split} runs {runs}")
     out = Path(out) if out else Path(loc_workdir) / "follow_all"
     rows, scales, cache = [], {}, {}
     for teach in runs:
@@ -1449,6 +1455,7 @@ def follow_all(
         "loc": str(Path(loc_workdir).resolve()),
         "data_root": str(graph.root),
         "overrides": list(overrides),
+        "split": split,
         "test_runs": [int(r) for r in runs],
         "repeats": repeats,
         "limits": {k: v for k, v in rows[0].items() if k.startswith(("alert_", "integrity_", "kappa"))},
@@ -1503,7 +1510,7 @@ def all_pairs_markdown(result: dict) -> str:
     p = result["pooled"]
     lim = result["limits"]
     lines = [
-        f"# Path-following integrity, every ordered pair of test runs {result['test_runs']}",
+        f"# Path-following integrity, every ordered pair of {result.get('split', 'test')} runs {result['test_runs']}",
         "",
         f"Alert limits {lim['alert_lateral_m']} m lateral, {lim['alert_heading_deg']}° heading, "
         f"{lim['alert_along_keyframes']} teach keyframe(s) along track; kappa {lim['kappa']:.3f} "
