@@ -138,3 +138,88 @@ def test_dated_pointers_have_a_log_entry():
         if d not in dates
     ]
     assert not missing, "pointers into docs/experiments.md without an entry of that date:\n" + "\n".join(missing)
+
+
+# The log's entries: one heading style, `## YYYY-MM-DD (Nth session): topic`, the session where it is known.
+ENTRY = re.compile(r"^## (\d{4}-\d{2}-\d{2})(?: \((\w+) session\))?: \S.*$")
+SESSIONS = "first second third fourth fifth sixth seventh eighth ninth tenth eleventh twelfth".split()
+INDEX_ROW = re.compile(r"^\| (\d{4}-\d{2}-\d{2}(?: \(\w+ session\))?) \| [^|]*\S[^|]* \| [^|]*\S[^|]* \|$")
+# a script an entry cites: one it ran besides the package's commands
+SCRIPT = re.compile(r"(?<![\w/.-])((?:runs/scripts|experiments|/tmp)/[\w./-]*\w\.(?:py|sh))\b")
+
+
+def log_problems(text: str) -> list[str]:
+    """What keeps the log from being navigated and replayed: no index first, an index that does not list the entries
+    in their order, a heading in another style, entries out of date order (newest first, sessions in order within a
+    date), and a cited script that is neither committed nor declared not replayable."""
+    found = []
+    sections = re.split(r"^(?=## )", text, flags=re.M)[1:]
+    if not sections or sections[0].splitlines()[0] != "## Index":
+        return ["the log does not open with '## Index'"]
+    rows = [m.group(1) for line in sections[0].splitlines() if (m := INDEX_ROW.match(line))]
+    labels, keys = [], []
+    for section in sections[1:]:
+        head = section.splitlines()[0]
+        m = ENTRY.match(head)
+        if not m:
+            found.append(f"heading not in the log's style: {head[:80]}")
+            continue
+        labels.append(head[3:].split(": ", 1)[0])
+        keys.append((m.group(1), SESSIONS.index(m.group(2)) if m.group(2) in SESSIONS else None))
+        for script in SCRIPT.findall(section):
+            path = ROOT / script.lstrip("/") if not script.startswith("/") else Path(script)
+            if not (script.startswith(("runs/", "experiments/")) and path.exists()) and "Not replayable" not in section:
+                found.append(f"{head[:60]}: cites {script}, not committed, and does not say it cannot be replayed")
+    if rows != labels:
+        found.append(f"the index lists {len(rows)} entries, the log has {len(labels)}, or in another order")
+    for (d1, s1), (d2, s2), label in zip(keys, keys[1:], labels[1:]):
+        if d2 > d1 or (d2 == d1 and s1 is not None and s2 is not None and s2 > s1):
+            found.append(f"{label} is newer than the entry above it")
+    return found
+
+
+def test_log_opens_with_an_index_and_can_be_replayed():
+    assert not log_problems(LOG.read_text(encoding="utf-8")), log_problems(LOG.read_text(encoding="utf-8"))
+
+
+GOOD_LOG = """# Experiments
+
+## Index
+
+| date | topic | verdict |
+| --- | --- | --- |
+| 2026-12-18 (second session) | b | kept |
+| 2026-12-18 (first session) | a | kept |
+| 2026-12-15 | c | not kept |
+
+## 2026-12-18 (second session): b
+
+Not replayable: the script it cites (runs/scripts/b.py) was never committed.
+
+## 2026-12-18 (first session): a
+
+- `python -m deepmel_jax.train`, then tests/test_records.py.
+
+## 2026-12-15: c
+"""
+
+
+@pytest.mark.parametrize(
+    "changes, found",
+    [
+        ([("## Index\n", "## Contents\n")], "does not open"),
+        ([("| 2026-12-15 | c | not kept |\n", "")], "the index lists 2 entries"),
+        ([("## 2026-12-15: c", "## 2026-12-15 — c")], "not in the log's style"),
+        ([("## 2026-12-15: c", "## 2026-12-19: c"), ("| 2026-12-15 |", "| 2026-12-19 |")], "newer than"),
+        ([("(first session)", "(third session)")], "newer than"),
+        ([("Not replayable: the script it cites", "The script")], "cites runs/scripts/b.py"),
+        ([("then tests/test_records.py", "then /tmp/check.py")], "cites /tmp/check.py"),
+    ],
+)
+def test_log_problems_are_found(changes, found):
+    assert not log_problems(GOOD_LOG), log_problems(GOOD_LOG)
+    bad = GOOD_LOG
+    for old, new in changes:
+        assert old in bad
+        bad = bad.replace(old, new)
+    assert any(found in p for p in log_problems(bad)), log_problems(bad)
