@@ -1,5 +1,6 @@
-"""README's commands run: every `python -m deepmel_jax.X` it shows answers --help, and every --config and --set it
-passes loads. (bin/demo and bin/test are what CI and the demo run themselves.)"""
+"""README's commands run: every `python -m deepmel_jax.X` (and `bin/demo`) that it or docs/ shows answers --help, and
+every --config and --set they pass loads. README stays a page for users: at most 250 lines, no commit hash, every
+relative link resolves. (bin/demo and bin/test are what CI and the demo run themselves.)"""
 
 from __future__ import annotations
 
@@ -15,23 +16,32 @@ import pytest
 from deepmel_jax.config import config_names, load_config
 from deepmel_jax.errors import ConfigError
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+# the user documentation whose commands must run (docs/experiments.md is a log: its commands are as they were run)
+DOCS = [p for p in sorted((ROOT / "docs").glob("*.md")) if p.name != "experiments.md"]
+MAX_README_LINES = 250
 
 
-def shell_commands() -> list[list[str]]:
-    """The commands of README's ```bash blocks, comments dropped, each split into words."""
-    blocks = re.findall(r"^```bash\n(.*?)^```", README.read_text(), flags=re.M | re.S)
-    assert blocks, "README.md has no ```bash blocks"
-    return [shlex.split(line, comments=True) for block in blocks for line in block.splitlines() if line.strip()]
-
-
-def module_commands() -> list[tuple[str, list[str]]]:
-    """(module, its arguments) for each `python -m deepmel_jax.X ...` command of README."""
+def shell_commands(paths: list[Path] | None = None) -> list[list[str]]:
+    """The commands of the ```bash blocks of `paths` (default README), comments dropped, each split into words."""
     out = []
-    for words in shell_commands():
+    for path in paths or [README]:
+        blocks = re.findall(r"^```bash\n(.*?)^```", path.read_text(), flags=re.M | re.S)
+        assert blocks or path != README, "README.md has no ```bash blocks"
+        out += [shlex.split(line, comments=True) for block in blocks for line in block.splitlines() if line.strip()]
+    return out
+
+
+def module_commands(paths: list[Path] | None = None) -> list[tuple[str, list[str]]]:
+    """(module, its arguments) for each `python -m deepmel_jax.X ...` and `bin/demo ...` command of `paths`."""
+    out = []
+    for words in shell_commands(paths):
         if "-m" in words and words[words.index("-m") + 1].startswith("deepmel_jax."):
             i = words.index("-m")
             out.append((words[i + 1], words[i + 2 :]))
+        elif words and words[0] == "bin/demo":
+            out.append(("deepmel_jax.demo", words[1:]))
     return out
 
 
@@ -62,7 +72,7 @@ for module in sys.argv[1:]:
 def test_every_module_readme_names_answers_help():
     """`python -m MODULE --help` of each, as runpy runs it, in one interpreter (JAX imported once, not per module)."""
     env = dict(os.environ, XLA_FLAGS="")  # the flags are the trainer's business, not --help's: no probe
-    modules = sorted({m for m, _ in module_commands()})
+    modules = sorted({m for m, _ in module_commands([README, *DOCS])})
     proc = subprocess.run(
         [sys.executable, "-c", HELP_ALL, *modules], env=env, capture_output=True, text=True, timeout=300
     )
@@ -73,7 +83,7 @@ def test_every_module_readme_names_answers_help():
 def test_every_config_and_override_readme_passes_loads():
     names = config_names()
     checked, overrides = 0, 0
-    for module, args in module_commands():
+    for module, args in module_commands([README, *DOCS]):
         for name in option_values(args, "--config"):
             assert name in names, f"README runs {module} --config {name}, which is not a shipped config ({names})"
         sets = option_values(args, "--set")
@@ -92,5 +102,49 @@ def test_a_wrong_config_in_readme_would_be_caught(text, error, found, monkeypatc
     bad = tmp_path / "README.md"
     bad.write_text(f"```bash\npython -m deepmel_jax.train {text}\n```\n")
     monkeypatch.setattr(sys.modules[__name__], "README", bad)
+    monkeypatch.setattr(sys.modules[__name__], "DOCS", [])
     with pytest.raises(error, match=found):
         test_every_config_and_override_readme_passes_loads()
+
+
+def test_readme_runs_the_demo_with_a_shipped_config():
+    """The two stages are `bin/demo`, the first stage alone `bin/demo --config default`; both configs ship."""
+    demo = [args for module, args in module_commands() if module == "deepmel_jax.demo"]
+    assert [] in demo and ["--config", "default"] in demo, demo
+
+
+# A commit hash: 7 to 40 hex digits with a digit and a letter, not part of a longer word, path or number.
+HASH = re.compile(r"(?<![\w./-])(?=[0-9a-f]*[0-9])(?=[0-9a-f]*[a-f])[0-9a-f]{7,40}(?![\w/-])")
+
+
+def readme_problems(text: str) -> list[str]:
+    """What keeps a README from being a page for users: its length, commit hashes (history belongs in
+    docs/experiments.md) and relative links to files that do not exist."""
+    lines = text.splitlines()
+    found = [f"{len(lines)} lines, more than {MAX_README_LINES}"] if len(lines) > MAX_README_LINES else []
+    found += [f"line {n}: commit hash {m.group()}" for n, line in enumerate(lines, 1) for m in HASH.finditer(line)]
+    for target in re.findall(r"\]\(([^)#\s]+)[^)]*\)", text):
+        if "://" not in target and not (ROOT / target).exists():
+            found.append(f"link to {target}, which does not exist")
+    return found
+
+
+def test_readme_is_a_page_for_users():
+    assert not readme_problems(README.read_text()), readme_problems(README.read_text())
+
+
+@pytest.mark.parametrize(
+    "text, found",
+    [
+        ("x\n" * (MAX_README_LINES + 1), "more than"),
+        ("measured at `4e880c0`, then", "commit hash 4e880c0"),
+        ("see [the log](docs/nosuch.md)", "docs/nosuch.md"),
+    ],
+)
+def test_readme_problems_are_found(text, found):
+    assert any(found in p for p in readme_problems(text)), readme_problems(text)
+
+
+@pytest.mark.parametrize("text", ["10.0.0.1:12345", "61,543,907 parameters", "deadbeef", "run_000000/", "12345678"])
+def test_readme_problems_spare_addresses_and_numbers(text):
+    assert not readme_problems(text), readme_problems(text)
