@@ -264,8 +264,8 @@ def rate_upper_bound(events: int, trials: int, confidence: float = 0.95) -> floa
     """The one-sided Clopper-Pearson upper bound on an event's rate per trial, at `confidence`, after `events` in
     `trials` independent trials: the rate p at which seeing `events` or fewer has probability 1 - confidence.
 
-    With no event it is 1 - (1 - confidence)^(1 / trials), about 3 / trials at 95 % (the rule of three); with no
-    trial nothing is known and it is 1.
+    With no event it is 1 - (1 - confidence)^(1 / trials), the rule of three (3 / trials) at the usual confidence;
+    with no trial nothing is known and it is 1.
     """
     if trials < 0 or not 0 <= events <= max(trials, 0):
         raise ValueError(f"rate_upper_bound: {events} events in {trials} trials")
@@ -310,7 +310,7 @@ def hmi_record(events: int, keyframes: int, confidence: float = 0.95) -> dict:
 
 
 def hmi_text(rec: dict) -> str:
-    """'0 HMI in 4065 keyframes (95 % bound 7.4e-04 per keyframe)' from a record with hmi, n and hmi_bound."""
+    """'K HMI in N keyframes (C % bound B per keyframe)' from a record with hmi, n, hmi_bound and its confidence."""
     conf = rec.get("hmi_bound_confidence", 0.95)
     return f"{rec['hmi']} HMI in {rec['n']} keyframes ({100 * conf:.0f} % bound {rec['hmi_bound']:.1e} per keyframe)"
 

@@ -26,8 +26,8 @@ from ..evaluation import refine as refine_eval
 from ..training import refine as refine_training
 from ..training import train
 
-# The goals a cell and the pool are held to (issue 37's): no HMI and refined localization skill <= 0.10 per DOF in
-# every cell; over all cells at most 0.1 % of keyframes lost and the 95 % HMI bound at most 2e-4.
+# The goals a cell and the pool are held to (issue 37's): no HMI and refined localization skill at most SKILL_GOAL
+# per DOF in every cell; over all cells a lost share at most LOST_SHARE_GOAL and an HMI bound at most HMI_BOUND_GOAL.
 SKILL_GOAL = 0.10
 LOST_SHARE_GOAL = 1e-3
 HMI_BOUND_GOAL = 2e-4
@@ -327,7 +327,7 @@ def cell_row(summary: dict) -> dict:
 
 
 def sweep_table(summaries: Sequence[dict]) -> dict:
-    """Per-cell rows, the pool over all cells (HMI with its 95 % bound, availability, lost share), the median and
+    """Per-cell rows, the pool over all cells (HMI with its upper bound, availability, lost share), the median and
     the worst cell per refined DOF, and the goals each misses."""
     rows = [cell_row(s) for s in summaries]
     n = sum(r["n"] for r in rows)
