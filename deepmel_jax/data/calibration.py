@@ -97,9 +97,13 @@ def calibration_from_meta(meta: dict, where: str) -> Calibration:
     )
 
 
-def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
+def load_calibration(root: Path | str, name: str | None = None, truth: bool = False) -> Calibration:
     """The named published rig when `name` is given, else the rig in `root`/dataset.json; a one-line error when
-    there is neither (never a silent default)."""
+    there is neither (never a silent default).
+
+    truth=True: the rig the images were made with, for evaluation: dataset.json's "calibration_truth" block (a
+    synthetic world whose written calibration is off, docs/data.md), else the written calibration of a synthetic
+    world without one (exact there); a one-line error for any other dataset, whose true rig nobody knows."""
     if name:
         if name not in CALIBRATIONS:
             raise ConfigError(f"--calibration {name!r}: unknown; choose one of {', '.join(CALIBRATIONS)}")
@@ -110,4 +114,11 @@ def load_calibration(root: Path | str, name: str | None = None) -> Calibration:
         f"{root}: no dataset.json, so no stereo calibration; pass --calibration NAME "
         f"({', '.join(CALIBRATIONS)}: the published UTIAS rigs)",
     )
-    return calibration_from_meta(meta if isinstance(meta, dict) else {}, str(path))
+    meta = meta if isinstance(meta, dict) else {}
+    if truth:
+        block = meta.get("calibration_truth")
+        if isinstance(block, dict):
+            return calibration_from_meta(block, f"{path} (calibration_truth)")
+        if meta.get("generator") != "deepmel_jax.synth":
+            raise DatasetError(f"{path}: no calibration_truth block; only the synthetic world knows its true rig")
+    return calibration_from_meta(meta, str(path))

@@ -26,6 +26,7 @@ import numpy as np
 from ... import config, geometry
 from ...errors import ConfigError, DatasetError
 from ..posegraph import image_path, write_run
+from . import nuisances
 from . import world as world_mod
 from .presets import Preset, get_preset
 from .render import Renderer, make_rig, make_run_scene
@@ -46,6 +47,9 @@ def fingerprint(preset: Preset) -> str:
     generator never reuses or resumes files written by another, while an edited comment changes nothing."""
     fields = dataclasses.asdict(preset)
     del fields["description"]
+    del fields["nuisances"]
+    if preset.nuisances.on():  # only when one is on: a preset without nuisances keeps its fingerprint
+        fields["nuisances"] = preset.nuisances.on()
     key = json.dumps({"generator_version": GENERATOR_VERSION, "preset": fields}, sort_keys=True)
     return hashlib.sha1(key.encode()).hexdigest()[:16]
 
@@ -59,7 +63,7 @@ def plan(preset: Preset, seed: int) -> tuple[world_mod.LoopPath, list[world_mod.
 
 def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_length_m: float) -> dict:
     rig = make_rig(preset.width, preset.height)
-    return {
+    meta = {
         "generator": "deepmel_jax.synth",
         "generator_version": GENERATOR_VERSION,
         "preset": preset.name,
@@ -74,6 +78,20 @@ def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_len
         "keyframe_angle_deg": preset.keyframe_angle_deg,
         "runs": [dict(spec.as_json(r), num_keyframes=len(kfs[r].s)) for r, spec in enumerate(preset.runs)],
     }
+    nz = preset.nuisances
+    if nz.on():
+        meta["nuisances"] = nz.on()
+    if nz.calibration_error is not None:
+        # the user's calibration is off by the drawn error; the rendered rig is written apart as the truth
+        camera, T_right, error = nuisances.calibration_error(nz.calibration_error, meta["camera"], rig.T_s_v, seed)
+        meta["calibration_truth"] = {
+            "camera": meta["camera"],
+            "T_s_v": meta["T_s_v"],
+            "T_s_v_right": meta["T_s_v_right"],
+            "error": error,
+        }
+        meta["camera"], meta["T_s_v_right"] = camera, T_right.tolist()
+    return meta
 
 
 def _write_transforms(root: Path, kfs: list[world_mod.Keyframes]) -> None:

@@ -1,11 +1,12 @@
-"""The synthetic world's presets: image size, path size, and every run's named condition and split.
+"""The synthetic world's presets: image size, path size, every run's named condition and split, and the nuisances
+that make the world less kind than a perfect one (each off unless a preset turns it on).
 
 Pure data: no rendering and no files here. Each preset is a function of nothing; the seed only varies the world.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -42,6 +43,38 @@ class RunSpec:
         }
 
 
+# ----------------------------------------------------------------------------------------------- nuisances
+# Each nuisance is an option of a preset, None (off) by default, drawn from its own random stream of (seed, run): one
+# turned on changes nothing another draws. Sizes are one standard deviation or a typical magnitude, as each says.
+
+
+@dataclass(frozen=True)
+class CalibrationError:
+    """The calibration written to dataset.json is off from the rig the images were rendered with. Each error is
+    drawn once per dataset, with a random sign (direction) and 0.5-1.5 times the size given here."""
+
+    focal_rel: float = 0.01  # relative error of f
+    baseline_rel: float = 0.02  # relative error of the baseline
+    principal_point_px: float = 1.0  # offset of (cu, cv) in pixels at 512 px wide, scaled with the image
+    right_rotation_deg: float = 0.1  # the written right camera is rotated by this about a random axis
+
+
+@dataclass(frozen=True)
+class Nuisances:
+    """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
+    with its default sizes (get_preset("tiny+calibration_error"))."""
+
+    calibration_error: CalibrationError | None = None
+
+    def on(self) -> dict:
+        """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
+        return {f.name: asdict(v) for f in fields(self) if (v := getattr(self, f.name)) is not None}
+
+
+# each nuisance's name and its options' class (the field of Nuisances of that name)
+NUISANCES = {"calibration_error": CalibrationError}
+
+
 @dataclass(frozen=True)
 class Preset:
     name: str
@@ -64,6 +97,7 @@ class Preset:
     object_density: float = 1.0  # objects per metre of path relative to the default
     png_compression: int = 1
     chunk: int = 48  # keyframes per worker task
+    nuisances: Nuisances = Nuisances()
 
     def __post_init__(self):
         for r in self.runs:
@@ -239,11 +273,27 @@ PRESETS["default-256"] = replace(
 )
 
 
+def with_nuisances(preset: Preset, *names: str) -> Preset:
+    """`preset` with the named nuisances turned on at their default sizes, named `preset+name+...`."""
+    unknown = [n for n in names if n not in NUISANCES]
+    if unknown:
+        raise ConfigError(
+            f"synthetic preset {preset.name}: unknown nuisance {unknown[0]!r} (choose from: {', '.join(NUISANCES)})"
+        )
+    on = {n: NUISANCES[n]() for n in names if getattr(preset.nuisances, n) is None}
+    if not on:
+        return preset
+    return replace(preset, name="+".join([preset.name, *on]), nuisances=replace(preset.nuisances, **on))
+
+
 def get_preset(name: str, **overrides) -> Preset:
-    """The named preset, optionally with fields replaced (benchmarks and tests use other sizes)."""
-    if name not in PRESETS:
-        raise ConfigError(f"synthetic preset {name!r} does not exist (choose one of: {', '.join(PRESETS)})")
-    return replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
+    """The named preset, optionally with fields replaced (benchmarks and tests use other sizes). `NAME+nuisance+...`
+    is preset NAME with those nuisances on (NUISANCES lists them)."""
+    base, *extra = name.split("+")
+    if base not in PRESETS:
+        raise ConfigError(f"synthetic preset {base!r} does not exist (choose one of: {', '.join(PRESETS)})")
+    preset = with_nuisances(PRESETS[base], *extra) if extra else PRESETS[base]
+    return replace(preset, **overrides) if overrides else preset
 
 
-__all__ = ["PRESETS", "Preset", "RunSpec", "get_preset"]
+__all__ = ["NUISANCES", "PRESETS", "CalibrationError", "Nuisances", "Preset", "RunSpec", "get_preset", "with_nuisances"]

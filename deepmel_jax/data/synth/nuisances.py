@@ -1,0 +1,65 @@
+"""The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig.
+
+Pure functions of (options, rig or keyframes, seed, run), each from its own random stream so that one nuisance
+turned on changes nothing another draws. Presets say which are on (presets.Nuisances); no files, no rendering here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .presets import CalibrationError
+
+# the random streams: np.random.default_rng([seed, ..., tag]) with a tag of its own per nuisance
+_CALIBRATION_TAG = 601
+
+
+def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] of rotation vectors phi_rad [..., 3] (Rodrigues' formula)."""
+    phi = np.asarray(phi_rad, np.float64)
+    angle = np.linalg.norm(phi, axis=-1)[..., None, None]
+    K = np.zeros(phi.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -phi[..., 2], phi[..., 1], -phi[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    small = angle < 1e-12
+    a = np.where(small, 1.0, angle)
+    A = np.where(small, 1.0, np.sin(a) / a)
+    B = np.where(small, 0.5, (1 - np.cos(a)) / a**2)
+    return np.eye(3) + A * K + B * (K @ K)
+
+
+def _signed(rng: np.random.Generator, size: float) -> float:
+    """A value of magnitude 0.5-1.5 times `size` with a random sign."""
+    return float(rng.choice([-1.0, 1.0]) * size * rng.uniform(0.5, 1.5))
+
+
+def calibration_error(opts: CalibrationError, camera: dict, T_s_v: np.ndarray, seed: int):
+    """(camera, T_s_v_right, error) as a user would have them: the rendered rig's `camera` dict (f, cu, cv,
+    baseline_m, ...) with the drawn errors applied, the right camera (T_s_v, the left camera, shifted by the written
+    baseline and rotated by the drawn error), and the errors drawn (for the truth block)."""
+    rng = np.random.default_rng([seed, _CALIBRATION_TAG])
+    f_rel = _signed(rng, opts.focal_rel)
+    b_rel = _signed(rng, opts.baseline_rel)
+    pp = abs(_signed(rng, opts.principal_point_px)) * camera["width"] / 512.0
+    pp_dir = rng.uniform(0.0, 2 * np.pi)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    rot_deg = abs(_signed(rng, opts.right_rotation_deg))
+    written = dict(camera)
+    written["f"] = round(camera["f"] * (1 + f_rel), 4)
+    written["cu"] = round(camera["cu"] + pp * np.cos(pp_dir), 3)
+    written["cv"] = round(camera["cv"] + pp * np.sin(pp_dir), 3)
+    written["baseline_m"] = round(camera["baseline_m"] * (1 + b_rel), 6)
+    T = np.array(T_s_v, np.float64)
+    T[0, 3] -= written["baseline_m"]  # as the rig writes its right camera: x smaller by the baseline
+    T_written = T.copy()
+    T_written[:3] = so3_exp(np.deg2rad(rot_deg) * axis) @ T[:3]
+    error = {
+        "f_rel": round(written["f"] / camera["f"] - 1, 6),
+        "baseline_rel": round(written["baseline_m"] / camera["baseline_m"] - 1, 6),
+        "cu_px": round(written["cu"] - camera["cu"], 3),
+        "cv_px": round(written["cv"] - camera["cv"], 3),
+        "right_rotation_deg": round(rot_deg, 6),
+        "right_rotation_axis": [round(float(a), 6) for a in axis],
+    }
+    return written, T_written, error
