@@ -8,6 +8,7 @@ import dataclasses
 import hashlib
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +16,17 @@ import pytest
 from deepmel_jax import geometry
 from deepmel_jax.data import synth
 from deepmel_jax.data.calibration import load_calibration
+from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.synth import dataset, world
-from deepmel_jax.data.synth.presets import NUISANCES, CalibrationError, Nuisances, RunSpec, get_preset, with_nuisances
+from deepmel_jax.data.synth.presets import (
+    NUISANCES,
+    CalibrationError,
+    Nuisances,
+    PoseNoise,
+    RunSpec,
+    get_preset,
+    with_nuisances,
+)
 from deepmel_jax.errors import ConfigError, DatasetError
 
 # the smallest world worth rendering: two runs of the tiny loop (a sunny teach, a snowy night), 32x24 images
@@ -137,3 +147,69 @@ def test_only_a_synthetic_world_knows_its_true_rig(worlds, tmp_path):
     assert load_calibration(tmp_path).f == meta["camera"]["f"]
     with pytest.raises(DatasetError, match="no calibration_truth"):
         load_calibration(tmp_path, truth=True)
+
+
+def _edge_errors(T_est: np.ndarray, T_true: np.ndarray) -> np.ndarray:
+    """[n, 6] errors E = T_est @ inv(T_true) of edges: translation (m) and rotation vector (rad, small angles)."""
+    E = T_est @ geometry.invert(T_true)
+    R = E[:, :3, :3]
+    phi = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    return np.concatenate([E[:, :3, 3], phi], axis=1)
+
+
+def test_pose_noise_labels_are_an_estimators_and_truth_is_exact(worlds):
+    off, on = worlds(), worlds("pose_noise")
+    # what a user would have: the same images and calibration; the exact edges apart in truth/, as the world
+    # without noise writes them
+    txt = [rel for rel in _files(off) if rel.suffix == ".txt"]
+    assert _files(on) == sorted(_files(off) + [Path("truth") / rel for rel in txt])
+    for rel in _files(off):
+        if rel.suffix == ".png":
+            assert (off / rel).read_bytes() == (on / rel).read_bytes(), rel
+    assert all((on / "truth" / rel).read_bytes() == (off / rel).read_bytes() for rel in txt)
+    assert any((on / rel).read_bytes() != (off / rel).read_bytes() for rel in txt)
+    _same_except(_meta(off), _meta(on), set())
+    # the reader reads the estimator's graph; truth=True the exact one, with the same images and dataset.json
+    g, t = PoseGraph.from_dataset(on), PoseGraph.from_dataset(on, truth=True)
+    assert g.runs == t.runs and t.image_path((1, 2), "left") == g.image_path((1, 2), "left") and t.meta == g.meta
+    with pytest.raises(DatasetError, match="no exact poses"):
+        PoseGraph.from_dataset(off, truth=True)
+    # each edge is off by the noise's size, and the errors of neighbouring edges go together
+    opts = PoseNoise()
+    scale = np.array([opts.translation_m] * 3 + [np.deg2rad(opts.rotation_deg)] * 3)
+    z = []
+    for r in g.runs:
+        edges = [(g.temporal_edges(r)[2], t.temporal_edges(r)[2])]
+        if r:
+            edges.append((g.run(r).T_teach_this, t.run(r).T_teach_this))
+        for est, true in edges:
+            e = _edge_errors(est, true) / scale
+            lag1 = np.mean([np.corrcoef(e[:-1, i], e[1:, i])[0, 1] for i in range(6)])
+            assert lag1 > 0.5, f"run {r}: neighbouring edges' errors correlate by {lag1:.2f}"
+            z.append(e)
+    z = np.concatenate(z)
+    rms = np.sqrt(np.mean(z[:, :3] ** 2)), np.sqrt(np.mean(z[:, 3:] ** 2))  # in units of the sizes asked for
+    assert 0.6 < rms[0] < 1.5 and 0.6 < rms[1] < 1.5, rms
+    # so a training label (repeat keyframe -> its teach keyframe) differs from the truth by that much
+    r = g.repeat_runs[0]
+    a = np.stack([np.full(len(g.poses(r)), r), g.poses(r)], 1)
+    b = np.stack([np.zeros_like(g.poses(r)), g.localized_to(r, g.poses(r))], 1)
+    d = geometry.se3_to_xytheta(g.relative_transforms(a, b)) - geometry.se3_to_xytheta(t.relative_transforms(a, b))
+    assert 0.3 * opts.translation_m < np.abs(d[:, :2]).mean() < 2 * opts.translation_m
+
+
+def test_each_nuisance_draws_from_its_own_stream(tmp_path):
+    """Turning one nuisance on changes nothing that another draws: the same written calibration with the pose
+    noise on or off, the same estimator's edges with the calibration error on or off."""
+    path, kfs = dataset.plan(BASE, 0)
+    out = {}
+    for names in (("calibration_error",), ("pose_noise",), ("calibration_error", "pose_noise")):
+        preset = with_nuisances(BASE, *names)
+        root = tmp_path / "+".join(names)
+        dataset._write_transforms(root, kfs, preset, 0)
+        meta = dataset.metadata(preset, 0, kfs, path.length)
+        out[names] = (meta, {rel: (root / rel).read_bytes() for rel in _files(root)})
+    both = out[("calibration_error", "pose_noise")]
+    assert both[1] == out[("pose_noise",)][1]
+    assert both[0]["camera"] == out[("calibration_error",)][0]["camera"]
+    assert both[0]["calibration_truth"] == out[("calibration_error",)][0]["calibration_truth"]

@@ -542,16 +542,29 @@ class PoseGraph:
     # ------------------------------------------------------------------ loading
 
     @classmethod
-    def from_dataset(cls, root: Path | str, check_images: bool = True, drop_dangling: bool = False) -> "PoseGraph":
-        """Read and validate a dataset root in the UTIAS VT&R layout (docs/data.md)."""
+    def from_dataset(
+        cls, root: Path | str, check_images: bool = True, drop_dangling: bool = False, truth: bool = False
+    ) -> "PoseGraph":
+        """Read and validate a dataset root in the UTIAS VT&R layout (docs/data.md).
+
+        truth=True: the exact poses of root/truth/ (same layout, no images: a synthetic world whose transforms files
+        carry an estimator's noise writes them) with root's images and dataset.json, for evaluation."""
         import json
 
         root = Path(root)
         if not root.is_dir():
             raise DatasetError(f"{root}: dataset folder does not exist")
-        teach_dir = run_dir(root, TEACH_RUN)
+        graph_root = root / "truth" if truth else root
+        if truth and not graph_root.is_dir():
+            raise DatasetError(
+                f"{graph_root}: no exact poses (only a synthetic world with pose_noise writes truth/); read "
+                f"{root} without truth"
+            )
+        teach_dir = run_dir(graph_root, TEACH_RUN)
         if not teach_dir.is_dir():
-            raise DatasetError(f"{root}: missing run_000000 (the teach run); is --data pointing at the dataset root?")
+            raise DatasetError(
+                f"{graph_root}: missing run_000000 (the teach run); is --data pointing at the dataset root?"
+            )
         meta = {}
         meta_path = root / "dataset.json"
         if meta_path.is_file():
@@ -606,7 +619,7 @@ class PoseGraph:
         }
 
         # repeat runs
-        for d in sorted(root.glob("run_*")):
+        for d in sorted(graph_root.glob("run_*")):
             if not d.is_dir() or d == teach_dir:
                 continue
             digits = d.name[4:]

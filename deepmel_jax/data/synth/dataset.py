@@ -94,17 +94,34 @@ def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_len
     return meta
 
 
-def _write_transforms(root: Path, kfs: list[world_mod.Keyframes]) -> None:
+TRUTH = "truth"  # with pose_noise: the exact pose graph, in the same layout (no images)
+
+
+def _write_transforms(root: Path, kfs: list[world_mod.Keyframes], preset: Preset | None = None, seed: int = 0) -> None:
+    """Every run's transforms and timestamps: the exact edges, or with pose_noise an estimator's edges and the
+    exact ones in truth/."""
+    noise = preset.nuisances.pose_noise if preset is not None else None
     teach = kfs[0]
     Tw = teach.T_w_v
     n = len(Tw)
-    temporal = [geometry.invert(Tw[(k + 1) % n]) @ Tw[k] for k in range(n)]  # closed loop: last -> 0
-    write_run(root, 0, temporal, t_ns=teach.t_ns.tolist(), closed_loop=True)
+    temporal = np.stack([geometry.invert(Tw[(k + 1) % n]) @ Tw[k] for k in range(n)])  # closed loop: last -> 0
+    s_loop = np.append(teach.s, teach.s[-1] + np.linalg.norm(Tw[0, :3, 3] - Tw[-1, :3, 3]))  # the closing edge's end
+    runs = [(0, temporal, None, teach, 0.5 * (s_loop[:-1] + s_loop[1:]))]
     for r in range(1, len(kfs)):
         j, T = world_mod.localize(teach, kfs[r])
         Tr = kfs[r].T_w_v
-        temporal = [geometry.invert(Tr[k + 1]) @ Tr[k] for k in range(len(Tr) - 1)]
-        write_run(root, r, temporal, spatial=list(zip(j.tolist(), T)), t_ns=kfs[r].t_ns.tolist())
+        temporal = np.stack([geometry.invert(Tr[k + 1]) @ Tr[k] for k in range(len(Tr) - 1)])
+        runs.append((r, temporal, (j, T), kfs[r], 0.5 * (kfs[r].s[:-1] + kfs[r].s[1:])))
+    for r, temporal, spatial, kf, s_edges in runs:
+        targets = [(root, temporal, spatial)]
+        if noise is not None:
+            rng = nuisances.pose_noise_rng(seed, r)
+            est_t = nuisances.noisy_edges(noise, temporal, s_edges, rng)
+            est_s = None if spatial is None else (spatial[0], nuisances.noisy_edges(noise, spatial[1], kf.s, rng))
+            targets = [(root / TRUTH, temporal, spatial), (root, est_t, est_s)]
+        for where, t_edges, s_pairs in targets:
+            sp = None if s_pairs is None else list(zip(s_pairs[0].tolist(), s_pairs[1]))
+            write_run(where, r, list(t_edges), spatial=sp, t_ns=kf.t_ns.tolist(), closed_loop=r == 0)
 
 
 def _is_complete(out: Path, preset: Preset, seed: int) -> bool:
@@ -294,7 +311,7 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
     (tmp / _DONE).mkdir(parents=True, exist_ok=True)
     (tmp / _STATE).write_text(json.dumps(state))
     path, kfs = plan(preset, seed)
-    _write_transforms(tmp, kfs)
+    _write_transforms(tmp, kfs, preset, seed)
     done = set(p.name for p in (tmp / _DONE).iterdir())
     tasks = []
     for r, kf in enumerate(kfs):

@@ -1,4 +1,5 @@
-"""The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig.
+"""The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig,
+an estimator's pose graph instead of the exact one.
 
 Pure functions of (options, rig or keyframes, seed, run), each from its own random stream so that one nuisance
 turned on changes nothing another draws. Presets say which are on (presets.Nuisances); no files, no rendering here.
@@ -8,10 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .presets import CalibrationError
+from .presets import CalibrationError, PoseNoise
 
 # the random streams: np.random.default_rng([seed, ..., tag]) with a tag of its own per nuisance
 _CALIBRATION_TAG = 601
+_POSE_NOISE_TAG = 701
 
 
 def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
@@ -63,3 +65,29 @@ def calibration_error(opts: CalibrationError, camera: dict, T_s_v: np.ndarray, s
         "right_rotation_axis": [round(float(a), 6) for a in axis],
     }
     return written, T_written, error
+
+
+def correlated_normal(s_m: np.ndarray, correlation_m: float, dims: int, rng: np.random.Generator) -> np.ndarray:
+    """[n, dims] standard normal samples at arc lengths s_m (ascending) whose correlation between two samples is
+    exp(-distance / correlation_m): a first-order autoregressive process along the run."""
+    out = rng.standard_normal((len(s_m), dims))
+    a = np.exp(-np.diff(np.asarray(s_m, np.float64)) / max(correlation_m, 1e-9))
+    for k in range(1, len(out)):
+        out[k] = a[k - 1] * out[k - 1] + np.sqrt(1 - a[k - 1] ** 2) * out[k]
+    return out
+
+
+def noisy_edges(opts: PoseNoise, edges: np.ndarray, s_m: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The estimator's edges [n, 4, 4] for exact `edges` T_b_a at arc lengths s_m along the run: each is
+    E @ T_b_a with E a small rigid motion (rotation vector, translation) of the sizes of `opts`."""
+    xi = correlated_normal(s_m, opts.correlation_m, 6, rng)
+    E = np.zeros((len(edges), 4, 4))
+    E[:, :3, :3] = so3_exp(np.deg2rad(opts.rotation_deg) * xi[:, 3:])
+    E[:, :3, 3] = opts.translation_m * xi[:, :3]
+    E[:, 3, 3] = 1.0
+    return E @ np.asarray(edges, np.float64)
+
+
+def pose_noise_rng(seed: int, run: int) -> np.random.Generator:
+    """Run `run`'s stream of estimator errors: its temporal edges are drawn first, then its spatial ones."""
+    return np.random.default_rng([seed, run, _POSE_NOISE_TAG])

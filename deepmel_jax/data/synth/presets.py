@@ -60,11 +60,23 @@ class CalibrationError:
 
 
 @dataclass(frozen=True)
+class PoseNoise:
+    """The transforms files carry an estimator's edges, as the UTIAS datasets do (VT&R's own odometry and
+    localization); the exact edges go to truth/. Each edge's error is a small rigid motion with these standard
+    deviations per axis, correlated along a run: errors of edges `correlation_m` apart correlate by 1/e."""
+
+    translation_m: float = 0.01
+    rotation_deg: float = 0.1
+    correlation_m: float = 2.0
+
+
+@dataclass(frozen=True)
 class Nuisances:
     """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
     with its default sizes (get_preset("tiny+calibration_error"))."""
 
     calibration_error: CalibrationError | None = None
+    pose_noise: PoseNoise | None = None
 
     def on(self) -> dict:
         """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
@@ -72,7 +84,7 @@ class Nuisances:
 
 
 # each nuisance's name and its options' class (the field of Nuisances of that name)
-NUISANCES = {"calibration_error": CalibrationError}
+NUISANCES = {"calibration_error": CalibrationError, "pose_noise": PoseNoise}
 
 
 @dataclass(frozen=True)
@@ -296,4 +308,14 @@ def get_preset(name: str, **overrides) -> Preset:
     return replace(preset, **overrides) if overrides else preset
 
 
-__all__ = ["NUISANCES", "PRESETS", "CalibrationError", "Nuisances", "Preset", "RunSpec", "get_preset", "with_nuisances"]
+__all__ = [
+    "NUISANCES",
+    "PRESETS",
+    "CalibrationError",
+    "Nuisances",
+    "PoseNoise",
+    "Preset",
+    "RunSpec",
+    "get_preset",
+    "with_nuisances",
+]
