@@ -91,9 +91,38 @@ class ModelConfig:
     variance_head: bool = False
 
 
+# [train.refine]: the refinement's own values of the [train] keys it trains by (REFINE_TRAIN_KEYS), put over
+# [train]'s when it trains (for_task), so that one config trains the networks and the refinement (bin/demo).
+REFINE_TRAIN_KEYS = (
+    "batch_size",
+    "learning_rate",
+    "lr_schedule",
+    "warmup_steps",
+    "grad_clip_norm",
+    "max_steps",
+    "checkpoint_every",
+    "log_every",
+    "seed",
+)
+
+
+def _refine_train() -> dict:
+    """[train.refine]'s defaults: 400 steps of 12 pairs, Adam at 1e-3 decayed by a cosine to 0 at max_steps."""
+    return {
+        "batch_size": 12,
+        "learning_rate": 1e-3,
+        "lr_schedule": "cosine",
+        "warmup_steps": 0,
+        "grad_clip_norm": 0.0,
+        "max_steps": 400,
+        "checkpoint_every": 100,
+        "log_every": 25,
+    }
+
+
 @dataclass
 class TrainConfig:
-    task: str = "loc"  # "vo" or "loc"
+    task: str = "loc"  # "vo", "loc" or "refine" (the second stage: [refine], trained with [train.refine] over these)
     batch_size: int = 64
     learning_rate: float = 1e-4
     lr_schedule: str = "constant"  # "constant" (paper) or "cosine" (decay to 0 at max_steps, after warmup)
@@ -113,6 +142,8 @@ class TrainConfig:
     max_eval_samples: int = 0  # validation rows used for model selection; 0 = the whole validation table
     # rows the summary's final figures are computed on: -1 = the selection's own (max_eval_samples), 0 = all of them
     final_eval_samples: int = -1
+    # the refinement's values of REFINE_TRAIN_KEYS (a key not set here is [train]'s); it reads no other [train] key
+    refine: dict[str, typing.Any] = field(default_factory=_refine_train)
 
 
 @dataclass
@@ -193,7 +224,8 @@ class DistributedConfig:
 
 @dataclass
 class RefineConfig:
-    """The second stage (nets/refine): feature-metric 3-DOF refinement of the first stage's pose. Off = the paper."""
+    """The second stage (nets/refine): feature-metric 3-DOF refinement of the first stage's pose. Off = the paper.
+    How it trains (batch size, steps, learning rate, intervals) is [train.refine]'s."""
 
     enabled: bool = False  # evaluate (and the demo) refine the localization network's poses
     features: str = "learned"  # "learned" (U-Net) or "gradient" (unlearned: blurred log-grey gradient direction)
@@ -204,15 +236,10 @@ class RefineConfig:
     grid_rows: int = 16  # taught points: one per cell of this grid (N = rows x cols), from stereo depth
     grid_cols: int = 16
     num_disparities: int = 32
-    batch_size: int = 12
-    max_steps: int = 400
-    learning_rate: float = 1e-3
     # initial poses in training: the true pose plus Gaussian noise of these std (x_m, y_m, theta_deg), about the
     # first stage's error
     init_noise: list[float] = field(default_factory=lambda: [0.05, 0.1, 2.0])
     vo_fraction: float = 0.25  # share of training pairs that are VO pairs (the rest localization pairs)
-    checkpoint_every: int = 100
-    log_every: int = 25
     val_pairs: int = 192
     # how the stage runs (taken from the caller's config, not the trained workdir's): from the first stage's pose
     # turned by each of these (deg), the lowest-cost answer kept; [0.0] = the first stage's pose only
@@ -271,15 +298,41 @@ def _coerce(value, tp, where: str):
     raise ConfigError(f"{where}: unsupported type {tp}")
 
 
+# keys that moved: a config that still sets one is refused naming where it went
+MOVED = {
+    f"refine.{k}": f"train.refine.{k}"
+    for k in ("batch_size", "max_steps", "learning_rate", "checkpoint_every", "log_every")
+}
+
+
+def _task_table(obj, current: dict, value, where: str) -> dict:
+    """`current` (the [train.refine] table) updated by `value`: each key one of REFINE_TRAIN_KEYS, typed as in obj."""
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}: expected a table [{where}], got {value!r}")
+    hints = typing.get_type_hints(type(obj))
+    out = dict(current)
+    for key, v in value.items():
+        if key not in REFINE_TRAIN_KEYS:
+            raise ConfigError(
+                f"{where}: unknown key {key!r} (the refinement trains by {', '.join(REFINE_TRAIN_KEYS)} only)"
+            )
+        out[key] = _coerce(v, hints[key], f"{where}.{key}")
+    return out
+
+
 def _apply(obj, updates: dict, where: str):
     hints = typing.get_type_hints(type(obj))
     for key, value in updates.items():
+        sub = f"{where}.{key}" if where else key
         if key not in hints:
+            if sub in MOVED:
+                raise ConfigError(f"{sub}: moved to {MOVED[sub]} (the refinement's training keys are [train.refine])")
             known = ", ".join(sorted(hints))
             raise ConfigError(f"{where}: unknown key {key!r} (known: {known})")
         tp = hints[key]
-        sub = f"{where}.{key}" if where else key
-        if dataclasses.is_dataclass(tp):
+        if typing.get_origin(tp) is dict:
+            setattr(obj, key, _task_table(obj, getattr(obj, key), value, sub))
+        elif dataclasses.is_dataclass(tp):
             if not isinstance(value, dict):
                 raise ConfigError(f"{sub}: expected a table [{key}], got {value!r}")
             _apply(getattr(obj, key), value, sub)
@@ -357,6 +410,13 @@ def _read_config(path: Traversable, chain: tuple[str, ...] = ()) -> dict:
     return _merge(inherited, raw)
 
 
+def for_task(cfg: Config, task: str) -> Config:
+    """cfg as `task` trains it: train.task = task and, for "refine", [train.refine]'s values over [train]'s (the
+    table itself is kept, so applying it twice changes nothing). A new Config; cfg is not changed."""
+    over = cfg.train.refine if task == "refine" else {}
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **over, task=task))
+
+
 def parse_override(text: str) -> tuple[list[str], object]:
     """'train.max_steps=10' -> (['train', 'max_steps'], 10); the value is read as TOML, else as a string."""
     if "=" not in text:
@@ -424,7 +484,7 @@ def config_from_dict(raw: dict) -> Config:
 CHOICES: dict[str, tuple[str, ...]] = {
     "model.dtype": ("float32", "bfloat16"),
     "model.fusion": ("early", "correlation", "hybrid"),
-    "train.task": ("vo", "loc"),
+    "train.task": ("vo", "loc", "refine"),
     "train.lr_schedule": ("constant", "cosine"),
     "eval.follow_fusion": ("fixed", "kalman", "variance"),
     "eval.follow_protection": ("localization", "fused"),
@@ -501,13 +561,8 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
     "refine.grid_rows": (lambda v: v >= 1, "a positive integer"),
     "refine.grid_cols": (lambda v: v >= 1, "a positive integer"),
     "refine.num_disparities": (lambda v: v >= 16 and v % 16 == 0, "a positive multiple of 16"),
-    "refine.batch_size": (lambda v: v >= 1, "a positive integer"),
-    "refine.max_steps": (lambda v: v >= 1, "a positive integer"),
-    "refine.learning_rate": (lambda v: v > 0, "a positive finite number"),
     "refine.init_noise": (lambda v: len(v) == 3 and min(v) >= 0, "3 stds >= 0 (x_m, y_m, theta_deg)"),
     "refine.vo_fraction": (lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
-    "refine.checkpoint_every": (lambda v: v >= 1, "a positive integer"),
-    "refine.log_every": (lambda v: v >= 1, "a positive integer"),
     "refine.val_pairs": (lambda v: v >= 1, "a positive count"),
     "refine.carry_starts": (lambda v: v >= 0, "0 (every start) or a positive count"),
     "refine.start_heading_deg": (
@@ -517,15 +572,21 @@ RANGES: dict[str, tuple[typing.Callable[[typing.Any], bool], str]] = {
 }
 
 
-def check_section(section: str, values) -> None:
+def check_section(section: str, values, name: str = "") -> None:
     """ConfigError naming the first key of one section (`"model"`, a ModelConfig) whose value cannot work: what
-    `validate` checks of that section, for a library call given one section alone (`model_from_config`)."""
-    for key, allowed in CHOICES.items():
-        if key.startswith(section + ".") and (v := getattr(values, key.split(".")[1])) not in allowed:
-            raise ConfigError(f"{key}: expected one of {', '.join(repr(a) for a in allowed)}, got {v!r}")
-    for key, (ok, what) in RANGES.items():
-        if key.startswith(section + ".") and not ok(v := getattr(values, key.split(".")[1])):
-            raise ConfigError(f"{key}: expected {what}, got {v!r}")
+    `validate` checks of that section, for a library call given one section alone (`model_from_config`). `values`
+    may be a dict of some of the section's keys (the [train.refine] table), its keys then named `name`.KEY."""
+    given = values if isinstance(values, dict) else vars(values)
+    for key, rule in [*CHOICES.items(), *RANGES.items()]:
+        sec, k = key.split(".", 1)
+        if sec != section or k not in given:
+            continue
+        v, shown = given[k], f"{name}.{k}" if name else key
+        if isinstance(rule, tuple) and callable(rule[0]):
+            if not rule[0](v):
+                raise ConfigError(f"{shown}: expected {rule[1]}, got {v!r}")
+        elif v not in rule:
+            raise ConfigError(f"{shown}: expected one of {', '.join(repr(a) for a in rule)}, got {v!r}")
 
 
 def validate(cfg: Config) -> Config:
@@ -534,6 +595,7 @@ def validate(cfg: Config) -> Config:
     for f in dataclasses.fields(cfg):
         if dataclasses.is_dataclass(section := getattr(cfg, f.name)):
             check_section(f.name, section)
+    check_section("train", cfg.train.refine, "train.refine")
     if cfg.eval.follow_fusion == "variance" and not cfg.model.variance_head:
         raise ConfigError(
             'eval.follow_fusion = "variance" needs model.variance_head = true (the networks\' '

@@ -116,8 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         if cfg.refine.enabled:
             print("[demo] 3b: the refinement stage (train, then the test table with and without it)", flush=True)
-            summary = refine_training.train_and_evaluate(cfg, out / "refine", data_root=data_root)
-            print(refine_training.format_summary(summary), flush=True)
+            refine_training.train_and_evaluate(cfg, out / "refine", data_root=data_root)  # prints its summary line
             rv = refine_eval.evaluate_refinement(
                 out / "refine",
                 data_root,

@@ -14,7 +14,7 @@ import shlex
 import sys
 
 from .config import load_config
-from .errors import DeepMELError
+from .errors import ConfigError, DeepMELError
 from .training import refine as refine_training
 from .training import train as library
 from .training.control import Interrupted
@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
         "--task",
         choices=("vo", "loc", "refine"),
         help="label table: VO (adjacent keyframes) or "
-        "localization (default: the config's train.task); refine: the second stage ([refine] section)",
+        "localization (default: the config's train.task); refine: the second stage ([refine], trained by "
+        "[train] with [train.refine] over it)",
     )
     p.add_argument(
         "--data",
@@ -51,17 +52,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:
-        if args.task == "refine":
-            summary = refine_training.train_and_evaluate(
-                load_config(args.config, args.set), args.workdir, data_root=args.data, progress=not args.no_progress
-            )
-            print(refine_training.format_summary(summary))
-            return 0
         overrides = list(args.set) + ([f'train.task="{args.task}"'] if args.task else [])
         cfg = load_config(args.config, overrides)
-        train_and_evaluate(
-            cfg, args.workdir, data_root=args.data, init_from=args.init_from, progress=not args.no_progress
-        )
+        if cfg.train.task == "refine":
+            if args.init_from:
+                raise ConfigError("--init-from: the refinement starts from its own initialisation (train.seed)")
+            refine_training.train_and_evaluate(cfg, args.workdir, data_root=args.data, progress=not args.no_progress)
+        else:
+            train_and_evaluate(
+                cfg, args.workdir, data_root=args.data, init_from=args.init_from, progress=not args.no_progress
+            )
     except Interrupted as e:
         # the same command resumes: the workdir (given or default) holds the checkpoint just saved
         command = shlex.join(["python", "-m", "deepmel_jax.train", *(sys.argv[1:] if argv is None else argv)])

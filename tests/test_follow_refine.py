@@ -13,7 +13,7 @@ from deepmel_jax.config import RefineConfig
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.evaluation import follow as fo
 from deepmel_jax.evaluation import integrity
-from deepmel_jax.nets.refine.batches import flatten_params
+from deepmel_jax.nets.checkpoints import Checkpoints
 
 
 def test_covariance_fusion_weights_by_the_full_covariance():
@@ -61,13 +61,15 @@ def test_a_gain_matrix_wraps_the_heading_and_per_dof_weights_are_unchanged():
 def refine_workdir(path):
     """An unlearned refinement (gradient features: no network to train) at a small size, as train writes it."""
     path.mkdir(parents=True)
-    rc = RefineConfig(
-        features="gradient", iterations=[1], gradient_sigmas=[1.0], grid_rows=12, grid_cols=12, batch_size=2
-    )
-    (path / "config.json").write_text(
-        json.dumps({"refine": dataclasses.asdict(rc), "data": {"image_width": 128, "image_height": 96}})
-    )
-    np.savez(path / "params.npz", **flatten_params({"log10_damping": np.full((1, 3), -1.0, np.float32)}))
+    rc = RefineConfig(features="gradient", iterations=[1], gradient_sigmas=[1.0], grid_rows=12, grid_cols=12)
+    saved = {
+        "refine": dataclasses.asdict(rc),
+        "train": {"batch_size": 2},
+        "data": {"image_width": 128, "image_height": 96},
+    }
+    (path / "config.json").write_text(json.dumps(saved))
+    with Checkpoints(path) as ck:
+        ck.save(ck.latest, 0, {"params": {"log10_damping": np.full((1, 3), -1.0, np.float32)}}, {})
     return path
 
 
@@ -117,7 +119,7 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
         "observed_coupling": True,
     }
     # a user's mistakes: no trained refinement there, or nothing for it to refine
-    with pytest.raises(ConfigError, match="params.npz"):
+    with pytest.raises(ConfigError, match="no trained refinement there"):
         fo.follow(vo, loc, out=tmp_path / "none", refine=tmp_path / "no-such-refinement", **kw)
     with pytest.raises(ConfigError, match="--localizer network"):
         fo.follow(vo, None, out=tmp_path / "base", localizer="baseline", refine=ref, **kw)

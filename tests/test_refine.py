@@ -331,11 +331,12 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
     from deepmel_jax.evaluation.baseline import load_calibration
-    from deepmel_jax.nets.refine import batches
+    from deepmel_jax.nets.refine.inputs import RefineData
+    from deepmel_jax.nets.refine.runtime import make_refine_fn
 
     cfg = load_config("tiny", ["refine.features=gradient", "refine.iterations=[12,10]"])
     graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
-    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
+    data = RefineData(graph, load_calibration(tiny_synth), cfg)
     table = sampling.task_tables(graph, cfg)[0][:4]
     labels = sampling.labels(table)
     init = labels + np.float32([0.0, 0.0, np.deg2rad(12.0)])
@@ -349,7 +350,7 @@ def test_a_start_outside_the_basin_is_recovered_by_the_turned_starts(tiny_synth)
     hw = (cfg.data.image_height, cfg.data.image_width)
     out = {}
     for name, settings, x0 in (("one", one, init), ("turned", turned, init), ("at truth", one, labels)):
-        fn = batches.make_refine_fn(M.Refiner(data.cam, settings, hw))
+        fn = make_refine_fn(M.Refiner(data.cam, settings, hw))
         out[name] = jax.device_get(fn(params, data.batch(table, np.arange(4), x0)))
     assert (np.rad2deg(np.abs(out["one"]["xi"] - labels)[:, 2]) > 3.0).all(), out["one"]["xi"] - labels
     np.testing.assert_array_equal(out["turned"]["start"], 1)
@@ -368,11 +369,12 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
     from deepmel_jax.data import sampling
     from deepmel_jax.data.posegraph import PoseGraph
     from deepmel_jax.evaluation.baseline import load_calibration
-    from deepmel_jax.nets.refine import batches
+    from deepmel_jax.nets.refine.inputs import RefineData
+    from deepmel_jax.nets.refine.runtime import make_refine_fn
 
     cfg = load_config("tiny")
     graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
-    data = batches.RefineData(graph, load_calibration(tiny_synth), cfg)
+    data = RefineData(graph, load_calibration(tiny_synth), cfg)
     train, val = sampling.task_tables(graph, cfg)
     table = np.concatenate([val[:4], train[:3], val[:1]])  # a repeated row; live keyframes shared and not
     init = (sampling.labels(table) + np.random.default_rng(0).normal(0, [0.03, 0.05, 0.03], (len(table), 3))).astype(
@@ -381,7 +383,7 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
     settings = dataclasses.replace(TINY, iterations=(3, 2), start_heading_deg=(0.0, -5.0, 5.0))
     ref = M.Refiner(data.cam, settings, (cfg.data.image_height, cfg.data.image_width))
     params = ref.init(jax.random.PRNGKey(1))
-    fn = batches.make_refine_fn(ref)
+    fn = make_refine_fn(ref)
     src, tgt = sampling.vertices(table)
     keyframes = len(set(map(tuple, src.tolist())) | set(map(tuple, tgt.tolist())))
     whole = fn.table(params, data, table, init, batch_size=3)
@@ -413,14 +415,14 @@ def test_a_table_refined_with_one_feature_pass_per_keyframe_equals_it_refined_pa
 def test_the_feature_pass_in_chunks_equals_one_pass(tiny_synth):
     """RefineFn encodes a batch ENCODE_CHUNK images at a time (lax.map): the same maps and point features as one
     call over the whole batch."""
-    from deepmel_jax.nets.refine import batches
+    from deepmel_jax.nets.refine import runtime
 
     rng = np.random.default_rng(4)
     ref = M.Refiner(G.Camera(97.0, 63.5, 47.5, jnp.eye(4)), TINY, (96, 128))
     params = ref.init(jax.random.PRNGKey(3))
     images = rng.integers(0, 255, (8, 96, 128, 3), dtype=np.uint8)
     uv = rng.uniform(0, 95, (8, 16, 2)).astype(np.float32)
-    chunked = jax.jit(lambda p, i, u: batches._in_chunks(ref.keyframe_levels, p, i, u))(params, images, uv)
+    chunked = jax.jit(lambda p, i, u: runtime._in_chunks(ref.keyframe_levels, p, i, u))(params, images, uv)
     whole = jax.jit(ref.keyframe_levels)(params, images, uv)
     for a, b in zip(jax.tree_util.tree_leaves(chunked), jax.tree_util.tree_leaves(whole)):
         assert a.shape == b.shape
@@ -440,18 +442,23 @@ def test_the_u_net_s_upsampling_is_bilinear_resize_at_a_factor_of_2():
 
 
 def test_a_workdir_with_a_refine_key_this_version_does_not_know_is_a_clear_error(tmp_path):
-    """A refinement workdir written by another version ([refine] with a key this one lacks) is refused naming the
-    file and the key, not with a TypeError from the dataclass."""
+    """A refinement workdir written by another version ([refine] with a key this one lacks, or an earlier one's
+    params.npz and no checkpoint) is refused naming the file and the key, not with a TypeError from the dataclass."""
     from deepmel_jax.config import RefineConfig
+    from deepmel_jax.data import workdirs
     from deepmel_jax.errors import ConfigError
-    from deepmel_jax.nets.refine import batches
+    from deepmel_jax.nets.checkpoints import Checkpoints
 
     np.savez(tmp_path / "params.npz", x=np.zeros(1))
-    saved = {"refine": {**dataclasses.asdict(RefineConfig()), "race_after": 4}}
+    with pytest.raises(ConfigError, match=r"trained by an earlier version \(params\.npz, no checkpoints/\); retrain"):
+        workdirs.read_refinement(tmp_path, RefineConfig(), 12)
+    with Checkpoints(tmp_path) as ck:
+        ck.save(ck.latest, 0, {"params": {"x": np.zeros(1, np.float32)}}, {})
+    saved = {"refine": {**dataclasses.asdict(RefineConfig()), "race_after": 4}, "train": {"batch_size": 3}}
     (tmp_path / "config.json").write_text(json.dumps(saved))
     with pytest.raises(ConfigError, match=r"config\.json: \[refine\] race_after unknown"):
-        batches.trained_config(tmp_path, RefineConfig())
+        workdirs.read_refinement(tmp_path, RefineConfig(), 12)
     del saved["refine"]["race_after"]
     (tmp_path / "config.json").write_text(json.dumps(saved))
-    rc, _ = batches.trained_config(tmp_path, RefineConfig(carry_starts=1))
-    assert rc.carry_starts == 1  # a run key comes from the caller
+    rc, batch_size, _ = workdirs.read_refinement(tmp_path, RefineConfig(carry_starts=1), 12)
+    assert rc.carry_starts == 1 and batch_size == 3  # a run key comes from the caller, the batch from the workdir

@@ -95,14 +95,14 @@ def refine_worker(spec: dict) -> dict:
     from ..config import load_config
     from ..data import depth
     from ..data.synth import render
-    from ..nets.refine import batches
     from ..nets.refine import geometry as G
+    from ..nets.refine import runtime
     from ..nets.refine.model import Refiner
 
     cfg = load_config(spec["config"])
     h, w, b, rc = cfg.data.image_height, cfg.data.image_width, spec["batch"], cfg.refine
     cam = G.Camera.from_intrinsics(depth.scaled_intrinsics(render.make_rig(w, h), w, h))
-    refiner = Refiner(cam, batches.settings_from(rc), (h, w))
+    refiner = Refiner(cam, runtime.settings_from(rc), (h, w))
     params = refiner.init(jax.random.key(0))
     rng = np.random.default_rng(0)
     n = rc.grid_rows * rc.grid_cols
@@ -118,7 +118,7 @@ def refine_worker(spec: dict) -> dict:
     }
     batch = jax.device_put(batch)
     t0 = time.perf_counter()
-    fn = batches.make_refine_fn(refiner).batch.lower(params, batch).compile()  # every start, the best one kept
+    fn = runtime.make_refine_fn(refiner).batch.lower(params, batch).compile()  # every start, the best one kept
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(fn(params, batch))  # warm-up
     iters, dt, cpu = harness.timed(

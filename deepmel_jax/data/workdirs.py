@@ -6,13 +6,14 @@ workdir recorded about itself. No model code, no JAX.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 
 from .. import atomic
-from ..config import Config, config_from_dict
+from ..config import Config, RefineConfig, config_from_dict
 from ..errors import ConfigError, read_json
 from . import sampling, synth
 from .posegraph import PoseGraph
@@ -107,6 +108,47 @@ def read_network_pair(vo_workdir, loc_workdir, data_root=None) -> tuple[Config, 
         if cfg is not None:
             check_image_size(cfg, graph, f"{flag} {workdir}")
     return vo_cfg, loc_cfg, graph
+
+
+# [refine] keys of how the stage runs: the caller's, not the trained workdir's
+REFINE_RUN_KEYS = ("start_heading_deg", "carry_starts")
+
+
+def has_checkpoint(workdir: Path | str) -> bool:
+    """Whether the workdir holds a latest checkpoint step (orbax's step folders under checkpoints/latest)."""
+    latest = Path(workdir) / "checkpoints" / "latest"
+    return latest.is_dir() and any(p.name.isdigit() for p in latest.iterdir())
+
+
+def read_refinement(workdir: Path | str, rc: RefineConfig, batch_size: int) -> tuple[RefineConfig, int, dict | None]:
+    """(the [refine] section a refinement workdir was trained with, except REFINE_RUN_KEYS taken from rc; the batch
+    size it trained with, which it runs with too; its config.json's data section or None): rc and batch_size
+    themselves where it has no config.json. ConfigError where it holds no trained refinement."""
+    wd = Path(workdir)
+    if not has_checkpoint(wd):
+        earlier = (wd / "params.npz").is_file()
+        raise ConfigError(
+            f"{wd}: "
+            + (
+                "a refinement trained by an earlier version (params.npz, no checkpoints/); retrain it"
+                if earlier
+                else "no trained refinement there (no checkpoints/latest)"
+            )
+            + f" with python -m deepmel_jax.train --task refine --workdir {wd}"
+        )
+    if not (wd / CONFIG_FILE).is_file():
+        return rc, batch_size, None
+    saved = read_json(wd / CONFIG_FILE, f"{wd / CONFIG_FILE}: unreadable")
+    known = {f.name for f in dataclasses.fields(rc)}
+    unknown = sorted(set(saved.get("refine", {})) - known)
+    if unknown:
+        raise ConfigError(
+            f"{wd / CONFIG_FILE}: [refine] {', '.join(unknown)} unknown to this version of deepmel-jax (a workdir "
+            "trained by another version: retrain it, or remove the key if it only said how the stage ran)"
+        )
+    run = {k: getattr(rc, k) for k in REFINE_RUN_KEYS}
+    trained_batch = saved.get("train", {}).get("batch_size", batch_size)
+    return type(rc)(**{**saved.get("refine", {}), **run}), int(trained_batch), saved.get("data")
 
 
 def read_summary(workdir: Path | str) -> dict:

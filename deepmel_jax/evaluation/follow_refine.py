@@ -15,8 +15,8 @@ from .. import geometry
 from ..data import sampling
 from ..errors import ConfigError
 from ..nets import inference
-from ..nets.refine.batches import same_pose
 from ..nets.refine.model import ANSWER_POINTS
+from ..nets.refine.runtime import same_pose
 from ..nets.refine.solver import FAILED_VARIANCE
 from .evaluate import vo_drift
 from .refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)

@@ -18,26 +18,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import atomic, geometry
-from ..config import Config, load_config
-from ..data import sampling
+from ..config import Config, for_task, load_config
+from ..data import sampling, workdirs
 from ..data.calibration import load_calibration
 from ..data.pipeline import ImageCache
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError
-from ..nets import metrics
-from ..nets.refine.batches import (
-    SUCCESS_PX,
-    RefineData,
-    init_poses,
-    load_params,
-    make_refine_fn,
-    pair_errors,
-    refine_table,
-    settings_from,
-    trained_config,
-)
+from ..nets import inference, metrics
 from ..nets.refine.geometry import apply_pose, project, se2_invert
+from ..nets.refine.inputs import RefineData
+from ..nets.refine.metrics import SUCCESS_PX, init_poses, pair_errors
 from ..nets.refine.model import Refiner
+from ..nets.refine.runtime import make_refine_fn, refine_table, settings_from
 from . import tables
 
 # the basin: theta offsets of the initial pose (with x, y scaled)
@@ -143,18 +135,18 @@ class Stage:
 
 def load_stage(workdir, graph, cfg, images: ImageCache | None = None) -> Stage:
     """The refinement of `workdir` (train --task refine) on `graph`'s images at cfg's image size, with the
-    [refine] settings it was trained with (its config.json) except batches.RUN_KEYS, which come from cfg.
-    images: the command's shared ImageCache at that size (ImageCache.shared), else one of its own."""
+    [refine] settings and batch size it was trained with (its config.json) except workdirs.REFINE_RUN_KEYS, which
+    come from cfg. images: the command's shared ImageCache at that size (ImageCache.shared), else one of its own."""
     wd = Path(workdir)
-    rc, _ = trained_config(wd, cfg.refine)
+    rc, batch_size, _ = workdirs.read_refinement(wd, cfg.refine, for_task(cfg, "refine").train.batch_size)
     cfg = dataclasses.replace(cfg, refine=rc)
     data = RefineData(graph, load_calibration(graph.root), cfg, images=images)
     refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
     return Stage(
         make_refine_fn(refiner),
-        load_params(wd / "params.npz"),
+        inference.load_refinement(wd, refiner),
         data,
-        rc.batch_size,
+        batch_size,
         str(wd.resolve()),
         cfg,
         make_refine_fn(refiner, multi_start=False),
@@ -221,7 +213,7 @@ def evaluate_refinement(
         todo[kind] = (table, cell_ids, init, source)
     # both kinds refined as one table: each test keyframe through the features once, whichever tables use it
     t0 = time.perf_counter()
-    refined = refine_fn.tables(params, data, [(t, i) for t, _, i, _ in todo.values()], cfg.refine.batch_size)
+    refined = refine_fn.tables(params, data, [(t, i) for t, _, i, _ in todo.values()], stage.batch_size)
     result["seconds"] = time.perf_counter() - t0
     md += [f"Refinement of both tables: {result['seconds']:.0f} s (each keyframe's features computed once).", ""]
     for (kind, (table, cell_ids, init, source)), res in zip(todo.items(), refined):
@@ -262,7 +254,7 @@ def evaluate_refinement(
         result["kinds"][kind] = {"init": source, "pairs": len(table), "rows": rows}
         md += _markdown(kind, source, rows)
     if basin_pairs:
-        result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg)
+        result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg, stage.batch_size)
         md += [
             "## Basin (localization pairs, initial error = truth offset by +-a deg in theta and +-a/100 m in x "
             "and y, random signs)",
@@ -283,7 +275,7 @@ def evaluate_refinement(
             pick,
             _initial(graph, cfg, pick, None, 5)[0],
             out / "alignment.png",
-            batch_size=cfg.refine.batch_size,
+            batch_size=stage.batch_size,
         )
         atomic.write_text(out / "refine.json", json.dumps(result, indent=2))
         atomic.write_text(out / "refine.md", "\n".join(md) + "\n")
@@ -294,8 +286,9 @@ def _task(cfg, task: str):
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, task=task))
 
 
-def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -> list[dict]:
-    """Success rate (median reprojection error < SUCCESS_PX) against the initial error on n evenly spaced pairs."""
+def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg, batch_size: int) -> list[dict]:
+    """Success rate (median reprojection error < SUCCESS_PX) against the initial error on n evenly spaced pairs,
+    refined batch_size pairs at a time."""
     table = table[np.linspace(0, len(table) - 1, min(n, len(table))).astype(int)]
     lab = sampling.labels(table)
     rng = np.random.default_rng([cfg.train.seed, 99])
@@ -305,7 +298,7 @@ def basin(refine_fn, params, data: RefineData, table: np.ndarray, n: int, cfg) -
         off = signs * np.array([deg / 10 * 0.1, deg / 10 * 0.1, np.deg2rad(deg)])  # 10 deg <-> 0.1 m
         inits.append((lab + off).astype(np.float32))
     # every offset's rows as one table: the pairs' keyframes through the features once
-    results = refine_fn.tables(params, data, [(table, init) for init in inits], cfg.refine.batch_size)
+    results = refine_fn.tables(params, data, [(table, init) for init in inits], batch_size)
     out = []
     for deg, res in zip(BASINS_DEG, results):
         med = pair_errors(data.cam, data.batch(table, np.arange(len(table)), res["xi"]), res["xi"])

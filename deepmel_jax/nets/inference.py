@@ -1,4 +1,5 @@
-"""Running a trained network: `load(workdir)`, `predict(model, params, images)`, and the one table evaluator.
+"""Running a trained network: `load(workdir)`, `predict(model, params, images)`, and the one table evaluator;
+`load_refinement(workdir, refiner)`, the one reader of a trained refinement's parameters.
 
 The single path that runs a network over a (padded, masked) label table: training's validation, evaluate, follow
 and the deployment comparison all call `run_table`. Imports no optimizer and no trainer.
@@ -56,6 +57,22 @@ def load_checkpoint(workdir: str | Path, which: str = "best") -> tuple[DeepMEL, 
             f"{workdir}: holds no checkpoint yet; train it with `python -m deepmel_jax.train --workdir {workdir}`"
         )
     return model, found[1], cfg, found[0]
+
+
+def load_refinement(workdir: str | Path, refiner) -> dict:
+    """The parameters of a trained refinement (`train --task refine`'s workdir) for `refiner` (a nets.refine
+    Refiner of the settings it was trained with: workdirs.read_refinement): its newest latest checkpoint that reads
+    back whole, read-only (safe beside the run still training it). A corrupt newest step is skipped with a
+    CheckpointWarning for the one before it."""
+    shapes = jax.eval_shape(refiner.init, jax.random.PRNGKey(0))
+    with Checkpoints(workdir, read_only=True) as ckpt:
+        found = ckpt.restore_params(ckpt.latest, shapes)
+    if found is None:
+        raise ConfigError(
+            f"{workdir}: holds no refinement checkpoint yet; train it with "
+            f"`python -m deepmel_jax.train --task refine --workdir {workdir}`"
+        )
+    return found[1]
 
 
 def swap_pairs(images: jax.Array) -> jax.Array:

@@ -1,21 +1,28 @@
-"""Run control: a workdir's lock, SIGINT/SIGTERM as a request to stop after a checkpoint, training throughput.
+"""Run control, the same for every trainer (train.py's networks, refine.py's refinement): a workdir's lock, its config
+pinned by its checkpoints, SIGINT/SIGTERM as a request to stop after a checkpoint, divergence, the summary, throughput.
 
-Nothing here knows what is trained; train.py asks these at the edges of its loop.
+Nothing here knows what is trained; the trainers ask these at the edges of their loops.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
-from ..errors import DeepMELError
+from .. import atomic
+from ..config import Config
+from ..data import workdirs
+from ..errors import ConfigError, DeepMELError
 
 LOCK_FILE = "train.lock"
 
@@ -30,6 +37,17 @@ class Interrupted(DeepMELError):
     def __init__(self, message: str, signum: int, step: int):
         super().__init__(message)
         self.signum, self.step = signum, step
+
+    @classmethod
+    def at(cls, signum: int, step: int, checkpoints: Path) -> "Interrupted":
+        """The stop after the checkpoint of `step` just saved in the folder `checkpoints`."""
+        name = signal.Signals(signum).name
+        return cls(f"interrupted by {name} at step {step}: checkpoint saved in {checkpoints}", signum, step)
+
+
+class TrainingDiverged(DeepMELError):
+    """A label, the loss or a norm became NaN or inf: the message names the step (and, where known, the batch's
+    vertices); the last good checkpoint is kept."""
 
 
 class Throughput:
@@ -119,3 +137,52 @@ def stop_signals():
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def check_resumable(workdir: Path, cfg: Config, compared: Callable[[str], bool]) -> None:
+    """A workdir with a checkpoint resumes only under the config it was trained with: a ConfigError naming the first
+    keys (`compared(key)`: those that change what is computed) where its config.json and cfg differ. A workdir
+    without a checkpoint pins nothing (a run that failed before training)."""
+    cfg_path = workdir / workdirs.CONFIG_FILE
+    latest_dir = workdir / "checkpoints" / "latest"
+    if not (cfg_path.exists() and latest_dir.is_dir() and any(p.name.isdigit() for p in latest_dir.iterdir())):
+        return
+    try:
+        saved = json.loads(cfg_path.read_text())
+    except ValueError as e:
+        raise ConfigError(
+            f"{cfg_path}: not valid JSON ({e}); the checkpoints' meta holds the same config: "
+            "restore the file, or delete it to resume under this run's config"
+        ) from None
+    # A key the saved config lacks (added to the schema since) was trained at its default value.
+    a = {**_flatten(Config().to_dict()), **_flatten(saved)}
+    b = _flatten(cfg.to_dict())
+    diffs = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and compared(k))
+    if diffs:
+        shown = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diffs[:3])
+        raise ConfigError(
+            f"{workdir}: was trained with a different config ({shown}{', ...' if len(diffs) > 3 else ''}); "
+            "rerun with the same config to resume, or pick a new --workdir"
+        )
+
+
+def write_summary(workdir: Path, summary: dict, text: str, draw: Callable[[Path], None] | None = None) -> None:
+    """summary.json (atomically), then loss_curve.png by `draw(path)` where given (a plotting failure never loses a
+    finished run: a warning), then `text` on stdout."""
+    atomic.write_text(workdir / workdirs.SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
+    if draw is not None:
+        try:
+            draw(workdir / "loss_curve.png")
+        except Exception as e:  # noqa: BLE001
+            print(f"[train] warning: loss curve not written ({e})", file=sys.stderr)
+    print(text, flush=True)

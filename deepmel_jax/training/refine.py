@@ -1,12 +1,15 @@
-"""Training the refinement stage (`python -m deepmel_jax.train --task refine`): the feature network and the
-solver's damping, on localization and VO pairs, from true poses perturbed by noise the size of the first stage's
-errors. Resumes from params.npz/opt_state.npz, logs metrics.jsonl, writes summary.json like the other tasks.
+"""Training the refinement stage (`python -m deepmel_jax.train --task refine`): the feature network and the solver's
+damping, on localization and VO pairs, from true poses perturbed by noise the size of the first stage's errors.
+
+Only what is the refinement's own is here: its pair tables, its batch, its update and its validation. The run control
+is the networks' (control.py, nets/checkpoints.py): the workdir's lock, orbax checkpoints with digests that a rerun
+resumes from bit-identically (a corrupt newest step skipped with a warning), SIGINT/SIGTERM as a stop after a
+checkpoint at the current step, TrainingDiverged, metrics.jsonl and summary.json. It trains by [train] with
+[train.refine]'s values over it (config.for_task); nets.inference.load_refinement reads what it trained.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -17,23 +20,40 @@ import optax
 from tqdm import tqdm
 
 from .. import atomic
-from ..config import Config
+from ..config import REFINE_TRAIN_KEYS, Config, for_task
+from ..config import validate as validate_config
 from ..data import sampling, workdirs
 from ..data.calibration import load_calibration
 from ..data.posegraph import PoseGraph
 from ..data.workdirs import MetricsLog
-from ..nets.refine.batches import (
-    SUCCESS_PX,
-    RefineData,
-    flatten_params,
-    init_poses,
-    load_params,
-    make_refine_fn,
-    pair_errors,
-    refine_table,
-    settings_from,
-)
+from ..errors import ConfigError
+from ..nets.checkpoints import Checkpoints
+from ..nets.refine.inputs import RefineData
+from ..nets.refine.metrics import SUCCESS_PX, init_poses, pair_errors
 from ..nets.refine.model import Refiner
+from ..nets.refine.runtime import make_refine_fn, refine_table, settings_from
+from . import control
+from .control import Interrupted, TrainingDiverged, stop_signals, workdir_lock
+from .optimizer import make_optimizer
+
+# What a resumed refinement must share with its checkpoint's run: the data, the sampling, [refine] and the [train]
+# keys it trains by, except these, which change nothing it computes (RUN_KEYS: how the stage runs afterwards).
+_COMPARED_SECTIONS = ("data.", "sampling.", "refine.")
+_COMPARED_TRAIN = {"train.task", *(f"train.{k}" for k in REFINE_TRAIN_KEYS)}
+_RESUMABLE_DIFFS = {
+    "data.path",
+    "data.cache_dir",
+    "data.check_images",
+    "train.checkpoint_every",
+    "train.log_every",
+    "refine.enabled",
+    "refine.val_pairs",
+    *(f"refine.{k}" for k in workdirs.REFINE_RUN_KEYS),
+}
+
+
+def _compared(key: str) -> bool:
+    return key not in _RESUMABLE_DIFFS and (key.startswith(_COMPARED_SECTIONS) or key in _COMPARED_TRAIN)
 
 
 def refine_tables(graph: PoseGraph, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -43,7 +63,7 @@ def refine_tables(graph: PoseGraph, cfg: Config) -> tuple[np.ndarray, np.ndarray
     for i, split in enumerate(("train", "val")):
         tables = {}
         for task in ("loc", "vo"):
-            tables[task] = sampling.task_tables(graph, _with_task(cfg, task))[i]
+            tables[task] = sampling.task_tables(graph, for_task(cfg, task))[i]
         rng = np.random.default_rng([cfg.sampling.seed, 31, i])
         n_loc = len(tables["loc"])
         n_vo = min(len(tables["vo"]), int(round(n_loc * rc.vo_fraction / max(1e-9, 1.0 - rc.vo_fraction))))
@@ -53,11 +73,17 @@ def refine_tables(graph: PoseGraph, cfg: Config) -> tuple[np.ndarray, np.ndarray
     return out[0], out[1]
 
 
-def _with_task(cfg: Config, task: str) -> Config:
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, task=task))
+def train_batch(data: RefineData, table: np.ndarray, cfg: Config, step: int) -> dict:
+    """Batch `step`: train.batch_size rows of `table` and their initial poses (the labels plus refine.init_noise),
+    both drawn from (train.seed, step), so a rerun makes the same batch."""
+    t = cfg.train
+    idx = np.random.default_rng([t.seed, step]).choice(len(table), t.batch_size, replace=False)
+    return data.batch(table, idx, init_poses(sampling.labels(table[idx]), cfg.refine.init_noise, t.seed, step))
 
 
 def make_train_step(refiner: Refiner, opt):
+    """The update `(params, opt_state, batch) -> (params, opt_state, metrics)` on Refiner.loss (both donated)."""
+
     def step(params, opt_state, batch):
         (loss, metrics), g = jax.value_and_grad(refiner.loss, has_aux=True)(params, batch)
         upd, opt_state = opt.update(g, opt_state, params)
@@ -71,7 +97,7 @@ def validate(refine_fn, params, data: RefineData, table: np.ndarray, cfg: Config
     """Success rate and errors on the validation pairs from noisy initial poses (fixed by the seed)."""
     rc = cfg.refine
     init = init_poses(sampling.labels(table), rc.init_noise, cfg.train.seed + 1, 0)
-    res = refine_table(refine_fn, params, data, table, init, rc.batch_size)
+    res = refine_table(refine_fn, params, data, table, init, cfg.train.batch_size)
     all_rows = data.batch(table, np.arange(len(table)), res["xi"])
     med = pair_errors(data.cam, all_rows, res["xi"])
     med0 = pair_errors(data.cam, all_rows, init)
@@ -89,78 +115,108 @@ def validate(refine_fn, params, data: RefineData, table: np.ndarray, cfg: Config
     }
 
 
-def save_state(workdir: Path, params, opt_state, step: int) -> None:
-    flat = flatten_params(jax.device_get(params))
-    with atomic.replacing(workdir / "params.npz") as tmp:
-        np.savez(tmp, **flat)
-    leaves = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(opt_state))]
-    with atomic.replacing(workdir / "opt_state.npz") as tmp:
-        np.savez(tmp, *leaves)
-    atomic.write_text(workdir / "state.json", json.dumps({"step": int(step)}))
+def _state(step: int, params, opt_state) -> dict:
+    return {"step": jnp.asarray(step, jnp.int32), "params": params, "opt_state": opt_state}
+
+
+def _fetched(metrics, step: int, workdir: Path, ckpt: Checkpoints, log: MetricsLog, lr: float) -> dict:
+    """A step's metrics on the host; TrainingDiverged (logged) at a non-finite loss or norm, before any save."""
+    m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+    bad = sorted((k for k, v in m.items() if not np.isfinite(v)), key=lambda k: k != "loss")  # loss first
+    if bad:
+        log.write({"kind": "diverged", "step": step, "loss": m["loss"]})
+        last = ckpt.latest.latest_step()
+        raise TrainingDiverged(
+            f"training diverged: {bad[0]} is {m[bad[0]]} at step {step} ({workdir}); the last good checkpoint is "
+            f"step {'none' if last is None else last}; lower train.refine.learning_rate (now {lr})"
+        )
+    return m
 
 
 def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root=None, progress: bool = True) -> dict:
-    """Train the refinement of cfg.refine on the dataset; resume an existing workdir; return the summary dict."""
-    rc = cfg.refine  # checked when the config loaded (config.validate)
-    workdir = Path(workdir or f"runs/{cfg.name}-refine")
-    workdir.mkdir(parents=True, exist_ok=True)
-    root = workdirs.data_root(cfg, data_root)
-    graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
-    workdirs.check_image_size(cfg, graph, "the config")
-    data = RefineData(graph, load_calibration(root), cfg)
-    refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
-    train_table, val_table = refine_tables(graph, cfg)
-    val_table = val_table[: rc.val_pairs]
-    params = refiner.init(jax.random.PRNGKey(cfg.train.seed))
-    opt = optax.adam(optax.cosine_decay_schedule(rc.learning_rate, rc.max_steps))
-    opt_state = opt.init(params)
-    start = 0
-    if (workdir / "state.json").exists():
-        start = int(json.loads((workdir / "state.json").read_text())["step"])
-        params = jax.tree.map(jnp.asarray, load_params(workdir / "params.npz"))
-        with np.load(workdir / "opt_state.npz") as z:
-            leaves = [jnp.asarray(z[f"arr_{i}"]) for i in range(len(z.files))]
-        opt_state = jax.tree.unflatten(jax.tree.structure(opt_state), leaves)
-    atomic.write_text(workdir / "config.json", cfg.to_json())
-    log = MetricsLog(workdir / "metrics.jsonl", start, True)
-    step_fn = make_train_step(refiner, opt)
-    t0 = time.time()
-    learned = rc.features == "learned"
-    with tqdm(total=rc.max_steps, initial=start, desc="train refine", unit="step", disable=not progress) as bar:
-        for step in range(start, rc.max_steps if learned else start):
-            idx = np.random.default_rng([cfg.train.seed, step]).choice(len(train_table), rc.batch_size, replace=False)
-            rows = train_table[idx]
-            batch = data.batch(train_table, idx, init_poses(sampling.labels(rows), rc.init_noise, cfg.train.seed, step))
-            params, opt_state, metrics = step_fn(params, opt_state, batch)
-            if (step + 1) % rc.log_every == 0 or step + 1 == rc.max_steps:
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                if not np.isfinite(m["loss"]):
-                    raise FloatingPointError(f"refine: loss is {m['loss']} at step {step + 1}")
-                log.write({"step": step + 1, **m})
-                bar.set_postfix(loss=f"{m['loss']:.3f}", success=f"{m['success']:.2f}")
-            if (step + 1) % rc.checkpoint_every == 0 or step + 1 == rc.max_steps:
-                save_state(workdir, params, opt_state, step + 1)
-            bar.update(1)
-    train_s = time.time() - t0
-    if not learned:
-        save_state(workdir, params, opt_state, 0)
-    ev = validate(make_refine_fn(refiner, multi_start=False), params, data, val_table, cfg)  # as trained: one start
-    summary = {
-        "config": cfg.name,
-        "task": "refine",
-        "features": rc.features,
-        "workdir": str(workdir.resolve()),
-        "data": str(root),
-        "steps": rc.max_steps if learned else 0,
-        "resumed_from": start,
-        "train_pairs": len(train_table),
-        "val_pairs": len(val_table),
-        "train_seconds": train_s,
-        **ev,
-    }
-    atomic.write_text(workdir / "summary.json", json.dumps(summary, indent=2))
-    log.write({"step": summary["steps"], **ev})
-    return summary
+    """Train the refinement of cfg.refine by [train] with [train.refine] over it; resume an existing workdir (only
+    validate and rewrite the summary when training is over); return the summary dict."""
+    cfg = validate_config(for_task(cfg, "refine"))  # a Config built in code has not been through load_config's check
+    t, rc = cfg.train, cfg.refine
+    workdir = Path(workdir) if workdir is not None else workdirs.default_workdir(cfg)
+    with workdir_lock(workdir), Checkpoints(workdir) as ckpt:
+        control.check_resumable(workdir, cfg, _compared)
+        root = workdirs.data_root(cfg, data_root)
+        graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
+        workdirs.check_image_size(cfg, graph, "the config")
+        data = RefineData(graph, load_calibration(root), cfg)
+        refiner = Refiner(data.cam, settings_from(rc), (cfg.data.image_height, cfg.data.image_width))
+        train_table, val_table = refine_tables(graph, cfg)
+        val_table = val_table[: rc.val_pairs]
+        if len(train_table) < t.batch_size:
+            raise ConfigError(
+                f"the refinement's training table has {len(train_table)} pairs, fewer than train.refine.batch_size="
+                f"{t.batch_size}; lower it or add training runs"
+            )
+        params = refiner.init(jax.random.PRNGKey(t.seed))
+        opt = make_optimizer(cfg)
+        opt_state = opt.init(params)
+        start = 0
+        fresh = jax.tree_util.tree_map(np.asarray, jax.device_get(_state(0, params, opt_state)))
+        resumed = ckpt.restore(ckpt.latest, fresh, set_aside=True)
+        if resumed is not None:
+            tree, _ = resumed
+            start = int(tree["step"])
+            params = jax.tree_util.tree_map(jnp.asarray, tree["params"])
+            opt_state = jax.tree_util.tree_map(jnp.asarray, tree["opt_state"])
+        atomic.write_text(workdir / workdirs.CONFIG_FILE, cfg.to_json())
+        log = MetricsLog(workdir / workdirs.METRICS_FILE, start, True)
+        learned = rc.features == "learned"
+        steps = t.max_steps if learned else 0
+        where = f"resuming at step {start}" if start else "fresh"
+        tqdm.write(
+            f"[train] {cfg.name} refine ({rc.features} features): {len(train_table)} train / {len(val_table)} val "
+            f"pairs, data {root}, workdir {workdir} ({where})"
+        )
+        meta = {"config": cfg.to_dict()}
+        step_fn = make_train_step(refiner, opt)
+        t0 = time.time()
+        with (
+            stop_signals() as stop,
+            tqdm(total=steps, initial=start, desc="train refine", unit="step", disable=not progress) as bar,
+        ):
+            for step_idx in range(start, steps):
+                params, opt_state, metrics = step_fn(params, opt_state, train_batch(data, train_table, cfg, step_idx))
+                step = step_idx + 1
+                is_log = step % t.log_every == 0 or step == steps
+                is_ckpt = step % t.checkpoint_every == 0 or step == steps
+                stopping = stop.signum is not None
+                if is_log or is_ckpt or stopping:  # a NaN is reported, never saved
+                    m = _fetched(metrics, step, workdir, ckpt, log, t.learning_rate)
+                    if is_log:
+                        log.write({"kind": "train", "step": step, **m})
+                        bar.set_postfix(loss=f"{m['loss']:.3f}", success=f"{m['success']:.2f}")
+                if is_ckpt or stopping:
+                    ckpt.save(ckpt.latest, step, _state(step, params, opt_state), meta)
+                bar.update(1)
+                if stopping:
+                    raise Interrupted.at(stop.signum, step, workdir / "checkpoints" / "latest")
+        train_s = time.time() - t0
+        if not learned:
+            ckpt.save(ckpt.latest, 0, _state(0, params, opt_state), meta)  # nothing to train: the parameters as set
+        ev = validate(make_refine_fn(refiner, multi_start=False), params, data, val_table, cfg)  # as trained: one start
+        summary = {
+            "config": cfg.name,
+            "task": "refine",
+            "features": rc.features,
+            "workdir": str(workdir.resolve()),
+            "data": str(root),
+            "steps": steps,
+            "resumed_from": start,
+            "train_pairs": len(train_table),
+            "val_pairs": len(val_table),
+            "train_seconds": train_s,
+            **ev,
+        }
+        if not any(r.get("kind") == "eval" for r in log.read()):  # a rerun of a finished run logged it already
+            log.write({"kind": "eval", "step": steps, **ev})
+        control.write_summary(workdir, summary, format_summary(summary))
+        return summary
 
 
 def format_summary(s: dict) -> str:

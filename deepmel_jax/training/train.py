@@ -1,7 +1,8 @@
 """Training a DeepMEL network (VO or localization): jitted Adam steps, validation, early stopping, orbax checkpoints.
 
 `train_and_evaluate(cfg, workdir)` owns the loop and the workdir; the CLI (`python -m deepmel_jax.train`) only parses
-arguments; devices.py holds the mesh and multi-process plumbing, control.py the lock, signals and throughput.
+arguments; devices.py holds the mesh and multi-process plumbing, control.py the run control it shares with the
+refinement's trainer (refine.py): the lock, the pinned config, signals, divergence, the summary, throughput.
 Reruns resume; a run is a pure function of (config, data), so a killed run rerun ends identically. A run holds its
 workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at the current step.
 """
@@ -9,9 +10,6 @@ workdir's lock for its life, and SIGINT/SIGTERM stop it after a checkpoint at th
 from __future__ import annotations
 
 import contextlib
-import json
-import signal
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,24 +30,21 @@ from ..data import sampling, workdirs
 from ..data.pipeline import Pipeline, eval_indices, eval_subset, train_indices
 from ..data.posegraph import PoseGraph, dataset_fingerprint
 from ..data.workdirs import MetricsLog, default_workdir
-from ..errors import ConfigError, DeepMELError
+from ..errors import ConfigError
 from ..evaluation import report
 from ..nets import inference, metrics
 from ..nets.checkpoints import Checkpoints
 from ..nets.loss import gaussian_nll, pose_loss, squared_errors
 from ..nets.model import DeepMEL, count_params, init_params, model_from_config
-from .control import Interrupted, StopRequest, Throughput, stop_signals, workdir_lock
+from . import control
+from .control import Interrupted, StopRequest, Throughput, TrainingDiverged, stop_signals, workdir_lock
 from .devices import local_rows, make_mesh_for, replicate, shard_batch, sync_processes
+from .optimizer import make_optimizer, make_schedule
 
 DOFS = metrics.SKILL_KEYS
 
 
 _clock = time.monotonic  # train.max_minutes' clock (a test steps it)
-
-
-class TrainingDiverged(DeepMELError):
-    """A label, the loss or a norm became NaN or inf: the message names the step and the batch's vertices; the last
-    good checkpoint is kept."""
 
 
 # --------------------------------------------------------------------------------------------------- state
@@ -69,28 +64,6 @@ class TrainState:
 
 def create_model(cfg: Config) -> DeepMEL:
     return model_from_config(cfg.model)
-
-
-def make_schedule(cfg: Config) -> optax.Schedule:
-    """Learning rate per step: constant (the paper) or warm-up + cosine decay to 0 at train.max_steps."""
-    t = cfg.train
-    if t.lr_schedule == "cosine":
-        return optax.warmup_cosine_decay_schedule(
-            0.0, t.learning_rate, t.warmup_steps, max(t.max_steps, t.warmup_steps + 1)
-        )
-    if t.warmup_steps == 0:
-        return optax.constant_schedule(t.learning_rate)
-    return optax.join_schedules(
-        [optax.linear_schedule(0.0, t.learning_rate, t.warmup_steps), optax.constant_schedule(t.learning_rate)],
-        [t.warmup_steps],
-    )
-
-
-def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """Adam (the paper's optimizer) on make_schedule's learning rate, with optional global-norm clipping."""
-    adam = optax.adam(make_schedule(cfg))
-    clip = cfg.train.grad_clip_norm
-    return optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
 
 
 def create_train_state(cfg: Config, model: DeepMEL, params=None, label_variance=None) -> TrainState:
@@ -182,35 +155,16 @@ _RESUMABLE_DIFFS = {
     "data.check_images",
     "name",
 }
-_RESUMABLE_SECTIONS = ("pipeline.", "eval.", "distributed.")
+# ... and sections that do not either ([train.refine] is the refinement's)
+_RESUMABLE_SECTIONS = ("pipeline.", "eval.", "distributed.", "train.refine.")
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def check_resumable(saved: dict, cfg: Config, workdir: Path) -> None:
-    # A key the saved config lacks (added to the schema since) was trained at its default value.
-    a = {**_flatten(Config().to_dict()), **_flatten(saved)}
-    b = _flatten(cfg.to_dict())
+def check_resumable(workdir: Path, cfg: Config) -> None:
+    """A workdir with a checkpoint resumes only under the config it was trained with, but for _RESUMABLE_DIFFS."""
     free = set(_RESUMABLE_DIFFS)
     if cfg.train.lr_schedule != "constant":
         free.discard("train.max_steps")  # the cosine decay is laid out over max_steps
-    diffs = sorted(
-        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in free and not k.startswith(_RESUMABLE_SECTIONS)
-    )
-    if diffs:
-        shown = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diffs[:3])
-        raise ConfigError(
-            f"{workdir}: was trained with a different config ({shown}{', ...' if len(diffs) > 3 else ''}); "
-            "rerun with the same config to resume, or pick a new --workdir"
-        )
+    control.check_resumable(workdir, cfg, lambda k: k not in free and not k.startswith(_RESUMABLE_SECTIONS))
 
 
 # --------------------------------------------------------------------------------------------------- validation
@@ -377,17 +331,7 @@ def setup_run(cfg: Config, mesh: Mesh, workdir: Path, data_root, init_from) -> R
     t_start = time.time()
     primary = jax.process_index() == 0
     cfg_path = workdir / workdirs.CONFIG_FILE
-    latest_dir = workdir / "checkpoints" / "latest"
-    if cfg_path.exists() and latest_dir.is_dir() and any(p.name.isdigit() for p in latest_dir.iterdir()):
-        # Only a workdir with a checkpoint pins its config; a run that failed before training did not.
-        try:
-            saved = json.loads(cfg_path.read_text())
-        except ValueError as e:
-            raise ConfigError(
-                f"{cfg_path}: not valid JSON ({e}); the checkpoints' meta holds the same config: "
-                "restore the file, or delete it to resume under this run's config"
-            ) from None
-        check_resumable(saved, cfg, workdir)
+    check_resumable(workdir, cfg)
 
     if not primary:
         sync_processes("deepmel dataset")  # process 0 generates a missing synthetic preset; the others then read it
@@ -574,12 +518,7 @@ def train_loop(run: Run, progress: bool, stop: StopRequest | None = None) -> Non
                 )
                 break
             if stopping:
-                raise Interrupted(
-                    f"interrupted by {signal.Signals(stop.signum).name} at step {step}: checkpoint "
-                    f"saved in {run.workdir / 'checkpoints' / 'latest'}",
-                    stop.signum,
-                    step,
-                )
+                raise Interrupted.at(stop.signum, step, run.workdir / "checkpoints" / "latest")
 
 
 def counted(batches: Iterable[dict], n: int, batch_size: int, bar) -> Iterator[dict]:
@@ -668,12 +607,10 @@ def write_summary(run: Run, summary: dict) -> None:
     """summary.json and loss_curve.png (process 0 only); a plotting failure never loses a finished run."""
     if not run.primary:
         return
-    atomic.write_text(run.workdir / workdirs.SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
-    try:
-        report.plot_loss_curve(run.log.read(), run.workdir / "loss_curve.png", f"{run.cfg.name} {run.cfg.train.task}")
-    except Exception as e:  # noqa: BLE001
-        print(f"[train] warning: loss curve not written ({e})", file=sys.stderr)
-    print(format_summary(summary), flush=True)
+    title = f"{run.cfg.name} {run.cfg.train.task}"
+    control.write_summary(
+        run.workdir, summary, format_summary(summary), lambda path: report.plot_loss_curve(run.log.read(), path, title)
+    )
 
 
 def train_and_evaluate(

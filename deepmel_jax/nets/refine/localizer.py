@@ -18,27 +18,28 @@ from typing import Callable
 import jax
 import numpy as np
 
-from ...config import RefineConfig
-from ...data import depth
+from ...config import Config, RefineConfig, for_task
+from ...data import depth, workdirs
 from ...data.calibration import Calibration, load_calibration
 from ...errors import ConfigError
 from .. import inference
 from ..chunks import checked_images
-from .batches import depth_params, load_params, make_refine_fn, settings_from, trained_config
 from .geometry import Camera
+from .inputs import depth_params
 from .model import Refiner
+from .runtime import make_refine_fn, settings_from
 
 
 class RefinedLocalizer:
     """A first stage (images [B, H, W, 12] -> [B, 3]) and a trained refinement at one image size and rig."""
 
-    def __init__(self, first_stage: Callable, refiner: Refiner, params: dict, K: Calibration, rc):
+    def __init__(self, first_stage: Callable, refiner: Refiner, params: dict, K: Calibration, rc, batch_size: int):
         self.first_stage = first_stage
         self.refiner = refiner
         self.params = params
         self.K = K
         self.depth = depth_params(rc)
-        self.batch_size = int(rc.batch_size)
+        self.batch_size = int(batch_size)  # the pairs per call: as many as it trained on
         self.height, self.width = refiner.image_hw
         self._fn = make_refine_fn(refiner)
 
@@ -51,7 +52,9 @@ class RefinedLocalizer:
         rc = RefineConfig()
         if starts_deg is not None:
             rc = dataclasses.replace(rc, start_heading_deg=[float(d) for d in starts_deg])
-        rc, data = trained_config(refine_workdir, rc)
+        rc, batch_size, data = workdirs.read_refinement(
+            refine_workdir, rc, for_task(Config(), "refine").train.batch_size
+        )
         if data is None:
             raise ConfigError(f"{Path(refine_workdir) / 'config.json'}: missing; the image size is not known")
         w, h = int(data["image_width"]), int(data["image_height"])
@@ -70,7 +73,7 @@ class RefinedLocalizer:
             def first_stage(images, model=model, net_params=net_params):
                 return inference.predict(model, net_params, images, symmetric=symmetric)
 
-        return cls(first_stage, refiner, load_params(Path(refine_workdir) / "params.npz"), K, rc)
+        return cls(first_stage, refiner, inference.load_refinement(refine_workdir, refiner), K, rc, batch_size)
 
     def _check(self, images) -> np.ndarray:
         return checked_images(
