@@ -10,6 +10,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,10 +18,11 @@ from deepmel_jax import geometry
 from deepmel_jax.data import synth
 from deepmel_jax.data.calibration import load_calibration
 from deepmel_jax.data.posegraph import PoseGraph
-from deepmel_jax.data.synth import dataset, world
+from deepmel_jax.data.synth import dataset, nuisances, render, world
 from deepmel_jax.data.synth.presets import (
     NUISANCES,
     CalibrationError,
+    MotionBlur,
     Nuisances,
     PoseNoise,
     RunSpec,
@@ -213,3 +215,47 @@ def test_each_nuisance_draws_from_its_own_stream(tmp_path):
     assert both[1] == out[("pose_noise",)][1]
     assert both[0]["camera"] == out[("calibration_error",)][0]["camera"]
     assert both[0]["calibration_truth"] == out[("calibration_error",)][0]["calibration_truth"]
+
+
+def test_motion_blur_changes_the_images_by_their_exposure(worlds):
+    off, on = worlds(), worlds("motion_blur")
+    for rel in _files(off):
+        if rel.suffix != ".png":
+            assert rel.name == "dataset.json" or (off / rel).read_bytes() == (on / rel).read_bytes(), rel
+    a, b = _meta(off), _meta(on)
+    _same_except(a, b, {"runs"})
+    assert [{k: v for k, v in r.items() if k != "exposure_ms"} for r in b["runs"]] == a["runs"]
+    day, night = (r["exposure_ms"] for r in b["runs"])
+    assert night > 2 * day  # the night's auto-exposure needs the longer exposure
+    pngs = [rel for rel in _files(off) if rel.suffix == ".png"]
+    changed = [not np.array_equal(*(cv2.imread(str(x / rel)) for x in (off, on))) for rel in pngs]
+    assert np.mean(changed) > 0.9
+
+
+def test_blur_grows_with_speed_and_exposure(worlds):
+    """The blurred radiance moves further from the sharp one as speed or exposure grows; only their product
+    counts; with a rolling shutter the middle row is the sharp image's and the top and bottom rows are not."""
+    w = world.build_world(BASE, 0)
+    rig = render.make_rig(64, 48)
+    ren = render.Renderer(w, rig)
+    scene = render.make_run_scene(w, 0)
+    _, kfs = dataset.plan(BASE, 0)
+    k = int(np.argmax(np.abs(kfs[0].twist[:, 5])))  # turning: the image sweeps sideways
+    rad, depth = ren._radiance(scene, kfs[0].T_w_v[k], "left")
+    cam = ren.cams["left"]
+
+    def blur(speed, exposure_s, readout_s=0.0):
+        twist = kfs[0].twist[k] * speed
+        args = (cam.dcam, rig.f, rig.cu, rig.cv, cam.T_c_v, twist, exposure_s, readout_s, 8)
+        return nuisances.motion_blur(rad, depth, *args)
+
+    d = [np.abs(blur(v, e) - rad).mean() for v, e in [(0.5, 0.01), (1, 0.01), (2, 0.01), (1, 0.02), (1, 0.04)]]
+    assert d[0] < d[1] < d[2] and d[1] < d[3] < d[4], d
+    np.testing.assert_allclose(blur(2, 0.01), blur(1, 0.02), atol=1e-6)
+    assert np.array_equal(blur(0, 0.02), blur(1, 0.0))
+    rs = np.abs(blur(1, 0.0, readout_s=0.05) - rad).mean(axis=(0, 2))  # per row
+    H = len(rs)
+    assert rs[(H - 1) // 2] < 0.2 * rs[:4].mean() and rs[(H - 1) // 2] < 0.2 * rs[-4:].mean(), rs
+    # the exposure time follows the auto-exposure's gain, up to its limit
+    opts = MotionBlur()
+    assert nuisances.exposure_s(opts, 1.0) < nuisances.exposure_s(opts, 5.0) <= opts.max_exposure_ms * 1e-3

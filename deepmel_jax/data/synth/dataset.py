@@ -28,8 +28,9 @@ from ...errors import ConfigError, DatasetError
 from ..posegraph import image_path, write_run
 from . import nuisances
 from . import world as world_mod
+from .conditions import make_look
 from .presets import Preset, get_preset
-from .render import Renderer, make_rig, make_run_scene
+from .render import Frame, Renderer, make_rig, make_run_scene
 
 # Bump when the written images or labels change (tests/test_synth.py's golden render fails until you do): the
 # cache key is this number and the preset's fields, so a change that renders differently must say so here.
@@ -81,6 +82,10 @@ def metadata(preset: Preset, seed: int, kfs: list[world_mod.Keyframes], path_len
     nz = preset.nuisances
     if nz.on():
         meta["nuisances"] = nz.on()
+    if nz.motion_blur is not None:
+        for r, entry in enumerate(meta["runs"]):
+            gain = make_look(preset.runs[r], r, seed).exposure
+            entry["exposure_ms"] = round(nuisances.exposure_s(nz.motion_blur, gain) * 1e3, 3)
     if nz.calibration_error is not None:
         # the user's calibration is off by the drawn error; the rendered rig is written apart as the truth
         camera, T_right, error = nuisances.calibration_error(nz.calibration_error, meta["camera"], rig.T_s_v, seed)
@@ -181,7 +186,7 @@ def png_params(compression: int) -> list[int]:
 
 
 def _render_task(task) -> int:
-    root, run, k0, T_w_v, seed, compression = task
+    root, run, k0, T_w_v, seed, compression, frames = task
     scenes = _WORKER["scenes"]
     if run not in scenes:
         scenes.clear()  # tasks arrive run by run; keep one run's scene (its ground texture is large)
@@ -191,7 +196,7 @@ def _render_task(task) -> int:
     params = png_params(compression)
     for i, T in enumerate(T_w_v):
         k = k0 + i
-        left, right = renderer.render_stereo(scene, T, [seed, run, k])
+        left, right = renderer.render_stereo(scene, T, [seed, run, k], frames[i])
         for side, img in (("left", left), ("right", right)):
             p = image_path(root, (run, k), side)
             if not cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
@@ -319,7 +324,9 @@ def _generate_locked(preset: Preset, out: Path, seed: int, workers: int | None, 
             (tmp / f"run_{r:06d}" / "images" / side).mkdir(parents=True, exist_ok=True)
         for k0 in range(0, len(kf.s), preset.chunk):
             if f"{r:06d}_{k0:06d}" not in done:
-                tasks.append((str(tmp), r, k0, kf.T_w_v[k0 : k0 + preset.chunk], seed, preset.png_compression))
+                ks = range(k0, min(k0 + preset.chunk, len(kf.s)))
+                frames = [Frame(t_s=(int(kf.t_ns[k]) - int(kf.t_ns[0])) * 1e-9, twist=kf.twist[k]) for k in ks]
+                tasks.append((str(tmp), r, k0, kf.T_w_v[k0 : k0 + preset.chunk], seed, preset.png_compression, frames))
     total = sum(len(t[3]) for t in tasks)
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
     from tqdm import tqdm

@@ -1,5 +1,5 @@
 """The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig,
-an estimator's pose graph instead of the exact one.
+an estimator's pose graph instead of the exact one, motion blur.
 
 Pure functions of (options, rig or keyframes, seed, run), each from its own random stream so that one nuisance
 turned on changes nothing another draws. Presets say which are on (presets.Nuisances); no files, no rendering here.
@@ -7,9 +7,10 @@ turned on changes nothing another draws. Presets say which are on (presets.Nuisa
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-from .presets import CalibrationError, PoseNoise
+from .presets import CalibrationError, MotionBlur, PoseNoise
 
 # the random streams: np.random.default_rng([seed, ..., tag]) with a tag of its own per nuisance
 _CALIBRATION_TAG = 601
@@ -28,6 +29,25 @@ def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
     A = np.where(small, 1.0, np.sin(a) / a)
     B = np.where(small, 0.5, (1 - np.cos(a)) / a**2)
     return np.eye(3) + A * K + B * (K @ K)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Rigid motions [..., 4, 4] of twists xi [..., 6] = (translational v, rotational w) integrated for unit time."""
+    xi = np.asarray(xi, np.float64)
+    v, w = xi[..., :3], xi[..., 3:]
+    angle = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    small = angle < 1e-9
+    a = np.where(small, 1.0, angle)
+    B = np.where(small, 0.5, (1 - np.cos(a)) / a**2)
+    C = np.where(small, 1.0 / 6.0, (a - np.sin(a)) / a**3)
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = so3_exp(w)
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", np.eye(3) + B * K + C * (K @ K), v)
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def _signed(rng: np.random.Generator, size: float) -> float:
@@ -91,3 +111,44 @@ def noisy_edges(opts: PoseNoise, edges: np.ndarray, s_m: np.ndarray, rng: np.ran
 def pose_noise_rng(seed: int, run: int) -> np.random.Generator:
     """Run `run`'s stream of estimator errors: its temporal edges are drawn first, then its spatial ones."""
     return np.random.default_rng([seed, run, _POSE_NOISE_TAG])
+
+
+def exposure_s(opts: MotionBlur, exposure_gain: float) -> float:
+    """The exposure time (s) of a run whose auto-exposure gain is `exposure_gain` (conditions.Look.exposure)."""
+    return min(opts.exposure_ms * exposure_gain, opts.max_exposure_ms) * 1e-3
+
+
+def motion_blur(
+    rad: np.ndarray,
+    depth: np.ndarray,
+    dcam: np.ndarray,
+    f: float,
+    cu: float,
+    cv: float,
+    T_c_v: np.ndarray,
+    twist: np.ndarray,
+    exposure: float,
+    readout: float,
+    samples: int,
+) -> np.ndarray:
+    """The radiance [3,H,W] a camera gathers over `exposure` seconds centred on the instant `rad` was rendered at,
+    while the vehicle moves with body velocity `twist` [6]: the mean of `samples` instants, each the image at
+    that instant warped from `rad` by the camera's motion and the rendered `depth` (inf: sky, moved by rotation
+    only). readout > 0: row v is exposed `readout` * (v / (H-1) - 1/2) seconds later (a rolling shutter)."""
+    H, W = depth.shape
+    fin = np.isfinite(depth)
+    P = dcam * np.where(fin, depth, 1.0).astype(np.float32)  # the point seen at each pixel (camera frame)
+    row_t = (np.arange(H) / max(H - 1, 1) - 0.5) * readout
+    T_v_c = np.linalg.inv(T_c_v)
+    img = np.ascontiguousarray(np.moveaxis(rad, 0, -1), np.float32)
+    acc = np.zeros_like(img)
+    for i in range(samples):
+        tau = ((i + 0.5) / samples - 0.5) * exposure + row_t  # [H] per row
+        M = T_c_v @ se3_exp(tau[:, None] * np.asarray(twist, np.float64)[None]) @ T_v_c  # [H,4,4] T_c0_ctau
+        R, t = M[:, :3, :3].astype(np.float32), M[:, :3, 3].astype(np.float32)
+        X = np.einsum("hij,jhw->ihw", R, P) + fin * t.T[:, :, None]
+        z = np.maximum(X[2], np.float32(1e-3))
+        mx = (f * X[0] / z + cu).astype(np.float32)
+        my = (f * X[1] / z + cv).astype(np.float32)
+        acc += cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.moveaxis(acc / np.float32(samples), -1, 0)

@@ -71,12 +71,25 @@ class PoseNoise:
 
 
 @dataclass(frozen=True)
+class MotionBlur:
+    """Each image gathers light over its exposure while the vehicle moves, so it blurs by speed times exposure time.
+    The auto-exposure's time is `exposure_ms` per unit of its gain (about 5 ms in sun, 11 ms overcast, 20 ms at
+    night), at most `max_exposure_ms`. readout_ms > 0: a rolling shutter reading the rows top to bottom in that time."""
+
+    exposure_ms: float = 4.0
+    max_exposure_ms: float = 30.0
+    readout_ms: float = 0.0
+    samples: int = 8  # instants the exposure is integrated over
+
+
+@dataclass(frozen=True)
 class Nuisances:
     """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
     with its default sizes (get_preset("tiny+calibration_error"))."""
 
     calibration_error: CalibrationError | None = None
     pose_noise: PoseNoise | None = None
+    motion_blur: MotionBlur | None = None
 
     def on(self) -> dict:
         """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
@@ -84,7 +97,7 @@ class Nuisances:
 
 
 # each nuisance's name and its options' class (the field of Nuisances of that name)
-NUISANCES = {"calibration_error": CalibrationError, "pose_noise": PoseNoise}
+NUISANCES = {"calibration_error": CalibrationError, "pose_noise": PoseNoise, "motion_blur": MotionBlur}
 
 
 @dataclass(frozen=True)
@@ -312,6 +325,7 @@ __all__ = [
     "NUISANCES",
     "PRESETS",
     "CalibrationError",
+    "MotionBlur",
     "Nuisances",
     "PoseNoise",
     "Preset",

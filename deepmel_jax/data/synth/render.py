@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ... import geometry
+from . import nuisances
 from .conditions import Look, make_look, run_objects
 from .world import BUILDING, BUSH, CAR, CROWN, FENCE, LAMP, POLE, SHED, Prims, World, hash01
 
@@ -66,6 +67,14 @@ class Rig:
 def make_rig(width: int, height: int) -> Rig:
     """The real rig's optics scaled to width x height (f = 388 px at 512 wide), principal point at the centre."""
     return Rig(width=width, height=height, f=F_512_PX * width / 512.0, cu=width / 2.0, cv=height / 2.0)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """What a keyframe's image depends on beside its pose, for the nuisances that a preset turns on."""
+
+    t_s: float = 0.0  # time since the run's first keyframe
+    twist: np.ndarray | None = None  # [6] body velocity (vx, vy, vz m/s, wx, wy, wz rad/s) in the vehicle frame
 
 
 # ----------------------------------------------------------------------------------------------- per-camera tables
@@ -458,12 +467,35 @@ class Renderer:
             + 0.6 * (sl[2][None] * np.sin(3 * k * az + sl[3][None])).sum(1) / 8
         ).astype(f32)
 
-    def render_stereo(self, scene: RunScene, T_w_v: np.ndarray, frame_seed) -> tuple[np.ndarray, np.ndarray]:
-        """(left, right) RGB uint8 images of the rig at vehicle pose T_w_v; sensor noise drawn from frame_seed."""
+    def render_stereo(
+        self, scene: RunScene, T_w_v: np.ndarray, frame_seed, frame: Frame | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(left, right) RGB uint8 images of the rig at vehicle pose T_w_v; sensor noise drawn from frame_seed.
+        `frame` (the keyframe's time and motion) feeds the nuisances the world's preset turns on."""
         rng = np.random.default_rng(frame_seed)
-        left = self.sensor(scene.look, self.radiance(scene, T_w_v, "left"), rng)
-        right = self.sensor(scene.look, self.radiance(scene, T_w_v, "right"), rng)
+        left = self.sensor(scene.look, self._frame_radiance(scene, T_w_v, "left", frame), rng)
+        right = self.sensor(scene.look, self._frame_radiance(scene, T_w_v, "right", frame), rng)
         return left, right
+
+    def _frame_radiance(self, scene: RunScene, T_w_v: np.ndarray, side: str, frame: Frame | None) -> np.ndarray:
+        rad, depth = self._radiance(scene, T_w_v, side)
+        blur = self.world.preset.nuisances.motion_blur
+        if blur is not None and frame is not None and frame.twist is not None:
+            cam, rig = self.cams[side], self.rig
+            rad = nuisances.motion_blur(
+                rad,
+                depth,
+                cam.dcam,
+                rig.f,
+                rig.cu,
+                rig.cv,
+                cam.T_c_v,
+                frame.twist,
+                nuisances.exposure_s(blur, scene.look.exposure),
+                blur.readout_ms * 1e-3,
+                blur.samples,
+            )
+        return rad
 
     # -- geometry
 
@@ -479,6 +511,10 @@ class Renderer:
 
     def radiance(self, scene: RunScene, T_w_v: np.ndarray, side: str) -> np.ndarray:
         """Linear radiance planes [3,H,W] float32 seen by camera `side` of the rig at vehicle pose T_w_v."""
+        return self._radiance(scene, T_w_v, side)[0]
+
+    def _radiance(self, scene: RunScene, T_w_v: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """(radiance [3,H,W], depth [H,W], inf on sky) of camera `side` at vehicle pose T_w_v."""
         cam = self.cams[side]
         T_w_c = T_w_v @ cam.T_v_c
         R = T_w_c[:3, :3].astype(f32)
@@ -493,7 +529,7 @@ class Renderer:
         gb[9] = 2.0
         self._ground(scene, T_w_v, cam, gb)
         self._objects(scene, T_w_c, O, D, t, gb)
-        return self._shade(scene, T_w_v, T_w_c, O, D, t, gb, cam)
+        return self._shade(scene, T_w_v, T_w_c, O, D, t, gb, cam), t
 
     def _ground(self, scene: RunScene, T_w_v, cam: _Camera, gb: np.ndarray) -> None:
         gr = self.world.ground

@@ -167,6 +167,7 @@ class Keyframes:
     t_ns: np.ndarray  # [n] int64
     s: np.ndarray  # [n]
     lateral_m: np.ndarray  # [n] offset from the taught path
+    twist: np.ndarray | None = None  # [n,6] body velocity (vx, vy, vz m/s, wx, wy, wz rad/s) in the vehicle frame
 
 
 def lateral_profile(s: np.ndarray, path: LoopPath, rng: np.random.Generator, std: float, max_m: float) -> np.ndarray:
@@ -230,7 +231,20 @@ def run_keyframes(path: LoopPath, preset: Preset, spec: RunSpec, run: int, seed:
     day_ns = (int(spec.day_of_year) * 86400 + int(round(spec.time_of_day * 3600))) * 1_000_000_000
     frame_ns = int(round(1e9 / preset.fps))
     t_ns = 1_577_836_800_000_000_000 + day_ns + keep.astype(np.int64) * frame_ns  # 2020-01-01 epoch
-    return Keyframes(T_w_v=T, t_ns=t_ns, s=frames[keep], lateral_m=fd[keep])
+    return Keyframes(T_w_v=T, t_ns=t_ns, s=frames[keep], lateral_m=fd[keep], twist=_twist(fx, fy, fh, preset.fps)[keep])
+
+
+def _twist(x: np.ndarray, y: np.ndarray, h: np.ndarray, fps: float) -> np.ndarray:
+    """[n,6] body velocities of planar camera frames (x, y, heading) taken at `fps`: each frame's motion to the next
+    (the last frame's from the one before), in its own frame."""
+    d = np.stack([np.diff(x), np.diff(y), np.diff(h)], axis=1)
+    d = np.concatenate([d, d[-1:]]) if len(d) else np.zeros((len(x), 3))
+    c, s = np.cos(h), np.sin(h)
+    out = np.zeros((len(x), 6))
+    out[:, 0] = (c * d[:, 0] + s * d[:, 1]) * fps
+    out[:, 1] = (-s * d[:, 0] + c * d[:, 1]) * fps
+    out[:, 5] = d[:, 2] * fps
+    return out
 
 
 def localize(teach: Keyframes, rep: Keyframes) -> tuple[np.ndarray, np.ndarray]:
