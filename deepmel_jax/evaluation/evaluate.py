@@ -20,7 +20,7 @@ from ..data.posegraph import PoseGraph
 from ..deploy import runtime as deploy
 from ..errors import ConfigError, read_json
 from ..nets import inference, metrics
-from . import compare, examples, recall, report, tables, trajectories
+from . import compare, examples, recall, report, system_report, tables, trajectories
 from . import refine as refine_stage
 from .tables import cell_index, pooled, run_conditions, unseen_cells  # noqa: F401  (run_conditions: evaluate's API)
 
@@ -299,7 +299,8 @@ def evaluate(
     reported for the network and the baseline; report.html shows each test run's keyframes and the worst pairs of
     the three worst cells and of `example_cells`.
     `refine`: a trained refinement's workdir (train --task refine): every cell is also refined from the networks'
-    own predictions, beside the baseline when given, into `out`/refine (refine.md, refine.json, alignment.png).
+    own predictions, beside the baseline when given, into `out`/refine (refine.md, refine.json, alignment.png), and
+    report.html shows it (system_report).
     Returns the rmse.json dict plus "out" (the folder), "follow_pair" ((teach, repeat) suggested for follow.py)
     and, with `refine`, "refine" (evaluation.refine's result).
     """
@@ -363,6 +364,7 @@ def evaluate(
             baseline=baseline,
             out=out / "refine",
             stage=stage,
+            recall_thresholds=thresholds,
         )
         background.shutdown(wait=False)  # the refinement still runs; the thread ends with it
         if progress:
@@ -423,7 +425,9 @@ def evaluate(
         extra_sections=sections,
         pictures=pictures(graph, result, predictions, answers, example_cells, thresholds, conditions),
     )
+    extra = {} if refining is None else {"refine": refining.result()}
+    # the report's system sections: this evaluation's refinement, or none (a report rewritten has no older ones)
+    system_report.update(out, refine=out / "refine" if refining is not None else None, replace=True)
     if progress:
         print(f"[evaluate] wrote {out / 'rmse.md'} and {out / 'report.html'}", flush=True)
-    extra = {} if refining is None else {"refine": refining.result()}
     return {**result, "out": str(out), "follow_pair": follow_pair, **extra}

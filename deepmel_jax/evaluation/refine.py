@@ -1,6 +1,8 @@
 """The test table with and without refinement: every (repeat, teach) cell of the test runs, the first stage's
 poses (an evaluate output's predictions.npz, or the truth plus seeded noise) refined by a trained (or the
-unlearned) refinement, against the classical baseline on the pairs both answer. Writes refine.json and refine.md.
+unlearned) refinement, against the classical baseline on the pairs both answer, and the recall of all three.
+Writes refine.json and refine.md; refining an evaluate output's predictions.npz also adds the refinement to that
+evaluation's report.html (system_report.update).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from ..nets.refine.inputs import RefineData
 from ..nets.refine.metrics import SUCCESS_PX, init_poses, pair_errors
 from ..nets.refine.model import Refiner
 from ..nets.refine.runtime import make_refine_fn, refine_table, settings_from
-from . import tables
+from . import recall, system_report, tables
 
 # the basin: theta offsets of the initial pose (with x, y scaled)
 BASINS_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0)
@@ -169,6 +171,7 @@ def evaluate_refinement(
     cfg=None,
     vo_cfg=None,
     stage: Stage | None = None,
+    recall_thresholds=None,
 ) -> dict:
     """The table with and without refinement (see the module docstring); `max_pairs` > 0 keeps an evenly spaced
     subset of each kind's pairs; `basin_pairs` > 0 also measures success against the initial error on that many
@@ -177,7 +180,10 @@ def evaluate_refinement(
     which VO cells have a condition its training runs lack: default cfg). Where some cells have a condition no
     training run has, rows "pooled, unseen condition" and "pooled, seen conditions" come before "pooled".
     `stage`: the workdir's Stage loaded (and prepared) by the caller on the same data and cfg. `predictions`: an
-    evaluate output's predictions.npz, or (its path, its columns) in memory."""
+    evaluate output's predictions.npz, or (its path, its columns) in memory. Recall at `recall_thresholds`
+    ([[m, deg], ...]; default cfg's eval.recall_*) of the first stage, the refinement and the baseline is refine.json's
+    "recall" (rmse.json's layout). Given the file (not the columns: evaluate adds its own) and `out`, the refinement
+    becomes a source of that evaluation's report.html (system_report.update)."""
     wd = Path(refine_workdir)
     cfg = cfg if cfg is not None else load_config(config, list(overrides))
     graph = stage.data.graph if stage is not None else PoseGraph.from_dataset(Path(data_root), check_images=False)
@@ -195,7 +201,7 @@ def evaluate_refinement(
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
     by_kind = tables.cell_tables(graph, runs)  # every test pair, once: the table, the basin and the figure draw on it
-    todo = {}
+    todo, answered = {}, []  # answered: per kind (target, cell ids, {method: answers}) for the recall
     for kind, (table, cell_ids) in by_kind.items():
         if len(table) == 0:
             continue
@@ -219,6 +225,8 @@ def evaluate_refinement(
     for (kind, (table, cell_ids, init, source)), res in zip(todo.items(), refined):
         target = sampling.labels(table).astype(np.float64)
         base = _baseline(baseline, table)
+        answers = {"first stage": init, "refined": res["xi"], **({} if base is None else {"baseline": base})}
+        answered.append((target, cell_ids, answers))
         rows = []
         groups = [
             (f"{names[cells[c][0]]} on {names[cells[c][1]]}", cell_ids == c) for c in sorted(set(cell_ids.tolist()))
@@ -253,6 +261,22 @@ def evaluate_refinement(
             rows.append(row)
         result["kinds"][kind] = {"init": source, "pairs": len(table), "rows": rows}
         md += _markdown(kind, source, rows)
+    thresholds = (
+        recall.config_thresholds(cfg.eval)
+        if recall_thresholds is None
+        else recall.check_thresholds(recall_thresholds, "recall_thresholds")
+    )
+    result["run_names"] = {str(r): names[r] for r in runs}
+    result["recall"] = recall.recall_section(
+        {m: np.concatenate([a[m] for _, _, a in answered]) for m in answered[0][2]},
+        np.concatenate([t for t, _, _ in answered]),
+        np.concatenate([c for _, c, _ in answered]),
+        runs,
+        thresholds,
+        unseen,
+        recall.condition_names(graph.meta),
+    )
+    md += recall_markdown(result["recall"])
     if basin_pairs:
         result["basin"] = basin(refine_fn, params, data, by_kind["loc"][0], basin_pairs, cfg, stage.batch_size)
         md += [
@@ -279,6 +303,9 @@ def evaluate_refinement(
         )
         atomic.write_text(out / "refine.json", json.dumps(result, indent=2))
         atomic.write_text(out / "refine.md", "\n".join(md) + "\n")
+        evaluation = Path(predictions).parent if isinstance(predictions, (str, Path)) else None
+        if evaluation is not None and (evaluation / "rmse.json").is_file():
+            result["report"] = str(system_report.update(evaluation, refine=out))
     return result
 
 
@@ -401,6 +428,31 @@ def _markdown(kind, source, rows) -> list[str]:
         f"Pooled median absolute error x / y / θ°: first stage {_tri(p['median_abs_first_stage'])}, "
         f"refined {_tri(p['median_abs_refined'])}.",
     ]
+    return lines + [""]
+
+
+def recall_markdown(section: dict) -> list[str]:
+    """refine.md's recall: each method's pooled recall, and by condition pair when the dataset names them."""
+    keys = [th["key"] for th in section["thresholds"]]
+    labels = [tables.threshold_label(th) for th in section["thresholds"]]
+    lines = ["## Recall at pose-error thresholds (first stage, refined, baseline)", ""]
+    lines += tables.md_table(
+        ["method", "pairs", "n"] + labels,
+        [
+            [m, which, str(p["n"])] + [tables.pct(p["recall"][k], 1) for k in keys]
+            for m, which, p in tables.recall_pools(section)
+        ],
+    )
+    if section.get("by_condition"):
+        lines += ["", "Localization cells by condition pair (mean over each pair's cells):", ""]
+        lines += tables.md_table(
+            ["conditions", "in training", "cells", "method"] + labels,
+            [
+                [g["condition_pair"], tables.SEEN[g["unseen"]], str(g["cells"]), m] + [tables.pct(r[k]) for k in keys]
+                for g in section["by_condition"]
+                for m, r in g["recall"].items()
+            ],
+        )
     return lines + [""]
 
 

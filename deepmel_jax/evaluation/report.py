@@ -22,6 +22,8 @@ from .. import atomic, geometry  # noqa: E402
 from .tables import SEEN, UNSEEN_NOTE, cell_text, fmt_sig, pct, recall_pools, run_label, threshold_label  # noqa: E402,F401
 
 DOF_TITLES = {"x_m": "x RMSE (m)", "y_m": "y RMSE (m)", "theta_deg": "θ RMSE (deg)"}
+# where report.html keeps the sections of the later stages (system_report renders them in place, after the table)
+SYSTEM_BEGIN, SYSTEM_END = "<!-- system sections -->", "<!-- end of the system sections -->"
 
 
 def save_png(fig, path: Path | None) -> bytes:
@@ -244,7 +246,7 @@ def fig_recall_by_condition(section: dict, path: Path | None = None) -> bytes:
 # ----------------------------------------------------------------------------------------------- HTML
 
 
-def _color(skill: float | None) -> str:
+def skill_color(skill: float | None) -> str:
     """Cell background by skill (RMSE / mean-predictor RMSE): green at 0, yellow at 0.5, red at >= 1."""
     if skill is None or not np.isfinite(skill):
         return "#eeeeee"
@@ -278,7 +280,7 @@ def table_html(result: dict) -> str:
                 ("theta_deg", "theta", "θ", "°"),
             ):
                 parts.append(
-                    f'<div style="background:{_color(c["skill"][sk])}" '
+                    f'<div style="background:{skill_color(c["skill"][sk])}" '
                     f'title="skill {fmt_sig(c["skill"][sk])}">{sym} {fmt_sig(c["rmse"][key])}{unit}</div>'
                 )
             kind = "VO" if c["kind"] == "vo" else "loc"
@@ -410,13 +412,14 @@ def worst_pairs_html(cells: list[dict], names: dict[int, str]) -> str:
 
 PAGE_CSS = """
 body{font-family:system-ui,sans-serif;margin:24px;max-width:1400px;color:#222}
-h1{font-size:1.5em} h2{font-size:1.15em;margin-top:1.6em}
+h1{font-size:1.5em} h2{font-size:1.15em;margin-top:1.6em} h3{font-size:1em}
 table.rmse{border-collapse:collapse;font-size:12px}
 table.rmse th,table.rmse td{border:1px solid #bbb;padding:3px 5px;vertical-align:top;text-align:left}
 table.rmse td div{padding:1px 3px;margin:1px 0;border-radius:2px;white-space:nowrap}
 table.rmse td small{color:#666}
 table.rmse td.vo{outline:2px solid #555}
 table.rmse tr.mp td,table.rmse tr.mp th{background:#f4f4f4;font-style:italic}
+table.rmse tr.pooled th{background:#f4f4f4;font-style:italic}
 img{max-width:100%;border:1px solid #ddd;margin:6px 0}
 pre{background:#f6f6f6;padding:8px;font-size:11px;overflow:auto;max-height:360px}
 .note{color:#555;font-size:0.9em}
@@ -428,9 +431,14 @@ img.kf{width:192px;margin:2px 0;border:1px solid #ccc}
 """
 
 
+def sections_html(sections: list[tuple[str, str]]) -> str:
+    """(heading, html body) sections one after the other; an empty heading: the body alone."""
+    return "".join(f"<h2>{html.escape(h)}</h2>{b}" if h else b for h, b in sections)
+
+
 def html_page(title: str, sections: list[tuple[str, str]]) -> str:
     """One self-contained page: (heading, html body) sections, no external resources."""
-    body = "".join(f"<h2>{html.escape(h)}</h2>{b}" if h else b for h, b in sections)
+    body = sections_html(sections)
     return (
         f'<!DOCTYPE html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>'
         f"<style>{PAGE_CSS}</style></head><body><h1>{html.escape(title)}</h1>{body}</body></html>\n"
@@ -581,6 +589,7 @@ def write_report(
     sections = [
         ("", intro),
         ("RMSE table", table_html(result)),
+        ("", SYSTEM_BEGIN + SYSTEM_END),
         *recall_sections,
         *extra_sections,
         ("Figures", fig_html),
