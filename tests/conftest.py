@@ -122,6 +122,11 @@ def tiny_synth(tmp_path_factory):
     return synth.generate("tiny", out, seed=0, workers=1, progress=False)
 
 
+def chromium() -> str | None:
+    """The headless browser the report tests open report.html in (CI installs it; the one skip allowed)."""
+    return next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
+
+
 def random_workdir(path, task, seed, label_mean=None):
     """A workdir in the format deepmel_jax.load reads, holding randomly initialised tiny parameters."""
     cfg = Config()

@@ -23,7 +23,7 @@ from deepmel_jax.evaluation import evaluate as ev
 from deepmel_jax.evaluation import report, tables
 from deepmel_jax.nets import inference, metrics
 
-from conftest import random_workdir
+from conftest import chromium, random_workdir
 
 
 def _toy_apply(params, images):
@@ -164,15 +164,7 @@ def test_report_figures_are_pngs_and_html_is_self_contained(tmp_path):
     assert "Snow / Sunny (run 7)" in page
 
 
-def _chromium():
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        p = shutil.which(name)
-        if p:
-            return p
-    return None
-
-
-@pytest.mark.skipif(_chromium() is None, reason="no chromium on PATH (apt-get install -y chromium)")
+@pytest.mark.skipif(chromium() is None, reason="no chromium on PATH (apt-get install -y chromium)")
 def test_report_renders_in_headless_chromium(tmp_path):
     import cv2
 
@@ -180,7 +172,7 @@ def test_report_renders_in_headless_chromium(tmp_path):
     path = report.write_report(tmp_path, result, pr)
     shot = tmp_path / "shot.png"
     cmd = [
-        _chromium(),
+        chromium(),
         "--headless",
         "--no-sandbox",
         "--disable-gpu",
@@ -550,12 +542,22 @@ def test_follow_end_to_end_on_random_networks(evaluated, tmp_path):
     )
 
 
-def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
+@pytest.fixture(scope="module")
+def followed_all(evaluated, tmp_path_factory):
+    """follow --all of the evaluated networks: (its result, its folder)."""
+    from deepmel_jax.evaluation import follow as fo
+
+    _, _, root, (vo, loc) = evaluated
+    out = tmp_path_factory.mktemp("follow_all")
+    return fo.follow_all(vo, loc, data_root=root, out=out, progress=False), out
+
+
+def test_follow_all_writes_one_integrity_table(evaluated, followed_all, tmp_path):
     """follow --all: every ordered pair of the test runs, each in its own folder, pooled into one table."""
     from deepmel_jax.evaluation import follow as fo
 
     _, _, root, (vo, loc) = evaluated
-    res = fo.follow_all(vo, loc, data_root=root, out=tmp_path, progress=False)
+    res, folder = followed_all
     assert [(r["teach"], r["repeat"]) for r in res["pairs"]] == [(3, 4), (4, 3)]
     p = res["pooled"]
     assert p["n"] == sum(r["n"] for r in res["pairs"]) and p["hmi"] == sum(r["hmi"] for r in res["pairs"])
@@ -563,10 +565,10 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     # no variance head and no validation RMSE: these networks claim no bound, so they never say tracking
     assert p["availability"] == 0.0 and p["hmi"] == 0
     assert p["hmi_bound"] == pytest.approx(1 - 0.05 ** (1 / p["n"]))  # no event: the 95 % bound, about 3 / N
-    saved = json.loads((tmp_path / "3_on_4" / "follow.json").read_text())
+    saved = json.loads((folder / "3_on_4" / "follow.json").read_text())
     assert saved["integrity"]["sigma_source"].startswith("none") and saved["teach"] == 4
-    assert (tmp_path / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"
-    table = (tmp_path / "follow_all.md").read_text()
+    assert (folder / "3_on_4" / "follow_stanford.png").read_bytes()[:4] == b"\x89PNG"
+    table = (folder / "follow_all.md").read_text()
     assert table.count("\n| ") == 3 and "Pooled: 2 pairs" in table  # header and the two pairs
     # --repeats: only the pairs with that live run, the same figures as in the whole table
     one = fo.follow_all(vo, loc, data_root=root, out=tmp_path / "one", progress=False, repeats=[4])
@@ -576,6 +578,48 @@ def test_follow_all_writes_one_integrity_table(evaluated, tmp_path):
     # --split val: the validation runs' pairs, where options are chosen; this dataset has one validation run
     with pytest.raises(ConfigError, match=r"two val runs or more; the config's split has \[2\]"):
         fo.follow_all(vo, loc, data_root=root, out=tmp_path / "three", progress=False, split="val")
+
+
+def test_the_report_shows_follow_all_s_table_and_the_stanford_diagram_of_every_pair(evaluated, followed_all, tmp_path):
+    """follow --all added to an evaluation's report.html: a row per pair with follow_all.json's figures, and every
+    keyframe of every pair in the Stanford diagram with the error follow.json's integrity counts (the teach loop's
+    wrap included); without the source it is evaluate's page again."""
+    from deepmel_jax.evaluation import integrity, system_report
+
+    _, out, _, _ = evaluated
+    res, folder = followed_all
+    for name in ("report.html", "rmse.json"):
+        shutil.copy(out / name, tmp_path / name)
+    first = (tmp_path / "report.html").read_text()
+    page = system_report.update(tmp_path, follow_all=folder).read_text()
+    table = re.search(r'<table class="rmse" id="follow-all">(.*?)</table>', page, re.S).group(1)
+    rows = re.findall(r"<tr><th>(.*?)</th>(.*?)</tr>", table.split("<tbody>")[1])
+    assert [name for name, _ in rows] == [
+        f"{r['repeat_name']} ({r['repeat']}) on {r['teach_name']} ({r['teach']})" for r in res["pairs"]
+    ]
+    for (_, cells), r in zip(rows, res["pairs"]):
+        c = r["hmi_per_component"]
+        assert cells.startswith(
+            f"<td>{r['n']}</td><td>{tables.pct(r['availability'], 1)}</td>"
+            f"<td>{r['hmi']} ({c['lateral_m']} / {c['heading_deg']} / {c['along_keyframes']})</td><td>{r['lost']}</td>"
+        )
+    error, protection, tracking = system_report.stanford_arrays(folder, res)
+    assert len(error) == len(protection) == len(tracking) == res["pooled"]["n"]
+    assert tracking.sum() == sum(r["tracking"] for r in res["pairs"])
+    at = 0
+    for r in res["pairs"]:
+        saved = json.loads((folder / f"{r['repeat']}_on_{r['teach']}" / "follow.json").read_text())["integrity"]
+        status = np.load(folder / f"{r['repeat']}_on_{r['teach']}" / "follow.npz")["status"]
+        e = error[at : at + r["n"]]
+        for i, name in enumerate(integrity.STATUS_NAMES):
+            if (status == i).any():
+                got = e[status == i].max(axis=0)
+                want = [saved["per_status"][name][dof]["max"] for dof in integrity.DOF]
+                np.testing.assert_allclose(got, want, rtol=1e-9, err_msg=name)
+        at += r["n"]
+    png = (tmp_path / "follow_all_stanford.png").read_bytes()
+    assert f'src="data:image/png;base64,{base64.b64encode(png).decode()}"' in page
+    assert system_report.update(tmp_path, replace=True).read_text() == first  # the block is replaced, not added to
 
 
 def test_evaluate_s_predictions_are_the_network_s_on_those_images(evaluated):

@@ -3,8 +3,11 @@ command on the tiny synthetic world with an unlearned refinement and random netw
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import json
+import re
+import subprocess
 
 import numpy as np
 import pytest
@@ -13,7 +16,10 @@ from deepmel_jax.config import RefineConfig
 from deepmel_jax.errors import ConfigError
 from deepmel_jax.evaluation import follow as fo
 from deepmel_jax.evaluation import integrity
+from deepmel_jax.evaluation.tables import fmt_sig, pct
 from deepmel_jax.nets.checkpoints import Checkpoints
+
+from conftest import chromium
 
 
 def test_covariance_fusion_weights_by_the_full_covariance():
@@ -125,19 +131,34 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
         fo.follow(vo, None, out=tmp_path / "base", localizer="baseline", refine=ref, **kw)
 
 
-def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictions(tiny_synth, tmp_path):
-    """evaluate --refine on the tiny world: the refinement's table has every cell of rmse.json, and its first-stage
-    RMSE per cell is rmse.json's (it starts from the predictions evaluate wrote, not from noise); the refined
-    poses move off the network's."""
+@pytest.fixture(scope="module")
+def refined_evaluation(tiny_synth, tmp_path_factory):
+    """evaluate --refine --baseline on runs 0 and 3 of the tiny world: random networks, the unlearned refinement and
+    the classical baseline: (evaluate's result, its folder)."""
+    from deepmel_jax.config import load_config
+    from deepmel_jax.data.posegraph import PoseGraph
+    from deepmel_jax.evaluation import baseline as bl
     from deepmel_jax.evaluation import evaluate as ev
 
     from conftest import random_workdir
 
-    vo, _ = random_workdir(tmp_path / "vo", "vo", 1)
-    loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
-    ref = refine_workdir(tmp_path / "ref")
-    res = ev.evaluate(vo, loc, data_root=tiny_synth, runs=[0, 3], out=tmp_path / "eval", progress=False, refine=ref)
-    refined = json.loads((tmp_path / "eval" / "refine" / "refine.json").read_text())
+    base = tmp_path_factory.mktemp("refined-evaluation")
+    graph = PoseGraph.from_dataset(tiny_synth, check_images=False)
+    calib, params = bl.load_calibration(tiny_synth), bl.BaselineParams()
+    bl.run_baseline(graph, load_config("tiny"), calib, params, [0, 3], base / "baseline", workers=1, progress=False)
+    vo, _ = random_workdir(base / "vo", "vo", 1)
+    loc, _ = random_workdir(base / "loc", "loc", 2)
+    ref = refine_workdir(base / "ref")
+    kw = dict(runs=[0, 3], progress=False, refine=ref, baseline=base / "baseline")
+    return ev.evaluate(vo, loc, data_root=tiny_synth, out=base / "eval", **kw), base / "eval"
+
+
+def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictions(refined_evaluation):
+    """evaluate --refine on the tiny world: the refinement's table has every cell of rmse.json, and its first-stage
+    RMSE per cell is rmse.json's (it starts from the predictions evaluate wrote, not from noise); the refined
+    poses move off the network's."""
+    res, out = refined_evaluation
+    refined = json.loads((out / "refine" / "refine.json").read_text())
     assert refined["runs"] == [0, 3] and set(refined["kinds"]) == {"vo", "loc"} == set(res["refine"]["kinds"])
     names = res["run_names"]
     cells = {f"{names[str(c['repeat'])]} on {names[str(c['teach'])]}": c for c in res["cells"]}
@@ -159,6 +180,73 @@ def test_evaluate_with_refine_refines_every_cell_from_the_networks_own_predictio
     pooled = refined["kinds"]["loc"]["rows"][-1]
     assert pooled["n"] == sum(c["n"] for c in res["cells"] if c["kind"] == "loc")
     assert pooled["first_stage"] != pooled["refined"]  # the refinement moved the poses
+
+
+def _cells_text(row: str) -> list[str]:
+    """A table row's <td> texts, tags stripped (a cell's x, y, θ divs run together)."""
+    return [re.sub(r"<[^>]+>", "", td).strip() for td in re.findall(r"<td[^>]*>(.*?)</td>", row, re.S)]
+
+
+def _dofs_text(rmse: dict) -> str:
+    dofs = (("x_m", "x", "m"), ("y_m", "y", "m"), ("theta_deg", "θ", "°"))
+    return "".join(f"{s} {fmt_sig(rmse[k])}{u}" for k, s, u in dofs)
+
+
+@pytest.mark.skipif(chromium() is None, reason="no chromium on PATH (apt-get install -y chromium)")
+def test_the_report_with_a_refinement_shows_its_rows_and_recall_in_chromium(refined_evaluation, tmp_path):
+    """evaluate --refine --baseline's report.html as headless Chromium renders it: each row of refine.json (the first
+    stage, the refinement and the baseline on its pairs) with its figures, the recall of all three by condition pair
+    (the first stage's being rmse.json's network recall), and the alignment figure, after the first stage's table."""
+    from deepmel_jax.evaluation import report
+
+    res, out = refined_evaluation
+    refined = json.loads((out / "refine" / "refine.json").read_text())
+    shot = tmp_path / "shot.png"
+    cmd = [chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars"]
+    cmd += [f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,2400", f"--screenshot={shot}"]
+    dom = subprocess.run(
+        cmd + ["--dump-dom", (out / "report.html").as_uri()], check=True, capture_output=True, text=True, timeout=120
+    ).stdout
+    assert shot.stat().st_size > 10000
+    # the system sections sit after the first stage's table, before its own recall
+    assert dom.index("RMSE table") < dom.index(report.SYSTEM_BEGIN) < dom.index("Recall at pose-error thresholds")
+    system = dom.split(report.SYSTEM_BEGIN)[1].split(report.SYSTEM_END)[0]
+    for kind, k in refined["kinds"].items():
+        table = re.search(rf'<table class="rmse" id="refine-{kind}">(.*?)</table>', system, re.S).group(1)
+        shown = {
+            re.search(r"<th>(.*?)</th>", row).group(1): _cells_text(row)
+            for row in re.findall(r"<tr[^>]*>(.*?)</tr>", table.split("<tbody>")[1], re.S)
+        }
+        assert list(shown) == [r["cell"] for r in k["rows"]]
+        for r in k["rows"]:
+            b = r["on_baseline_pairs"]
+            assert shown[r["cell"]] == [
+                str(r["n"]),
+                _dofs_text(r["first_stage"]),
+                _dofs_text(r["refined"]),
+                str(r["refine_failed"]),
+                f"{b['n']} ({pct(r['baseline_coverage'])})",
+                _dofs_text(b["baseline"]),
+                _dofs_text(b["first_stage"]),
+                _dofs_text(b["refined"]),
+            ], r["cell"]
+    # recall of all three by condition pair, at evaluate's thresholds; the first stage's is the network's own
+    sec = refined["recall"]
+    assert [th["key"] for th in sec["thresholds"]] == [th["key"] for th in res["recall"]["thresholds"]]
+    groups = sec["by_condition"]
+    assert groups and all(set(g["recall"]) == {"first stage", "refined", "baseline"} for g in groups)
+    for g, net in zip(groups, res["recall"]["by_condition"], strict=True):
+        assert g["recall"]["first stage"] == pytest.approx(net["recall"]["network"])
+        assert g["recall"]["baseline"] == pytest.approx(net["recall"]["baseline"])
+    assert any(g["recall"]["refined"] != g["recall"]["first stage"] for g in groups)
+    rows = [_cells_text(row) for row in re.findall(r"<tr[^>]*>(.*?)</tr>", system, re.S)]
+    for g in groups:
+        for method, rec in g["recall"].items():
+            want = [method] + [pct(rec[th["key"]]) for th in sec["thresholds"]]
+            assert any(row[-len(want) :] == want for row in rows), (g["condition_pair"], method)
+    # the refinement's alignment figure, embedded as evaluate_refinement drew it
+    b64 = re.search(r'alt="alignment.png" src="data:image/png;base64,([^"]+)"', system).group(1)
+    assert base64.b64decode(b64) == (out / "refine" / "alignment.png").read_bytes()
 
 
 def test_the_refined_localizer_regresses_then_refines_in_one_call(tiny_synth, tmp_path):
