@@ -21,7 +21,7 @@ from .. import atomic
 from ..config import load_config
 from ..data import synth
 from ..errors import ConfigError
-from ..evaluation import baseline, evaluate, follow, integrity
+from ..evaluation import baseline, evaluate, follow, integrity, system_report
 from ..evaluation import refine as refine_eval
 from ..training import refine as refine_training
 from ..training import train
@@ -142,6 +142,7 @@ def _follow_all(c: CellRun) -> dict:
     res = follow.follow_all(
         f / "vo", f / "loc", data_root=c.data_root, out=f / "follow_all", refine=f / "refine", overrides=evals
     )
+    system_report.update(f / "eval", follow_all=f / "follow_all")  # the cell's report.html shows them too
     p = res["pooled"]
     return {
         "pairs": p["pairs"],
