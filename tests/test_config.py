@@ -20,6 +20,7 @@ from deepmel_jax.config import (
     ModelConfig,
     config_from_dict,
     config_names,
+    for_task,
     load_config,
     resolve_config_path,
     validate,
@@ -297,6 +298,42 @@ def test_a_rule_between_two_keys_is_checked_after_every_override():
         ['eval.follow_fusion="fixed"', "model.variance_head=false"],
     ):
         assert load_config("default", order).eval.follow_fusion == "fixed"
+
+
+def test_the_refinement_trains_by_the_train_keys_with_its_own_values_in_train_refine(tmp_path):
+    cfg = load_config("refine")
+    net, ref = for_task(cfg, "loc").train, for_task(cfg, "refine").train
+    assert net == dataclasses.replace(cfg.train, task="loc")  # the networks' [train], untouched
+    # the refinement's values over it (the networks' warm-up is not its), the keys it does not set shared
+    assert (ref.task, ref.batch_size, ref.max_steps, ref.learning_rate, ref.lr_schedule, ref.warmup_steps) == (
+        "refine",
+        12,
+        160,
+        1e-3,
+        "cosine",
+        0,
+    )
+    assert ref.seed == net.seed and (net.batch_size, net.warmup_steps) == (64, 100)
+    assert for_task(for_task(cfg, "refine"), "refine") == for_task(cfg, "refine")
+    assert load_config("refine", ['train.task="refine"']).train.task == "refine"
+    assert config_from_dict(for_task(cfg, "refine").to_dict()).train.refine == cfg.train.refine  # its config.json
+    # a config that still sets a moved key is refused in one line naming the new one
+    old = tmp_path / "old.toml"
+    old.write_text('base = "refine"\n[refine]\nmax_steps = 800\n')
+    with pytest.raises(ConfigError, match=r"old\.toml: refine\.max_steps: moved to train\.refine\.max_steps") as e:
+        load_config(old)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match=r"refine\.batch_size: moved to train\.refine\.batch_size"):
+        load_config("refine", ["refine.batch_size=4"])
+    # the table takes the keys the refinement trains by, and nothing else, each checked as [train]'s
+    for override, match in (
+        ("train.refine.patience=2", r"train\.refine: unknown key 'patience'"),
+        ("train.refine.batch_size=0", r"train\.refine\.batch_size: expected a positive integer, got 0"),
+        ("train.refine.max_steps=1.5", r"train\.refine\.max_steps: expected an integer"),
+        ('train.refine.lr_schedule="step"', r"train\.refine\.lr_schedule: expected one of 'constant', 'cosine'"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            load_config("refine", [override])
 
 
 def test_a_mistyped_choice_stops_train_before_any_work_with_one_line():
