@@ -18,11 +18,12 @@ from deepmel_jax import geometry
 from deepmel_jax.data import synth
 from deepmel_jax.data.calibration import load_calibration
 from deepmel_jax.data.posegraph import PoseGraph
-from deepmel_jax.data.synth import dataset, nuisances, render, world
+from deepmel_jax.data.synth import dataset, movers, nuisances, render, world
 from deepmel_jax.data.synth.presets import (
     NUISANCES,
     CalibrationError,
     MotionBlur,
+    Movers,
     Nuisances,
     PoseNoise,
     RunSpec,
@@ -31,13 +32,16 @@ from deepmel_jax.data.synth.presets import (
 )
 from deepmel_jax.errors import ConfigError, DatasetError
 
-# the smallest world worth rendering: two runs of the tiny loop (a sunny teach, a snowy night), 32x24 images
+# the smallest world worth rendering: two runs (a sunny teach, a snowy night) of a 20 m loop, keyframes a metre
+# apart, 32x24 images
 BASE = replace(
     get_preset("tiny"),
     name="nuisance-test",
     width=32,
     height=24,
-    keyframe_dist_m=0.5,
+    path_length_m=20.0,
+    keyframe_dist_m=1.0,
+    keyframe_angle_deg=30.0,
     margin_m=8.0,
     view_dist_m=20.0,
     runs=(
@@ -49,7 +53,8 @@ BASE = replace(
 
 @pytest.fixture(scope="module")
 def worlds(tmp_path_factory):
-    """worlds(*names): BASE generated (seed 0) with the named nuisances on, once per module and set of names.
+    """worlds(*names, **options): BASE generated (seed 0) with the named nuisances on at their default sizes and
+    those of `options` (name=option) at theirs, once per module and set.
 
     The static world (loop, objects, ground texture: most of a generation's time) is built once and handed to every
     generation with its own preset, which is what build_world would return: no nuisance here changes it."""
@@ -63,11 +68,13 @@ def worlds(tmp_path_factory):
             static[seed] = real(replace(preset, nuisances=Nuisances()), seed)
         return replace(static[seed], preset=preset)
 
-    def get(*names):
-        key = tuple(sorted(names))
+    def get(*names, **options):
+        key = tuple(sorted(names)) + tuple(sorted(options.items(), key=str))
         if key not in cache:
-            out = root / ("+".join(key) or "off")
-            cache[key] = synth.generate(with_nuisances(BASE, *key), out, seed=0, workers=1, progress=False)
+            preset = with_nuisances(BASE, *names)
+            preset = replace(preset, nuisances=replace(preset.nuisances, **options))
+            out = root / f"world{len(cache)}"
+            cache[key] = synth.generate(preset, out, seed=0, workers=1, progress=False)
         return cache[key]
 
     with pytest.MonkeyPatch.context() as mp:
@@ -179,16 +186,17 @@ def test_pose_noise_labels_are_an_estimators_and_truth_is_exact(worlds):
     # each edge is off by the noise's size, and the errors of neighbouring edges go together
     opts = PoseNoise()
     scale = np.array([opts.translation_m] * 3 + [np.deg2rad(opts.rotation_deg)] * 3)
-    z = []
+    z, lag1 = [], []
     for r in g.runs:
         edges = [(g.temporal_edges(r)[2], t.temporal_edges(r)[2])]
         if r:
             edges.append((g.run(r).T_teach_this, t.run(r).T_teach_this))
         for est, true in edges:
             e = _edge_errors(est, true) / scale
-            lag1 = np.mean([np.corrcoef(e[:-1, i], e[1:, i])[0, 1] for i in range(6)])
-            assert lag1 > 0.5, f"run {r}: neighbouring edges' errors correlate by {lag1:.2f}"
             z.append(e)
+            lag1.append((e[:-1] * e[1:]).sum(0) / (e**2).sum(0))
+    # keyframes a metre apart, errors correlated by 1/e over 2 m: about 0.6 expected, 0 if they were independent
+    assert np.mean(lag1) > 0.35, np.mean(lag1)
     z = np.concatenate(z)
     rms = np.sqrt(np.mean(z[:, :3] ** 2)), np.sqrt(np.mean(z[:, 3:] ** 2))  # in units of the sizes asked for
     assert 0.6 < rms[0] < 1.5 and 0.6 < rms[1] < 1.5, rms
@@ -259,3 +267,54 @@ def test_blur_grows_with_speed_and_exposure(worlds):
     # the exposure time follows the auto-exposure's gain, up to its limit
     opts = MotionBlur()
     assert nuisances.exposure_s(opts, 1.0) < nuisances.exposure_s(opts, 5.0) <= opts.max_exposure_ms * 1e-3
+
+
+def test_movers_come_and_go_and_cover_at_most_their_share(worlds):
+    opts = Movers(per_100m=400.0, max_cover=0.05)  # crowded, and a small share, so that the limit binds
+    off, on = worlds(), worlds(movers=opts)
+    for rel in _files(off):
+        if rel.suffix == ".txt":
+            assert (off / rel).read_bytes() == (on / rel).read_bytes(), rel
+    _same_except(_meta(off), _meta(on), set())
+    # the same sensor noise on and off: the pixels that differ are the movers'
+    g = PoseGraph.from_dataset(on, check_images=False)
+    cover = {}
+    for r in g.runs:
+        for k in g.poses(r):
+            for side in ("left", "right"):
+                a, b = (cv2.imread(str(x / g.image_path((r, k), side).relative_to(on))) for x in (off, on))
+                cover[r, int(k), side] = float((a != b).any(axis=2).mean())
+    values = np.array(list(cover.values()))
+    assert values.max() <= opts.max_cover and (values > 0).mean() > 0.1, values
+    # other movers in every run, moving between frames
+    w = world.build_world(BASE, 0)
+    _, kfs = dataset.plan(BASE, 0)
+    plans = [
+        movers.plan(opts, BASE.road_half_width_m, w.path.length, kf.s, (kf.t_ns - kf.t_ns[0]) * 1e-9, 0, r)
+        for r, kf in enumerate(kfs)
+    ]
+    assert len(plans[0].kind) != len(plans[1].kind) or not np.allclose(plans[0].s0, plans[1].s0)
+    assert set(plans[0].kind) | set(plans[1].kind) == {movers.PEDESTRIAN, movers.CYCLIST, movers.CAR_AHEAD}
+    tree = world._kdtree(w.path.xy)
+    now, later = ({i: c.mean(0) for i, c, *_ in movers.at(plans[1], w.path, t, tree, w.kerb_m)} for t in (4.0, 4.5))
+    both = sorted(set(now) & set(later))
+    assert len(both) > 3 and np.median([np.linalg.norm(now[i] - later[i]) for i in both]) > 0.3
+    # never in the robot's way: no mover's footprint within 5 cm of the robot (about 1.3 x 0.9 m) at any keyframe
+    for r, kf in enumerate(kfs):
+        for k, t in enumerate((kf.t_ns - kf.t_ns[0]) * 1e-9):
+            T_v_w = geometry.invert(kf.T_w_v[k])
+            for _, _, boxes, cyls, _ in movers.at(plans[r], w.path, t, tree, w.kerb_m):
+                pts = [_footprint(g) for g, *_ in boxes + cyls]
+                xy = np.concatenate(pts) @ T_v_w[:2, :2].T + T_v_w[:2, 3]
+                inside = (xy[:, 0] > -0.55) & (xy[:, 0] < 0.85) & (np.abs(xy[:, 1]) < 0.5)
+                assert not inside.any(), (r, k, xy[inside])
+
+
+def _footprint(g) -> np.ndarray:
+    """Points [n,2] on the outline of a box (cx, cy, yaw, hx, hy, hz) or a cylinder (cx, cy, r, z0, z1)."""
+    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    if len(g) == 5:
+        return np.stack([g[0] + g[2] * np.cos(a), g[1] + g[2] * np.sin(a)], 1)
+    u = np.clip(np.stack([np.cos(a), np.sin(a)], 1) * 1.5, -1, 1) * [g[3], g[4]]
+    c, s = np.cos(g[2]), np.sin(g[2])
+    return np.stack([g[0] + c * u[:, 0] - s * u[:, 1], g[1] + s * u[:, 0] + c * u[:, 1]], 1)

@@ -83,6 +83,18 @@ class MotionBlur:
 
 
 @dataclass(frozen=True)
+class Movers:
+    """Pedestrians, cyclists and cars that move during every run (movers.py), `per_100m` of them per 100 m driven in
+    these proportions, other ones in each run; their bounding boxes never cover more than `max_cover` of an image."""
+
+    per_100m: float = 20.0
+    pedestrians: float = 0.5
+    cyclists: float = 0.3
+    cars: float = 0.2
+    max_cover: float = 0.2
+
+
+@dataclass(frozen=True)
 class Nuisances:
     """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
     with its default sizes (get_preset("tiny+calibration_error"))."""
@@ -90,6 +102,7 @@ class Nuisances:
     calibration_error: CalibrationError | None = None
     pose_noise: PoseNoise | None = None
     motion_blur: MotionBlur | None = None
+    movers: Movers | None = None
 
     def on(self) -> dict:
         """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
@@ -97,7 +110,12 @@ class Nuisances:
 
 
 # each nuisance's name and its options' class (the field of Nuisances of that name)
-NUISANCES = {"calibration_error": CalibrationError, "pose_noise": PoseNoise, "motion_blur": MotionBlur}
+NUISANCES = {
+    "calibration_error": CalibrationError,
+    "pose_noise": PoseNoise,
+    "motion_blur": MotionBlur,
+    "movers": Movers,
+}
 
 
 @dataclass(frozen=True)
@@ -326,6 +344,7 @@ __all__ = [
     "PRESETS",
     "CalibrationError",
     "MotionBlur",
+    "Movers",
     "Nuisances",
     "PoseNoise",
     "Preset",

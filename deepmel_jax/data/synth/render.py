@@ -6,15 +6,32 @@ Left and right images are cast from their true camera centres. No file I/O here;
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from ... import geometry
-from . import nuisances
+from . import movers, nuisances
 from .conditions import Look, make_look, run_objects
-from .world import BUILDING, BUSH, CAR, CROWN, FENCE, LAMP, POLE, SHED, Prims, World, hash01
+from .world import (
+    BUILDING,
+    BUSH,
+    CAR,
+    CROWN,
+    FENCE,
+    HEAD,
+    LAMP,
+    PERSON,
+    PLAIN,
+    POLE,
+    SHED,
+    Prims,
+    World,
+    _kdtree,
+    hash01,
+    run_keyframes,
+)
 
 # Left-camera-from-vehicle transform of the real rig (docs/data.md): 1.5 m up, pitched down ~19 degrees.
 T_S_V = np.array(
@@ -147,12 +164,11 @@ class RunScene:
     corners: list[np.ndarray]  # per primitive type, [n,8,3] bounding-box corners
     ground: list[np.ndarray]  # mip levels of [H,W,4] uint8
     aux_objects: float  # the aux value of object pixels (no paint, no cast shadow)
+    movers: movers.MoverPlan | None = None  # the movers nuisance: what moves during the run
 
 
-def make_run_scene(world: World, run: int) -> RunScene:
-    spec = world.preset.runs[run]
-    look = make_look(spec, run, world.seed)
-    boxes, cyls, ells = run_objects(world, run)
+def _prim_corners(boxes: Prims, cyls: Prims, ells: Prims) -> list[np.ndarray]:
+    """Per primitive type, [n,8,3] corners of each primitive's axis-aligned bounding box."""
     corners = []
     g = boxes.geom
     r = np.hypot(g[:, 3], g[:, 4])
@@ -175,6 +191,20 @@ def make_run_scene(world: World, run: int) -> RunScene:
             np.stack([g[:, 0] + g[:, 3], g[:, 1] + g[:, 3], g[:, 2] + g[:, 4]], 1),
         )
     )
+    return corners
+
+
+def make_run_scene(world: World, run: int) -> RunScene:
+    spec = world.preset.runs[run]
+    look = make_look(spec, run, world.seed)
+    boxes, cyls, ells = run_objects(world, run)
+    corners = _prim_corners(boxes, cyls, ells)
+    plan = None
+    opts = world.preset.nuisances.movers
+    if opts is not None:
+        kf = run_keyframes(world.path, world.preset, spec, run, world.seed)
+        t_s = (kf.t_ns - kf.t_ns[0]) * 1e-9
+        plan = movers.plan(opts, world.preset.road_half_width_m, world.path.length, kf.s, t_s, world.seed, run)
     shadow, scale = _shadow_raster(world, look, boxes, cyls, ells)
     ground = _run_ground(world, look, shadow, scale)
     return RunScene(
@@ -186,7 +216,12 @@ def make_run_scene(world: World, run: int) -> RunScene:
         corners=corners,
         ground=ground,
         aux_objects=0.0 if look.headlights > 0 else 1.0,
+        movers=plan,
     )
+
+
+def _concat(a: Prims, b: Prims) -> Prims:
+    return Prims(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("geom", "kind", "color", "seed", "extra")))
 
 
 GRASS_REF = np.array([0.09, 0.2, 0.05], f32)  # the grass colour the world's ground raster was painted with
@@ -358,6 +393,8 @@ def _shade_box(kind, g, color, seed, extra, look: Look, O, Dx, Dy, Dz, tz):
         m[m] = keep  # see through the gaps between pickets
         t, normal, u = t[keep], normal[:, keep], u[keep]
         alb = col * (0.8 + 0.4 * hash01(seed, np.floor(u / 0.14)))
+    elif kind == PLAIN:
+        alb = col
     else:  # HEDGE
         h = hash01(seed, np.floor(px * 7.0), np.floor(py * 7.0), np.floor(pz * 7.0))
         alb = col * (0.5 + 1.0 * h)
@@ -384,6 +421,8 @@ def _shade_cylinder(kind, g, color, seed, look: Look, O, Dx, Dy, Dz, tz):
     col = _col(color)
     if kind == POLE:
         alb = np.where(z < 0.4, f32(0.08), col)
+    elif kind == PERSON:
+        alb = np.where(z < z0 + 0.45 * (z1 - z0), _col([0.05, 0.05, 0.07]), col)  # trousers, then the jacket
     else:
         alb = col * (0.6 + 0.8 * hash01(int(seed), np.floor(np.arctan2(py, px) * 3), np.floor(z * 2.5)))
     return m, t, normal, np.broadcast_to(alb, normal.shape), None, f32(2.0)
@@ -413,6 +452,8 @@ def _shade_ellipsoid(kind, g, color, seed, look: Look, O, Dx, Dy, Dz, tz):
         alb = np.full((3, len(t)), 0.3, f32)
         if look.lamps > 0:
             emis = np.broadcast_to(_col(look.lamp_rgb * look.lamps * 0.4), alb.shape)
+    elif kind == HEAD:
+        alb = np.broadcast_to(_col(color), (3, len(t)))
     else:
         # leaves: a cell pattern in the crown's own frame; holes let the ray reach the back or pass through
         sc = 5.0 if kind == CROWN else 4.0
@@ -448,6 +489,7 @@ class Renderer:
     def __init__(self, world: World, rig: Rig):
         self.world = world
         self.rig = rig
+        self._path_tree = None  # a KD-tree of the loop, for the movers nuisance
         n_lev = len(world.ground.albedo)
         self.cams = {side: _Camera(rig, side, n_lev, world.ground.texel_m) for side in ("left", "right")}
         far = world.ground.albedo[-1].reshape(-1, 3).mean(0)
@@ -473,9 +515,62 @@ class Renderer:
         """(left, right) RGB uint8 images of the rig at vehicle pose T_w_v; sensor noise drawn from frame_seed.
         `frame` (the keyframe's time and motion) feeds the nuisances the world's preset turns on."""
         rng = np.random.default_rng(frame_seed)
+        scene = self._with_movers(scene, T_w_v, frame)
         left = self.sensor(scene.look, self._frame_radiance(scene, T_w_v, "left", frame), rng)
         right = self.sensor(scene.look, self._frame_radiance(scene, T_w_v, "right", frame), rng)
         return left, right
+
+    def _with_movers(self, scene: RunScene, T_w_v: np.ndarray, frame: Frame | None) -> RunScene:
+        """The scene with the movers of the frame's instant, nearest first while together they cover no more than
+        the option's share of either image (counted against the bare ground: buildings in front only cover less)."""
+        if scene.movers is None or frame is None:
+            return scene
+        budget = self.world.preset.nuisances.movers.max_cover * self.rig.width * self.rig.height
+        if self._path_tree is None:
+            self._path_tree = _kdtree(self.world.path.xy)
+        parts = movers.at(scene.movers, self.world.path, frame.t_s, self._path_tree, self.world.kerb_m)
+        if not parts:
+            return scene
+        cams = []
+        for side in ("left", "right"):
+            cam = self.cams[side]
+            T_w_c = T_w_v @ cam.T_v_c
+            R = T_w_c[:3, :3].astype(f32)
+            D = [R[i, 0] * cam.dcam[0] + R[i, 1] * cam.dcam[1] + R[i, 2] for i in range(3)]
+            cams.append((T_w_c, D, cam.ground_t, np.zeros(cam.ground_t.shape, bool)))
+        gb = np.zeros((11,) + cams[0][2].shape, f32)
+        rows = ([], [], [])
+        boxes = np.stack([p[1] for p in parts])
+        view = self.world.preset.view_dist_m
+        seen = np.zeros(len(parts), bool)
+        for T_w_c, *_ in cams:
+            seen |= _project_rects(boxes, geometry.invert(T_w_c), self.rig, T_w_c[:3, 3], view)[:, 0] >= 0
+        near_first = np.argsort(np.linalg.norm(boxes.mean(1)[:, :2] - T_w_v[:2, 3], axis=1))
+        for i in near_first[seen[near_first]]:
+            _, _, *prims = parts[i]
+            new = [Prims.from_rows(r, n) for r, n in zip(prims, (6, 5, 5))]
+            alone = replace(scene, boxes=new[0], cylinders=new[1], ellipsoids=new[2], corners=_prim_corners(*new))
+            masks = []
+            for T_w_c, D, ground_t, covered in cams:
+                t = ground_t.copy()
+                self._objects(alone, T_w_c, T_w_c[:3, 3], D, t, gb)
+                masks.append(covered | (t < ground_t))
+            if any(m.sum() > budget for m in masks):
+                continue
+            for (*_, covered), m in zip(cams, masks):
+                covered |= m
+            for acc, p in zip(rows, prims):
+                acc += p
+        if not any(rows):
+            return scene
+        new = [Prims.from_rows(r, n) for r, n in zip(rows, (6, 5, 5))]
+        return replace(
+            scene,
+            boxes=_concat(scene.boxes, new[0]),
+            cylinders=_concat(scene.cylinders, new[1]),
+            ellipsoids=_concat(scene.ellipsoids, new[2]),
+            corners=[np.concatenate([a, b]) for a, b in zip(scene.corners, _prim_corners(*new))],
+        )
 
     def _frame_radiance(self, scene: RunScene, T_w_v: np.ndarray, side: str, frame: Frame | None) -> np.ndarray:
         rad, depth = self._radiance(scene, T_w_v, side)

@@ -29,9 +29,9 @@ def _kdtree(points: np.ndarray) -> "cKDTree":
 PATH_DS_M = 0.02  # arc-length spacing of the sampled loop
 
 # primitive kinds
-BUILDING, CAR, FENCE, HEDGE, SHED = 0, 1, 2, 3, 4  # boxes
-TRUNK, POLE = 0, 1  # cylinders
-CROWN, BUSH, LAMP = 0, 1, 2  # ellipsoids
+BUILDING, CAR, FENCE, HEDGE, SHED, PLAIN = 0, 1, 2, 3, 4, 5  # boxes (PLAIN: one colour, e.g. a bicycle)
+TRUNK, POLE, PERSON = 0, 1, 2  # cylinders (PERSON: a body, trousers below the jacket)
+CROWN, BUSH, LAMP, HEAD = 0, 1, 2, 3  # ellipsoids
 
 
 # ----------------------------------------------------------------------------------------------- hashing / noise
