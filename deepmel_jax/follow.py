@@ -1,4 +1,4 @@
-"""`python -m deepmel_jax.follow`: arguments in, one call of `deepmel_jax.evaluation.follow`."""
+"""`python -m deepmel_jax.follow`: arguments in, one call of `deepmel_jax.evaluation.follow` (follow or follow_all)."""
 
 from __future__ import annotations
 
@@ -15,8 +15,7 @@ import sys
 
 from .errors import DeepMELError
 from .evaluation import baseline
-from .evaluation import follow as library
-from .evaluation.follow import follow
+from .evaluation.follow import run as library
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res["pooled"], indent=2))
         return 0
     try:
-        res = follow(
+        res = library.follow(
             args.vo,
             args.loc,
             args.teach,

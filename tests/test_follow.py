@@ -265,11 +265,12 @@ def test_summary_lines_survive_a_path_without_any_localization():
     refined = {
         **summary,
         "rmse_fused": {"x_m": 0.004, "y_m": 0.005, "theta_deg": 0.131},
-        "integrity": {"availability": 102 / 134, "hmi": 0},
+        "integrity": {"availability": 102 / 134, "n": 134, **integrity.hmi_record(0, 134)},
         "status_counts": {"tracking": 102, "uncertain": 8, "lost": 24},
     }
     assert demo.refined_follow_line(refined) == (
-        "path following with refinement, Night on Morning: fused y 0.005 m / θ 0.13°, tracking 76.1%, 0 HMI, 24 lost"
+        "path following with refinement, Night on Morning: fused y 0.005 m / θ 0.13°, tracking 76.1%, "
+        "0 HMI in 134 keyframes (95 % bound 2.2e-02 per keyframe), 24 lost"
     )
 
 

@@ -86,13 +86,13 @@ def test_refined_follow_on_the_tiny_world(tiny_synth, tmp_path):
     loc, _ = random_workdir(tmp_path / "loc", "loc", 2)
     ref = refine_workdir(tmp_path / "ref")
     kw = dict(teach_run=0, repeat_run=3, data_root=tiny_synth, progress=False)
-    cache = {}
+    cache = fo.RefineCache()
     res = fo.follow(vo, loc, out=tmp_path / "refined", refine=ref, refine_cache=cache, **kw)
     path = np.load(tmp_path / "refined" / "follow.npz")
     # follow --all's next pair reuses the loaded refinement (its programs, images and points) and answers the same
-    stage = cache["stage"]
+    stage = cache.stage
     fo.follow(vo, loc, out=tmp_path / "again", refine=ref, refine_cache=cache, **kw)
-    assert cache["stage"] is stage
+    assert cache.stage is stage
     again = np.load(tmp_path / "again" / "follow.npz")
     assert set(again.files) == set(path.files)
     for key in path.files:
@@ -291,7 +291,7 @@ def test_the_refined_localizer_regresses_then_refines_in_one_call(tiny_synth, tm
 def test_a_refined_pair_counts_unless_it_failed_or_kept_too_few_points():
     """follow's acceptance of a refined pair: not failed and MIN_POINTS valid points; its cost is no gate (a right
     Evening or Snow pair costs more than a wrong same-light one)."""
-    from deepmel_jax.evaluation import follow_refine as fr
+    from deepmel_jax.evaluation.follow import refined as fr
 
     res = {
         "failed": np.array([False, True, False, False, False]),
@@ -306,7 +306,7 @@ def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
     from c's refined pose carried along the teach run, from that pose alone (one_start: a turned start of lower
     cost would be a false disagreement); a refined pair not accepted is no localization."""
     from deepmel_jax import geometry
-    from deepmel_jax.evaluation import follow_refine as fr
+    from deepmel_jax.evaluation.follow import refined as fr
 
     calls = []
 
@@ -370,11 +370,11 @@ def test_a_localization_s_neighbours_are_refined_from_its_refined_pose_alone():
 
 
 def test_combine_weights_each_answer_by_its_information_in_c_s_frame():
-    """follow_refine.combine on hand numbers: c's answer and a neighbour's placed through T_{c, c'} (a quarter turn,
+    """refined.combine on hand numbers: c's answer and a neighbour's placed through T_{c, c'} (a quarter turn,
     so the neighbour's x variance becomes y's), the information-weighted mean, the heading taken about c's across
     +-pi, and the summed information's inverse; a neighbour's answer elsewhere (beyond same_pose) is left out."""
     from deepmel_jax import geometry
-    from deepmel_jax.evaluation import follow_refine as fr
+    from deepmel_jax.evaluation.follow import refined as fr
 
     xi = np.array([1.0, 2.0, np.pi - 0.001])
     cov = np.diag([1e-4, 1e-4, 1e-4])

@@ -2,7 +2,7 @@
 and its neighbours, and every VO step, refined (nets/refine), with the covariance calibrated on validation tables.
 
 Only what follow needs per keyframe is refined, in fixed-shape batches; it never trains and never reads a test pair
-to calibrate. follow.py wraps these callables in its Localizer and fuses by follow.Covariance.
+to calibrate. sources.RefinedSource wraps these callables in a Localizer and fuses by fusion.Covariance.
 """
 
 from __future__ import annotations
@@ -11,15 +11,15 @@ from typing import Callable
 
 import numpy as np
 
-from .. import geometry
-from ..data import sampling
-from ..errors import ConfigError
-from ..nets import inference
-from ..nets.refine.model import ANSWER_POINTS
-from ..nets.refine.runtime import same_pose
-from ..nets.refine.solver import FAILED_VARIANCE
-from .evaluate import vo_drift
-from .refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)
+from ... import geometry
+from ...data import sampling
+from ...errors import ConfigError
+from ...nets import inference
+from ...nets.refine.model import ANSWER_POINTS
+from ...nets.refine.runtime import same_pose
+from ...nets.refine.solver import FAILED_VARIANCE
+from ..evaluate import vo_drift
+from ..refine import Stage, load_stage  # noqa: F401  (follow loads the stage through this module)
 
 NEIGHBOURS = 2  # the teach keyframes either side of the chosen one: the second static batch shape per keyframe
 MIN_POINTS = ANSWER_POINTS  # a refined pair with fewer valid taught points is no localization (nor is a failed one)
