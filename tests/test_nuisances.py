@@ -22,6 +22,7 @@ from deepmel_jax.data.synth import dataset, movers, nuisances, render, world
 from deepmel_jax.data.synth.presets import (
     NUISANCES,
     CalibrationError,
+    LensDirt,
     MotionBlur,
     Movers,
     Nuisances,
@@ -208,7 +209,7 @@ def test_pose_noise_labels_are_an_estimators_and_truth_is_exact(worlds):
     assert 0.3 * opts.translation_m < np.abs(d[:, :2]).mean() < 2 * opts.translation_m
 
 
-def test_each_nuisance_draws_from_its_own_stream(tmp_path):
+def test_each_nuisance_draws_from_its_own_stream(worlds, tmp_path):
     """Turning one nuisance on changes nothing that another draws: the same written calibration with the pose
     noise on or off, the same estimator's edges with the calibration error on or off."""
     path, kfs = dataset.plan(BASE, 0)
@@ -223,6 +224,16 @@ def test_each_nuisance_draws_from_its_own_stream(tmp_path):
     assert both[1] == out[("pose_noise",)][1]
     assert both[0]["camera"] == out[("calibration_error",)][0]["camera"]
     assert both[0]["calibration_truth"] == out[("calibration_error",)][0]["calibration_truth"]
+    # and the movers and the lens dirt a run's scene holds are the same with the other nuisances on or off
+    w = world.build_world(BASE, 0)
+    scenes = {}
+    for names in (("movers",), ("lens_dirt",), tuple(NUISANCES)):
+        scenes[names] = render.make_run_scene(replace(w, preset=with_nuisances(BASE, *names)), 1)
+    every = scenes[tuple(NUISANCES)]
+    assert all(
+        np.array_equal(a, b) for a, b in zip(vars(every.movers).values(), vars(scenes[("movers",)].movers).values())
+    )
+    assert all(np.array_equal(every.lens[s].drops, scenes[("lens_dirt",)].lens[s].drops) for s in ("left", "right"))
 
 
 def test_motion_blur_changes_the_images_by_their_exposure(worlds):
@@ -318,3 +329,33 @@ def _footprint(g) -> np.ndarray:
     u = np.clip(np.stack([np.cos(a), np.sin(a)], 1) * 1.5, -1, 1) * [g[3], g[4]]
     c, s = np.cos(g[2]), np.sin(g[2])
     return np.stack([g[0] + c * u[:, 0] - s * u[:, 1], g[1] + s * u[:, 0] + c * u[:, 1]], 1)
+
+
+def test_lens_dirt_dims_every_image_and_drops_come_with_snowfall(worlds):
+    off, on = worlds(), worlds("lens_dirt")
+    for rel in _files(off):
+        if rel.suffix == ".txt":
+            assert (off / rel).read_bytes() == (on / rel).read_bytes(), rel
+    _same_except(_meta(off), _meta(on), set())
+    pngs = [rel for rel in _files(off) if rel.suffix == ".png"]
+    assert all(not np.array_equal(*(cv2.imread(str(x / rel)) for x in (off, on))) for rel in pngs)
+    # dirt stays on a lens for the run, other dirt on the other lens and in the other run; drops only in snowfall
+    opts = LensDirt()
+    _, kfs = dataset.plan(BASE, 0)
+    plans = {
+        (r, side): nuisances.lens_plan(opts, BASE.runs[r].weather == "snowing", 20.0, 0, r, side)
+        for r in (0, 1)
+        for side in (0, 1)
+    }
+    dirt = [p.dirt.tobytes() for p in plans.values()]
+    assert len(set(dirt)) == 4
+    assert len(plans[0, 0].drops) == 0 and len(plans[1, 0].drops) > 5
+    alive = [((p.drops[:, 3] <= t) & (t < p.drops[:, 4])).sum() for p in [plans[1, 0]] for t in (5.0, 15.0)]
+    assert all(a > 0 for a in alive) and not np.array_equal(*[plans[1, 0].drops[:, 3] <= t for t in (5.0, 15.0)])
+    # each blob acts where it lies: a flat scene stays flat far from every spot and drop, changes at their centres
+    flat = np.full((3, 48, 64), 0.5, np.float32)
+    plan = nuisances.LensPlan(dirt=np.array([[0.25, 0.5, 0.05, 0.6]]), drops=np.array([[0.75, 0.5, 0.05, 0.0, 1.0]]))
+    out = nuisances.lens(flat, plan, 0.5)
+    assert out[:, 24, 16].mean() < 0.4 and abs(out[:, 24, 48].mean() - 0.5) > 0.05
+    assert np.allclose(out[:, :8], 0.5, atol=1e-3) and np.allclose(out[:, -8:], 0.5, atol=1e-3)
+    assert np.allclose(nuisances.lens(flat, plan, 2.0)[:, :, 40:], 0.5, atol=1e-3)  # the drop is gone

@@ -1,5 +1,5 @@
 """The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig,
-an estimator's pose graph instead of the exact one, motion blur.
+an estimator's pose graph instead of the exact one, motion blur, dirt and drops on the lenses.
 
 Pure functions of (options, rig or keyframes, seed, run), each from its own random stream so that one nuisance
 turned on changes nothing another draws. Presets say which are on (presets.Nuisances); no files, no rendering here.
@@ -7,14 +7,17 @@ turned on changes nothing another draws. Presets say which are on (presets.Nuisa
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
-from .presets import CalibrationError, MotionBlur, PoseNoise
+from .presets import CalibrationError, LensDirt, MotionBlur, PoseNoise
 
 # the random streams: np.random.default_rng([seed, ..., tag]) with a tag of its own per nuisance
 _CALIBRATION_TAG = 601
 _POSE_NOISE_TAG = 701
+_LENS_TAG = 1001
 
 
 def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
@@ -152,3 +155,66 @@ def motion_blur(
         my = (f * X[1] / z + cv).astype(np.float32)
         acc += cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return np.moveaxis(acc / np.float32(samples), -1, 0)
+
+
+@dataclass
+class LensPlan:
+    """What is on one lens during one run: dirt spots (u, v as fractions of the width and height, radius as a
+    fraction of the width, opacity) and drops (u, v, radius, landed at s, gone at s)."""
+
+    dirt: np.ndarray  # [n, 4]
+    drops: np.ndarray  # [m, 5]
+
+
+def lens_plan(opts: LensDirt, snowing: bool, duration_s: float, seed: int, run: int, side: int) -> LensPlan:
+    """The dirt and drops on lens `side` (0 left, 1 right) during a run of `duration_s` seconds."""
+    rng = np.random.default_rng([seed, run, side, _LENS_TAG])
+    n = 1 + int(rng.poisson(max(opts.dirt_spots - 1, 0.0)))
+    dirt = np.stack(
+        [
+            rng.uniform(0, 1, n),
+            rng.uniform(0, 1, n),
+            opts.dirt_size * rng.uniform(0.5, 1.5, n),
+            np.clip(opts.dirt_opacity * rng.uniform(0.5, 1.5, n), 0, 1),
+        ],
+        axis=1,
+    )
+    drops = np.zeros((0, 5))
+    if snowing:
+        m = int(rng.poisson(opts.drops_per_s * (duration_s + opts.drop_life_s)))
+        born = rng.uniform(-opts.drop_life_s, duration_s, m)
+        life = opts.drop_life_s * rng.uniform(0.5, 1.5, m)
+        drops = np.stack(
+            [rng.uniform(0, 1, m), rng.uniform(0, 1, m), opts.drop_size * rng.uniform(0.5, 1.5, m), born, born + life],
+            axis=1,
+        )
+    return LensPlan(dirt=dirt, drops=drops)
+
+
+def lens(rad: np.ndarray, plan: LensPlan, t_s: float) -> np.ndarray:
+    """Radiance [3,H,W] through a lens with `plan`'s dirt and the drops on it at time t_s. Dirt: a soft blob that
+    dims the scene and veils it with its own scattered light. Drop: a disc showing the defocused scene inverted
+    about its centre and magnified out, with a dark rim."""
+    H, W = rad.shape[1:]
+    img = np.ascontiguousarray(np.moveaxis(rad, 0, -1), np.float32)
+    veil = cv2.GaussianBlur(img, (0, 0), W / 10.0)
+    soft = cv2.GaussianBlur(img, (0, 0), max(W / 128.0, 0.5))
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    out = img
+    for u, v, r, a in plan.dirt:
+        cx, cy, rp = u * W, v * H, r * W
+        m = (a * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / np.float32(rp * rp)))[..., None]
+        out = out * (1 - m) + m * np.float32(0.5) * veil
+    alive = plan.drops[(plan.drops[:, 3] <= t_s) & (t_s < plan.drops[:, 4])]
+    for u, v, r, _, _ in alive:
+        cx, cy, rp = u * W, v * H, max(r * W, 1.0)
+        d = np.sqrt((xx - cx) ** 2 + (yy - cy) ** 2)
+        m = np.clip((rp - d) / np.float32(0.2 * rp) + 0.5, 0, 1)[..., None]
+        if not m.any():
+            continue
+        k = np.float32(min(6.0, 0.25 * W / rp))
+        mx, my = (cx - (xx - cx) * k).astype(np.float32), (cy - (yy - cy) * k).astype(np.float32)
+        seen = cv2.remap(soft, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        rim = np.float32(1) - np.float32(0.6) * np.exp(-(((d - 0.85 * rp) / np.float32(0.12 * rp)) ** 2))[..., None]
+        out = out * (1 - m) + m * np.float32(0.85) * seen * rim
+    return np.moveaxis(out, -1, 0)

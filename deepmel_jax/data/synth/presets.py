@@ -95,6 +95,20 @@ class Movers:
 
 
 @dataclass(frozen=True)
+class LensDirt:
+    """Dirt on each lens, other dirt in each run, and in falling snow the melted flakes on it: drops that land at
+    `drops_per_s` and stay `drop_life_s`. Both are out of focus: dirt dims and veils the light behind it, a drop
+    shows a blurred, inverted view of the scene (nuisances.lens)."""
+
+    dirt_spots: float = 5.0  # per lens and run (at least one)
+    dirt_size: float = 0.08  # a spot's radius as a fraction of the image width (0.5-1.5 times)
+    dirt_opacity: float = 0.5  # at a spot's centre (0.5-1.5 times)
+    drops_per_s: float = 1.0
+    drop_life_s: float = 6.0
+    drop_size: float = 0.04  # a drop's radius as a fraction of the image width (0.5-1.5 times)
+
+
+@dataclass(frozen=True)
 class Nuisances:
     """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
     with its default sizes (get_preset("tiny+calibration_error"))."""
@@ -103,6 +117,7 @@ class Nuisances:
     pose_noise: PoseNoise | None = None
     motion_blur: MotionBlur | None = None
     movers: Movers | None = None
+    lens_dirt: LensDirt | None = None
 
     def on(self) -> dict:
         """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
@@ -115,6 +130,7 @@ NUISANCES = {
     "pose_noise": PoseNoise,
     "motion_blur": MotionBlur,
     "movers": Movers,
+    "lens_dirt": LensDirt,
 }
 
 
@@ -343,6 +359,7 @@ __all__ = [
     "NUISANCES",
     "PRESETS",
     "CalibrationError",
+    "LensDirt",
     "MotionBlur",
     "Movers",
     "Nuisances",

@@ -165,6 +165,7 @@ class RunScene:
     ground: list[np.ndarray]  # mip levels of [H,W,4] uint8
     aux_objects: float  # the aux value of object pixels (no paint, no cast shadow)
     movers: movers.MoverPlan | None = None  # the movers nuisance: what moves during the run
+    lens: dict | None = None  # the lens_dirt nuisance: side -> nuisances.LensPlan
 
 
 def _prim_corners(boxes: Prims, cyls: Prims, ells: Prims) -> list[np.ndarray]:
@@ -199,12 +200,18 @@ def make_run_scene(world: World, run: int) -> RunScene:
     look = make_look(spec, run, world.seed)
     boxes, cyls, ells = run_objects(world, run)
     corners = _prim_corners(boxes, cyls, ells)
-    plan = None
-    opts = world.preset.nuisances.movers
-    if opts is not None:
+    plan, lens = None, None
+    nz = world.preset.nuisances
+    if nz.movers is not None or nz.lens_dirt is not None:
         kf = run_keyframes(world.path, world.preset, spec, run, world.seed)
         t_s = (kf.t_ns - kf.t_ns[0]) * 1e-9
-        plan = movers.plan(opts, world.preset.road_half_width_m, world.path.length, kf.s, t_s, world.seed, run)
+        if nz.movers is not None:
+            plan = movers.plan(nz.movers, world.preset.road_half_width_m, world.path.length, kf.s, t_s, world.seed, run)
+        if nz.lens_dirt is not None:
+            lens = {
+                side: nuisances.lens_plan(nz.lens_dirt, look.snowing, float(t_s[-1]), world.seed, run, i)
+                for i, side in enumerate(("left", "right"))
+            }
     shadow, scale = _shadow_raster(world, look, boxes, cyls, ells)
     ground = _run_ground(world, look, shadow, scale)
     return RunScene(
@@ -217,6 +224,7 @@ def make_run_scene(world: World, run: int) -> RunScene:
         ground=ground,
         aux_objects=0.0 if look.headlights > 0 else 1.0,
         movers=plan,
+        lens=lens,
     )
 
 
@@ -590,6 +598,8 @@ class Renderer:
                 blur.readout_ms * 1e-3,
                 blur.samples,
             )
+        if scene.lens is not None and frame is not None:
+            rad = nuisances.lens(rad, scene.lens[side], frame.t_s)
         return rad
 
     # -- geometry
