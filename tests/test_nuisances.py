@@ -21,6 +21,7 @@ from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.data.synth import dataset, movers, nuisances, render, world
 from deepmel_jax.data.synth.presets import (
     NUISANCES,
+    BodyMotion,
     CalibrationError,
     LensDirt,
     MotionBlur,
@@ -67,7 +68,8 @@ def worlds(tmp_path_factory):
     def build_once(preset, seed):
         if seed not in static:
             static[seed] = real(replace(preset, nuisances=Nuisances()), seed)
-        return replace(static[seed], preset=preset)
+        body = preset.nuisances.body_motion
+        return replace(static[seed], preset=preset, terrain=body and nuisances.make_terrain(body, seed))
 
     def get(*names, **options):
         key = tuple(sorted(names)) + tuple(sorted(options.items(), key=str))
@@ -359,3 +361,107 @@ def test_lens_dirt_dims_every_image_and_drops_come_with_snowfall(worlds):
     assert out[:, 24, 16].mean() < 0.4 and abs(out[:, 24, 48].mean() - 0.5) > 0.05
     assert np.allclose(out[:, :8], 0.5, atol=1e-3) and np.allclose(out[:, -8:], 0.5, atol=1e-3)
     assert np.allclose(nuisances.lens(flat, plan, 2.0)[:, :, 40:], 0.5, atol=1e-3)  # the drop is gone
+
+
+def _pitch_roll_deg(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    R = T[:, :3, :3]
+    return np.rad2deg(np.arcsin(-R[:, 2, 0])), np.rad2deg(np.arctan2(R[:, 2, 1], R[:, 2, 2]))
+
+
+def test_body_motion_moves_the_vehicle_in_6_dof_on_a_ground_that_is_not_a_plane(worlds):
+    off, on = worlds(), worlds("body_motion")
+    _same_except(_meta(off), _meta(on), set())
+    for rel in _files(off):
+        if rel.name == "timestamps_images.txt":
+            assert (off / rel).read_bytes() == (on / rel).read_bytes(), rel
+    pngs = [rel for rel in _files(off) if rel.suffix == ".png"]
+    assert np.mean([not np.array_equal(*(cv2.imread(str(x / rel)) for x in (off, on))) for rel in pngs]) > 0.9
+    # the same keyframes at the same places, now with height, pitch and roll; the labels carry them
+    opts = BodyMotion()
+    (_, flat), (_, body) = dataset.plan(BASE, 0), dataset.plan(with_nuisances(BASE, "body_motion"), 0)
+    g = PoseGraph.from_dataset(on, check_images=False)
+    for r, (a, b) in enumerate(zip(flat, body)):
+        assert np.array_equal(a.T_w_v[:, :2, 3], b.T_w_v[:, :2, 3])
+        src, dst, T = g.temporal_edges(r)
+        assert np.abs(T[:, 2, 3]).max() > 0.005 and np.abs(T[:, 2, 0]).max() > np.deg2rad(0.2)  # dz, pitch
+        assert np.abs(T[:, 2, 1]).max() > np.deg2rad(0.2)  # roll
+    # the suspension alone: within its bounds, smooth between keyframes, another in every run
+    still = with_nuisances(BASE, "body_motion")
+    still = replace(still, nuisances=replace(still.nuisances, body_motion=replace(opts, grade=0.0)))
+    _, susp = dataset.plan(still, 0)
+    for kf in susp:
+        pitch, roll = _pitch_roll_deg(kf.T_w_v)
+        assert np.abs(pitch).max() <= opts.pitch_deg + 1e-9 and np.abs(pitch).max() > 0.3 * opts.pitch_deg
+        assert np.abs(roll).max() <= opts.roll_deg + 1e-9 and np.abs(roll).max() > 0.3 * opts.roll_deg
+        assert np.abs(kf.T_w_v[:, 2, 3]).max() <= opts.heave_m + 1e-9
+        assert np.abs(np.diff(pitch)).max() < opts.pitch_deg  # keyframes a metre apart, waves of 2-8 m
+    assert not np.allclose(_pitch_roll_deg(susp[0].T_w_v)[0][:10], _pitch_roll_deg(susp[1].T_w_v)[0][:10])
+    # the ground: grade and camber of a few per cent under the keyframes, the vehicle standing on it
+    terrain = nuisances.make_terrain(opts, 0)
+    for kf in body:
+        x, y = kf.T_w_v[:, 0, 3], kf.T_w_v[:, 1, 3]
+        gx, gy = terrain.gradient(x, y)
+        slope = np.hypot(gx, gy)
+        assert 0.3 * opts.grade < np.sqrt(np.mean(slope**2)) < 3 * opts.grade
+        assert np.abs(kf.T_w_v[:, 2, 3] - terrain.height(x, y)).max() <= opts.heave_m + 1e-9
+    # and so does everything on it: a trunk or pole at its foot's height, a box down to its lowest corner's
+    scene = render.make_run_scene(world.build_world(with_nuisances(BASE, "body_motion"), 0), 0)
+    c = scene.cylinders.geom
+    assert np.allclose(scene.cylinders.z0, terrain.height(c[:, 0], c[:, 1]))
+    b = scene.boxes.geom
+    for sx, sy in ((1, 1), (-1, -1)):
+        x = b[:, 0] + np.cos(b[:, 2]) * sx * b[:, 3] - np.sin(b[:, 2]) * sy * b[:, 4]
+        y = b[:, 1] + np.sin(b[:, 2]) * sx * b[:, 3] + np.cos(b[:, 2]) * sy * b[:, 4]
+        assert np.all(scene.boxes.z0 <= terrain.height(x, y) + 1e-9)
+
+
+def test_the_ground_is_right_under_pitch_and_roll(worlds):
+    """The road's disparity in a stereo pair rendered pitched by 3 deg and rolled by 2 deg equals f * baseline over
+    the true depth, found here without the renderer: on the plane, and on the terrain by bisection along each ray;
+    and the renderer's depth is that depth wherever it sees the ground."""
+    w = world.build_world(BASE, 0)
+    _, kfs = dataset.plan(BASE, 0)
+    rig = render.make_rig(128, 96)
+    K = np.array([[rig.f, 0, rig.cu], [0, rig.f, rig.cv], [0, 0, 1.0]])
+    tilt = np.eye(4)
+    tilt[:3, :3] = nuisances.so3_exp([np.deg2rad(2.0), np.deg2rad(3.0), 0.0])
+    for grade in (0.0, 0.05):
+        preset = with_nuisances(BASE, "body_motion")
+        preset = replace(preset, nuisances=replace(preset.nuisances, body_motion=replace(BodyMotion(), grade=grade)))
+        terrain = nuisances.make_terrain(preset.nuisances.body_motion, 0)
+        wt = replace(w, preset=preset, terrain=terrain)
+        ren = render.Renderer(wt, rig)
+        scene = render.make_run_scene(wt, 0)
+        T = kfs[0].T_w_v[3] @ tilt
+        T[2, 3] += 0.0 if terrain is None else float(terrain.height(T[0, 3], T[1, 3]))
+        left, right = (cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in ren.render_stereo(scene, T, 0))
+        # the true ground depth of every pixel of the left camera
+        T_w_c = T @ geometry.invert(rig.T_s_v)
+        v, u = np.mgrid[0:96, 0:128].astype(float)
+        ray = T_w_c[:3, :3] @ (np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)]))
+        O = T_w_c[:3, 3]
+        lo, hi = np.zeros(u.size), np.full(u.size, 200.0)
+        for _ in range(60):  # bisection on O + t ray being above the ground
+            mid = (lo + hi) / 2
+            p = O[:, None] + mid * ray
+            ground = 0.0 if terrain is None else terrain.height(p[0], p[1])
+            above = p[2] > ground
+            lo, hi = np.where(above, mid, lo), np.where(above, hi, mid)
+        true = np.where(hi < 199.0, hi, np.inf).reshape(96, 128)
+        depth = ren.depth(scene, T)
+        both = np.isfinite(true) & np.isfinite(depth)
+        err = np.where(both, np.abs(np.where(both, depth, 0) - np.where(both, true, 0)), np.inf)
+        on_ground = err < 0.01 * true  # elsewhere an object stands in front of the ground
+        assert on_ground.mean() > 0.4 and np.median(err[on_ground] / true[on_ground]) < 1e-4
+        road = np.zeros((96, 128), np.uint8)
+        road[60:93, 25:103] = 255
+        road[~on_ground] = 0
+        pts = cv2.goodFeaturesToTrack(left, 300, 0.005, 3, mask=road)
+        found, status, _ = cv2.calcOpticalFlowPyrLK(left, right, pts, None, winSize=(9, 9), maxLevel=2)
+        ok = status.ravel() == 1
+        uv = pts.reshape(-1, 2)[ok]
+        disparity = uv[:, 0] - found.reshape(-1, 2)[ok, 0]
+        z = true[np.round(uv[:, 1]).astype(int), np.round(uv[:, 0]).astype(int)]
+        assert ok.sum() > 20
+        ratio = float(np.median(disparity * z / (rig.f * rig.baseline_m)))
+        assert abs(ratio - 1) < 0.03, f"grade {grade}: measured/true disparity {ratio:.4f}"

@@ -1,5 +1,6 @@
 """The nuisances of a real robot's data, drawn for the synthetic world: a calibration that is off from the rig,
-an estimator's pose graph instead of the exact one, motion blur, dirt and drops on the lenses.
+an estimator's pose graph instead of the exact one, motion blur, dirt and drops on the lenses, a ground that is not
+a plane and a vehicle that pitches, rolls and heaves on it.
 
 Pure functions of (options, rig or keyframes, seed, run), each from its own random stream so that one nuisance
 turned on changes nothing another draws. Presets say which are on (presets.Nuisances); no files, no rendering here.
@@ -12,12 +13,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .presets import CalibrationError, LensDirt, MotionBlur, PoseNoise
+from .presets import BodyMotion, CalibrationError, LensDirt, MotionBlur, PoseNoise
 
 # the random streams: np.random.default_rng([seed, ..., tag]) with a tag of its own per nuisance
 _CALIBRATION_TAG = 601
 _POSE_NOISE_TAG = 701
 _LENS_TAG = 1001
+_BODY_TAG = 1101
+_TERRAIN_TAG = 1103
 
 
 def so3_exp(phi_rad: np.ndarray) -> np.ndarray:
@@ -218,3 +221,86 @@ def lens(rad: np.ndarray, plan: LensPlan, t_s: float) -> np.ndarray:
         rim = np.float32(1) - np.float32(0.6) * np.exp(-(((d - 0.85 * rp) / np.float32(0.12 * rp)) ** 2))[..., None]
         out = out * (1 - m) + m * np.float32(0.85) * seen * rim
     return np.moveaxis(out, -1, 0)
+
+
+@dataclass
+class Terrain:
+    """The ground's height z = h(x, y) (m): a sum of plane waves, smooth everywhere and closed around any loop."""
+
+    amp: np.ndarray  # [k] m
+    kx: np.ndarray  # [k] rad/m
+    ky: np.ndarray  # [k] rad/m
+    phase: np.ndarray  # [k] rad
+
+    def height(self, x, y):
+        x, y = np.asarray(x), np.asarray(y)
+        out = np.zeros(np.broadcast(x, y).shape, np.result_type(x, y, np.float32))
+        for a, kx, ky, ph in zip(self.amp, self.kx, self.ky, self.phase):
+            out += a * np.sin(kx * x + ky * y + ph)
+        return out
+
+    def gradient(self, x, y):
+        """(dh/dx, dh/dy) at (x, y)."""
+        x, y = np.asarray(x), np.asarray(y)
+        gx = np.zeros(np.broadcast(x, y).shape, np.result_type(x, y, np.float32))
+        gy = np.zeros_like(gx)
+        for a, kx, ky, ph in zip(self.amp, self.kx, self.ky, self.phase):
+            c = a * np.cos(kx * x + ky * y + ph)
+            gx += kx * c
+            gy += ky * c
+        return gx, gy
+
+
+def make_terrain(opts: BodyMotion, seed: int, waves: int = 6) -> Terrain | None:
+    """The world's ground for `opts` (None when its grade is 0: the plane z = 0). The waves' directions are random
+    and their lengths 0.6-1.4 times ground_wavelength_m; the RMS of the slope's magnitude is opts.grade."""
+    if opts.grade <= 0:
+        return None
+    rng = np.random.default_rng([seed, _TERRAIN_TAG])
+    lam = opts.ground_wavelength_m * rng.uniform(0.6, 1.4, waves)
+    ang = rng.uniform(0, 2 * np.pi, waves)
+    k = 2 * np.pi / lam
+    amp = opts.grade * np.sqrt(2.0 / waves) / k  # each wave's slope has RMS amp * k / sqrt(2)
+    return Terrain(amp=amp, kx=k * np.cos(ang), ky=k * np.sin(ang), phase=rng.uniform(0, 2 * np.pi, waves))
+
+
+def _smooth_wave(s_m: np.ndarray, size: float, rng: np.random.Generator) -> np.ndarray:
+    """A smooth signal of arc length bounded by +-size: three sines of wavelengths 2-8 m with random weights."""
+    lam = rng.uniform(2.0, 8.0, 3)
+    w = rng.uniform(0.3, 1.0, 3)
+    ph = rng.uniform(0, 2 * np.pi, 3)
+    return size * (w[None] * np.sin(2 * np.pi * np.asarray(s_m)[:, None] / lam[None] + ph[None])).sum(1) / w.sum()
+
+
+def body_poses(opts: BodyMotion, terrain: Terrain | None, x, y, heading, s_m, seed: int, run: int) -> np.ndarray:
+    """Vehicle poses T_w_v [n,4,4] at planar positions (x, y, heading) and arc lengths s_m: standing on `terrain`
+    (its height, grade and camber) and moved by the run's suspension (pitch, roll, heave)."""
+    rng = np.random.default_rng([seed, run, _BODY_TAG])
+    pitch = np.deg2rad(_smooth_wave(s_m, opts.pitch_deg, rng))
+    roll = np.deg2rad(_smooth_wave(s_m, opts.roll_deg, rng))
+    z = _smooth_wave(s_m, opts.heave_m, rng)
+    c, s = np.cos(heading), np.sin(heading)
+    if terrain is not None:
+        gx, gy = terrain.gradient(x, y)
+        z = z + terrain.height(x, y)
+        pitch = pitch - np.arctan(gx * c + gy * s)  # uphill ahead: nose up (a negative rotation about y)
+        roll = roll + np.arctan(-gx * s + gy * c)  # ground rising to the left: left side up
+    yaw = np.stack([c, -s, 0 * c, s, c, 0 * c, 0 * c, 0 * c, 1 + 0 * c], -1).reshape(-1, 3, 3)
+    R = yaw @ so3_exp(np.stack([0 * pitch, pitch, 0 * pitch], -1)) @ so3_exp(np.stack([roll, 0 * roll, 0 * roll], -1))
+    T = np.zeros((len(R), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = np.stack([x, y, z], -1)
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def twists(T_w_v: np.ndarray, fps: float) -> np.ndarray:
+    """[n,6] body velocities of frames T_w_v taken at `fps`: each frame's motion to the next (the last frame's from
+    the one before) in its own frame, to first order."""
+    if len(T_w_v) < 2:
+        return np.zeros((len(T_w_v), 6))
+    D = np.linalg.inv(T_w_v[:-1]) @ T_w_v[1:]
+    D = np.concatenate([D, D[-1:]])
+    R = D[:, :3, :3]
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    return np.concatenate([D[:, :3, 3], w], 1) * fps

@@ -109,6 +109,19 @@ class LensDirt:
 
 
 @dataclass(frozen=True)
+class BodyMotion:
+    """The vehicle moves in 6 DOF: it stands on a ground that is not a plane (a smooth height field whose slope, the
+    road's grade and camber, is `grade` in RMS, over `ground_wavelength_m`) and its suspension pitches, rolls and
+    heaves it by up to these amounts, smoothly over 2-8 m, differently in every run."""
+
+    pitch_deg: float = 2.0
+    roll_deg: float = 1.5
+    heave_m: float = 0.03
+    grade: float = 0.03
+    ground_wavelength_m: float = 30.0
+
+
+@dataclass(frozen=True)
 class Nuisances:
     """Which nuisances a preset's world has (None: off) and their sizes. `+name` after a preset's name turns one on
     with its default sizes (get_preset("tiny+calibration_error"))."""
@@ -118,6 +131,7 @@ class Nuisances:
     motion_blur: MotionBlur | None = None
     movers: Movers | None = None
     lens_dirt: LensDirt | None = None
+    body_motion: BodyMotion | None = None
 
     def on(self) -> dict:
         """{name: options} of the nuisances that are on (what the fingerprint and dataset.json record)."""
@@ -131,6 +145,7 @@ NUISANCES = {
     "motion_blur": MotionBlur,
     "movers": Movers,
     "lens_dirt": LensDirt,
+    "body_motion": BodyMotion,
 }
 
 
@@ -358,6 +373,7 @@ def get_preset(name: str, **overrides) -> Preset:
 __all__ = [
     "NUISANCES",
     "PRESETS",
+    "BodyMotion",
     "CalibrationError",
     "LensDirt",
     "MotionBlur",

@@ -1,7 +1,10 @@
-"""The stereo renderer: vectorised ray casting of the ground plane, boxes, cylinders and ellipsoids with a depth
-buffer, then deferred lighting (sun, sky, headlights, street lamps), fog, lens flare and a sensor model.
+"""The stereo renderer: vectorised ray casting of the ground, boxes, cylinders and ellipsoids with a depth buffer,
+then deferred lighting (sun, sky, headlights, street lamps), fog, lens flare, the nuisances a preset turns on
+(movers, motion blur, lens dirt) and a sensor model.
 
-Left and right images are cast from their true camera centres. No file I/O here; no per-pixel Python loops.
+Left and right images are cast from their true camera centres: the ground from per-camera tables while the rig
+stands on the plane z = 0, per frame for any pose (body_motion: pitch, roll, a terrain). No file I/O here; no
+per-pixel Python loops.
 """
 
 from __future__ import annotations
@@ -170,6 +173,14 @@ class RunScene:
 
 def _prim_corners(boxes: Prims, cyls: Prims, ells: Prims) -> list[np.ndarray]:
     """Per primitive type, [n,8,3] corners of each primitive's axis-aligned bounding box."""
+    corners = _flat_corners(boxes, cyls, ells)
+    for i, p in enumerate((boxes, cyls, ells)):
+        if p.z0 is not None:
+            corners[i] = corners[i] + np.stack([0 * p.z0, 0 * p.z0, p.z0], 1)[:, None, :]
+    return corners
+
+
+def _flat_corners(boxes: Prims, cyls: Prims, ells: Prims) -> list[np.ndarray]:
     corners = []
     g = boxes.geom
     r = np.hypot(g[:, 3], g[:, 4])
@@ -199,6 +210,8 @@ def make_run_scene(world: World, run: int) -> RunScene:
     spec = world.preset.runs[run]
     look = make_look(spec, run, world.seed)
     boxes, cyls, ells = run_objects(world, run)
+    if world.terrain is not None:
+        boxes, cyls, ells = _on_ground(world.terrain, boxes, cyls, ells)
     corners = _prim_corners(boxes, cyls, ells)
     plan, lens = None, None
     nz = world.preset.nuisances
@@ -229,7 +242,27 @@ def make_run_scene(world: World, run: int) -> RunScene:
 
 
 def _concat(a: Prims, b: Prims) -> Prims:
-    return Prims(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("geom", "kind", "color", "seed", "extra")))
+    out = Prims(*(np.concatenate([getattr(a, k), getattr(b, k)]) for k in ("geom", "kind", "color", "seed", "extra")))
+    if a.z0 is not None or b.z0 is not None:
+        out.z0 = np.concatenate([np.zeros(len(p)) if p.z0 is None else p.z0 for p in (a, b)])
+    return out
+
+
+def _on_ground(terrain, boxes: Prims, cyls: Prims, ells: Prims) -> tuple[Prims, Prims, Prims]:
+    """The primitives standing on `terrain`: a box on the lowest ground under its footprint (so that no side
+    floats), a trunk, pole, crown or bush on the ground at its centre."""
+    g = boxes.geom
+    c, s = np.cos(g[:, 2]), np.sin(g[:, 2])
+    low = np.full(len(g), np.inf)
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        x = g[:, 0] + c * sx * g[:, 3] - s * sy * g[:, 4]
+        y = g[:, 1] + s * sx * g[:, 3] + c * sy * g[:, 4]
+        low = np.minimum(low, terrain.height(x, y))
+    out = []
+    for p, z0 in ((boxes, low), (cyls, terrain.height(cyls.geom[:, 0], cyls.geom[:, 1]))):
+        out.append(replace(p, z0=np.asarray(z0, np.float64)))
+    out.append(replace(ells, z0=np.asarray(terrain.height(ells.geom[:, 0], ells.geom[:, 1]), np.float64)))
+    return tuple(out)
 
 
 GRASS_REF = np.array([0.09, 0.2, 0.05], f32)  # the grass colour the world's ground raster was painted with
@@ -498,6 +531,8 @@ class Renderer:
         self.world = world
         self.rig = rig
         self._path_tree = None  # a KD-tree of the loop, for the movers nuisance
+        # body_motion: the camera leaves the pose the per-camera ground tables are for; cast the ground per frame
+        self._any_pose = world.preset.nuisances.body_motion is not None
         n_lev = len(world.ground.albedo)
         self.cams = {side: _Camera(rig, side, n_lev, world.ground.texel_m) for side in ("left", "right")}
         far = world.ground.albedo[-1].reshape(-1, 3).mean(0)
@@ -545,7 +580,8 @@ class Renderer:
             T_w_c = T_w_v @ cam.T_v_c
             R = T_w_c[:3, :3].astype(f32)
             D = [R[i, 0] * cam.dcam[0] + R[i, 1] * cam.dcam[1] + R[i, 2] for i in range(3)]
-            cams.append((T_w_c, D, cam.ground_t, np.zeros(cam.ground_t.shape, bool)))
+            ground_t = self._ground_hit(T_w_c[:3, 3], D)[0] if self._any_pose else cam.ground_t
+            cams.append((T_w_c, D, ground_t, np.zeros(ground_t.shape, bool)))
         gb = np.zeros((11,) + cams[0][2].shape, f32)
         rows = ([], [], [])
         boxes = np.stack([p[1] for p in parts])
@@ -557,6 +593,8 @@ class Renderer:
         for i in near_first[seen[near_first]]:
             _, _, *prims = parts[i]
             new = [Prims.from_rows(r, n) for r, n in zip(prims, (6, 5, 5))]
+            if self.world.terrain is not None:
+                new = list(_on_ground(self.world.terrain, *new))
             alone = replace(scene, boxes=new[0], cylinders=new[1], ellipsoids=new[2], corners=_prim_corners(*new))
             masks = []
             for T_w_c, D, ground_t, covered in cams:
@@ -572,6 +610,8 @@ class Renderer:
         if not any(rows):
             return scene
         new = [Prims.from_rows(r, n) for r, n in zip(rows, (6, 5, 5))]
+        if self.world.terrain is not None:
+            new = list(_on_ground(self.world.terrain, *new))
         return replace(
             scene,
             boxes=_concat(scene.boxes, new[0]),
@@ -610,7 +650,7 @@ class Renderer:
         T_w_c = T_w_v @ cam.T_v_c
         R = T_w_c[:3, :3].astype(f32)
         D = [R[i, 0] * cam.dcam[0] + R[i, 1] * cam.dcam[1] + R[i, 2] for i in range(3)]
-        t = cam.ground_t.copy()
+        t = self._ground_hit(T_w_c[:3, 3], D)[0] if self._any_pose else cam.ground_t.copy()
         self._objects(scene, T_w_c, T_w_c[:3, 3], D, t, np.zeros((11,) + t.shape, f32))
         return t
 
@@ -632,9 +672,67 @@ class Renderer:
         gb = np.zeros((11, H, W), f32)
         gb[2] = 1.0
         gb[9] = 2.0
-        self._ground(scene, T_w_v, cam, gb)
+        if self._any_pose:
+            t = self._ground_any(scene, O, D, cam, gb)
+        else:
+            self._ground(scene, T_w_v, cam, gb)
         self._objects(scene, T_w_c, O, D, t, gb)
         return self._shade(scene, T_w_v, T_w_c, O, D, t, gb, cam), t
+
+    def _ground_hit(self, O: np.ndarray, D: list[np.ndarray]):
+        """(depth [H,W], inf where the ray misses, and the hit's x, y) of rays O + t D (D with camera z = 1) on the
+        world's ground: the plane z = 0 or the terrain (Newton's method on the height along each ray)."""
+        Dz = D[2]
+        down = Dz < -1e-6
+        terrain = self.world.terrain
+        h0 = 0.0 if terrain is None else float(terrain.height(O[0], O[1]))
+        t = np.where(down, (f32(O[2] - h0)) / np.where(down, -Dz, f32(1)), f32(np.inf))
+        tt = np.where(down, t, f32(0))
+        if terrain is not None:
+            for _ in range(6):
+                x, y = f32(O[0]) + tt * D[0], f32(O[1]) + tt * D[1]
+                gx, gy = terrain.gradient(x, y)
+                f = f32(O[2]) + tt * Dz - terrain.height(x, y)
+                slope = Dz - gx * D[0] - gy * D[1]  # d f / d t: negative while the ray comes down onto the ground
+                tt = tt - f / np.minimum(slope, f32(-1e-6))
+            x, y = f32(O[0]) + tt * D[0], f32(O[1]) + tt * D[1]
+            f = f32(O[2]) + tt * Dz - terrain.height(x, y)
+            down &= (tt > 0) & (np.abs(f) < 1e-3)
+            t = np.where(down, tt, f32(np.inf)).astype(f32)
+        tt = np.where(down, t, f32(0))
+        return t, f32(O[0]) + tt * D[0], f32(O[1]) + tt * D[1], down
+
+    def _ground_any(self, scene: RunScene, O: np.ndarray, D: list[np.ndarray], cam: _Camera, gb: np.ndarray):
+        """The ground seen from any camera pose (`_ground`'s tables hold for the rig on the plane only): its depth
+        [H,W] (inf where no ray meets it), texture and normal into the G-buffer, each pixel at its own mip level."""
+        gr = self.world.ground
+        t, x, y, hit = self._ground_hit(O, D)
+        terrain = self.world.terrain
+        if terrain is not None:
+            gx, gy = terrain.gradient(x, y)
+            n = np.sqrt(gx * gx + gy * gy + 1)
+            gb[0], gb[1], gb[2] = np.where(hit, -gx / n, 0), np.where(hit, -gy / n, 0), np.where(hit, 1 / n, 1)
+        # the texel footprint, as the tables compute it: distance over focal length, stretched by the grazing angle
+        norm = cam.dnorm
+        sin_graze = np.where(hit, -(gb[0] * D[0] + gb[1] * D[1] + gb[2] * D[2]) / norm, 1)
+        fp = np.where(hit, t, 0) * norm / self.rig.f / np.sqrt(np.maximum(sin_graze, 1e-4))
+        n_lev = len(scene.ground)
+        lev = np.round(np.log2(np.maximum(fp, 1e-9) / gr.texel_m) - 0.2)
+        lev = np.where(hit, np.clip(lev, 0, n_lev - 1), -1).astype(int)
+        for level in np.unique(lev[lev >= 0]):
+            rows = np.flatnonzero((lev == level).any(1))
+            r0, r1 = int(rows[0]), int(rows[-1]) + 1
+            sc = f32(1.0 / (gr.texel_m * (1 << int(level))))
+            mx = ((x[r0:r1] - f32(gr.x0)) * sc - f32(0.5)).astype(f32)
+            my = ((y[r0:r1] - f32(gr.y0)) * sc - f32(0.5)).astype(f32)
+            tex = cv2.remap(
+                scene.ground[level], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=self._far
+            )
+            planes = np.moveaxis(tex, -1, 0).astype(f32) * f32(1 / 255.0)
+            m = lev[r0:r1] == level
+            gb[3:6, r0:r1][:, m] = planes[:3][:, m]
+            gb[10, r0:r1][m] = planes[3][m]
+        return t
 
     def _ground(self, scene: RunScene, T_w_v, cam: _Camera, gb: np.ndarray) -> None:
         gr = self.world.ground
@@ -665,15 +763,18 @@ class Renderer:
                 u0, u1, v0, v1 = rects[i]
                 Ds = [d[v0:v1, u0:u1] for d in D]
                 tz = t[v0:v1, u0:u1]
+                Oi = O if prims.z0 is None else O - np.array([0.0, 0.0, prims.z0[i]])  # on its ground
                 if ptype == 0:
                     res = _shade_box(
-                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], prims.extra[i], look, O, *Ds, tz
+                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], prims.extra[i], look, Oi, *Ds, tz
                     )
                 elif ptype == 1:
-                    res = _shade_cylinder(prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds, tz)
+                    res = _shade_cylinder(
+                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, Oi, *Ds, tz
+                    )
                 else:
                     res = _shade_ellipsoid(
-                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, O, *Ds, tz
+                        prims.kind[i], prims.geom[i], prims.color[i], prims.seed[i], look, Oi, *Ds, tz
                     )
                 if res is None:
                     continue
@@ -707,10 +808,11 @@ class Renderer:
         if look.headlights > 0:
             fwd = T_w_v[:3, 0]
             left = T_w_v[:3, 1]
-            axis = (fwd * np.cos(0.12) - np.array([0, 0, 1.0]) * np.sin(0.12)).astype(f32)
+            up = T_w_v[:3, 2]  # the vehicle's: the lamps pitch and roll with it
+            axis = (fwd * np.cos(0.12) - up * np.sin(0.12)).astype(f32)
             Eh = np.zeros(t.shape, f32)
             for sy in (-0.45, 0.45):
-                Hp = (T_w_v[:3, 3] + 0.5 * fwd + sy * left + np.array([0, 0, 0.7])).astype(f32)
+                Hp = (T_w_v[:3, 3] + 0.5 * fwd + sy * left + 0.7 * up).astype(f32)
                 vx, vy, vz = P[0] - Hp[0], P[1] - Hp[1], P[2] - Hp[2]
                 d2 = vx * vx + vy * vy + vz * vz
                 inv = 1.0 / (np.sqrt(d2) + f32(1e-3))

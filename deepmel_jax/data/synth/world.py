@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from ... import geometry
+from . import nuisances
 from .presets import Preset, RunSpec
 
 if TYPE_CHECKING:
@@ -227,11 +228,18 @@ def run_keyframes(path: LoopPath, preset: Preset, spec: RunSpec, run: int, seed:
         if np.hypot(fx[i] - fx[k], fy[i] - fy[k]) >= preset.keyframe_dist_m or abs(fh[i] - fh[k]) >= ang:
             keep.append(i)
     keep = np.asarray(keep)
-    T = geometry.xytheta_to_se3(np.stack([fx[keep], fy[keep], fh[keep]], axis=1))
+    body = preset.nuisances.body_motion
+    if body is None:
+        T = geometry.xytheta_to_se3(np.stack([fx[keep], fy[keep], fh[keep]], axis=1))
+        twist = _twist(fx, fy, fh, preset.fps)[keep]
+    else:  # on the ground's height field, pitched, rolled and heaved by the suspension: every frame, for the twists
+        terrain = nuisances.make_terrain(body, seed)
+        T_all = nuisances.body_poses(body, terrain, fx, fy, fh, frames, seed, run)
+        T, twist = T_all[keep], nuisances.twists(T_all, preset.fps)[keep]
     day_ns = (int(spec.day_of_year) * 86400 + int(round(spec.time_of_day * 3600))) * 1_000_000_000
     frame_ns = int(round(1e9 / preset.fps))
     t_ns = 1_577_836_800_000_000_000 + day_ns + keep.astype(np.int64) * frame_ns  # 2020-01-01 epoch
-    return Keyframes(T_w_v=T, t_ns=t_ns, s=frames[keep], lateral_m=fd[keep], twist=_twist(fx, fy, fh, preset.fps)[keep])
+    return Keyframes(T_w_v=T, t_ns=t_ns, s=frames[keep], lateral_m=fd[keep], twist=twist)
 
 
 def _twist(x: np.ndarray, y: np.ndarray, h: np.ndarray, fps: float) -> np.ndarray:
@@ -268,6 +276,7 @@ class Prims:
     color: np.ndarray  # [n, 3] float32
     seed: np.ndarray  # [n] int64
     extra: np.ndarray  # [n, 4] float32
+    z0: np.ndarray | None = None  # [n] height (m) of the ground each stands on; None: the plane z = 0
 
     @staticmethod
     def empty(ncols: int) -> "Prims":
@@ -295,7 +304,8 @@ class Prims:
         return len(self.kind)
 
     def take(self, idx) -> "Prims":
-        return Prims(self.geom[idx], self.kind[idx], self.color[idx], self.seed[idx], self.extra[idx])
+        z0 = None if self.z0 is None else self.z0[idx]
+        return Prims(self.geom[idx], self.kind[idx], self.color[idx], self.seed[idx], self.extra[idx], z0)
 
 
 @dataclass
@@ -320,6 +330,7 @@ class World:
     lamps: np.ndarray  # [n,3] lamp light positions
     ground: Ground
     skyline: np.ndarray  # [4, 8] harmonic amplitudes/phases of the distant hills
+    terrain: nuisances.Terrain | None = None  # the ground's height field (body_motion); None: the plane z = 0
 
     @property
     def kerb_m(self) -> float:
@@ -783,6 +794,9 @@ def build_world(preset: Preset, seed: int) -> World:
         lamps=lamps,
         ground=ground,
         skyline=skyline,
+        terrain=None
+        if preset.nuisances.body_motion is None
+        else nuisances.make_terrain(preset.nuisances.body_motion, seed),
     )
 
 
