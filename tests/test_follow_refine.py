@@ -394,3 +394,17 @@ def test_combine_weights_each_answer_by_its_information_in_c_s_frame():
         z1, P1 = fr.combine(xi, cov, T_c_nb, neighbour(far), cov_nb)
         np.testing.assert_allclose(z1, xi, atol=1e-12)
         np.testing.assert_allclose(P1, cov, rtol=1e-12)
+
+
+def test_the_refinement_table_of_one_test_run_has_its_vo_pairs_and_no_figure(tiny_synth, tmp_path):
+    """One test run gives VO pairs only: the table has them and no localization kind, draws no alignment figure
+    (it draws localization pairs), and a basin, measured on localization pairs, is refused in one line."""
+    from deepmel_jax.evaluation import refine as rv
+
+    ref = refine_workdir(tmp_path / "ref")
+    res = rv.evaluate_refinement(ref, tiny_synth, "tiny", runs=[3], max_pairs=2, out=tmp_path / "out")
+    assert set(res["kinds"]) == {"vo"} and res["kinds"]["vo"]["rows"][-1]["n"] == 2
+    assert "alignment_figure" not in res and not (tmp_path / "out" / "alignment.png").exists()
+    assert json.loads((tmp_path / "out" / "refine.json").read_text())["kinds"].keys() == {"vo"}
+    with pytest.raises(ConfigError, match=r"--basin-pairs 8: .* test runs \[3\] give none"):
+        rv.evaluate_refinement(ref, tiny_synth, "tiny", runs=[3], max_pairs=2, basin_pairs=8)

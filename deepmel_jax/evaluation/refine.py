@@ -201,6 +201,11 @@ def evaluate_refinement(
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
     by_kind = tables.cell_tables(graph, runs)  # every test pair, once: the table, the basin and the figure draw on it
+    if basin_pairs and not len(by_kind["loc"][0]):
+        raise ConfigError(
+            f"--basin-pairs {basin_pairs}: the basin is measured on localization pairs, and the test runs {runs} "
+            "give none (a localization pair needs two runs)"
+        )
     todo, answered = {}, []  # answered: per kind (target, cell ids, {method: answers}) for the recall
     for kind, (table, cell_ids) in by_kind.items():
         if len(table) == 0:
@@ -291,16 +296,17 @@ def evaluate_refinement(
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         loc_table = by_kind["loc"][0]
-        pick = loc_table[np.linspace(0, len(loc_table) - 1, 3).astype(int)]
-        result["alignment_figure"] = alignment_figure(
-            refine_fn,
-            params,
-            data,
-            pick,
-            _initial(graph, cfg, pick, None, 5)[0],
-            out / "alignment.png",
-            batch_size=stage.batch_size,
-        )
+        if len(loc_table):  # one test run gives VO pairs only: no localization pair to draw
+            pick = loc_table[np.linspace(0, len(loc_table) - 1, 3).astype(int)]
+            result["alignment_figure"] = alignment_figure(
+                refine_fn,
+                params,
+                data,
+                pick,
+                _initial(graph, cfg, pick, None, 5)[0],
+                out / "alignment.png",
+                batch_size=stage.batch_size,
+            )
         atomic.write_text(out / "refine.json", json.dumps(result, indent=2))
         atomic.write_text(out / "refine.md", "\n".join(md) + "\n")
         evaluation = Path(predictions).parent if isinstance(predictions, (str, Path)) else None
