@@ -1,5 +1,6 @@
 """Faults during training never lose work or give a silent wrong result: SIGKILL (also inside a save), SIGTERM and
-SIGINT, a damaged checkpoint, a second run on the workdir, a full disk, and non-finite labels or loss.
+SIGINT, a damaged checkpoint, a second run on the workdir, a full disk, and non-finite labels or loss; for the
+networks' trainer and for the refinement's, which runs under the same run control (training/control.py).
 
 Each faulted run is rerun to the end and compared with one uninterrupted run: bitwise parameters, same metrics.
 """
@@ -30,7 +31,7 @@ from deepmel_jax.data.pipeline import train_indices
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.nets import inference
 from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
-from deepmel_jax.training import control, train
+from deepmel_jax.training import control, refine, train
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +48,15 @@ def reference(loop_data, tmp_path_factory):
     return workdir
 
 
+@pytest.fixture(scope="module")
+def refine_reference(tiny_synth, tmp_path_factory):
+    """The workdir of one uninterrupted refinement run, in this process (the CLI's XLA flags and compilation cache:
+    the same numerics)."""
+    workdir = tmp_path_factory.mktemp("faults") / "refine-ref"
+    refine.train_and_evaluate(load_config("tiny", fh.REFINE.overrides), workdir, data_root=tiny_synth, progress=False)
+    return workdir
+
+
 def error_line(err: str) -> str:
     """The one line a failed CLI run printed, checked to be the only one."""
     lines = [line for line in err.strip().splitlines() if line.strip()]
@@ -59,8 +69,7 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
     args = fh.train_args(workdir, loop_data)
     # 1: killed inside the save of latest step 6, after orbax wrote it and before it renamed it into place.
     mark = tmp_path / "in-save"
-    proc = fh.start(args, "pause_in_save", FAULT_STEP=6, FAULT_MARK=mark)
-    assert fh.wait_for(mark.exists, proc, what="the save of step 6"), proc.communicate()[1][-2000:]
+    proc = fh.start_paused_in_save(args, 6, mark)
     # While it runs, a second run on its workdir is refused at once and leaves it alone.
     busy = subprocess.run(
         [sys.executable, "-m", "deepmel_jax.train", *args],
@@ -79,13 +88,7 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
     # 2, 3: killed at random moments once the rerun has trained past where it resumed.
     rng = random.Random()
     for kill in range(2):
-        before = max(fh.steps_on_disk(workdir), default=0)
-        proc = fh.start(args)
-        trained = fh.wait_for(lambda: fh.trained_past(workdir, before), proc, what="training to go on")
-        time.sleep(rng.uniform(0.0, 0.6))
-        proc.send_signal(signal.SIGKILL)  # the lock dies with it: the next run starts
-        proc.wait()
-        assert trained or proc.returncode == 0, proc.communicate()[1][-2000:]
+        fh.kill_at_random(args, workdir, rng)
     rc, out, err = fh.finish(fh.start(args))
     assert rc == 0, err[-2000:]
     assert not list((workdir / "checkpoints" / "latest").glob("*tmp*"))  # the killed save's folder was cleaned up
@@ -107,8 +110,7 @@ def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_bac
     assert "resuming at step 8" in out and "interrupted by SIGINT at step 11" in error_line(err)
     assert fh.steps_on_disk(workdir) == [9, 11]
     # The user's case: a truncated file in the newest checkpoint (a JSONDecodeError on resume, before).
-    meta = workdir / "checkpoints" / "latest" / "11" / "meta" / "metadata"
-    meta.write_bytes(meta.read_bytes()[:40])
+    fh.truncate_meta(workdir, 11)
     rc, out, err = fh.finish(fh.start(command[3:]))
     assert rc == 0, err[-2000:]
     assert "resuming at step 9" in out
@@ -116,6 +118,52 @@ def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_bac
     assert (workdir / "checkpoints" / "unreadable" / "latest-11").is_dir()  # set aside, not deleted
     # The log window open at the SIGTERM (steps 7-8) was saved with its checkpoint: the step-9 line matches too.
     fh.assert_same_run(workdir, reference)
+
+
+def test_the_refinement_killed_five_times_twice_inside_a_save_resumes_identical(refine_reference, tiny_synth, tmp_path):
+    """The refinement's trainer, SIGKILLed inside its saves of latest steps 6 and 9 (a second run on its workdir
+    refused meanwhile) and at three random moments (seeded), then rerun: the uninterrupted run's parameters, bit for
+    bit, and its metrics."""
+    workdir = tmp_path / "killed"
+    args = fh.REFINE.args(workdir, tiny_synth)
+    for step, kept in ((6, [3]), (9, [3, 6])):
+        proc = fh.start_paused_in_save(args, step, tmp_path / f"in-save-{step}")
+        if step == 6:
+            with pytest.raises(control.WorkdirInUse, match=rf"already using it \(pid {proc.pid} on "):
+                refine.train_and_evaluate(
+                    load_config("tiny", fh.REFINE.overrides), workdir, data_root=tiny_synth, progress=False
+                )
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert fh.steps_on_disk(workdir) == kept  # the step being saved is not there; the one before it is whole
+    rng = random.Random(40)
+    for kill in range(3):
+        fh.kill_at_random(args, workdir, rng)
+    rc, out, err = fh.finish(fh.start(args))
+    assert rc == 0, err[-2000:]
+    assert not list((workdir / "checkpoints" / "latest").glob("*tmp*"))
+    fh.assert_same_run(workdir, refine_reference, fh.REFINE)
+
+
+def test_the_refinement_saves_its_step_on_sigterm_then_a_truncated_one_falls_back(
+    refine_reference, tiny_synth, tmp_path
+):
+    workdir = tmp_path / "stopped"
+    args = fh.REFINE.args(workdir, tiny_synth)
+    rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))  # while batch 7 is made: step 8 runs, then stops
+    line = error_line(err)
+    assert rc == 128 + signal.SIGTERM, err[-2000:]
+    assert "interrupted by SIGTERM at step 8" in line
+    assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
+    command = shlex.split(line.split("resume with: ", 1)[1])
+    assert command == ["python", "-m", "deepmel_jax.train", *args]
+    fh.truncate_meta(workdir, 8)
+    rc, out, err = fh.finish(fh.start(command[3:]))
+    assert rc == 0, err[-2000:]
+    assert "resuming at step 6" in out
+    assert "checkpoints/latest/8 does not read back (JSONDecodeError" in err and "using checkpoint" in err
+    assert (workdir / "checkpoints" / "unreadable" / "latest-8").is_dir()
+    fh.assert_same_run(workdir, refine_reference, fh.REFINE)
 
 
 def _corrupt_step(step_dir: Path) -> None:
