@@ -10,7 +10,12 @@ PKG = Path(__file__).resolve().parent.parent / "deepmel_jax"
 # Function-local imports that are there on purpose, each for a reason an import at the top cannot serve:
 # the package's lazy reuse API (import deepmel_jax must not start JAX before a CLI sets XLA's flags), and the
 # command-line modules' `if __name__ == "__main__"` blocks that set those flags before jax loads.
-ALLOWED_LOCAL = {("deepmel_jax", "deepmel_jax.nets"), ("deepmel_jax", "deepmel_jax.nets.inference")}
+ALLOWED_LOCAL = {
+    ("deepmel_jax", "deepmel_jax.nets"),
+    ("deepmel_jax", "deepmel_jax.nets.inference"),
+    ("deepmel_jax", "deepmel_jax.evaluation"),
+    ("deepmel_jax", "deepmel_jax.evaluation.follow"),
+}
 
 
 def module_name(path: Path) -> str:

@@ -209,6 +209,11 @@ class PointCache:
             self._items[key] = pts
         return pts
 
+    def forget(self, v) -> None:
+        """Drop vertex v's points (a live frame that will not be asked for again)."""
+        with self._lock:
+            self._items.pop((int(v[0]), int(v[1])), None)
+
     def prefetch(self, vertices, workers: int | None = None) -> None:
         """Compute the points of every vertex not cached yet, on `workers` threads (default: one per CPU; OpenCV
         releases the GIL while it decodes and matches)."""

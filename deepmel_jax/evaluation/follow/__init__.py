@@ -1,29 +1,26 @@
 """The paper's path-following experiment, one module per part: `loop` (PathTracker.advance per live keyframe,
 follow_path over a run), `teach` (the teach run's windows, the teach keyframe choice, relocalization), `fusion` (the
-Fusion rules), `monitor` (the IntegrityMonitor: the error bound and its updates), `sources` (the network, the
-classical baseline and the refinement behind one Localizer interface), `summary` (follow.json's figures, the
-all-pairs table, figures, trajectories) and `run` (the offline `follow` and `follow_all` commands).
+Fusion rules), `monitor` (the IntegrityMonitor: the error bound and its updates), `localizers` (the Localizer
+interface, the networks and the classical localizer it runs), `sources` (network, baseline and refinement behind one
+Source interface), `refined` (the refinement in follow), `follower` (the streaming Follower), `teachmap` (the
+TeachMap it follows), `summary` (follow.json's figures, the all-pairs table, figures, trajectories) and `run` (the
+offline `follow` and `follow_all`: loops over Follower.step).
 
 The names below are the package's API (deepmel_jax.follow and the demo call follow / follow_all; tests and notebooks
 use the rest). It never trains anything.
 """
 
 from ..integrity import LOST, STATUS_NAMES, TRACKING, UNCERTAIN
+from .follower import Estimate, Follower
 from .fusion import Covariance, Fixed, Fusion, Kalman, Variance, fuse, make_fusion, steady_state_gains, val_rmse
-from .loop import SIGNALS, PathTracker, Step, follow_path
+from .localizers import Localizer, network_localizer, variance_scale, vo_steps_and_variance, with_sigma
+from .loop import SIGNALS, PathTracker, Step, check_settings, follow_path
 from .monitor import IntegrityMonitor
-from .run import bound_settings, check_settings, detection_settings, follow, follow_all
-from .sources import (
-    Localizer,
-    RefineCache,
-    network_localizer,
-    refine_stage,
-    variance_scale,
-    vo_steps_and_variance,
-    with_sigma,
-)
+from .run import bound_settings, detection_settings, follow, follow_all
+from .sources import RefineCache, refine_stage
 from .summary import INITIAL_ESTIMATE, all_pairs_markdown, fmt, pair_row, summarize
 from .teach import Route, ground_truth_teach, relocalize, teach_in_first_frame
+from .teachmap import TeachMap
 
 __all__ = [
     "INITIAL_ESTIMATE",
@@ -33,7 +30,9 @@ __all__ = [
     "TRACKING",
     "UNCERTAIN",
     "Covariance",
+    "Estimate",
     "Fixed",
+    "Follower",
     "Fusion",
     "IntegrityMonitor",
     "Kalman",
@@ -42,6 +41,7 @@ __all__ = [
     "RefineCache",
     "Route",
     "Step",
+    "TeachMap",
     "Variance",
     "all_pairs_markdown",
     "bound_settings",

@@ -79,8 +79,9 @@ class Fusion:
 
     name = "fusion"
 
-    def propagate(self, k: int, vo_step: np.ndarray) -> None:
-        """Live keyframe k: the estimate was moved by the VO step T_{k, k-1}."""
+    def propagate(self, k: int, vo_step: np.ndarray, noise: np.ndarray | None = None) -> None:
+        """Live keyframe k: the estimate was moved by the VO step T_{k, k-1}, of error variance (or covariance)
+        `noise` where the rule needs one and was not given the run's at construction."""
 
     def weights(self, k: int, c: int):
         """The localization's weight (one, or one per DOF x, y, theta) at live keyframe k against teach index c."""
@@ -140,20 +141,23 @@ class Kalman(Fusion):
 class Variance(Fusion):
     """A Kalman filter per DOF on predicted variances, keyframe by keyframe (eval.follow_fusion = "variance").
 
-    q [n-1, 3]: each VO step's error variance (x m^2, y m^2, theta rad^2); the prior variance grows by it, and y's
-    also by the step length^2 times the heading variance. r(k, c) -> [3]: the localization's error variance. The
-    initial estimate is exact (variance 0); the gains are recorded ("gain", NaN where nothing was fused).
+    q [n-1, 3]: each VO step's error variance (x m^2, y m^2, theta rad^2; None: each step's given to propagate,
+    as a live follower has it); the prior variance grows by it, and y's also by the step length^2 times the heading
+    variance. r(k, c) -> [3]: the localization's error variance. The initial estimate is exact (variance 0); the
+    gains are recorded ("gain", NaN where nothing was fused).
     """
 
     name = "variance"
 
-    def __init__(self, q: np.ndarray, r: Callable[[int, int], np.ndarray]):
-        self.q, self.r = np.asarray(q, np.float64), r
+    def __init__(self, q: np.ndarray | None, r: Callable[[int, int], np.ndarray]):
+        self.q, self.r = (None if q is None else np.asarray(q, np.float64)), r
         self.var = np.zeros(3)  # the estimate's error variance per DOF
-        self.gain = np.full((len(self.q), 3), np.nan)
+        self.gain: list[np.ndarray] = []  # per propagated keyframe
 
-    def propagate(self, k: int, vo_step: np.ndarray) -> None:
-        self.var = integrity.propagate_variance(self.var, self.q[k - 1], vo_step)
+    def propagate(self, k: int, vo_step: np.ndarray, noise: np.ndarray | None = None) -> None:
+        q = self.q[k - 1] if noise is None else np.asarray(noise, np.float64)
+        self.var = integrity.propagate_variance(self.var, q, vo_step)
+        self.gain.append(np.full(3, np.nan))
 
     def weights(self, k: int, c: int):
         w = self.gain[k - 1] = self.var / (self.var + np.asarray(self.r(k, c), np.float64))
@@ -167,13 +171,14 @@ class Variance(Fusion):
         return {"weight_loc": "variance", "weight_propagated": "variance"}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"gain": self.gain}
+        return {"gain": np.array(self.gain, np.float64).reshape(-1, 3)}
 
 
 class Covariance(Fusion):
     """A Kalman filter on the full 3x3 covariance (follow --refine: the refinement's calibrated covariances).
 
-    q [n-1, 3, 3]: each VO step T_{k, k-1}'s covariance; r(k, c) -> [3, 3]: the localization's. The estimate
+    q [n-1, 3, 3]: each VO step T_{k, k-1}'s covariance (None: given to propagate); r(k, c) -> [3, 3]: the
+    localization's. The estimate
     T_{c, k} = T_{c, k-1} (+) T_{k-1, k} is linearised at a small heading of the live keyframe against the teach
     one (as Variance is): P <- F P F^T + J q J^T, F = [[1, 0, -b_y], [0, 1, b_x], [0, 0, 1]] with b the inverse
     step, J the inverse's Jacobian. The gain is K = P (P + R)^-1 and the posterior (I - K) P (I - K)^T + K R K^T.
@@ -181,18 +186,20 @@ class Covariance(Fusion):
 
     name = "covariance"
 
-    def __init__(self, q: np.ndarray, r: Callable[[int, int], np.ndarray]):
-        self.q, self.r = np.asarray(q, np.float64).reshape(-1, 3, 3), r
+    def __init__(self, q: np.ndarray | None, r: Callable[[int, int], np.ndarray]):
+        self.q, self.r = (None if q is None else np.asarray(q, np.float64).reshape(-1, 3, 3)), r
         self.P = np.zeros((3, 3))
-        self.gain = np.full((len(self.q), 3), np.nan)
+        self.gain: list[np.ndarray] = []
 
-    def propagate(self, k: int, vo_step: np.ndarray) -> None:
+    def propagate(self, k: int, vo_step: np.ndarray, noise: np.ndarray | None = None) -> None:
         x, y, th = np.asarray(vo_step, np.float64)
         c, s = np.cos(th), np.sin(th)
         b = geometry.se2_invert(np.array([x, y, th]))
         F = np.array([[1.0, 0.0, -b[1]], [0.0, 1.0, b[0]], [0.0, 0.0, 1.0]])
         J = np.array([[-c, -s, s * x - c * y], [s, -c, c * x + s * y], [0.0, 0.0, -1.0]])  # d inverse / d step
-        self.P = F @ self.P @ F.T + J @ self.q[k - 1] @ J.T
+        q = self.q[k - 1] if noise is None else np.asarray(noise, np.float64)
+        self.P = F @ self.P @ F.T + J @ q @ J.T
+        self.gain.append(np.full(3, np.nan))
 
     def weights(self, k: int, c: int):
         R = np.asarray(self.r(k, c), np.float64)
@@ -209,19 +216,20 @@ class Covariance(Fusion):
         return {"weight_loc": "covariance", "weight_propagated": "covariance"}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {"gain": self.gain}
+        return {"gain": np.array(self.gain, np.float64).reshape(-1, 3)}
 
 
 def make_fusion(
     cfg_eval: EvalConfig,
     vo_workdir,
     loc_workdir,
-    vo_steps: np.ndarray,
+    step_m: float,
     q: np.ndarray | None = None,
     r: Callable[[int, int], np.ndarray] | None = None,
 ) -> Fusion:
-    """The config's fusion rule: Fixed(eval.follow_weight_loc), Kalman from both workdirs' validation RMSE and the
-    live run's median VO step, or Variance(q, r) from the networks' predicted variances."""
+    """The config's fusion rule: Fixed(eval.follow_weight_loc), Kalman from both workdirs' validation RMSE and a
+    step length step_m (median_step_m: the live run's median VO step), or Variance(q, r) from the networks'
+    predicted variances."""
     if cfg_eval.follow_fusion == "fixed":
         return Fixed(float(cfg_eval.follow_weight_loc))
     if cfg_eval.follow_fusion == "variance":
@@ -232,5 +240,9 @@ def make_fusion(
             'classical localizer has none (use eval.follow_fusion = "fixed")'
         )
     why = 'training has not finished; eval.follow_fusion = "kalman" takes its noise from it'
-    step = float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0
-    return Kalman.from_rmse(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step)
+    return Kalman.from_rmse(val_rmse(vo_workdir, why), val_rmse(loc_workdir, why), step_m)
+
+
+def median_step_m(vo_steps: np.ndarray) -> float:
+    """The median length (m) of VO steps [n, 3]; 0 for none."""
+    return float(np.median(np.hypot(vo_steps[:, 0], vo_steps[:, 1]))) if len(vo_steps) else 0.0

@@ -18,8 +18,8 @@ from ...errors import ConfigError
 from .. import integrity
 from ..integrity import LOST, TRACKING, UNCERTAIN
 from .fusion import Fusion, fuse
+from .localizers import Localizer, pose_or_nan
 from .monitor import IntegrityMonitor, localization_evidence
-from .sources import Localizer, pose_or_nan
 from .teach import Route, ground_truth_teach, pose_gap, relative_poses, search
 
 SIGNALS = ("innovation_m", "innovation_deg", "consistency_m", "consistency_deg", "teach_distance_m")
@@ -73,6 +73,29 @@ def gate(
     return good, (inn_m, inn_deg, con_m, con_deg, teach_distance_m)
 
 
+def check_settings(gates: EvalConfig) -> None:
+    """ConfigError naming the eval.follow_* setting (window, fusion, detection, alert limits) that cannot work."""
+    integrity.check_limits(gates)
+    if gates.follow_window < 0 or not 0.0 <= gates.follow_weight_loc <= 1.0:
+        raise ConfigError(
+            f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
+            f"got {gates.follow_window} and {gates.follow_weight_loc}"
+        )
+    if gates.follow_fusion not in ("fixed", "kalman", "variance"):
+        raise ConfigError(f'eval.follow_fusion: expected "fixed", "kalman" or "variance", got {gates.follow_fusion!r}')
+    for key in ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m"):
+        if not getattr(gates, key) > 0:
+            raise ConfigError(f"eval.{key} must be > 0, got {getattr(gates, key)}")
+    for key, low in (
+        ("follow_lost_after", 1),
+        ("follow_search_stride", 1),
+        ("follow_search_window", 0),
+        ("follow_relocalize_support", 0),
+    ):
+        if getattr(gates, key) < low:
+            raise ConfigError(f"eval.{key} must be >= {low}, got {getattr(gates, key)}")
+
+
 def status_after(bad_run: int, g: EvalConfig) -> int:
     """tracking after a good keyframe, lost from eval.follow_lost_after bad ones in a row, uncertain before."""
     return TRACKING if bad_run == 0 else (LOST if bad_run >= g.follow_lost_after else UNCERTAIN)
@@ -104,15 +127,16 @@ class PathTracker:
         self.track = Track(c, est, est)
         self.monitor = IntegrityMonitor.start(est, g, vo_variance_known and localizer.variance is not None)
 
-    def advance(self, k: int, vo_step: np.ndarray, vo_var: np.ndarray | None) -> Step:
+    def advance(self, k: int, vo_step: np.ndarray, vo_var: np.ndarray | None, noise=None) -> Step:
         """Live keyframe k, moved by the VO step T_{k, k-1} (vo_step [3]) of calibrated error variance vo_var [3]
-        (None: none known, no bound through the fusion and no model-based bound)."""
+        (None: none known, no bound through the fusion and no model-based bound); noise: the step's variance or
+        covariance for a Variance or Covariance rule not given the run's."""
         track, route, g, monitor = self.track, self.route, self.g, self.monitor
         step_back = geometry.se2_invert(vo_step)
         p, teach_distance_m = self._choose_teach(step_back)
         loc = pose_or_nan(self.localizer.one(k, track.c))
         good, signals = gate(loc, p, track.carried, teach_distance_m, g)
-        self.fusion.propagate(k, vo_step)
+        self.fusion.propagate(k, vo_step, noise)
         use = (good or not g.follow_recovery) and bool(np.isfinite(loc).all())
         w = self.fusion.weights(k, track.c) if use else 0.0
         track.est = fuse(p, loc, w) if use else p

@@ -175,7 +175,8 @@ class RefinedPairs:
     from what is kept (each keyframe's own refinement) and refines the rest from the network's answers (a
     relocalization's search). variance(k, c) is the diagonal of the covariance of one(k, c)'s answer (follow
     multiplies its sigma by the calibration's scale); covariance(k, c) is the full calibrated
-    3x3, for follow.Covariance. Batches: one pair, then NEIGHBOURS pairs (padded): two static shapes.
+    3x3, for fusion.Covariance. Batches: one pair, then NEIGHBOURS pairs (padded): two static shapes. live_vertex(k):
+    the vertex of live keyframe k whose images the stage reads (default graph.poses(repeat_run)[k]; a Follower's).
     """
 
     def __init__(
@@ -189,19 +190,23 @@ class RefinedPairs:
         T_0_teach,
         cal,
         with_neighbours: bool = False,
+        live_vertex: Callable[[int], tuple[int, int]] | None = None,
     ):
         self.stage, self.first_stage, self.neighbours, self.cal = stage, first_stage, neighbours, cal
         self.with_neighbours = with_neighbours
         self.combined: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.T_0_teach = np.asarray(T_0_teach, np.float64)
-        self.live, self.teach = graph.poses(repeat_run), graph.poses(teach_run)
-        self.teach_run, self.repeat_run = teach_run, repeat_run
+        self.teach = graph.poses(teach_run)
+        if live_vertex is None:
+            live = graph.poses(repeat_run)
+            live_vertex = lambda k: (repeat_run, live[k])  # noqa: E731
+        self.live_vertex, self.teach_run = live_vertex, teach_run
         self.k, self.kept = -1, {}
         self.refined = self.rejected = 0
 
     def _rows(self, k: int, cs: np.ndarray) -> np.ndarray:
         rows = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)  # labels stay 0: the solver never reads them
-        rows["src_run"], rows["src_pose"] = self.repeat_run, self.live[k]
+        rows["src_run"], rows["src_pose"] = self.live_vertex(k)
         rows["tgt_run"], rows["tgt_pose"] = self.teach_run, self.teach[np.asarray(cs)]
         return rows
 

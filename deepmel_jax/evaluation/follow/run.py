@@ -6,7 +6,6 @@ the trajectories; they never train anything.
 
 from __future__ import annotations
 
-import contextlib
 import json
 from pathlib import Path
 from typing import Sequence
@@ -19,32 +18,11 @@ from ...data import sampling, workdirs
 from ...errors import ConfigError
 from ...nets import inference
 from .. import integrity
-from .loop import follow_path
-from .sources import BaselineSource, Leg, NetworkSource, RefineCache, RefinedSource, Source
+from .follower import Follower
+from .fusion import median_step_m
+from .loop import check_settings, initial_estimate, path_arrays
+from .sources import Leg, RefineCache, Source, make_source
 from .summary import all_pairs_markdown, fmt, pair_row, summarize, write_figures, write_trajectories
-
-
-def check_settings(gates: EvalConfig) -> None:
-    """ConfigError naming the eval.follow_* setting (window, fusion, detection, alert limits) that cannot work."""
-    integrity.check_limits(gates)
-    if gates.follow_window < 0 or not 0.0 <= gates.follow_weight_loc <= 1.0:
-        raise ConfigError(
-            f"eval.follow_window must be >= 0 and eval.follow_weight_loc in [0, 1]; "
-            f"got {gates.follow_window} and {gates.follow_weight_loc}"
-        )
-    if gates.follow_fusion not in ("fixed", "kalman", "variance"):
-        raise ConfigError(f'eval.follow_fusion: expected "fixed", "kalman" or "variance", got {gates.follow_fusion!r}')
-    for key in ("follow_gate_m", "follow_gate_deg", "follow_max_teach_distance_m"):
-        if not getattr(gates, key) > 0:
-            raise ConfigError(f"eval.{key} must be > 0, got {getattr(gates, key)}")
-    for key, low in (
-        ("follow_lost_after", 1),
-        ("follow_search_stride", 1),
-        ("follow_search_window", 0),
-        ("follow_relocalize_support", 0),
-    ):
-        if getattr(gates, key) < low:
-            raise ConfigError(f"eval.{key} must be >= {low}, got {getattr(gates, key)}")
 
 
 def detection_settings(gates: EvalConfig) -> dict:
@@ -130,41 +108,38 @@ def open_leg(
     )
 
 
-def make_source(leg: Leg, localizer: str, features: str, calibration, refine) -> Source:
-    """The pair's source: the classical baseline, the localization network, or the network refined by `refine`."""
-    if localizer == "baseline":
-        return BaselineSource(leg, features, calibration)
-    return NetworkSource(leg) if refine is None else RefinedSource(leg, refine)
-
-
 def follow_leg(leg: Leg, source: Source) -> tuple[dict, dict]:
-    """(follow.npz's arrays, follow.json's dict without the trajectories) of one pair from its source."""
+    """(follow.npz's arrays, follow.json's dict without the trajectories) of one recorded pair: a Follower of it,
+    stepped keyframe by keyframe, its VO computed for the whole run in batches (it does not depend on the teach
+    keyframes chosen); the first keyframe's estimate is the ground truth (the paper's known first localization)."""
     cfg, graph = leg.cfg, leg.graph
+    n = len(graph.poses(leg.repeat_run))
+    if n < 2:
+        raise ConfigError(f"run {leg.repeat_run} has {n} keyframe(s); path following needs at least 2")
     odometry = source.odometry()
-    with contextlib.ExitStack() as stack:
-        localize = source.localizer(stack)
-        fusion = source.fusion(odometry, localize)
-        path = follow_path(
-            graph,
-            leg.teach_run,
-            leg.repeat_run,
-            odometry.steps,
-            localize,
-            fusion,
-            cfg.eval.follow_window,
-            cfg.eval,
-            odometry.variance,
-            leg.route,
-        )
+    gt_c, c, est = initial_estimate(graph, leg.teach_run, leg.repeat_run)
+    with Follower.recorded(leg, source, odometry, median_step_m(odometry.steps), (c, est)) as follower:
+        steps = [follower.step_recorded().step for _ in range(n)][1:]
+    path = path_arrays(
+        graph, leg.teach_run, leg.repeat_run, gt_c, steps, odometry.variance is not None, follower.fusion
+    )
     names = {r: graph.run_name(r) for r in (leg.teach_run, leg.repeat_run)}
     num_teach = len(graph.poses(leg.teach_run))
     limits = integrity.Limits.of(cfg.eval)
     summary = summarize(
-        path, leg.teach_run, leg.repeat_run, names, cfg.eval.follow_window, fusion, num_teach, graph.closed_loop, limits
+        path,
+        leg.teach_run,
+        leg.repeat_run,
+        names,
+        cfg.eval.follow_window,
+        follower.fusion,
+        num_teach,
+        graph.closed_loop,
+        limits,
     )
     records = source.records()
     summary["integrity"].update(records.pop("integrity"))
-    fused_available = odometry.variance is not None and localize.variance is not None
+    fused_available = odometry.variance is not None and follower.localizer.variance is not None
     summary["integrity"]["bound"] = bound_settings(cfg.eval, fused_available)
     summary["detection"] = detection_settings(cfg.eval)
     summary["localizer"] = source.name

@@ -1,13 +1,12 @@
-"""The localization sources of path following behind one small interface: `Localizer` (the callables the loop asks),
-and a `Source` per kind (the network, the classical baseline, the refinement) that gives one followed pair its VO
-steps, its Localizer, its fusion rule and follow.json's account of them.
+"""The localization sources of path following behind one small interface: a `Source` per kind (the network, the
+classical baseline, the refinement) gives a follower its VO (a recorded run's in batches, or live pair by pair),
+its Localizer, its fusion rule and follow.json's account of them; a `Leg` is what they run with.
 
-Loads networks and images through the data pipeline; writes nothing.
+Loads networks through nets.inference and images through the data pipeline; writes nothing.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -15,162 +14,24 @@ from typing import Callable
 
 import numpy as np
 
-from ... import geometry
 from ...config import Config
-from ...data import sampling, workdirs
-from ...data.pipeline import ImageCache, Pipeline, load_batch
+from ...data import sampling
+from ...data.pipeline import ImageCache, Pipeline
 from ...errors import ConfigError
 from ...nets import inference
 from .. import baseline
 from . import refined
 from .fusion import Covariance, Fusion, make_fusion, val_rmse
+from .localizers import (
+    Localizer,
+    NetworkOdometry,
+    baseline_localizer,
+    network_localizer,
+    variance_scale,
+    vo_steps_and_variance,
+    with_sigma,
+)
 from .teach import Route
-
-
-@dataclass(frozen=True)
-class Localizer:
-    """The localizer path following asks: one(k, c) -> T_{(teach, c), (live, k)} [3] or None (no estimate),
-    many(k, cs) -> [m, 3] for a relocalization search and the neighbours' answers (default: `one` in a loop), and
-    variance(k, c) -> [3] the error variance of one(k, c) (x m^2, y m^2, theta rad^2), times variance_scale^2 in
-    the protection level (sigma). Without `variance` the localizer claims no error of its own: its protection
-    level is what it observes (integrity.protection_level)."""
-
-    one: Callable[[int, int], np.ndarray | None]
-    many: Callable[[int, np.ndarray], np.ndarray] | None = None
-    variance: Callable[[int, int], np.ndarray] | None = None
-    variance_scale: np.ndarray | float = 1.0
-
-    def sigma(self, k: int, c: int) -> np.ndarray:
-        if self.variance is None:
-            return np.zeros(3)
-        return np.sqrt(np.asarray(self.variance(k, c), np.float64)) * self.variance_scale
-
-    def search(self, k: int, cs: np.ndarray) -> np.ndarray:
-        if self.many is not None:
-            return np.asarray(self.many(k, cs), np.float64).reshape(len(cs), 3)
-        return np.stack([pose_or_nan(self.one(k, int(s))) for s in cs]).reshape(len(cs), 3)
-
-
-def pose_or_nan(z) -> np.ndarray:
-    """A localizer's answer as a float64 (x, y, theta); None (no estimate) as NaNs."""
-    return np.full(3, np.nan) if z is None else np.asarray(z, np.float64)
-
-
-def network_localizer(
-    graph,
-    model,
-    params,
-    pipe: Pipeline,
-    teach_run: int,
-    repeat_run: int,
-    symmetric: bool = False,
-    variance: bool = False,
-) -> Localizer:
-    """The Localizer of the localization network: one fixed-shape call per step (the teach keyframe chosen at that
-    step decides the pair), and one batch for a relocalization search or the neighbours.
-    variance: its `variance(k, c)` -> [3] is the variance head's error variance of that localization; `one(k, c)`
-    computes both in one forward pass and variance(k, c) right after it reuses it."""
-    live, teach = graph.poses(repeat_run), graph.poses(teach_run)
-    last: dict[tuple[int, int], np.ndarray] = {}  # the variance of the last single localization
-
-    def images(k: int, cs) -> np.ndarray:
-        pairs = np.zeros(len(cs), dtype=sampling.PAIR_DTYPE)
-        pairs["src_run"], pairs["src_pose"] = repeat_run, live[k]
-        pairs["tgt_run"], pairs["tgt_pose"] = teach_run, teach[np.asarray(cs)]
-        return load_batch(pipe.cache, pairs, np.arange(len(cs)))["images"]
-
-    def one(k: int, c: int) -> np.ndarray:
-        if not variance:
-            return inference.predict(model, params, images(k, [c]), symmetric=symmetric)[0]
-        pose, var = inference.predict_with_variance(model, params, images(k, [c]), symmetric=symmetric)
-        last.clear()
-        last[(k, c)] = var[0]
-        return pose[0]
-
-    def many(k: int, cs: np.ndarray) -> np.ndarray:
-        return inference.predict(model, params, images(k, cs), symmetric=symmetric)
-
-    def r(k: int, c: int) -> np.ndarray:
-        if (k, c) not in last:
-            one(k, c)
-        return last[(k, c)]
-
-    return Localizer(one, many, r if variance else None)
-
-
-def variance_scale(model, params, pipe: Pipeline, table: np.ndarray, symmetric: bool, max_rows: int) -> np.ndarray:
-    """[3] the variance head's calibration on a validation table: per DOF, the RMS of error / predicted sigma over
-    (an evenly spaced subset of max_rows of) its rows. The protection level's sigma is the head's times this, so
-    a head that is overconfident on data it was not trained on claims accordingly more."""
-    ratio_sq, count = np.zeros(3), 0
-    for batch in pipe.eval_batches(table, max_rows):
-        keep = np.asarray(batch["mask"], bool)
-        pose, var = inference.predict_with_variance(model, params, batch["images"], symmetric=symmetric)
-        truth = sampling.labels(table[batch["index"][keep]]).astype(np.float64)
-        d = geometry.se2_difference(pose[keep], truth)
-        ratio_sq += (d**2 / np.asarray(var[keep], np.float64)).sum(axis=0)
-        count += int(keep.sum())
-    if not count:
-        raise ConfigError("the localization network's validation table is empty: no variance calibration")
-    return np.sqrt(ratio_sq / count)
-
-
-def with_sigma(
-    localize: Localizer, graph, loc_cfg, loc, pipe: Pipeline, loc_workdir, scale: np.ndarray | None = None
-) -> tuple[Localizer, dict]:
-    """The network's Localizer with the sigma its protection level claims, and follow.json's account of it: the
-    variance head's, times its calibration on the validation table (variance_scale over train.max_eval_samples
-    rows; `scale` given: that one); without a head, the validation RMSE (summary.json) for every localization;
-    without that either, no bound (never tracking)."""
-    model, params, _ = loc
-    if model.variance_head:
-        if scale is None:
-            val = sampling.task_tables(graph, loc_cfg)[1]
-            scale = variance_scale(model, params, pipe, val, loc_cfg.eval.symmetric, loc_cfg.train.max_eval_samples)
-        scale = np.asarray(scale, np.float64)
-        return (
-            dataclasses.replace(localize, variance_scale=scale),
-            {
-                "sigma_source": "the variance head, times its RMS error / sigma on the validation table",
-                "variance_scale": dict(zip(("x", "y", "theta"), scale.tolist())),
-            },
-        )
-    v = workdirs.read_summary(loc_workdir).get("val_rmse")
-    if not v:
-        return (
-            dataclasses.replace(localize, variance=lambda k, c: np.full(3, np.inf)),
-            {"sigma_source": "none: no variance head and no validation RMSE (never tracking)"},
-        )
-    var = np.array([v["x_m"], v["y_m"], np.radians(v["theta_deg"])]) ** 2
-    return (
-        dataclasses.replace(localize, variance=lambda k, c: var),
-        {"sigma_source": "the validation RMSE (summary.json), for every localization"},
-    )
-
-
-def vo_steps_and_variance(
-    model, params, pipe: Pipeline, vo_table: np.ndarray, vo_workdir, symmetric: bool, with_variance: bool
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Every VO step of the live run [n-1, 3] and, with_variance, each step's error variance [n-1, 3]: the VO
-    network's variance head (from the same forward pass), or without one its validation RMSE squared (summary.json)
-    for every step; None without with_variance."""
-    if not (with_variance and model.variance_head):
-        steps = inference.predict_table(model, params, pipe, vo_table, symmetric)
-        if not with_variance:
-            return steps, None
-        rmse = val_rmse(
-            vo_workdir, 'and the VO network has no variance head; eval.follow_fusion = "variance" needs one of them'
-        )
-        return steps, np.tile(rmse**2, (len(vo_table), 1))
-    steps, var = (np.empty((len(vo_table), 3), np.float32) for _ in range(2))
-    for batch in pipe.eval_batches(vo_table):
-        keep = np.asarray(batch["mask"], bool)
-        pose, v = inference.predict_with_variance(model, params, batch["images"], symmetric=symmetric)
-        steps[batch["index"][keep]], var[batch["index"][keep]] = pose[keep], v[keep]
-    return steps, var
-
-
-# ----------------------------------------------------------------------------------------- one followed pair's source
 
 
 @dataclass
@@ -206,13 +67,14 @@ def refine_stage(cache: RefineCache, refine, graph, loc_cfg, images: ImageCache)
 
 @dataclass
 class Leg:
-    """One followed (teach, repeat) pair and what its source runs with: the graph, both networks' configs and
-    workdirs (loc: None for the classical localizer), the loaded VO network, the command's RefineCache and the
-    variance heads' calibrations already known ({"loc": [3], "vo": [3]}; what is computed here is added)."""
+    """What a source runs with: the graph and its teach run, the live run (repeat_run: a recorded one of the same
+    graph; None for a live follower, whose frames `live_vertex(k)` names), both networks' configs and workdirs (loc:
+    None for the classical localizer), the loaded VO network, the command's RefineCache and the variance heads'
+    calibrations already known ({"loc": [3], "vo": [3]}; what is computed here is added)."""
 
     graph: object
     teach_run: int
-    repeat_run: int
+    repeat_run: int | None
     vo_cfg: Config
     loc_cfg: Config | None
     vo_workdir: Path
@@ -220,6 +82,13 @@ class Leg:
     vo_net: tuple
     cache: RefineCache
     scales: dict
+    live_vertex: Callable[[int], tuple[int, int]] | None = None
+    stereo: baseline.FrameCache | None = None  # the classical localizer's frames (default: read from graph.root)
+
+    def __post_init__(self):
+        if self.live_vertex is None:
+            live = self.graph.poses(self.repeat_run)
+            self.live_vertex = lambda k: (self.repeat_run, live[k])
 
     @property
     def cfg(self) -> Config:
@@ -235,7 +104,7 @@ class Leg:
 
     @cached_property
     def vo_table(self) -> np.ndarray:
-        """The live run's consecutive VO pairs, in order."""
+        """The recorded live run's consecutive VO pairs, in order."""
         table = sampling.vo_pairs(self.graph, [self.repeat_run])
         live = self.graph.poses(self.repeat_run)
         if len(table) != len(live) - 1 or np.any(table["src_pose"] != live[:-1]):
@@ -245,21 +114,37 @@ class Leg:
 
 @dataclass
 class Odometry:
-    """A live run's VO: steps [n-1, 3] T_{k, k-1}; variance [n-1, 3] each step's calibrated error variance for the
-    bound (None: unknown); q [n-1, 3] the VO network's predicted variances (eval.follow_fusion "variance"; None);
-    covariance [n-1, 3, 3] the refined steps' (follow --refine; None)."""
+    """A recorded live run's VO: steps [n-1, 3] T_{k, k-1}; variance [n-1, 3] each step's calibrated error variance
+    for the bound (None: unknown); q [n-1, 3] the VO network's predicted variances (None); covariance [n-1, 3, 3]
+    the refined steps' (follow --refine; None)."""
 
     steps: np.ndarray
     variance: np.ndarray | None
     q: np.ndarray | None = None
     covariance: np.ndarray | None = None
 
+    def __post_init__(self):
+        as64 = lambda a: None if a is None else np.asarray(a, np.float64)  # noqa: E731
+        self._steps, self._var = as64(self.steps).reshape(-1, 3), as64(self.variance)
+        self._noise = as64(self.covariance) if self.covariance is not None else as64(self.q)
+
+    @property
+    def has_variance(self) -> bool:
+        return self._var is not None
+
+    def step(self, k: int, a=None, b=None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Live keyframe k's (T_{k, k-1}, the bound's variance, the fusion's noise: the covariance, else q) as a
+        live odometry answers."""
+        var = None if self._var is None else self._var[k - 1]
+        return self._steps[k - 1], var, None if self._noise is None else self._noise[k - 1]
+
 
 class Source:
-    """A localization source for one pair: `odometry()` the live run's VO, `localizer(stack)` its Localizer (any
-    pipeline it opens entered on `stack`), `fusion(odometry, localizer)` the rule fusing them, `records()`
-    follow.json's account ("integrity" sigma fields and, for the refinement, "refine"). This base runs the VO
-    network and fuses by the config's rule (make_fusion)."""
+    """A localization source: `odometry()` a recorded live run's VO (in batches), `live_odometry()` one that
+    answers pair by pair (a Follower's), `localizer(stack)` its Localizer (any pipeline it opens entered on
+    `stack`), `fusion(step_m, localizer)` the rule fusing them, `records()` follow.json's account ("integrity"
+    sigma fields and, for the refinement, "refine"). This base runs the VO network and fuses by the config's rule
+    (make_fusion; step_m: Kalman's step length)."""
 
     name = "network"
 
@@ -279,12 +164,18 @@ class Source:
         model, params, _ = leg.vo_net
         with Pipeline(leg.graph, leg.vo_cfg, cache=leg.images(leg.vo_cfg)) as pipe:
             steps, q = self._vo(pipe, self.by_variance or model.variance_head)
-            if model.variance_head and "vo" not in leg.scales:
-                val = sampling.task_tables(leg.graph, leg.vo_cfg)[1]
-                sym, rows = leg.vo_cfg.eval.symmetric, leg.vo_cfg.train.max_eval_samples
-                leg.scales["vo"] = variance_scale(model, params, pipe, val, sym, rows)
+            self._vo_scale(pipe)
         var = q * np.asarray(leg.scales["vo"], np.float64) ** 2 if model.variance_head else None
         return Odometry(steps, var, q)
+
+    def _vo_scale(self, pipe: Pipeline) -> None:
+        """The VO head's calibration on its validation table (variance_scale), once."""
+        leg = self.leg
+        model, params, _ = leg.vo_net
+        if model.variance_head and "vo" not in leg.scales:
+            val = sampling.task_tables(leg.graph, leg.vo_cfg)[1]
+            sym, rows = leg.vo_cfg.eval.symmetric, leg.vo_cfg.train.max_eval_samples
+            leg.scales["vo"] = variance_scale(model, params, pipe, val, sym, rows)
 
     def _vo(self, pipe: Pipeline, with_variance: bool):
         model, params, _ = self.leg.vo_net
@@ -292,19 +183,25 @@ class Source:
             model, params, pipe, self.leg.vo_table, self.leg.vo_workdir, self.leg.vo_cfg.eval.symmetric, with_variance
         )
 
+    def live_odometry(self) -> NetworkOdometry:
+        """The VO network pair by pair on leg.images (a Follower's live frames), its head calibrated as odometry's."""
+        leg = self.leg
+        model, params, _ = leg.vo_net
+        with Pipeline(leg.graph, leg.vo_cfg, cache=leg.images(leg.vo_cfg)) as pipe:
+            self._vo_scale(pipe)
+        why = 'and the VO network has no variance head; eval.follow_fusion = "variance" needs one of them'
+        rmse_var = val_rmse(leg.vo_workdir, why) ** 2 if self.by_variance and not model.variance_head else None
+        images = leg.images(leg.vo_cfg)
+        scale = leg.scales.get("vo")
+        return NetworkOdometry(model, params, images, leg.vo_cfg.eval.symmetric, scale, rmse_var, self.by_variance)
+
     def localizer(self, stack) -> Localizer:
         raise NotImplementedError
 
-    def fusion(self, odometry: Odometry, localize: Localizer) -> Fusion:
+    def fusion(self, step_m: float, localize: Localizer) -> Fusion:
+        """The config's rule (a Variance or Covariance rule takes each VO step's noise with the step)."""
         leg = self.leg
-        return make_fusion(
-            leg.cfg.eval,
-            leg.vo_workdir,
-            leg.loc_workdir,
-            odometry.steps,
-            odometry.q if self.by_variance else None,
-            localize.variance,
-        )
+        return make_fusion(leg.cfg.eval, leg.vo_workdir, leg.loc_workdir, step_m, None, localize.variance)
 
     def records(self) -> dict:
         """follow.json's additions: {"integrity": the sigma it claims, ...}."""
@@ -334,7 +231,15 @@ class NetworkSource(Source):
     def _network(self, pipe: Pipeline, variance: bool) -> Localizer:
         leg, (model, params, _) = self.leg, self.net
         return network_localizer(
-            leg.graph, model, params, pipe, leg.teach_run, leg.repeat_run, leg.loc_cfg.eval.symmetric, variance
+            leg.graph,
+            model,
+            params,
+            pipe,
+            leg.teach_run,
+            leg.repeat_run,
+            leg.loc_cfg.eval.symmetric,
+            variance,
+            leg.live_vertex,
         )
 
     def localizer(self, stack) -> Localizer:
@@ -343,6 +248,8 @@ class NetworkSource(Source):
         localize, self.sigma = with_sigma(
             localize, leg.graph, leg.loc_cfg, self.net, pipe, leg.loc_workdir, leg.scales.get("loc")
         )
+        if "variance_scale" in self.sigma:
+            leg.scales["loc"] = np.asarray(localize.variance_scale, np.float64)
         return localize
 
 
@@ -364,12 +271,9 @@ class BaselineSource(Source):
     def localizer(self, stack) -> Localizer:
         leg = self.leg
         self.sigma = {"sigma_source": "none: the classical localizer claims no error bound (never tracking)"}
-        return Localizer(
-            baseline.make_localizer(
-                leg.graph, self.calib, leg.teach_run, leg.repeat_run, baseline.BaselineParams(features=self.features)
-            ),
-            variance=lambda k, c: np.full(3, np.inf),
-        )
+        params = baseline.BaselineParams(features=self.features)
+        frames = leg.stereo if leg.stereo is not None else baseline.FrameCache(leg.graph.root, self.calib, params)
+        return baseline_localizer(frames, leg.teach_run, leg.graph.poses(leg.teach_run), leg.live_vertex, params)
 
 
 class RefinedSource(NetworkSource):
@@ -377,8 +281,8 @@ class RefinedSource(NetworkSource):
     and every VO step refined by the refinement of workdir `refine` (refined.py), fused by `Covariance` on the
     refinement's covariance calibrated on the validation tables (refined.calibrate; its sigma is what the
     protection level claims); a localization is the chosen keyframe's refinement combined with its neighbours' that
-    agree with it (refined.combine); a refined pair that failed or has too few valid points
-    (refined.accepted) is no localization. eval.follow_fusion is not used."""
+    agree with it (refined.combine); a refined pair that failed or has too few valid points (refined.accepted) is
+    no localization. eval.follow_fusion is not used."""
 
     def __init__(self, leg: Leg, refine):
         self.stage = refine_stage(leg.cache, refine, leg.graph, leg.loc_cfg, leg.images(leg.loc_cfg))
@@ -388,15 +292,21 @@ class RefinedSource(NetworkSource):
     def by_variance(self) -> bool:
         return False
 
+    def _vo_calibration(self, pipe: Pipeline) -> dict:
+        leg, cache = self.leg, self.leg.cache
+        model, params, _ = leg.vo_net
+        if cache.vo_calibration is None:
+            cache.vo_calibration = refined.calibrate(self.stage, leg.graph, leg.vo_cfg, model, params, pipe)
+        return cache.vo_calibration
+
     def odometry(self) -> Odometry:
         leg, cache = self.leg, self.leg.cache
         model, params, _ = leg.vo_net
         with Pipeline(leg.graph, leg.vo_cfg, cache=leg.images(leg.vo_cfg)) as pipe:
             steps, q = self._vo(pipe, model.variance_head)
-            if cache.vo_calibration is None:
-                cache.vo_calibration = refined.calibrate(self.stage, leg.graph, leg.vo_cfg, model, params, pipe)
+            cal = self._vo_calibration(pipe)
         if leg.repeat_run not in cache.vo:
-            vo = refined.refine_vo(self.stage, leg.vo_table, steps, cache.vo_calibration)
+            vo = refined.refine_vo(self.stage, leg.vo_table, steps, cal)
             vo["drift"] = refined.drift(
                 leg.vo_table,
                 {"network": steps, "refined": vo["steps"]},
@@ -408,6 +318,14 @@ class RefinedSource(NetworkSource):
         return Odometry(
             self.vo["steps"], np.diagonal(self.vo["covariance"], axis1=1, axis2=2), q, self.vo["covariance"]
         )
+
+    def live_odometry(self) -> "RefinedOdometry":
+        leg = self.leg
+        model, params, _ = leg.vo_net
+        with Pipeline(leg.graph, leg.vo_cfg, cache=leg.images(leg.vo_cfg)) as pipe:
+            cal = self._vo_calibration(pipe)
+        network = NetworkOdometry(model, params, leg.images(leg.vo_cfg), leg.vo_cfg.eval.symmetric, None)
+        return RefinedOdometry(network, self.stage, cal)
 
     def localizer(self, stack) -> Localizer:
         leg, cache, (model, params, _) = self.leg, self.leg.cache, self.net
@@ -435,6 +353,7 @@ class RefinedSource(NetworkSource):
             route.T_0_teach,
             cal,
             with_neighbours=True,
+            live_vertex=leg.live_vertex,
         )
         self.sigma = {
             "sigma_source": "the covariance of the refinement combined with its agreeing neighbours', "
@@ -443,8 +362,8 @@ class RefinedSource(NetworkSource):
         }
         return Localizer(self.pairs.one, self.pairs.many, self.pairs.variance, np.asarray(cal["scale"]))
 
-    def fusion(self, odometry: Odometry, localize: Localizer) -> Fusion:
-        return Covariance(odometry.covariance, self.pairs.covariance)
+    def fusion(self, step_m: float, localize: Localizer) -> Fusion:
+        return Covariance(None, self.pairs.covariance)
 
     def records(self) -> dict:
         cache = self.leg.cache
@@ -461,3 +380,31 @@ class RefinedSource(NetworkSource):
                 "vo_drift": self.vo["drift"],
             },
         }
+
+
+class RefinedOdometry:
+    """The VO network's step of each live pair refined (refined.refine_vo, its retries included) with its calibrated
+    covariance `cal`: step(k, a, b) -> (T_{b, a}, its variance, its covariance)."""
+
+    def __init__(self, network: NetworkOdometry, stage: refined.Stage, cal: dict):
+        self.network, self.stage, self.cal = network, stage, cal
+        self.accepted = self.retried = 0
+
+    has_variance = True
+
+    def step(self, k: int, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pose, _, _ = self.network.step(k, a, b)
+        rows = np.zeros(1, dtype=sampling.PAIR_DTYPE)
+        (rows["src_run"], rows["src_pose"]), (rows["tgt_run"], rows["tgt_pose"]) = a, b
+        out = refined.refine_vo(self.stage, rows, pose[None], self.cal)
+        self.accepted += int(out["accepted"][0])
+        self.retried += out["retried"]
+        cov = np.asarray(out["covariance"][0], np.float64)
+        return np.asarray(out["steps"][0], np.float64), np.diagonal(cov).copy(), cov
+
+
+def make_source(leg: Leg, localizer: str, features: str, calibration, refine) -> Source:
+    """The pair's source: the classical baseline, the localization network, or the network refined by `refine`."""
+    if localizer == "baseline":
+        return BaselineSource(leg, features, calibration)
+    return NetworkSource(leg) if refine is None else RefinedSource(leg, refine)
