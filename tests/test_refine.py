@@ -444,14 +444,17 @@ def test_the_u_net_s_upsampling_is_bilinear_resize_at_a_factor_of_2():
 def test_a_workdir_with_a_refine_key_this_version_does_not_know_is_a_clear_error(tmp_path):
     """A refinement workdir written by another version ([refine] with a key this one lacks, or an earlier one's
     params.npz and no checkpoint) is refused naming the file and the key, not with a TypeError from the dataclass."""
-    from deepmel_jax.config import RefineConfig
+    from deepmel_jax.config import RefineConfig, load_config
     from deepmel_jax.data import workdirs
     from deepmel_jax.errors import ConfigError
     from deepmel_jax.nets.checkpoints import Checkpoints
+    from deepmel_jax.training import refine as refine_training
 
     np.savez(tmp_path / "params.npz", x=np.zeros(1))
     with pytest.raises(ConfigError, match=r"trained by an earlier version \(params\.npz, no checkpoints/\); retrain"):
         workdirs.read_refinement(tmp_path, RefineConfig(), 12)
+    with pytest.raises(ConfigError, match=r"earlier version \(params\.npz, no checkpoints/\), which this one neither"):
+        refine_training.train_and_evaluate(load_config("tiny"), tmp_path, data_root=tmp_path, progress=False)
     with Checkpoints(tmp_path) as ck:
         ck.save(ck.latest, 0, {"params": {"x": np.zeros(1, np.float32)}}, {})
     saved = {"refine": {**dataclasses.asdict(RefineConfig()), "race_after": 4}, "train": {"batch_size": 3}}

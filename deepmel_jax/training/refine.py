@@ -140,6 +140,11 @@ def train_and_evaluate(cfg: Config, workdir: str | Path | None = None, data_root
     t, rc = cfg.train, cfg.refine
     workdir = Path(workdir) if workdir is not None else workdirs.default_workdir(cfg)
     with workdir_lock(workdir), Checkpoints(workdir) as ckpt:
+        if (workdir / "params.npz").is_file() and not workdirs.has_checkpoint(workdir):
+            raise ConfigError(
+                f"{workdir}: holds a refinement trained by an earlier version (params.npz, no checkpoints/), which "
+                "this one neither resumes nor reads; pick a new --workdir, or delete params.npz to train it again"
+            )
         control.check_resumable(workdir, cfg, _compared)
         root = workdirs.data_root(cfg, data_root)
         graph = PoseGraph.from_dataset(root, check_images=cfg.data.check_images, drop_dangling=cfg.data.drop_dangling)
