@@ -209,6 +209,11 @@ class PointCache:
             self._items[key] = pts
         return pts
 
+    def put_all(self, items: dict) -> None:
+        """Points already computed (vertex -> KeyframePoints), e.g. a saved teach map's."""
+        with self._lock:
+            self._items.update({(int(v[0]), int(v[1])): pts for v, pts in items.items()})
+
     def forget(self, v) -> None:
         """Drop vertex v's points (a live frame that will not be asked for again)."""
         with self._lock:

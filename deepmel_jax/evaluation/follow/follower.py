@@ -9,78 +9,20 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 
 from ... import geometry
-from ...config import EvalConfig, apply_overrides
-from ...data import workdirs
-from ...data.pipeline import ImageCache
+from ...config import EvalConfig
 from ...errors import ConfigError
-from ...nets import inference
-from .. import baseline
 from ..integrity import LOST, STATUS_NAMES, TRACKING
 from .fusion import Covariance, Variance
+from .live import LIVE_RUN, open_live
 from .localizers import pose_or_nan
-from .loop import PathTracker, Step, check_settings
-from .sources import Leg, RefineCache, Source, make_source
+from .loop import PathTracker, Step
+from .sources import Leg, Source
 from .teachmap import TeachMap
-
-LIVE_RUN = -1  # the run id a Follower files its live frames under, in its image caches
-
-
-class LiveImages(ImageCache):
-    """An ImageCache that also holds a Follower's live frames (vertices of run LIVE_RUN), resized to its size as
-    ImageCache decodes a file (INTER_AREA), the teach run's images decoded from their files as usual."""
-
-    def __init__(self, graph, width: int, height: int, budget_bytes: int):
-        super().__init__(graph, width, height, budget_bytes)
-        self.live: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-
-    def put(self, v, left: np.ndarray, right: np.ndarray) -> None:
-        self.live[(int(v[0]), int(v[1]))] = tuple(self._fit(img) for img in (left, right))
-
-    def _fit(self, img: np.ndarray) -> np.ndarray:
-        if img.shape[0] != self.height or img.shape[1] != self.width:
-            img = cv2.resize(img, (self.width, self.height), interpolation=cv2.INTER_AREA)
-        img = np.ascontiguousarray(img)
-        img.setflags(write=False)
-        return img
-
-    def drop(self, v) -> None:
-        self.live.pop((int(v[0]), int(v[1])), None)
-
-    def get(self, v, side: str) -> np.ndarray:
-        frame = self.live.get((int(v[0]), int(v[1])))
-        return super().get(v, side) if frame is None else frame[0 if side == "left" else 1]
-
-
-class LiveStereo(baseline.FrameCache):
-    """The classical localizer's stereo frames: the teach run's from their files, a Follower's live frames from the
-    images it was handed (grey, at the calibration's size)."""
-
-    def __init__(self, root, calib: baseline.Calibration, params: baseline.BaselineParams):
-        super().__init__(root, calib, params)
-        self.live: dict[tuple[int, int], baseline.StereoFrame] = {}
-
-    def put(self, v, left: np.ndarray, right: np.ndarray) -> None:
-        gray = [cv2.cvtColor(np.asarray(img), cv2.COLOR_RGB2GRAY) for img in (left, right)]
-        if gray[0].shape != (self.calib.height, self.calib.width):
-            raise ConfigError(
-                f"a {gray[0].shape[1]}x{gray[0].shape[0]} live frame for the classical localizer, whose calibration "
-                f"({self.calib.source}) is for {self.calib.width}x{self.calib.height}; pass frames at that size"
-            )
-        self.live[(int(v[0]), int(v[1]))] = baseline.stereo_frame(*gray, self.calib, self.params, self.detector)
-
-    def drop(self, v) -> None:
-        self.live.pop((int(v[0]), int(v[1])), None)
-
-    def get(self, v):
-        frame = self.live.get((int(v[0]), int(v[1])))
-        return super().get(v) if frame is None else frame
 
 
 @dataclass(frozen=True)
@@ -114,6 +56,7 @@ class Follower:
     t_ns) takes uint8 RGB images of one stereo frame (any size: resized to the networks'; the classical localizer's
     at its calibration's) and returns an Estimate; reset(start) begins a new run, from start = (teach index,
     T_{c, k} [3]) when known, else from the teach keyframe the first frame localizes nearest to. close() ends it.
+    rig: the live camera's calibration (a Calibration, or a dataset root with one), refused unless it is the map's.
     """
 
     def __init__(
@@ -125,45 +68,12 @@ class Follower:
         config: Sequence[str] | EvalConfig | None = None,
         features: str = "sift",
         start: tuple[int, np.ndarray] | None = None,
+        rig=None,
     ):
-        kind = "baseline" if isinstance(loc, str) and loc == "baseline" else "network"
-        vo_cfg = workdirs.read_config(vo)
-        workdirs.check_task(vo_cfg, vo, "vo", "vo")
-        loc_cfg = workdirs.read_config(loc) if kind == "network" else None
-        if loc_cfg is not None:
-            workdirs.check_task(loc_cfg, loc, "loc", "loc")
-        for cfg in (vo_cfg, loc_cfg):
-            if cfg is None:
-                continue
-            if isinstance(config, EvalConfig):
-                cfg.eval = config
-            else:
-                apply_overrides(cfg, list(config or ()))
-            map.check(cfg)
-        check_settings((loc_cfg or vo_cfg).eval)
-        cache = RefineCache()
-        for cfg in (vo_cfg, loc_cfg):
-            if cfg is not None and (cfg.data.image_width, cfg.data.image_height) not in cache.images:
-                w, h = cfg.data.image_width, cfg.data.image_height
-                cache.images[(w, h)] = LiveImages(map.graph, w, h, cfg.pipeline.cache_mb << 20)
+        if rig is not None:
+            map.check_rig(rig)
         self._frames: dict[int, tuple[int, int]] = {}  # live keyframe k -> the vertex its frame is filed under
-        leg = Leg(
-            map.graph,
-            map.teach_run,
-            None,
-            vo_cfg,
-            loc_cfg,
-            Path(vo),
-            Path(loc) if loc_cfg is not None else None,
-            inference.load(vo),
-            cache,
-            dict(map.scales),
-            live_vertex=self._frames.__getitem__,
-        )
-        if kind == "baseline":
-            params = baseline.BaselineParams(features=features)
-            leg.stereo = LiveStereo(map.graph.root, baseline.load_calibration(map.graph.root), params)
-        source = make_source(leg, kind, features, None, refine)
+        leg, source = open_live(map, vo, loc, refine, config, features, self._frames.__getitem__)
         self._setup(leg, source, source.live_odometry(), float(np.median(leg.route.spacing_m)), start)
 
     @classmethod

@@ -218,4 +218,5 @@ class NetworkOdometry:
             return np.asarray(pose, np.float64), None, (self.rmse_var if self.fusion_noise else None)
         pose, var = inference.predict_with_variance(self.model, self.params, images, symmetric=self.symmetric)
         var = np.asarray(var[0], np.float64)
-        return np.asarray(pose[0], np.float64), var * self.scale**2, (var if self.fusion_noise else None)
+        bound = None if self.scale is None else var * self.scale**2
+        return np.asarray(pose[0], np.float64), bound, (var if self.fusion_noise else None)

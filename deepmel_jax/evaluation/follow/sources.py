@@ -51,7 +51,8 @@ def refine_stage(cache: RefineCache, refine, graph, loc_cfg, images: ImageCache)
     """The refinement of workdir `refine` on `graph`'s dataset at loc_cfg's image size (decoding into `images`),
     loaded once into `cache` and reused by every pair that follows with it: its compiled programs, decoded images and
     taught points carry over from one pair to the next instead of being made again. Another refinement (or data, or
-    image size) is loaded afresh, and what was calibrated or refined with the one before is dropped."""
+    image size) is loaded afresh, and what was calibrated or refined with the one before is dropped (what the cache
+    held before any stage, a teach map's calibrations, is kept)."""
     stage = cache.stage
     same = stage is not None and (
         stage.workdir == str(Path(refine).resolve())
@@ -59,9 +60,10 @@ def refine_stage(cache: RefineCache, refine, graph, loc_cfg, images: ImageCache)
         and stage.data.images is images
     )
     if not same:
+        if stage is not None:
+            cache.loc_calibration = cache.vo_calibration = None
+            cache.vo = {}
         stage = cache.stage = refined.load_stage(refine, graph, loc_cfg, images)
-        cache.loc_calibration = cache.vo_calibration = None
-        cache.vo = {}
     return stage
 
 

@@ -6,6 +6,7 @@ Geometry of the pose graph and pure numpy; the localizations a search needs come
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,6 +74,13 @@ def relative_poses(graph, a: tuple[int, np.ndarray], b: tuple[int, np.ndarray]) 
     )
 
 
+def agreement_tol_m(T_0_teach: np.ndarray, gate_m: float) -> float:
+    """A relocalization's agreement tolerance (m): eval.follow_gate_m, and below half the median keyframe spacing,
+    so a constant answer placed from two neighbours never agrees with itself."""
+    spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
+    return min(gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else gate_m
+
+
 @dataclass(frozen=True)
 class Route:
     """The teach run as path following sees it: each keyframe's window of candidates (teach_window), every
@@ -90,8 +98,7 @@ class Route:
     def of(cls, graph, teach_run: int, window: int, gates: EvalConfig) -> "Route":
         T_0_teach = teach_in_first_frame(graph, teach_run)
         spacing = np.hypot(*np.diff(T_0_teach[:, :2], axis=0).T)
-        # below the keyframe spacing, so a constant answer placed from two neighbours never agrees with itself
-        tol_m = min(gates.follow_gate_m, 0.5 * float(np.median(spacing))) if len(spacing) else gates.follow_gate_m
+        tol_m = agreement_tol_m(T_0_teach, gates.follow_gate_m)
         if graph.closed_loop and len(spacing):
             gaps = np.concatenate([[np.hypot(*(T_0_teach[0, :2] - T_0_teach[-1, :2]))], spacing])
             each = (gaps + np.roll(gaps, -1)) / 2.0
@@ -106,6 +113,15 @@ class Route:
     @property
     def size(self) -> int:
         return len(self.T_0_teach)
+
+    @property
+    def window(self) -> int:
+        """The candidate teach keyframes either side of the current one (eval.follow_window)."""
+        return (self.cand_idx.shape[1] - 1) // 2
+
+    def with_gate(self, gate_m: float) -> "Route":
+        """This route with the agreement tolerance of eval.follow_gate_m = gate_m."""
+        return dataclasses.replace(self, tol_m=agreement_tol_m(self.T_0_teach, gate_m))
 
     def neighbours(self, c: int) -> np.ndarray:
         """The teach keyframes either side of c (wrapping on a loop route)."""
