@@ -20,7 +20,7 @@ from ..data.posegraph import PoseGraph
 from ..deploy import runtime as deploy
 from ..errors import ConfigError, read_json
 from ..nets import inference, metrics
-from . import compare, examples, recall, report, system_report, tables, trajectories
+from . import compare, examples, recall, report, system_report, tables, trajectories, truth
 from . import refine as refine_stage
 from .tables import cell_index, pooled, run_conditions, unseen_cells  # noqa: F401  (run_conditions: evaluate's API)
 
@@ -50,6 +50,7 @@ def network_evaluator(workdir, model, num_cells: int, runtime: str | None, preci
 
 
 def run_kind(
+    kind: str,
     graph: PoseGraph,
     workdir,
     model,
@@ -62,19 +63,21 @@ def run_kind(
     precision: str = "f32",
     images: ImageCache | None = None,
 ) -> dict:
-    """One network over its cells' pairs: per-cell sums of the network and of its mean predictor, and predictions
-    (images: the command's shared ImageCache at cfg's size, else one of its own)."""
+    """One network (kind "vo" or "loc") over its cells' pairs: per-cell sums of the network and of its mean
+    predictor, and predictions (images: the command's shared ImageCache at cfg's size, else one of its own)."""
     evaluator = network_evaluator(workdir, model, num_cells, runtime, precision, cfg.eval.symmetric)
     with Pipeline(graph, cfg, cache=images) as pipe:
         res = inference.run_table(evaluator, params, pipe.eval_batches(table), cell_ids, num_cells)
     target = sampling.labels(table)
     mu = workdirs.train_label_mean(workdir, graph, cfg)
     return {
+        "kind": kind,
         "sq_sums": res.sq_sums,
         "counts": res.counts,
         "pred": res.pred,
         "target": target,
         "mean_sq_sums": metrics.mean_predictor_sums(mu, target, cell_ids, num_cells),
+        "label_mean": np.asarray(mu, np.float64),
         "table": table,
         "cell_ids": cell_ids,
     }
@@ -91,6 +94,24 @@ def predictions_record(parts: list[dict], cells: list[tuple[int, int]]) -> dict:
         np.concatenate([p["target"] for p in parts])[order],
         np.concatenate([p["pred"] for p in parts])[order],
     )
+
+
+def truth_section(
+    graph: PoseGraph, parts: list[dict], predictions: dict, runs: Sequence[int], unseen: np.ndarray | None = None
+) -> dict | None:
+    """rmse.json's "truth" (evaluation.truth.network_section, with the VO drift against the truth path) where the
+    data holds its exact poses (truth/); None without them."""
+    exact = truth.truth_graph(graph.root)
+    if exact is None:
+        return None
+    names = {r: graph.run_name(r) for r in runs}
+    means = {p["kind"]: p["label_mean"] for p in parts}  # each kind's mean predictor, as its label figures have it
+    vo_rows = (predictions["repeat"] == predictions["teach"])[:, None]
+    mean_pred = np.where(vo_rows, means.get("vo", np.nan), means.get("loc", np.nan))
+    sec = truth.network_section(exact, runs, names, predictions, mean_pred, unseen)
+    exact_path = {**predictions, "target": truth.truth_labels(exact, predictions)}
+    sec["vo_drift"] = vo_drift(vo_paths(graph, exact_path, runs), names)
+    return sec
 
 
 def vo_paths(graph: PoseGraph, predictions: dict, runs: Sequence[int]) -> dict[int, dict]:
@@ -234,7 +255,7 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
     if progress:
         print(f"[evaluate] loc: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
     model, params, cfg = inference.load(loc_workdir)
-    part = run_kind(graph, loc_workdir, model, params, cfg, table, cell_ids, len(cell_index(runs)))
+    part = run_kind("loc", graph, loc_workdir, model, params, cfg, table, cell_ids, len(cell_index(runs)))
     cells = tables.network_cells(runs, names, part["sq_sums"], part["counts"], part["mean_sq_sums"])
     result = {
         "runs": runs,
@@ -246,6 +267,11 @@ def evaluate_loc(loc_workdir, data_root=None, runs=None, out=None, progress: boo
         "network_runtime": {"runtime": "jax", "precision": "f32"},
         "loc": workdirs.provenance(loc_workdir),
     }
+    against_truth = truth_section(graph, [part], predictions_record([part], cell_index(runs)), runs)
+    if against_truth is not None:
+        del against_truth["vo_drift"]  # no VO network, no drift
+        against_truth["cells"] = [c for c in against_truth["cells"] if c["kind"] == "loc"]
+        result["truth"] = against_truth
     out.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out / "rmse.json", json.dumps(result, indent=2) + "\n")
     if progress:
@@ -301,6 +327,8 @@ def evaluate(
     `refine`: a trained refinement's workdir (train --task refine): every cell is also refined from the networks'
     own predictions, beside the baseline when given, into `out`/refine (refine.md, refine.json, alignment.png), and
     report.html shows it (system_report).
+    Where the data holds its exact poses (truth/), rmse.json's "truth" has every cell and pooled figure against
+    them too (evaluation.truth), and rmse.md and report.html show both.
     Returns the rmse.json dict plus "out" (the folder), "follow_pair" ((teach, repeat) suggested for follow.py)
     and, with `refine`, "refine" (evaluation.refine's result).
     """
@@ -345,7 +373,7 @@ def evaluate(
         if progress:
             print(f"[evaluate] {kind}: {len(table)} pairs over {len(np.unique(cell_ids))} cells", flush=True)
         images = ImageCache.shared(caches, graph, cfg)
-        parts.append(run_kind(graph, wd, model, params, cfg, table, cell_ids, S, runtime, precision, images))
+        parts.append(run_kind(kind, graph, wd, model, params, cfg, table, cell_ids, S, runtime, precision, images))
     sq_sums, counts, mean_sq = (sum(p[k] for p in parts) for k in ("sq_sums", "counts", "mean_sq_sums"))
 
     predictions = predictions_record(parts, cells)
@@ -375,6 +403,7 @@ def evaluate(
         c["unseen_condition"] = bool(flag)
     follow_pair = suggested_follow_pair(cell_records)
     paths = vo_paths(graph, predictions, runs)
+    against_truth = truth_section(graph, parts, predictions, runs, unseen)
     result = {
         "runs": runs,
         "run_names": {str(r): names[r] for r in runs},
@@ -393,6 +422,8 @@ def evaluate(
         ),
         "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(cell_records, runs).items()},
         "vo_drift": vo_drift(paths, names),
+        # the same figures against the exact poses, where the data has them (truth/)
+        **({"truth": against_truth} if against_truth is not None else {}),
         "trajectories": {str(r): v for r, v in write_vo_trajectories(out, paths).items()},
         "network_runtime": {"runtime": runtime or "jax", "precision": precision if runtime else "f32"},
         "vo": workdirs.provenance(vo_workdir),

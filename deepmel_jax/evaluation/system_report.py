@@ -1,5 +1,6 @@
-"""report.html's system sections: the refinement's table and recall beside the first stage's and the baseline's, its
-alignment figure, and follow --all's integrity table with a Stanford diagram of every pair's keyframes.
+"""report.html's system sections: the RMSE table against the truth (where the data has its exact poses), the
+refinement's table and recall beside the first stage's and the baseline's, its alignment figure, and follow --all's
+integrity table with a Stanford diagram of every pair's keyframes.
 
 Rendered from files only (rmse.json, refine.json, alignment.png, follow_all.json and the pairs' follow.npz) into the
 block report.write_report leaves after the RMSE table; nothing here runs a network or the refinement.
@@ -23,7 +24,7 @@ import numpy as np
 from .. import atomic
 from ..data.posegraph import PoseGraph
 from ..errors import ConfigError, read_json
-from . import integrity, report
+from . import integrity, report, tables
 from .report import SYSTEM_BEGIN, SYSTEM_END, img_html, skill_color
 from .tables import fmt_sig, pct
 
@@ -64,7 +65,7 @@ def render(eval_dir) -> Path:
     if SYSTEM_BEGIN not in page or SYSTEM_END not in page:
         raise ConfigError(f"{path}: written by an older evaluate, without a place for the later stages; rerun evaluate")
     src = sources(eval_dir)
-    sections = []
+    sections = truth_sections(eval_dir)
     if "refine" in src:
         sections += refine_sections(Path(src["refine"]), eval_dir)
     if "follow_all" in src:
@@ -88,17 +89,20 @@ def _dofs(rmse: dict, skill: dict | None = None) -> str:
 
 def refine_table_html(kind: str, entry: dict) -> str:
     """One kind's rows of refine.json (its cells, then the pooled rows): the first stage and the refinement on all
-    pairs and, on the pairs the baseline answered, the baseline beside both."""
+    pairs, on the pairs the baseline answered the baseline beside both and, where the data has its exact poses,
+    both against the truth."""
     rows = entry["rows"]
-    has_base = "on_baseline_pairs" in rows[0]
+    has_base, has_truth = "on_baseline_pairs" in rows[0], "truth" in rows[0]
     h = [
         f"<h3>{KINDS[kind]} cells ({entry['pairs']} pairs)</h3>"
         f'<p class="note">The first stage: {html.escape(entry["init"])}.</p>'
         f'<table class="rmse" id="refine-{kind}"><thead><tr><th rowspan="2">cell</th>'
         '<th colspan="4">all pairs</th>'
         + ('<th colspan="4">the pairs the baseline answered</th>' if has_base else "")
+        + ('<th colspan="3">against the truth</th>' if has_truth else "")
         + "</tr><tr><th>n</th><th>first stage</th><th>refined</th><th>refinement failed</th>"
         + ("<th>n</th><th>baseline</th><th>first stage</th><th>refined</th>" if has_base else "")
+        + ("<th>first stage</th><th>refined</th><th>the labels</th>" if has_truth else "")
         + "</tr></thead><tbody>"
     ]
     for r in rows:
@@ -114,6 +118,9 @@ def refine_table_html(kind: str, entry: dict) -> str:
                 f"<td>{b['n']} ({pct(r['baseline_coverage'])})</td><td>{_dofs(b['baseline'])}</td>"
                 f"<td>{_dofs(b['first_stage'])}</td><td>{_dofs(b['refined'])}</td>"
             )
+        if has_truth:
+            t = r["truth"]
+            h.append(f"<td>{_dofs(t['first_stage'])}</td><td>{_dofs(t['refined'])}</td><td>{_dofs(t['labels'])}</td>")
         h.append("</tr>")
     h.append("</tbody></table>")
     return "".join(h)
@@ -234,3 +241,33 @@ def follow_all_sections(folder: Path, eval_dir: Path) -> list[tuple[str, str]]:
         + img_html(png, "follow_all_stanford.png")
     )
     return [("Path following on every pair: integrity (follow --all)", body)]
+
+
+# ----------------------------------------------------------------------------------------------- the truth
+
+
+def truth_sections(eval_dir: Path) -> list[tuple[str, str]]:
+    """The section of EVAL_DIR/rmse.json's "truth", none when it has none (data without truth/)."""
+    f = eval_dir / "rmse.json"
+    result = read_json(f, "") if f.is_file() else {}
+    return [truth_section_html(result)] if isinstance(result, dict) and result.get("truth") else []
+
+
+def truth_section_html(result: dict) -> tuple[str, str]:
+    """evaluate's report.html section of rmse.json's "truth" (evaluation.truth): the RMSE table against the truth,
+    as the one against the labels (coloured by skill against the truth), and each pooled kind's figures against
+    both and its labels' own error."""
+    sec = result["truth"]
+    lines = []
+    for key in tables.POOLS:
+        for kind in ("loc", "vo"):
+            pool = sec.get(key, {}).get(kind)
+            if pool:
+                labels = result.get(key, {}).get(kind)
+                lines.append(
+                    f"<li>{html.escape(tables.pooled_line(sec, key, kind))}"
+                    + (f"; against the labels {html.escape(tables.cell_text(labels['rmse']))}" if labels else "")
+                    + f"; the labels' own error {html.escape(tables.cell_text(pool['label_rmse']))}</li>"
+                )
+    note = f'<p class="note">{html.escape(tables.TRUTH_NOTE)}</p>'
+    return "RMSE against the truth", note + report.table_html(tables.truth_view(result)) + f"<ul>{''.join(lines)}</ul>"

@@ -297,22 +297,28 @@ def network_markdown(result: dict) -> str:
             line = pooled_line(result, key, kind)
             if line:
                 lines += ["", line]
-    drift = result.get("vo_drift") or []
-    if drift:
-        lines += ["", "VO integrated over each test run (end error against the ground truth):", ""]
-        lines += [
-            f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
-            f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
-            f"{d['end_heading_error_deg']:.1f}° off"
-            for d in drift
-        ]
+    lines += drift_lines(result.get("vo_drift"), "the ground truth")
     lines += [
         "",
         "mean predictor: predicting the localization network's training-label mean, pooled over each "
         "column's localization cells (for scale; rmse.json has it per cell, VO cells included).",
         "",
     ]
+    lines += truth_markdown(result, "rmse")
     return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
+
+
+def drift_lines(drift: list[dict] | None, against: str) -> list[str]:
+    """rmse.md's lines of rmse.json's vo_drift: where each run's integrated VO ends against `against`."""
+    if not drift:
+        return []
+    lines = ["", f"VO integrated over each test run (end error against {against}):", ""]
+    return lines + [
+        f"- {run_label(d['run'], d['name'])}: {d['steps']} steps over {d['path_length_m']:.1f} m, ends "
+        f"{d['end_error_m']:.2f} m ({d['end_error_pct']:.1f} % of the path) and "
+        f"{d['end_heading_error_deg']:.1f}° off"
+        for d in drift
+    ]
 
 
 def baseline_markdown(result: dict) -> str:
@@ -344,7 +350,47 @@ def baseline_markdown(result: dict) -> str:
         f"localization cells.",
         "",
     ]
+    lines += truth_markdown(result, "rmse_fail_as_mean")
     return "\n".join(lines) + ("\n" + recall_markdown(result) if result.get("recall") else "")
+
+
+TRUTH_NOTE = (
+    "The dataset holds its exact poses (truth/) beside the transforms files, whose poses an estimator made. The "
+    "other figures are against those written labels, these against the truth, for the same pairs; the labels' own "
+    "error is the written labels' RMSE against the truth."
+)
+
+
+def truth_view(result: dict) -> dict:
+    """A result's grid (runs, names, cells, the mean-predictor row) with its cells against the truth."""
+    cells = result["truth"]["cells"]
+    scale = {str(m): v for m, v in column_mean_predictor(cells, result["runs"]).items()}
+    return {**result, "cells": cells, "column_mean_predictor_rmse": scale}
+
+
+def truth_markdown(result: dict, key: str) -> list[str]:
+    """rmse.md's section against the truth (evaluation.truth; none without truth/): the grid of each cell's
+    `key` RMSE with the mean-predictor row, the pooled figures when rmse.json has them, and the labels' own
+    error pooled over each kind's cells."""
+    sec = result.get("truth")
+    if not sec:
+        return []
+    view = truth_view(result)
+    lines = ["## Against the truth: x, y in m, θ in degrees", "", TRUTH_NOTE, ""]
+    lines += grid(view, lambda c: cell_text(c[key]), mean_predictor_row(view))
+    for pool in POOLS:
+        for kind in ("loc", "vo"):
+            line = pooled_line(sec, pool, kind)
+            if line:
+                lines += ["", line]
+    for kind in ("loc", "vo"):
+        cells = [c for c in sec["cells"] if c["kind"] == kind and c["n"]]
+        n = sum(c["n"] for c in cells)
+        if n:
+            rms = {k: np.sqrt(sum(c["n"] * c["label_rmse"][k] ** 2 for c in cells) / n) for k in DOF_KEYS}
+            what = "localization" if kind == "loc" else "VO"
+            lines += ["", f"the labels' own error, {what} ({n} pairs): {cell_text(rms)}"]
+    return lines + drift_lines(sec.get("vo_drift"), "the truth") + [""]
 
 
 def threshold_label(th: dict) -> str:
