@@ -24,7 +24,7 @@ from ..data.calibration import CALIBRATIONS, Calibration, calibration_from_meta,
 from ..data.posegraph import image_path
 from ..errors import ConfigError, DatasetError
 from ..nets.metrics import dof_dict
-from . import recall, tables
+from . import recall, tables, truth
 
 FEATURES = ("sift", "orb")
 
@@ -429,6 +429,9 @@ def run_baseline(
     mean_pred = np.where(is_vo[:, None], means["vo"], means["loc"])
     success = parts["success"].astype(bool)
     records = tables.baseline_cells(runs, names, target, parts["pred"], success, mean_pred, cell_ids)
+    exact = truth.truth_graph(graph.root)
+    args = (runs, names, table, parts["pred"], success, mean_pred, cell_ids)
+    against_truth = None if exact is None else truth.baseline_section(exact, *args)
     wall = time.perf_counter() - t0
     result = {
         "method": f"classical VT&R baseline: {params.features.upper()} features, stereo matching along rows, "
@@ -448,6 +451,8 @@ def run_baseline(
         "calibration": calib.as_json(),
         "cells": records,
         "column_mean_predictor_rmse": {str(m): v for m, v in tables.column_mean_predictor(records, runs).items()},
+        # the same cells against the exact poses, where the data has them (truth/)
+        **({"truth": against_truth} if against_truth is not None else {}),
         "summary": {
             "vo_success_rate": tables.pooled_success(records, "vo"),
             "loc_success_rate": tables.pooled_success(records, "loc"),

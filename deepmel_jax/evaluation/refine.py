@@ -32,7 +32,7 @@ from ..nets.refine.inputs import RefineData
 from ..nets.refine.metrics import SUCCESS_PX, init_poses, pair_errors
 from ..nets.refine.model import Refiner
 from ..nets.refine.runtime import make_refine_fn, refine_table, settings_from
-from . import recall, system_report, tables
+from . import recall, system_report, tables, truth
 
 # the basin: theta offsets of the initial pose (with x, y scaled)
 BASINS_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0)
@@ -198,6 +198,7 @@ def evaluate_refinement(
         for k in ("vo", "loc")
     }
     unseen = tables.unseen_cells(graph, runs, vo_cfg or cfg, cfg)
+    exact = truth.truth_graph(graph.root)  # the exact poses, where the data has them: each row's RMSE against them too
     result = {"runs": runs, "refine_workdir": str(wd.resolve()), "features": cfg.refine.features, "kinds": {}}
     md = [f"# Refinement ({cfg.refine.features} features, {wd})", ""]
     by_kind = tables.cell_tables(graph, runs)  # every test pair, once: the table, the basin and the figure draw on it
@@ -229,6 +230,7 @@ def evaluate_refinement(
     md += [f"Refinement of both tables: {result['seconds']:.0f} s (each keyframe's features computed once).", ""]
     for (kind, (table, cell_ids, init, source)), res in zip(todo.items(), refined):
         target = sampling.labels(table).astype(np.float64)
+        exact_target = None if exact is None else truth.truth_labels(exact, table)
         base = _baseline(baseline, table)
         answers = {"first stage": init, "refined": res["xi"], **({} if base is None else {"baseline": base})}
         answered.append((target, cell_ids, answers))
@@ -263,6 +265,8 @@ def evaluate_refinement(
                     "refined": _rmse(res["xi"][both] - target[both]),
                     "first_stage": _rmse(init[both] - target[both]),
                 }
+            if exact_target is not None:
+                row["truth"] = _truth_row(exact_target, sel, target, init, res["xi"], base)
             rows.append(row)
         result["kinds"][kind] = {"init": source, "pairs": len(table), "rows": rows}
         md += _markdown(kind, source, rows)
@@ -313,6 +317,26 @@ def evaluate_refinement(
         if evaluation is not None and (evaluation / "rmse.json").is_file():
             result["report"] = str(system_report.update(evaluation, refine=out))
     return result
+
+
+def _truth_row(exact_target, sel, target, init, refined, base) -> dict:
+    """A refine.json row's RMSE against the truth labels of its pairs (evaluation.truth): the first stage, the
+    refinement, the written labels themselves and, on the pairs it answered, the baseline beside the refinement."""
+    t = exact_target[sel]
+    out = {
+        "first_stage": _rmse(init[sel] - t),
+        "refined": _rmse(refined[sel] - t),
+        "labels": _rmse(target[sel] - t),
+    }
+    if base is not None:
+        both = sel & np.isfinite(base).all(1)
+        t = exact_target[both]
+        out["on_baseline_pairs"] = {
+            "n": int(both.sum()),
+            "baseline": _rmse(base[both] - t),
+            "refined": _rmse(refined[both] - t),
+        }
+    return out
 
 
 def _task(cfg, task: str):
@@ -405,13 +429,15 @@ def _f(v, fmt=".3f"):
 
 
 def _markdown(kind, source, rows) -> list[str]:
-    has_base = "on_baseline_pairs" in rows[0]
+    has_base, has_truth = "on_baseline_pairs" in rows[0], "truth" in rows[0]
     lines = [
         f"## {kind} ({rows[-1]['n']} pairs; initial poses: {source})",
         "",
         "| cell | n | first stage RMSE x / y / θ° | refined RMSE x / y / θ° | skill first | skill refined "
-        "| refine failed |" + (" baseline coverage | on baseline's pairs: baseline / refined |" if has_base else ""),
-        "|---|---|---|---|---|---|---|" + ("---|---|" if has_base else ""),
+        "| refine failed |"
+        + (" baseline coverage | on baseline's pairs: baseline / refined |" if has_base else "")
+        + (" against the truth: first stage / refined | labels against the truth |" if has_truth else ""),
+        "|---|---|---|---|---|---|---|" + ("---|---|" if has_base else "") + ("---|---|" if has_truth else ""),
     ]
     for r in rows:
 
@@ -427,6 +453,9 @@ def _markdown(kind, source, rows) -> list[str]:
             line += (
                 f" {100 * r['baseline_coverage']:.0f} % | {tri(b['baseline'])} vs {tri(b['refined'])} (n {b['n']}) |"
             )
+        if has_truth:
+            t = r["truth"]
+            line += f" {tri(t['first_stage'])} vs {tri(t['refined'])} | {tri(t['labels'])} |"
         lines.append(line)
     p = rows[-1]
     lines += [
