@@ -21,7 +21,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from deepmel_jax import geometry
-from deepmel_jax.config import Config, DataConfig, load_config
+from deepmel_jax.config import REFINE_TRAIN_KEYS, Config, DataConfig, load_config
 from deepmel_jax.data import sampling
 from deepmel_jax.data.pipeline import ImageCache
 from deepmel_jax.data.posegraph import PoseGraph, image_path, run_dir
@@ -256,13 +256,22 @@ def check_config(cfg: Config) -> None:
             if dataclasses.is_dataclass(tp):
                 walk(v, f"{where}{f.name}.")
                 continue
-            items = v if typing.get_origin(tp) is list else [v]
-            item_tp = typing.get_args(tp)[0] if typing.get_origin(tp) is list else tp
-            assert isinstance(items, list)
-            for x in items:
-                assert type(x) is item_tp, f"{where}{f.name}: {x!r} is not {item_tp}"
-                if item_tp is float:
-                    assert math.isfinite(x), f"{where}{f.name}: {x!r}"
+            if typing.get_origin(tp) is dict:  # [train.refine]: some of the same dataclass's keys, each of its type
+                assert isinstance(v, dict) and set(v) <= set(REFINE_TRAIN_KEYS), f"{where}{f.name}: {v!r}"
+                hints = typing.get_type_hints(type(obj))
+                for key, x in v.items():
+                    check_value(x, hints[key], f"{where}{f.name}.{key}")
+                continue
+            check_value(v, tp, f"{where}{f.name}")
+
+    def check_value(v, tp, where):
+        items = v if typing.get_origin(tp) is list else [v]
+        item_tp = typing.get_args(tp)[0] if typing.get_origin(tp) is list else tp
+        assert isinstance(items, list)
+        for x in items:
+            assert type(x) is item_tp, f"{where}: {x!r} is not {item_tp}"
+            if item_tp is float:
+                assert math.isfinite(x), f"{where}: {x!r}"
 
     walk(cfg, "")
 

@@ -73,7 +73,7 @@ class PoseNoise:
 @dataclass(frozen=True)
 class MotionBlur:
     """Each image gathers light over its exposure while the vehicle moves, so it blurs by speed times exposure time.
-    The auto-exposure's time is `exposure_ms` per unit of its gain (about 5 ms in sun, 11 ms overcast, 20 ms at
+    The auto-exposure's time is `exposure_ms` per unit of its gain (so longer under overcast skies and longest at
     night), at most `max_exposure_ms`. readout_ms > 0: a rolling shutter reading the rows top to bottom in that time."""
 
     exposure_ms: float = 4.0
