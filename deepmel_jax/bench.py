@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "infer": "inference samples/s per backend (JAX, ONNX Runtime, OpenVINO f32/bf16), [--vs-torch]",
     "eval": "jitted evaluator samples/s at the default size and at 512x384",
     "baseline": "classical baseline keyframe pairs/s on the default data (128x96) and rendered at 512x384",
+    "follow": "Follower.step latency per live frame (p50, p99) at 128x96 and 512x384, with and without the refinement",
 }
 
 

@@ -129,14 +129,18 @@ def scale_matrix(cov: np.ndarray, scale) -> np.ndarray:
     return np.asarray(cov, np.float64) * s[:, None] * s[None, :]
 
 
-def refine_vo(stage: Stage, vo_table: np.ndarray, steps: np.ndarray, cal: dict) -> dict[str, np.ndarray]:
+def refine_vo(
+    stage: Stage, vo_table: np.ndarray, steps: np.ndarray, cal: dict, live: bool = False
+) -> dict[str, np.ndarray]:
     """Every VO step T_{k, k-1} of the live run refined from the network's: "steps" [n-1, 3] and "covariance"
     [n-1, 3, 3] (calibrated). A step not accepted is refined again from the network's turned by each of
     RETRY_DEG (the basin is about +-5 degrees; the network under-turns in sharp turns) and the accepted one of least
     cost kept; one with none keeps the network's estimate with no information (FAILED_VARIANCE), so the next
-    localization resets the filter. "accepted" [n-1], "retried" (how many steps were refined again)."""
+    localization resets the filter. "accepted" [n-1], "retried" (how many steps were refined again).
+    live: the table is one live pair, refined in batches of its own rows (1, then len(RETRY_DEG)) instead of the
+    stage's batch size."""
     steps = np.asarray(steps, np.float64)
-    res = stage.refine(vo_table, steps)
+    res = stage.refine(vo_table, steps, len(vo_table) if live else None)
     xi, cov, ok = (
         np.asarray(res["xi"], np.float64),
         np.asarray(res["covariance"], np.float64),
@@ -147,7 +151,7 @@ def refine_vo(stage: Stage, vo_table: np.ndarray, steps: np.ndarray, cal: dict) 
         turns = np.deg2rad(np.asarray(RETRY_DEG, np.float64))
         starts = np.repeat(steps[bad], len(turns), axis=0)
         starts[:, 2] += np.tile(turns, len(bad))
-        again = stage.refine(vo_table[np.repeat(bad, len(turns))], starts)
+        again = stage.refine(vo_table[np.repeat(bad, len(turns))], starts, len(starts) if live else None)
         cost = np.where(accepted(again), again["cost"], np.inf).reshape(len(bad), len(turns))
         best = np.argmin(cost, axis=1)
         for i, j in zip(bad, np.flatnonzero(np.isfinite(cost[np.arange(len(bad)), best]))):

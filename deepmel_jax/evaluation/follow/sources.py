@@ -398,7 +398,7 @@ class RefinedOdometry:
         pose, _, _ = self.network.step(k, a, b)
         rows = np.zeros(1, dtype=sampling.PAIR_DTYPE)
         (rows["src_run"], rows["src_pose"]), (rows["tgt_run"], rows["tgt_pose"]) = a, b
-        out = refined.refine_vo(self.stage, rows, pose[None], self.cal)
+        out = refined.refine_vo(self.stage, rows, pose[None], self.cal, live=True)
         self.accepted += int(out["accepted"][0])
         self.retried += out["retried"]
         cov = np.asarray(out["covariance"][0], np.float64)
