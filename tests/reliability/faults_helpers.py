@@ -240,3 +240,10 @@ def truncate_meta(workdir: Path, step: int) -> None:
     """The user's case: a truncated file in a checkpoint (its JSON meta cut short)."""
     meta = Path(workdir) / "checkpoints" / "latest" / str(step) / "meta" / "metadata"
     meta.write_bytes(meta.read_bytes()[:40])
+
+
+def error_line(err: str) -> str:
+    """The one line a failed CLI run printed, checked to be the only one."""
+    lines = [line for line in err.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, err[-3000:]
+    return lines[0]

@@ -1,6 +1,6 @@
 """Faults during training never lose work or give a silent wrong result: SIGKILL (also inside a save), SIGTERM and
-SIGINT, a damaged checkpoint, a second run on the workdir, a full disk, and non-finite labels or loss; for the
-networks' trainer and for the refinement's, which runs under the same run control (training/control.py).
+SIGINT, a damaged checkpoint, a second run on the workdir, a full disk, and non-finite labels or loss, for the
+networks' trainer (the refinement's, under the same run control, in test_refine_faults.py).
 
 Each faulted run is rerun to the end and compared with one uninterrupted run: bitwise parameters, same metrics.
 """
@@ -31,7 +31,7 @@ from deepmel_jax.data.pipeline import train_indices
 from deepmel_jax.data.posegraph import PoseGraph
 from deepmel_jax.nets import inference
 from deepmel_jax.nets.checkpoints import CheckpointError, Checkpoints, CheckpointWarning
-from deepmel_jax.training import control, refine, train
+from deepmel_jax.training import control, train
 
 
 @pytest.fixture(scope="module")
@@ -46,22 +46,6 @@ def reference(loop_data, tmp_path_factory):
     rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data)))
     assert rc == 0, err[-2000:]
     return workdir
-
-
-@pytest.fixture(scope="module")
-def refine_reference(tiny_synth, tmp_path_factory):
-    """The workdir of one uninterrupted refinement run, in this process (the CLI's XLA flags and compilation cache:
-    the same numerics)."""
-    workdir = tmp_path_factory.mktemp("faults") / "refine-ref"
-    refine.train_and_evaluate(load_config("tiny", fh.REFINE.overrides), workdir, data_root=tiny_synth, progress=False)
-    return workdir
-
-
-def error_line(err: str) -> str:
-    """The one line a failed CLI run printed, checked to be the only one."""
-    lines = [line for line in err.strip().splitlines() if line.strip()]
-    assert len(lines) == 1, err[-3000:]
-    return lines[0]
 
 
 def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, loop_data, tmp_path):
@@ -80,7 +64,7 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
         timeout=120,
     )
     assert busy.returncode == 2
-    assert "already using it" in error_line(busy.stderr) and f"pid {proc.pid}" in busy.stderr
+    assert "already using it" in fh.error_line(busy.stderr) and f"pid {proc.pid}" in busy.stderr
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert Path(mark.read_text()).exists()  # the half-finished step folder, under orbax's tmp name
@@ -99,7 +83,7 @@ def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_bac
     workdir = tmp_path / "stopped"
     args = fh.train_args(workdir, loop_data, "pipeline.prefetch=0")  # batch s is made while step s - 1 is done
     rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))
-    line = error_line(err)
+    line = fh.error_line(err)
     assert rc == 128 + signal.SIGTERM, err[-2000:]
     assert "interrupted by SIGTERM at step 8" in line
     assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
@@ -107,7 +91,7 @@ def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_bac
     assert command == ["python", "-m", "deepmel_jax.train", *args]
     rc, out, err = fh.finish(fh.start(command[3:], "SIGINT", FAULT_STEP=10))
     assert rc == 128 + signal.SIGINT, err[-2000:]
-    assert "resuming at step 8" in out and "interrupted by SIGINT at step 11" in error_line(err)
+    assert "resuming at step 8" in out and "interrupted by SIGINT at step 11" in fh.error_line(err)
     assert fh.steps_on_disk(workdir) == [9, 11]
     # The user's case: a truncated file in the newest checkpoint (a JSONDecodeError on resume, before).
     fh.truncate_meta(workdir, 11)
@@ -118,52 +102,6 @@ def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_bac
     assert (workdir / "checkpoints" / "unreadable" / "latest-11").is_dir()  # set aside, not deleted
     # The log window open at the SIGTERM (steps 7-8) was saved with its checkpoint: the step-9 line matches too.
     fh.assert_same_run(workdir, reference)
-
-
-def test_the_refinement_killed_five_times_twice_inside_a_save_resumes_identical(refine_reference, tiny_synth, tmp_path):
-    """The refinement's trainer, SIGKILLed inside its saves of latest steps 6 and 9 (a second run on its workdir
-    refused meanwhile) and at three random moments (seeded), then rerun: the uninterrupted run's parameters, bit for
-    bit, and its metrics."""
-    workdir = tmp_path / "killed"
-    args = fh.REFINE.args(workdir, tiny_synth)
-    for step, kept in ((6, [3]), (9, [3, 6])):
-        proc = fh.start_paused_in_save(args, step, tmp_path / f"in-save-{step}")
-        if step == 6:
-            with pytest.raises(control.WorkdirInUse, match=rf"already using it \(pid {proc.pid} on "):
-                refine.train_and_evaluate(
-                    load_config("tiny", fh.REFINE.overrides), workdir, data_root=tiny_synth, progress=False
-                )
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        assert fh.steps_on_disk(workdir) == kept  # the step being saved is not there; the one before it is whole
-    rng = random.Random(40)
-    for kill in range(3):
-        fh.kill_at_random(args, workdir, rng)
-    rc, out, err = fh.finish(fh.start(args))
-    assert rc == 0, err[-2000:]
-    assert not list((workdir / "checkpoints" / "latest").glob("*tmp*"))
-    fh.assert_same_run(workdir, refine_reference, fh.REFINE)
-
-
-def test_the_refinement_saves_its_step_on_sigterm_then_a_truncated_one_falls_back(
-    refine_reference, tiny_synth, tmp_path
-):
-    workdir = tmp_path / "stopped"
-    args = fh.REFINE.args(workdir, tiny_synth)
-    rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))  # while batch 7 is made: step 8 runs, then stops
-    line = error_line(err)
-    assert rc == 128 + signal.SIGTERM, err[-2000:]
-    assert "interrupted by SIGTERM at step 8" in line
-    assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
-    command = shlex.split(line.split("resume with: ", 1)[1])
-    assert command == ["python", "-m", "deepmel_jax.train", *args]
-    fh.truncate_meta(workdir, 8)
-    rc, out, err = fh.finish(fh.start(command[3:]))
-    assert rc == 0, err[-2000:]
-    assert "resuming at step 6" in out
-    assert "checkpoints/latest/8 does not read back (JSONDecodeError" in err and "using checkpoint" in err
-    assert (workdir / "checkpoints" / "unreadable" / "latest-8").is_dir()
-    fh.assert_same_run(workdir, refine_reference, fh.REFINE)
 
 
 def _corrupt_step(step_dir: Path) -> None:
@@ -278,7 +216,7 @@ def test_after_a_failed_save_the_exit_adds_nothing_to_the_one_line():
 def test_full_disk_during_a_save_is_one_line_and_keeps_the_previous_step(loop_data, tmp_path):
     workdir = tmp_path / "full"
     rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), "disk_full", FAULT_STEP=6))
-    line = error_line(err)  # orbax's own ERROR log lines and tracebacks are kept off the terminal
+    line = fh.error_line(err)  # orbax's own ERROR log lines and tracebacks are kept off the terminal
     assert rc == 2
     assert "could not save step 6 (No space left on device); step 3 is intact" in line
     assert fh.steps_on_disk(workdir) == [3]
@@ -323,7 +261,7 @@ def _vertex(row) -> str:
 def test_a_non_finite_label_or_loss_stops_naming_the_step_and_vertices(fault, loop_data, tmp_path):
     workdir = tmp_path / fault
     rc, _, err = fh.finish(fh.start(fh.train_args(workdir, loop_data), fault, FAULT_STEP=7))
-    line = error_line(err)
+    line = fh.error_line(err)
     assert rc == 2
     rows = _batch_rows(loop_data, 7)
     if fault == "nan_label":  # caught before the step runs: the row whose label is NaN
