@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -247,3 +248,16 @@ def error_line(err: str) -> str:
     lines = [line for line in err.strip().splitlines() if line.strip()]
     assert len(lines) == 1, err[-3000:]
     return lines[0]
+
+
+def stopped_by_sigterm(args: list[str], workdir: Path) -> list[str]:
+    """Run the trainer with `args`, SIGTERM while batch 7 is made: step 8 runs, is saved (no scheduled checkpoint:
+    the signal's own) and the run exits 143 with one line naming the command that resumes; returns that command."""
+    rc, _, err = finish(start(args, "SIGTERM", FAULT_STEP=7))
+    line = error_line(err)
+    assert rc == 128 + signal.SIGTERM, err[-2000:]
+    assert "interrupted by SIGTERM at step 8" in line
+    assert steps_on_disk(workdir) == [6, 8]
+    command = shlex.split(line.split("resume with: ", 1)[1])
+    assert command == ["python", "-m", "deepmel_jax.train", *args]
+    return command

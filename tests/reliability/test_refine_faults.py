@@ -7,7 +7,6 @@ A file of its own so that pytest-xdist runs it beside the networks' faults, not 
 from __future__ import annotations
 
 import random
-import shlex
 import signal
 
 import pytest
@@ -60,13 +59,7 @@ def test_the_refinement_saves_its_step_on_sigterm_then_a_truncated_one_falls_bac
 ):
     workdir = tmp_path / "stopped"
     args = fh.REFINE.args(workdir, tiny_synth)
-    rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))  # while batch 7 is made: step 8 runs, then stops
-    line = fh.error_line(err)
-    assert rc == 128 + signal.SIGTERM, err[-2000:]
-    assert "interrupted by SIGTERM at step 8" in line
-    assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
-    command = shlex.split(line.split("resume with: ", 1)[1])
-    assert command == ["python", "-m", "deepmel_jax.train", *args]
+    command = fh.stopped_by_sigterm(args, workdir)
     fh.truncate_meta(workdir, 8)
     rc, out, err = fh.finish(fh.start(command[3:]))
     assert rc == 0, err[-2000:]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import errno
 import random
-import shlex
 import shutil
 import signal
 import subprocess
@@ -82,13 +81,7 @@ def test_sigkill_several_times_once_inside_a_save_resumes_identical(reference, l
 def test_sigterm_and_sigint_save_the_current_step_then_a_truncated_one_falls_back(reference, loop_data, tmp_path):
     workdir = tmp_path / "stopped"
     args = fh.train_args(workdir, loop_data, "pipeline.prefetch=0")  # batch s is made while step s - 1 is done
-    rc, _, err = fh.finish(fh.start(args, "SIGTERM", FAULT_STEP=7))
-    line = fh.error_line(err)
-    assert rc == 128 + signal.SIGTERM, err[-2000:]
-    assert "interrupted by SIGTERM at step 8" in line
-    assert fh.steps_on_disk(workdir) == [6, 8]  # 8 is no scheduled checkpoint: the signal's own
-    command = shlex.split(line.split("resume with: ", 1)[1])
-    assert command == ["python", "-m", "deepmel_jax.train", *args]
+    command = fh.stopped_by_sigterm(args, workdir)
     rc, out, err = fh.finish(fh.start(command[3:], "SIGINT", FAULT_STEP=10))
     assert rc == 128 + signal.SIGINT, err[-2000:]
     assert "resuming at step 8" in out and "interrupted by SIGINT at step 11" in fh.error_line(err)
